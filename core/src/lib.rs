@@ -1,0 +1,76 @@
+//! `handcount-core`: the part of handcount that runs at the wrist.
+//!
+//! `#![no_std]`, no allocator, never panics on any input. Today it holds the
+//! facts that the host and the edge board must agree on (the four camera views
+//! and the order in which they are tiled); the int8 forward pass, the model blob
+//! parser and the FFT feature term land here with the quantization issue.
+#![no_std]
+#![forbid(unsafe_code)]
+
+/// One of the four cameras around the hand.
+///
+/// The order of [`View::ALL`] is the order of the views in a capture and the
+/// order in which they are tiled 2x2 into the model input:
+/// `back` top-left, `front` top-right, `left` bottom-left, `right` bottom-right.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum View {
+    Back,
+    Front,
+    Left,
+    Right,
+}
+
+impl View {
+    /// All views, in capture and tiling order.
+    pub const ALL: [View; 4] = [View::Back, View::Front, View::Left, View::Right];
+
+    /// The view's file stem in a capture folder (`back.png`, ...).
+    pub const fn name(self) -> &'static str {
+        match self {
+            View::Back => "back",
+            View::Front => "front",
+            View::Left => "left",
+            View::Right => "right",
+        }
+    }
+
+    /// Position of this view in the 2x2 tiling, as (column, row).
+    pub const fn tile(self) -> (usize, usize) {
+        match self {
+            View::Back => (0, 0),
+            View::Front => (1, 0),
+            View::Left => (0, 1),
+            View::Right => (1, 1),
+        }
+    }
+
+    /// Index of the view in [`View::ALL`].
+    pub const fn index(self) -> usize {
+        self as usize
+    }
+
+    /// The view named `name`, if any.
+    pub fn from_name(name: &str) -> Option<View> {
+        View::ALL.into_iter().find(|v| v.name() == name)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn views_round_trip_and_tile_uniquely() {
+        for (i, v) in View::ALL.into_iter().enumerate() {
+            assert_eq!(v.index(), i);
+            assert_eq!(View::from_name(v.name()), Some(v));
+        }
+        let tiles: [(usize, usize); 4] = View::ALL.map(View::tile);
+        for a in 0..4 {
+            for b in a + 1..4 {
+                assert_ne!(tiles[a], tiles[b]);
+            }
+        }
+        assert_eq!(View::from_name("top"), None);
+    }
+}

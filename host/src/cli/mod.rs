@@ -1,0 +1,46 @@
+//! Subcommands, one file each: parse, call the library, print.
+
+mod demo;
+mod preview;
+mod simulate;
+
+use clap::{Parser, Subcommand};
+
+/// Count the objects a robot hand is holding, from four camera views.
+///
+/// The data path: `simulate` makes four-view grasp captures in the capture
+/// format (docs/CAPTURE_FORMAT.md), `preview` draws a contact sheet of any
+/// capture dataset, `demo` runs the whole job on this machine.
+#[derive(Parser, Debug)]
+#[command(name = "handcount", version, about, long_about)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    Demo(demo::Args),
+    Simulate(simulate::Args),
+    Preview(preview::Args),
+}
+
+pub fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Demo(a) => demo::run(a),
+        Command::Simulate(a) => simulate::run(a),
+        Command::Preview(a) => preview::run(a),
+    }
+}
+
+/// A progress bar on stderr (hidden when stderr is not a terminal).
+pub fn progress_bar(len: u64, what: &str) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(len);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{msg:>10} [{bar:40}] {pos}/{len} ({per_sec}, eta {eta})")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    bar.set_message(what.to_string());
+    bar
+}

@@ -1,0 +1,92 @@
+use anyhow::{Context, bail};
+use handcount::dataset::simulate_to_dir;
+use handcount::sim::{CountSpec, ObjectShape, SimConfig};
+use std::path::PathBuf;
+
+/// Simulate four-view captures of a hand holding 0..=max objects.
+///
+/// Each capture is a BarrettHand-like hand that has just lifted a grasp out of a
+/// bin, settled so nothing interpenetrates and every object rests on the hand
+/// or on another object, seen by four jittered cameras (back, front, left,
+/// right) with randomised room, light and sensor noise. Output is the capture
+/// format; the same seed and options give byte-identical files.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Object kind held.
+    #[arg(long, value_enum, default_value = "sphere")]
+    shape: ObjectShape,
+    /// Number of captures.
+    #[arg(long, default_value_t = 1000)]
+    n: usize,
+    /// Seed of the whole set.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Output dataset folder.
+    #[arg(long)]
+    out: PathBuf,
+    /// Side of each square view in pixels.
+    #[arg(long, default_value_t = 64)]
+    size: u32,
+    /// Largest count drawn.
+    #[arg(long, default_value_t = 5)]
+    max: usize,
+    /// Count distribution: `paper` (the source paper's imbalance for the
+    /// shape, 4+ split evenly over 4..=max), `balanced`, or weights `w0,w1,...`.
+    #[arg(long, default_value = "paper")]
+    counts: CountSpec,
+    /// Worker threads (default: all cores). Output does not depend on it.
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Print the occlusion statistics per count.
+    #[arg(long)]
+    stats: bool,
+    /// Write into a folder that already holds a dataset.
+    #[arg(long)]
+    force: bool,
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    if a.size < 8 || a.size > 1024 {
+        bail!("--size {} is out of range 8..=1024", a.size);
+    }
+    if a.max == 0 || a.max > 31 {
+        bail!("--max {} is out of range 1..=31", a.max);
+    }
+    if a.out.join("labels.csv").exists() && !a.force {
+        bail!("{} already holds a dataset (labels.csv); pass --force to write over it", a.out.display());
+    }
+    let config = SimConfig { shape: a.shape, n: a.n, seed: a.seed, size: a.size, max_count: a.max, counts: a.counts };
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(a.threads.unwrap_or(0)).build()?;
+    let bar = super::progress_bar(a.n as u64, "simulate");
+    let report = pool
+        .install(|| simulate_to_dir(&config, &a.out, &bar))
+        .with_context(|| format!("writing {}", a.out.display()))?;
+    bar.finish_and_clear();
+    let secs = report.elapsed.as_secs_f64();
+    println!(
+        "wrote {} {} captures ({}x{} per view) to {} in {:.2} s ({:.0} captures/s)",
+        report.captures,
+        config.shape.name(),
+        a.size,
+        a.size,
+        a.out.display(),
+        secs,
+        report.captures as f64 / secs.max(1e-9)
+    );
+    let hist: Vec<String> = report.per_count.iter().enumerate().map(|(c, n)| format!("{c}:{n}")).collect();
+    println!("counts {}", hist.join(" "));
+    if a.stats {
+        println!("count  captures  object hidden in >=3 views");
+        for (c, (&n, &k)) in report.per_count.iter().zip(&report.occluded_per_count).enumerate() {
+            let share = if n == 0 { 0.0 } else { 100.0 * k as f64 / n as f64 };
+            println!("{c:>5}  {n:>8}  {k:>6} ({share:5.1} %)");
+        }
+    }
+    println!(
+        "occlusion: some object hidden (<{:.0} % visible) in >=3 of 4 views in {:.1} % of captures with count >= 3 ({:.1} % of all)",
+        100.0 * handcount::sim::HIDDEN_FRACTION,
+        100.0 * report.occluded_share(3),
+        100.0 * report.occluded_share(0)
+    );
+    Ok(())
+}

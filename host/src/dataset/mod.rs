@@ -1,0 +1,25 @@
+//! Four-view capture datasets in the on-disk form of `docs/CAPTURE_FORMAT.md`:
+//! writing simulated sets ([`write`]) and loading any set, simulated or
+//! recorded, into memory once ([`read`]).
+
+pub mod read;
+pub mod write;
+
+pub use read::{Dataset, DatasetError, LabelRow, LoadOptions, load, read_labels};
+pub use write::{SimulationReport, simulate_to_dir};
+
+/// The labels file every dataset has.
+pub const LABELS: &str = "labels.csv";
+/// Optional metadata written by the simulator.
+pub const METADATA: &str = "dataset.json";
+/// Extensions a view file may have, in the order they are looked for.
+pub const IMAGE_EXTENSIONS: [&str; 3] = ["png", "jpg", "jpeg"];
+
+/// Whether `name` is a valid capture name: letters, digits, `-`, `_`, `.`,
+/// and not `.` or `..`.
+pub fn valid_capture_name(name: &str) -> bool {
+    !name.is_empty()
+        && name != "."
+        && name != ".."
+        && name.chars().all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))
+}

@@ -1,0 +1,227 @@
+//! Loading a capture dataset: `labels.csv` checked line by line, every view
+//! decoded once, in parallel, and kept in memory at the model's input size, so
+//! training never decodes a PNG twice.
+
+use super::{IMAGE_EXTENSIONS, LABELS, valid_capture_name};
+use handcount_core::View;
+use image::imageops::FilterType;
+use rayon::prelude::*;
+use std::collections::{HashMap, HashSet};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+/// What can be wrong with a dataset. Each names the file, and the line of
+/// `labels.csv` where there is one.
+#[derive(Debug, thiserror::Error)]
+pub enum DatasetError {
+    #[error("{path}: cannot read: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: line {line}: malformed CSV: {message}")]
+    Csv { path: PathBuf, line: u64, message: String },
+    #[error("{path}: header has no `{column}` column (found: {found})")]
+    MissingColumn { path: PathBuf, column: &'static str, found: String },
+    #[error("{path}: line {line}: `{name}` is not a valid capture name (letters, digits, `-`, `_`, `.` only)")]
+    BadCaptureName { path: PathBuf, line: u64, name: String },
+    #[error("{path}: line {line}: capture `{name}` is listed twice (first on line {first})")]
+    DuplicateCapture { path: PathBuf, line: u64, name: String, first: u64 },
+    #[error("{path}: line {line}: count `{value}` is not a whole number >= 0")]
+    BadCount { path: PathBuf, line: u64, value: String },
+    #[error("{path}: line {line}: capture `{name}` has no count, but this use needs labelled captures")]
+    MissingCount { path: PathBuf, line: u64, name: String },
+    #[error("{labels}: line {line}: capture folder {path} does not exist")]
+    MissingCapture { labels: PathBuf, line: u64, path: PathBuf },
+    #[error("{dir}: no `{view}` view (looked for {view}.png, {view}.jpg, {view}.jpeg)")]
+    MissingView { dir: PathBuf, view: &'static str },
+    #[error("{path}: cannot decode image: {message}")]
+    BadImage { path: PathBuf, message: String },
+}
+
+/// One line of `labels.csv`.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct LabelRow {
+    /// Line number in `labels.csv` (the header is line 1).
+    pub line: u64,
+    pub capture: String,
+    pub count: Option<u32>,
+    pub shape: Option<String>,
+}
+
+/// Read and check `DIR/labels.csv`.
+pub fn read_labels(dir: &Path) -> Result<Vec<LabelRow>, DatasetError> {
+    let path = dir.join(LABELS);
+    let file = std::fs::File::open(&path).map_err(|source| DatasetError::Io { path: path.clone(), source })?;
+    let mut reader = csv::ReaderBuilder::new().trim(csv::Trim::All).flexible(false).from_reader(file);
+    let csv_err = |e: csv::Error, path: &Path| DatasetError::Csv {
+        path: path.to_owned(),
+        line: e.position().map(|p| p.line()).unwrap_or(1),
+        message: e.to_string(),
+    };
+    let headers = reader.headers().map_err(|e| csv_err(e, &path))?.clone();
+    let col = |name: &'static str| headers.iter().position(|h| h.trim_start_matches('\u{feff}') == name);
+    let found = || headers.iter().collect::<Vec<_>>().join(",");
+    let capture_col = col("capture").ok_or_else(|| DatasetError::MissingColumn {
+        path: path.clone(),
+        column: "capture",
+        found: found(),
+    })?;
+    let count_col = col("count").ok_or_else(|| DatasetError::MissingColumn {
+        path: path.clone(),
+        column: "count",
+        found: found(),
+    })?;
+    let shape_col = col("shape");
+
+    let mut rows = Vec::new();
+    let mut seen: HashMap<String, u64> = HashMap::new();
+    for record in reader.records() {
+        let record = record.map_err(|e| csv_err(e, &path))?;
+        let line = record.position().map(|p| p.line()).unwrap_or(0);
+        let name = record.get(capture_col).unwrap_or("").to_string();
+        if !valid_capture_name(&name) {
+            return Err(DatasetError::BadCaptureName { path, line, name });
+        }
+        if let Some(&first) = seen.get(&name) {
+            return Err(DatasetError::DuplicateCapture { path, line, name, first });
+        }
+        seen.insert(name.clone(), line);
+        let raw = record.get(count_col).unwrap_or("");
+        let count = if raw.is_empty() {
+            None
+        } else {
+            Some(raw.parse::<u32>().map_err(|_| DatasetError::BadCount {
+                path: path.clone(),
+                line,
+                value: raw.to_string(),
+            })?)
+        };
+        let shape = shape_col.and_then(|c| record.get(c)).filter(|s| !s.is_empty()).map(str::to_string);
+        rows.push(LabelRow { line, capture: name, count, shape });
+    }
+    Ok(rows)
+}
+
+/// How to load a dataset.
+#[derive(Clone, Debug)]
+pub struct LoadOptions {
+    /// Side of the square each view is resized to.
+    pub size: u32,
+    /// Fail on captures without a count.
+    pub require_counts: bool,
+    /// Skip captures whose folder or views are missing or broken, and list
+    /// them in [`Dataset::skipped`], instead of failing.
+    pub skip_bad: bool,
+}
+
+impl Default for LoadOptions {
+    fn default() -> Self {
+        LoadOptions { size: 64, require_counts: true, skip_bad: false }
+    }
+}
+
+/// A dataset held in memory.
+#[derive(Clone, Debug)]
+pub struct Dataset {
+    pub root: PathBuf,
+    pub size: u32,
+    pub rows: Vec<LabelRow>,
+    /// Per capture, the four views in [`View::ALL`] order, each `size * size * 3` RGB8 bytes.
+    pub pixels: Vec<[Vec<u8>; 4]>,
+    /// Capture folders in the dataset that `labels.csv` does not list.
+    pub unlisted_folders: usize,
+    /// Captures left out under [`LoadOptions::skip_bad`], with why.
+    pub skipped: Vec<(String, String)>,
+    pub load_time: Duration,
+}
+
+impl Dataset {
+    pub fn len(&self) -> usize {
+        self.rows.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.rows.is_empty()
+    }
+
+    /// Bytes of image data held.
+    pub fn bytes(&self) -> usize {
+        self.pixels.len() * 4 * (self.size * self.size * 3) as usize
+    }
+}
+
+/// The file holding view `view` of the capture in `dir`.
+pub fn find_view(dir: &Path, view: View) -> Result<PathBuf, DatasetError> {
+    IMAGE_EXTENSIONS
+        .iter()
+        .map(|ext| dir.join(format!("{}.{ext}", view.name())))
+        .find(|p| p.is_file())
+        .ok_or_else(|| DatasetError::MissingView { dir: dir.to_owned(), view: view.name() })
+}
+
+/// Decode one image file to RGB8 at `size` x `size`.
+pub fn decode_view(path: &Path, size: u32) -> Result<Vec<u8>, DatasetError> {
+    let bad = |message: String| DatasetError::BadImage { path: path.to_owned(), message };
+    let bytes = std::fs::read(path).map_err(|source| DatasetError::Io { path: path.to_owned(), source })?;
+    let img = image::load_from_memory(&bytes).map_err(|e| bad(e.to_string()))?.to_rgb8();
+    let img = if img.width() == size && img.height() == size {
+        img
+    } else {
+        image::imageops::resize(&img, size, size, FilterType::Triangle)
+    };
+    Ok(img.into_raw())
+}
+
+fn load_capture(root: &Path, labels: &Path, row: &LabelRow, size: u32) -> Result<[Vec<u8>; 4], DatasetError> {
+    let dir = root.join(&row.capture);
+    if !dir.is_dir() {
+        return Err(DatasetError::MissingCapture { labels: labels.to_owned(), line: row.line, path: dir });
+    }
+    let mut views: [Vec<u8>; 4] = Default::default();
+    for v in View::ALL {
+        views[v.index()] = decode_view(&find_view(&dir, v)?, size)?;
+    }
+    Ok(views)
+}
+
+/// Load the dataset in `dir`: check `labels.csv`, decode every listed capture.
+pub fn load(dir: &Path, options: &LoadOptions) -> Result<Dataset, DatasetError> {
+    let start = Instant::now();
+    let rows = read_labels(dir)?;
+    let labels = dir.join(LABELS);
+    if let Some(r) = rows.iter().find(|r| options.require_counts && r.count.is_none()) {
+        return Err(DatasetError::MissingCount { path: labels, line: r.line, name: r.capture.clone() });
+    }
+    let decoded: Vec<Result<[Vec<u8>; 4], DatasetError>> =
+        rows.par_iter().map(|row| load_capture(dir, &labels, row, options.size)).collect();
+
+    let mut kept_rows = Vec::with_capacity(rows.len());
+    let mut pixels = Vec::with_capacity(rows.len());
+    let mut skipped = Vec::new();
+    for (row, result) in rows.into_iter().zip(decoded) {
+        match result {
+            Ok(p) => {
+                kept_rows.push(row);
+                pixels.push(p);
+            }
+            Err(e) if options.skip_bad => skipped.push((row.capture, e.to_string())),
+            Err(e) => return Err(e),
+        }
+    }
+
+    let listed: HashSet<&str> =
+        kept_rows.iter().map(|r| r.capture.as_str()).chain(skipped.iter().map(|s| s.0.as_str())).collect();
+    let entries = std::fs::read_dir(dir).map_err(|source| DatasetError::Io { path: dir.to_owned(), source })?;
+    let unlisted_folders = entries
+        .filter_map(Result::ok)
+        .filter(|e| e.path().is_dir() && !listed.contains(e.file_name().to_string_lossy().as_ref()))
+        .count();
+
+    Ok(Dataset {
+        root: dir.to_owned(),
+        size: options.size,
+        rows: kept_rows,
+        pixels,
+        unlisted_folders,
+        skipped,
+        load_time: start.elapsed(),
+    })
+}

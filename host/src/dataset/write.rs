@@ -1,0 +1,149 @@
+//! Writing simulated captures in the capture format, in parallel.
+//!
+//! Besides the four views, each capture folder gets the format's optional
+//! `tactile.csv` and `boxes.csv`, and `objects.csv` with the simulator's full
+//! ground truth per view and object (see `docs/CAPTURE_FORMAT.md`).
+
+use super::{LABELS, METADATA};
+use crate::sim::{self, Capture, SimConfig, tactile};
+use handcount_core::View;
+use image::codecs::png::{CompressionType, FilterType, PngEncoder};
+use image::{ExtendedColorType, ImageEncoder};
+use indicatif::ProgressBar;
+use rayon::prelude::*;
+use serde::Serialize;
+use std::fmt::Write as _;
+use std::io::Write as _;
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+/// Encode an RGB8 image as PNG (fast deflate: these are small, noisy images).
+pub fn encode_png(rgb: &[u8], size: u32) -> Vec<u8> {
+    let mut out = Vec::with_capacity(rgb.len() + 1024);
+    PngEncoder::new_with_quality(&mut out, CompressionType::Fast, FilterType::Sub)
+        .write_image(rgb, size, size, ExtendedColorType::Rgb8)
+        .expect("encoding to memory cannot fail");
+    out
+}
+
+fn write(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    std::fs::write(path, bytes).map_err(|e| std::io::Error::new(e.kind(), format!("{}: {e}", path.display())))
+}
+
+/// The capture's folder name for index `i`.
+pub fn capture_name(i: usize) -> String {
+    format!("c{i:06}")
+}
+
+/// Write one capture into `dir` (created if needed).
+pub fn write_capture(dir: &Path, capture: &Capture) -> std::io::Result<()> {
+    std::fs::create_dir_all(dir)?;
+    for v in View::ALL {
+        write(&dir.join(format!("{}.png", v.name())), &encode_png(&capture.views[v.index()], capture.size))?;
+    }
+    let mut t = String::with_capacity(tactile::TAXELS * 7);
+    for (i, x) in capture.tactile.iter().enumerate() {
+        let _ = write!(t, "{}{x:.3}", if i == 0 { "" } else { "," });
+    }
+    t.push('\n');
+    write(&dir.join("tactile.csv"), t.as_bytes())?;
+
+    let mut boxes = String::from("view,x0,y0,x1,y1,object\n");
+    let mut objects =
+        String::from("view,object,visible_pixels,footprint_pixels,visible_fraction,centre_x,centre_y,x0,y0,x1,y1\n");
+    for v in View::ALL {
+        for (k, o) in capture.objects[v.index()].iter().enumerate() {
+            let b = o.bbox.map(|[a, b, c, d]| format!("{a},{b},{c},{d}")).unwrap_or_else(|| ",,,".into());
+            if o.bbox.is_some() {
+                let _ = writeln!(boxes, "{},{b},{k}", v.name());
+            }
+            let _ = writeln!(
+                objects,
+                "{},{k},{},{},{:.4},{:.2},{:.2},{b}",
+                v.name(),
+                o.visible_pixels,
+                o.footprint_pixels,
+                o.visible_fraction(),
+                o.centre[0],
+                o.centre[1]
+            );
+        }
+    }
+    write(&dir.join("boxes.csv"), boxes.as_bytes())?;
+    write(&dir.join("objects.csv"), objects.as_bytes())
+}
+
+/// What a simulation run produced.
+#[derive(Clone, Debug, Serialize)]
+pub struct SimulationReport {
+    pub captures: usize,
+    /// Captures per count.
+    pub per_count: Vec<usize>,
+    /// Per count: captures in which some object is hidden in >= 3 views.
+    pub occluded_per_count: Vec<usize>,
+    #[serde(skip)]
+    pub elapsed: Duration,
+}
+
+impl SimulationReport {
+    /// Share of captures with count >= `min` in which some object is hidden in 3+ views.
+    pub fn occluded_share(&self, min: usize) -> f64 {
+        let n: usize = self.per_count.iter().skip(min).sum();
+        let k: usize = self.occluded_per_count.iter().skip(min).sum();
+        if n == 0 { 0.0 } else { k as f64 / n as f64 }
+    }
+}
+
+#[derive(Serialize)]
+struct Metadata<'a> {
+    format: u32,
+    generator: &'a str,
+    generator_version: &'a str,
+    seed: u64,
+    options: &'a SimConfig,
+    count_probabilities: Vec<f64>,
+    hidden_fraction: f32,
+    report: &'a SimulationReport,
+}
+
+/// Simulate `config.n` captures into `out` in the capture format, in
+/// parallel on the current rayon pool, ticking `progress` once per capture.
+pub fn simulate_to_dir(config: &SimConfig, out: &Path, progress: &ProgressBar) -> std::io::Result<SimulationReport> {
+    let start = Instant::now();
+    std::fs::create_dir_all(out)?;
+    let stats: Vec<(usize, bool)> = (0..config.n)
+        .into_par_iter()
+        .map(|i| {
+            let capture =
+                sim::simulate_capture(config, i).map_err(|e| std::io::Error::other(format!("capture {i}: {e}")))?;
+            write_capture(&out.join(capture_name(i)), &capture)?;
+            progress.inc(1);
+            Ok((capture.count, capture.heavily_occluded()))
+        })
+        .collect::<std::io::Result<_>>()?;
+
+    let mut labels = String::from("capture,count,shape\n");
+    let mut per_count = vec![0; config.max_count + 1];
+    let mut occluded_per_count = vec![0; config.max_count + 1];
+    for (i, &(count, occluded)) in stats.iter().enumerate() {
+        let _ = writeln!(labels, "{},{count},{}", capture_name(i), config.shape.name());
+        per_count[count] += 1;
+        occluded_per_count[count] += occluded as usize;
+    }
+    write(&out.join(LABELS), labels.as_bytes())?;
+    let report = SimulationReport { captures: config.n, per_count, occluded_per_count, elapsed: start.elapsed() };
+    let meta = Metadata {
+        format: 1,
+        generator: "handcount simulate",
+        generator_version: env!("CARGO_PKG_VERSION"),
+        seed: config.seed,
+        options: config,
+        count_probabilities: config.counts.probabilities(config.shape, config.max_count),
+        hidden_fraction: sim::HIDDEN_FRACTION,
+        report: &report,
+    };
+    let mut f = std::fs::File::create(out.join(METADATA))?;
+    serde_json::to_writer_pretty(&mut f, &meta)?;
+    f.write_all(b"\n")?;
+    Ok(SimulationReport { elapsed: start.elapsed(), ..report })
+}

@@ -1,0 +1,14 @@
+//! handcount on the host: the data path from simulation to a deployable model.
+//!
+//! ```text
+//! sim (scene, render, tactile) -> dataset (capture format) -> preview
+//! ```
+//! Training, quantization and evaluation join this path in later issues.
+
+pub mod dataset;
+pub mod preview;
+pub mod sim;
+
+/// The geometry library the simulator's types are built on, re-exported so
+/// that callers use the same version.
+pub use parry3d;

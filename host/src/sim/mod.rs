@@ -1,0 +1,354 @@
+//! The four-view grasp simulator: a hand that has just lifted a grasp out of a
+//! bin ([`scene`]), seen by four jittered pinhole cameras ([`render`]), with
+//! simulated tactile pads ([`tactile`]).
+//!
+//! Every capture draws from its own random stream, `ChaCha8(seed)` on stream
+//! `index`, so a capture depends only on the seed, the options and its index:
+//! output is byte-identical whatever the thread count.
+
+pub mod geom;
+pub mod render;
+pub mod scene;
+pub mod tactile;
+
+use geom::Solid;
+use handcount_core::View;
+use parry3d::math::{Mat3, Pose, Rot3 as Quat, Vec3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use render::{Camera, Lighting, Material, ObjectInView, Part, Pattern, Room, World};
+pub use scene::{Grasp, ObjectShape};
+use serde::{Deserialize, Serialize};
+use std::f32::consts::PI;
+use std::fmt;
+use std::str::FromStr;
+
+/// How the counts of a simulated set are distributed.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CountSpec {
+    /// The imbalance of the source paper's data set for the shape.
+    Paper,
+    /// Every count from 0 to the maximum equally likely.
+    Balanced,
+    /// Explicit relative weights for counts 0, 1, 2, ...
+    Weights(Vec<f64>),
+}
+
+impl FromStr for CountSpec {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "paper" => Ok(CountSpec::Paper),
+            "balanced" => Ok(CountSpec::Balanced),
+            list => {
+                let w: Result<Vec<f64>, _> = list.split(',').map(|x| x.trim().parse::<f64>()).collect();
+                match w {
+                    Ok(w)
+                        if !w.is_empty()
+                            && w.iter().all(|x| x.is_finite() && *x >= 0.0)
+                            && w.iter().sum::<f64>() > 0.0 =>
+                    {
+                        Ok(CountSpec::Weights(w))
+                    }
+                    _ => Err(format!(
+                        "`{s}`: expected `paper`, `balanced`, or comma-separated weights >= 0 for counts 0,1,2,... (not all zero)"
+                    )),
+                }
+            }
+        }
+    }
+}
+
+impl fmt::Display for CountSpec {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            CountSpec::Paper => f.write_str("paper"),
+            CountSpec::Balanced => f.write_str("balanced"),
+            CountSpec::Weights(w) => {
+                let s: Vec<String> = w.iter().map(|x| x.to_string()).collect();
+                f.write_str(&s.join(","))
+            }
+        }
+    }
+}
+
+/// Captures per count (0, 1, 2, 3, 4+) in the source paper's simulated sets.
+pub fn paper_histogram(shape: ObjectShape) -> [f64; 5] {
+    match shape {
+        ObjectShape::Sphere => [1211.0, 2674.0, 1752.0, 558.0, 105.0],
+        ObjectShape::Cylinder => [5008.0, 3777.0, 1461.0, 380.0, 173.0],
+        ObjectShape::Cube => [1221.0, 381.0, 140.0, 40.0, 18.0],
+    }
+}
+
+impl CountSpec {
+    /// Normalised probabilities of counts `0..=max`.
+    pub fn probabilities(&self, shape: ObjectShape, max: usize) -> Vec<f64> {
+        let mut w = vec![0.0; max + 1];
+        match self {
+            CountSpec::Paper => {
+                let h = paper_histogram(shape);
+                for (c, wc) in w.iter_mut().enumerate().take(4) {
+                    *wc = h[c];
+                }
+                if max >= 4 {
+                    let share = h[4] / (max - 3) as f64;
+                    for wc in &mut w[4..] {
+                        *wc = share;
+                    }
+                }
+            }
+            CountSpec::Balanced => w.iter_mut().for_each(|x| *x = 1.0),
+            CountSpec::Weights(list) => {
+                for (c, wc) in w.iter_mut().enumerate() {
+                    *wc = list.get(c).copied().unwrap_or(0.0);
+                }
+            }
+        }
+        let total: f64 = w.iter().sum();
+        if total > 0.0 {
+            w.iter_mut().for_each(|x| *x /= total);
+        } else {
+            w.iter_mut().for_each(|x| *x = 1.0 / (max + 1) as f64);
+        }
+        w
+    }
+}
+
+/// Options of a simulated data set; together with the seed they fix every byte.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SimConfig {
+    pub shape: ObjectShape,
+    pub n: usize,
+    pub seed: u64,
+    /// Side of each square view, in pixels.
+    pub size: u32,
+    /// Largest count drawn.
+    pub max_count: usize,
+    pub counts: CountSpec,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        SimConfig { shape: ObjectShape::Sphere, n: 100, seed: 0, size: 64, max_count: 5, counts: CountSpec::Paper }
+    }
+}
+
+/// One simulated capture: four views and the ground truth behind them.
+#[derive(Clone, Debug)]
+pub struct Capture {
+    pub index: usize,
+    pub shape: ObjectShape,
+    pub count: usize,
+    pub size: u32,
+    /// RGB8, row-major, in [`View::ALL`] order.
+    pub views: [Vec<u8>; 4],
+    /// Per view, per object.
+    pub objects: [Vec<ObjectInView>; 4],
+    /// [`tactile::TAXELS`] readings.
+    pub tactile: Vec<f32>,
+    /// The settled grasp, in the hand frame.
+    pub grasp: Grasp,
+}
+
+/// An object counts as hidden in a view when less than this share of its
+/// unoccluded footprint is visible.
+pub const HIDDEN_FRACTION: f32 = 0.25;
+
+impl Capture {
+    /// How many views hide object `k` (see [`HIDDEN_FRACTION`]).
+    pub fn hidden_views(&self, k: usize) -> usize {
+        self.objects.iter().filter(|v| v[k].visible_fraction() < HIDDEN_FRACTION).count()
+    }
+
+    /// Whether some held object is hidden in three or more views.
+    pub fn heavily_occluded(&self) -> bool {
+        (0..self.count).any(|k| self.hidden_views(k) >= 3)
+    }
+}
+
+/// The random stream of capture `index`.
+pub fn capture_rng(seed: u64, index: usize) -> ChaCha8Rng {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(index as u64);
+    rng
+}
+
+fn draw_count<R: Rng>(rng: &mut R, probs: &[f64]) -> usize {
+    let u: f64 = rng.random();
+    let mut acc = 0.0;
+    for (c, p) in probs.iter().enumerate() {
+        acc += p;
+        if u < acc {
+            return c;
+        }
+    }
+    probs.iter().rposition(|&p| p > 0.0).unwrap_or(0)
+}
+
+/// Simulate capture `index` of the set described by `config`.
+pub fn simulate_capture(config: &SimConfig, index: usize) -> Result<Capture, scene::SettleError> {
+    let mut rng = capture_rng(config.seed, index);
+    let probs = config.counts.probabilities(config.shape, config.max_count);
+    let count = draw_count(&mut rng, &probs);
+    simulate_with_count(config, index, count, &mut rng)
+}
+
+/// Simulate one capture holding exactly `count` objects.
+pub fn simulate_with_count<R: Rng>(
+    config: &SimConfig,
+    index: usize,
+    count: usize,
+    rng: &mut R,
+) -> Result<Capture, scene::SettleError> {
+    // The wrist: palm down, turned and tilted at random.
+    let yaw = rng.random_range(0.0..2.0 * PI);
+    let tilt_axis = rng.random_range(0.0..2.0 * PI);
+    let tilt = rng.random_range(0.0..15.0f32.to_radians());
+    let wrist_rot = Quat::from_rotation_z(yaw)
+        * Quat::from_axis_angle(Vec3::new(tilt_axis.cos(), tilt_axis.sin(), 0.0), tilt)
+        * Quat::from_rotation_x(PI);
+    let grasp_centre =
+        Vec3::new(rng.random_range(-0.02..0.02), rng.random_range(-0.02..0.02), 0.27 + rng.random_range(-0.02..0.02));
+    let wrist = Pose::from_parts(grasp_centre - wrist_rot * Vec3::new(0.0, 0.0, 0.05), wrist_rot);
+    let gravity = wrist_rot.inverse() * Vec3::NEG_Z;
+
+    let grasp = scene::settle(rng, config.shape, count, gravity)?;
+    let world = build_world(&grasp, &wrist, rng);
+    let cameras = place_cameras(grasp_centre, config.size, rng);
+    let mut views: [Vec<u8>; 4] = Default::default();
+    let mut objects: [Vec<ObjectInView>; 4] = Default::default();
+    for v in View::ALL {
+        let (img, obj) = world.render(&cameras[v.index()], rng);
+        views[v.index()] = img;
+        objects[v.index()] = obj;
+    }
+    let tactile = tactile::read(&grasp, rng);
+    Ok(Capture { index, shape: config.shape, count, size: config.size, views, objects, tactile, grasp })
+}
+
+/// Azimuth (radians) of each camera around the cell, in [`View::ALL`] order.
+const CAMERA_AZIMUTH: [f32; 4] = [PI, 0.0, PI / 2.0, -PI / 2.0];
+
+pub fn place_cameras<R: Rng>(centre: Vec3, size: u32, rng: &mut R) -> [Camera; 4] {
+    CAMERA_AZIMUTH.map(|az| {
+        let az = az + rng.random_range(-5.0f32..5.0).to_radians();
+        let dist = rng.random_range(0.29..0.35);
+        let elev = rng.random_range(-5.0f32..20.0).to_radians();
+        let pos = centre + Vec3::new(az.cos() * elev.cos(), az.sin() * elev.cos(), elev.sin()) * dist;
+        let target = centre
+            + Vec3::new(rng.random_range(-0.01..0.01), rng.random_range(-0.01..0.01), rng.random_range(-0.01..0.01));
+        let roll = rng.random_range(-3.0f32..3.0).to_radians();
+        let fov = rng.random_range(36.0f32..44.0).to_radians();
+        Camera::look_at(pos, target, roll, fov, size)
+    })
+}
+
+fn linear(c: f32) -> f32 {
+    c.powf(2.2)
+}
+
+fn random_colour<R: Rng>(rng: &mut R) -> Vec3 {
+    Vec3::new(linear(rng.random()), linear(rng.random()), linear(rng.random()))
+}
+
+fn random_pattern<R: Rng>(rng: &mut R, dim: f32) -> Pattern {
+    let a = random_colour(rng) * dim;
+    let b = a * rng.random_range(0.5..0.9) + random_colour(rng) * 0.1;
+    let kind = rng.random_range(0..4);
+    let (sin, cos) = rng.random_range(0.0..PI).sin_cos();
+    Pattern { a, b, frequency: if kind == 0 { 0.0 } else { rng.random_range(4.0..30.0) }, checker: kind == 3, sin, cos }
+}
+
+pub fn build_world<R: Rng>(grasp: &Grasp, wrist: &Pose, rng: &mut R) -> World {
+    let rot = Mat3::from_quat(wrist.rotation);
+    let to_world = |p: Vec3| *wrist * p;
+    let metal = if rng.random_bool(0.7) {
+        Vec3::splat(rng.random_range(0.02..0.08)) + random_colour(rng) * 0.01
+    } else {
+        Vec3::splat(rng.random_range(0.25..0.5))
+    };
+    let hand_mat =
+        Material { albedo: metal, specular: rng.random_range(0.2..0.5), shininess: rng.random_range(20.0..60.0) };
+    let arm_mat =
+        Material { albedo: Vec3::new(0.45, 0.5, 0.55) * rng.random_range(0.6..1.1), specular: 0.2, shininess: 20.0 };
+    let mut parts = vec![
+        Part {
+            solid: Solid::Cuboid {
+                center: to_world(scene::palm_pose().translation),
+                axes: rot,
+                half: scene::PALM_HALF,
+            },
+            material: hand_mat,
+            object: None,
+        },
+        Part {
+            solid: Solid::Cylinder {
+                a: to_world(Vec3::new(0.0, 0.0, -0.04)),
+                b: to_world(Vec3::new(0.0, 0.0, -0.3)),
+                radius: 0.038,
+            },
+            material: arm_mat,
+            object: None,
+        },
+    ];
+    for links in grasp.hand.links() {
+        for l in links {
+            parts.push(Part {
+                solid: Solid::Capsule { a: to_world(l.a), b: to_world(l.b), radius: l.radius },
+                material: hand_mat,
+                object: None,
+            });
+        }
+    }
+    for (k, pose) in grasp.objects.iter().enumerate() {
+        let world = *wrist * *pose;
+        let material = Material {
+            albedo: random_colour(rng),
+            specular: rng.random_range(0.1..0.6),
+            shininess: rng.random_range(10.0..80.0),
+        };
+        let solid = match grasp.shape {
+            ObjectShape::Sphere => Solid::Sphere { center: world.translation, radius: 0.020 },
+            ObjectShape::Cylinder => {
+                let axis = world.rotation * Vec3::Y * 0.0305;
+                Solid::Cylinder { a: world.translation - axis, b: world.translation + axis, radius: 0.0115 }
+            }
+            ObjectShape::Cube => Solid::Cuboid {
+                center: world.translation,
+                axes: Mat3::from_quat(world.rotation),
+                half: Vec3::splat(0.0254),
+            },
+        };
+        parts.push(Part { solid, material, object: Some(k) });
+    }
+
+    let bin = Material { albedo: random_colour(rng) * 0.8, specular: 0.1, shininess: 15.0 };
+    let room = Room {
+        table: random_pattern(rng, 0.8),
+        bin_half: [rng.random_range(0.15..0.25), rng.random_range(0.12..0.2)],
+        bin_height: rng.random_range(0.06..0.16),
+        bin_centre: [rng.random_range(-0.03..0.03), rng.random_range(-0.03..0.03)],
+        bin,
+        walls: [
+            rng.random_range(0.6..1.5),
+            rng.random_range(0.6..1.5),
+            rng.random_range(0.6..1.5),
+            rng.random_range(0.6..1.5),
+        ],
+        wall: [random_pattern(rng, 0.9), random_pattern(rng, 0.9), random_pattern(rng, 0.9), random_pattern(rng, 0.9)],
+    };
+    let el = rng.random_range(30.0f32..80.0).to_radians();
+    let az = rng.random_range(0.0..2.0 * PI);
+    let warm = rng.random::<f32>();
+    let tint = Vec3::new(1.0, 0.85, 0.7) * warm + Vec3::new(0.8, 0.9, 1.0) * (1.0 - warm);
+    let light = Lighting {
+        direction: Vec3::new(az.cos() * el.cos(), az.sin() * el.cos(), el.sin()),
+        colour: tint * rng.random_range(0.7..1.3),
+        ambient: (Vec3::splat(0.7) + random_colour(rng) * 0.3) * rng.random_range(0.15..0.4),
+        exposure: rng.random_range(0.7..1.4),
+        noise: rng.random_range(1.0..4.0),
+    };
+    World { parts, room, light, object_count: grasp.objects.len() }
+}

@@ -1,0 +1,81 @@
+//! The `handcount` binary as a user runs it.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn handcount(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_handcount")).args(args).output().expect("runs")
+}
+
+fn text(o: &Output) -> String {
+    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+}
+
+fn files(dir: &Path) -> Vec<(std::path::PathBuf, Vec<u8>)> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_owned()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                out.push((p.strip_prefix(dir).unwrap().to_owned(), std::fs::read(&p).unwrap()));
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+#[test]
+fn simulate_twice_is_byte_identical_and_reports_occlusion() {
+    let t = tempfile::tempdir().unwrap();
+    let (a, b) = (t.path().join("a"), t.path().join("b"));
+    for (dir, threads) in [(&a, "1"), (&b, "2")] {
+        let o = handcount(&[
+            "simulate",
+            "--shape",
+            "cylinder",
+            "--n",
+            "8",
+            "--seed",
+            "7",
+            "--out",
+            dir.to_str().unwrap(),
+            "--threads",
+            threads,
+            "--stats",
+        ]);
+        assert!(o.status.success(), "{}", text(&o));
+        assert!(text(&o).contains("wrote 8 cylinder captures"), "{}", text(&o));
+        assert!(text(&o).contains("occlusion:"), "{}", text(&o));
+    }
+    assert!(files(&a) == files(&b));
+    // Writing over an existing dataset needs --force.
+    let o = handcount(&["simulate", "--n", "2", "--out", a.to_str().unwrap()]);
+    assert!(!o.status.success() && text(&o).contains("--force"), "{}", text(&o));
+}
+
+#[test]
+fn preview_writes_a_contact_sheet() {
+    let t = tempfile::tempdir().unwrap();
+    let data = t.path().join("d");
+    assert!(handcount(&["simulate", "--n", "4", "--out", data.to_str().unwrap()]).status.success());
+    let sheet = t.path().join("sheet.png");
+    let o = handcount(&["preview", data.to_str().unwrap(), "--out", sheet.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", text(&o));
+    let img = image::open(&sheet).unwrap();
+    assert!(img.width() > 100 && img.height() > 100);
+}
+
+#[test]
+fn bad_arguments_and_bad_data_give_clear_errors() {
+    let o = handcount(&["simulate", "--counts", "1,x", "--out", "/tmp/never"]);
+    assert!(!o.status.success() && text(&o).contains("comma-separated weights"), "{}", text(&o));
+    let t = tempfile::tempdir().unwrap();
+    let o = handcount(&["preview", t.path().to_str().unwrap()]);
+    assert!(!o.status.success() && text(&o).contains("labels.csv"), "{}", text(&o));
+    let o = handcount(&["--help"]);
+    assert!(o.status.success() && text(&o).contains("simulate") && text(&o).contains("preview"));
+}

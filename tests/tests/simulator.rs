@@ -1,0 +1,129 @@
+//! The simulator's physical promises: what the hand holds is what the label
+//! says, nothing interpenetrates, every object rests on something.
+
+use handcount::parry3d::math::Vec3;
+use handcount::sim::scene::{self, Body, CONTACT_TOLERANCE, ObjectShape, PENETRATION_TOLERANCE};
+use handcount::sim::{CountSpec, SimConfig, capture_rng, simulate_capture, tactile};
+
+/// Gravity along +z of the hand frame (palm down) with a small tilt.
+fn gravity(i: usize) -> Vec3 {
+    let t = 0.05 * (i as f32 % 5.0 - 2.0);
+    Vec3::new(t, -t, 1.0).normalize()
+}
+
+#[test]
+fn every_shape_and_count_settles_without_overlap_and_with_support() {
+    for shape in ObjectShape::ALL {
+        for count in 0..=5 {
+            for seed in 0..6 {
+                let mut rng = capture_rng(1000 + seed, count);
+                let g = scene::settle(&mut rng, shape, count, gravity(seed as usize)).expect("settles");
+                assert_eq!(g.objects.len(), count, "{shape:?} x{count}: the hand holds what the label says");
+                let pen = g.max_penetration();
+                assert!(pen <= PENETRATION_TOLERANCE, "{shape:?} x{count} seed {seed}: penetration {pen} m");
+                assert!(g.all_objects_supported(), "{shape:?} x{count} seed {seed}: an object rests on nothing");
+                // Every object touches something within the contact tolerance.
+                for k in 0..count {
+                    let nearest = g
+                        .pair_distances()
+                        .iter()
+                        .filter(|(a, b, _)| *a == Body::Object(k) || *b == Body::Object(k))
+                        .map(|p| p.2)
+                        .fold(f32::INFINITY, f32::min);
+                    assert!(
+                        nearest <= CONTACT_TOLERANCE,
+                        "{shape:?} x{count}: object {k} floats {nearest} m from anything"
+                    );
+                }
+                // Held objects stay in the fingers' reach, on the palm side.
+                for o in &g.objects {
+                    assert!(o.translation.z > 0.0 && o.translation.z < 0.2, "{:?}", o.translation);
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn fingers_close_onto_an_empty_hand_until_they_meet_or_stop() {
+    let mut rng = capture_rng(5, 5);
+    let g = scene::settle(&mut rng, ObjectShape::Sphere, 0, gravity(0)).expect("settles");
+    for f in 0..3 {
+        let [t1, t2] = g.hand.flex[f];
+        assert!(t1 > 0.5 || t2 > 0.5, "finger {f} stayed open: {t1} {t2}");
+    }
+    assert!(g.max_penetration() <= PENETRATION_TOLERANCE);
+}
+
+#[test]
+fn captures_carry_the_count_and_consistent_ground_truth() {
+    let config = SimConfig { shape: ObjectShape::Cylinder, counts: CountSpec::Balanced, n: 12, ..SimConfig::default() };
+    for i in 0..config.n {
+        let c = simulate_capture(&config, i).expect("simulates");
+        assert_eq!(c.grasp.objects.len(), c.count);
+        assert_eq!(c.tactile.len(), tactile::TAXELS);
+        for v in 0..4 {
+            assert_eq!(c.views[v].len(), 64 * 64 * 3);
+            assert_eq!(c.objects[v].len(), c.count);
+            for o in &c.objects[v] {
+                assert!(o.visible_pixels <= o.footprint_pixels);
+                assert_eq!(o.bbox.is_some(), o.visible_pixels > 0);
+                if let Some([x0, y0, x1, y1]) = o.bbox {
+                    assert!(x0 <= x1 && y0 <= y1 && x1 < 64 && y1 < 64);
+                    let area = (x1 - x0 + 1) * (y1 - y0 + 1);
+                    assert!(area >= o.visible_pixels, "box holds the visible pixels");
+                }
+            }
+        }
+        // The hand and objects are in frame: some object is seen in some view.
+        if c.count > 0 {
+            assert!(c.objects.iter().flatten().any(|o| o.visible_pixels > 20), "capture {i}: objects out of frame");
+        }
+    }
+}
+
+#[test]
+fn cylinders_at_three_or_more_are_sometimes_hidden_in_three_views() {
+    let config = SimConfig {
+        shape: ObjectShape::Cylinder,
+        counts: CountSpec::Weights(vec![0.0, 0.0, 0.0, 1.0, 1.0, 1.0]),
+        n: 80,
+        seed: 3,
+        ..SimConfig::default()
+    };
+    let occluded =
+        (0..config.n).filter(|&i| simulate_capture(&config, i).expect("simulates").heavily_occluded()).count();
+    assert!(occluded >= 1, "occlusion must make counting hard: {occluded} of {}", config.n);
+}
+
+#[test]
+fn an_empty_hand_reads_only_tactile_noise() {
+    let config = SimConfig { counts: CountSpec::Weights(vec![1.0]), n: 4, ..SimConfig::default() };
+    for i in 0..config.n {
+        let c = simulate_capture(&config, i).expect("simulates");
+        assert_eq!(c.count, 0);
+        assert!(c.tactile.iter().all(|x| x.abs() < 0.3), "{:?}", c.tactile);
+    }
+}
+
+#[test]
+fn paper_counts_follow_the_papers_imbalance() {
+    let p = CountSpec::Paper.probabilities(ObjectShape::Cube, 5);
+    let total = 1221.0 + 381.0 + 140.0 + 40.0 + 18.0;
+    assert!((p[0] - 1221.0 / total).abs() < 1e-12);
+    assert!((p[4] - 9.0 / total).abs() < 1e-12 && (p[5] - 9.0 / total).abs() < 1e-12, "4+ split evenly: {p:?}");
+    assert!((p.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+    let b = CountSpec::Balanced.probabilities(ObjectShape::Sphere, 3);
+    assert_eq!(b, vec![0.25; 4]);
+    assert_eq!("1,0,3".parse::<CountSpec>().unwrap().probabilities(ObjectShape::Sphere, 2), vec![0.25, 0.0, 0.75]);
+    assert!("1,-2".parse::<CountSpec>().is_err());
+    assert!("0,0".parse::<CountSpec>().is_err());
+    assert!("lots".parse::<CountSpec>().is_err());
+    // Drawn counts follow the weights.
+    let config =
+        SimConfig { counts: CountSpec::Weights(vec![0.0, 1.0, 0.0, 1.0]), max_count: 3, n: 20, ..SimConfig::default() };
+    for i in 0..config.n {
+        let c = simulate_capture(&config, i).expect("simulates").count;
+        assert!(c == 1 || c == 3, "count {c}");
+    }
+}
