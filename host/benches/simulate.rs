@@ -1,1 +1,31 @@
-fn main() {}
+//! Simulator throughput: four-view 64x64 captures simulated and written to
+//! disk in the capture format, on all cores (rayon), per shape with the
+//! paper's count distribution. `cargo bench -p handcount --bench simulate`.
+
+use criterion::{Criterion, Throughput, criterion_group, criterion_main};
+use handcount::dataset::simulate_to_dir;
+use handcount::sim::{CountSpec, ObjectShape, SimConfig};
+use indicatif::ProgressBar;
+
+const CAPTURES: usize = 200;
+
+fn simulate(c: &mut Criterion) {
+    let mut group = c.benchmark_group("simulate_write_64px");
+    group.sample_size(10);
+    group.throughput(Throughput::Elements(CAPTURES as u64));
+    for shape in ObjectShape::ALL {
+        let mut seed = 0;
+        group.bench_function(shape.name(), |b| {
+            b.iter(|| {
+                let dir = tempfile::tempdir().expect("temp dir");
+                seed += 1;
+                let config = SimConfig { shape, n: CAPTURES, seed, size: 64, max_count: 5, counts: CountSpec::Paper };
+                simulate_to_dir(&config, dir.path(), &ProgressBar::hidden()).expect("simulate")
+            })
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, simulate);
+criterion_main!(benches);

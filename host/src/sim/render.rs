@@ -335,7 +335,7 @@ impl World {
                         .filter(|&i| rects[i].is_some_and(|r| r[0] <= x as i32 && (x as i32) < r[2])),
                 );
                 let ray = cam.ray(x as f32 + 0.5, y as f32 + 0.5);
-                let (hit, covered) = self.trace(&ray, &candidates);
+                let (hit, covered) = self.trace(&ray, &candidates, &bounds);
                 if covered != 0 {
                     for (k, o) in objects.iter_mut().enumerate() {
                         o.footprint_pixels += (covered >> k) & 1;
@@ -359,17 +359,18 @@ impl World {
         // Three more samples around the centre one, 120 degrees apart at 0.35 px:
         // with the centre, four samples spread over the pixel.
         const OFFSETS: [(f32, f32); 3] = [(0.85, 0.5), (0.325, 0.803), (0.325, 0.197)];
+        // Both pixels of an edge between a hand or object part and anything
+        // else are supersampled; of an edge inside the room (table, bin,
+        // walls), which matters less for counting, only the first pixel.
         let mut edge = vec![false; size * size];
         for y in 0..size {
             for x in 0..size {
                 let i = y * size + x;
-                if x + 1 < size && ids[i] != ids[i + 1] {
-                    edge[i] = true;
-                    edge[i + 1] = true;
-                }
-                if y + 1 < size && ids[i] != ids[i + size] {
-                    edge[i] = true;
-                    edge[i + size] = true;
+                for (ok, j) in [(x + 1 < size, i + 1), (y + 1 < size, i + size)] {
+                    if ok && ids[i] != ids[j] {
+                        edge[i] = true;
+                        edge[j] |= ids[i] < BACKGROUND || ids[j] < BACKGROUND;
+                    }
                 }
             }
         }
@@ -386,7 +387,7 @@ impl World {
                 let mut sum = linear[y * size + x];
                 for (dx, dy) in OFFSETS {
                     let ray = cam.ray(x as f32 + dx, y as f32 + dy);
-                    let (hit, _) = self.trace(&ray, &candidates);
+                    let (hit, _) = self.trace(&ray, &candidates, &bounds);
                     sum += self.shade(&ray, &hit, &bounds);
                 }
                 linear[y * size + x] = sum * 0.25;
@@ -413,10 +414,14 @@ impl World {
 
     /// Nearest surface along `ray` among the candidate parts and the room, and
     /// the bit set of objects the ray passes through.
-    fn trace(&self, ray: &Ray, candidates: &[usize]) -> (Hit, u32) {
+    fn trace(&self, ray: &Ray, candidates: &[usize], bounds: &ShadowBounds) -> (Hit, u32) {
         let mut best: Option<(f32, Vec3, usize)> = None;
         let mut covered = 0u32;
         for &i in candidates {
+            let (c, r) = bounds.spheres[i];
+            if !ray_meets_sphere(ray, c, r) {
+                continue;
+            }
             let part = &self.parts[i];
             if let Some((t, n)) = part.solid.intersect(ray, T_MIN) {
                 if let Some(k) = part.object {
@@ -483,8 +488,9 @@ fn srgb_255(x: f32) -> f32 {
 /// shadow is tested on its own rather than inside the hand's bounding sphere.
 pub const ARM_PART: usize = 1;
 
-/// Bounding spheres for shadow rays: most rays miss the hand entirely, and one
-/// sphere test around all of it saves testing each part.
+/// Bounding spheres of the parts, and one around the hand and objects: a ray
+/// that misses a sphere skips the exact test, and most shadow rays miss the
+/// whole hand.
 struct ShadowBounds {
     spheres: Vec<(Vec3, f32)>,
     cluster: (Vec3, f32),

@@ -230,13 +230,21 @@ impl Grasp {
     /// Signed distance (negative: penetration depth) of every pair of bodies
     /// that must not overlap.
     pub fn pair_distances(&self) -> Vec<(Body, Body, f32)> {
+        self.close_pairs(f32::INFINITY)
+    }
+
+    /// Like [`Grasp::pair_distances`], but only the pairs whose bounding boxes
+    /// come within `limit` of each other: the pairs that can touch or overlap.
+    pub fn close_pairs(&self, limit: f32) -> Vec<(Body, Body, f32)> {
         let bodies = self.bodies();
+        let boxes: Vec<_> = bodies.iter().map(|(_, s, p)| s.compute_aabb(p)).collect();
         let mut out = Vec::new();
         for i in 0..bodies.len() {
             for j in i + 1..bodies.len() {
                 let (a, sa, pa) = &bodies[i];
                 let (b, sb, pb) = &bodies[j];
-                if Body::jointed(*a, *b) {
+                let gap = (boxes[i].mins - boxes[j].maxs).max(boxes[j].mins - boxes[i].maxs).max_element();
+                if Body::jointed(*a, *b) || gap > limit {
                     continue;
                 }
                 let d = signed_distance(pa, sa.as_ref(), pb, sb.as_ref());
@@ -438,12 +446,13 @@ pub fn try_settle<R: Rng>(
     release_fingers(&mut grasp);
     project(&mut grasp.objects, collider, &halves, &hand_statics(&grasp.hand), 16);
     release_fingers(&mut grasp);
-    if let Some(&(a, b, d)) = grasp.pair_distances().iter().min_by(|x, y| x.2.total_cmp(&y.2))
+    let pairs = grasp.close_pairs(CONTACT_TOLERANCE);
+    if let Some(&(a, b, d)) = pairs.iter().min_by(|x, y| x.2.total_cmp(&y.2))
         && -d > PENETRATION_TOLERANCE
     {
         return Err(Reject::Penetrating(a, b, -d));
     }
-    if !grasp.all_objects_supported() {
+    if !supported(&pairs, grasp.objects.len()) {
         return Err(Reject::Unsupported);
     }
     Ok(grasp)
@@ -633,18 +642,24 @@ pub fn random_rotation<R: Rng>(rng: &mut R) -> Rot3 {
 impl Grasp {
     /// The deepest overlap between any two bodies that must not overlap (m, >= 0).
     pub fn max_penetration(&self) -> f32 {
-        self.pair_distances().iter().map(|&(_, _, d)| (-d).max(0.0)).fold(0.0, f32::max)
+        self.close_pairs(0.0).iter().map(|&(_, _, d)| (-d).max(0.0)).fold(0.0, f32::max)
     }
 
     /// Whether every object touches the hand, directly or through other objects.
     pub fn all_objects_supported(&self) -> bool {
-        let pairs = self.pair_distances();
-        let n = self.objects.len();
+        supported(&self.close_pairs(CONTACT_TOLERANCE), self.objects.len())
+    }
+}
+
+/// Whether each of `n` objects is linked to the hand by a chain of contacts
+/// among `pairs` (within [`CONTACT_TOLERANCE`]).
+fn supported(pairs: &[(Body, Body, f32)], n: usize) -> bool {
+    {
         let mut held = vec![false; n];
         let mut changed = true;
         while changed {
             changed = false;
-            for &(a, b, d) in &pairs {
+            for &(a, b, d) in pairs {
                 if d > CONTACT_TOLERANCE {
                     continue;
                 }
