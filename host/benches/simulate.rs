@@ -2,7 +2,7 @@
 //! disk in the capture format, on all cores (rayon), per shape with the
 //! paper's count distribution. `cargo bench -p handcount --bench simulate`.
 
-use criterion::{Criterion, Throughput, criterion_group, criterion_main};
+use criterion::{BatchSize, Criterion, Throughput, criterion_group, criterion_main};
 use handcount::dataset::simulate_to_dir;
 use handcount::sim::{CountSpec, ObjectShape, SimConfig};
 use indicatif::ProgressBar;
@@ -16,12 +16,18 @@ fn simulate(c: &mut Criterion) {
     for shape in ObjectShape::ALL {
         let mut seed = 0;
         group.bench_function(shape.name(), |b| {
-            b.iter(|| {
-                let dir = tempfile::tempdir().expect("temp dir");
-                seed += 1;
-                let config = SimConfig { shape, n: CAPTURES, seed, size: 64, max_count: 5, counts: CountSpec::Paper };
-                simulate_to_dir(&config, dir.path(), &ProgressBar::hidden()).expect("simulate")
-            })
+            // A fresh folder per run, made and removed outside the timed part.
+            b.iter_batched(
+                || tempfile::tempdir().expect("temp dir"),
+                |dir| {
+                    seed += 1;
+                    let config =
+                        SimConfig { shape, n: CAPTURES, seed, size: 64, max_count: 5, counts: CountSpec::Paper };
+                    simulate_to_dir(&config, dir.path(), &ProgressBar::hidden()).expect("simulate");
+                    dir
+                },
+                BatchSize::PerIteration,
+            )
         });
     }
     group.finish();

@@ -273,8 +273,8 @@ fn penetration(other_pose: &Pose, other: &dyn Shape, pose: &Pose, obj: &dyn Shap
 
 /// Extra separation added to each push so that settled solids end just apart.
 const SLOP: f32 = 2.0e-5;
-pub const MAX_ATTEMPTS: usize = 60;
-const SQUEEZE_ROUNDS: usize = 6;
+pub const MAX_ATTEMPTS: usize = 200;
+const SQUEEZE_ROUNDS: usize = 5;
 const SQUEEZE_STEP: f32 = 3.0 * PI / 180.0;
 
 /// Settling gave up: no attempt held all the objects.
@@ -405,7 +405,7 @@ pub fn try_settle<R: Rng>(
     // 2. Small, shrinking steps along the squeeze direction, each followed by
     //    pushing apart whatever overlaps along the contact normal, let the pile
     //    slide into a compact heap, as in a power grasp.
-    const FINE_STEPS: usize = 40;
+    const FINE_STEPS: usize = 30;
     for step in 0..FINE_STEPS {
         let frac = step as f32 / (FINE_STEPS - 1) as f32;
         let size = 0.003 * (0.04f32).powf(frac); // 3 mm down to 0.12 mm
