@@ -67,6 +67,13 @@ fn preview_writes_a_contact_sheet() {
     assert!(o.status.success(), "{}", text(&o));
     let img = image::open(&sheet).unwrap();
     assert!(img.width() > 100 && img.height() > 100);
+    let o = handcount(&["check", data.to_str().unwrap()]);
+    assert!(o.status.success() && text(&o).contains("loaded 4 captures"), "{}", text(&o));
+    std::fs::remove_file(data.join("c000002/back.png")).unwrap();
+    let o = handcount(&["check", data.to_str().unwrap()]);
+    assert!(!o.status.success() && text(&o).contains("c000002") && text(&o).contains("back"), "{}", text(&o));
+    let o = handcount(&["check", data.to_str().unwrap(), "--skip-bad"]);
+    assert!(o.status.success() && text(&o).contains("skipped 1 bad captures"), "{}", text(&o));
 }
 
 #[test]

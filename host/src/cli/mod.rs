@@ -1,5 +1,6 @@
 //! Subcommands, one file each: parse, call the library, print.
 
+mod check;
 mod demo;
 mod preview;
 mod simulate;
@@ -10,7 +11,8 @@ use clap::{Parser, Subcommand};
 ///
 /// The data path: `simulate` makes four-view grasp captures in the capture
 /// format (docs/CAPTURE_FORMAT.md), `preview` draws a contact sheet of any
-/// capture dataset, `demo` runs the whole job on this machine.
+/// capture dataset, `check` loads one as training does and reports on it,
+/// `demo` runs the whole job on this machine.
 #[derive(Parser, Debug)]
 #[command(name = "handcount", version, about, long_about)]
 pub struct Cli {
@@ -23,6 +25,7 @@ pub enum Command {
     Demo(demo::Args),
     Simulate(simulate::Args),
     Preview(preview::Args),
+    Check(check::Args),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
@@ -30,6 +33,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Demo(a) => demo::run(a),
         Command::Simulate(a) => simulate::run(a),
         Command::Preview(a) => preview::run(a),
+        Command::Check(a) => check::run(a),
     }
 }
 
