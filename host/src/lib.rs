@@ -6,8 +6,11 @@
 //! Training, quantization and evaluation join this path in later issues.
 
 pub mod dataset;
+pub mod eval;
+pub mod plot;
 pub mod preview;
 pub mod sim;
+pub mod train;
 
 /// The geometry library the simulator's types are built on, re-exported so
 /// that callers use the same version.

@@ -86,3 +86,63 @@ fn bad_arguments_and_bad_data_give_clear_errors() {
     let o = handcount(&["--help"]);
     assert!(o.status.success() && text(&o).contains("simulate") && text(&o).contains("preview"));
 }
+
+#[test]
+fn train_then_eval_writes_a_model_curves_and_a_report() {
+    let t = tempfile::tempdir().unwrap();
+    let (data, run) = (t.path().join("d"), t.path().join("run"));
+    let o = handcount(&[
+        "simulate",
+        "--n",
+        "24",
+        "--size",
+        "16",
+        "--max",
+        "2",
+        "--counts",
+        "balanced",
+        "--out",
+        data.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let o = handcount(&[
+        "train",
+        "--data",
+        data.to_str().unwrap(),
+        "--out",
+        run.to_str().unwrap(),
+        "--size",
+        "16",
+        "--max",
+        "2",
+        "--contrastive-epochs",
+        "1",
+        "--classifier-epochs",
+        "1",
+        "--batch",
+        "8",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    for f in ["model.bpk", "train.json", "curves.png", "checkpoint.bin"] {
+        assert!(run.join(f).is_file(), "{f} missing");
+    }
+    let (report, confusion) = (t.path().join("r.json"), t.path().join("c.png"));
+    let o = handcount(&[
+        "eval",
+        "--model",
+        run.join("model.bpk").to_str().unwrap(),
+        "--data",
+        data.to_str().unwrap(),
+        "--report",
+        report.to_str().unwrap(),
+        "--confusion",
+        confusion.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("overall accuracy"), "{}", text(&o));
+    let json: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    let acc = json["accuracy"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&acc) && json["rmse"].as_f64().is_some());
+    assert_eq!(json["captures"], 24);
+    assert!(image::open(&confusion).is_ok());
+}

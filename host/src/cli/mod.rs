@@ -2,8 +2,10 @@
 
 mod check;
 mod demo;
+mod eval;
 mod preview;
 mod simulate;
+mod train;
 
 use clap::{Parser, Subcommand};
 
@@ -26,6 +28,8 @@ pub enum Command {
     Simulate(simulate::Args),
     Preview(preview::Args),
     Check(check::Args),
+    Train(train::Args),
+    Eval(eval::Args),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
@@ -34,6 +38,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Simulate(a) => simulate::run(a),
         Command::Preview(a) => preview::run(a),
         Command::Check(a) => check::run(a),
+        Command::Train(a) => train::run(a),
+        Command::Eval(a) => eval::run(a),
     }
 }
 

@@ -1,0 +1,243 @@
+//! From an in-memory capture dataset to training batches: the seeded 9:1
+//! split by capture, the balanced sampler that oversamples rare counts, the
+//! 2x2 tiling and the augmentations that keep tiles in place.
+
+use crate::dataset::Dataset;
+use burn::prelude::*;
+use handcount_core::View;
+use rand::Rng;
+use rand::seq::SliceRandom;
+
+/// Per-channel normalisation of 8-bit input: `(x / 255 - MEAN) / STD`.
+pub const MEAN: f32 = 0.5;
+pub const STD: f32 = 0.25;
+
+/// A seeded split of capture indices into (train, test); `test_share` of the
+/// captures (at least one when there are two or more) go to test.
+pub fn split(n: usize, test_share: f64, seed: u64) -> (Vec<usize>, Vec<usize>) {
+    let mut idx: Vec<usize> = (0..n).collect();
+    idx.shuffle(&mut crate::sim::capture_rng(seed, usize::MAX));
+    let n_test = if n >= 2 { ((n as f64 * test_share).round() as usize).clamp(1, n - 1) } else { 0 };
+    let test = idx[..n_test].to_vec();
+    let mut train = idx[n_test..].to_vec();
+    train.sort_unstable();
+    let mut test = test;
+    test.sort_unstable();
+    (train, test)
+}
+
+/// Per-sample weights that give every count present the same total weight.
+pub fn balanced_weights(labels: &[u32]) -> Vec<f64> {
+    let classes = labels.iter().copied().max().map_or(0, |m| m as usize + 1);
+    let mut counts = vec![0usize; classes];
+    for &l in labels {
+        counts[l as usize] += 1;
+    }
+    let present = counts.iter().filter(|&&c| c > 0).count().max(1);
+    labels.iter().map(|&l| 1.0 / (present as f64 * counts[l as usize] as f64)).collect()
+}
+
+/// One epoch's order of `pool` (indices into the dataset) in which every count
+/// is drawn equally often: each count present gets `len / counts` draws,
+/// rare ones with replacement, then the whole is shuffled.
+pub fn balanced_epoch<R: Rng>(pool: &[usize], labels: &[u32], rng: &mut R) -> Vec<usize> {
+    let mut by_class: std::collections::BTreeMap<u32, Vec<usize>> = Default::default();
+    for &i in pool {
+        by_class.entry(labels[i]).or_default().push(i);
+    }
+    let per_class = pool.len().div_ceil(by_class.len().max(1));
+    let mut out = Vec::with_capacity(per_class * by_class.len());
+    for members in by_class.values() {
+        let mut shuffled = members.clone();
+        shuffled.shuffle(rng);
+        for k in 0..per_class {
+            // Every member once before any repeats, then random repeats.
+            out.push(if k < shuffled.len() { shuffled[k] } else { shuffled[rng.random_range(0..shuffled.len())] });
+        }
+    }
+    out.shuffle(rng);
+    out
+}
+
+/// Augmentations that fit tiled views: no flips or crops that move tiles.
+#[derive(Clone, Copy, Debug)]
+pub struct Augment {
+    /// Largest shift of a view inside its tile, in pixels (edges repeat).
+    pub max_shift: i32,
+    /// Brightness, contrast and per-channel gain jitter (relative).
+    pub colour: f32,
+    /// Standard deviation of added noise, in 8-bit levels.
+    pub noise: f32,
+}
+
+impl Augment {
+    pub const NONE: Augment = Augment { max_shift: 0, colour: 0.0, noise: 0.0 };
+    pub const DEFAULT: Augment = Augment { max_shift: 3, colour: 0.15, noise: 3.0 };
+}
+
+/// How captures become network inputs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Views {
+    /// The four views tiled 2x2 into one image (the paper's "cascaded" input).
+    Tiled,
+    /// Each view on its own, labelled with the capture's count; a capture's
+    /// count is the largest of its four views' predictions (the paper's baseline).
+    SingleMax,
+}
+
+impl Views {
+    /// Samples per capture.
+    pub fn per_capture(self) -> usize {
+        match self {
+            Views::Tiled => 1,
+            Views::SingleMax => 4,
+        }
+    }
+
+    /// Side of the network input for views of side `s`.
+    pub fn input_side(self, s: usize) -> usize {
+        match self {
+            Views::Tiled => 2 * s,
+            Views::SingleMax => s,
+        }
+    }
+
+    /// The samples of the captures `captures`: sample `c * per_capture + k`.
+    pub fn samples(self, captures: &[usize]) -> Vec<usize> {
+        let k = self.per_capture();
+        captures.iter().flat_map(|&c| (0..k).map(move |v| c * k + v)).collect()
+    }
+}
+
+/// Write view `v` of capture `i`, normalised and augmented, into the `side`
+/// x `side` channel-major image `out` with its top-left corner at (`ox`, `oy`).
+#[allow(clippy::too_many_arguments)]
+fn view_into<R: Rng>(
+    set: &Dataset,
+    i: usize,
+    v: View,
+    aug: Augment,
+    jitter: &Jitter,
+    rng: &mut R,
+    out: &mut [f32],
+    side: usize,
+    ox: usize,
+    oy: usize,
+) {
+    let s = set.size as usize;
+    let (dx, dy) = if aug.max_shift > 0 {
+        (rng.random_range(-aug.max_shift..=aug.max_shift), rng.random_range(-aug.max_shift..=aug.max_shift))
+    } else {
+        (0, 0)
+    };
+    let px = &set.pixels[i][v.index()];
+    for y in 0..s {
+        let sy = (y as i32 - dy).clamp(0, s as i32 - 1) as usize;
+        for x in 0..s {
+            let sx = (x as i32 - dx).clamp(0, s as i32 - 1) as usize;
+            let src = (sy * s + sx) * 3;
+            let dst = (oy + y) * side + ox + x;
+            for ch in 0..3 {
+                let mut val = px[src + ch] as f32;
+                if aug.noise > 0.0 {
+                    val += rng.random_range(-1.732f32..1.732) * aug.noise;
+                }
+                let val = ((val / 255.0 - 0.5) * jitter.contrast + 0.5 + jitter.brightness) * jitter.gain[ch];
+                out[ch * side * side + dst] = (val - MEAN) / STD;
+            }
+        }
+    }
+}
+
+/// Colour jitter drawn once per sample.
+struct Jitter {
+    brightness: f32,
+    contrast: f32,
+    gain: [f32; 3],
+}
+
+impl Jitter {
+    fn draw<R: Rng>(aug: Augment, rng: &mut R) -> Jitter {
+        let mut j = |a: f32| if a > 0.0 { rng.random_range(-a..a) } else { 0.0 };
+        let a = aug.colour;
+        Jitter { brightness: j(a), contrast: 1.0 + j(a), gain: [1.0 + j(a), 1.0 + j(a), 1.0 + j(a)] }
+    }
+}
+
+/// Tile the four views of capture `i` into `out` (`3 * (2S)^2`, channel-major),
+/// normalised, with augmentation drawn from `rng`.
+pub fn tile_into<R: Rng>(set: &Dataset, i: usize, aug: Augment, rng: &mut R, out: &mut [f32]) {
+    let s = set.size as usize;
+    let jitter = Jitter::draw(aug, rng);
+    for v in View::ALL {
+        let (tc, tr) = v.tile();
+        view_into(set, i, v, aug, &jitter, rng, out, 2 * s, tc * s, tr * s);
+    }
+}
+
+/// A batch of network inputs `[B, 3, side, side]` for the `samples` (capture
+/// indices when tiled, `capture * 4 + view` for single views).
+pub fn batch<R: Rng>(
+    set: &Dataset,
+    views: Views,
+    samples: &[usize],
+    aug: Augment,
+    rng: &mut R,
+    device: &Device,
+) -> Tensor<4> {
+    let side = views.input_side(set.size as usize);
+    let per = 3 * side * side;
+    let mut data = vec![0.0f32; samples.len() * per];
+    for (k, &i) in samples.iter().enumerate() {
+        let out = &mut data[k * per..(k + 1) * per];
+        match views {
+            Views::Tiled => tile_into(set, i, aug, rng, out),
+            Views::SingleMax => {
+                let jitter = Jitter::draw(aug, rng);
+                view_into(set, i / 4, View::ALL[i % 4], aug, &jitter, rng, out, side, 0, 0);
+            }
+        }
+    }
+    Tensor::from_data(TensorData::new(data, [samples.len(), 3, side, side]), device)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn balanced_weights_give_every_count_the_same_total() {
+        let labels = [0, 0, 0, 1, 2, 2];
+        let w = balanced_weights(&labels);
+        let total = |c: u32| labels.iter().zip(&w).filter(|(l, _)| **l == c).map(|(_, w)| w).sum::<f64>();
+        for c in 0..3 {
+            assert!((total(c) - 1.0 / 3.0).abs() < 1e-12);
+        }
+        assert!((w[0] - 1.0 / 9.0).abs() < 1e-12 && (w[3] - 1.0 / 3.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn balanced_epochs_oversample_rare_counts_and_see_everything() {
+        let labels: Vec<u32> = (0..100).map(|i| if i < 90 { 0 } else { 1 }).collect();
+        let pool: Vec<usize> = (0..100).collect();
+        let epoch = balanced_epoch(&pool, &labels, &mut crate::sim::capture_rng(1, 2));
+        assert_eq!(epoch.len(), 100);
+        assert_eq!(epoch.iter().filter(|&&i| labels[i] == 1).count(), 50);
+        // Every rare capture appears; 50 of the 90 common ones do, once each.
+        for i in 90..100 {
+            assert!(epoch.contains(&i));
+        }
+        let common: std::collections::HashSet<_> = epoch.iter().filter(|&&i| i < 90).collect();
+        assert_eq!(common.len(), 50);
+    }
+
+    #[test]
+    fn the_split_is_seeded_disjoint_and_nine_to_one() {
+        let (train, test) = split(100, 0.1, 4);
+        assert_eq!((train.len(), test.len()), (90, 10));
+        assert!(test.iter().all(|i| !train.contains(i)));
+        assert_eq!(split(100, 0.1, 4), (train, test.clone()));
+        assert_ne!(split(100, 0.1, 5).1, test);
+    }
+}

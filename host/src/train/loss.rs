@@ -1,0 +1,205 @@
+//! The stage-1 loss: supervised contrastive loss (Khosla et al. 2020, the
+//! "L_out" form) on the projection with the Fourier term added.
+//!
+//! # The Fourier term
+//! `F(z)_k = |sum_n z_n exp(-2 pi i k n / N)| / sqrt(N)` for `k = 0..N`: the
+//! magnitude of the DFT of the projection, over all `N` bins. For a real `z` that
+//! is the magnitude of the real FFT (bins `0..=N/2`) mirrored to length `N`
+//! (`|X[N-k]| = |X[k]|`), so it adds to `z` element by element. Why this one:
+//! it is real, so `z' = w0*z + w1*F(z)` needs no choice of how to fold complex
+//! numbers; it is invariant to circular shifts of `z`, so it adds a view of the
+//! projection's *pattern* rather than its coordinates; and the `1/sqrt(N)`
+//! makes `|F(z)| = |z|` (Parseval), so `w0` and `w1` weigh like against like.
+//! `w0 = 1`; `w1` is `--fourier-weight` (0 gives plain SupCon). `z'` is
+//! L2-normalised again before the loss. Here `F` is two matrix products with
+//! fixed cosine and sine tables, which differentiate on every backend; the core
+//! computes the same numbers with an FFT.
+//!
+//! # SupCon
+//! With similarities `s_ij = z'_i . z'_j / T`, positives `P(i)` = the other
+//! captures with the same count, `A(i)` = every other capture:
+//! `L = mean over anchors with |P(i)| > 0 of
+//!      -1/|P(i)| sum_{p in P(i)} log( exp(s_ip) / sum_{a in A(i)} exp(s_ia) )`.
+//! The row maximum is subtracted before `exp` (it cancels in the ratio), and
+//! anchors without a positive in the batch are left out of the mean.
+
+use burn::prelude::*;
+
+/// Divide each row by its L2 norm (plus a tiny floor).
+pub fn l2_normalize(z: Tensor<2>) -> Tensor<2> {
+    let norm = z.clone().powf_scalar(2.0).sum_dim(1).sqrt().clamp_min(1e-12);
+    z / norm
+}
+
+/// Cosine and sine tables of the `n`-point DFT, as `[n, n]` matrices.
+fn dft_tables(n: usize, device: &Device) -> (Tensor<2>, Tensor<2>) {
+    let mut c = Vec::with_capacity(n * n);
+    let mut s = Vec::with_capacity(n * n);
+    for j in 0..n {
+        for k in 0..n {
+            let a = -2.0 * std::f64::consts::PI * ((j * k) % n) as f64 / n as f64;
+            c.push(a.cos() as f32);
+            s.push(a.sin() as f32);
+        }
+    }
+    (Tensor::from_data(TensorData::new(c, [n, n]), device), Tensor::from_data(TensorData::new(s, [n, n]), device))
+}
+
+/// `F(z)`: DFT magnitude over all bins, divided by `sqrt(N)`; `[B, N]` -> `[B, N]`.
+pub fn fourier_term(z: Tensor<2>) -> Tensor<2> {
+    let [_, n] = z.dims();
+    let (c, s) = dft_tables(n, &z.device());
+    let re = z.clone().matmul(c);
+    let im = z.matmul(s);
+    (re.powf_scalar(2.0) + im.powf_scalar(2.0) + 1e-12).sqrt() / (n as f32).sqrt()
+}
+
+/// `z' = normalize(z + w1 * F(z))`; with `w1 = 0`, just `normalize(z)`.
+pub fn fourier_features(z: Tensor<2>, fourier_weight: f32) -> Tensor<2> {
+    if fourier_weight == 0.0 {
+        return l2_normalize(z);
+    }
+    l2_normalize(z.clone() + fourier_term(z) * fourier_weight)
+}
+
+/// Supervised contrastive loss of a batch of embeddings `z` (rows L2-normalised)
+/// with integer `labels`, at `temperature`.
+pub fn supcon_loss(z: Tensor<2>, labels: &[u32], temperature: f32) -> Tensor<1> {
+    let [m, _] = z.dims();
+    assert_eq!(labels.len(), m, "one label per embedding");
+    let device = z.device();
+    let sim = z.clone().matmul(z.transpose()) / temperature;
+    // Stability: subtract each row's maximum (a constant per row, no gradient needed).
+    let row_max = sim.clone().max_dim(1).detach();
+    let sim = sim - row_max;
+
+    let mut others = vec![1.0f32; m * m];
+    let mut positives = vec![0.0f32; m * m];
+    for i in 0..m {
+        others[i * m + i] = 0.0;
+        for j in 0..m {
+            if i != j && labels[i] == labels[j] {
+                positives[i * m + j] = 1.0;
+            }
+        }
+    }
+    let pos_count: Vec<f32> = positives.chunks(m).map(|r| r.iter().sum()).collect();
+    let valid: Vec<f32> = pos_count.iter().map(|&c| if c > 0.0 { 1.0 } else { 0.0 }).collect();
+    let n_valid: f32 = valid.iter().sum();
+    let others = Tensor::<2>::from_data(TensorData::new(others, [m, m]), &device);
+    let positives = Tensor::<2>::from_data(TensorData::new(positives, [m, m]), &device);
+    let pos_count =
+        Tensor::<1>::from_data(TensorData::new(pos_count.iter().map(|c| c.max(1.0)).collect(), [m]), &device);
+    let valid = Tensor::<1>::from_data(TensorData::new(valid, [m]), &device);
+
+    let denom = (sim.clone().exp() * others).sum_dim(1).log(); // [m, 1]
+    let log_prob = sim - denom;
+    let mean_log_prob_pos = (log_prob * positives).sum_dim(1).squeeze_dim::<1>(1) / pos_count;
+    -(mean_log_prob_pos * valid).sum() / n_valid.max(1.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn device() -> Device {
+        Device::flex()
+    }
+
+    fn tensor(rows: &[&[f32]]) -> Tensor<2> {
+        let n = rows[0].len();
+        let data: Vec<f32> = rows.iter().flat_map(|r| r.iter().copied()).collect();
+        Tensor::from_data(TensorData::new(data, [rows.len(), n]), &device())
+    }
+
+    fn value(t: Tensor<1>) -> f64 {
+        t.into_scalar::<f32>() as f64
+    }
+
+    /// The loss as the text above defines it, in f64, loop by loop.
+    fn reference(z: &[Vec<f64>], labels: &[u32], t: f64) -> f64 {
+        let m = z.len();
+        let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>() / t;
+        let (mut total, mut anchors) = (0.0, 0);
+        for i in 0..m {
+            let pos: Vec<usize> = (0..m).filter(|&p| p != i && labels[p] == labels[i]).collect();
+            if pos.is_empty() {
+                continue;
+            }
+            let denom: f64 = (0..m).filter(|&a| a != i).map(|a| dot(&z[i], &z[a]).exp()).sum();
+            total += -pos.iter().map(|&p| (dot(&z[i], &z[p]).exp() / denom).ln()).sum::<f64>() / pos.len() as f64;
+            anchors += 1;
+        }
+        total / anchors.max(1) as f64
+    }
+
+    #[test]
+    fn supcon_on_a_batch_worked_by_hand() {
+        // z1 = z2 = e1, z3 = e2, labels 0, 0, 1, T = 1. Anchors 1 and 2 each have
+        // one positive at similarity 1 and one negative at 0: -ln(e / (e + 1)) =
+        // ln(1 + 1/e). Anchor 3 has no positive and is left out.
+        let z = tensor(&[&[1.0, 0.0], &[1.0, 0.0], &[0.0, 1.0]]);
+        let l = value(supcon_loss(z, &[0, 0, 1], 1.0));
+        let expect = (1.0 + (-1.0f64).exp()).ln();
+        assert!((l - expect).abs() < 1e-6, "{l} vs {expect}");
+    }
+
+    #[test]
+    fn supcon_of_a_collapsed_batch_is_ln_m_minus_1() {
+        for (m, t) in [(4usize, 0.1f32), (8, 0.5), (32, 0.1)] {
+            let row = [0.6f32, 0.8];
+            let rows: Vec<&[f32]> = (0..m).map(|_| &row[..]).collect();
+            let labels: Vec<u32> = (0..m as u32).map(|i| i % 3).collect();
+            let l = value(supcon_loss(tensor(&rows), &labels, t));
+            assert!((l - ((m - 1) as f64).ln()).abs() < 1e-4, "m={m}: {l}");
+        }
+    }
+
+    #[test]
+    fn supcon_matches_the_loop_reference_and_is_stable_at_low_temperature() {
+        let mut rng = crate::sim::capture_rng(9, 9);
+        use rand::Rng;
+        let z: Vec<Vec<f64>> = (0..10)
+            .map(|_| {
+                let v: Vec<f64> = (0..6).map(|_| rng.random_range(-1.0..1.0)).collect();
+                let n = v.iter().map(|x| x * x).sum::<f64>().sqrt();
+                v.into_iter().map(|x| x / n).collect()
+            })
+            .collect();
+        let labels = [0, 1, 2, 0, 1, 2, 0, 1, 3, 0];
+        let rows32: Vec<Vec<f32>> = z.iter().map(|r| r.iter().map(|&x| x as f32).collect()).collect();
+        let rows: Vec<&[f32]> = rows32.iter().map(|r| &r[..]).collect();
+        for t in [0.5f32, 0.1, 0.01] {
+            let l = value(supcon_loss(tensor(&rows), &labels, t));
+            let r = reference(&z, &labels, t as f64);
+            assert!(l.is_finite() && (l - r).abs() < 1e-3 * r.max(1.0), "T={t}: {l} vs {r}");
+        }
+        // A batch where no anchor has a positive gives 0, not NaN.
+        let l = value(supcon_loss(tensor(&rows[..3]), &[0, 1, 2], 0.1));
+        assert_eq!(l, 0.0);
+    }
+
+    #[test]
+    fn fourier_term_is_the_dft_magnitude_over_sqrt_n() {
+        // An impulse has a flat spectrum; a constant has all its energy at bin 0.
+        let f = fourier_term(tensor(&[&[1.0, 0.0, 0.0, 0.0], &[0.5, 0.5, 0.5, 0.5]]));
+        let v = f.into_data().try_into_vec::<f32>().unwrap();
+        let expect = [0.5, 0.5, 0.5, 0.5, 1.0, 0.0, 0.0, 0.0];
+        for (a, b) in v.iter().zip(expect) {
+            assert!((a - b).abs() < 1e-5, "{v:?}");
+        }
+        // Parseval: |F(z)| = |z|; mirror symmetry |X[k]| = |X[N-k]|; shift invariance.
+        let z = [0.3f32, -1.2, 0.7, 0.1, 2.0, -0.4, 0.0, 0.9];
+        let shifted = [0.9f32, 0.3, -1.2, 0.7, 0.1, 2.0, -0.4, 0.0];
+        let f = fourier_term(tensor(&[&z, &shifted])).into_data().try_into_vec::<f32>().unwrap();
+        let norm = |v: &[f32]| v.iter().map(|x| x * x).sum::<f32>().sqrt();
+        assert!((norm(&f[..8]) - norm(&z)).abs() < 1e-4);
+        for k in 1..8 {
+            assert!((f[k] - f[8 - k]).abs() < 1e-5);
+            assert!((f[k] - f[8 + k]).abs() < 1e-5, "circular shift leaves |F| alone");
+        }
+        // With weight 0 the features are just the normalised projection.
+        let z0 = fourier_features(tensor(&[&[3.0, 4.0]]), 0.0).into_data().try_into_vec::<f32>().unwrap();
+        assert!((z0[0] - 0.6).abs() < 1e-6 && (z0[1] - 0.8).abs() < 1e-6);
+    }
+}
