@@ -231,7 +231,7 @@ pub fn simulate_with_count<R: Rng>(
 /// Azimuth (radians) of each camera around the cell, in [`View::ALL`] order.
 const CAMERA_AZIMUTH: [f32; 4] = [PI, 0.0, PI / 2.0, -PI / 2.0];
 
-pub fn place_cameras<R: Rng>(centre: Vec3, size: u32, rng: &mut R) -> [Camera; 4] {
+fn place_cameras<R: Rng>(centre: Vec3, size: u32, rng: &mut R) -> [Camera; 4] {
     CAMERA_AZIMUTH.map(|az| {
         let az = az + rng.random_range(-5.0f32..5.0).to_radians();
         let dist = rng.random_range(0.29..0.35);
@@ -261,7 +261,7 @@ fn random_pattern<R: Rng>(rng: &mut R, dim: f32) -> Pattern {
     Pattern { a, b, frequency: if kind == 0 { 0.0 } else { rng.random_range(4.0..30.0) }, checker: kind == 3, sin, cos }
 }
 
-pub fn build_world<R: Rng>(grasp: &Grasp, wrist: &Pose, rng: &mut R) -> World {
+fn build_world<R: Rng>(grasp: &Grasp, wrist: &Pose, rng: &mut R) -> World {
     let rot = Mat3::from_quat(wrist.rotation);
     let to_world = |p: Vec3| *wrist * p;
     let metal = if rng.random_bool(0.7) {

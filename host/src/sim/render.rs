@@ -10,7 +10,7 @@
 //! would cover if nothing occluded it).
 
 use super::geom::{Ray, Solid};
-use parry3d::math::{Mat3, Vec3};
+use parry3d::math::Vec3;
 use rand::Rng;
 
 /// A pinhole camera: `right`, `down`, `forward` form its frame.
@@ -513,9 +513,4 @@ fn ray_meets_sphere(ray: &Ray, c: Vec3, r: f32) -> bool {
     let b = oc.dot(ray.dir);
     let c2 = oc.length_squared() - r * r;
     c2 <= 0.0 || (b <= 0.0 && b * b >= c2)
-}
-
-/// Rotation whose columns are the given orthonormal axes.
-pub fn axes(x: Vec3, y: Vec3, z: Vec3) -> Mat3 {
-    Mat3::from_cols(x, y, z)
 }
