@@ -5,26 +5,29 @@
 //! Hand frame: origin at the centre of the palm face, `+z` the palm normal (the
 //! side the fingers close over), fingers on a circle around the `z` axis. The
 //! hand has just lifted its grasp out of the bin palm-down, so gravity points
-//! roughly along `+z` here: objects rest *on* the curled fingers and on each
-//! other.
+//! roughly along `+z` here.
 //!
 //! # Settling (why not a rigid-body engine)
 //! A dynamics engine (rapier3d) would need a few hundred steps per grasp; at
 //! the 500 captures/s the simulator must reach on two cores that alone would eat
 //! the budget. Instead a position-based settling step, with parry3d (rapier's
-//! geometry library) for every contact query:
-//! 1. sample a finger cage (spread, proximal and distal flexion) and drop the
-//!    objects, in random orientations, into the space above the palm without
-//!    overlap;
-//! 2. move every object in small, shrinking steps along gravity plus a weak pull
-//!    towards the palm axis (the squeeze of the closing fingers, in place of
-//!    friction), and after every step push apart whatever penetrates (palm,
-//!    finger links, other objects) along the contact normal;
-//! 3. an object that ends outside the cage fell out: the attempt is rejected
-//!    and a new cage is drawn, so the count is what the hand really holds;
-//! 4. close every finger (proximal joint, then distal, as the BarrettHand's
+//! geometry library) for every query, modelling a power grasp that presses the
+//! objects into a heap against the palm:
+//! 1. the fingers stand open, splayed past upright; the objects are dropped one
+//!    at a time from a half shell outside the pile so far, each swept (a shape
+//!    cast) along the squeeze direction, towards the palm centre plus a little
+//!    gravity, until it meets the palm, a finger or an object already down;
+//! 2. shrinking steps along the same direction, each followed by pushing apart
+//!    whatever overlaps along the contact normal, let the heap slide compact;
+//! 3. an object whose centre is out of the fingers' reach fell out: the attempt
+//!    is rejected and redrawn, so the count is what the hand really holds;
+//! 4. every finger closes (proximal joint, then distal, as the BarrettHand's
 //!    breakaway clutch does) until it touches an object, another finger or the
-//!    palm, found by bisection to a tenth of a millimetre.
+//!    palm, found by bisection; a few squeeze rounds close the joints further and
+//!    push the objects out of the fingers, packing the heap; the fingers then
+//!    open back until they just clear the objects;
+//! 5. the attempt is kept only if nothing overlaps and every object rests on the
+//!    hand, directly or through other objects.
 //!
 //! Orientations are sampled, not simulated: a cylinder may rest on its rim.
 //! What the step guarantees, and the tests check with parry3d distances, is
@@ -291,7 +294,7 @@ pub struct SettleError {
 /// the unit gravity direction in the hand frame.
 ///
 /// Attempts whose objects fall out of the hand, overlap or float are redrawn,
-/// each with the cage pulled a little tighter; the tests sweep every shape and
+/// each with a little more gravity in the squeeze; the tests sweep every shape and
 /// count and never see all [`MAX_ATTEMPTS`] fail.
 pub fn settle<R: Rng>(rng: &mut R, shape: ObjectShape, count: usize, gravity: Vec3) -> Result<Grasp, SettleError> {
     let mut last = Reject::Placement;
@@ -308,7 +311,7 @@ pub fn settle<R: Rng>(rng: &mut R, shape: ObjectShape, count: usize, gravity: Ve
 /// Why a settling attempt was thrown away.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Reject {
-    /// No room to drop the objects into the cage.
+    /// No clear starting point to drop an object from.
     Placement,
     /// An object fell out of the hand.
     Escaped,
