@@ -98,7 +98,9 @@ pub fn contact_sheet(dir: &Path, options: &SheetOptions) -> Result<RgbImage, Dat
         }
         let count = row.count.map(|c| c.to_string()).unwrap_or_else(|| "?".into());
         let caption = format!("{count} {}", row.shape.as_deref().unwrap_or(""));
-        draw_text(&mut sheet, tx + 2, ty + 2 * v + 2, &caption, 2, Rgb([255, 255, 255]));
+        // Large type where the caption fits the tile, small where it does not.
+        let scale = if caption.len() as u32 * 16 + 4 <= 2 * v { 2 } else { 1 };
+        draw_text(&mut sheet, tx + 2, ty + 2 * v + 2 + 4 * (2 - scale), &caption, scale, Rgb([255, 255, 255]));
     }
     Ok(sheet)
 }

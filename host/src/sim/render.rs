@@ -2,9 +2,9 @@
 //! cast shadows from one directional light, a hemispheric ambient term, a
 //! randomised room (table, bin, walls), exposure, and sensor noise.
 //!
-//! Antialiasing is adaptive: one ray per pixel centre, then three more around
-//! it for every pixel whose nearest surface differs from a neighbour's, which
-//! is where aliasing shows. The centre rays also give the
+//! Antialiasing is adaptive: one ray per pixel centre, then two more on either
+//! side of it for every pixel whose nearest surface differs from a neighbour's,
+//! which is where aliasing shows. The centre rays also give the
 //! per-object ground truth: the pixels where an object is the nearest surface
 //! (visible) and the pixels whose ray passes through it at all (the pixels it
 //! would cover if nothing occluded it).
@@ -356,9 +356,9 @@ impl World {
         }
 
         // Pass 2: supersample pixels on an edge between surfaces.
-        // Three more samples around the centre one, 120 degrees apart at 0.35 px:
-        // with the centre, four samples spread over the pixel.
-        const OFFSETS: [(f32, f32); 3] = [(0.85, 0.5), (0.325, 0.803), (0.325, 0.197)];
+        // Two more samples on the pixel's diagonals, on either side of the
+        // centre one: three samples spread over the pixel.
+        const OFFSETS: [(f32, f32); 2] = [(0.2, 0.3), (0.8, 0.7)];
         // Both pixels of an edge between a hand or object part and anything
         // else are supersampled; of an edge inside the room (table, bin,
         // walls), which matters less for counting, only the first pixel.
@@ -390,7 +390,7 @@ impl World {
                     let (hit, _) = self.trace(&ray, &candidates, &bounds);
                     sum += self.shade(&ray, &hit, &bounds);
                 }
-                linear[y * size + x] = sum * 0.25;
+                linear[y * size + x] = sum * (1.0 / 3.0);
             }
         }
 

@@ -150,7 +150,7 @@ fn write_atomically(path: &Path, parts: &[&[u8]]) -> std::io::Result<()> {
 }
 
 fn save_checkpoint(dir: &Path, header: &CheckpointHeader, model: &CountModel, optim: &[u8]) -> anyhow::Result<()> {
-    model.embedder.encoder.sync_running_stats();
+    model.embedder.sync_running_stats();
     let weights = model.clone().into_record().into_bytes().map_err(|e| anyhow::anyhow!("{e:?}"))?;
     write_checkpoint(dir, header, &weights, optim)
 }
@@ -303,7 +303,7 @@ pub fn train(
                 .map_err(|e| anyhow::anyhow!("optimizer state: {e:?}"))?;
         }
         let ce = CrossEntropyLossConfig::new().init(&device);
-        model.embedder.encoder.sync_running_stats();
+        model.embedder.sync_running_stats();
         for epoch in first..epochs {
             let t0 = Instant::now();
             let mut rng = crate::sim::capture_rng(config.seed ^ (stage as u64) << 32, epoch);
@@ -367,7 +367,7 @@ pub fn train(
         done = (stage + 1, 0);
     }
 
-    model.embedder.encoder.sync_running_stats();
+    model.embedder.sync_running_stats();
     let model_path = out.join("model.bpk");
     let tmp = out.join("model.bpk.tmp");
     model.clone().save_file(&tmp).map_err(|e| anyhow::anyhow!("{e:?}"))?;

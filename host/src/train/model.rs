@@ -128,6 +128,10 @@ impl Encoder {
 pub struct Embedder {
     pub encoder: Encoder,
     head1: Linear,
+    /// Batch norm inside the head centres the all-positive pooled features
+    /// across the batch; without it the projections start nearly parallel and
+    /// SupCon sits on its collapsed plateau, ln(M - 1).
+    head_bn: BatchNorm,
     head2: Linear,
     relu: Relu,
 }
@@ -137,15 +141,24 @@ impl Embedder {
         Embedder {
             encoder: Encoder::new(device),
             head1: LinearConfig::new(FEATURES, PROJECTION).init(device),
+            head_bn: BatchNormConfig::new(PROJECTION).init(device),
             head2: LinearConfig::new(PROJECTION, PROJECTION).init(device),
             relu: Relu::new(),
         }
     }
 
+    /// Apply every batch norm's pending running-statistics update (see
+    /// [`Encoder::sync_running_stats`]).
+    pub fn sync_running_stats(&self) {
+        self.encoder.sync_running_stats();
+        self.head_bn.running_mean.value_sync();
+        self.head_bn.running_var.value_sync();
+    }
+
     /// The L2-normalised projection `z`, `[B, PROJECTION]`.
     pub fn project(&self, x: Tensor<4>) -> Tensor<2> {
         let h = self.encoder.forward(x);
-        let z = self.head2.forward(self.relu.forward(self.head1.forward(h)));
+        let z = self.head2.forward(self.relu.forward(self.head_bn.forward(self.head1.forward(h))));
         super::loss::l2_normalize(z)
     }
 }
