@@ -221,6 +221,26 @@ pub fn predict(
     per_sample.chunks(config.views.per_capture()).map(|c| c.iter().copied().max().unwrap_or(0)).collect()
 }
 
+/// Batches used to re-estimate batch-norm statistics.
+const RECALIBRATION_BATCHES: usize = 30;
+
+/// Re-estimate the encoder's batch-norm running statistics for the current
+/// weights: forward passes in training mode over `samples`, no weight update.
+/// During training the running averages trail weights that are still moving,
+/// and inference with them scored far below the same model on batch statistics
+/// (42 against 58 of 64 captures in one run); the frozen encoder of stage 2 and
+/// the saved model both read them.
+fn recalibrate_batch_norm(model: &CountModel, set: &Dataset, samples: &[usize], config: &TrainConfig, device: &Device) {
+    let mut rng = crate::sim::capture_rng(config.seed ^ 0xba7c, 0);
+    let aug = if config.augment { Augment::DEFAULT } else { Augment::NONE };
+    let order = data::balanced_epoch(samples, &vec![0; set.len() * config.views.per_capture()], &mut rng);
+    for chunk in order.chunks(config.batch).take(RECALIBRATION_BATCHES) {
+        let x = data::batch(set, config.views, chunk, aug, &mut rng, device);
+        let _ = model.embedder.project(x);
+    }
+    model.embedder.sync_running_stats();
+}
+
 fn labels_of(set: &Dataset, max_count: usize) -> anyhow::Result<Vec<u32>> {
     set.rows
         .iter()
@@ -303,7 +323,9 @@ pub fn train(
                 .map_err(|e| anyhow::anyhow!("optimizer state: {e:?}"))?;
         }
         let ce = CrossEntropyLossConfig::new().init(&device);
-        model.embedder.sync_running_stats();
+        if stage == 2 && config.objective == Objective::Supcon {
+            recalibrate_batch_norm(&model, set, &train_samples, config, &device);
+        }
         for epoch in first..epochs {
             let t0 = Instant::now();
             let mut rng = crate::sim::capture_rng(config.seed ^ (stage as u64) << 32, epoch);
@@ -346,6 +368,9 @@ pub fn train(
                     loss_sum / steps as f64
                 ));
                 bar.inc(1);
+            }
+            if stage == 2 && config.objective == Objective::CrossEntropy {
+                recalibrate_batch_norm(&model, set, &train_samples, config, &device);
             }
             let test_accuracy = (stage == 2 && !test_idx.is_empty()).then(|| {
                 let pred = predict(&model, set, &test_idx, config, &device);
