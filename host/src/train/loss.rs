@@ -180,6 +180,33 @@ mod tests {
     }
 
     #[test]
+    fn supcon_gradient_matches_finite_differences_of_the_reference() {
+        let rows = [[0.6f64, 0.8, 0.0], [0.0, 0.6, 0.8], [0.8, 0.0, 0.6], [0.36, 0.48, 0.8], [0.8, 0.6, 0.0]];
+        let labels = [0, 1, 0, 1, 2];
+        let t = 0.2;
+        let device = Device::flex().autodiff();
+        let data: Vec<f32> = rows.iter().flatten().map(|&x| x as f32).collect();
+        let z = Tensor::<2>::from_data(TensorData::new(data, [5, 3]), &device).require_grad();
+        let grads = supcon_loss(z.clone(), &labels, t as f32).backward();
+        let g: Vec<f32> = z.grad(&grads).expect("gradient").into_data().iter::<f32>().collect();
+        let h = 1e-6;
+        for i in 0..5 {
+            for k in 0..3 {
+                let mut plus: Vec<Vec<f64>> = rows.iter().map(|r| r.to_vec()).collect();
+                let mut minus = plus.clone();
+                plus[i][k] += h;
+                minus[i][k] -= h;
+                let fd = (reference(&plus, &labels, t) - reference(&minus, &labels, t)) / (2.0 * h);
+                let got = g[i * 3 + k] as f64;
+                assert!(
+                    (got - fd).abs() < 1e-3 * fd.abs().max(1.0),
+                    "d/dz[{i}][{k}]: autodiff {got} vs finite difference {fd}"
+                );
+            }
+        }
+    }
+
+    #[test]
     fn fourier_term_is_the_dft_magnitude_over_sqrt_n() {
         // An impulse has a flat spectrum; a constant has all its energy at bin 0.
         let f = fourier_term(tensor(&[&[1.0, 0.0, 0.0, 0.0], &[0.5, 0.5, 0.5, 0.5]]));
