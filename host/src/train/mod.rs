@@ -22,6 +22,7 @@ use data::{Augment, Views};
 use indicatif::ProgressBar;
 use model::CountModel;
 use rand::Rng;
+use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
@@ -233,7 +234,8 @@ const RECALIBRATION_BATCHES: usize = 30;
 fn recalibrate_batch_norm(model: &CountModel, set: &Dataset, samples: &[usize], config: &TrainConfig, device: &Device) {
     let mut rng = crate::sim::capture_rng(config.seed ^ 0xba7c, 0);
     let aug = if config.augment { Augment::DEFAULT } else { Augment::NONE };
-    let order = data::balanced_epoch(samples, &vec![0; set.len() * config.views.per_capture()], &mut rng);
+    let mut order = samples.to_vec();
+    order.shuffle(&mut rng);
     for chunk in order.chunks(config.batch).take(RECALIBRATION_BATCHES) {
         let x = data::batch(set, config.views, chunk, aug, &mut rng, device);
         let _ = model.embedder.project(x);
