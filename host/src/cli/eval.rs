@@ -43,12 +43,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let m = metrics(&truth, &pred, classes);
     print!("{}", m.table());
     if let Some(path) = &a.report {
-        let json = serde_json::json!({
-            "model": a.model, "data": a.data, "accuracy": m.accuracy, "rmse": m.rmse,
-            "over_count_rate": m.over_count_rate, "under_count_rate": m.under_count_rate,
-            "per_count_accuracy": m.per_count_accuracy, "per_count_captures": m.per_count_captures,
-            "confusion": m.confusion, "captures": m.captures,
-        });
+        let mut json = serde_json::to_value(&m)?;
+        json["model"] = serde_json::json!(a.model);
+        json["data"] = serde_json::json!(a.data);
         std::fs::write(path, serde_json::to_string_pretty(&json)?)
             .with_context(|| format!("writing {}", path.display()))?;
     }

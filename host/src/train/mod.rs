@@ -325,9 +325,14 @@ pub fn train(
                 .map_err(|e| anyhow::anyhow!("optimizer state: {e:?}"))?;
         }
         let ce = CrossEntropyLossConfig::new().init(&device);
-        if stage == 2 && config.objective == Objective::Supcon {
+        // Stage 2 of SupCon reads a frozen encoder and head: take their
+        // inference copy once, not per batch.
+        let frozen = if stage == 2 && config.objective == Objective::Supcon {
             recalibrate_batch_norm(&model, set, &train_samples, config, &device);
-        }
+            Some(model.embedder.valid())
+        } else {
+            None
+        };
         for epoch in first..epochs {
             let t0 = Instant::now();
             let mut rng = crate::sim::capture_rng(config.seed ^ (stage as u64) << 32, epoch);
@@ -342,9 +347,8 @@ pub fn train(
                     let z = loss::fourier_features(model.embedder.project(x), config.fourier_weight);
                     loss::supcon_loss(z, &y, config.temperature)
                 } else {
-                    let frozen = config.objective == Objective::Supcon;
-                    let logits = if frozen {
-                        let z = model.embedder.valid().project(x.inner()).detach();
+                    let logits = if let Some(embedder) = &frozen {
+                        let z = embedder.project(x.inner()).detach();
                         let z = loss::fourier_features(z, config.fourier_weight).autodiff();
                         model.classifier.forward(z)
                     } else {
