@@ -240,7 +240,7 @@ fn place_cameras<R: Rng>(centre: Vec3, size: u32, rng: &mut R) -> [Camera; 4] {
         let target = centre
             + Vec3::new(rng.random_range(-0.01..0.01), rng.random_range(-0.01..0.01), rng.random_range(-0.01..0.01));
         let roll = rng.random_range(-3.0f32..3.0).to_radians();
-        let fov = rng.random_range(36.0f32..44.0).to_radians();
+        let fov = rng.random_range(28.0f32..33.0).to_radians();
         Camera::look_at(pos, target, roll, fov, size)
     })
 }
