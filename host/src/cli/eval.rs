@@ -20,32 +20,69 @@ pub struct Args {
     /// Write the confusion matrix as PNG.
     #[arg(long)]
     confusion: Option<PathBuf>,
+    /// Score only the captures the model's training run held out (listed in
+    /// the `train.json` beside the model); DATA must be that run's dataset.
+    #[arg(long)]
+    held_out: bool,
 }
 
-/// The options a model was trained with, from the `train.json` beside it.
-fn trained_config(model: &std::path::Path) -> anyhow::Result<TrainConfig> {
+/// Which captures a training run held out: by name, or (older runs) by index.
+enum HeldOut {
+    Names(Vec<String>),
+    Indices(Vec<usize>),
+}
+
+/// The options a model was trained with and the captures its run held out,
+/// from the `train.json` beside it.
+fn trained_run(model: &std::path::Path) -> anyhow::Result<(TrainConfig, HeldOut)> {
     let path = model.with_file_name("train.json");
     let text = std::fs::read_to_string(&path)
         .with_context(|| format!("{}: needed beside the model for its options", path.display()))?;
     let json: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}", path.display()))?;
-    serde_json::from_value(json["config"].clone()).with_context(|| format!("{}: no training options", path.display()))
+    let config = serde_json::from_value(json["config"].clone())
+        .with_context(|| format!("{}: no training options", path.display()))?;
+    let report = &json["report"];
+    let held_out = match serde_json::from_value(report["test_captures"].clone()) {
+        Ok(names) => HeldOut::Names(names),
+        Err(_) => HeldOut::Indices(serde_json::from_value(report["test_indices"].clone()).unwrap_or_default()),
+    };
+    Ok((config, held_out))
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    let config = trained_config(&a.model)?;
-    let set = load(&a.data, &LoadOptions { size: config.view_size, ..LoadOptions::default() })?;
+    let (config, held_out) = trained_run(&a.model)?;
+    let set = load(&a.data, &LoadOptions { size: config.view_size, require_counts: true, ..LoadOptions::default() })?;
     let device = Backend::Flex.device();
     let classes = config.max_count + 1;
     let model = load_model(&a.model, classes, &device)?;
-    let idx: Vec<usize> = (0..set.len()).collect();
+    let not_in_data = |what: String| {
+        anyhow::anyhow!("held-out capture {what} is not in {} (is it the run's dataset?)", a.data.display())
+    };
+    let idx: Vec<usize> = match (a.held_out, held_out) {
+        (false, _) => (0..set.len()).collect(),
+        (true, HeldOut::Names(names)) => {
+            let by_name: std::collections::HashMap<&str, usize> =
+                set.rows.iter().enumerate().map(|(i, r)| (r.capture.as_str(), i)).collect();
+            names
+                .iter()
+                .map(|c| by_name.get(c.as_str()).copied().ok_or_else(|| not_in_data(c.clone())))
+                .collect::<anyhow::Result<_>>()?
+        }
+        (true, HeldOut::Indices(idx)) => idx
+            .into_iter()
+            .map(|i| if i < set.len() { Ok(i) } else { Err(not_in_data(format!("#{i}"))) })
+            .collect::<anyhow::Result<_>>()?,
+    };
+    anyhow::ensure!(!idx.is_empty(), "no captures to score");
     let pred = predict(&model, &set, &idx, &config, &device);
-    let truth: Vec<u32> = set.rows.iter().map(|r| r.count.unwrap_or(0)).collect();
+    let truth: Vec<u32> = idx.iter().map(|&i| set.rows[i].count.unwrap_or(0)).collect();
     let m = metrics(&truth, &pred, classes);
     print!("{}", m.table());
     if let Some(path) = &a.report {
         let mut json = serde_json::to_value(&m)?;
         json["model"] = serde_json::json!(a.model);
         json["data"] = serde_json::json!(a.data);
+        json["held_out_only"] = serde_json::json!(a.held_out);
         std::fs::write(path, serde_json::to_string_pretty(&json)?)
             .with_context(|| format!("writing {}", path.display()))?;
     }

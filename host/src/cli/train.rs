@@ -35,6 +35,10 @@ pub struct Args {
     /// SupCon temperature.
     #[arg(long, default_value_t = 0.1)]
     temperature: f32,
+    /// Independently augmented copies of each capture in a stage-1 batch
+    /// (SupCon's multi-view batches; 1 = each capture once).
+    #[arg(long, default_value_t = 2)]
+    contrastive_views: usize,
     /// w1 in z' = z + w1*F(z); 0 is plain SupCon.
     #[arg(long, default_value_t = 0.5)]
     fourier_weight: f32,
@@ -70,6 +74,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         batch: a.batch,
         lr: a.lr,
         temperature: a.temperature,
+        contrastive_views: a.contrastive_views,
         fourier_weight: a.fourier_weight,
         seed: a.seed,
         test_share: 0.1,

@@ -69,6 +69,11 @@ pub struct TrainConfig {
     pub batch: usize,
     pub lr: f64,
     pub temperature: f32,
+    /// How many independently augmented copies of each capture a stage-1
+    /// batch holds (SupCon's multi-view batch): every anchor then has at
+    /// least one positive of its own capture beside those of its count.
+    #[serde(default = "one")]
+    pub contrastive_views: usize,
     /// `w1` of `z' = z + w1 * F(z)`; 0 is plain SupCon.
     pub fourier_weight: f32,
     pub seed: u64,
@@ -92,6 +97,7 @@ impl Default for TrainConfig {
             batch: 32,
             lr: 1e-3,
             temperature: 0.1,
+            contrastive_views: 2,
             fourier_weight: 0.5,
             seed: 0,
             test_share: 0.1,
@@ -102,6 +108,10 @@ impl Default for TrainConfig {
             views: Views::Tiled,
         }
     }
+}
+
+fn one() -> usize {
+    1
 }
 
 /// One epoch's figures.
@@ -134,6 +144,8 @@ const MAGIC: &[u8; 8] = b"HCCKPT01";
 pub struct TrainReport {
     pub history: Vec<EpochLog>,
     pub test_indices: Vec<usize>,
+    /// Names of the held-out captures (`handcount eval --held-out` reads them).
+    pub test_captures: Vec<String>,
     pub model_path: PathBuf,
     pub seconds: f64,
 }
@@ -307,17 +319,19 @@ pub fn train(
         Objective::Supcon => vec![(1, config.contrastive_epochs), (2, config.classifier_epochs)],
         Objective::CrossEntropy => vec![(2, config.contrastive_epochs + config.classifier_epochs)],
     };
-    let total_epochs: usize = stages.iter().map(|s| s.1).sum();
-    let steps_per_epoch = train_samples.len().div_ceil(config.batch);
-    bar.set_length((total_epochs * steps_per_epoch) as u64);
+    // Stage 1 draws `batch / views` samples per step and repeats each `views` times.
+    let views = if config.objective == Objective::Supcon { config.contrastive_views.clamp(1, config.batch) } else { 1 };
+    let per_step = |stage: u8| if stage == 1 { (config.batch / views).max(1) } else { config.batch };
+    let steps_per_epoch = |stage: u8| train_samples.len().div_ceil(per_step(stage));
+    bar.set_length(stages.iter().map(|&(s, e)| (e * steps_per_epoch(s)) as u64).sum());
 
     for &(stage, epochs) in &stages {
         if stage < done.0 || (stage == done.0 && done.1 >= epochs && epochs > 0) {
-            bar.inc((epochs * steps_per_epoch) as u64);
+            bar.inc((epochs * steps_per_epoch(stage)) as u64);
             continue;
         }
         let first = if stage == done.0 { done.1 } else { 0 };
-        bar.inc((first * steps_per_epoch) as u64);
+        bar.inc((first * steps_per_epoch(stage)) as u64);
         let mut optim = AdamConfig::new().init();
         if let (Some(bytes), true) = (optim_bytes.take(), stage == done.0 && first > 0) {
             optim = optim
@@ -340,7 +354,14 @@ pub fn train(
             device.seed(rng.random());
             let order = data::balanced_epoch(&train_samples, &sample_labels, &mut rng);
             let (mut loss_sum, mut steps, mut correct, mut seen) = (0.0f64, 0usize, 0usize, 0usize);
-            for chunk in order.chunks(config.batch) {
+            for chunk in order.chunks(per_step(stage)) {
+                let repeated: Vec<usize>;
+                let chunk = if stage == 1 && views > 1 {
+                    repeated = chunk.iter().flat_map(|&i| std::iter::repeat_n(i, views)).collect();
+                    &repeated[..]
+                } else {
+                    chunk
+                };
                 let x = data::batch(set, config.views, chunk, aug, &mut rng, &device);
                 let y: Vec<u32> = chunk.iter().map(|&i| sample_labels[i]).collect();
                 let loss = if stage == 1 {
@@ -403,7 +424,14 @@ pub fn train(
     let tmp = out.join("model.bpk.tmp");
     model.clone().save_file(&tmp).map_err(|e| anyhow::anyhow!("{e:?}"))?;
     std::fs::rename(&tmp, &model_path)?;
-    let report = TrainReport { history, test_indices: test_idx, model_path, seconds: start.elapsed().as_secs_f64() };
+    let test_captures = test_idx.iter().map(|&i| set.rows[i].capture.clone()).collect();
+    let report = TrainReport {
+        history,
+        test_indices: test_idx,
+        test_captures,
+        model_path,
+        seconds: start.elapsed().as_secs_f64(),
+    };
     let side = config.views.input_side(set.size as usize);
     let json = serde_json::json!({ "config": config, "report": report, "macs_per_input": model::macs(side, classes) });
     write_atomically(&out.join("train.json"), &[serde_json::to_string_pretty(&json)?.as_bytes()])?;
