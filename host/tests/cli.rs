@@ -145,4 +145,20 @@ fn train_then_eval_writes_a_model_curves_and_a_report() {
     assert!((0.0..=1.0).contains(&acc) && json["rmse"].as_f64().is_some());
     assert_eq!(json["captures"], 24);
     assert!(image::open(&confusion).is_ok());
+
+    // --held-out scores only the run's 1-in-10 held-out split (24 -> 2 captures).
+    let o = handcount(&[
+        "eval",
+        "--model",
+        run.join("model.bpk").to_str().unwrap(),
+        "--data",
+        data.to_str().unwrap(),
+        "--held-out",
+        "--report",
+        report.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let json: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    assert_eq!(json["captures"], 2);
+    assert_eq!(json["held_out_only"], true);
 }

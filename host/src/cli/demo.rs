@@ -1,13 +1,15 @@
 use anyhow::Context;
-use handcount::dataset::simulate_to_dir;
+use handcount::dataset::{LoadOptions, load, simulate_to_dir};
+use handcount::eval::metrics;
 use handcount::preview::{SheetOptions, contact_sheet};
 use handcount::sim::{CountSpec, ObjectShape, SimConfig};
+use handcount::train::{Backend, load_model, predict, trained_run};
 use std::path::PathBuf;
 
 /// The main job, end to end on this machine: simulate a set of grasps of each
-/// shape, report counts and occlusion, and draw a contact sheet of each.
-///
-/// (Once the shipped int8 models land, this also counts the grasps with them.)
+/// shape (a seed no shipped model was trained on), count them with the shipped
+/// model for that shape (`models/<shape>/model.bpk`), and print the accuracy
+/// table; a contact sheet and a confusion matrix per shape go to --out.
 #[derive(clap::Args, Debug)]
 pub struct Args {
     /// Output folder: one dataset and one contact sheet per shape.
@@ -18,10 +20,16 @@ pub struct Args {
     n: usize,
     #[arg(long, default_value_t = 7)]
     seed: u64,
+    /// Folder of shipped models, one subfolder per shape.
+    #[arg(long, default_value = "models")]
+    models: PathBuf,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    println!("{:<9} {:>8} {:>22} {:>12}  sheet", "shape", "captures", "occluded (count >= 3)", "captures/s");
+    println!(
+        "{:<9} {:>8} {:>10} {:>10} {:>9} {:>7} {:>7} {:>7}  sheet / confusion",
+        "shape", "captures", "occluded", "sim cap/s", "accuracy", "RMSE", "over", "under"
+    );
     for shape in ObjectShape::ALL {
         let dir = a.out.join(shape.name());
         let config = SimConfig { shape, n: a.n, seed: a.seed, counts: CountSpec::Paper, ..SimConfig::default() };
@@ -32,14 +40,45 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         contact_sheet(&dir, &SheetOptions::default())?
             .save(&sheet_path)
             .with_context(|| format!("writing {}", sheet_path.display()))?;
-        println!(
-            "{:<9} {:>8} {:>21.1}% {:>12.0}  {}",
-            shape.name(),
-            report.captures,
-            100.0 * report.occluded_share(3),
-            report.captures as f64 / report.elapsed.as_secs_f64().max(1e-9),
-            sheet_path.display()
-        );
+        let occluded = format!("{:.1} %", 100.0 * report.occluded_share(3));
+        let rate = report.captures as f64 / report.elapsed.as_secs_f64().max(1e-9);
+        let model_path = a.models.join(shape.name()).join("model.bpk");
+        let counted = if model_path.is_file() {
+            let (train_config, _) = trained_run(&model_path)?;
+            let set = load(&dir, &LoadOptions { size: train_config.view_size, ..LoadOptions::default() })?;
+            let device = Backend::Flex.device();
+            let classes = train_config.max_count + 1;
+            let model = load_model(&model_path, classes, &device)?;
+            let idx: Vec<usize> = (0..set.len()).collect();
+            let pred = predict(&model, &set, &idx, &train_config, &device);
+            let truth: Vec<u32> = set.rows.iter().map(|r| r.count.unwrap_or(0)).collect();
+            let m = metrics(&truth, &pred, classes);
+            let confusion_path = a.out.join(format!("{}-confusion.png", shape.name()));
+            m.confusion_image(&format!("{} model on {} simulated grasps", shape.name(), set.len()))
+                .save(&confusion_path)
+                .with_context(|| format!("writing {}", confusion_path.display()))?;
+            let pct = |x: f64| format!("{:.1} %", 100.0 * x);
+            format!(
+                "{:>9} {:>7.3} {:>7} {:>7}  {} / {}",
+                pct(m.accuracy),
+                m.rmse,
+                pct(m.over_count_rate),
+                pct(m.under_count_rate),
+                sheet_path.display(),
+                confusion_path.display()
+            )
+        } else {
+            format!(
+                "{:>9} {:>7} {:>7} {:>7}  {} (no {})",
+                "-",
+                "-",
+                "-",
+                "-",
+                sheet_path.display(),
+                model_path.display()
+            )
+        };
+        println!("{:<9} {:>8} {:>10} {:>10.0} {counted}", shape.name(), report.captures, occluded, rate);
     }
     Ok(())
 }

@@ -1,7 +1,7 @@
 use anyhow::Context;
 use handcount::dataset::{LoadOptions, load};
 use handcount::eval::metrics;
-use handcount::train::{Backend, TrainConfig, load_model, predict};
+use handcount::train::{Backend, HeldOut, load_model, predict, trained_run};
 use std::path::PathBuf;
 
 /// Evaluate a model on any capture dataset: per-count accuracy, overall
@@ -24,29 +24,6 @@ pub struct Args {
     /// the `train.json` beside the model); DATA must be that run's dataset.
     #[arg(long)]
     held_out: bool,
-}
-
-/// Which captures a training run held out: by name, or (older runs) by index.
-enum HeldOut {
-    Names(Vec<String>),
-    Indices(Vec<usize>),
-}
-
-/// The options a model was trained with and the captures its run held out,
-/// from the `train.json` beside it.
-fn trained_run(model: &std::path::Path) -> anyhow::Result<(TrainConfig, HeldOut)> {
-    let path = model.with_file_name("train.json");
-    let text = std::fs::read_to_string(&path)
-        .with_context(|| format!("{}: needed beside the model for its options", path.display()))?;
-    let json: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}", path.display()))?;
-    let config = serde_json::from_value(json["config"].clone())
-        .with_context(|| format!("{}: no training options", path.display()))?;
-    let report = &json["report"];
-    let held_out = match serde_json::from_value(report["test_captures"].clone()) {
-        Ok(names) => HeldOut::Names(names),
-        Err(_) => HeldOut::Indices(serde_json::from_value(report["test_indices"].clone()).unwrap_or_default()),
-    };
-    Ok((config, held_out))
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {

@@ -59,6 +59,14 @@ pub fn balanced_epoch<R: Rng>(pool: &[usize], labels: &[u32], rng: &mut R) -> Ve
     out
 }
 
+/// The batches of one epoch drawn in `order`: `batch / views` samples per
+/// batch, each repeated `views` times in a row (SupCon's multi-view batches,
+/// each copy augmented on its own); `views = 1` is plain chunking.
+pub fn batches(order: &[usize], batch: usize, views: usize) -> impl Iterator<Item = Vec<usize>> + '_ {
+    let views = views.clamp(1, batch.max(1));
+    order.chunks((batch / views).max(1)).map(move |c| c.iter().flat_map(|&i| std::iter::repeat_n(i, views)).collect())
+}
+
 /// Augmentations that fit tiled views: no flips or crops that move tiles.
 #[derive(Clone, Copy, Debug)]
 pub struct Augment {
@@ -230,6 +238,25 @@ mod tests {
         }
         let common: std::collections::HashSet<_> = epoch.iter().filter(|&&i| i < 90).collect();
         assert_eq!(common.len(), 50);
+    }
+
+    #[test]
+    fn multi_view_batches_repeat_each_sample_and_keep_the_batch_size() {
+        let order: Vec<usize> = (10..20).collect();
+        let b: Vec<Vec<usize>> = batches(&order, 4, 2).collect();
+        assert_eq!(
+            b,
+            vec![
+                vec![10, 10, 11, 11],
+                vec![12, 12, 13, 13],
+                vec![14, 14, 15, 15],
+                vec![16, 16, 17, 17],
+                vec![18, 18, 19, 19]
+            ]
+        );
+        let plain: Vec<Vec<usize>> = batches(&order, 4, 1).collect();
+        assert_eq!(plain.len(), 3);
+        assert_eq!(plain.concat(), order);
     }
 
     #[test]

@@ -14,6 +14,7 @@ pub mod loss;
 pub mod model;
 
 use crate::dataset::Dataset;
+use anyhow::Context;
 use burn::module::Module;
 use burn::nn::loss::CrossEntropyLossConfig;
 use burn::optim::{AdamConfig, GradientsParams};
@@ -206,6 +207,29 @@ pub fn retag_checkpoint(dir: &Path, config: &TrainConfig) -> anyhow::Result<()> 
     write_checkpoint(dir, &head, &weights, &optim)
 }
 
+/// Which captures a training run held out: by name, or (older runs) by index.
+pub enum HeldOut {
+    Names(Vec<String>),
+    Indices(Vec<usize>),
+}
+
+/// The options a model was trained with and the captures its run held out,
+/// from the `train.json` beside it.
+pub fn trained_run(model: &Path) -> anyhow::Result<(TrainConfig, HeldOut)> {
+    let path = model.with_file_name("train.json");
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("{}: needed beside the model for its options", path.display()))?;
+    let json: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}", path.display()))?;
+    let config = serde_json::from_value(json["config"].clone())
+        .with_context(|| format!("{}: no training options", path.display()))?;
+    let report = &json["report"];
+    let held_out = match serde_json::from_value(report["test_captures"].clone()) {
+        Ok(names) => HeldOut::Names(names),
+        Err(_) => HeldOut::Indices(serde_json::from_value(report["test_indices"].clone()).unwrap_or_default()),
+    };
+    Ok((config, held_out))
+}
+
 /// Load a model saved by [`train`] (`model.bpk`) for inference.
 pub fn load_model(path: &Path, classes: usize, device: &Device) -> anyhow::Result<CountModel> {
     let record = burn::store::ModuleRecord::load(path).map_err(|e| anyhow::anyhow!("{}: {e:?}", path.display()))?;
@@ -354,14 +378,8 @@ pub fn train(
             device.seed(rng.random());
             let order = data::balanced_epoch(&train_samples, &sample_labels, &mut rng);
             let (mut loss_sum, mut steps, mut correct, mut seen) = (0.0f64, 0usize, 0usize, 0usize);
-            for chunk in order.chunks(per_step(stage)) {
-                let repeated: Vec<usize>;
-                let chunk = if stage == 1 && views > 1 {
-                    repeated = chunk.iter().flat_map(|&i| std::iter::repeat_n(i, views)).collect();
-                    &repeated[..]
-                } else {
-                    chunk
-                };
+            for chunk in data::batches(&order, config.batch, if stage == 1 { views } else { 1 }) {
+                let chunk = &chunk[..];
                 let x = data::batch(set, config.views, chunk, aug, &mut rng, &device);
                 let y: Vec<u32> = chunk.iter().map(|&i| sample_labels[i]).collect();
                 let loss = if stage == 1 {
