@@ -1,11 +1,16 @@
 //! `handcount-core`: the part of handcount that runs at the wrist.
 //!
-//! `#![no_std]`, no allocator, never panics on any input. Today it holds the
-//! facts that the host and the edge board must agree on (the four camera views
-//! and the order in which they are tiled); the int8 forward pass, the model blob
-//! parser and the FFT feature term land here with the quantization issue.
+//! `#![no_std]`, no allocator, never panics on any input. It holds the facts
+//! that the host and the edge board must agree on (the four camera views and
+//! the order in which they are tiled), the int8 numeric contract
+//! ([`quant`]) and the kernels that follow it ([`kernels`]). The model blob
+//! parser, the whole forward pass and the FFT feature term are still to come
+//! (the quantization issue).
 #![no_std]
 #![forbid(unsafe_code)]
+
+pub mod kernels;
+pub mod quant;
 
 /// One of the four cameras around the hand.
 ///

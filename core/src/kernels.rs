@@ -1,0 +1,265 @@
+//! The int8 kernels, following the contract in [`crate::quant`]. Each takes
+//! its tensors as slices with their shapes and returns [`KernelError`] instead
+//! of indexing out of bounds, so a malformed model can never panic the core.
+
+use crate::quant::{Requant, requantize};
+
+/// Widest layer the kernels hold accumulators for (channels).
+pub const MAX_CHANNELS: usize = 128;
+
+/// What a kernel refuses to run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum KernelError {
+    /// A slice is shorter than its shape says.
+    BufferTooSmall,
+    /// More channels than [`MAX_CHANNELS`], a zero dimension, or a kernel
+    /// larger than the input.
+    BadShape,
+    /// A zero point outside `-128..=127`.
+    BadZeroPoint,
+}
+
+/// One int8 tensor view: `h * w * c` values, channels innermost.
+#[derive(Clone, Copy, Debug)]
+pub struct Tensor<'a> {
+    pub data: &'a [i8],
+    pub h: usize,
+    pub w: usize,
+    pub c: usize,
+    pub zero_point: i32,
+}
+
+impl Tensor<'_> {
+    fn check(&self) -> Result<(), KernelError> {
+        if !(-128..=127).contains(&self.zero_point) {
+            return Err(KernelError::BadZeroPoint);
+        }
+        if self.h == 0 || self.w == 0 || self.c == 0 || self.c > MAX_CHANNELS {
+            return Err(KernelError::BadShape);
+        }
+        let len = self.h.checked_mul(self.w).and_then(|n| n.checked_mul(self.c)).ok_or(KernelError::BadShape)?;
+        if self.data.len() < len { Err(KernelError::BufferTooSmall) } else { Ok(()) }
+    }
+}
+
+/// A convolution's parameters: square kernel `k` (odd), stride, "same"
+/// padding `k / 2`; weights `[c_out][k][k][c_in]`, one bias and one
+/// multiplier per output channel.
+#[derive(Clone, Copy, Debug)]
+pub struct Conv<'a> {
+    pub k: usize,
+    pub stride: usize,
+    pub c_out: usize,
+    pub weights: &'a [i8],
+    pub bias: &'a [i32],
+    pub requant: &'a [Requant],
+}
+
+impl Conv<'_> {
+    /// Output side for an input side `s`.
+    pub fn out_side(&self, s: usize) -> usize {
+        (s + 2 * (self.k / 2) - self.k) / self.stride.max(1) + 1
+    }
+
+    fn check(&self, c_in: usize) -> Result<(), KernelError> {
+        if self.k == 0 || self.k.is_multiple_of(2) || self.stride == 0 || self.c_out == 0 || self.c_out > MAX_CHANNELS {
+            return Err(KernelError::BadShape);
+        }
+        let taps = self.k * self.k * c_in;
+        if self.weights.len() < taps * self.c_out || self.bias.len() < self.c_out || self.requant.len() < self.c_out {
+            return Err(KernelError::BufferTooSmall);
+        }
+        Ok(())
+    }
+
+    /// Accumulators of output pixel (`oy`, `ox`) into `acc[..c_out]`.
+    #[inline(always)]
+    fn accumulate(&self, x: &Tensor, oy: usize, ox: usize, acc: &mut [i32; MAX_CHANNELS]) {
+        let (k, c_in, pad) = (self.k, x.c, self.k / 2);
+        acc[..self.c_out].copy_from_slice(&self.bias[..self.c_out]);
+        // The input pixels under the kernel, zero point removed, gathered once.
+        let mut centred = [0i16; 9 * MAX_CHANNELS];
+        for ky in 0..k {
+            let iy = (oy * self.stride + ky) as isize - pad as isize;
+            for kx in 0..k {
+                let ix = (ox * self.stride + kx) as isize - pad as isize;
+                let dst = &mut centred[(ky * k + kx) * c_in..][..c_in];
+                if iy < 0 || ix < 0 || iy as usize >= x.h || ix as usize >= x.w {
+                    dst.fill(0); // padding holds the real value 0
+                } else {
+                    let src = &x.data[(iy as usize * x.w + ix as usize) * c_in..][..c_in];
+                    for (d, &s) in dst.iter_mut().zip(src) {
+                        *d = s as i16 - x.zero_point as i16;
+                    }
+                }
+            }
+        }
+        let taps = k * k * c_in;
+        let centred = &centred[..taps];
+        for (co, a) in acc[..self.c_out].iter_mut().enumerate() {
+            let w = &self.weights[co * taps..][..taps];
+            *a += dot(centred, w);
+        }
+    }
+}
+
+/// `sum a[i] * w[i]` in i32, written so the compiler vectorises it.
+#[inline(always)]
+fn dot(a: &[i16], w: &[i8]) -> i32 {
+    a.iter().zip(w).map(|(&a, &w)| a as i32 * w as i32).sum()
+}
+
+/// A fused shortcut: a convolution of another tensor whose accumulator is
+/// rescaled to the main convolution's accumulator scale and added.
+#[derive(Clone, Copy, Debug)]
+pub struct Shortcut<'a> {
+    pub input: Tensor<'a>,
+    pub conv: Conv<'a>,
+    /// Per output channel: shortcut accumulator scale -> main accumulator scale.
+    pub to_main: &'a [Requant],
+}
+
+/// Run `conv` over `x` into `out` (`out_side^2 * c_out`), with an optional
+/// fused shortcut, requantized to `zp_out` and clamped (ReLU fused when `relu`).
+pub fn conv2d(
+    x: &Tensor,
+    conv: &Conv,
+    shortcut: Option<&Shortcut>,
+    zp_out: i32,
+    relu: bool,
+    out: &mut [i8],
+) -> Result<(), KernelError> {
+    x.check()?;
+    conv.check(x.c)?;
+    if conv.k > 3 {
+        return Err(KernelError::BadShape);
+    }
+    let (oh, ow) = (conv.out_side(x.h), conv.out_side(x.w));
+    if let Some(s) = shortcut {
+        s.input.check()?;
+        s.conv.check(s.input.c)?;
+        if s.conv.k > 3
+            || s.conv.c_out != conv.c_out
+            || s.conv.out_side(s.input.h) != oh
+            || s.conv.out_side(s.input.w) != ow
+            || s.to_main.len() < conv.c_out
+        {
+            return Err(KernelError::BadShape);
+        }
+    }
+    if out.len() < oh * ow * conv.c_out {
+        return Err(KernelError::BufferTooSmall);
+    }
+    let lo = if relu { zp_out } else { -128 };
+    let mut acc = [0i32; MAX_CHANNELS];
+    let mut acc_sc = [0i32; MAX_CHANNELS];
+    for oy in 0..oh {
+        for ox in 0..ow {
+            conv.accumulate(x, oy, ox, &mut acc);
+            if let Some(s) = shortcut {
+                s.conv.accumulate(&s.input, oy, ox, &mut acc_sc);
+                for c in 0..conv.c_out {
+                    acc[c] = acc[c].saturating_add(s.to_main[c].rescale(acc_sc[c]));
+                }
+            }
+            let dst = &mut out[(oy * ow + ox) * conv.c_out..][..conv.c_out];
+            for c in 0..conv.c_out {
+                dst[c] = requantize(acc[c], conv.requant[c], zp_out, lo, 127);
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Global average pool of `x` into `out[..c]`, requantized with `requant[c]`
+/// (`M = s_in / (s_out * h * w)`).
+pub fn global_average_pool(x: &Tensor, requant: &[Requant], zp_out: i32, out: &mut [i8]) -> Result<(), KernelError> {
+    x.check()?;
+    if requant.len() < x.c || out.len() < x.c {
+        return Err(KernelError::BufferTooSmall);
+    }
+    let mut acc = [0i32; MAX_CHANNELS];
+    for px in x.data[..x.h * x.w * x.c].chunks_exact(x.c) {
+        for (a, &v) in acc.iter_mut().zip(px) {
+            *a = a.saturating_add(v as i32 - x.zero_point);
+        }
+    }
+    for c in 0..x.c {
+        out[c] = requantize(acc[c], requant[c], zp_out, -128, 127);
+    }
+    Ok(())
+}
+
+/// A dense layer's accumulators: `acc[c] = bias[c] + sum (x - zp) * w[c]`
+/// (weights `[c_out][c_in]`).
+pub fn dense_accumulate(
+    x: &[i8],
+    zp_in: i32,
+    weights: &[i8],
+    bias: &[i32],
+    acc: &mut [i32],
+) -> Result<(), KernelError> {
+    let (c_in, c_out) = (x.len(), acc.len());
+    if !(-128..=127).contains(&zp_in) {
+        return Err(KernelError::BadZeroPoint);
+    }
+    if c_in == 0 || c_in > MAX_CHANNELS || c_out == 0 {
+        return Err(KernelError::BadShape);
+    }
+    if weights.len() < c_in * c_out || bias.len() < c_out {
+        return Err(KernelError::BufferTooSmall);
+    }
+    let mut centred = [0i16; MAX_CHANNELS];
+    for (d, &s) in centred.iter_mut().zip(x) {
+        *d = s as i16 - zp_in as i16;
+    }
+    for (co, a) in acc.iter_mut().enumerate() {
+        *a = bias[co].saturating_add(dot(&centred[..c_in], &weights[co * c_in..][..c_in]));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const ONE: Requant = Requant { m: 1 << 30, n: 30 }; // M = 1
+
+    #[test]
+    fn a_centre_tap_kernel_copies_its_input_minus_the_zero_point() {
+        let data: [i8; 9] = [1, 2, 3, 4, 5, 6, 7, 8, 9];
+        let x = Tensor { data: &data, h: 3, w: 3, c: 1, zero_point: 1 };
+        let w = [0, 0, 0, 0, 1, 0, 0, 0, 0];
+        let conv = Conv { k: 3, stride: 1, c_out: 1, weights: &w, bias: &[0], requant: &[ONE] };
+        let mut out = [0i8; 9];
+        conv2d(&x, &conv, None, 0, false, &mut out).unwrap();
+        assert_eq!(out, [0, 1, 2, 3, 4, 5, 6, 7, 8]);
+    }
+
+    #[test]
+    fn padding_contributes_the_real_value_zero() {
+        // All-ones 3x3 kernel over a constant tensor: corners see 4 taps, edges 6, centre 9.
+        let data = [3i8; 9];
+        let x = Tensor { data: &data, h: 3, w: 3, c: 1, zero_point: 1 };
+        let conv = Conv { k: 3, stride: 1, c_out: 1, weights: &[1; 9], bias: &[0], requant: &[ONE] };
+        let mut out = [0i8; 9];
+        conv2d(&x, &conv, None, 0, false, &mut out).unwrap();
+        assert_eq!(out, [8, 12, 8, 12, 18, 12, 8, 12, 8]);
+    }
+
+    #[test]
+    fn short_buffers_and_bad_shapes_are_errors_not_panics() {
+        let data = [0i8; 8];
+        let x = Tensor { data: &data, h: 3, w: 3, c: 1, zero_point: 0 };
+        let conv = Conv { k: 3, stride: 1, c_out: 1, weights: &[1; 9], bias: &[0], requant: &[ONE] };
+        assert_eq!(conv2d(&x, &conv, None, 0, false, &mut [0; 9]), Err(KernelError::BufferTooSmall));
+        let x = Tensor { data: &[0; 9], ..x };
+        assert_eq!(conv2d(&x, &conv, None, 0, false, &mut [0; 8]), Err(KernelError::BufferTooSmall));
+        let even = Conv { k: 2, ..conv };
+        assert_eq!(conv2d(&x, &even, None, 0, false, &mut [0; 9]), Err(KernelError::BadShape));
+        assert_eq!(dense_accumulate(&[], 0, &[], &[], &mut [0]), Err(KernelError::BadShape));
+        let odd_zero = Tensor { zero_point: 300, ..x };
+        assert_eq!(conv2d(&odd_zero, &conv, None, 0, false, &mut [0; 9]), Err(KernelError::BadZeroPoint));
+        assert_eq!(dense_accumulate(&[1], 200, &[1], &[0], &mut [0]), Err(KernelError::BadZeroPoint));
+    }
+}
