@@ -9,6 +9,7 @@
 #![no_std]
 #![forbid(unsafe_code)]
 
+pub mod blob;
 pub mod kernels;
 pub mod quant;
 
