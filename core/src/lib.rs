@@ -10,6 +10,7 @@
 #![forbid(unsafe_code)]
 
 pub mod blob;
+pub mod fourier;
 pub mod kernels;
 pub mod quant;
 

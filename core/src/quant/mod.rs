@@ -49,6 +49,33 @@
 //! # Global average pool
 //! `acc[c] = sum over all positions of (x - zp_in)` in i32, requantized with
 //! `M = s_in / (s_out * positions)`.
+//!
+//! # The projection, the Fourier term and the classifier input (f32)
+//! The projection head's last dense layer gives int8 `q` (128 values, scale
+//! `s`, zero point `zp`). Then, in f32, with every operation in this order and
+//! no fused multiply-add (IEEE f32 is then the same on every target):
+//!
+//! 1. `v[i] = ((q[i] - zp) as f32) * s`
+//! 2. `z = v / max(sqrt(sum v[i]^2), 1e-12)`: the sum runs over `i` upwards,
+//!    `sqrt` is the correctly rounded IEEE square root.
+//! 3. `X = rfft_128(z)` with microfft 0.6 (`microfft::real::rfft_128`): bin
+//!    `k` for `k = 1..64` in `X[k]`, the DC term in `X[0].re`, the Nyquist term
+//!    packed into `X[0].im`. The FFT is the one step whose reference is not an
+//!    independent reading: bit equality needs the same butterflies, so the host
+//!    calls the same function and checks it against an f64 DFT to a tolerance.
+//! 4. `F[0] = |X[0].re|`, `F[64] = |X[0].im|`, `F[k] = sqrt(re^2 + im^2)` of
+//!    `X[k]` for `k = 1..64`, `F[128 - k] = F[k]`; then every `F[k] /= sqrt(128)`
+//!    (the f32 nearest to it, `11.313708`).
+//! 5. `u[i] = z[i] + w1 * F[i]`, then `z' = u / max(sqrt(sum u[i]^2), 1e-12)`
+//!    as in step 2.
+//! 6. `q'[i] = clamp(round(z'[i] * 127), -127, 127)`, rounding half away from
+//!    zero: the classifier input, scale `1/127`, zero point 0.
+//!
+//! # Logits
+//! The last dense layer's accumulators are rescaled with its multipliers to
+//! i32 logits at the layer's output scale, `rescale(acc)` without the int8
+//! clamp; these i32 values are what the bit-exactness checks compare.
+//! Probabilities are a softmax in f32 (`libm::expf`) of `scale * (l - max l)`.
 mod requant;
 
 pub use requant::{Requant, requantize};
