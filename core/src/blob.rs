@@ -21,7 +21,8 @@
 //!    0  1  kind: 1 conv, 2 shortcut conv (reads the same input as the next
 //!          conv; its accumulator adds into the conv after that, the block's
 //!          second), 3 global average pool, 4 dense
-//!    1  1  flags: bit 0 ReLU
+//!    1  1  flags: bit 0 ReLU; bit 1 projection (a dense layer of 128
+//!          outputs after which the f32 Fourier stage runs; exactly one)
 //!    2  1  kernel side (1 or 3; 1 for pool and dense)
 //!    3  1  stride (1 or 2; 1 for pool and dense)
 //!    4  2  input channels
@@ -94,6 +95,8 @@ fn f32_at(b: &[u8], at: usize) -> f32 {
 pub struct Layer<'a> {
     pub kind: LayerKind,
     pub relu: bool,
+    /// The Fourier stage follows this layer.
+    pub projection: bool,
     pub k: usize,
     pub stride: usize,
     pub c_in: usize,
@@ -265,8 +268,15 @@ impl<'a> Model<'a> {
                 }
             }
         }
-        if channels != classes {
-            return Err(BlobError::Unsupported(layers as u8 - 1));
+        let last = layers - 1;
+        let projections = (0..layers).filter(|&i| model.view(i).is_some_and(|l| l.projection)).count();
+        let projection_last = model.view(last).is_some_and(|l| l.projection);
+        if channels != classes
+            || projections != 1
+            || projection_last
+            || model.view(last).is_none_or(|l| l.kind != LayerKind::Dense)
+        {
+            return Err(BlobError::Unsupported(last as u8));
         }
         Ok(model)
     }
@@ -287,7 +297,7 @@ impl<'a> Model<'a> {
             4 => LayerKind::Dense,
             _ => return None,
         };
-        if r[1] & !1 != 0 || u16_at(r, 10) != 0 || u32_at(r, 28) != 0 {
+        if r[1] & !3 != 0 || u16_at(r, 10) != 0 || u32_at(r, 28) != 0 {
             return None;
         }
         let (k, stride) = (r[2] as usize, r[3] as usize);
@@ -305,6 +315,9 @@ impl<'a> Model<'a> {
         if kind == LayerKind::GlobalAveragePool && c_in != c_out {
             return None;
         }
+        if r[1] & 2 != 0 && (kind != LayerKind::Dense || c_out != crate::fourier::N) {
+            return None;
+        }
         let scale_out = f32_at(r, 12);
         if !finite_positive(scale_out) {
             return None;
@@ -318,6 +331,7 @@ impl<'a> Model<'a> {
         Some(Layer {
             kind,
             relu: r[1] & 1 != 0,
+            projection: r[1] & 2 != 0,
             k,
             stride,
             c_in,
@@ -342,13 +356,14 @@ impl<'a> Model<'a> {
     }
 }
 
+/// Blobs for the core's own tests.
 #[cfg(test)]
-mod tests {
+pub(crate) mod test_blob {
     use super::*;
 
-    /// A tiny emitter for tests: layers given as (kind, relu, k, stride, c_in, c_out).
-    fn emit(layers: &[(u8, bool, u8, u8, u16, u16)], side: u16, classes: u8) -> [u8; 2048] {
-        let mut b = [0u8; 2048];
+    /// A tiny emitter for tests: layers given as (kind, flags, k, stride, c_in, c_out).
+    pub fn emit(layers: &[(u8, u8, u8, u8, u16, u16)], side: u16, classes: u8) -> [u8; 8192] {
+        let mut b = [0u8; 8192];
         b[..4].copy_from_slice(&MAGIC);
         b[4..6].copy_from_slice(&FORMAT_VERSION.to_le_bytes());
         b[6..8].copy_from_slice(&(HEADER_LEN as u16).to_le_bytes());
@@ -358,10 +373,10 @@ mod tests {
         b[16..20].copy_from_slice(&0.5f32.to_le_bytes());
         b[20..24].copy_from_slice(&(1.0f32 / 64.0).to_le_bytes());
         let mut at = HEADER_LEN + layers.len() * LAYER_LEN;
-        for (i, &(kind, relu, k, stride, c_in, c_out)) in layers.iter().enumerate() {
+        for (i, &(kind, flags, k, stride, c_in, c_out)) in layers.iter().enumerate() {
             let r = HEADER_LEN + i * LAYER_LEN;
             b[r] = kind;
-            b[r + 1] = relu as u8;
+            b[r + 1] = flags;
             b[r + 2] = k;
             b[r + 3] = stride;
             b[r + 4..r + 6].copy_from_slice(&c_in.to_le_bytes());
@@ -391,14 +406,21 @@ mod tests {
         b
     }
 
-    const NET: [(u8, bool, u8, u8, u16, u16); 6] = [
-        (1, true, 3, 2, 3, 4),  // stem
-        (2, false, 1, 2, 4, 6), // shortcut
-        (1, true, 3, 2, 4, 6),  // conv1
-        (1, true, 3, 1, 6, 6),  // conv2 (+ shortcut)
-        (3, false, 1, 1, 6, 6), // pool
-        (4, false, 1, 1, 6, 3), // logits
+    pub const NET: [(u8, u8, u8, u8, u16, u16); 7] = [
+        (1, 1, 3, 2, 3, 4),   // stem, ReLU
+        (2, 0, 1, 2, 4, 6),   // shortcut
+        (1, 1, 3, 2, 4, 6),   // conv1
+        (1, 1, 3, 1, 6, 6),   // conv2 (+ shortcut)
+        (3, 0, 1, 1, 6, 6),   // pool
+        (4, 2, 1, 1, 6, 128), // projection
+        (4, 0, 1, 1, 128, 3), // logits
     ];
+}
+
+#[cfg(test)]
+mod tests {
+    use super::test_blob::{NET, emit};
+    use super::*;
 
     fn total(b: &[u8]) -> usize {
         u32_at(b, 8) as usize
@@ -414,11 +436,11 @@ mod tests {
     fn a_well_formed_blob_parses_and_reads_back() {
         let b = emit(&NET, 16, 3);
         let m = Model::parse(&b, 64, 8).expect("parses");
-        assert_eq!((m.view_side, m.classes, m.layers, m.fourier_weight), (16, 3, 6, 0.5));
+        assert_eq!((m.view_side, m.classes, m.layers, m.fourier_weight), (16, 3, 7, 0.5));
         let l = m.layer(1).unwrap();
         assert_eq!((l.kind, l.k, l.stride, l.c_in, l.c_out), (LayerKind::Shortcut, 1, 2, 4, 6));
         assert_eq!(l.requant(5), Requant { m: 1 << 30, n: 40 });
-        assert!(m.layer(6).is_none());
+        assert!(m.layer(5).unwrap().projection && m.layer(7).is_none());
         assert_eq!(m.bytes().len(), total(&b));
     }
 
@@ -457,6 +479,8 @@ mod tests {
         check(&|b| b[layer(0, 16)] = 0xff, BlobError::BadLayer(0)); // weights out of bounds
         check(&|b| b[layer(3, 4)] = 5, BlobError::Unsupported(3)); // channels do not chain
         check(&|b| b[layer(2, 3)] = 1, BlobError::Unsupported(1)); // shortcut stride != conv1 stride
+        check(&|b| b[layer(5, 1)] = 0, BlobError::Unsupported(6)); // no projection layer
+        check(&|b| b[layer(4, 1)] = 2, BlobError::BadLayer(4)); // a pool cannot be the projection
         check(
             &|b| {
                 let w = u32_at(b, layer(0, 16)) as usize;
@@ -466,10 +490,10 @@ mod tests {
         );
         check(
             &|b| {
-                let q = u32_at(b, layer(5, 24)) as usize;
+                let q = u32_at(b, layer(6, 24)) as usize;
                 b[q + 4] = 0; // shift 0
             },
-            BlobError::BadLayer(5),
+            BlobError::BadLayer(6),
         );
     }
 

@@ -43,14 +43,15 @@ impl Tensor<'_> {
 }
 
 /// A convolution's parameters: square kernel `k` (odd), stride, "same"
-/// padding `k / 2`; weights `[c_out][k][k][c_in]`, one bias and one
-/// multiplier per output channel.
+/// padding `k / 2`; weights `[c_out][k][k][c_in]` as stored in the blob (each
+/// byte an i8 in two's complement), one bias and one multiplier per output
+/// channel.
 #[derive(Clone, Copy, Debug)]
 pub struct Conv<'a> {
     pub k: usize,
     pub stride: usize,
     pub c_out: usize,
-    pub weights: &'a [i8],
+    pub weights: &'a [u8],
     pub bias: &'a [i32],
     pub requant: &'a [Requant],
 }
@@ -103,10 +104,11 @@ impl Conv<'_> {
     }
 }
 
-/// `sum a[i] * w[i]` in i32, written so the compiler vectorises it.
+/// `sum a[i] * w[i]` in i32 (`w` bytes read as i8), written so the compiler
+/// vectorises it.
 #[inline(always)]
-fn dot(a: &[i16], w: &[i8]) -> i32 {
-    a.iter().zip(w).map(|(&a, &w)| a as i32 * w as i32).sum()
+fn dot(a: &[i16], w: &[u8]) -> i32 {
+    a.iter().zip(w).map(|(&a, &w)| a as i32 * w as i8 as i32).sum()
 }
 
 /// A fused shortcut: a convolution of another tensor whose accumulator is
@@ -191,11 +193,11 @@ pub fn global_average_pool(x: &Tensor, requant: &[Requant], zp_out: i32, out: &m
 }
 
 /// A dense layer's accumulators: `acc[c] = bias[c] + sum (x - zp) * w[c]`
-/// (weights `[c_out][c_in]`).
+/// (weights `[c_out][c_in]`, bytes read as i8).
 pub fn dense_accumulate(
     x: &[i8],
     zp_in: i32,
-    weights: &[i8],
+    weights: &[u8],
     bias: &[i32],
     acc: &mut [i32],
 ) -> Result<(), KernelError> {
@@ -229,7 +231,7 @@ mod tests {
     fn a_centre_tap_kernel_copies_its_input_minus_the_zero_point() {
         let data: [i8; 9] = [1, 2, 3, 4, 5, 6, 7, 8, 9];
         let x = Tensor { data: &data, h: 3, w: 3, c: 1, zero_point: 1 };
-        let w = [0, 0, 0, 0, 1, 0, 0, 0, 0];
+        let w = [0u8, 0, 0, 0, 1, 0, 0, 0, 0];
         let conv = Conv { k: 3, stride: 1, c_out: 1, weights: &w, bias: &[0], requant: &[ONE] };
         let mut out = [0i8; 9];
         conv2d(&x, &conv, None, 0, false, &mut out).unwrap();

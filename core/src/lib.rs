@@ -2,14 +2,17 @@
 //!
 //! `#![no_std]`, no allocator, never panics on any input. It holds the facts
 //! that the host and the edge board must agree on (the four camera views and
-//! the order in which they are tiled), the int8 numeric contract
-//! ([`quant`]) and the kernels that follow it ([`kernels`]). The model blob
-//! parser, the whole forward pass and the FFT feature term are still to come
-//! (the quantization issue).
+//! the order in which they are tiled) and the int8 network, along the data path:
+//! [`blob`] (the model as a checked view over bytes) -> [`forward`] (views
+//! into the arena, layers in order) -> [`kernels`] (int8 ops) and [`fourier`]
+//! (the f32 stage with microfft), all following the contract in [`quant`].
+//! Still to come with the quantization issue: the decision helper, the host's
+//! exporter and reference, and the bit-exactness checks.
 #![no_std]
 #![forbid(unsafe_code)]
 
 pub mod blob;
+pub mod forward;
 pub mod fourier;
 pub mod kernels;
 pub mod quant;
