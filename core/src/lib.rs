@@ -6,12 +6,14 @@
 //! [`blob`] (the model as a checked view over bytes) -> [`forward`] (views
 //! into the arena, layers in order) -> [`kernels`] (int8 ops) and [`fourier`]
 //! (the f32 stage with microfft), all following the contract in [`quant`].
-//! Still to come with the quantization issue: the decision helper, the host's
-//! exporter and reference, and the bit-exactness checks.
+//! [`decide`] turns logits into the count to act on. Still to come with the
+//! quantization issue: the host's exporter and reference kernels, and the
+//! bit-exactness checks against them.
 #![no_std]
 #![forbid(unsafe_code)]
 
 pub mod blob;
+pub mod decide;
 pub mod forward;
 pub mod fourier;
 pub mod kernels;
