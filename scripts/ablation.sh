@@ -9,7 +9,7 @@
 set -euo pipefail
 work=${1:-/tmp/hc}; shift || true
 shapes=${*:-sphere cylinder cube}
-bin=target/release/handcount
+bin=${HANDCOUNT:-target/release/handcount}
 # shape:SupCon stage-1 epochs:stage-2 epochs:cross-entropy epochs
 for spec in sphere:2:2:4 cylinder:1:2:2 cube:7:5:12; do
   IFS=: read -r shape e1 e2 ece <<<"$spec"
