@@ -9,6 +9,7 @@ pub mod dataset;
 pub mod eval;
 pub mod plot;
 pub mod preview;
+pub mod quantize;
 pub mod sim;
 pub mod train;
 

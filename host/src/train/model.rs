@@ -28,8 +28,8 @@ pub const WIDTHS: [usize; 4] = [16, 24, 48, 64];
 /// conv 3x3 (+ batch norm) with the given stride, "same" padding.
 #[derive(Module, Debug)]
 pub struct ConvBn {
-    conv: Conv2d,
-    bn: BatchNorm,
+    pub(crate) conv: Conv2d,
+    pub(crate) bn: BatchNorm,
 }
 
 impl ConvBn {
@@ -58,9 +58,9 @@ impl ConvBn {
 /// A residual block that halves the resolution: two 3x3 convs, 1x1 shortcut.
 #[derive(Module, Debug)]
 pub struct DownBlock {
-    conv1: ConvBn,
-    conv2: ConvBn,
-    shortcut: ConvBn,
+    pub(crate) conv1: ConvBn,
+    pub(crate) conv2: ConvBn,
+    pub(crate) shortcut: ConvBn,
     relu: Relu,
 }
 
@@ -84,8 +84,8 @@ impl DownBlock {
 /// The CNN encoder: stem (stride 2) and three down blocks, global average pool.
 #[derive(Module, Debug)]
 pub struct Encoder {
-    stem: ConvBn,
-    blocks: Vec<DownBlock>,
+    pub(crate) stem: ConvBn,
+    pub(crate) blocks: Vec<DownBlock>,
     pool: AdaptiveAvgPool2d,
     relu: Relu,
 }
@@ -127,12 +127,12 @@ impl Encoder {
 #[derive(Module, Debug)]
 pub struct Embedder {
     pub encoder: Encoder,
-    head1: Linear,
+    pub(crate) head1: Linear,
     /// Batch norm inside the head centres the all-positive pooled features
     /// across the batch; without it the projections start nearly parallel and
     /// SupCon sits on its collapsed plateau, ln(M - 1).
-    head_bn: BatchNorm,
-    head2: Linear,
+    pub(crate) head_bn: BatchNorm,
+    pub(crate) head2: Linear,
     relu: Relu,
 }
 
@@ -166,9 +166,9 @@ impl Embedder {
 /// Dense classifier over `z'`: hidden layer with dropout, logits over counts.
 #[derive(Module, Debug)]
 pub struct Classifier {
-    fc1: Linear,
+    pub(crate) fc1: Linear,
     dropout: Dropout,
-    fc2: Linear,
+    pub(crate) fc2: Linear,
     relu: Relu,
 }
 

@@ -1,0 +1,342 @@
+//! The trained network with batch norm folded into the layers before it, as
+//! plain f32 arrays in the int8 layouts, and a plain f32 forward pass over it
+//! (calibration reads its activations; a test checks it against Burn).
+
+use crate::train::model::{ConvBn, CountModel, PROJECTION};
+use burn::nn::{BatchNorm, Linear};
+use burn::prelude::*;
+
+/// A convolution with batch norm folded in: weights `[c_out][k][k][c_in]`.
+#[derive(Clone, Debug)]
+pub struct FloatConv {
+    pub k: usize,
+    pub stride: usize,
+    pub c_in: usize,
+    pub c_out: usize,
+    pub weights: Vec<f32>,
+    pub bias: Vec<f32>,
+}
+
+/// A dense layer (batch norm folded in where one follows): weights `[c_out][c_in]`.
+#[derive(Clone, Debug)]
+pub struct FloatDense {
+    pub c_in: usize,
+    pub c_out: usize,
+    pub weights: Vec<f32>,
+    pub bias: Vec<f32>,
+}
+
+/// One residual down block.
+#[derive(Clone, Debug)]
+pub struct FloatBlock {
+    pub shortcut: FloatConv,
+    pub conv1: FloatConv,
+    pub conv2: FloatConv,
+}
+
+/// The folded network.
+#[derive(Clone, Debug)]
+pub struct FloatNet {
+    pub stem: FloatConv,
+    pub blocks: Vec<FloatBlock>,
+    /// Linear 64 -> 128 with the head's batch norm folded in (ReLU after).
+    pub head1: FloatDense,
+    /// Linear 128 -> 128: the projection before normalisation.
+    pub head2: FloatDense,
+    pub fc1: FloatDense,
+    pub fc2: FloatDense,
+    pub fourier_weight: f32,
+}
+
+fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().iter::<f32>().collect()
+}
+
+/// Per-channel `(scale, shift)` of batch norm in inference mode:
+/// `y = x * scale + shift`.
+fn bn_affine(bn: &BatchNorm) -> (Vec<f32>, Vec<f32>) {
+    let gamma = values(bn.gamma.val());
+    let beta = values(bn.beta.val());
+    let mean = values(bn.running_mean.value());
+    let var = values(bn.running_var.value());
+    let scale: Vec<f32> =
+        gamma.iter().zip(&var).map(|(g, v)| (*g as f64 / (*v as f64 + bn.epsilon).sqrt()) as f32).collect();
+    let shift = beta.iter().zip(&mean).zip(&scale).map(|((b, m), s)| b - m * s).collect();
+    (scale, shift)
+}
+
+fn fold_conv(c: &ConvBn) -> FloatConv {
+    let w = c.conv.weight.val();
+    let [c_out, c_in, k, _] = w.dims();
+    let w = values(w);
+    let (scale, shift) = bn_affine(&c.bn);
+    let mut weights = vec![0.0; c_out * k * k * c_in];
+    for co in 0..c_out {
+        for ci in 0..c_in {
+            for ky in 0..k {
+                for kx in 0..k {
+                    weights[((co * k + ky) * k + kx) * c_in + ci] = w[((co * c_in + ci) * k + ky) * k + kx] * scale[co];
+                }
+            }
+        }
+    }
+    let conv_bias = c.conv.bias.as_ref().map(|b| values(b.val())).unwrap_or_else(|| vec![0.0; c_out]);
+    let bias = (0..c_out).map(|co| conv_bias[co] * scale[co] + shift[co]).collect();
+    FloatConv { k, stride: c.conv.stride[0], c_in, c_out, weights, bias }
+}
+
+fn fold_dense(l: &Linear, bn: Option<&BatchNorm>) -> FloatDense {
+    let w = l.weight.val();
+    let [c_in, c_out] = w.dims();
+    let w = values(w);
+    let (scale, shift) = bn.map(bn_affine).unwrap_or_else(|| (vec![1.0; c_out], vec![0.0; c_out]));
+    let b = l.bias.as_ref().map(|b| values(b.val())).unwrap_or_else(|| vec![0.0; c_out]);
+    let mut weights = vec![0.0; c_out * c_in];
+    for o in 0..c_out {
+        for i in 0..c_in {
+            weights[o * c_in + i] = w[i * c_out + o] * scale[o];
+        }
+    }
+    FloatDense { c_in, c_out, weights, bias: (0..c_out).map(|o| b[o] * scale[o] + shift[o]).collect() }
+}
+
+impl FloatNet {
+    /// Fold a trained model (its batch-norm running statistics) into plain layers.
+    pub fn fold(model: &CountModel, fourier_weight: f32) -> FloatNet {
+        let e = &model.embedder;
+        FloatNet {
+            stem: fold_conv(&e.encoder.stem),
+            blocks: e
+                .encoder
+                .blocks
+                .iter()
+                .map(|b| FloatBlock {
+                    shortcut: fold_conv(&b.shortcut),
+                    conv1: fold_conv(&b.conv1),
+                    conv2: fold_conv(&b.conv2),
+                })
+                .collect(),
+            head1: fold_dense(&e.head1, Some(&e.head_bn)),
+            head2: fold_dense(&e.head2, None),
+            fc1: fold_dense(&model.classifier.fc1, None),
+            fc2: fold_dense(&model.classifier.fc2, None),
+            fourier_weight,
+        }
+    }
+}
+
+/// An f32 activation map, channels innermost.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Map {
+    pub side: usize,
+    pub c: usize,
+    pub data: Vec<f32>,
+}
+
+impl FloatConv {
+    pub fn out_side(&self, side: usize) -> usize {
+        (side + 2 * (self.k / 2) - self.k) / self.stride + 1
+    }
+
+    pub fn forward(&self, x: &Map) -> Map {
+        let (k, pad, s) = (self.k, self.k / 2, self.out_side(x.side));
+        let mut out = vec![0.0f32; s * s * self.c_out];
+        for oy in 0..s {
+            for ox in 0..s {
+                for co in 0..self.c_out {
+                    let mut acc = self.bias[co];
+                    for ky in 0..k {
+                        for kx in 0..k {
+                            let (iy, ix) = (
+                                (oy * self.stride + ky) as isize - pad as isize,
+                                (ox * self.stride + kx) as isize - pad as isize,
+                            );
+                            if iy < 0 || ix < 0 || iy as usize >= x.side || ix as usize >= x.side {
+                                continue;
+                            }
+                            for ci in 0..self.c_in {
+                                acc += x.data[(iy as usize * x.side + ix as usize) * x.c + ci]
+                                    * self.weights[((co * k + ky) * k + kx) * self.c_in + ci];
+                            }
+                        }
+                    }
+                    out[(oy * s + ox) * self.c_out + co] = acc;
+                }
+            }
+        }
+        Map { side: s, c: self.c_out, data: out }
+    }
+}
+
+impl FloatDense {
+    pub fn forward(&self, x: &[f32]) -> Vec<f32> {
+        (0..self.c_out)
+            .map(|o| {
+                self.bias[o]
+                    + x.iter().zip(&self.weights[o * self.c_in..][..self.c_in]).map(|(a, b)| a * b).sum::<f32>()
+            })
+            .collect()
+    }
+}
+
+fn relu(v: &mut [f32]) {
+    for x in v {
+        *x = x.max(0.0);
+    }
+}
+
+fn normalize(v: &mut [f32]) {
+    let n = v.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
+    for x in v {
+        *x /= n;
+    }
+}
+
+/// `|DFT(z)| / sqrt(N)` over all bins, in f64 (the definition, not an FFT).
+pub fn fourier_term_f64(z: &[f32]) -> Vec<f32> {
+    let n = z.len();
+    (0..n)
+        .map(|k| {
+            let (mut re, mut im) = (0.0f64, 0.0f64);
+            for (j, &v) in z.iter().enumerate() {
+                let a = -2.0 * std::f64::consts::PI * ((j * k) % n) as f64 / n as f64;
+                re += v as f64 * a.cos();
+                im += v as f64 * a.sin();
+            }
+            ((re * re + im * im).sqrt() / (n as f64).sqrt()) as f32
+        })
+        .collect()
+}
+
+/// Every intermediate tensor of one forward pass, in execution order (what
+/// calibration takes ranges of).
+#[derive(Clone, Debug, Default)]
+pub struct Trace {
+    pub stem: Vec<f32>,
+    /// Per block: conv1's output (after ReLU) and the block's output.
+    pub blocks: Vec<(Vec<f32>, Vec<f32>)>,
+    pub pooled: Vec<f32>,
+    pub head1: Vec<f32>,
+    /// The projection before normalisation.
+    pub projection: Vec<f32>,
+    /// `z'`, the classifier input.
+    pub z_prime: Vec<f32>,
+    pub fc1: Vec<f32>,
+    pub logits: Vec<f32>,
+}
+
+/// The network input from four RGB8 views tiled 2x2, normalised as training
+/// does: `(v / 255 - MEAN) / STD`.
+pub fn tiled_input(views: &[Vec<u8>; 4], view_side: usize) -> Map {
+    use crate::train::data::{MEAN, STD};
+    let side = 2 * view_side;
+    let mut data = vec![0.0f32; side * side * 3];
+    for v in handcount_core::View::ALL {
+        let (col, row) = v.tile();
+        let px = &views[v.index()];
+        for y in 0..view_side {
+            for x in 0..view_side {
+                for ch in 0..3 {
+                    let value = px[(y * view_side + x) * 3 + ch] as f32;
+                    data[((row * view_side + y) * side + col * view_side + x) * 3 + ch] = (value / 255.0 - MEAN) / STD;
+                }
+            }
+        }
+    }
+    Map { side, c: 3, data }
+}
+
+impl FloatNet {
+    /// Forward pass of one tiled input, keeping every intermediate.
+    pub fn trace(&self, x: &Map) -> Trace {
+        let mut t = Trace::default();
+        let mut y = self.stem.forward(x);
+        relu(&mut y.data);
+        t.stem = y.data.clone();
+        for b in &self.blocks {
+            let mut a = b.conv1.forward(&y);
+            relu(&mut a.data);
+            let mut out = b.conv2.forward(&a);
+            let sc = b.shortcut.forward(&y);
+            for (o, s) in out.data.iter_mut().zip(&sc.data) {
+                *o += s;
+            }
+            relu(&mut out.data);
+            t.blocks.push((a.data, out.data.clone()));
+            y = out;
+        }
+        let positions = (y.side * y.side) as f32;
+        let mut pooled = vec![0.0f32; y.c];
+        for px in y.data.chunks_exact(y.c) {
+            for (p, v) in pooled.iter_mut().zip(px) {
+                *p += v;
+            }
+        }
+        pooled.iter_mut().for_each(|p| *p /= positions);
+        t.pooled = pooled;
+        let mut h = self.head1.forward(&t.pooled);
+        relu(&mut h);
+        t.head1 = h;
+        t.projection = self.head2.forward(&t.head1);
+        let mut z = t.projection.clone();
+        normalize(&mut z);
+        let f = fourier_term_f64(&z);
+        let mut u: Vec<f32> = z.iter().zip(&f).map(|(z, f)| z + self.fourier_weight * f).collect();
+        normalize(&mut u);
+        debug_assert_eq!(u.len(), PROJECTION);
+        t.z_prime = u;
+        let mut h = self.fc1.forward(&t.z_prime);
+        relu(&mut h);
+        t.fc1 = h;
+        t.logits = self.fc2.forward(&t.fc1);
+        t
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::Backend;
+
+    #[test]
+    fn the_folded_network_computes_what_burn_computes() {
+        let device = Backend::Flex.device();
+        device.seed(3);
+        let model = CountModel::new(6, &device);
+        // Move the batch-norm statistics away from (0, 1) so the folding matters.
+        for _ in 0..3 {
+            let x = Tensor::<4>::random([4, 3, 32, 32], burn::tensor::Distribution::Normal(0.3, 1.5), &device);
+            let _ = model.embedder.project(x);
+        }
+        model.embedder.sync_running_stats();
+        let views: [Vec<u8>; 4] =
+            std::array::from_fn(|v| (0..16 * 16 * 3).map(|i| ((i * 7 + v * 50) % 256) as u8).collect());
+        let input = tiled_input(&views, 16);
+        // Burn wants [1, 3, H, W] from the channels-innermost map.
+        let mut chw = vec![0.0f32; input.data.len()];
+        for p in 0..32 * 32 {
+            for c in 0..3 {
+                chw[c * 32 * 32 + p] = input.data[p * 3 + c];
+            }
+        }
+        let inner = device.clone().inner();
+        let x = Tensor::<4>::from_data(TensorData::new(chw, [1, 3, 32, 32]), &inner);
+        let burn_logits = values(model.valid().forward(x, 0.5));
+        let net = FloatNet::fold(&model, 0.5);
+        let ours = net.trace(&input).logits;
+        assert_eq!(ours.len(), 6);
+        for (a, b) in ours.iter().zip(&burn_logits) {
+            assert!((a - b).abs() < 1e-3 * (1.0 + b.abs()), "{ours:?} vs {burn_logits:?}");
+        }
+    }
+
+    #[test]
+    fn the_f64_fourier_term_matches_the_core_fft() {
+        let z: Vec<f32> = (0..128).map(|i| ((i * 13 % 17) as f32 - 8.0) / 20.0).collect();
+        let f = fourier_term_f64(&z);
+        let g = handcount_core::fourier::fourier_term(&z.clone().try_into().unwrap());
+        for (a, b) in f.iter().zip(&g) {
+            assert!((a - b).abs() < 1e-5, "{a} vs {b}");
+        }
+    }
+}

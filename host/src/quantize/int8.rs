@@ -1,0 +1,343 @@
+//! Post-training static quantization of a folded network, following the
+//! numeric contract written in `handcount_core::quant`: int8 weights symmetric
+//! per output channel, int8 activations per tensor with a zero point from the
+//! range seen on calibration captures, int32 biases, fixed-point multipliers.
+//! The result, [`QuantNet`], is what the blob holds, layer by layer in the
+//! blob's execution order.
+
+use super::float::{FloatConv, FloatDense, FloatNet, Trace, tiled_input};
+
+/// What a layer does (the blob's layer kinds).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Kind {
+    Conv,
+    /// The block's 1x1 shortcut: accumulator added into the block's second conv.
+    Shortcut,
+    Pool,
+    Dense,
+}
+
+/// One quantized layer, as the blob's layer record and sections hold it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct QuantLayer {
+    pub kind: Kind,
+    pub relu: bool,
+    /// The f32 Fourier stage follows this layer.
+    pub projection: bool,
+    pub k: usize,
+    pub stride: usize,
+    pub c_in: usize,
+    pub c_out: usize,
+    pub zp_in: i32,
+    pub zp_out: i32,
+    pub scale_out: f32,
+    /// `[c_out][k][k][c_in]` (dense: `[c_out][c_in]`); empty for pool.
+    pub weights: Vec<i8>,
+    pub bias: Vec<i32>,
+    /// Per output channel `(m, n)`: `M = m * 2^-n`.
+    pub requant: Vec<(i32, u8)>,
+}
+
+/// The quantized network.
+#[derive(Clone, Debug, PartialEq)]
+pub struct QuantNet {
+    pub view_side: usize,
+    pub classes: usize,
+    pub fourier_weight: f32,
+    pub input_scale: f32,
+    pub input_zero_point: i32,
+    pub layers: Vec<QuantLayer>,
+}
+
+/// The input quantization fixed by the contract: `q = v - 128` for an 8-bit
+/// value `v`, scale `1 / 63.75` (`STD * 255`), zero point 0. Training
+/// normalises to `(v - 127.5) / 63.75`; the half-step offset is folded into
+/// the stem's bias (exact except where a tap falls in the zero padding).
+pub const INPUT_SCALE: f32 = 1.0 / 63.75;
+
+/// Logits are i32 at a scale that maps the largest calibration logit to 2^20.
+const LOGIT_RANGE: f32 = (1 << 20) as f32;
+
+/// `M` as `(m, n)` with `m` in `2^30..2^31` and `n` in `1..=62`; multipliers
+/// too small for `n <= 62` become 0 (they would round every input to 0).
+pub fn quantize_multiplier(real: f64) -> Result<(i32, u8), String> {
+    if !(real.is_finite() && real >= 0.0) {
+        return Err(format!("multiplier {real} is not a finite non-negative number"));
+    }
+    if real == 0.0 {
+        return Ok((0, 1));
+    }
+    let mut n = 30 - real.log2().floor() as i64;
+    let mut m = (real * 2f64.powi(n as i32)).round() as i64;
+    if m >= 1 << 31 {
+        m /= 2;
+        n -= 1;
+    }
+    if m < 1 << 30 {
+        m *= 2;
+        n += 1;
+    }
+    if n > 62 {
+        return Ok((0, 1));
+    }
+    if n < 1 {
+        return Err(format!("multiplier {real} is too large (over 2^30)"));
+    }
+    Ok((m as i32, n as u8))
+}
+
+/// Range of one activation tensor as calibration saw it.
+#[derive(Clone, Copy, Debug)]
+struct Range {
+    lo: f32,
+    hi: f32,
+}
+
+impl Range {
+    fn of(values: &[f32]) -> Range {
+        values.iter().fold(Range { lo: 0.0, hi: 0.0 }, |r, &v| Range { lo: r.lo.min(v), hi: r.hi.max(v) })
+    }
+    fn merge(self, o: Range) -> Range {
+        Range { lo: self.lo.min(o.lo), hi: self.hi.max(o.hi) }
+    }
+    /// Scale and zero point covering the range (which always holds 0).
+    fn params(self) -> (f32, i32) {
+        let span = (self.hi - self.lo).max(1e-6);
+        let scale = span / 255.0;
+        let zp = (-128.0 - self.lo / scale).round().clamp(-128.0, 127.0) as i32;
+        (scale, zp)
+    }
+}
+
+/// Ranges of every tensor, in [`Trace`] order.
+#[derive(Clone, Debug)]
+struct Ranges {
+    stem: Range,
+    blocks: Vec<(Range, Range)>,
+    pooled: Range,
+    head1: Range,
+    projection: Range,
+    fc1: Range,
+    logits: Range,
+}
+
+impl Ranges {
+    fn of(t: &Trace) -> Ranges {
+        Ranges {
+            stem: Range::of(&t.stem),
+            blocks: t.blocks.iter().map(|(a, b)| (Range::of(a), Range::of(b))).collect(),
+            pooled: Range::of(&t.pooled),
+            head1: Range::of(&t.head1),
+            projection: Range::of(&t.projection),
+            fc1: Range::of(&t.fc1),
+            logits: Range::of(&t.logits),
+        }
+    }
+    fn merge(self, o: &Ranges) -> Ranges {
+        Ranges {
+            stem: self.stem.merge(o.stem),
+            blocks: self.blocks.iter().zip(&o.blocks).map(|(a, b)| (a.0.merge(b.0), a.1.merge(b.1))).collect(),
+            pooled: self.pooled.merge(o.pooled),
+            head1: self.head1.merge(o.head1),
+            projection: self.projection.merge(o.projection),
+            fc1: self.fc1.merge(o.fc1),
+            logits: self.logits.merge(o.logits),
+        }
+    }
+}
+
+/// Symmetric per-channel weights: scales and int8 values.
+fn quantize_weights(w: &[f32], c_out: usize) -> (Vec<f32>, Vec<i8>) {
+    let per = w.len() / c_out;
+    let mut scales = Vec::with_capacity(c_out);
+    let mut q = Vec::with_capacity(w.len());
+    for c in 0..c_out {
+        let row = &w[c * per..(c + 1) * per];
+        let max = row.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+        let s = if max > 0.0 { max / 127.0 } else { 1.0 };
+        scales.push(s);
+        q.extend(row.iter().map(|v| (v / s).round().clamp(-127.0, 127.0) as i8));
+    }
+    (scales, q)
+}
+
+fn quantize_bias(b: &[f32], acc_scales: &[f32]) -> Vec<i32> {
+    const LIMIT: f64 = ((1 << 30) - 1) as f64;
+    b.iter().zip(acc_scales).map(|(b, s)| (*b as f64 / *s as f64).round().clamp(-LIMIT, LIMIT) as i32).collect()
+}
+
+fn multipliers(real: impl Iterator<Item = f64>) -> Result<Vec<(i32, u8)>, String> {
+    real.map(quantize_multiplier).collect()
+}
+
+/// Quantize a weighted layer reading a tensor at `(s_in, zp_in)` and writing
+/// `(s_out, zp_out)`; returns the layer and its accumulator scales.
+fn weighted(
+    kind: Kind,
+    (k, stride, c_in, c_out): (usize, usize, usize, usize),
+    (w, b): (&[f32], &[f32]),
+    (s_in, zp_in): (f32, i32),
+    (s_out, zp_out): (f32, i32),
+    relu: bool,
+) -> Result<(QuantLayer, Vec<f32>), String> {
+    let (ws, weights) = quantize_weights(w, c_out);
+    let acc: Vec<f32> = ws.iter().map(|w| s_in * w).collect();
+    let bias = quantize_bias(b, &acc);
+    let requant = multipliers(acc.iter().map(|a| *a as f64 / s_out as f64))?;
+    let layer = QuantLayer {
+        kind,
+        relu,
+        projection: false,
+        k,
+        stride,
+        c_in,
+        c_out,
+        zp_in,
+        zp_out,
+        scale_out: s_out,
+        weights,
+        bias,
+        requant,
+    };
+    Ok((layer, acc))
+}
+
+fn conv_layer(
+    c: &FloatConv,
+    input: (f32, i32),
+    output: (f32, i32),
+    relu: bool,
+) -> Result<(QuantLayer, Vec<f32>), String> {
+    weighted(Kind::Conv, (c.k, c.stride, c.c_in, c.c_out), (&c.weights, &c.bias), input, output, relu)
+}
+
+fn dense_layer(d: &FloatDense, input: (f32, i32), output: (f32, i32), relu: bool) -> Result<QuantLayer, String> {
+    Ok(weighted(Kind::Dense, (1, 1, d.c_in, d.c_out), (&d.weights, &d.bias), input, output, relu)?.0)
+}
+
+impl QuantNet {
+    /// Calibrate on `calibration` (each four RGB8 views of side `view_side`)
+    /// and quantize.
+    pub fn quantize(net: &FloatNet, calibration: &[[Vec<u8>; 4]], view_side: usize) -> Result<QuantNet, String> {
+        if calibration.is_empty() {
+            return Err("no calibration captures".into());
+        }
+        use rayon::prelude::*;
+        let ranges = calibration
+            .par_iter()
+            .map(|views| Ranges::of(&net.trace(&tiled_input(views, view_side))))
+            .reduce_with(|a, b| a.merge(&b))
+            .ok_or("no calibration captures")?;
+
+        // The stem with the input's half-step offset folded into its bias.
+        let mut stem = net.stem.clone();
+        let taps = stem.k * stem.k * stem.c_in;
+        let offset = 0.5 * INPUT_SCALE;
+        for co in 0..stem.c_out {
+            stem.bias[co] += offset * stem.weights[co * taps..(co + 1) * taps].iter().sum::<f32>();
+        }
+        let input = (INPUT_SCALE, 0);
+        let mut layers = Vec::new();
+        let stem_out = ranges.stem.params();
+        layers.push(conv_layer(&stem, input, stem_out, true)?.0);
+        let mut block_in = stem_out;
+        for (b, r) in net.blocks.iter().zip(&ranges.blocks) {
+            let (mid, out) = (r.0.params(), r.1.params());
+            let (conv1, _) = conv_layer(&b.conv1, block_in, mid, true)?;
+            let (conv2, acc2) = conv_layer(&b.conv2, mid, out, true)?;
+            // The shortcut's accumulator, rescaled to conv2's accumulator scale.
+            let c = &b.shortcut;
+            let (ws, weights) = quantize_weights(&c.weights, c.c_out);
+            let acc_sc: Vec<f32> = ws.iter().map(|w| block_in.0 * w).collect();
+            let shortcut = QuantLayer {
+                kind: Kind::Shortcut,
+                relu: false,
+                projection: false,
+                k: c.k,
+                stride: c.stride,
+                c_in: c.c_in,
+                c_out: c.c_out,
+                zp_in: block_in.1,
+                zp_out: 0,
+                scale_out: out.0,
+                weights,
+                bias: quantize_bias(&c.bias, &acc_sc),
+                requant: multipliers(acc_sc.iter().zip(&acc2).map(|(s, m)| *s as f64 / *m as f64))?,
+            };
+            layers.extend([shortcut, conv1, conv2]);
+            block_in = out;
+        }
+        // Pool: M = s_in / (s_out * positions).
+        let mut side = 2 * view_side;
+        side = net.stem.out_side(side);
+        for b in &net.blocks {
+            side = b.conv2.out_side(b.conv1.out_side(side));
+        }
+        let pooled = ranges.pooled.params();
+        let channels = net.head1.c_in;
+        let m = block_in.0 as f64 / (pooled.0 as f64 * (side * side) as f64);
+        layers.push(QuantLayer {
+            kind: Kind::Pool,
+            relu: false,
+            projection: false,
+            k: 1,
+            stride: 1,
+            c_in: channels,
+            c_out: channels,
+            zp_in: block_in.1,
+            zp_out: pooled.1,
+            scale_out: pooled.0,
+            weights: vec![],
+            bias: vec![],
+            requant: vec![quantize_multiplier(m)?; channels],
+        });
+        let head1 = ranges.head1.params();
+        layers.push(dense_layer(&net.head1, pooled, head1, true)?);
+        let projection = ranges.projection.params();
+        let mut head2 = dense_layer(&net.head2, head1, projection, false)?;
+        head2.projection = true;
+        layers.push(head2);
+        let z_prime = (1.0 / 127.0, 0);
+        let fc1 = ranges.fc1.params();
+        layers.push(dense_layer(&net.fc1, z_prime, fc1, true)?);
+        let logit_max = ranges.logits.lo.abs().max(ranges.logits.hi).max(1e-3);
+        layers.push(dense_layer(&net.fc2, fc1, (logit_max / LOGIT_RANGE, 0), false)?);
+        Ok(QuantNet {
+            view_side,
+            classes: net.fc2.c_out,
+            fourier_weight: net.fourier_weight,
+            input_scale: INPUT_SCALE,
+            input_zero_point: 0,
+            layers,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn multipliers_land_in_range_and_round_trip() {
+        for real in [1e-9, 3.7e-5, 0.001234, 0.5, 0.999_999_9, 1.0, 1.5, 77.0, 1e6] {
+            let (m, n) = quantize_multiplier(real).unwrap();
+            assert!((1 << 30..=i32::MAX).contains(&m) && (1..=62).contains(&n), "{real}: {m} {n}");
+            let back = m as f64 / 2f64.powi(n as i32);
+            assert!(((back - real) / real).abs() < 1e-9, "{real} -> {back}");
+        }
+        assert_eq!(quantize_multiplier(0.0).unwrap(), (0, 1));
+        assert_eq!(quantize_multiplier(1e-30).unwrap(), (0, 1));
+        assert!(quantize_multiplier(2f64.powi(31)).is_err());
+        assert!(quantize_multiplier(f64::NAN).is_err());
+    }
+
+    #[test]
+    fn activation_ranges_hold_zero_exactly() {
+        for (lo, hi) in [(0.0, 6.0), (-1.0, 3.0), (-2.5, 0.0), (0.0, 0.0)] {
+            let (s, zp) = Range { lo, hi }.params();
+            assert!(s > 0.0 && (-128..=127).contains(&zp));
+            // Both ends representable within one step.
+            assert!(s * (-128 - zp) as f32 <= lo + s && s * (127 - zp) as f32 >= hi - s);
+        }
+    }
+}

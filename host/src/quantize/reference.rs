@@ -1,0 +1,168 @@
+//! The slow, obvious int8 forward pass, one function per op, written from the
+//! numeric contract in `handcount_core::quant` (not from the core's kernels).
+//! It works on [`QuantNet`] directly, before any blob exists, so the core's
+//! parse of the blob is under test too. Wide integers (i128) everywhere, so
+//! nothing here can wrap where the contract does not say so.
+
+use super::int8::{Kind, QuantLayer, QuantNet};
+
+/// `(a * m + 2^(n-1)) >> n`, saturated to i32.
+pub fn rescale(a: i64, (m, n): (i32, u8)) -> i32 {
+    let wide = (a as i128 * m as i128 + (1i128 << (n - 1))) >> n;
+    wide.clamp(i32::MIN as i128, i32::MAX as i128) as i32
+}
+
+/// `clamp(zp_out + rescale(acc), lo, 127)`, `lo` = zp_out after a ReLU.
+fn to_i8(acc: i64, rq: (i32, u8), zp_out: i32, relu: bool) -> i8 {
+    let lo = if relu { zp_out } else { -128 };
+    (zp_out as i64 + rescale(acc, rq) as i64).clamp(lo as i64, 127) as i8
+}
+
+/// An int8 map, channels innermost.
+#[derive(Clone, Debug)]
+struct Map {
+    side: usize,
+    c: usize,
+    zp: i32,
+    q: Vec<i8>,
+}
+
+/// Exact accumulators of a convolution with zero padding (padding taps hold
+/// the real value 0 and contribute nothing).
+fn conv_acc(x: &Map, l: &QuantLayer) -> (usize, Vec<i64>) {
+    let pad = l.k / 2;
+    let out_side = (x.side + 2 * pad - l.k) / l.stride + 1;
+    let mut acc = vec![0i64; out_side * out_side * l.c_out];
+    for oy in 0..out_side {
+        for ox in 0..out_side {
+            for co in 0..l.c_out {
+                let mut a = l.bias[co] as i64;
+                for ky in 0..l.k {
+                    for kx in 0..l.k {
+                        let iy = (oy * l.stride + ky) as i64 - pad as i64;
+                        let ix = (ox * l.stride + kx) as i64 - pad as i64;
+                        if iy < 0 || ix < 0 || iy >= x.side as i64 || ix >= x.side as i64 {
+                            continue;
+                        }
+                        for ci in 0..l.c_in {
+                            let xv = x.q[(iy as usize * x.side + ix as usize) * x.c + ci] as i64 - x.zp as i64;
+                            let w = l.weights[((co * l.k + ky) * l.k + kx) * l.c_in + ci] as i64;
+                            a += xv * w;
+                        }
+                    }
+                }
+                acc[(oy * out_side + ox) * l.c_out + co] = a;
+            }
+        }
+    }
+    (out_side, acc)
+}
+
+fn dense_acc(x: &[i8], zp: i32, l: &QuantLayer) -> Vec<i64> {
+    (0..l.c_out)
+        .map(|co| {
+            l.bias[co] as i64
+                + (0..l.c_in).map(|ci| (x[ci] as i64 - zp as i64) * l.weights[co * l.c_in + ci] as i64).sum::<i64>()
+        })
+        .collect()
+}
+
+/// Steps 1-6 of the contract's f32 stage.
+pub fn classifier_input(q: &[i8], scale: f32, zp: i32, w1: f32) -> Vec<i8> {
+    fn unit(v: &mut [f32]) {
+        let mut ss = 0.0f32;
+        for x in v.iter() {
+            ss += x * x;
+        }
+        let norm = ss.sqrt().max(1e-12);
+        for x in v.iter_mut() {
+            *x /= norm;
+        }
+    }
+    let mut z: Vec<f32> = q.iter().map(|&q| (q as i32 - zp) as f32 * scale).collect();
+    unit(&mut z);
+    let mut buf: [f32; 128] = z.clone().try_into().expect("the projection has 128 values");
+    let x = microfft::real::rfft_128(&mut buf);
+    let mut f = vec![0.0f32; 128];
+    f[0] = x[0].re.abs();
+    f[64] = x[0].im.abs();
+    for k in 1..64 {
+        let m = (x[k].re * x[k].re + x[k].im * x[k].im).sqrt();
+        f[k] = m;
+        f[128 - k] = m;
+    }
+    for v in &mut f {
+        *v /= 11.313708f32;
+    }
+    let mut u: Vec<f32> = z.iter().zip(&f).map(|(z, f)| z + w1 * f).collect();
+    unit(&mut u);
+    u.iter().map(|v| (v * 127.0).round().clamp(-127.0, 127.0) as i8).collect()
+}
+
+/// The tiled int8 input of four RGB8 views: `q = v - 128`.
+pub fn input(views: &[Vec<u8>; 4], side: usize) -> Vec<i8> {
+    let full = 2 * side;
+    let mut q = vec![0i8; full * full * 3];
+    for v in handcount_core::View::ALL {
+        let (col, row) = v.tile();
+        for y in 0..side {
+            for x in 0..side {
+                for ch in 0..3 {
+                    q[((row * side + y) * full + col * side + x) * 3 + ch] =
+                        (views[v.index()][(y * side + x) * 3 + ch] as i32 - 128) as i8;
+                }
+            }
+        }
+    }
+    q
+}
+
+/// The i32 logits of one capture.
+pub fn forward(net: &QuantNet, views: &[Vec<u8>; 4]) -> Vec<i32> {
+    let mut x = Map { side: 2 * net.view_side, c: 3, zp: net.input_zero_point, q: input(views, net.view_side) };
+    let mut shortcut: Option<(usize, Map)> = None;
+    let mut vector: Vec<i8> = vec![];
+    let mut vector_zp = 0;
+    for (i, l) in net.layers.iter().enumerate() {
+        match l.kind {
+            Kind::Shortcut => shortcut = Some((i, x.clone())),
+            Kind::Conv => {
+                let (side, mut acc) = conv_acc(&x, l);
+                if let Some((j, block_in)) = shortcut.as_ref().filter(|(j, _)| j + 2 == i) {
+                    let sc = &net.layers[*j];
+                    let (_, acc_sc) = conv_acc(block_in, sc);
+                    for (p, a) in acc.iter_mut().enumerate() {
+                        let add = rescale(acc_sc[p], sc.requant[p % l.c_out]) as i64;
+                        *a = (*a + add).clamp(i32::MIN as i64, i32::MAX as i64);
+                    }
+                    shortcut = None;
+                }
+                let q =
+                    acc.iter().enumerate().map(|(p, &a)| to_i8(a, l.requant[p % l.c_out], l.zp_out, l.relu)).collect();
+                x = Map { side, c: l.c_out, zp: l.zp_out, q };
+            }
+            Kind::Pool => {
+                vector = (0..x.c)
+                    .map(|c| {
+                        let sum: i64 = (0..x.side * x.side).map(|p| x.q[p * x.c + c] as i64 - x.zp as i64).sum();
+                        to_i8(sum, l.requant[c], l.zp_out, false)
+                    })
+                    .collect();
+                vector_zp = l.zp_out;
+            }
+            Kind::Dense => {
+                let acc = dense_acc(&vector, vector_zp, l);
+                if i + 1 == net.layers.len() {
+                    return acc.iter().zip(&l.requant).map(|(&a, &rq)| rescale(a, rq)).collect();
+                }
+                vector = acc.iter().zip(&l.requant).map(|(&a, &rq)| to_i8(a, rq, l.zp_out, l.relu)).collect();
+                vector_zp = l.zp_out;
+                if l.projection {
+                    vector = classifier_input(&vector, l.scale_out, l.zp_out, net.fourier_weight);
+                    vector_zp = 0;
+                }
+            }
+        }
+    }
+    vec![]
+}
