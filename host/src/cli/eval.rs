@@ -1,6 +1,7 @@
 use anyhow::Context;
 use handcount::dataset::{LoadOptions, load};
 use handcount::eval::metrics;
+use handcount::quantize;
 use handcount::train::{Backend, HeldOut, load_model, predict, trained_run};
 use std::path::PathBuf;
 
@@ -8,7 +9,8 @@ use std::path::PathBuf;
 /// accuracy, RMSE, over- and under-count rates, the confusion matrix.
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// A float model (`model.bpk` from `handcount train`).
+    /// A float model (`model.bpk` from `handcount train`) or an int8 blob
+    /// (`.hcm` from `handcount export`, run by the no_std core).
     #[arg(long)]
     model: PathBuf,
     /// Dataset folder (capture format).
@@ -26,7 +28,25 @@ pub struct Args {
     held_out: bool,
 }
 
+/// Score an int8 blob with the core.
+fn run_blob(a: &Args) -> anyhow::Result<(handcount::eval::Metrics, usize)> {
+    anyhow::ensure!(!a.held_out, "--held-out needs a float model (its train.json lists the split)");
+    let bytes = std::fs::read(&a.model).with_context(|| format!("reading {}", a.model.display()))?;
+    let model = quantize::parse(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", a.model.display()))?;
+    let set =
+        load(&a.data, &LoadOptions { size: model.view_side as u32, require_counts: true, ..LoadOptions::default() })?;
+    let idx: Vec<usize> = (0..set.len()).collect();
+    let logits = quantize::core_logits(&model, &set, &idx).map_err(anyhow::Error::msg)?;
+    let pred: Vec<u32> = logits.iter().map(|l| quantize::argmax(l)).collect();
+    let truth: Vec<u32> = set.rows.iter().map(|r| r.count.unwrap_or(0)).collect();
+    Ok((metrics(&truth, &pred, model.classes), set.len()))
+}
+
 pub fn run(a: Args) -> anyhow::Result<()> {
+    if a.model.extension().is_some_and(|e| e == "hcm") {
+        let (m, _) = run_blob(&a)?;
+        return report(&a, &m);
+    }
     let (config, held_out) = trained_run(&a.model)?;
     let set = load(&a.data, &LoadOptions { size: config.view_size, require_counts: true, ..LoadOptions::default() })?;
     let device = Backend::Flex.device();
@@ -54,9 +74,13 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let pred = predict(&model, &set, &idx, &config, &device);
     let truth: Vec<u32> = idx.iter().map(|&i| set.rows[i].count.unwrap_or(0)).collect();
     let m = metrics(&truth, &pred, classes);
+    report(&a, &m)
+}
+
+fn report(a: &Args, m: &handcount::eval::Metrics) -> anyhow::Result<()> {
     print!("{}", m.table());
     if let Some(path) = &a.report {
-        let mut json = serde_json::to_value(&m)?;
+        let mut json = serde_json::to_value(m)?;
         json["model"] = serde_json::json!(a.model);
         json["data"] = serde_json::json!(a.data);
         json["held_out_only"] = serde_json::json!(a.held_out);

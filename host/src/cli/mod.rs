@@ -3,9 +3,11 @@
 mod check;
 mod demo;
 mod eval;
+mod export;
 mod preview;
 mod simulate;
 mod train;
+mod verify;
 
 use clap::{Parser, Subcommand};
 
@@ -14,7 +16,8 @@ use clap::{Parser, Subcommand};
 /// The data path: `simulate` makes four-view grasp captures in the capture
 /// format (docs/CAPTURE_FORMAT.md), `preview` draws a contact sheet of any
 /// capture dataset, `check` loads one as training does and reports on it,
-/// `demo` runs the whole job on this machine.
+/// `train` and `eval` make and score a float model, `export` quantizes it to
+/// the int8 blob the no_std core runs, `demo` runs the whole job on this machine.
 #[derive(Parser, Debug)]
 #[command(name = "handcount", version, about, long_about)]
 pub struct Cli {
@@ -30,6 +33,8 @@ pub enum Command {
     Check(check::Args),
     Train(train::Args),
     Eval(eval::Args),
+    Export(export::Args),
+    Verify(verify::Args),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
@@ -40,6 +45,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Check(a) => check::run(a),
         Command::Train(a) => train::run(a),
         Command::Eval(a) => eval::run(a),
+        Command::Export(a) => export::run(a),
+        Command::Verify(a) => verify::run(a),
     }
 }
 

@@ -73,3 +73,83 @@ pub fn to_blob(net: &QuantNet) -> Result<Vec<u8>, String> {
     b.extend_from_slice(&crc.to_le_bytes());
     Ok(b)
 }
+
+fn u16_at(b: &[u8], at: usize) -> Result<u16, String> {
+    b.get(at..at + 2).map(|s| u16::from_le_bytes([s[0], s[1]])).ok_or_else(|| format!("truncated at byte {at}"))
+}
+fn u32_at(b: &[u8], at: usize) -> Result<u32, String> {
+    b.get(at..at + 4)
+        .map(|s| u32::from_le_bytes([s[0], s[1], s[2], s[3]]))
+        .ok_or_else(|| format!("truncated at byte {at}"))
+}
+
+/// Read a blob back into a [`QuantNet`] (the host's own reading of the
+/// layout, for the reference forward pass; the core has its own parser).
+pub fn from_blob(b: &[u8]) -> Result<QuantNet, String> {
+    if b.get(..4) != Some(b"HCM1") {
+        return Err("not an HCM1 blob".into());
+    }
+    if u16_at(b, 4)? != FORMAT_VERSION {
+        return Err(format!("format version {}", u16_at(b, 4)?));
+    }
+    let total = u32_at(b, 8)? as usize;
+    if total > b.len() || total < HEADER_LEN + 4 {
+        return Err("length field out of range".into());
+    }
+    if crc32fast::hash(&b[..total - 4]) != u32_at(b, total - 4)? {
+        return Err("CRC mismatch".into());
+    }
+    let n = b[15] as usize;
+    let mut layers = Vec::with_capacity(n);
+    for i in 0..n {
+        let r = HEADER_LEN + i * LAYER_LEN;
+        let kind = match b.get(r).copied() {
+            Some(1) => Kind::Conv,
+            Some(2) => Kind::Shortcut,
+            Some(3) => Kind::Pool,
+            Some(4) => Kind::Dense,
+            k => return Err(format!("layer {i}: kind {k:?}")),
+        };
+        let (k, stride) = (b[r + 2] as usize, b[r + 3] as usize);
+        let (c_in, c_out) = (u16_at(b, r + 4)? as usize, u16_at(b, r + 6)? as usize);
+        let section = |field: usize, len: usize| -> Result<&[u8], String> {
+            let at = u32_at(b, r + field)? as usize;
+            b.get(at..at + len).ok_or_else(|| format!("layer {i}: section at {at} out of bounds"))
+        };
+        let (weights, bias) = if kind == Kind::Pool {
+            (vec![], vec![])
+        } else {
+            let w = section(16, c_out * k * k * c_in)?.iter().map(|&v| v as i8).collect();
+            let bias =
+                section(20, 4 * c_out)?.chunks_exact(4).map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+            (w, bias)
+        };
+        let requant = section(24, 8 * c_out)?
+            .chunks_exact(8)
+            .map(|c| (i32::from_le_bytes([c[0], c[1], c[2], c[3]]), c[4]))
+            .collect();
+        layers.push(super::int8::QuantLayer {
+            kind,
+            relu: b[r + 1] & 1 != 0,
+            projection: b[r + 1] & 2 != 0,
+            k,
+            stride,
+            c_in,
+            c_out,
+            zp_in: b[r + 8] as i8 as i32,
+            zp_out: b[r + 9] as i8 as i32,
+            scale_out: f32::from_bits(u32_at(b, r + 12)?),
+            weights,
+            bias,
+            requant,
+        });
+    }
+    Ok(QuantNet {
+        view_side: u16_at(b, 12)? as usize,
+        classes: b[14] as usize,
+        fourier_weight: f32::from_bits(u32_at(b, 16)?),
+        input_scale: f32::from_bits(u32_at(b, 20)?),
+        input_zero_point: b[24] as i8 as i32,
+        layers,
+    })
+}

@@ -7,3 +7,87 @@ pub mod blob;
 pub mod float;
 pub mod int8;
 pub mod reference;
+
+use crate::dataset::Dataset;
+use handcount_core::View;
+use handcount_core::blob::Model;
+use handcount_core::forward::{Arena, MAX_CLASSES, MAX_VIEW_SIDE};
+
+/// Calibrate on up to `captures` captures of `set` spread evenly over it
+/// (leaving out `exclude`, e.g. a run's held-out split), quantize and write the
+/// blob bytes.
+pub fn export(
+    net: &float::FloatNet,
+    set: &Dataset,
+    captures: usize,
+    exclude: &[String],
+) -> Result<(int8::QuantNet, Vec<u8>), String> {
+    let excluded: std::collections::HashSet<&str> = exclude.iter().map(String::as_str).collect();
+    let pool: Vec<usize> = (0..set.len()).filter(|&i| !excluded.contains(set.rows[i].capture.as_str())).collect();
+    if pool.is_empty() {
+        return Err("no calibration captures left".into());
+    }
+    let step = (pool.len() as f64 / captures.max(1) as f64).max(1.0);
+    let picked: Vec<[Vec<u8>; 4]> = (0..captures.min(pool.len()))
+        .map(|k| set.pixels[pool[((k as f64 * step) as usize).min(pool.len() - 1)]].clone())
+        .collect();
+    let q = int8::QuantNet::quantize(net, &picked, set.size as usize)?;
+    let bytes = blob::to_blob(&q)?;
+    Ok((q, bytes))
+}
+
+/// Parse `bytes` for the core's compiled buffer sizes.
+pub fn parse(bytes: &[u8]) -> Result<Model<'_>, String> {
+    Model::parse(bytes, MAX_VIEW_SIDE, MAX_CLASSES).map_err(|e| format!("not a usable model blob: {e:?}"))
+}
+
+/// The core's i32 logits for each capture of `set` listed in `captures`
+/// (rayon, one arena per worker).
+pub fn core_logits(model: &Model, set: &Dataset, captures: &[usize]) -> Result<Vec<Vec<i32>>, String> {
+    use rayon::prelude::*;
+    captures
+        .par_iter()
+        .map_init(
+            || Box::new(Arena::new()),
+            |arena, &i| {
+                arena.clear();
+                for v in View::ALL {
+                    arena.put_view(model, v, &set.pixels[i][v.index()]).map_err(|e| format!("{e:?}"))?;
+                }
+                let l = arena.infer(model).map_err(|e| format!("capture {}: {e:?}", set.rows[i].capture))?;
+                Ok(l.values[..l.classes].to_vec())
+            },
+        )
+        .collect()
+}
+
+/// Index of the largest logit (the first on ties).
+pub fn argmax(logits: &[i32]) -> u32 {
+    let mut best = 0;
+    for (i, &l) in logits.iter().enumerate() {
+        if l > logits[best] {
+            best = i;
+        }
+    }
+    best as u32
+}
+
+/// Captures of `set` (indices `captures`) whose core logits differ from the
+/// reference's, with both; empty when the core is bit-exact on them.
+pub fn mismatches(
+    net: &int8::QuantNet,
+    model: &Model,
+    set: &Dataset,
+    captures: &[usize],
+) -> Result<Vec<(usize, Vec<i32>, Vec<i32>)>, String> {
+    use rayon::prelude::*;
+    let core = core_logits(model, set, captures)?;
+    Ok(captures
+        .par_iter()
+        .zip(core)
+        .filter_map(|(&i, c)| {
+            let r = reference::forward(net, &set.pixels[i]);
+            (r != c).then_some((i, c, r))
+        })
+        .collect())
+}
