@@ -9,7 +9,7 @@ use std::path::PathBuf;
 /// Batch norm is folded into the layers, activation ranges are taken on
 /// calibration captures (by default the model's own training data, its
 /// held-out split left out), weights are quantized per output channel, and the
-/// blob is written with a CRC (layout: docs/BLOB_FORMAT.md; numeric contract:
+/// blob is written with a CRC (layout: the `handcount_core::blob` docs; numeric contract:
 /// the `handcount_core::quant` docs). The blob is parsed back by the core
 /// before the command reports success.
 #[derive(clap::Args, Debug)]

@@ -1,6 +1,7 @@
 //! Subcommands, one file each: parse, call the library, print.
 
 mod check;
+mod count;
 mod demo;
 mod eval;
 mod export;
@@ -34,6 +35,7 @@ pub enum Command {
     Train(train::Args),
     Eval(eval::Args),
     Export(export::Args),
+    Count(count::Args),
     Verify(verify::Args),
 }
 
@@ -46,6 +48,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Train(a) => train::run(a),
         Command::Eval(a) => eval::run(a),
         Command::Export(a) => export::run(a),
+        Command::Count(a) => count::run(a),
         Command::Verify(a) => verify::run(a),
     }
 }

@@ -1,5 +1,5 @@
 //! The blob writer, from the byte layout documented in `handcount_core::blob`
-//! (and docs/BLOB_FORMAT.md): header, layer table, 4-aligned sections, CRC-32.
+//! (written there once): header, layer table, 4-aligned sections, CRC-32.
 
 use super::int8::{Kind, QuantNet};
 
