@@ -1,0 +1,97 @@
+//! The no_std core against the host's reference forward pass, bit for bit:
+//! on the golden vectors committed under `tests/golden/` for every shipped
+//! blob in `models/`, and on freshly quantized random networks.
+
+use burn::prelude::*;
+use handcount::dataset::{self, LoadOptions, simulate_to_dir};
+use handcount::quantize::{self, blob, float::FloatNet, int8::QuantNet, reference};
+use handcount::sim::{CountSpec, ObjectShape, SimConfig};
+use handcount::train::{Backend, model::CountModel};
+use indicatif::ProgressBar;
+use std::path::PathBuf;
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+#[test]
+fn shipped_blobs_reproduce_their_golden_logits_in_the_core_and_the_reference() {
+    let mut checked = 0;
+    for shape in ObjectShape::ALL {
+        let blob_path = root().join("models").join(format!("{}.hcm", shape.name()));
+        let golden_dir = root().join("tests/golden").join(shape.name());
+        if !blob_path.is_file() {
+            continue;
+        }
+        let bytes = std::fs::read(&blob_path).unwrap();
+        let model = quantize::parse(&bytes).expect("the shipped blob parses");
+        let net = blob::from_blob(&bytes).expect("the host reads it too");
+        let set = dataset::load(&golden_dir, &LoadOptions { size: model.view_side as u32, ..LoadOptions::default() })
+            .expect("golden captures load");
+        let golden: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(golden_dir.join("logits.json")).unwrap()).unwrap();
+        let idx: Vec<usize> = (0..set.len()).collect();
+        let core = quantize::core_logits(&model, &set, &idx).unwrap();
+        for (i, row) in set.rows.iter().enumerate() {
+            let want: Vec<i32> = serde_json::from_value(golden["logits"][&row.capture].clone()).unwrap();
+            assert_eq!(core[i], want, "{}: core on {}", shape.name(), row.capture);
+            assert_eq!(reference::forward(&net, &set.pixels[i]), want, "{}: reference on {}", shape.name(), row.capture);
+            checked += 1;
+        }
+    }
+    assert!(checked >= 12, "golden vectors for at least two shipped models ({checked} captures)");
+}
+
+/// A random network (batch norm statistics moved off their defaults), folded,
+/// calibrated on a few simulated captures and quantized.
+fn random_blob(view: u32, seed: u64, dir: &std::path::Path) -> (FloatNet, QuantNet, Vec<u8>, dataset::Dataset) {
+    let device = Backend::Flex.device();
+    device.seed(seed);
+    let model = CountModel::new(6, &device);
+    for _ in 0..2 {
+        let x = Tensor::<4>::random(
+            [4, 3, 2 * view as usize, 2 * view as usize],
+            burn::tensor::Distribution::Normal(0.0, 1.0),
+            &device,
+        );
+        let _ = model.embedder.project(x);
+    }
+    model.embedder.sync_running_stats();
+    let cfg =
+        SimConfig { shape: ObjectShape::Cube, n: 24, seed, size: view, counts: CountSpec::Balanced, ..SimConfig::default() };
+    simulate_to_dir(&cfg, dir, &ProgressBar::hidden()).unwrap();
+    let set = dataset::load(dir, &LoadOptions { size: view, ..LoadOptions::default() }).unwrap();
+    let net = FloatNet::fold(&model, 0.5);
+    let (q, bytes) = quantize::export(&net, &set, 8, &[]).unwrap();
+    (net, q, bytes, set)
+}
+
+#[test]
+fn random_networks_run_bit_exact_in_the_core() {
+    for (view, seed) in [(16, 1), (24, 2), (32, 3)] {
+        let dir = tempfile::tempdir().unwrap();
+        let (_, q, bytes, set) = random_blob(view, seed, dir.path());
+        let model = quantize::parse(&bytes).unwrap();
+        assert_eq!(blob::from_blob(&bytes).unwrap(), q, "the blob round-trips through the host reader");
+        let idx: Vec<usize> = (0..set.len()).collect();
+        let bad = quantize::mismatches(&q, &model, &set, &idx).unwrap();
+        assert!(bad.is_empty(), "{view} px: {} of {} differ, first {:?}", bad.len(), idx.len(), bad.first());
+    }
+}
+
+#[test]
+fn the_int8_network_follows_the_float_network() {
+    // Not bit for bit, but close: the dequantized int8 logits stay within a
+    // few per cent of the float network's on captures it was calibrated near.
+    let dir = tempfile::tempdir().unwrap();
+    let (net, q, _, set) = random_blob(32, 4, dir.path());
+    let scale = q.layers.last().unwrap().scale_out;
+    for i in 0..set.len() {
+        let float = handcount::quantize::float::tiled_input(&set.pixels[i], 32);
+        let want = net.trace(&float).logits;
+        let got: Vec<f32> = reference::forward(&q, &set.pixels[i]).iter().map(|&l| l as f32 * scale).collect();
+        let err = want.iter().zip(&got).map(|(a, b)| (a - b).powi(2)).sum::<f32>().sqrt();
+        let norm = want.iter().map(|a| a * a).sum::<f32>().sqrt();
+        assert!(err <= 0.05 * norm + 1e-3, "capture {i}: float {want:?} int8 {got:?}");
+    }
+}
