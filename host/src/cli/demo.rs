@@ -2,14 +2,15 @@ use anyhow::Context;
 use handcount::dataset::{LoadOptions, load, simulate_to_dir};
 use handcount::eval::metrics;
 use handcount::preview::{SheetOptions, contact_sheet};
+use handcount::quantize;
 use handcount::sim::{CountSpec, ObjectShape, SimConfig};
-use handcount::train::{Backend, load_model, predict, trained_run};
 use std::path::PathBuf;
 
 /// The main job, end to end on this machine: simulate a set of grasps of each
 /// shape (a seed no shipped model was trained on), count them with the shipped
-/// model for that shape (`models/<shape>/model.bpk`), and print the accuracy
-/// table; a contact sheet and a confusion matrix per shape go to --out.
+/// int8 model for that shape (`models/<shape>.hcm`) run by the no_std core, and
+/// print the accuracy table; a contact sheet and a confusion matrix per shape
+/// go to --out.
 #[derive(clap::Args, Debug)]
 pub struct Args {
     /// Output folder: one dataset and one contact sheet per shape.
@@ -42,19 +43,18 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             .with_context(|| format!("writing {}", sheet_path.display()))?;
         let occluded = format!("{:.1} %", 100.0 * report.occluded_share(3));
         let rate = report.captures as f64 / report.elapsed.as_secs_f64().max(1e-9);
-        let model_path = a.models.join(shape.name()).join("model.bpk");
+        let model_path = a.models.join(format!("{}.hcm", shape.name()));
         let counted = if model_path.is_file() {
-            let (train_config, _) = trained_run(&model_path)?;
-            let set = load(&dir, &LoadOptions { size: train_config.view_size, ..LoadOptions::default() })?;
-            let device = Backend::Flex.device();
-            let classes = train_config.max_count + 1;
-            let model = load_model(&model_path, classes, &device)?;
+            let bytes = std::fs::read(&model_path).with_context(|| format!("reading {}", model_path.display()))?;
+            let model = quantize::parse(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", model_path.display()))?;
+            let set = load(&dir, &LoadOptions { size: model.view_side as u32, ..LoadOptions::default() })?;
             let idx: Vec<usize> = (0..set.len()).collect();
-            let pred = predict(&model, &set, &idx, &train_config, &device);
+            let logits = quantize::core_logits(&model, &set, &idx).map_err(anyhow::Error::msg)?;
+            let pred: Vec<u32> = logits.iter().map(|l| quantize::argmax(l)).collect();
             let truth: Vec<u32> = set.rows.iter().map(|r| r.count.unwrap_or(0)).collect();
-            let m = metrics(&truth, &pred, classes);
+            let m = metrics(&truth, &pred, model.classes);
             let confusion_path = a.out.join(format!("{}-confusion.png", shape.name()));
-            m.confusion_image(&format!("{} model on {} simulated grasps", shape.name(), set.len()))
+            m.confusion_image(&format!("{} int8 model on {} simulated grasps", shape.name(), set.len()))
                 .save(&confusion_path)
                 .with_context(|| format!("writing {}", confusion_path.display()))?;
             let pct = |x: f64| format!("{:.1} %", 100.0 * x);

@@ -22,6 +22,9 @@ pub struct Args {
     /// Check only the first N captures.
     #[arg(long)]
     n: Option<usize>,
+    /// Write the reference's logits per capture as JSON (golden vectors).
+    #[arg(long)]
+    write_logits: Option<PathBuf>,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
@@ -41,6 +44,18 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     );
     if let Some((i, core, reference)) = bad.first() {
         println!("first mismatch: capture {}: core {core:?}, reference {reference:?}", set.rows[*i].capture);
+    }
+    if let Some(path) = &a.write_logits {
+        let golden: serde_json::Map<String, serde_json::Value> = idx
+            .iter()
+            .map(|&i| {
+                (set.rows[i].capture.clone(), serde_json::json!(quantize::reference::forward(&net, &set.pixels[i])))
+            })
+            .collect();
+        let json = serde_json::json!({ "model": a.model, "logits": golden });
+        std::fs::write(path, serde_json::to_string_pretty(&json)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+        println!("wrote {}", path.display());
     }
     if let Some(float) = &a.float {
         let (config, _) = trained_run(float)?;

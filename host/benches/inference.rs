@@ -1,0 +1,55 @@
+//! One four-view inference: the no_std int8 core (views put in, layers run,
+//! logits) beside the same network in f32 with Burn (flex, batch 1), on the
+//! shipped sphere model and a golden capture, in one run.
+//!
+//!     RAYON_NUM_THREADS=1 cargo bench -p handcount --bench inference
+//!
+//! (one thread: the wrist module runs one inference at a time on one core).
+
+use burn::prelude::*;
+use criterion::{Criterion, criterion_group, criterion_main};
+use handcount::dataset::{self, LoadOptions};
+use handcount::train::{Backend, data, load_model, trained_run};
+use handcount_core::View;
+use handcount_core::forward::Arena;
+use std::hint::black_box;
+use std::path::PathBuf;
+
+fn inference(c: &mut Criterion) {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
+    let bytes = std::fs::read(root.join("models/sphere.hcm")).expect("models/sphere.hcm");
+    let model = handcount::quantize::parse(&bytes).expect("parses");
+    let set = dataset::load(&root.join("tests/golden/sphere"), &LoadOptions::default()).expect("golden captures");
+    let views = &set.pixels[3];
+    let mut arena = Box::new(Arena::new());
+
+    let mut group = c.benchmark_group("one_capture_64px");
+    group.sample_size(30);
+    group.bench_function("core_int8", |b| {
+        b.iter(|| {
+            arena.clear();
+            for v in View::ALL {
+                arena.put_view(&model, v, &views[v.index()]).unwrap();
+            }
+            black_box(arena.infer(&model).unwrap())
+        })
+    });
+
+    let float_path = root.join("models/sphere/model.bpk");
+    let (config, _) = trained_run(&float_path).expect("train.json");
+    let device = Backend::Flex.device();
+    let float = load_model(&float_path, config.max_count + 1, &device).expect("float model").valid();
+    let inner = device.clone().inner();
+    let mut rng = handcount::sim::capture_rng(0, 0);
+    group.bench_function("burn_f32_flex_batch1", |b| {
+        b.iter(|| {
+            let x = data::batch(&set, data::Views::Tiled, &[3], data::Augment::NONE, &mut rng, &inner);
+            black_box(float.forward(x, config.fourier_weight).into_data())
+        })
+    });
+    group.finish();
+    println!("network: {} multiply-accumulates per capture", handcount::train::model::macs(128, 6));
+}
+
+criterion_group!(benches, inference);
+criterion_main!(benches);
