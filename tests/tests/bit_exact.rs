@@ -35,7 +35,13 @@ fn shipped_blobs_reproduce_their_golden_logits_in_the_core_and_the_reference() {
         for (i, row) in set.rows.iter().enumerate() {
             let want: Vec<i32> = serde_json::from_value(golden["logits"][&row.capture].clone()).unwrap();
             assert_eq!(core[i], want, "{}: core on {}", shape.name(), row.capture);
-            assert_eq!(reference::forward(&net, &set.pixels[i]), want, "{}: reference on {}", shape.name(), row.capture);
+            assert_eq!(
+                reference::forward(&net, &set.pixels[i]),
+                want,
+                "{}: reference on {}",
+                shape.name(),
+                row.capture
+            );
             checked += 1;
         }
     }
@@ -57,8 +63,14 @@ fn random_blob(view: u32, seed: u64, dir: &std::path::Path) -> (FloatNet, QuantN
         let _ = model.embedder.project(x);
     }
     model.embedder.sync_running_stats();
-    let cfg =
-        SimConfig { shape: ObjectShape::Cube, n: 24, seed, size: view, counts: CountSpec::Balanced, ..SimConfig::default() };
+    let cfg = SimConfig {
+        shape: ObjectShape::Cube,
+        n: 24,
+        seed,
+        size: view,
+        counts: CountSpec::Balanced,
+        ..SimConfig::default()
+    };
     simulate_to_dir(&cfg, dir, &ProgressBar::hidden()).unwrap();
     let set = dataset::load(dir, &LoadOptions { size: view, ..LoadOptions::default() }).unwrap();
     let net = FloatNet::fold(&model, 0.5);
@@ -93,5 +105,46 @@ fn the_int8_network_follows_the_float_network() {
         let err = want.iter().zip(&got).map(|(a, b)| (a - b).powi(2)).sum::<f32>().sqrt();
         let norm = want.iter().map(|a| a * a).sum::<f32>().sqrt();
         assert!(err <= 0.05 * norm + 1e-3, "capture {i}: float {want:?} int8 {got:?}");
+    }
+}
+
+#[test]
+fn requantization_agrees_on_ties_extremes_and_a_sweep() {
+    use handcount_core::quant::Requant;
+    let mut state = 0x9e37_79b9_7f4a_7c15u64;
+    let mut next = || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        state
+    };
+    let specials = [0, 1, -1, 2, -2, 3, -3, i32::MAX, i32::MIN, i32::MAX - 1, i32::MIN + 1, 1 << 24, -(1 << 24)];
+    let mut cases = 0;
+    for n in 1..=62u8 {
+        for m in [0, 1 << 30, (1 << 30) + 1, i32::MAX, 1_518_500_250] {
+            for &a in &specials {
+                let core = Requant { m, n }.rescale(a);
+                assert_eq!(core, reference::rescale(a as i64, (m, n)), "a {a} m {m} n {n}");
+                cases += 1;
+            }
+            for _ in 0..20 {
+                let a = next() as i32;
+                assert_eq!(Requant { m, n }.rescale(a), reference::rescale(a as i64, (m, n)), "a {a} m {m} n {n}");
+            }
+        }
+    }
+    assert!(cases > 3000);
+}
+
+#[test]
+fn the_fourier_stage_agrees_with_the_reference() {
+    let mut q = [0i8; 128];
+    for seed in 0..200u32 {
+        for (i, v) in q.iter_mut().enumerate() {
+            *v = ((i as u32 * 2654435761u32).wrapping_add(seed * 97) >> 24) as u8 as i8;
+        }
+        let zp = (seed % 11) as i32 - 5;
+        let core = handcount_core::fourier::classifier_input(&q, 0.013, zp, 0.5);
+        assert_eq!(core.to_vec(), reference::classifier_input(&q, 0.013, zp, 0.5), "seed {seed}");
     }
 }
