@@ -16,7 +16,8 @@
 //!   16  4  f32 Fourier weight w1
 //!   20  4  f32 input scale (zero point in the next byte)
 //!   24  1  i8 input zero point
-//!   25  7  reserved, zero
+//!   25  3  reserved, zero
+//!   28  4  f32 classifier input scale s' (of z', see the contract; <= 1)
 //! layer table, 32 bytes per layer, in execution order
 //!    0  1  kind: 1 conv, 2 shortcut conv (reads the same input as the next
 //!          conv; its accumulator adds into the conv after that, the block's
@@ -150,6 +151,8 @@ pub struct Model<'a> {
     pub fourier_weight: f32,
     pub input_scale: f32,
     pub input_zero_point: i32,
+    /// Scale of the classifier's int8 input `z'`.
+    pub classifier_input_scale: f32,
 }
 
 fn section(bytes: &[u8], offset: u32, len: usize) -> Option<&[u8]> {
@@ -213,8 +216,12 @@ impl<'a> Model<'a> {
         if !finite_positive(input_scale) {
             return Err(BlobError::BadHeader(20));
         }
-        if bytes[25..32].iter().any(|&b| b != 0) {
+        if bytes[25..28].iter().any(|&b| b != 0) {
             return Err(BlobError::BadHeader(25));
+        }
+        let classifier_input_scale = f32_at(bytes, 28);
+        if !finite_positive(classifier_input_scale) || classifier_input_scale > 1.0 {
+            return Err(BlobError::BadHeader(28));
         }
         if HEADER_LEN + layers * LAYER_LEN > body {
             return Err(BlobError::Truncated);
@@ -227,6 +234,7 @@ impl<'a> Model<'a> {
             fourier_weight,
             input_scale,
             input_zero_point: bytes[24] as i8 as i32,
+            classifier_input_scale,
         };
         for i in 0..layers {
             model.view(i).filter(Layer::values_valid).ok_or(BlobError::BadLayer(i as u8))?;
@@ -372,6 +380,7 @@ pub(crate) mod test_blob {
         b[15] = layers.len() as u8;
         b[16..20].copy_from_slice(&0.5f32.to_le_bytes());
         b[20..24].copy_from_slice(&(1.0f32 / 64.0).to_le_bytes());
+        b[28..32].copy_from_slice(&(1.0f32 / 127.0).to_le_bytes());
         let mut at = HEADER_LEN + layers.len() * LAYER_LEN;
         for (i, &(kind, flags, k, stride, c_in, c_out)) in layers.iter().enumerate() {
             let r = HEADER_LEN + i * LAYER_LEN;

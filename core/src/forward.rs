@@ -243,7 +243,13 @@ impl Arena {
                         }
                         let mut q = [0i8; fourier::N];
                         q.copy_from_slice(&vector[..fourier::N]);
-                        let z = fourier::classifier_input(&q, l.scale_out, l.zp_out, model.fourier_weight);
+                        let z = fourier::classifier_input(
+                            &q,
+                            l.scale_out,
+                            l.zp_out,
+                            model.fourier_weight,
+                            model.classifier_input_scale,
+                        );
                         vector[..fourier::N].copy_from_slice(&z);
                         vector_zp = 0;
                     }

@@ -36,8 +36,8 @@ pub fn fourier_term(z: &[f32; N]) -> [f32; N] {
 }
 
 /// Steps 1-6: from the projection head's int8 output (`scale`, `zero_point`)
-/// to the classifier's int8 input at scale 1/127.
-pub fn classifier_input(q: &[i8; N], scale: f32, zero_point: i32, fourier_weight: f32) -> [i8; N] {
+/// to the classifier's int8 input at scale `out_scale`.
+pub fn classifier_input(q: &[i8; N], scale: f32, zero_point: i32, fourier_weight: f32, out_scale: f32) -> [i8; N] {
     let mut z = [0.0f32; N];
     for (v, &q) in z.iter_mut().zip(q) {
         *v = (q as i32 - zero_point) as f32 * scale;
@@ -51,7 +51,7 @@ pub fn classifier_input(q: &[i8; N], scale: f32, zero_point: i32, fourier_weight
     normalize(&mut u);
     let mut out = [0i8; N];
     for (o, &v) in out.iter_mut().zip(&u) {
-        *o = libm::roundf(v * 127.0).clamp(-127.0, 127.0) as i8;
+        *o = libm::roundf(v / out_scale).clamp(-127.0, 127.0) as i8;
     }
     out
 }
@@ -92,15 +92,15 @@ mod tests {
     }
 
     #[test]
-    fn the_classifier_input_is_unit_length_at_scale_one_over_127() {
+    fn the_classifier_input_is_unit_length_at_its_scale() {
         let mut q = [0i8; N];
         for (i, v) in q.iter_mut().enumerate() {
             *v = ((i * 37) % 255) as i32 as i8;
         }
-        let out = classifier_input(&q, 0.02, 3, 0.5);
+        let out = classifier_input(&q, 0.02, 3, 0.5, 1.0 / 127.0);
         let len = libm::sqrtf(out.iter().map(|&v| (v as f32 / 127.0).powi(2)).sum::<f32>());
         assert!((len - 1.0).abs() < 0.02, "{len}");
         // All-zero projection: no division by zero, all zeros out.
-        assert_eq!(classifier_input(&[3; N], 0.02, 3, 0.5), [0; N]);
+        assert_eq!(classifier_input(&[3; N], 0.02, 3, 0.5, 1.0 / 127.0), [0; N]);
     }
 }

@@ -74,7 +74,7 @@ fn random_blob(view: u32, seed: u64, dir: &std::path::Path) -> (FloatNet, QuantN
     simulate_to_dir(&cfg, dir, &ProgressBar::hidden()).unwrap();
     let set = dataset::load(dir, &LoadOptions { size: view, ..LoadOptions::default() }).unwrap();
     let net = FloatNet::fold(&model, 0.5);
-    let (q, bytes) = quantize::export(&net, &set, 8, &[]).unwrap();
+    let (q, bytes) = quantize::export(&net, &set, 8, 1.0, &[]).unwrap();
     (net, q, bytes, set)
 }
 
@@ -144,7 +144,8 @@ fn the_fourier_stage_agrees_with_the_reference() {
             *v = ((i as u32 * 2654435761u32).wrapping_add(seed * 97) >> 24) as u8 as i8;
         }
         let zp = (seed % 11) as i32 - 5;
-        let core = handcount_core::fourier::classifier_input(&q, 0.013, zp, 0.5);
-        assert_eq!(core.to_vec(), reference::classifier_input(&q, 0.013, zp, 0.5), "seed {seed}");
+        let out = [1.0 / 127.0, 0.003, 0.0011][seed as usize % 3];
+        let core = handcount_core::fourier::classifier_input(&q, 0.013, zp, 0.5, out);
+        assert_eq!(core.to_vec(), reference::classifier_input(&q, 0.013, zp, 0.5, out), "seed {seed}");
     }
 }

@@ -68,8 +68,10 @@
 //!    (the f32 nearest to it, `11.313708`).
 //! 5. `u[i] = z[i] + w1 * F[i]`, then `z' = u / max(sqrt(sum u[i]^2), 1e-12)`
 //!    as in step 2.
-//! 6. `q'[i] = clamp(round(z'[i] * 127), -127, 127)`, rounding half away from
-//!    zero: the classifier input, scale `1/127`, zero point 0.
+//! 6. `q'[i] = clamp(round(z'[i] / s'), -127, 127)`, rounding half away from
+//!    zero: the classifier input at scale `s'` (the blob header's classifier
+//!    input scale, from calibration; the components of a unit vector of 128
+//!    are small, so `1/127` would leave them a dozen levels), zero point 0.
 //!
 //! # Logits
 //! The last dense layer's accumulators are rescaled with its multipliers to

@@ -23,6 +23,10 @@ pub struct Args {
     /// Calibration captures, spread evenly over the dataset.
     #[arg(long, default_value_t = 256)]
     captures: usize,
+    /// Each activation range is this quantile of the per-capture extremes
+    /// (1 = the widest seen).
+    #[arg(long, default_value_t = 1.0)]
+    quantile: f64,
     /// Where to write the blob.
     #[arg(long)]
     out: PathBuf,
@@ -43,7 +47,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     };
     let net = FloatNet::fold(&model, config.fourier_weight);
     let t = std::time::Instant::now();
-    let (_, bytes) = export(&net, &set, a.captures, &exclude).map_err(anyhow::Error::msg)?;
+    let (_, bytes) = export(&net, &set, a.captures, a.quantile, &exclude).map_err(anyhow::Error::msg)?;
     parse(&bytes).map_err(anyhow::Error::msg)?;
     std::fs::write(&a.out, &bytes).with_context(|| format!("writing {}", a.out.display()))?;
     println!(

@@ -30,6 +30,7 @@ pub fn to_blob(net: &QuantNet) -> Result<Vec<u8>, String> {
     b[16..20].copy_from_slice(&net.fourier_weight.to_le_bytes());
     b[20..24].copy_from_slice(&net.input_scale.to_le_bytes());
     b[24] = net.input_zero_point as i8 as u8;
+    b[28..32].copy_from_slice(&net.classifier_input_scale.to_le_bytes());
     for (i, l) in net.layers.iter().enumerate() {
         let r = HEADER_LEN + i * LAYER_LEN;
         b[r] = match l.kind {
@@ -150,6 +151,7 @@ pub fn from_blob(b: &[u8]) -> Result<QuantNet, String> {
         fourier_weight: f32::from_bits(u32_at(b, 16)?),
         input_scale: f32::from_bits(u32_at(b, 20)?),
         input_zero_point: b[24] as i8 as i32,
+        classifier_input_scale: f32::from_bits(u32_at(b, 28)?),
         layers,
     })
 }

@@ -46,6 +46,8 @@ pub struct QuantNet {
     pub fourier_weight: f32,
     pub input_scale: f32,
     pub input_zero_point: i32,
+    /// Scale of `z'`, the classifier's int8 input.
+    pub classifier_input_scale: f32,
     pub layers: Vec<QuantLayer>,
 }
 
@@ -97,9 +99,6 @@ impl Range {
     fn of(values: &[f32]) -> Range {
         values.iter().fold(Range { lo: 0.0, hi: 0.0 }, |r, &v| Range { lo: r.lo.min(v), hi: r.hi.max(v) })
     }
-    fn merge(self, o: Range) -> Range {
-        Range { lo: self.lo.min(o.lo), hi: self.hi.max(o.hi) }
-    }
     /// Scale and zero point covering the range (which always holds 0).
     fn params(self) -> (f32, i32) {
         let span = (self.hi - self.lo).max(1e-6);
@@ -117,6 +116,7 @@ struct Ranges {
     pooled: Range,
     head1: Range,
     projection: Range,
+    z_prime: Range,
     fc1: Range,
     logits: Range,
 }
@@ -129,19 +129,33 @@ impl Ranges {
             pooled: Range::of(&t.pooled),
             head1: Range::of(&t.head1),
             projection: Range::of(&t.projection),
+            z_prime: Range::of(&t.z_prime),
             fc1: Range::of(&t.fc1),
             logits: Range::of(&t.logits),
         }
     }
-    fn merge(self, o: &Ranges) -> Ranges {
+    /// Per field, the `q` quantile of the per-capture lows (from below) and highs.
+    fn quantile(all: &[Ranges], q: f64) -> Ranges {
+        let pick = |f: &dyn Fn(&Ranges) -> Range| -> Range {
+            let mut lo: Vec<f32> = all.iter().map(|r| f(r).lo).collect();
+            let mut hi: Vec<f32> = all.iter().map(|r| f(r).hi).collect();
+            lo.sort_by(|a, b| b.total_cmp(a));
+            hi.sort_by(|a, b| a.total_cmp(b));
+            let k = ((q.clamp(0.0, 1.0) * (all.len() - 1) as f64).round() as usize).min(all.len() - 1);
+            Range { lo: lo[k], hi: hi[k] }
+        };
+        let blocks = (0..all[0].blocks.len())
+            .map(|b| (pick(&|r: &Ranges| r.blocks[b].0), pick(&|r: &Ranges| r.blocks[b].1)))
+            .collect();
         Ranges {
-            stem: self.stem.merge(o.stem),
-            blocks: self.blocks.iter().zip(&o.blocks).map(|(a, b)| (a.0.merge(b.0), a.1.merge(b.1))).collect(),
-            pooled: self.pooled.merge(o.pooled),
-            head1: self.head1.merge(o.head1),
-            projection: self.projection.merge(o.projection),
-            fc1: self.fc1.merge(o.fc1),
-            logits: self.logits.merge(o.logits),
+            stem: pick(&|r| r.stem),
+            blocks,
+            pooled: pick(&|r| r.pooled),
+            head1: pick(&|r| r.head1),
+            projection: pick(&|r| r.projection),
+            z_prime: pick(&|r| r.z_prime),
+            fc1: pick(&|r| r.fc1),
+            logits: pick(&|r| r.logits),
         }
     }
 }
@@ -218,16 +232,23 @@ fn dense_layer(d: &FloatDense, input: (f32, i32), output: (f32, i32), relu: bool
 impl QuantNet {
     /// Calibrate on `calibration` (each four RGB8 views of side `view_side`)
     /// and quantize.
-    pub fn quantize(net: &FloatNet, calibration: &[[Vec<u8>; 4]], view_side: usize) -> Result<QuantNet, String> {
+    ///
+    /// Each tensor's range is the `quantile` (0..=1) of the per-capture
+    /// extremes: 1 takes the widest range seen, a little less ignores the
+    /// rare capture whose outlier would cost every other one resolution.
+    pub fn quantize(
+        net: &FloatNet,
+        calibration: &[[Vec<u8>; 4]],
+        view_side: usize,
+        quantile: f64,
+    ) -> Result<QuantNet, String> {
         if calibration.is_empty() {
             return Err("no calibration captures".into());
         }
         use rayon::prelude::*;
-        let ranges = calibration
-            .par_iter()
-            .map(|views| Ranges::of(&net.trace(&tiled_input(views, view_side))))
-            .reduce_with(|a, b| a.merge(&b))
-            .ok_or("no calibration captures")?;
+        let per_capture: Vec<Ranges> =
+            calibration.par_iter().map(|views| Ranges::of(&net.trace(&tiled_input(views, view_side)))).collect();
+        let ranges = Ranges::quantile(&per_capture, quantile);
 
         // The stem with the input's half-step offset folded into its bias.
         let mut stem = net.stem.clone();
@@ -297,7 +318,8 @@ impl QuantNet {
         let mut head2 = dense_layer(&net.head2, head1, projection, false)?;
         head2.projection = true;
         layers.push(head2);
-        let z_prime = (1.0 / 127.0, 0);
+        // z' is a unit vector: symmetric, zero point 0, scale from its largest component.
+        let z_prime = ((ranges.z_prime.lo.abs().max(ranges.z_prime.hi) / 127.0).clamp(1e-6, 1.0), 0);
         let fc1 = ranges.fc1.params();
         layers.push(dense_layer(&net.fc1, z_prime, fc1, true)?);
         let logit_max = ranges.logits.lo.abs().max(ranges.logits.hi).max(1e-3);
@@ -308,6 +330,7 @@ impl QuantNet {
             fourier_weight: net.fourier_weight,
             input_scale: INPUT_SCALE,
             input_zero_point: 0,
+            classifier_input_scale: z_prime.0,
             layers,
         })
     }

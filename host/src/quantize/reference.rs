@@ -68,7 +68,7 @@ fn dense_acc(x: &[i8], zp: i32, l: &QuantLayer) -> Vec<i64> {
 }
 
 /// Steps 1-6 of the contract's f32 stage.
-pub fn classifier_input(q: &[i8], scale: f32, zp: i32, w1: f32) -> Vec<i8> {
+pub fn classifier_input(q: &[i8], scale: f32, zp: i32, w1: f32, out_scale: f32) -> Vec<i8> {
     fn unit(v: &mut [f32]) {
         let mut ss = 0.0f32;
         for x in v.iter() {
@@ -96,7 +96,7 @@ pub fn classifier_input(q: &[i8], scale: f32, zp: i32, w1: f32) -> Vec<i8> {
     }
     let mut u: Vec<f32> = z.iter().zip(&f).map(|(z, f)| z + w1 * f).collect();
     unit(&mut u);
-    u.iter().map(|v| (v * 127.0).round().clamp(-127.0, 127.0) as i8).collect()
+    u.iter().map(|v| (v / out_scale).round().clamp(-127.0, 127.0) as i8).collect()
 }
 
 /// The tiled int8 input of four RGB8 views: `q = v - 128`.
@@ -158,7 +158,13 @@ pub fn forward(net: &QuantNet, views: &[Vec<u8>; 4]) -> Vec<i32> {
                 vector = acc.iter().zip(&l.requant).map(|(&a, &rq)| to_i8(a, rq, l.zp_out, l.relu)).collect();
                 vector_zp = l.zp_out;
                 if l.projection {
-                    vector = classifier_input(&vector, l.scale_out, l.zp_out, net.fourier_weight);
+                    vector = classifier_input(
+                        &vector,
+                        l.scale_out,
+                        l.zp_out,
+                        net.fourier_weight,
+                        net.classifier_input_scale,
+                    );
                     vector_zp = 0;
                 }
             }
