@@ -239,20 +239,29 @@ impl<'a> Model<'a> {
         for i in 0..layers {
             model.view(i).filter(Layer::values_valid).ok_or(BlobError::BadLayer(i as u8))?;
         }
+        // The chain: channels, sides and zero points must follow from layer to
+        // layer; after the pool only dense layers, flat vectors.
         let mut side = 2 * view_side;
         let mut channels = 3;
+        let mut zero_point = model.input_zero_point;
+        let mut flat = false;
         for i in 0..layers {
             let l = model.view(i).ok_or(BlobError::BadLayer(i as u8))?;
             let unsupported = BlobError::Unsupported(i as u8);
             // A shortcut reads the same input as the conv after it; the chain
             // continues from that conv.
-            if l.c_in != channels {
+            if l.c_in != channels || l.zp_in != zero_point || flat != (l.kind == LayerKind::Dense) {
                 return Err(unsupported);
             }
             match l.kind {
                 LayerKind::Conv => {
                     side = (side + 2 * (l.k / 2) - l.k) / l.stride + 1;
+                    // No output may be larger than the arena's largest slot.
+                    if side * side * l.c_out > crate::forward::WIDE_LEN {
+                        return Err(unsupported);
+                    }
                     channels = l.c_out;
+                    zero_point = l.zp_out;
                 }
                 LayerKind::Shortcut => {
                     // Then the block: conv1 on the same input, conv2 on conv1's
@@ -265,14 +274,14 @@ impl<'a> Model<'a> {
                     }
                 }
                 LayerKind::GlobalAveragePool => {
-                    side = 1;
+                    flat = true;
                     channels = l.c_out;
+                    zero_point = l.zp_out;
                 }
                 LayerKind::Dense => {
-                    if side != 1 {
-                        return Err(unsupported);
-                    }
                     channels = l.c_out;
+                    // The Fourier stage hands the next layer z' at zero point 0.
+                    zero_point = if l.projection { 0 } else { l.zp_out };
                 }
             }
         }
@@ -490,6 +499,7 @@ mod tests {
         check(&|b| b[layer(2, 3)] = 1, BlobError::Unsupported(1)); // shortcut stride != conv1 stride
         check(&|b| b[layer(5, 1)] = 0, BlobError::Unsupported(6)); // no projection layer
         check(&|b| b[layer(4, 1)] = 2, BlobError::BadLayer(4)); // a pool cannot be the projection
+        check(&|b| b[layer(2, 8)] = 3, BlobError::Unsupported(2)); // zero point does not follow
         check(
             &|b| {
                 let w = u32_at(b, layer(0, 16)) as usize;
