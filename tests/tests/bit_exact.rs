@@ -141,7 +141,7 @@ fn the_fourier_stage_agrees_with_the_reference() {
     let mut q = [0i8; 128];
     for seed in 0..200u32 {
         for (i, v) in q.iter_mut().enumerate() {
-            *v = ((i as u32 * 2654435761u32).wrapping_add(seed * 97) >> 24) as u8 as i8;
+            *v = ((i as u32).wrapping_mul(2_654_435_761).wrapping_add(seed * 97) >> 24) as u8 as i8;
         }
         let zp = (seed % 11) as i32 - 5;
         let out = [1.0 / 127.0, 0.003, 0.0011][seed as usize % 3];
