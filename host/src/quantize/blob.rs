@@ -9,7 +9,7 @@ const LAYER_LEN: usize = 32;
 pub const FORMAT_VERSION: u16 = 1;
 
 fn align4(v: &mut Vec<u8>) {
-    while v.len() % 4 != 0 {
+    while !v.len().is_multiple_of(4) {
         v.push(0);
     }
 }

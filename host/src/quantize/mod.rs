@@ -73,6 +73,9 @@ pub fn argmax(logits: &[i32]) -> u32 {
     best as u32
 }
 
+/// A capture whose logits differ: its index, the core's and the reference's.
+pub type Mismatch = (usize, Vec<i32>, Vec<i32>);
+
 /// Captures of `set` (indices `captures`) whose core logits differ from the
 /// reference's, with both; empty when the core is bit-exact on them.
 pub fn mismatches(
@@ -80,7 +83,7 @@ pub fn mismatches(
     model: &Model,
     set: &Dataset,
     captures: &[usize],
-) -> Result<Vec<(usize, Vec<i32>, Vec<i32>)>, String> {
+) -> Result<Vec<Mismatch>, String> {
     use rayon::prelude::*;
     let core = core_logits(model, set, captures)?;
     Ok(captures
