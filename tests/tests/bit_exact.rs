@@ -86,7 +86,8 @@ fn random_networks_run_bit_exact_in_the_core() {
         let model = quantize::parse(&bytes).unwrap();
         assert_eq!(blob::from_blob(&bytes).unwrap(), q, "the blob round-trips through the host reader");
         let idx: Vec<usize> = (0..set.len()).collect();
-        let bad = quantize::mismatches(&q, &model, &set, &idx).unwrap();
+        let core = quantize::core_logits(&model, &set, &idx).unwrap();
+        let bad = quantize::mismatches(&q, &set, &idx, &core);
         assert!(bad.is_empty(), "{view} px: {} of {} differ, first {:?}", bad.len(), idx.len(), bad.first());
     }
 }

@@ -35,7 +35,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         load(&a.data, &LoadOptions { size: model.view_side as u32, require_counts: false, ..LoadOptions::default() })?;
     let idx: Vec<usize> = (0..a.n.unwrap_or(set.len()).min(set.len())).collect();
     let t = std::time::Instant::now();
-    let bad = quantize::mismatches(&net, &model, &set, &idx).map_err(anyhow::Error::msg)?;
+    let core = quantize::core_logits(&model, &set, &idx).map_err(anyhow::Error::msg)?;
+    let bad = quantize::mismatches(&net, &set, &idx, &core);
     println!(
         "core vs reference: {} of {} captures bit-exact ({:.1} s)",
         idx.len() - bad.len(),
@@ -62,7 +63,6 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let device = Backend::Flex.device();
         let fmodel = load_model(float, config.max_count + 1, &device)?;
         let fpred = predict(&fmodel, &set, &idx, &config, &device);
-        let core = quantize::core_logits(&model, &set, &idx).map_err(anyhow::Error::msg)?;
         let agree = core.iter().zip(&fpred).filter(|(l, p)| quantize::argmax(l) == **p).count();
         println!(
             "int8 count = float count on {agree} of {} captures ({:.2} %)",

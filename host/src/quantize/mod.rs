@@ -76,22 +76,17 @@ pub fn argmax(logits: &[i32]) -> u32 {
 /// A capture whose logits differ: its index, the core's and the reference's.
 pub type Mismatch = (usize, Vec<i32>, Vec<i32>);
 
-/// Captures of `set` (indices `captures`) whose core logits differ from the
-/// reference's, with both; empty when the core is bit-exact on them.
-pub fn mismatches(
-    net: &int8::QuantNet,
-    model: &Model,
-    set: &Dataset,
-    captures: &[usize],
-) -> Result<Vec<Mismatch>, String> {
+/// Captures of `set` (indices `captures`) whose `core` logits (one row per
+/// capture, from [`core_logits`]) differ from the reference's, with both;
+/// empty when the core is bit-exact on them.
+pub fn mismatches(net: &int8::QuantNet, set: &Dataset, captures: &[usize], core: &[Vec<i32>]) -> Vec<Mismatch> {
     use rayon::prelude::*;
-    let core = core_logits(model, set, captures)?;
-    Ok(captures
+    captures
         .par_iter()
         .zip(core)
         .filter_map(|(&i, c)| {
             let r = reference::forward(net, &set.pixels[i]);
-            (r != c).then_some((i, c, r))
+            (r != *c).then(|| (i, c.clone(), r))
         })
-        .collect())
+        .collect()
 }
