@@ -54,7 +54,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             let truth: Vec<u32> = set.rows.iter().map(|r| r.count.unwrap_or(0)).collect();
             let m = metrics(&truth, &pred, model.classes);
             let confusion_path = a.out.join(format!("{}-confusion.png", shape.name()));
-            m.confusion_image(&format!("{} int8 model on {} simulated grasps", shape.name(), set.len()))
+            m.confusion_image(&format!("{} int8, {} grasps", shape.name(), set.len()))
                 .save(&confusion_path)
                 .with_context(|| format!("writing {}", confusion_path.display()))?;
             let pct = |x: f64| format!("{:.1} %", 100.0 * x);
