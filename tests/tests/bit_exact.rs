@@ -87,7 +87,7 @@ fn random_networks_run_bit_exact_in_the_core() {
         assert_eq!(blob::from_blob(&bytes).unwrap(), q, "the blob round-trips through the host reader");
         let idx: Vec<usize> = (0..set.len()).collect();
         let core = quantize::core_logits(&model, &set, &idx).unwrap();
-        let bad = quantize::mismatches(&q, &set, &idx, &core);
+        let bad = quantize::mismatches(&idx, &core, &quantize::reference_logits(&q, &set, &idx));
         assert!(bad.is_empty(), "{view} px: {} of {} differ, first {:?}", bad.len(), idx.len(), bad.first());
     }
 }

@@ -1,6 +1,5 @@
 use anyhow::Context;
 use handcount::dataset::{LoadOptions, load, simulate_to_dir};
-use handcount::eval::metrics;
 use handcount::preview::{SheetOptions, contact_sheet};
 use handcount::quantize;
 use handcount::sim::{CountSpec, ObjectShape, SimConfig};
@@ -48,11 +47,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             let bytes = std::fs::read(&model_path).with_context(|| format!("reading {}", model_path.display()))?;
             let model = quantize::parse(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", model_path.display()))?;
             let set = load(&dir, &LoadOptions { size: model.view_side as u32, ..LoadOptions::default() })?;
-            let idx: Vec<usize> = (0..set.len()).collect();
-            let logits = quantize::core_logits(&model, &set, &idx).map_err(anyhow::Error::msg)?;
-            let pred: Vec<u32> = logits.iter().map(|l| quantize::argmax(l)).collect();
-            let truth: Vec<u32> = set.rows.iter().map(|r| r.count.unwrap_or(0)).collect();
-            let m = metrics(&truth, &pred, model.classes);
+            let m = quantize::core_metrics(&model, &set).map_err(anyhow::Error::msg)?;
             let confusion_path = a.out.join(format!("{}-confusion.png", shape.name()));
             m.confusion_image(&format!("{} int8, {} grasps", shape.name(), set.len()))
                 .save(&confusion_path)

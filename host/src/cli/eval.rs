@@ -29,22 +29,18 @@ pub struct Args {
 }
 
 /// Score an int8 blob with the core.
-fn run_blob(a: &Args) -> anyhow::Result<(handcount::eval::Metrics, usize)> {
+fn run_blob(a: &Args) -> anyhow::Result<handcount::eval::Metrics> {
     anyhow::ensure!(!a.held_out, "--held-out needs a float model (its train.json lists the split)");
     let bytes = std::fs::read(&a.model).with_context(|| format!("reading {}", a.model.display()))?;
     let model = quantize::parse(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", a.model.display()))?;
     let set =
         load(&a.data, &LoadOptions { size: model.view_side as u32, require_counts: true, ..LoadOptions::default() })?;
-    let idx: Vec<usize> = (0..set.len()).collect();
-    let logits = quantize::core_logits(&model, &set, &idx).map_err(anyhow::Error::msg)?;
-    let pred: Vec<u32> = logits.iter().map(|l| quantize::argmax(l)).collect();
-    let truth: Vec<u32> = set.rows.iter().map(|r| r.count.unwrap_or(0)).collect();
-    Ok((metrics(&truth, &pred, model.classes), set.len()))
+    quantize::core_metrics(&model, &set).map_err(anyhow::Error::msg)
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     if a.model.extension().is_some_and(|e| e == "hcm") {
-        let (m, _) = run_blob(&a)?;
+        let m = run_blob(&a)?;
         return report(&a, &m);
     }
     let (config, held_out) = trained_run(&a.model)?;

@@ -36,7 +36,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let idx: Vec<usize> = (0..a.n.unwrap_or(set.len()).min(set.len())).collect();
     let t = std::time::Instant::now();
     let core = quantize::core_logits(&model, &set, &idx).map_err(anyhow::Error::msg)?;
-    let bad = quantize::mismatches(&net, &set, &idx, &core);
+    let reference = quantize::reference_logits(&net, &set, &idx);
+    let bad = quantize::mismatches(&idx, &core, &reference);
     println!(
         "core vs reference: {} of {} captures bit-exact ({:.1} s)",
         idx.len() - bad.len(),
@@ -47,12 +48,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         println!("first mismatch: capture {}: core {core:?}, reference {reference:?}", set.rows[*i].capture);
     }
     if let Some(path) = &a.write_logits {
-        let golden: serde_json::Map<String, serde_json::Value> = idx
-            .iter()
-            .map(|&i| {
-                (set.rows[i].capture.clone(), serde_json::json!(quantize::reference::forward(&net, &set.pixels[i])))
-            })
-            .collect();
+        let golden: serde_json::Map<String, serde_json::Value> =
+            idx.iter().zip(&reference).map(|(&i, r)| (set.rows[i].capture.clone(), serde_json::json!(r))).collect();
         let json = serde_json::json!({ "model": a.model, "logits": golden });
         std::fs::write(path, serde_json::to_string_pretty(&json)?)
             .with_context(|| format!("writing {}", path.display()))?;

@@ -76,17 +76,28 @@ pub fn argmax(logits: &[i32]) -> u32 {
 /// A capture whose logits differ: its index, the core's and the reference's.
 pub type Mismatch = (usize, Vec<i32>, Vec<i32>);
 
-/// Captures of `set` (indices `captures`) whose `core` logits (one row per
-/// capture, from [`core_logits`]) differ from the reference's, with both;
-/// empty when the core is bit-exact on them.
-pub fn mismatches(net: &int8::QuantNet, set: &Dataset, captures: &[usize], core: &[Vec<i32>]) -> Vec<Mismatch> {
+/// The reference's logits for each capture of `set` listed in `captures`.
+pub fn reference_logits(net: &int8::QuantNet, set: &Dataset, captures: &[usize]) -> Vec<Vec<i32>> {
     use rayon::prelude::*;
+    captures.par_iter().map(|&i| reference::forward(net, &set.pixels[i])).collect()
+}
+
+/// The captures (from `captures`) whose `core` and `reference` logits (one row
+/// per capture each) differ, with both; empty when the core is bit-exact.
+pub fn mismatches(captures: &[usize], core: &[Vec<i32>], reference: &[Vec<i32>]) -> Vec<Mismatch> {
     captures
-        .par_iter()
-        .zip(core)
-        .filter_map(|(&i, c)| {
-            let r = reference::forward(net, &set.pixels[i]);
-            (r != *c).then(|| (i, c.clone(), r))
-        })
+        .iter()
+        .zip(core.iter().zip(reference))
+        .filter(|(_, (c, r))| c != r)
+        .map(|(&i, (c, r))| (i, c.clone(), r.clone()))
         .collect()
+}
+
+/// The core's counts (largest logit) on `set` and their metrics against the
+/// labels (`set` loaded with counts required).
+pub fn core_metrics(model: &Model, set: &Dataset) -> Result<crate::eval::Metrics, String> {
+    let idx: Vec<usize> = (0..set.len()).collect();
+    let pred: Vec<u32> = core_logits(model, set, &idx)?.iter().map(|l| argmax(l)).collect();
+    let truth: Vec<u32> = set.rows.iter().map(|r| r.count.unwrap_or(0)).collect();
+    Ok(crate::eval::metrics(&truth, &pred, model.classes))
 }
