@@ -66,6 +66,28 @@ pub struct Logits {
     pub scale: f32,
 }
 
+/// Which convolution kernels an inference runs. Both give the same logits,
+/// bit for bit (tested); the choice only changes speed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Kernels {
+    /// Plain Rust, any target.
+    Portable,
+    /// AVX-512 VNNI ([`kernels::avx512`]), x86_64 CPUs that have it.
+    #[cfg(target_arch = "x86_64")]
+    Avx512Vnni,
+}
+
+impl Kernels {
+    /// The fastest kernels this CPU runs.
+    pub fn best() -> Kernels {
+        #[cfg(target_arch = "x86_64")]
+        if kernels::avx512::available() {
+            return Kernels::Avx512Vnni;
+        }
+        Kernels::Portable
+    }
+}
+
 /// Region of the arena: offset and length.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 struct Slot {
@@ -142,11 +164,40 @@ impl Arena {
         self.views_in.iter().all(|&v| v)
     }
 
-    /// Run the model on the views put in.
+    /// Run the model on the views put in, with the fastest kernels this CPU
+    /// runs. The layers overwrite the input, so the views count as used: put
+    /// in four again before the next inference.
     pub fn infer(&mut self, model: &Model) -> Result<Logits, InferenceError> {
+        self.infer_with(model, Kernels::best())
+    }
+
+    /// [`Arena::infer`] with the given kernels.
+    pub fn infer_with(&mut self, model: &Model, kernels: Kernels) -> Result<Logits, InferenceError> {
         if !self.complete() {
             return Err(InferenceError::MissingViews);
         }
+        self.views_in = [false; 4];
+        // The SIMD kernels keep tensors in u8 form (see `kernels::avx512`).
+        let u8_form = match kernels {
+            Kernels::Portable => false,
+            #[cfg(target_arch = "x86_64")]
+            Kernels::Avx512Vnni => {
+                if !kernels::avx512::available() {
+                    return Err(InferenceError::Kernel(0, KernelError::Unsupported));
+                }
+                let side = 2 * model.view_side;
+                let input = self.bytes.get_mut(..side * side * 3).ok_or(InferenceError::FrameSize)?;
+                kernels::avx512::to_u8_form(input);
+                true
+            }
+        };
+        let conv2d = |x: &Tensor, c: &Conv, s: Option<&Shortcut>, zp: i32, relu: bool, out: &mut [i8]| {
+            #[cfg(target_arch = "x86_64")]
+            if u8_form {
+                return kernels::avx512::conv2d(x, c, s, zp, relu, out);
+            }
+            kernels::conv2d(x, c, s, zp, relu, out)
+        };
         let mut cur = INPUT;
         let (mut side, mut channels, mut zp) = (2 * model.view_side, 3usize, model.input_zero_point);
         // The block input a pending shortcut reads, with its side and zero point.
@@ -201,9 +252,9 @@ impl Arena {
                                 },
                                 to_main: &rq_sc,
                             };
-                            kernels::conv2d(&x, &conv, Some(&shortcut), l.zp_out, l.relu, dst)
+                            conv2d(&x, &conv, Some(&shortcut), l.zp_out, l.relu, dst)
                         }
-                        None => kernels::conv2d(&x, &conv, None, l.zp_out, l.relu, dst),
+                        None => conv2d(&x, &conv, None, l.zp_out, l.relu, dst),
                     };
                     result.map_err(|e| InferenceError::Kernel(tag, e))?;
                     if fused.is_some() {
@@ -212,6 +263,11 @@ impl Arena {
                     (cur, side, channels, zp) = (out, out_side, l.c_out, l.zp_out);
                 }
                 LayerKind::GlobalAveragePool => {
+                    if u8_form {
+                        let t = self.bytes.get_mut(cur.at..cur.at + cur.len).ok_or(InferenceError::Unsupported(tag))?;
+                        #[cfg(target_arch = "x86_64")]
+                        kernels::avx512::to_u8_form(t);
+                    }
                     let src = self.bytes.get(cur.at..cur.at + cur.len).ok_or(InferenceError::Unsupported(tag))?;
                     let x = Tensor { data: src, h: side, w: side, c: channels, zero_point: zp };
                     kernels::global_average_pool(&x, &rq, l.zp_out, &mut vector)
@@ -286,6 +342,25 @@ mod tests {
         }
         assert_eq!(again.infer(&model).unwrap(), a);
         assert_eq!(arena.put_view(&model, View::Back, &[0; 10]), Err(InferenceError::FrameSize));
+    }
+
+    #[test]
+    fn every_kernel_set_gives_the_same_logits_and_an_inference_uses_up_the_views() {
+        let blob = emit(&NET, 16, 3);
+        let model = Model::parse(&blob, MAX_VIEW_SIDE, MAX_CLASSES).unwrap();
+        let mut arena = Arena::new();
+        let mut run = |kernels: Kernels, seed: u8| {
+            for v in View::ALL {
+                arena.put_view(&model, v, &frame(seed.wrapping_add(v.index() as u8))).unwrap();
+            }
+            let logits = arena.infer_with(&model, kernels);
+            assert_eq!(arena.infer_with(&model, kernels), Err(InferenceError::MissingViews));
+            logits
+        };
+        for seed in [0, 77, 200] {
+            let portable = run(Kernels::Portable, seed).unwrap();
+            assert_eq!(run(Kernels::best(), seed).unwrap(), portable);
+        }
     }
 
     #[test]

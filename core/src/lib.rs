@@ -10,7 +10,9 @@
 //! quantization issue: the host's exporter and reference kernels, and the
 //! bit-exactness checks against them.
 #![no_std]
-#![forbid(unsafe_code)]
+// Unsafe code only in `kernels::avx512` (SIMD intrinsics), each block with its
+// SAFETY argument; everything else is safe Rust.
+#![deny(unsafe_code)]
 
 pub mod blob;
 pub mod decide;

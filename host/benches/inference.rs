@@ -1,6 +1,7 @@
 //! One four-view inference: the no_std int8 core (views put in, layers run,
-//! logits) beside the same network in f32 with Burn (flex, batch 1), on the
-//! shipped sphere model and a golden capture, in one run.
+//! logits) with its portable kernels and, where the CPU has them, its AVX-512
+//! VNNI kernels, beside the same network in f32 with Burn (flex, batch 1), on
+//! the shipped sphere model and a golden capture, in one run.
 //!
 //!     RAYON_NUM_THREADS=1 cargo bench -p handcount --bench inference
 //!
@@ -11,7 +12,7 @@ use criterion::{Criterion, criterion_group, criterion_main};
 use handcount::dataset::{self, LoadOptions};
 use handcount::train::{Backend, data, load_model, trained_run};
 use handcount_core::View;
-use handcount_core::forward::Arena;
+use handcount_core::forward::{Arena, Kernels};
 use std::hint::black_box;
 use std::path::PathBuf;
 
@@ -25,15 +26,21 @@ fn inference(c: &mut Criterion) {
 
     let mut group = c.benchmark_group("one_capture_64px");
     group.sample_size(30);
-    group.bench_function("core_int8", |b| {
-        b.iter(|| {
-            arena.clear();
-            for v in View::ALL {
-                arena.put_view(&model, v, &views[v.index()]).unwrap();
-            }
-            black_box(arena.infer(&model).unwrap())
-        })
-    });
+    let mut kernels = vec![("core_int8_portable", Kernels::Portable)];
+    if Kernels::best() != Kernels::Portable {
+        kernels.push(("core_int8_avx512_vnni", Kernels::best()));
+    }
+    for (name, k) in kernels {
+        group.bench_function(name, |b| {
+            b.iter(|| {
+                arena.clear();
+                for v in View::ALL {
+                    arena.put_view(&model, v, &views[v.index()]).unwrap();
+                }
+                black_box(arena.infer_with(&model, k).unwrap())
+            })
+        });
+    }
 
     let float_path = root.join("models/sphere/model.bpk");
     let (config, _) = trained_run(&float_path).expect("train.json");

@@ -27,9 +27,20 @@ pub struct Args {
     /// (1 = the widest seen).
     #[arg(long, default_value_t = 1.0)]
     quantile: f64,
+    /// How each activation range is narrowed inside that: `least-squares`
+    /// picks the range with the least mean square quantization error on the
+    /// calibration values (clipping the rare tail), `none` keeps it.
+    #[arg(long, value_enum, default_value_t = Clip::LeastSquares)]
+    clip: Clip,
     /// Where to write the blob.
     #[arg(long)]
     out: PathBuf,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Clip {
+    LeastSquares,
+    None,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
@@ -47,7 +58,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     };
     let net = FloatNet::fold(&model, config.fourier_weight);
     let t = std::time::Instant::now();
-    let (_, bytes) = export(&net, &set, a.captures, a.quantile, &exclude).map_err(anyhow::Error::msg)?;
+    let (_, bytes) = export(&net, &set, a.captures, a.quantile, a.clip == Clip::LeastSquares, &exclude)
+        .map_err(anyhow::Error::msg)?;
     parse(&bytes).map_err(anyhow::Error::msg)?;
     std::fs::write(&a.out, &bytes).with_context(|| format!("writing {}", a.out.display()))?;
     println!(

@@ -225,6 +225,25 @@ pub struct Trace {
     pub logits: Vec<f32>,
 }
 
+impl Trace {
+    /// Every layer's output with its name, in the order of
+    /// [`super::reference::trace`].
+    pub fn layers(&self) -> Vec<(String, &[f32])> {
+        let mut v: Vec<(String, &[f32])> = vec![("stem".into(), &self.stem)];
+        for (i, (a, out)) in self.blocks.iter().enumerate() {
+            v.push((format!("block{}.conv1", i + 1), a));
+            v.push((format!("block{}.out", i + 1), out));
+        }
+        v.push(("pool".into(), &self.pooled));
+        v.push(("head1".into(), &self.head1));
+        v.push(("projection".into(), &self.projection));
+        v.push(("z'".into(), &self.z_prime));
+        v.push(("fc1".into(), &self.fc1));
+        v.push(("logits".into(), &self.logits));
+        v
+    }
+}
+
 /// The network input from four RGB8 views tiled 2x2, normalised as training
 /// does: `(v / 255 - MEAN) / STD`.
 pub fn tiled_input(views: &[Vec<u8>; 4], view_side: usize) -> Map {
@@ -253,7 +272,16 @@ impl FloatNet {
         let mut y = self.stem.forward(x);
         relu(&mut y.data);
         t.stem = y.data.clone();
-        for b in &self.blocks {
+        self.blocks_from(0, y, &mut t);
+        t
+    }
+
+    /// The rest of [`FloatNet::trace`] from the input `y` of block `first`
+    /// (the stem's output for 0) on, e.g. to see what one layer's int8
+    /// output costs when everything after it is float.
+    pub fn blocks_from(&self, first: usize, mut y: Map, t: &mut Trace) {
+        t.blocks.truncate(first);
+        for b in &self.blocks[first.min(self.blocks.len())..] {
             let mut a = b.conv1.forward(&y);
             relu(&mut a.data);
             let mut out = b.conv2.forward(&a);
@@ -273,6 +301,11 @@ impl FloatNet {
             }
         }
         pooled.iter_mut().for_each(|p| *p /= positions);
+        self.head(pooled, t);
+    }
+
+    /// The vector part of [`FloatNet::trace`], from the pooled features on.
+    pub fn head(&self, pooled: Vec<f32>, t: &mut Trace) {
         t.pooled = pooled;
         let mut h = self.head1.forward(&t.pooled);
         relu(&mut h);
@@ -284,12 +317,16 @@ impl FloatNet {
         let mut u: Vec<f32> = z.iter().zip(&f).map(|(z, f)| z + self.fourier_weight * f).collect();
         normalize(&mut u);
         debug_assert_eq!(u.len(), PROJECTION);
-        t.z_prime = u;
+        self.classify(u, t);
+    }
+
+    /// The classifier part of [`FloatNet::trace`], from z' on.
+    pub fn classify(&self, z_prime: Vec<f32>, t: &mut Trace) {
+        t.z_prime = z_prime;
         let mut h = self.fc1.forward(&t.z_prime);
         relu(&mut h);
         t.fc1 = h;
         t.logits = self.fc2.forward(&t.fc1);
-        t
     }
 }
 

@@ -108,6 +108,44 @@ impl Range {
     }
 }
 
+impl Range {
+    /// The range inside `self` whose quantization error (rounding inside,
+    /// clipping outside) over `values` has the least mean square: both ends
+    /// scaled by one factor in 0.3..=1, searched on a histogram. A ReLU
+    /// tensor's long tail otherwise spends most of its 256 steps on values
+    /// that hardly occur.
+    fn least_squares(self, values: &mut dyn Iterator<Item = f32>) -> Range {
+        const BINS: usize = 4096;
+        let span = (self.hi - self.lo).max(1e-12);
+        let mut hist = vec![0u64; BINS];
+        for v in values {
+            let b = ((v - self.lo) / span * BINS as f32).floor().clamp(0.0, (BINS - 1) as f32) as usize;
+            hist[b] += 1;
+        }
+        let centre = |b: usize| self.lo + (b as f32 + 0.5) / BINS as f32 * span;
+        let error = |r: Range| -> f64 {
+            let (scale, zp) = r.params();
+            hist.iter()
+                .enumerate()
+                .filter(|(_, n)| **n > 0)
+                .map(|(b, &n)| {
+                    let v = centre(b);
+                    let q = ((v / scale).round() + zp as f32).clamp(-128.0, 127.0);
+                    let back = (q - zp as f32) * scale;
+                    n as f64 * ((back - v) as f64).powi(2)
+                })
+                .sum()
+        };
+        (30..=100)
+            .map(|k| {
+                let f = k as f32 / 100.0;
+                Range { lo: self.lo * f, hi: self.hi * f }
+            })
+            .min_by(|a, b| error(*a).total_cmp(&error(*b)))
+            .unwrap_or(self)
+    }
+}
+
 /// Ranges of every tensor, in [`Trace`] order.
 #[derive(Clone, Debug)]
 struct Ranges {
@@ -160,6 +198,85 @@ impl Ranges {
     }
 }
 
+/// Mean of every channel of every tensor over the calibration captures, in
+/// [`Trace`] order (for bias correction).
+#[derive(Clone, Debug, Default)]
+struct Means {
+    input: Vec<f64>,
+    stem: Vec<f64>,
+    blocks: Vec<(Vec<f64>, Vec<f64>)>,
+    pooled: Vec<f64>,
+    head1: Vec<f64>,
+    z_prime: Vec<f64>,
+    fc1: Vec<f64>,
+}
+
+/// Per-channel sums of a channels-innermost tensor and its pixel count.
+fn channel_sums(v: &[f32], c: usize) -> (Vec<f64>, f64) {
+    let mut s = vec![0.0f64; c];
+    for px in v.chunks_exact(c) {
+        for (a, &b) in s.iter_mut().zip(px) {
+            *a += b as f64;
+        }
+    }
+    (s, (v.len() / c) as f64)
+}
+
+impl Means {
+    fn of(net: &FloatNet, inputs: &[Vec<f32>], traces: &[Trace]) -> Means {
+        let mean = |tensors: &mut dyn Iterator<Item = &[f32]>, c: usize| -> Vec<f64> {
+            let (mut sum, mut n) = (vec![0.0f64; c], 0.0);
+            for t in tensors {
+                let (s, k) = channel_sums(t, c);
+                sum.iter_mut().zip(&s).for_each(|(a, b)| *a += b);
+                n += k;
+            }
+            sum.iter().map(|s| s / n.max(1.0)).collect()
+        };
+        let blocks = net
+            .blocks
+            .iter()
+            .enumerate()
+            .map(|(b, fb)| {
+                (
+                    mean(&mut traces.iter().map(|t| t.blocks[b].0.as_slice()), fb.conv1.c_out),
+                    mean(&mut traces.iter().map(|t| t.blocks[b].1.as_slice()), fb.conv2.c_out),
+                )
+            })
+            .collect();
+        Means {
+            input: mean(&mut inputs.iter().map(Vec::as_slice), net.stem.c_in),
+            stem: mean(&mut traces.iter().map(|t| t.stem.as_slice()), net.stem.c_out),
+            blocks,
+            pooled: mean(&mut traces.iter().map(|t| t.pooled.as_slice()), net.head1.c_in),
+            head1: mean(&mut traces.iter().map(|t| t.head1.as_slice()), net.head2.c_in),
+            z_prime: mean(&mut traces.iter().map(|t| t.z_prime.as_slice()), net.fc1.c_in),
+            fc1: mean(&mut traces.iter().map(|t| t.fc1.as_slice()), net.fc2.c_in),
+        }
+    }
+}
+
+/// Bias correction (Nagel et al. 2019, "Data-free quantization"): rounding
+/// the weights moves each output channel's mean by `sum (w_q - w) * E[x]`;
+/// taking that off the bias removes the systematic part of the weight error.
+/// `x_mean` is the layer input's per-channel mean (taps cycle through
+/// channels, channels innermost). The zero padding at borders is ignored.
+fn corrected_bias(w: &[f32], b: &[f32], scales: &[f32], q: &[i8], x_mean: &[f64]) -> Vec<f32> {
+    let per = w.len() / b.len();
+    b.iter()
+        .enumerate()
+        .map(|(co, &bias)| {
+            let shift: f64 = (0..per)
+                .map(|t| {
+                    let i = co * per + t;
+                    (q[i] as f64 * scales[co] as f64 - w[i] as f64) * x_mean[t % x_mean.len()]
+                })
+                .sum();
+            (bias as f64 - shift) as f32
+        })
+        .collect()
+}
+
 /// Symmetric per-channel weights: scales and int8 values.
 fn quantize_weights(w: &[f32], c_out: usize) -> (Vec<f32>, Vec<i8>) {
     let per = w.len() / c_out;
@@ -193,10 +310,11 @@ fn weighted(
     (s_in, zp_in): (f32, i32),
     (s_out, zp_out): (f32, i32),
     relu: bool,
+    x_mean: &[f64],
 ) -> Result<(QuantLayer, Vec<f32>), String> {
     let (ws, weights) = quantize_weights(w, c_out);
     let acc: Vec<f32> = ws.iter().map(|w| s_in * w).collect();
-    let bias = quantize_bias(b, &acc);
+    let bias = quantize_bias(&corrected_bias(w, b, &ws, &weights, x_mean), &acc);
     let requant = multipliers(acc.iter().map(|a| *a as f64 / s_out as f64))?;
     let layer = QuantLayer {
         kind,
@@ -221,12 +339,19 @@ fn conv_layer(
     input: (f32, i32),
     output: (f32, i32),
     relu: bool,
+    x_mean: &[f64],
 ) -> Result<(QuantLayer, Vec<f32>), String> {
-    weighted(Kind::Conv, (c.k, c.stride, c.c_in, c.c_out), (&c.weights, &c.bias), input, output, relu)
+    weighted(Kind::Conv, (c.k, c.stride, c.c_in, c.c_out), (&c.weights, &c.bias), input, output, relu, x_mean)
 }
 
-fn dense_layer(d: &FloatDense, input: (f32, i32), output: (f32, i32), relu: bool) -> Result<QuantLayer, String> {
-    Ok(weighted(Kind::Dense, (1, 1, d.c_in, d.c_out), (&d.weights, &d.bias), input, output, relu)?.0)
+fn dense_layer(
+    d: &FloatDense,
+    input: (f32, i32),
+    output: (f32, i32),
+    relu: bool,
+    x_mean: &[f64],
+) -> Result<QuantLayer, String> {
+    Ok(weighted(Kind::Dense, (1, 1, d.c_in, d.c_out), (&d.weights, &d.bias), input, output, relu, x_mean)?.0)
 }
 
 impl QuantNet {
@@ -241,14 +366,35 @@ impl QuantNet {
         calibration: &[[Vec<u8>; 4]],
         view_side: usize,
         quantile: f64,
+        least_squares: bool,
     ) -> Result<QuantNet, String> {
         if calibration.is_empty() {
             return Err("no calibration captures".into());
         }
         use rayon::prelude::*;
-        let per_capture: Vec<Ranges> =
-            calibration.par_iter().map(|views| Ranges::of(&net.trace(&tiled_input(views, view_side)))).collect();
-        let ranges = Ranges::quantile(&per_capture, quantile);
+        let inputs: Vec<Vec<f32>> = calibration.par_iter().map(|views| tiled_input(views, view_side).data).collect();
+        let traces: Vec<Trace> = inputs
+            .par_iter()
+            .map(|x| net.trace(&super::float::Map { side: 2 * view_side, c: 3, data: x.clone() }))
+            .collect();
+        let per_capture: Vec<Ranges> = traces.iter().map(Ranges::of).collect();
+        let mut ranges = Ranges::quantile(&per_capture, quantile);
+        if least_squares {
+            let r = &mut ranges;
+            r.stem = r.stem.least_squares(&mut traces.iter().flat_map(|t| t.stem.iter().copied()));
+            for b in 0..r.blocks.len() {
+                r.blocks[b].0 =
+                    r.blocks[b].0.least_squares(&mut traces.iter().flat_map(|t| t.blocks[b].0.iter().copied()));
+                r.blocks[b].1 =
+                    r.blocks[b].1.least_squares(&mut traces.iter().flat_map(|t| t.blocks[b].1.iter().copied()));
+            }
+            r.pooled = r.pooled.least_squares(&mut traces.iter().flat_map(|t| t.pooled.iter().copied()));
+            r.head1 = r.head1.least_squares(&mut traces.iter().flat_map(|t| t.head1.iter().copied()));
+            r.projection = r.projection.least_squares(&mut traces.iter().flat_map(|t| t.projection.iter().copied()));
+            r.fc1 = r.fc1.least_squares(&mut traces.iter().flat_map(|t| t.fc1.iter().copied()));
+        }
+        let mut means = Means::of(net, &inputs, &traces);
+        drop(traces);
 
         // The stem with the input's half-step offset folded into its bias.
         let mut stem = net.stem.clone();
@@ -260,16 +406,20 @@ impl QuantNet {
         let input = (INPUT_SCALE, 0);
         let mut layers = Vec::new();
         let stem_out = ranges.stem.params();
-        layers.push(conv_layer(&stem, input, stem_out, true)?.0);
+        // The int8 input is the normalised one less the half step.
+        means.input.iter_mut().for_each(|m| *m -= offset as f64);
+        layers.push(conv_layer(&stem, input, stem_out, true, &means.input)?.0);
         let mut block_in = stem_out;
-        for (b, r) in net.blocks.iter().zip(&ranges.blocks) {
+        let mut block_in_mean = &means.stem;
+        for ((b, r), m) in net.blocks.iter().zip(&ranges.blocks).zip(&means.blocks) {
             let (mid, out) = (r.0.params(), r.1.params());
-            let (conv1, _) = conv_layer(&b.conv1, block_in, mid, true)?;
-            let (conv2, acc2) = conv_layer(&b.conv2, mid, out, true)?;
+            let (conv1, _) = conv_layer(&b.conv1, block_in, mid, true, block_in_mean)?;
+            let (conv2, acc2) = conv_layer(&b.conv2, mid, out, true, &m.0)?;
             // The shortcut's accumulator, rescaled to conv2's accumulator scale.
             let c = &b.shortcut;
             let (ws, weights) = quantize_weights(&c.weights, c.c_out);
             let acc_sc: Vec<f32> = ws.iter().map(|w| block_in.0 * w).collect();
+            let sc_bias = corrected_bias(&c.weights, &c.bias, &ws, &weights, block_in_mean);
             let shortcut = QuantLayer {
                 kind: Kind::Shortcut,
                 relu: false,
@@ -282,11 +432,12 @@ impl QuantNet {
                 zp_out: 0,
                 scale_out: out.0,
                 weights,
-                bias: quantize_bias(&c.bias, &acc_sc),
+                bias: quantize_bias(&sc_bias, &acc_sc),
                 requant: multipliers(acc_sc.iter().zip(&acc2).map(|(s, m)| *s as f64 / *m as f64))?,
             };
             layers.extend([shortcut, conv1, conv2]);
             block_in = out;
+            block_in_mean = &m.1;
         }
         // Pool: M = s_in / (s_out * positions).
         let mut side = 2 * view_side;
@@ -313,17 +464,17 @@ impl QuantNet {
             requant: vec![quantize_multiplier(m)?; channels],
         });
         let head1 = ranges.head1.params();
-        layers.push(dense_layer(&net.head1, pooled, head1, true)?);
+        layers.push(dense_layer(&net.head1, pooled, head1, true, &means.pooled)?);
         let projection = ranges.projection.params();
-        let mut head2 = dense_layer(&net.head2, head1, projection, false)?;
+        let mut head2 = dense_layer(&net.head2, head1, projection, false, &means.head1)?;
         head2.projection = true;
         layers.push(head2);
         // z' is a unit vector: symmetric, zero point 0, scale from its largest component.
         let z_prime = ((ranges.z_prime.lo.abs().max(ranges.z_prime.hi) / 127.0).clamp(1e-6, 1.0), 0);
         let fc1 = ranges.fc1.params();
-        layers.push(dense_layer(&net.fc1, z_prime, fc1, true)?);
+        layers.push(dense_layer(&net.fc1, z_prime, fc1, true, &means.z_prime)?);
         let logit_max = ranges.logits.lo.abs().max(ranges.logits.hi).max(1e-3);
-        layers.push(dense_layer(&net.fc2, fc1, (logit_max / LOGIT_RANGE, 0), false)?);
+        layers.push(dense_layer(&net.fc2, fc1, (logit_max / LOGIT_RANGE, 0), false, &means.fc1)?);
         Ok(QuantNet {
             view_side,
             classes: net.fc2.c_out,

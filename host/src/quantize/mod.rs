@@ -15,12 +15,14 @@ use handcount_core::forward::{Arena, MAX_CLASSES, MAX_VIEW_SIDE};
 
 /// Calibrate on up to `captures` captures of `set` spread evenly over it
 /// (leaving out `exclude`, e.g. a run's held-out split), ranges at the
-/// `quantile` of per-capture extremes, quantize and write the blob bytes.
+/// `quantile` of per-capture extremes (narrowed to the least-squares range
+/// when `least_squares`), quantize and write the blob bytes.
 pub fn export(
     net: &float::FloatNet,
     set: &Dataset,
     captures: usize,
     quantile: f64,
+    least_squares: bool,
     exclude: &[String],
 ) -> Result<(int8::QuantNet, Vec<u8>), String> {
     let excluded: std::collections::HashSet<&str> = exclude.iter().map(String::as_str).collect();
@@ -32,7 +34,7 @@ pub fn export(
     let picked: Vec<[Vec<u8>; 4]> = (0..captures.min(pool.len()))
         .map(|k| set.pixels[pool[((k as f64 * step) as usize).min(pool.len() - 1)]].clone())
         .collect();
-    let q = int8::QuantNet::quantize(net, &picked, set.size as usize, quantile)?;
+    let q = int8::QuantNet::quantize(net, &picked, set.size as usize, quantile, least_squares)?;
     let bytes = blob::to_blob(&q)?;
     Ok((q, bytes))
 }

@@ -119,6 +119,25 @@ pub fn input(views: &[Vec<u8>; 4], side: usize) -> Vec<i8> {
 
 /// The i32 logits of one capture.
 pub fn forward(net: &QuantNet, views: &[Vec<u8>; 4]) -> Vec<i32> {
+    run(net, views, None)
+}
+
+/// The logits and every layer's output in real units (`(q - zp) * scale`): each
+/// convolution (a block's second one after its shortcut), the pool, each dense
+/// layer, the classifier input z' and the logits, in the order of
+/// [`super::float::Trace::layers`].
+pub fn trace(net: &QuantNet, views: &[Vec<u8>; 4]) -> (Vec<i32>, Vec<Vec<f32>>) {
+    let mut t = vec![];
+    let logits = run(net, views, Some(&mut t));
+    (logits, t)
+}
+
+fn run(net: &QuantNet, views: &[Vec<u8>; 4], mut trace: Option<&mut Vec<Vec<f32>>>) -> Vec<i32> {
+    let mut record = |q: &[i8], zp: i32, scale: f32| {
+        if let Some(t) = trace.as_mut() {
+            t.push(q.iter().map(|&q| (q as i32 - zp) as f32 * scale).collect());
+        }
+    };
     let mut x = Map { side: 2 * net.view_side, c: 3, zp: net.input_zero_point, q: input(views, net.view_side) };
     let mut shortcut: Option<(usize, Map)> = None;
     let mut vector: Vec<i8> = vec![];
@@ -137,8 +156,9 @@ pub fn forward(net: &QuantNet, views: &[Vec<u8>; 4]) -> Vec<i32> {
                     }
                     shortcut = None;
                 }
-                let q =
+                let q: Vec<i8> =
                     acc.iter().enumerate().map(|(p, &a)| to_i8(a, l.requant[p % l.c_out], l.zp_out, l.relu)).collect();
+                record(&q, l.zp_out, l.scale_out);
                 x = Map { side, c: l.c_out, zp: l.zp_out, q };
             }
             Kind::Pool => {
@@ -149,14 +169,20 @@ pub fn forward(net: &QuantNet, views: &[Vec<u8>; 4]) -> Vec<i32> {
                     })
                     .collect();
                 vector_zp = l.zp_out;
+                record(&vector, l.zp_out, l.scale_out);
             }
             Kind::Dense => {
                 let acc = dense_acc(&vector, vector_zp, l);
                 if i + 1 == net.layers.len() {
-                    return acc.iter().zip(&l.requant).map(|(&a, &rq)| rescale(a, rq)).collect();
+                    let logits: Vec<i32> = acc.iter().zip(&l.requant).map(|(&a, &rq)| rescale(a, rq)).collect();
+                    if let Some(t) = trace.as_mut() {
+                        t.push(logits.iter().map(|&v| v as f32 * l.scale_out).collect());
+                    }
+                    return logits;
                 }
                 vector = acc.iter().zip(&l.requant).map(|(&a, &rq)| to_i8(a, rq, l.zp_out, l.relu)).collect();
                 vector_zp = l.zp_out;
+                record(&vector, l.zp_out, l.scale_out);
                 if l.projection {
                     vector = classifier_input(
                         &vector,
@@ -166,6 +192,7 @@ pub fn forward(net: &QuantNet, views: &[Vec<u8>; 4]) -> Vec<i32> {
                         net.classifier_input_scale,
                     );
                     vector_zp = 0;
+                    record(&vector, 0, net.classifier_input_scale);
                 }
             }
         }

@@ -4,6 +4,9 @@
 
 use crate::quant::{Requant, requantize};
 
+#[cfg(target_arch = "x86_64")]
+pub mod avx512;
+
 /// Widest layer the kernels hold accumulators for (channels).
 pub const MAX_CHANNELS: usize = 128;
 
@@ -17,6 +20,8 @@ pub enum KernelError {
     BadShape,
     /// A zero point outside `-128..=127`.
     BadZeroPoint,
+    /// A target-specific kernel asked for on a CPU without its instructions.
+    Unsupported,
 }
 
 /// One int8 tensor view: `h * w * c` values, channels innermost.
@@ -99,7 +104,9 @@ impl Conv<'_> {
         let centred = &centred[..taps];
         for (co, a) in acc[..self.c_out].iter_mut().enumerate() {
             let w = &self.weights[co * taps..][..taps];
-            *a += dot(centred, w);
+            // Wrapping, as the SIMD kernels' lanes do: exact whenever the true
+            // sum fits i32, which the blob's bias limit guarantees.
+            *a = a.wrapping_add(dot(centred, w));
         }
     }
 }
@@ -121,18 +128,21 @@ pub struct Shortcut<'a> {
     pub to_main: &'a [Requant],
 }
 
-/// Run `conv` over `x` into `out` (`out_side^2 * c_out`), with an optional
-/// fused shortcut, requantized to `zp_out` and clamped (ReLU fused when `relu`).
-pub fn conv2d(
+/// Check every argument of a convolution (and its fused shortcut) against
+/// the others; returns the output side `(oh, ow)`. Both kernel sets run only
+/// after this, so their indexing stays in bounds.
+fn check_conv(
     x: &Tensor,
     conv: &Conv,
     shortcut: Option<&Shortcut>,
     zp_out: i32,
-    relu: bool,
-    out: &mut [i8],
-) -> Result<(), KernelError> {
+    out: &[i8],
+) -> Result<(usize, usize), KernelError> {
     x.check()?;
     conv.check(x.c)?;
+    if !(-128..=127).contains(&zp_out) {
+        return Err(KernelError::BadZeroPoint);
+    }
     if conv.k > 3 {
         return Err(KernelError::BadShape);
     }
@@ -152,6 +162,21 @@ pub fn conv2d(
     if out.len() < oh * ow * conv.c_out {
         return Err(KernelError::BufferTooSmall);
     }
+    Ok((oh, ow))
+}
+
+/// Run `conv` over `x` into `out` (`out_side^2 * c_out`), with an optional
+/// fused shortcut, requantized to `zp_out` and clamped (ReLU fused when `relu`).
+/// The portable kernel: plain Rust, any target.
+pub fn conv2d(
+    x: &Tensor,
+    conv: &Conv,
+    shortcut: Option<&Shortcut>,
+    zp_out: i32,
+    relu: bool,
+    out: &mut [i8],
+) -> Result<(), KernelError> {
+    let (oh, ow) = check_conv(x, conv, shortcut, zp_out, out)?;
     let lo = if relu { zp_out } else { -128 };
     let mut acc = [0i32; MAX_CHANNELS];
     let mut acc_sc = [0i32; MAX_CHANNELS];

@@ -1,0 +1,44 @@
+#!/usr/bin/env bash
+# Quantize the shipped float models to the int8 blobs models/<shape>.hcm and
+# write each blob's card (models/<shape>/int8.json): calibration set, the
+# core checked against the reference bit for bit, int8/float agreement and
+# int8 accuracy on the fresh test set.
+#
+#   scripts/export-models.sh [WORK_DIR] [SHAPES...]   (needs jq; HANDCOUNT=binary)
+#
+# Calibration: 256 captures of the model's own training set (seed 11, its
+# held-out tenth left out); fresh test set: 2,000 captures, seed 12, the
+# paper's count distribution (the same sets scripts/train-models.sh makes).
+set -euo pipefail
+work=${1:-/tmp/handcount-export}
+shift || true
+shapes=${*:-sphere cylinder cube}
+bin=${HANDCOUNT:-target/release/handcount}
+declare -A train_n=([sphere]=6300 [cylinder]=10799 [cube]=1800)
+mkdir -p "$work"
+for shape in $shapes; do
+  train="$work/$shape-train" fresh="$work/$shape-fresh"
+  [[ -d "$train" ]] || $bin simulate --shape "$shape" --n "${train_n[$shape]}" --seed 11 --counts paper --out "$train"
+  [[ -d "$fresh" ]] || $bin simulate --shape "$shape" --n 2000 --seed 12 --counts paper --out "$fresh"
+  $bin export --model "models/$shape/model.bpk" --calibration "$train" --captures 256 --out "models/$shape.hcm"
+  $bin verify --model "models/$shape.hcm" --data "$fresh" --float "models/$shape/model.bpk" --report "$work/$shape-verify.json" \
+    || echo "warning: $shape: the core and the reference differ"
+  $bin eval --model "models/$shape.hcm" --data "$fresh" --report "$work/$shape-int8-fresh.json" \
+    --confusion "models/$shape/confusion-int8-fresh.png" > /dev/null
+  jq -n --arg shape "$shape" --arg commit "$(git rev-parse --short HEAD)" --arg bytes "$(stat -c %s "models/$shape.hcm")" \
+    --slurpfile v "$work/$shape-verify.json" --slurpfile q "$work/$shape-int8-fresh.json" \
+    --slurpfile f "models/$shape/eval-fresh.json" --slurpfile dt "$train/dataset.json" '{
+      model: ($shape + " int8 blob for handcount-core"), file: ("../" + $shape + ".hcm"), bytes: ($bytes | tonumber),
+      source: "model.bpk (this folder)", exported_at_commit: $commit,
+      calibration: { data: $dt[0].options, captures: 256, held_out_left_out: true,
+                     ranges: "max of per-capture extremes, narrowed to the least-squares range",
+                     bias_correction: "per channel, sum (w_q - w) * E[x] over the calibration captures" },
+      fresh_test: { captures: $v[0].captures, core_equals_reference: $v[0].bit_exact, kernels: $v[0].kernels,
+                    int8_float_agreement: $v[0].int8_float_agreement,
+                    int8: { accuracy: $q[0].accuracy, rmse: $q[0].rmse, over_count_rate: $q[0].over_count_rate,
+                            under_count_rate: $q[0].under_count_rate, per_count_accuracy: $q[0].per_count_accuracy },
+                    float: { accuracy: $f[0].accuracy, rmse: $f[0].rmse } },
+      goals: { int8_float_agreement: 0.995, accuracy_within: 0.005 }
+    }' > "models/$shape/int8.json"
+  jq -c '{shape: "'"$shape"'", agreement: .fresh_test.int8_float_agreement, int8: .fresh_test.int8.accuracy, float: .fresh_test.float.accuracy}' "models/$shape/int8.json"
+done
