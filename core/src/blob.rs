@@ -54,6 +54,7 @@ pub const MAX_LAYERS: usize = 32;
 
 /// Why a blob was refused.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
 pub enum BlobError {
     /// Shorter than its header, table or stated length.
     Truncated,
@@ -72,6 +73,7 @@ pub enum BlobError {
 
 /// What a layer does.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
 pub enum LayerKind {
     Conv,
     /// A convolution of the current block's input whose accumulator is added

@@ -6,6 +6,7 @@ use crate::forward::{Logits, MAX_CLASSES};
 
 /// How to weigh mistakes.
 #[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
 pub struct CostModel {
     /// Cost of saying one object too many, relative to one too few (three
     /// sugar cubes asked, four in the coffee: over-counting is worse).
@@ -22,6 +23,7 @@ impl Default for CostModel {
 
 /// The count to act on.
 #[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
 pub struct Decision {
     /// The most probable count.
     pub most_probable: usize,

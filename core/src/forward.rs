@@ -44,6 +44,7 @@ impl Default for Arena {
 
 /// Why an inference could not run.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
 pub enum InferenceError {
     /// A frame is not `side * side * 3` bytes for the model's view side.
     FrameSize,
@@ -59,6 +60,7 @@ pub enum InferenceError {
 
 /// The result of one inference.
 #[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
 pub struct Logits {
     /// i32 logits at `scale` (what the bit-exactness checks compare).
     pub values: [i32; MAX_CLASSES],
@@ -69,6 +71,7 @@ pub struct Logits {
 /// Which convolution kernels an inference runs. Both give the same logits,
 /// bit for bit (tested); the choice only changes speed.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
 pub enum Kernels {
     /// Plain Rust, any target.
     Portable,

@@ -27,6 +27,7 @@ pub mod quant;
 /// order in which they are tiled 2x2 into the model input:
 /// `back` top-left, `front` top-right, `left` bottom-left, `right` bottom-right.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
 pub enum View {
     Back,
     Front,

@@ -7,6 +7,8 @@ use handcount::dataset::{self, LoadOptions, simulate_to_dir};
 use handcount::quantize::{self, blob, float::FloatNet, int8::QuantNet, reference};
 use handcount::sim::{CountSpec, ObjectShape, SimConfig};
 use handcount::train::{Backend, model::CountModel};
+use handcount_core::View;
+use handcount_core::forward::{Arena, Kernels};
 use indicatif::ProgressBar;
 use std::path::PathBuf;
 
@@ -32,9 +34,18 @@ fn shipped_blobs_reproduce_their_golden_logits_in_the_core_and_the_reference() {
             serde_json::from_slice(&std::fs::read(golden_dir.join("logits.json")).unwrap()).unwrap();
         let idx: Vec<usize> = (0..set.len()).collect();
         let core = quantize::core_logits(&model, &set, &idx).unwrap();
+        let mut arena = Box::new(Arena::new());
         for (i, row) in set.rows.iter().enumerate() {
             let want: Vec<i32> = serde_json::from_value(golden["logits"][&row.capture].clone()).unwrap();
             assert_eq!(core[i], want, "{}: core on {}", shape.name(), row.capture);
+            // Both kernel sets (the fastest this CPU has may be the portable one).
+            for kernels in [Kernels::Portable, Kernels::best()] {
+                for v in View::ALL {
+                    arena.put_view(&model, v, &set.pixels[i][v.index()]).unwrap();
+                }
+                let l = arena.infer_with(&model, kernels).unwrap();
+                assert_eq!(l.values[..l.classes], want[..], "{}: {kernels:?} on {}", shape.name(), row.capture);
+            }
             assert_eq!(
                 reference::forward(&net, &set.pixels[i]),
                 want,
@@ -86,9 +97,18 @@ fn random_networks_run_bit_exact_in_the_core() {
         let model = quantize::parse(&bytes).unwrap();
         assert_eq!(blob::from_blob(&bytes).unwrap(), q, "the blob round-trips through the host reader");
         let idx: Vec<usize> = (0..set.len()).collect();
-        let core = quantize::core_logits(&model, &set, &idx).unwrap();
-        let bad = quantize::mismatches(&idx, &core, &quantize::reference_logits(&q, &set, &idx));
-        assert!(bad.is_empty(), "{view} px: {} of {} differ, first {:?}", bad.len(), idx.len(), bad.first());
+        let reference = quantize::reference_logits(&q, &set, &idx);
+        for kernels in [Kernels::Portable, Kernels::best()] {
+            let core = quantize::core_logits_with(&model, &set, &idx, kernels).unwrap();
+            let bad = quantize::mismatches(&idx, &core, &reference);
+            assert!(
+                bad.is_empty(),
+                "{view} px, {kernels:?}: {} of {} differ, first {:?}",
+                bad.len(),
+                idx.len(),
+                bad.first()
+            );
+        }
     }
 }
 

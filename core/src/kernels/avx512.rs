@@ -195,10 +195,7 @@ fn widen(a: __m512i) -> [__m512i; 2] {
 fn output_bytes(acc: __m512i, sc: Option<(__m512i, &Lanes64)>, rq: &Lanes64, zp_out: i32, lo: i32) -> [u8; LANES] {
     let (i32_lo, i32_hi) = (i32::MIN as i64, i32::MAX as i64);
     let a = widen(acc);
-    let s = match sc {
-        Some((s, q)) => Some((widen(s), q)),
-        None => None,
-    };
+    let s = sc.map(|(s, q)| (widen(s), q));
     let mut bytes = [0u8; LANES];
     for half in 0..2 {
         let mut v = a[half];
@@ -230,10 +227,14 @@ fn pack(conv: &Conv, g: &Geometry, co0: usize, zp: i32, packed: &mut [u8], init:
     for lane in 0..LANES.min(conv.c_out - co0) {
         let co = co0 + lane;
         let row = &conv.weights[co * real_taps..][..real_taps];
-        let mut sum = 0i32;
-        for (t, &w) in row.iter().enumerate() {
-            packed[((t / 4) * LANES + lane) * 4 + t % 4] = w;
-            sum += w as i8 as i32;
+        let sum: i32 = row.iter().map(|&w| w as i8 as i32).sum();
+        // Whole 4-byte groups as words, then the last partial group.
+        let whole = real_taps / 4;
+        for (gi, word) in row.chunks_exact(4).enumerate() {
+            packed[(gi * LANES + lane) * 4..][..4].copy_from_slice(word);
+        }
+        for t in whole * 4..real_taps {
+            packed[((t / 4) * LANES + lane) * 4 + t % 4] = row[t];
         }
         // Wrapping, like the accumulators: exact whenever the true sum fits.
         init[lane] = conv.bias[co].wrapping_sub((zp + 128).wrapping_mul(sum));
@@ -302,15 +303,28 @@ fn accumulate_n<const P: usize>(src: &Source, packed: &[u8], init: __m512i) -> [
 }
 
 /// Copy the patch of output pixel (`oy`, `ox`) into `dst` as `[tap][c_in]`,
-/// padding taps holding `zp + 128`, the rest of `dst` up to `taps` zero.
+/// padding taps holding `zp + 128`.
 fn gather(bytes: &[u8], g: &Geometry, zp: i32, oy: usize, ox: usize, dst: &mut [u8]) {
     let pad_byte = (zp + 128) as u8;
     let c = g.c_in;
+    let ix0 = (ox * g.stride) as isize - g.pad as isize;
     for ky in 0..g.k {
         let iy = (oy * g.stride + ky) as isize - g.pad as isize;
+        let row = &mut dst[ky * g.k * c..][..g.k * c];
+        if iy >= 0 && (iy as usize) < g.h && ix0 >= 0 && ix0 as usize + g.k <= g.w {
+            // The kernel row lies inside the input: one contiguous run (the
+            // stem's 3 x 3 RGB row is 9 bytes: a fixed-size copy, not a call).
+            let src = &bytes[(iy as usize * g.w + ix0 as usize) * c..][..g.k * c];
+            if row.len() == 9 {
+                row[..9].copy_from_slice(&src[..9]);
+            } else {
+                row.copy_from_slice(src);
+            }
+            continue;
+        }
         for kx in 0..g.k {
-            let ix = (ox * g.stride + kx) as isize - g.pad as isize;
-            let d = &mut dst[(ky * g.k + kx) * c..][..c];
+            let ix = ix0 + kx as isize;
+            let d = &mut row[kx * c..][..c];
             if iy < 0 || ix < 0 || iy as usize >= g.h || ix as usize >= g.w {
                 d.fill(pad_byte);
             } else {
@@ -318,11 +332,13 @@ fn gather(bytes: &[u8], g: &Geometry, zp: i32, oy: usize, ox: usize, dst: &mut [
             }
         }
     }
-    dst[g.k * g.k * c..g.taps].fill(0);
+    // The bytes past the patch (up to a whole group) meet zero weights: no
+    // need to clear them.
 }
 
 /// Accumulators of the pixels `xs` of row `oy` for one convolution: read
 /// directly when every window is inside the input, else gathered.
+#[allow(clippy::too_many_arguments)]
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
 fn accumulate_pixels(
     bytes: &[u8],
@@ -419,10 +435,7 @@ fn conv_u8(
                     acc_sc = Some((a, q));
                 }
                 for (j, &px) in xs.iter().enumerate() {
-                    let sc_j = match &acc_sc {
-                        Some((a, q)) => Some((a[j], *q)),
-                        None => None,
-                    };
+                    let sc_j = acc_sc.as_ref().map(|(a, q)| (a[j], *q));
                     let b = output_bytes(acc[j], sc_j, &rq, zp_out, lo);
                     let dst = &mut out[(oy * ow + px) * c_out + co0..][..lanes];
                     for (d, &v) in dst.iter_mut().zip(&b[..lanes]) {
@@ -483,7 +496,7 @@ mod tests {
         let sc_conv = Conv { k: 1, stride, c_out, weights: &w, bias: &bias_sc, requant: &rq };
         let shortcut = Shortcut { input: sc_input, conv: sc_conv, to_main: &to_main };
         let shortcut = fused.then_some(&shortcut);
-        let (zp_out, relu) = (zp(r), r.next() % 2 == 0);
+        let (zp_out, relu) = (zp(r), r.next().is_multiple_of(2));
         let n = conv.out_side(side) * conv.out_side(side) * c_out;
         let mut want = [0i8; 16 * 16 * 40];
         super::super::conv2d(&x, &conv, shortcut, zp_out, relu, &mut want[..n]).unwrap();

@@ -12,6 +12,7 @@ pub const MAX_CHANNELS: usize = 128;
 
 /// What a kernel refuses to run.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
 pub enum KernelError {
     /// A slice is shorter than its shape says.
     BufferTooSmall,

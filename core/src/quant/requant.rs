@@ -2,6 +2,7 @@
 
 /// A real multiplier `M = m * 2^-n` in fixed point (see the module text).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
 pub struct Requant {
     /// `0`, or in `2^30..2^31`.
     pub m: i32,

@@ -5,6 +5,7 @@ mod count;
 mod demo;
 mod eval;
 mod export;
+mod frames;
 mod preview;
 mod simulate;
 mod train;
@@ -18,7 +19,8 @@ use clap::{Parser, Subcommand};
 /// format (docs/CAPTURE_FORMAT.md), `preview` draws a contact sheet of any
 /// capture dataset, `check` loads one as training does and reports on it,
 /// `train` and `eval` make and score a float model, `export` quantizes it to
-/// the int8 blob the no_std core runs, `demo` runs the whole job on this machine.
+/// the int8 blob the no_std core runs, `count` and `verify` run it, `frames`
+/// feeds a capture to the firmware image, `demo` runs the whole job on this machine.
 #[derive(Parser, Debug)]
 #[command(name = "handcount", version, about, long_about)]
 pub struct Cli {
@@ -37,6 +39,7 @@ pub enum Command {
     Export(export::Args),
     Count(count::Args),
     Verify(verify::Args),
+    Frames(frames::Args),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
@@ -50,6 +53,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Export(a) => export::run(a),
         Command::Count(a) => count::run(a),
         Command::Verify(a) => verify::run(a),
+        Command::Frames(a) => frames::run(a),
     }
 }
 

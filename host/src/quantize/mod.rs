@@ -11,7 +11,7 @@ pub mod reference;
 use crate::dataset::Dataset;
 use handcount_core::View;
 use handcount_core::blob::Model;
-use handcount_core::forward::{Arena, MAX_CLASSES, MAX_VIEW_SIDE};
+use handcount_core::forward::{Arena, Kernels, MAX_CLASSES, MAX_VIEW_SIDE};
 
 /// Calibrate on up to `captures` captures of `set` spread evenly over it
 /// (leaving out `exclude`, e.g. a run's held-out split), ranges at the
@@ -45,8 +45,18 @@ pub fn parse(bytes: &[u8]) -> Result<Model<'_>, String> {
 }
 
 /// The core's i32 logits for each capture of `set` listed in `captures`
-/// (rayon, one arena per worker).
+/// (rayon, one arena per worker), with the fastest kernels this CPU runs.
 pub fn core_logits(model: &Model, set: &Dataset, captures: &[usize]) -> Result<Vec<Vec<i32>>, String> {
+    core_logits_with(model, set, captures, Kernels::best())
+}
+
+/// [`core_logits`] with the given kernels.
+pub fn core_logits_with(
+    model: &Model,
+    set: &Dataset,
+    captures: &[usize],
+    kernels: Kernels,
+) -> Result<Vec<Vec<i32>>, String> {
     use rayon::prelude::*;
     captures
         .par_iter()
@@ -57,7 +67,8 @@ pub fn core_logits(model: &Model, set: &Dataset, captures: &[usize]) -> Result<V
                 for v in View::ALL {
                     arena.put_view(model, v, &set.pixels[i][v.index()]).map_err(|e| format!("{e:?}"))?;
                 }
-                let l = arena.infer(model).map_err(|e| format!("capture {}: {e:?}", set.rows[i].capture))?;
+                let l =
+                    arena.infer_with(model, kernels).map_err(|e| format!("capture {}: {e:?}", set.rows[i].capture))?;
                 Ok(l.values[..l.classes].to_vec())
             },
         )

@@ -1,0 +1,39 @@
+//! Link the freestanding Linux image: no C runtime, no libc, a static non-PIE
+//! executable whose entry point is our `_start`; and tell the image which
+//! model blob to embed (`HANDCOUNT_FIRMWARE_MODEL`, default the sphere model).
+use std::path::PathBuf;
+
+fn main() {
+    let root = PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").unwrap()).join("..");
+    println!("cargo:rerun-if-env-changed=HANDCOUNT_FIRMWARE_MODEL");
+    let model = match std::env::var("HANDCOUNT_FIRMWARE_MODEL") {
+        Ok(p) => PathBuf::from(p),
+        Err(_) => root.join("models/sphere.hcm"),
+    };
+    let model = model.canonicalize().unwrap_or(model);
+    println!("cargo:rerun-if-changed={}", model.display());
+    println!("cargo:rustc-env=HANDCOUNT_FIRMWARE_MODEL_PATH={}", model.display());
+    let arch = std::env::var("CARGO_CFG_TARGET_ARCH").unwrap_or_default();
+    let os = std::env::var("CARGO_CFG_TARGET_OS").unwrap_or_default();
+    if arch == "x86_64" && os == "linux" {
+        for arg in ["-nostartfiles", "-nostdlib", "-static", "-no-pie", "-Wl,--gc-sections", "-Wl,--build-id=none"] {
+            println!("cargo:rustc-link-arg-bins={arg}");
+        }
+        // defmt's linker script (from the defmt crate's build output, on the
+        // search path) places the interned format strings in the non-loaded
+        // `.defmt` section the decoder reads.
+        // defmt.x is a bare SECTIONS script meant to sit beside a board's
+        // memory layout; on Linux it would replace the default layout (the
+        // image then crashes), so firmware/defmt-linux.x is a copy of it with
+        // INSERT AFTER .comment, which keeps the rest of the layout.
+        if std::env::var_os("CARGO_FEATURE_DEFMT").is_some() {
+            let script = PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").unwrap()).join("defmt-linux.x");
+            println!("cargo:rerun-if-changed={}", script.display());
+            println!("cargo:rustc-link-arg-bins=-T{}", script.display());
+            // defmt keeps only errors unless told otherwise; the image logs events at info.
+            if std::env::var_os("DEFMT_LOG").is_none() {
+                println!("cargo:rustc-env=DEFMT_LOG=info");
+            }
+        }
+    }
+}

@@ -1,0 +1,406 @@
+//! The freestanding firmware image: `#![no_std]`, `#![no_main]`, no
+//! allocator, no libc. On x86_64 Linux (the only target installed here) it is
+//! a static executable with its own `_start` that talks to the kernel through
+//! raw system calls ([`sys`]); on an Arm board the same `run` sits behind
+//! `cortex-m-rt`'s entry ([`board`], not built here). See firmware/README.md.
+#![no_std]
+#![no_main]
+
+use handcount_core::View;
+use handcount_core::blob::Model;
+use handcount_core::decide::{CostModel, decide};
+use handcount_core::forward::{Arena, Kernels, MAX_CLASSES, MAX_VIEW_SIDE};
+
+/// The model blob, embedded at build time (build.rs picks the file).
+static MODEL: &[u8] = include_bytes!(env!("HANDCOUNT_FIRMWARE_MODEL_PATH"));
+
+/// Where the console goes: standard output on Linux.
+trait Console {
+    fn write(&mut self, bytes: &[u8]);
+    /// Fill `buf` completely; false at end of input.
+    fn read_exact(&mut self, buf: &mut [u8]) -> bool;
+}
+
+/// A tiny formatter for the protocol lines (no `core::fmt` machinery needed,
+/// but it is cheap enough to use: see `Line`).
+struct Line<'a, C: Console>(&'a mut C);
+
+impl<C: Console> core::fmt::Write for Line<'_, C> {
+    fn write_str(&mut self, s: &str) -> core::fmt::Result {
+        self.0.write(s.as_bytes());
+        Ok(())
+    }
+}
+
+macro_rules! say {
+    ($c:expr, $($arg:tt)*) => {{
+        let _ = core::fmt::Write::write_fmt(&mut Line($c), format_args!($($arg)*));
+        $c.write(b"\n");
+    }};
+}
+
+/// Log an event: through defmt with the `defmt` feature, else as text on the console.
+macro_rules! event {
+    ($c:expr, $fmt:literal $(, $arg:expr)*) => {{
+        #[cfg(feature = "defmt")]
+        defmt::info!($fmt $(, $arg)*);
+        #[cfg(not(feature = "defmt"))]
+        say!($c, concat!("# ", $fmt) $(, $arg)*);
+    }};
+}
+
+/// Why the image stops early (exit status 2, 3, 4). The fields are read
+/// through `Debug` / `defmt::Format` when the failure is logged.
+#[allow(dead_code)]
+#[derive(Clone, Copy, Debug)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+enum Failure {
+    Blob(handcount_core::blob::BlobError),
+    ShortInput,
+    Inference(handcount_core::forward::InferenceError),
+}
+
+/// One capture: parse the model, stream the four views in, infer, report.
+fn run<C: Console>(
+    c: &mut C,
+    arena: &mut Arena,
+    frame: &mut [u8; MAX_VIEW_SIDE * MAX_VIEW_SIDE * 3],
+    kernels: Kernels,
+) -> Result<(), Failure> {
+    let model = Model::parse(MODEL, MAX_VIEW_SIDE, MAX_CLASSES).map_err(Failure::Blob)?;
+    event!(c, "model {} px views, {} counts, {} layers", model.view_side, model.classes, model.layers);
+    let len = model.view_side * model.view_side * 3;
+    arena.clear();
+    for (k, v) in View::ALL.into_iter().enumerate() {
+        if !c.read_exact(&mut frame[..len]) {
+            return Err(Failure::ShortInput);
+        }
+        let complete = arena.put_view(&model, v, &frame[..len]).map_err(Failure::Inference)?;
+        say!(c, "view {} in ({} of 4)", v.name(), k + 1);
+        debug_assert_eq!(complete, k == 3);
+    }
+    let logits = infer_measured(c, arena, &model, kernels)?;
+    let d = decide(&logits, &CostModel::default());
+    say!(c, "{}{}", handcount_firmware::COUNT, d.most_probable);
+    {
+        let _ = core::fmt::Write::write_str(&mut Line(c), handcount_firmware::LOGITS);
+        for (i, v) in logits.values[..logits.classes].iter().enumerate() {
+            say_inline(c, if i == 0 { "" } else { " " }, *v);
+        }
+        c.write(b"\n");
+    }
+    let milli = (d.confidence * 1000.0) as u32;
+    say!(
+        c,
+        "decision {} confidence 0.{:03} uncertain {}",
+        d.count,
+        milli.min(999),
+        if d.uncertain { "yes" } else { "no" }
+    );
+    event!(c, "counted {} (decision {})", d.most_probable as u32, d.count as u32);
+    Ok(())
+}
+
+fn say_inline<C: Console>(c: &mut C, sep: &str, v: i32) {
+    let _ = core::fmt::Write::write_fmt(&mut Line(c), format_args!("{sep}{v}"));
+}
+
+/// Run the inference with the stack below painted, and report how deep it went.
+#[inline(never)]
+fn infer_measured<C: Console>(
+    c: &mut C,
+    arena: &mut Arena,
+    model: &Model,
+    kernels: Kernels,
+) -> Result<handcount_core::forward::Logits, Failure> {
+    let painted = stack::paint();
+    let logits = arena.infer_with(model, kernels).map_err(Failure::Inference);
+    let used = stack::used(painted);
+    say!(c, "{}{}", handcount_firmware::STACK_PEAK, used);
+    logits
+}
+
+#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+mod sys {
+    //! Raw Linux system calls, the image's whole operating-system interface.
+    use core::arch::asm;
+
+    pub fn write(fd: usize, bytes: &[u8]) -> isize {
+        let ret: isize;
+        // SAFETY: write(2) reads `len` bytes from a valid slice.
+        unsafe {
+            asm!("syscall", inlateout("rax") 1isize => ret, in("rdi") fd, in("rsi") bytes.as_ptr(),
+                 in("rdx") bytes.len(), lateout("rcx") _, lateout("r11") _, options(nostack));
+        }
+        ret
+    }
+
+    pub fn read(fd: usize, buf: &mut [u8]) -> isize {
+        let ret: isize;
+        // SAFETY: read(2) writes at most `len` bytes into a valid slice.
+        unsafe {
+            asm!("syscall", inlateout("rax") 0isize => ret, in("rdi") fd, in("rsi") buf.as_mut_ptr(),
+                 in("rdx") buf.len(), lateout("rcx") _, lateout("r11") _, options(nostack));
+        }
+        ret
+    }
+
+    pub fn exit(code: i32) -> ! {
+        // SAFETY: exit_group(2) does not return.
+        unsafe {
+            asm!("syscall", in("rax") 231, in("rdi") code as isize, options(noreturn, nostack));
+        }
+    }
+
+    /// Standard input and output.
+    pub struct Stdio;
+
+    impl super::Console for Stdio {
+        fn write(&mut self, mut bytes: &[u8]) {
+            while !bytes.is_empty() {
+                let n = write(1, bytes);
+                if n <= 0 {
+                    return;
+                }
+                bytes = &bytes[n as usize..];
+            }
+        }
+        fn read_exact(&mut self, mut buf: &mut [u8]) -> bool {
+            while !buf.is_empty() {
+                let n = read(0, buf);
+                if n <= 0 {
+                    return false;
+                }
+                buf = &mut buf[n as usize..];
+            }
+            true
+        }
+    }
+}
+
+#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+mod mem {
+    //! The memory functions the compiler calls (libc's, which the image does
+    //! not link), as `rep movsb` / `rep stosb`: written in assembly so the
+    //! compiler cannot turn them back into calls to themselves.
+    use core::arch::asm;
+
+    #[unsafe(no_mangle)]
+    pub unsafe extern "C" fn memcpy(dst: *mut u8, src: *const u8, n: usize) -> *mut u8 {
+        // SAFETY: the caller passes valid, non-overlapping regions of `n` bytes.
+        unsafe {
+            asm!("rep movsb", inout("rcx") n => _, inout("rdi") dst => _, inout("rsi") src => _, options(nostack, preserves_flags));
+        }
+        dst
+    }
+
+    #[unsafe(no_mangle)]
+    pub unsafe extern "C" fn memmove(dst: *mut u8, src: *const u8, n: usize) -> *mut u8 {
+        if (dst as usize) <= (src as usize) || (dst as usize) >= (src as usize) + n {
+            // SAFETY: copying forwards is right when dst is below src or apart.
+            return unsafe { memcpy(dst, src, n) };
+        }
+        // SAFETY: overlapping with dst above src: copy backwards (direction
+        // flag set for the copy and cleared again, as the ABI requires).
+        unsafe {
+            asm!("std", "rep movsb", "cld", inout("rcx") n => _, inout("rdi") dst.add(n - 1) => _,
+                 inout("rsi") src.add(n - 1) => _, options(nostack));
+        }
+        dst
+    }
+
+    #[unsafe(no_mangle)]
+    pub unsafe extern "C" fn memset(dst: *mut u8, value: i32, n: usize) -> *mut u8 {
+        // SAFETY: the caller passes a valid region of `n` bytes.
+        unsafe {
+            asm!("rep stosb", inout("rcx") n => _, inout("rdi") dst => _, in("al") value as u8, options(nostack, preserves_flags));
+        }
+        dst
+    }
+
+    #[unsafe(no_mangle)]
+    pub unsafe extern "C" fn memcmp(a: *const u8, b: *const u8, n: usize) -> i32 {
+        for i in 0..n {
+            // SAFETY: the caller passes two valid regions of `n` bytes.
+            let (x, y) = unsafe { (*a.add(i), *b.add(i)) };
+            if x != y {
+                return x as i32 - y as i32;
+            }
+        }
+        0
+    }
+
+    #[unsafe(no_mangle)]
+    pub unsafe extern "C" fn bcmp(a: *const u8, b: *const u8, n: usize) -> i32 {
+        // SAFETY: as memcmp.
+        unsafe { memcmp(a, b, n) }
+    }
+}
+
+mod stack {
+    //! Stack painting: fill the stack below the caller with a pattern, run,
+    //! and find the deepest byte that changed.
+    const PATTERN: u8 = 0xA5;
+    /// How far below the painting frame to paint (more than the inference can use).
+    pub const DEPTH: usize = 256 * 1024;
+
+    /// Paint `DEPTH` bytes below the current frame; returns the top of the
+    /// painted region.
+    #[inline(never)]
+    pub fn paint() -> usize {
+        let marker = 0u8;
+        let top = core::ptr::addr_of!(marker) as usize - 512;
+        for a in (top - DEPTH..top).rev() {
+            // SAFETY: the main thread's stack is 8 MiB (Linux default) and
+            // grows on demand; this region below the live frames is unused.
+            unsafe { core::ptr::write_volatile(a as *mut u8, PATTERN) };
+        }
+        top
+    }
+
+    /// Bytes below `top` that no longer hold the pattern (the deepest one found).
+    pub fn used(top: usize) -> usize {
+        for a in top - DEPTH..top {
+            // SAFETY: the region was painted by `paint` and is still mapped.
+            if unsafe { core::ptr::read_volatile(a as *const u8) } != PATTERN {
+                return top - a;
+            }
+        }
+        0
+    }
+}
+
+static mut ARENA: Arena = Arena::new();
+static mut FRAME: [u8; MAX_VIEW_SIDE * MAX_VIEW_SIDE * 3] = [0; MAX_VIEW_SIDE * MAX_VIEW_SIDE * 3];
+
+/// The entry point after `_start` (`sp`: the process's initial stack, argc
+/// then argv): one capture from standard input. `handcount-firmware portable`
+/// runs the portable kernels (what a board without AVX-512 runs), otherwise
+/// the fastest this CPU has.
+#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+extern "C" fn main_linux(sp: *const usize) -> ! {
+    // SAFETY: the kernel puts argc and argc + 1 argv pointers (the last null)
+    // at the initial stack pointer; argv strings are NUL-terminated.
+    let portable = unsafe {
+        let argc = *sp;
+        argc > 1 && {
+            let arg = *sp.add(2) as *const u8;
+            let want = b"portable\0";
+            (0..want.len()).all(|i| *arg.add(i) == want[i])
+        }
+    };
+    let kernels = if portable { Kernels::Portable } else { Kernels::best() };
+    // SAFETY: single-threaded image, and these are the only references made.
+    let (arena, frame) = unsafe { (&mut *core::ptr::addr_of_mut!(ARENA), &mut *core::ptr::addr_of_mut!(FRAME)) };
+    let mut out = sys::Stdio;
+    event!(&mut out, "kernels {:?}", kernels);
+    match run(&mut out, arena, frame, kernels) {
+        Ok(()) => sys::exit(0),
+        Err(e) => {
+            event!(&mut out, "failed: {:?}", e);
+            let code = match e {
+                Failure::Blob(_) => 2,
+                Failure::ShortInput => 3,
+                Failure::Inference(_) => 4,
+            };
+            sys::exit(code)
+        }
+    }
+}
+
+/// The process entry: align the stack as the C ABI expects, then `main_linux`.
+#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+#[unsafe(naked)]
+#[unsafe(no_mangle)]
+pub extern "C" fn _start() -> ! {
+    core::arch::naked_asm!("xor ebp, ebp", "mov rdi, rsp", "and rsp, -16", "call {main}", "ud2", main = sym main_linux);
+}
+
+/// defmt's global logger on the Linux image: encoded frames to standard error
+/// (decode with `defmt-print -e <image>`; firmware/README.md).
+#[cfg(all(feature = "defmt", target_arch = "x86_64", target_os = "linux"))]
+mod defmt_stderr {
+    static mut ENCODER: defmt::Encoder = defmt::Encoder::new();
+
+    fn emit(bytes: &[u8]) {
+        super::sys::write(2, bytes);
+    }
+
+    #[defmt::global_logger]
+    struct Logger;
+
+    // SAFETY: the image is single-threaded and never logs from an interrupt,
+    // so acquire/release can never nest or race.
+    unsafe impl defmt::Logger for Logger {
+        fn acquire() {
+            // SAFETY: see the impl.
+            unsafe { (*core::ptr::addr_of_mut!(ENCODER)).start_frame(emit) }
+        }
+        unsafe fn flush() {}
+        unsafe fn release() {
+            // SAFETY: see the impl.
+            unsafe { (*core::ptr::addr_of_mut!(ENCODER)).end_frame(emit) }
+        }
+        unsafe fn write(bytes: &[u8]) {
+            // SAFETY: see the impl.
+            unsafe { (*core::ptr::addr_of_mut!(ENCODER)).write(bytes, emit) }
+        }
+    }
+}
+
+#[cfg(target_arch = "arm")]
+mod board {
+    //! The wrist board (Cortex-M4F/M7, `thumbv7em-none-eabihf`): cortex-m-rt's
+    //! entry, defmt over RTT, the views from the board's camera link, one at a
+    //! time as the arm turns the hand. NOT BUILT HERE: this machine has only
+    //! the x86_64 target and none can be downloaded (firmware/README.md has
+    //! the build command). The board support package provides the two
+    //! functions below.
+    use super::{ARENA, Console, FRAME, Kernels, run};
+    use cortex_m_rt::entry;
+    use defmt_rtt as _;
+
+    unsafe extern "C" {
+        /// Block until the next view's `len` bytes are in `buf`; false if the link failed.
+        fn board_read_frame(buf: *mut u8, len: usize) -> bool;
+        /// Send a result line to the robot controller.
+        fn board_send(bytes: *const u8, len: usize);
+    }
+
+    struct Link;
+
+    impl Console for Link {
+        fn write(&mut self, bytes: &[u8]) {
+            // SAFETY: the slice is valid for `len` bytes.
+            unsafe { board_send(bytes.as_ptr(), bytes.len()) }
+        }
+        fn read_exact(&mut self, buf: &mut [u8]) -> bool {
+            // SAFETY: the slice is valid and writable for `len` bytes.
+            unsafe { board_read_frame(buf.as_mut_ptr(), buf.len()) }
+        }
+    }
+
+    #[entry]
+    fn main() -> ! {
+        // SAFETY: `main` runs once and is the only user of these statics.
+        let (arena, frame) = unsafe { (&mut *core::ptr::addr_of_mut!(ARENA), &mut *core::ptr::addr_of_mut!(FRAME)) };
+        loop {
+            if let Err(e) = run(&mut Link, arena, frame, Kernels::Portable) {
+                defmt::error!("capture failed: {}", e);
+            }
+        }
+    }
+}
+
+#[panic_handler]
+fn panic(_: &core::panic::PanicInfo) -> ! {
+    #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+    {
+        sys::write(2, b"panic\n");
+        sys::exit(101)
+    }
+    #[cfg(not(all(target_arch = "x86_64", target_os = "linux")))]
+    loop {
+        core::hint::spin_loop();
+    }
+}
