@@ -16,9 +16,9 @@ HANDCOUNT_FIRMWARE_MODEL=$model cargo build -q -p handcount-firmware --features 
 image=target/firmware/handcount-firmware
 capture=tests/golden/sphere/c000003
 [[ -x $bin ]] || cargo build -q --release -p handcount
-sec() { size -A -d "$image" | awk -v s="$1" '$1 == s { print $2 }'; }
+sec() { size -A -d "$image" | awk -v s="$1" '$1 == s { n = $2 } END { print n + 0 }'; }
 text=$(sec .text); rodata=$(( $(sec .rodata) + $(sec .eh_frame) + $(sec .eh_frame_hdr) ))
-data=$(( $(sec .data.rel.ro) + $(sec .got) + $( (sec .data || true) | awk '{print $1+0}') ))
+data=$(( $(sec .data.rel.ro) + $(sec .got) + $(sec .data) ))
 bss=$(sec .bss)
 stack() { $bin frames "$capture" | "$image" "$@" | awk '$1 == "stack_peak_bytes" { print $2 }'; }
 stack_portable=$(stack portable) stack_best=$(stack)

@@ -2,14 +2,16 @@
 //! VNNI kernel and the portable one (synthetic data), to see where an
 //! inference spends its time.
 //!
-//!     cargo run --release -p handcount --example conv_layers
+//!     cargo run --release -p handcount --example conv_layers   # VNNI_ONLY=1: skip the portable kernel
 use handcount_core::kernels::{self, Conv, Shortcut, Tensor, avx512};
 use handcount_core::quant::Requant;
 use std::time::Instant;
 
+/// Name, input side, c_in, c_out, k, stride, fused 1x1 shortcut from (side, c).
+type Layer = (&'static str, usize, usize, usize, usize, usize, Option<(usize, usize)>);
+
 fn main() {
-    // (input side, c_in, c_out, k, stride, fused 1x1 shortcut from (side, c))
-    let layers: [(&str, usize, usize, usize, usize, usize, Option<(usize, usize)>); 7] = [
+    let layers: [Layer; 7] = [
         ("stem", 128, 3, 16, 3, 2, None),
         ("b1.conv1", 64, 16, 24, 3, 2, None),
         ("b1.conv2+sc", 32, 24, 24, 3, 1, Some((64, 16))),
