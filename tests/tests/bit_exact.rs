@@ -85,7 +85,7 @@ fn random_blob(view: u32, seed: u64, dir: &std::path::Path) -> (FloatNet, QuantN
     simulate_to_dir(&cfg, dir, &ProgressBar::hidden()).unwrap();
     let set = dataset::load(dir, &LoadOptions { size: view, ..LoadOptions::default() }).unwrap();
     let net = FloatNet::fold(&model, 0.5);
-    let (q, bytes) = quantize::export(&net, &set, 8, 1.0, true, &[]).unwrap();
+    let (q, bytes, _) = quantize::export(&net, &set, 8, 1.0, true, &[]).unwrap();
     (net, q, bytes, set)
 }
 

@@ -58,7 +58,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     };
     let net = FloatNet::fold(&model, config.fourier_weight);
     let t = std::time::Instant::now();
-    let (_, bytes) = export(&net, &set, a.captures, a.quantile, a.clip == Clip::LeastSquares, &exclude)
+    let (_, bytes, calibrated) = export(&net, &set, a.captures, a.quantile, a.clip == Clip::LeastSquares, &exclude)
         .map_err(anyhow::Error::msg)?;
     parse(&bytes).map_err(anyhow::Error::msg)?;
     std::fs::write(&a.out, &bytes).with_context(|| format!("writing {}", a.out.display()))?;
@@ -66,7 +66,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "wrote {} ({} bytes; calibrated on {} captures of {} in {:.1} s)",
         a.out.display(),
         bytes.len(),
-        a.captures.min(set.len()),
+        calibrated,
         a.calibration.display(),
         t.elapsed().as_secs_f64()
     );

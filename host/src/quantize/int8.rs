@@ -5,7 +5,7 @@
 //! The result, [`QuantNet`], is what the blob holds, layer by layer in the
 //! blob's execution order.
 
-use super::float::{FloatConv, FloatDense, FloatNet, Trace, tiled_input};
+use super::float::{FloatConv, FloatDense, FloatNet, Map, Trace, tiled_input};
 
 /// What a layer does (the blob's layer kinds).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -223,7 +223,7 @@ fn channel_sums(v: &[f32], c: usize) -> (Vec<f64>, f64) {
 }
 
 impl Means {
-    fn of(net: &FloatNet, inputs: &[Vec<f32>], traces: &[Trace]) -> Means {
+    fn of(net: &FloatNet, inputs: &[Map], traces: &[Trace]) -> Means {
         let mean = |tensors: &mut dyn Iterator<Item = &[f32]>, c: usize| -> Vec<f64> {
             let (mut sum, mut n) = (vec![0.0f64; c], 0.0);
             for t in tensors {
@@ -245,7 +245,7 @@ impl Means {
             })
             .collect();
         Means {
-            input: mean(&mut inputs.iter().map(Vec::as_slice), net.stem.c_in),
+            input: mean(&mut inputs.iter().map(|m| m.data.as_slice()), net.stem.c_in),
             stem: mean(&mut traces.iter().map(|t| t.stem.as_slice()), net.stem.c_out),
             blocks,
             pooled: mean(&mut traces.iter().map(|t| t.pooled.as_slice()), net.head1.c_in),
@@ -372,11 +372,8 @@ impl QuantNet {
             return Err("no calibration captures".into());
         }
         use rayon::prelude::*;
-        let inputs: Vec<Vec<f32>> = calibration.par_iter().map(|views| tiled_input(views, view_side).data).collect();
-        let traces: Vec<Trace> = inputs
-            .par_iter()
-            .map(|x| net.trace(&super::float::Map { side: 2 * view_side, c: 3, data: x.clone() }))
-            .collect();
+        let inputs: Vec<Map> = calibration.par_iter().map(|views| tiled_input(views, view_side)).collect();
+        let traces: Vec<Trace> = inputs.par_iter().map(|x| net.trace(x)).collect();
         let per_capture: Vec<Ranges> = traces.iter().map(Ranges::of).collect();
         let mut ranges = Ranges::quantile(&per_capture, quantile);
         if least_squares {
@@ -394,7 +391,7 @@ impl QuantNet {
             r.fc1 = r.fc1.least_squares(&mut traces.iter().flat_map(|t| t.fc1.iter().copied()));
         }
         let mut means = Means::of(net, &inputs, &traces);
-        drop(traces);
+        drop((inputs, traces));
 
         // The stem with the input's half-step offset folded into its bias.
         let mut stem = net.stem.clone();

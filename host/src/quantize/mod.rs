@@ -16,7 +16,8 @@ use handcount_core::forward::{Arena, Kernels, MAX_CLASSES, MAX_VIEW_SIDE};
 /// Calibrate on up to `captures` captures of `set` spread evenly over it
 /// (leaving out `exclude`, e.g. a run's held-out split), ranges at the
 /// `quantile` of per-capture extremes (narrowed to the least-squares range
-/// when `least_squares`), quantize and write the blob bytes.
+/// when `least_squares`), quantize and write the blob bytes. Also returns how
+/// many captures calibrated it.
 pub fn export(
     net: &float::FloatNet,
     set: &Dataset,
@@ -24,7 +25,7 @@ pub fn export(
     quantile: f64,
     least_squares: bool,
     exclude: &[String],
-) -> Result<(int8::QuantNet, Vec<u8>), String> {
+) -> Result<(int8::QuantNet, Vec<u8>, usize), String> {
     let excluded: std::collections::HashSet<&str> = exclude.iter().map(String::as_str).collect();
     let pool: Vec<usize> = (0..set.len()).filter(|&i| !excluded.contains(set.rows[i].capture.as_str())).collect();
     if pool.is_empty() {
@@ -36,7 +37,7 @@ pub fn export(
         .collect();
     let q = int8::QuantNet::quantize(net, &picked, set.size as usize, quantile, least_squares)?;
     let bytes = blob::to_blob(&q)?;
-    Ok((q, bytes))
+    Ok((q, bytes, picked.len()))
 }
 
 /// Parse `bytes` for the core's compiled buffer sizes.
