@@ -6,9 +6,9 @@
 //! [`blob`] (the model as a checked view over bytes) -> [`forward`] (views
 //! into the arena, layers in order) -> [`kernels`] (int8 ops) and [`fourier`]
 //! (the f32 stage with microfft), all following the contract in [`quant`].
-//! [`decide`] turns logits into the count to act on. Still to come with the
-//! quantization issue: the host's exporter and reference kernels, and the
-//! bit-exactness checks against them.
+//! [`decide`] turns logits into the count to act on. The host (`handcount`)
+//! exports the blobs and holds a slow reference of every op written from
+//! [`quant`]; the workspace tests check the core against it bit for bit.
 #![no_std]
 // Unsafe code only in `kernels::avx512` (SIMD intrinsics), each block with its
 // SAFETY argument; everything else is safe Rust.

@@ -1,6 +1,9 @@
 //! The numeric contract of the int8 network. This text is the specification:
-//! the host's reference kernels (`handcount::reference`) are written from it,
-//! not from this module's code, and the two must agree bit for bit.
+//! the host's reference kernels (`handcount::quantize::reference`) are written
+//! from it, not from this module's code, and the two must agree bit for bit.
+//! So must the core's kernel sets with each other (the portable ones and
+//! `kernels::avx512`): every sum below is exact, so the order in which a
+//! kernel adds its products cannot change a result.
 //!
 //! # Tensors
 //! An activation tensor is int8 with one scale `s > 0` (f32) and one zero
