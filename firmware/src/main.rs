@@ -71,13 +71,21 @@ fn run<C: Console>(
     event!(c, "model {} px views, {} counts, {} layers", model.view_side, model.classes, model.layers);
     let len = model.view_side * model.view_side * 3;
     arena.clear();
-    for (k, v) in View::ALL.into_iter().enumerate() {
+    // The views arrive one after another as the arm turns the hand; the core
+    // says when the fourth is in, and only then does the inference run.
+    let mut views = View::ALL.into_iter();
+    let mut k = 0;
+    loop {
+        let v = views.next().ok_or(Failure::ShortInput)?;
         if !c.read_exact(&mut frame[..len]) {
             return Err(Failure::ShortInput);
         }
         let complete = arena.put_view(&model, v, &frame[..len]).map_err(Failure::Inference)?;
-        say!(c, "view {} in ({} of 4)", v.name(), k + 1);
-        debug_assert_eq!(complete, k == 3);
+        k += 1;
+        say!(c, "view {} in ({} of 4)", v.name(), k);
+        if complete {
+            break;
+        }
     }
     let logits = infer_measured(c, arena, &model, kernels)?;
     let d = decide(&logits, &CostModel::default());
