@@ -79,18 +79,17 @@ impl Conv<'_> {
         Ok(())
     }
 
-    /// Accumulators of output pixel (`oy`, `ox`) into `acc[..c_out]`.
+    /// The input pixels under the kernel at output pixel (`oy`, `ox`), zero
+    /// point removed, into `patch[..k * k * c_in]` (`[ky][kx][c_in]`, the
+    /// weights' order).
     #[inline(always)]
-    fn accumulate(&self, x: &Tensor, oy: usize, ox: usize, acc: &mut [i32; MAX_CHANNELS]) {
+    fn gather(&self, x: &Tensor, oy: usize, ox: usize, patch: &mut [i16]) {
         let (k, c_in, pad) = (self.k, x.c, self.k / 2);
-        acc[..self.c_out].copy_from_slice(&self.bias[..self.c_out]);
-        // The input pixels under the kernel, zero point removed, gathered once.
-        let mut centred = [0i16; 9 * MAX_CHANNELS];
         for ky in 0..k {
             let iy = (oy * self.stride + ky) as isize - pad as isize;
             for kx in 0..k {
                 let ix = (ox * self.stride + kx) as isize - pad as isize;
-                let dst = &mut centred[(ky * k + kx) * c_in..][..c_in];
+                let dst = &mut patch[(ky * k + kx) * c_in..][..c_in];
                 if iy < 0 || ix < 0 || iy as usize >= x.h || ix as usize >= x.w {
                     dst.fill(0); // padding holds the real value 0
                 } else {
@@ -101,22 +100,68 @@ impl Conv<'_> {
                 }
             }
         }
-        let taps = k * k * c_in;
-        let centred = &centred[..taps];
-        for (co, a) in acc[..self.c_out].iter_mut().enumerate() {
+    }
+
+    /// Accumulators of the [`BLOCK`] output pixels `(oy, ox0 + p)` into
+    /// `acc[p][..c_out]`; pixels past the row's end (`ox0 + p >= ow`) repeat
+    /// the last one. Each weight row is read once for the whole block.
+    #[inline(always)]
+    fn accumulate_block(
+        &self,
+        x: &Tensor,
+        oy: usize,
+        (ox0, ow): (usize, usize),
+        patches: &mut [[i16; MAX_TAPS]; BLOCK],
+        acc: &mut [[i32; MAX_CHANNELS]; BLOCK],
+    ) {
+        let taps = self.k * self.k * x.c;
+        for (p, patch) in patches.iter_mut().enumerate() {
+            self.gather(x, oy, (ox0 + p).min(ow - 1), patch);
+        }
+        let [a0, a1, a2, a3] = patches.each_ref().map(|p| &p[..taps]);
+        for co in 0..self.c_out {
             let w = &self.weights[co * taps..][..taps];
-            // Wrapping, as the SIMD kernels' lanes do: exact whenever the true
-            // sum fits i32, which the blob's bias limit guarantees.
-            *a = a.wrapping_add(dot(centred, w));
+            let s = dot4([a0, a1, a2, a3], w);
+            for p in 0..BLOCK {
+                // Wrapping, as the SIMD kernels' lanes do: exact whenever the
+                // true sum fits i32, which the blob's bias limit guarantees.
+                acc[p][co] = self.bias[co].wrapping_add(s[p]);
+            }
         }
     }
 }
+
+/// Output pixels the portable convolution computes together (along a row).
+const BLOCK: usize = 4;
+
+/// Most taps of a kernel (3x3 over [`MAX_CHANNELS`] channels).
+const MAX_TAPS: usize = 9 * MAX_CHANNELS;
 
 /// `sum a[i] * w[i]` in i32 (`w` bytes read as i8), written so the compiler
 /// vectorises it.
 #[inline(always)]
 fn dot(a: &[i16], w: &[u8]) -> i32 {
-    a.iter().zip(w).map(|(&a, &w)| a as i32 * w as i8 as i32).sum()
+    a.iter().zip(w).map(|(&a, &w)| a as i32 * w as i8 as i32).fold(0i32, |s, p| s.wrapping_add(p))
+}
+
+/// Four dot products of `w` (bytes read as i8) with `a[0..4]` in one pass
+/// over `w`: each weight is loaded and widened once for four pixels, and the
+/// compiler turns each sum into multiply-adds of i16 pairs (`pmaddwd` on
+/// x86).
+#[inline(always)]
+fn dot4(a: [&[i16]; BLOCK], w: &[u8]) -> [i32; BLOCK] {
+    let n = w.len();
+    let [a0, a1, a2, a3] = a.map(|a| &a[..n.min(a.len())]);
+    let n = a0.len().min(a1.len()).min(a2.len()).min(a3.len());
+    let (mut s0, mut s1, mut s2, mut s3) = (0i32, 0i32, 0i32, 0i32);
+    for i in 0..n {
+        let w = w[i] as i8 as i32;
+        s0 = s0.wrapping_add(a0[i] as i32 * w);
+        s1 = s1.wrapping_add(a1[i] as i32 * w);
+        s2 = s2.wrapping_add(a2[i] as i32 * w);
+        s3 = s3.wrapping_add(a3[i] as i32 * w);
+    }
+    [s0, s1, s2, s3]
 }
 
 /// A fused shortcut: a convolution of another tensor whose accumulator is
@@ -168,7 +213,10 @@ fn check_conv(
 
 /// Run `conv` over `x` into `out` (`out_side^2 * c_out`), with an optional
 /// fused shortcut, requantized to `zp_out` and clamped (ReLU fused when `relu`).
-/// The portable kernel: plain Rust, any target.
+/// The portable kernel: plain Rust, any target. Output pixels go in blocks of
+/// [`BLOCK`] along a row: their patches are gathered (zero point removed, as
+/// i16) and each weight row is read once for the block, four i32 sums the
+/// compiler vectorises into i16 multiply-adds.
 pub fn conv2d(
     x: &Tensor,
     conv: &Conv,
@@ -179,20 +227,26 @@ pub fn conv2d(
 ) -> Result<(), KernelError> {
     let (oh, ow) = check_conv(x, conv, shortcut, zp_out, out)?;
     let lo = if relu { zp_out } else { -128 };
-    let mut acc = [0i32; MAX_CHANNELS];
-    let mut acc_sc = [0i32; MAX_CHANNELS];
+    let mut patches = [[0i16; MAX_TAPS]; BLOCK];
+    let mut acc = [[0i32; MAX_CHANNELS]; BLOCK];
+    let mut acc_sc = [[0i32; MAX_CHANNELS]; BLOCK];
+    let c_out = conv.c_out;
     for oy in 0..oh {
-        for ox in 0..ow {
-            conv.accumulate(x, oy, ox, &mut acc);
+        for ox0 in (0..ow).step_by(BLOCK) {
+            conv.accumulate_block(x, oy, (ox0, ow), &mut patches, &mut acc);
             if let Some(s) = shortcut {
-                s.conv.accumulate(&s.input, oy, ox, &mut acc_sc);
-                for c in 0..conv.c_out {
-                    acc[c] = acc[c].saturating_add(s.to_main[c].rescale(acc_sc[c]));
+                s.conv.accumulate_block(&s.input, oy, (ox0, ow), &mut patches, &mut acc_sc);
+                for (a, b) in acc.iter_mut().zip(&acc_sc) {
+                    for c in 0..c_out {
+                        a[c] = a[c].saturating_add(s.to_main[c].rescale(b[c]));
+                    }
                 }
             }
-            let dst = &mut out[(oy * ow + ox) * conv.c_out..][..conv.c_out];
-            for c in 0..conv.c_out {
-                dst[c] = requantize(acc[c], conv.requant[c], zp_out, lo, 127);
+            for (p, a) in acc.iter().enumerate().take(ow - ox0) {
+                let dst = &mut out[(oy * ow + ox0 + p) * c_out..][..c_out];
+                for c in 0..c_out {
+                    dst[c] = requantize(a[c], conv.requant[c], zp_out, lo, 127);
+                }
             }
         }
     }
