@@ -4,7 +4,12 @@
 
 use burn::prelude::*;
 use handcount::dataset::{self, LoadOptions, simulate_to_dir};
-use handcount::quantize::{self, blob, float::FloatNet, int8::QuantNet, reference};
+use handcount::quantize::{
+    self, blob,
+    float::FloatNet,
+    int8::{Calibration, QuantNet},
+    reference,
+};
 use handcount::sim::{CountSpec, ObjectShape, SimConfig};
 use handcount::train::{Backend, model::CountModel};
 use handcount_core::View;
@@ -85,8 +90,9 @@ fn random_blob(view: u32, seed: u64, dir: &std::path::Path) -> (FloatNet, QuantN
     simulate_to_dir(&cfg, dir, &ProgressBar::hidden()).unwrap();
     let set = dataset::load(dir, &LoadOptions { size: view, ..LoadOptions::default() }).unwrap();
     let net = FloatNet::fold(&model, 0.5);
-    let (q, bytes, _) = quantize::export(&net, &set, 8, 1.0, true, &[]).unwrap();
-    (net, q, bytes, set)
+    let options = Calibration { captures: 8, bias_passes: 1, ..Calibration::default() };
+    let e = quantize::export(&net, &set, &options, &[]).unwrap();
+    (net, e.net, e.bytes, set)
 }
 
 #[test]
@@ -126,6 +132,21 @@ fn the_int8_network_follows_the_float_network() {
         let err = want.iter().zip(&got).map(|(a, b)| (a - b).powi(2)).sum::<f32>().sqrt();
         let norm = want.iter().map(|a| a * a).sum::<f32>().sqrt();
         assert!(err <= 0.05 * norm + 1e-3, "capture {i}: float {want:?} int8 {got:?}");
+    }
+}
+
+#[test]
+fn empirical_bias_correction_shrinks_the_mean_offsets() {
+    // Each channel's mean through the int8 pipeline moves towards the float
+    // network's; equalized or not, the function stays the float network's.
+    let dir = tempfile::tempdir().unwrap();
+    let (net, _, _, set) = random_blob(16, 5, dir.path());
+    for equalize in [0.0, 0.5] {
+        let options = Calibration { captures: 16, bias_passes: 2, equalize, ..Calibration::default() };
+        let e = quantize::export(&net, &set, &options, &[]).unwrap();
+        let o = &e.bias_offsets;
+        assert_eq!(o.len(), 3);
+        assert!(o[2] < 0.5 * o[0], "equalize {equalize}: largest offsets per sweep {o:?}");
     }
 }
 

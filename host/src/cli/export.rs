@@ -1,6 +1,6 @@
 use anyhow::Context;
 use handcount::dataset::{LoadOptions, load};
-use handcount::quantize::{export, float::FloatNet, parse};
+use handcount::quantize::{export, float::FloatNet, int8::Calibration, parse};
 use handcount::train::{Backend, HeldOut, load_model, trained_run};
 use std::path::PathBuf;
 
@@ -21,17 +21,30 @@ pub struct Args {
     #[arg(long)]
     calibration: PathBuf,
     /// Calibration captures, spread evenly over the dataset.
-    #[arg(long, default_value_t = 256)]
+    #[arg(long, default_value_t = Calibration::default().captures)]
     captures: usize,
     /// Each activation range is this quantile of the per-capture extremes
     /// (1 = the widest seen).
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = Calibration::default().quantile)]
     quantile: f64,
     /// How each activation range is narrowed inside that: `least-squares`
     /// picks the range with the least mean square quantization error on the
     /// calibration values (clipping the rare tail), `none` keeps it.
     #[arg(long, value_enum, default_value_t = Clip::LeastSquares)]
     clip: Clip,
+    /// Passes of empirical bias correction: the int8 reference runs on the
+    /// calibration captures and each channel's mean offset from the float
+    /// network comes off its bias (0: only the analytic correction of the
+    /// weights' rounding).
+    #[arg(long, default_value_t = Calibration::default().bias_passes)]
+    bias_passes: usize,
+    /// Cross-layer range equalization, 0..=1: each channel of an activation
+    /// tensor is scaled by (widest channel's range / its range)^this, the
+    /// layers reading it by the inverse (the float network computes the same
+    /// function), so narrow channels get more of the tensor's 256 steps
+    /// (0: off).
+    #[arg(long, default_value_t = Calibration::default().equalize)]
+    equalize: f32,
     /// Where to write the blob.
     #[arg(long)]
     out: PathBuf,
@@ -58,17 +71,26 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     };
     let net = FloatNet::fold(&model, config.fourier_weight);
     let t = std::time::Instant::now();
-    let (_, bytes, calibrated) = export(&net, &set, a.captures, a.quantile, a.clip == Clip::LeastSquares, &exclude)
-        .map_err(anyhow::Error::msg)?;
-    parse(&bytes).map_err(anyhow::Error::msg)?;
-    std::fs::write(&a.out, &bytes).with_context(|| format!("writing {}", a.out.display()))?;
+    let options = Calibration {
+        captures: a.captures,
+        quantile: a.quantile,
+        least_squares: a.clip == Clip::LeastSquares,
+        bias_passes: a.bias_passes,
+        equalize: a.equalize,
+    };
+    let e = export(&net, &set, &options, &exclude).map_err(anyhow::Error::msg)?;
+    parse(&e.bytes).map_err(anyhow::Error::msg)?;
+    std::fs::write(&a.out, &e.bytes).with_context(|| format!("writing {}", a.out.display()))?;
+    let offsets: Vec<String> = e.bias_offsets.iter().map(|o| format!("{o:.2}")).collect();
     println!(
-        "wrote {} ({} bytes; calibrated on {} captures of {} in {:.1} s)",
+        "wrote {} ({} bytes; calibrated on {} captures of {} in {:.1} s; largest channel mean offset from float, \
+         in output steps, per bias pass: {})",
         a.out.display(),
-        bytes.len(),
-        calibrated,
+        e.bytes.len(),
+        e.captures,
         a.calibration.display(),
-        t.elapsed().as_secs_f64()
+        t.elapsed().as_secs_f64(),
+        offsets.join(" -> ")
     );
     Ok(())
 }

@@ -125,6 +125,69 @@ impl FloatNet {
     }
 }
 
+/// Multiply output channel `o` of a layer (weights `[c_out][taps]`, bias) by `a[o]`.
+fn scale_outputs(weights: &mut [f32], bias: &mut [f32], a: &[f32]) {
+    let taps = weights.len() / bias.len();
+    for (o, (&a, b)) in a.iter().zip(bias.iter_mut()).enumerate() {
+        *b *= a;
+        weights[o * taps..(o + 1) * taps].iter_mut().for_each(|w| *w *= a);
+    }
+}
+
+/// Divide the weights reading input channel `i` (channels innermost in each
+/// row) by `a[i]`.
+fn scale_inputs(weights: &mut [f32], a: &[f32]) {
+    for (t, w) in weights.iter_mut().enumerate() {
+        *w /= a[t % a.len()];
+    }
+}
+
+impl FloatNet {
+    /// Cross-layer range equalization (after Nagel et al. 2019, "Data-free
+    /// quantization"): a ReLU commutes with a positive per-channel scale, so
+    /// multiplying a tensor's channel `i` by `a_i` in the layers that write
+    /// it and dividing the weights that read it by `a_i` leaves the network's
+    /// function unchanged. Int8 activations have one scale per tensor, which a
+    /// few wide channels set; `a_i = (R / r_i)^alpha` (`r_i` the channel's
+    /// largest magnitude, `R` the tensor's, capped at 16) gives the narrow
+    /// channels more of the 256 steps. `alpha` = 1 equalizes the ranges
+    /// fully; less trades that against the reading layer's per-channel weight
+    /// resolution. `maxima`: per tensor of a [`Trace`] (in
+    /// [`Trace::layers`] order), each channel's largest magnitude. Scaled:
+    /// the stem's output, each block's inner and output tensors, and the two
+    /// hidden dense layers (not the projection, which is normalised).
+    pub fn equalize(&mut self, maxima: &[Vec<f32>], alpha: f32) {
+        let factors = |r: &[f32]| -> Vec<f32> {
+            let top = r.iter().fold(0.0f32, |m, v| m.max(*v));
+            r.iter().map(|&v| if v > 0.0 { (top / v).powf(alpha).min(16.0) } else { 1.0 }).collect()
+        };
+        let b = self.blocks.len();
+        let a = factors(&maxima[0]);
+        scale_outputs(&mut self.stem.weights, &mut self.stem.bias, &a);
+        let mut input_factors = a;
+        for i in 0..b {
+            let block = &mut self.blocks[i];
+            scale_inputs(&mut block.conv1.weights, &input_factors);
+            scale_inputs(&mut block.shortcut.weights, &input_factors);
+            let inner = factors(&maxima[1 + 2 * i]);
+            scale_outputs(&mut block.conv1.weights, &mut block.conv1.bias, &inner);
+            scale_inputs(&mut block.conv2.weights, &inner);
+            let out = factors(&maxima[2 + 2 * i]);
+            scale_outputs(&mut block.conv2.weights, &mut block.conv2.bias, &out);
+            scale_outputs(&mut block.shortcut.weights, &mut block.shortcut.bias, &out);
+            input_factors = out;
+        }
+        // The pool is a mean: the last block's factors reach head1 as they are.
+        scale_inputs(&mut self.head1.weights, &input_factors);
+        let h = factors(&maxima[2 + 2 * b]);
+        scale_outputs(&mut self.head1.weights, &mut self.head1.bias, &h);
+        scale_inputs(&mut self.head2.weights, &h);
+        let f = factors(&maxima[5 + 2 * b]);
+        scale_outputs(&mut self.fc1.weights, &mut self.fc1.bias, &f);
+        scale_inputs(&mut self.fc2.weights, &f);
+    }
+}
+
 /// An f32 activation map, channels innermost.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Map {
@@ -266,6 +329,17 @@ pub fn tiled_input(views: &[Vec<u8>; 4], view_side: usize) -> Map {
 }
 
 impl FloatNet {
+    /// The channel count of each tensor of a [`Trace`], in the order of
+    /// [`Trace::layers`].
+    pub fn traced_channels(&self) -> Vec<usize> {
+        let mut c = vec![self.stem.c_out];
+        for b in &self.blocks {
+            c.extend([b.conv1.c_out, b.conv2.c_out]);
+        }
+        c.extend([self.head1.c_in, self.head1.c_out, self.head2.c_out, self.fc1.c_in, self.fc1.c_out, self.fc2.c_out]);
+        c
+    }
+
     /// Forward pass of one tiled input, keeping every intermediate.
     pub fn trace(&self, x: &Map) -> Trace {
         let mut t = Trace::default();
@@ -364,6 +438,35 @@ mod tests {
         assert_eq!(ours.len(), 6);
         for (a, b) in ours.iter().zip(&burn_logits) {
             assert!((a - b).abs() < 1e-3 * (1.0 + b.abs()), "{ours:?} vs {burn_logits:?}");
+        }
+    }
+
+    #[test]
+    fn equalization_leaves_the_function_unchanged() {
+        let device = Backend::Flex.device();
+        device.seed(5);
+        let net = FloatNet::fold(&CountModel::new(6, &device), 0.5);
+        let views: [Vec<u8>; 4] =
+            std::array::from_fn(|v| (0..16 * 16 * 3).map(|i| ((i * 11 + v * 70) % 256) as u8).collect());
+        let input = tiled_input(&views, 16);
+        let before = net.trace(&input);
+        // Uneven made-up channel ranges, so every factor differs from 1.
+        let maxima: Vec<Vec<f32>> =
+            net.traced_channels().iter().map(|&c| (0..c).map(|i| 0.5 + (i * 7 % 13) as f32).collect()).collect();
+        let mut eq = net.clone();
+        eq.equalize(&maxima, 1.0);
+        assert_ne!(eq.stem.weights, net.stem.weights);
+        let after = eq.trace(&input);
+        for (a, b) in after.logits.iter().zip(&before.logits) {
+            assert!((a - b).abs() < 1e-4 * (1.0 + b.abs()), "{:?} vs {:?}", after.logits, before.logits);
+        }
+        // Inside, the stem's channel c is scaled by (12.5 / maxima[0][c]).min(16).
+        let c = 1;
+        let a = (12.5f32 / maxima[0][c]).min(16.0);
+        for (x, y) in
+            after.stem.iter().skip(c).step_by(net.stem.c_out).zip(before.stem.iter().skip(c).step_by(net.stem.c_out))
+        {
+            assert!((x - a * y).abs() < 1e-3 * (1.0 + x.abs()));
         }
     }
 

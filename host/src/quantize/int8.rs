@@ -88,6 +88,32 @@ pub fn quantize_multiplier(real: f64) -> Result<(i32, u8), String> {
     Ok((m as i32, n as u8))
 }
 
+/// How [`QuantNet::quantize`] calibrates.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Calibration {
+    /// Captures to calibrate on (spread evenly over the dataset by
+    /// [`super::export`]).
+    pub captures: usize,
+    /// Each activation range is this quantile (0..=1) of the per-capture
+    /// extremes: 1 takes the widest range seen, a little less ignores the
+    /// rare capture whose outlier would cost every other one resolution.
+    pub quantile: f64,
+    /// Narrow each range to the one with the least mean-square error.
+    pub least_squares: bool,
+    /// Sweeps of empirical bias correction through the int8 pipeline (0:
+    /// only the analytic correction of the weights' rounding).
+    pub bias_passes: usize,
+    /// Cross-layer range equalization strength, 0..=1 (0: none;
+    /// [`FloatNet::equalize`]).
+    pub equalize: f32,
+}
+
+impl Default for Calibration {
+    fn default() -> Calibration {
+        Calibration { captures: 256, quantile: 1.0, least_squares: true, bias_passes: 1, equalize: 0.5 }
+    }
+}
+
 /// Range of one activation tensor as calibration saw it.
 #[derive(Clone, Copy, Debug)]
 struct Range {
@@ -222,36 +248,57 @@ fn channel_sums(v: &[f32], c: usize) -> (Vec<f64>, f64) {
     (s, (v.len() / c) as f64)
 }
 
-impl Means {
-    fn of(net: &FloatNet, inputs: &[Map], traces: &[Trace]) -> Means {
-        let mean = |tensors: &mut dyn Iterator<Item = &[f32]>, c: usize| -> Vec<f64> {
-            let (mut sum, mut n) = (vec![0.0f64; c], 0.0);
-            for t in tensors {
-                let (s, k) = channel_sums(t, c);
-                sum.iter_mut().zip(&s).for_each(|(a, b)| *a += b);
-                n += k;
+/// Per-channel mean over `tensors` (channels innermost, `c` channels).
+fn channel_means<'a>(tensors: impl Iterator<Item = &'a [f32]>, c: usize) -> Vec<f64> {
+    let (mut sum, mut n) = (vec![0.0f64; c], 0.0);
+    for t in tensors {
+        let (s, k) = channel_sums(t, c);
+        sum.iter_mut().zip(&s).for_each(|(a, b)| *a += b);
+        n += k;
+    }
+    sum.iter().map(|s| s / n.max(1.0)).collect()
+}
+
+/// Per-channel largest magnitudes of every tensor of the float traces, in
+/// the order of [`Trace::layers`].
+fn channel_maxima(net: &FloatNet, traces: &[Trace]) -> Vec<Vec<f32>> {
+    net.traced_channels()
+        .into_iter()
+        .enumerate()
+        .map(|(j, c)| {
+            let mut m = vec![0.0f32; c];
+            for t in traces {
+                for px in t.layers()[j].1.chunks_exact(c) {
+                    m.iter_mut().zip(px).for_each(|(m, v)| *m = m.max(v.abs()));
+                }
             }
-            sum.iter().map(|s| s / n.max(1.0)).collect()
-        };
-        let blocks = net
-            .blocks
-            .iter()
-            .enumerate()
-            .map(|(b, fb)| {
-                (
-                    mean(&mut traces.iter().map(|t| t.blocks[b].0.as_slice()), fb.conv1.c_out),
-                    mean(&mut traces.iter().map(|t| t.blocks[b].1.as_slice()), fb.conv2.c_out),
-                )
-            })
-            .collect();
+            m
+        })
+        .collect()
+}
+
+/// Per-channel means of every tensor of the float traces, in the order of
+/// [`Trace::layers`].
+fn traced_means(net: &FloatNet, traces: &[Trace]) -> Vec<Vec<f64>> {
+    net.traced_channels()
+        .into_iter()
+        .enumerate()
+        .map(|(j, c)| channel_means(traces.iter().map(|t| t.layers()[j].1), c))
+        .collect()
+}
+
+impl Means {
+    /// From the input maps and the [`traced_means`].
+    fn of(net: &FloatNet, inputs: &[Map], traced: &[Vec<f64>]) -> Means {
+        let b = net.blocks.len();
         Means {
-            input: mean(&mut inputs.iter().map(|m| m.data.as_slice()), net.stem.c_in),
-            stem: mean(&mut traces.iter().map(|t| t.stem.as_slice()), net.stem.c_out),
-            blocks,
-            pooled: mean(&mut traces.iter().map(|t| t.pooled.as_slice()), net.head1.c_in),
-            head1: mean(&mut traces.iter().map(|t| t.head1.as_slice()), net.head2.c_in),
-            z_prime: mean(&mut traces.iter().map(|t| t.z_prime.as_slice()), net.fc1.c_in),
-            fc1: mean(&mut traces.iter().map(|t| t.fc1.as_slice()), net.fc2.c_in),
+            input: channel_means(inputs.iter().map(|m| m.data.as_slice()), net.stem.c_in),
+            stem: traced[0].clone(),
+            blocks: (0..b).map(|i| (traced[1 + 2 * i].clone(), traced[2 + 2 * i].clone())).collect(),
+            pooled: traced[1 + 2 * b].clone(),
+            head1: traced[2 + 2 * b].clone(),
+            z_prime: traced[4 + 2 * b].clone(),
+            fc1: traced[5 + 2 * b].clone(),
         }
     }
 }
@@ -356,27 +403,35 @@ fn dense_layer(
 
 impl QuantNet {
     /// Calibrate on `calibration` (each four RGB8 views of side `view_side`)
-    /// and quantize.
-    ///
-    /// Each tensor's range is the `quantile` (0..=1) of the per-capture
-    /// extremes: 1 takes the widest range seen, a little less ignores the
-    /// rare capture whose outlier would cost every other one resolution.
+    /// as `options` say, and quantize. Also returns the bias correction's
+    /// largest remaining mean offset (in output steps) before each pass and
+    /// after the last.
     pub fn quantize(
         net: &FloatNet,
         calibration: &[[Vec<u8>; 4]],
         view_side: usize,
-        quantile: f64,
-        least_squares: bool,
-    ) -> Result<QuantNet, String> {
+        options: &Calibration,
+    ) -> Result<(QuantNet, Vec<f64>), String> {
         if calibration.is_empty() {
             return Err("no calibration captures".into());
         }
         use rayon::prelude::*;
         let inputs: Vec<Map> = calibration.par_iter().map(|views| tiled_input(views, view_side)).collect();
-        let traces: Vec<Trace> = inputs.par_iter().map(|x| net.trace(x)).collect();
+        let mut traces: Vec<Trace> = inputs.par_iter().map(|x| net.trace(x)).collect();
+        let equalized;
+        let net = if options.equalize > 0.0 {
+            let mut e = net.clone();
+            e.equalize(&channel_maxima(net, &traces), options.equalize);
+            traces = inputs.par_iter().map(|x| e.trace(x)).collect();
+            equalized = e;
+            &equalized
+        } else {
+            net
+        };
         let per_capture: Vec<Ranges> = traces.iter().map(Ranges::of).collect();
-        let mut ranges = Ranges::quantile(&per_capture, quantile);
-        if least_squares {
+        let mut ranges = Ranges::quantile(&per_capture, options.quantile);
+        let float_means = traced_means(net, &traces);
+        if options.least_squares {
             let r = &mut ranges;
             r.stem = r.stem.least_squares(&mut traces.iter().flat_map(|t| t.stem.iter().copied()));
             for b in 0..r.blocks.len() {
@@ -390,7 +445,7 @@ impl QuantNet {
             r.projection = r.projection.least_squares(&mut traces.iter().flat_map(|t| t.projection.iter().copied()));
             r.fc1 = r.fc1.least_squares(&mut traces.iter().flat_map(|t| t.fc1.iter().copied()));
         }
-        let mut means = Means::of(net, &inputs, &traces);
+        let mut means = Means::of(net, &inputs, &float_means);
         drop((inputs, traces));
 
         // The stem with the input's half-step offset folded into its bias.
@@ -472,7 +527,7 @@ impl QuantNet {
         layers.push(dense_layer(&net.fc1, z_prime, fc1, true, &means.z_prime)?);
         let logit_max = ranges.logits.lo.abs().max(ranges.logits.hi).max(1e-3);
         layers.push(dense_layer(&net.fc2, fc1, (logit_max / LOGIT_RANGE, 0), false, &means.fc1)?);
-        Ok(QuantNet {
+        let mut q = QuantNet {
             view_side,
             classes: net.fc2.c_out,
             fourier_weight: net.fourier_weight,
@@ -480,7 +535,130 @@ impl QuantNet {
             input_zero_point: 0,
             classifier_input_scale: z_prime.0,
             layers,
-        })
+        };
+        let offsets = q.correct_biases(calibration, &float_means, options.bias_passes)?;
+        Ok((q, offsets))
+    }
+
+    /// For each tensor of [`super::reference::trace`] (the order of
+    /// [`Trace::layers`]): the index of the layer whose bias sets it (none
+    /// for the pool and z') and its channel count.
+    fn traced_layers(&self) -> Vec<(Option<usize>, usize)> {
+        let mut t = vec![];
+        for (i, l) in self.layers.iter().enumerate() {
+            match l.kind {
+                Kind::Shortcut => {}
+                Kind::Pool => t.push((None, l.c_out)),
+                Kind::Conv | Kind::Dense => {
+                    t.push((Some(i), l.c_out));
+                    if l.projection {
+                        t.push((None, l.c_out));
+                    }
+                }
+            }
+        }
+        t
+    }
+
+    /// Empirical bias correction (Nagel et al. 2019, section 4.2, run through
+    /// the integer pipeline): the reference forward pass on the calibration
+    /// captures gives a layer's per-channel output mean as the int8 network
+    /// computes it, from int8 inputs that carry every earlier layer's error;
+    /// its difference from the float network's mean, divided by the fraction
+    /// of outputs a ReLU lets through, comes off the layer's bias. Layers are
+    /// corrected one after the other, first to last (correcting them all at
+    /// once overshoots: a layer's offset partly comes from the layers before
+    /// it, which are being corrected too), `sweeps` times over. Returns the
+    /// largest per-channel mean offset of any layer before each sweep and
+    /// after the last, in output steps (a logit's step taken as an int8
+    /// output's would be: the logit range over 127).
+    fn correct_biases(
+        &mut self,
+        calibration: &[[Vec<u8>; 4]],
+        float_means: &[Vec<f64>],
+        sweeps: usize,
+    ) -> Result<Vec<f64>, String> {
+        let traced = self.traced_layers();
+        if traced.len() != float_means.len() || traced.iter().zip(float_means).any(|((_, c), m)| *c != m.len()) {
+            return Err("the float trace and the int8 network have different tensors".into());
+        }
+        let last = self.layers.len() - 1;
+        let mut offsets = vec![];
+        for sweep in 0..=sweeps {
+            let mut stats = self.output_stats(calibration, &traced)?;
+            offsets.push(
+                traced
+                    .iter()
+                    .zip(&stats)
+                    .zip(float_means)
+                    .filter_map(|((&(layer, _), s), float)| {
+                        let l = &self.layers[layer?];
+                        let step = if layer == Some(last) { l.scale_out * LOGIT_RANGE / 127.0 } else { l.scale_out };
+                        Some((0..l.c_out).map(|co| (s.0[co] / s.2 - float[co]).abs() / step as f64).fold(0.0, f64::max))
+                    })
+                    .fold(0.0, f64::max),
+            );
+            if sweep == sweeps {
+                break;
+            }
+            for (t, &(layer, _)) in traced.iter().enumerate() {
+                let Some(i) = layer else { continue };
+                if t > 0 {
+                    // The layers before this one changed: measure again.
+                    stats = self.output_stats(calibration, &traced)?;
+                }
+                let (sum, above, n) = &stats[t];
+                let l = &mut self.layers[i];
+                for co in 0..l.c_out {
+                    let offset = sum[co] / n - float_means[t][co];
+                    let passed = if l.relu { (above[co] / n).max(0.1) } else { 1.0 };
+                    let (m, shift) = l.requant[co];
+                    let acc_scale = m as f64 / 2f64.powi(shift as i32) * l.scale_out as f64;
+                    if acc_scale > 0.0 {
+                        const LIMIT: f64 = ((1 << 30) - 1) as f64;
+                        let b = l.bias[co] as f64 - offset / passed / acc_scale;
+                        l.bias[co] = b.round().clamp(-LIMIT, LIMIT) as i32;
+                    }
+                }
+            }
+        }
+        Ok(offsets)
+    }
+
+    /// Per traced tensor, over the reference's forward passes on
+    /// `calibration`: per-channel sums, per-channel counts of values above
+    /// zero, and the number of values per channel.
+    fn output_stats(
+        &self,
+        calibration: &[[Vec<u8>; 4]],
+        traced: &[(Option<usize>, usize)],
+    ) -> Result<Vec<(Vec<f64>, Vec<f64>, f64)>, String> {
+        use rayon::prelude::*;
+        calibration
+            .par_iter()
+            .map(|views| {
+                let (_, t) = super::reference::trace(self, views);
+                t.iter()
+                    .zip(traced)
+                    .map(|(v, &(_, c))| {
+                        let (sum, n) = channel_sums(v, c);
+                        let mut above = vec![0.0f64; c];
+                        for px in v.chunks_exact(c) {
+                            above.iter_mut().zip(px).for_each(|(a, &x)| *a += (x > 0.0) as u8 as f64);
+                        }
+                        (sum, above, n)
+                    })
+                    .collect::<Vec<_>>()
+            })
+            .reduce_with(|mut a, b| {
+                for (x, y) in a.iter_mut().zip(b) {
+                    x.0.iter_mut().zip(&y.0).for_each(|(p, q)| *p += q);
+                    x.1.iter_mut().zip(&y.1).for_each(|(p, q)| *p += q);
+                    x.2 += y.2;
+                }
+                a
+            })
+            .ok_or_else(|| "no calibration captures".to_string())
     }
 }
 

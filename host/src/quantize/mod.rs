@@ -13,31 +13,42 @@ use handcount_core::View;
 use handcount_core::blob::Model;
 use handcount_core::forward::{Arena, Kernels, MAX_CLASSES, MAX_VIEW_SIDE};
 
-/// Calibrate on up to `captures` captures of `set` spread evenly over it
-/// (leaving out `exclude`, e.g. a run's held-out split), ranges at the
-/// `quantile` of per-capture extremes (narrowed to the least-squares range
-/// when `least_squares`), quantize and write the blob bytes. Also returns how
-/// many captures calibrated it.
+/// Calibrate on up to `options.captures` captures of `set` spread evenly over
+/// it (leaving out `exclude`, e.g. a run's held-out split), quantize and write
+/// the blob bytes. Also returns how many captures calibrated it and the bias
+/// correction's remaining offsets ([`int8::QuantNet::quantize`]).
 pub fn export(
     net: &float::FloatNet,
     set: &Dataset,
-    captures: usize,
-    quantile: f64,
-    least_squares: bool,
+    options: &int8::Calibration,
     exclude: &[String],
-) -> Result<(int8::QuantNet, Vec<u8>, usize), String> {
+) -> Result<Exported, String> {
     let excluded: std::collections::HashSet<&str> = exclude.iter().map(String::as_str).collect();
     let pool: Vec<usize> = (0..set.len()).filter(|&i| !excluded.contains(set.rows[i].capture.as_str())).collect();
     if pool.is_empty() {
         return Err("no calibration captures left".into());
     }
+    let captures = options.captures;
     let step = (pool.len() as f64 / captures.max(1) as f64).max(1.0);
     let picked: Vec<[Vec<u8>; 4]> = (0..captures.min(pool.len()))
         .map(|k| set.pixels[pool[((k as f64 * step) as usize).min(pool.len() - 1)]].clone())
         .collect();
-    let q = int8::QuantNet::quantize(net, &picked, set.size as usize, quantile, least_squares)?;
-    let bytes = blob::to_blob(&q)?;
-    Ok((q, bytes, picked.len()))
+    let (net, bias_offsets) = int8::QuantNet::quantize(net, &picked, set.size as usize, options)?;
+    let bytes = blob::to_blob(&net)?;
+    Ok(Exported { net, bytes, captures: picked.len(), bias_offsets })
+}
+
+/// What [`export`] made.
+#[derive(Clone, Debug)]
+pub struct Exported {
+    pub net: int8::QuantNet,
+    /// The blob.
+    pub bytes: Vec<u8>,
+    /// Captures calibrated on.
+    pub captures: usize,
+    /// Largest per-channel mean offset from the float network, in output
+    /// steps, before each bias-correction pass and after the last.
+    pub bias_offsets: Vec<f64>,
 }
 
 /// Parse `bytes` for the core's compiled buffer sizes.
