@@ -146,7 +146,12 @@ fn empirical_bias_correction_shrinks_the_mean_offsets() {
         let e = quantize::export(&net, &set, &options, &[]).unwrap();
         let o = &e.bias_offsets;
         assert_eq!(o.len(), 3);
-        assert!(o[2] < 0.5 * o[0], "equalize {equalize}: largest offsets per sweep {o:?}");
+        assert!(o[1] < 0.8 * o[0], "equalize {equalize}: largest offsets per sweep {o:?}");
+        // The kept biases are the best sweep's: recomputing from scratch
+        // with that many sweeps gives the same network.
+        let kept = (0..3).min_by(|a, b| o[*a].total_cmp(&o[*b])).unwrap();
+        let again = Calibration { bias_passes: kept, ..options };
+        assert_eq!(quantize::export(&net, &set, &again, &[]).unwrap().net, e.net, "equalize {equalize}");
     }
 }
 

@@ -119,13 +119,13 @@ impl Conv<'_> {
             self.gather(x, oy, (ox0 + p).min(ow - 1), patch);
         }
         let [a0, a1, a2, a3] = patches.each_ref().map(|p| &p[..taps]);
-        for co in 0..self.c_out {
-            let w = &self.weights[co * taps..][..taps];
+        let rows = self.weights.chunks_exact(taps).zip(&self.bias[..self.c_out]);
+        for (co, (w, &bias)) in rows.enumerate() {
             let s = dot4([a0, a1, a2, a3], w);
-            for p in 0..BLOCK {
+            for (a, s) in acc.iter_mut().zip(s) {
                 // Wrapping, as the SIMD kernels' lanes do: exact whenever the
                 // true sum fits i32, which the blob's bias limit guarantees.
-                acc[p][co] = self.bias[co].wrapping_add(s[p]);
+                a[co] = bias.wrapping_add(s);
             }
         }
     }

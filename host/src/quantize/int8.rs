@@ -259,6 +259,15 @@ fn channel_means<'a>(tensors: impl Iterator<Item = &'a [f32]>, c: usize) -> Vec<
     sum.iter().map(|s| s / n.max(1.0)).collect()
 }
 
+/// One tensor's per-channel statistics over several forward passes.
+struct ChannelStats {
+    sum: Vec<f64>,
+    /// Values above zero (that a ReLU let through).
+    above: Vec<f64>,
+    /// Values per channel.
+    n: f64,
+}
+
 /// Per-channel largest magnitudes of every tensor of the float traces, in
 /// the order of [`Trace::layers`].
 fn channel_maxima(net: &FloatNet, traces: &[Trace]) -> Vec<Vec<f32>> {
@@ -568,7 +577,8 @@ impl QuantNet {
     /// of outputs a ReLU lets through, comes off the layer's bias. Layers are
     /// corrected one after the other, first to last (correcting them all at
     /// once overshoots: a layer's offset partly comes from the layers before
-    /// it, which are being corrected too), `sweeps` times over. Returns the
+    /// it, which are being corrected too), `sweeps` times over, and the
+    /// biases of the sweep with the smallest offsets are kept. Returns the
     /// largest per-channel mean offset of any layer before each sweep and
     /// after the last, in output steps (a logit's step taken as an int8
     /// output's would be: the logit range over 127).
@@ -583,7 +593,8 @@ impl QuantNet {
             return Err("the float trace and the int8 network have different tensors".into());
         }
         let last = self.layers.len() - 1;
-        let mut offsets = vec![];
+        let mut offsets: Vec<f64> = vec![];
+        let mut best: Option<(f64, Vec<QuantLayer>)> = None;
         for sweep in 0..=sweeps {
             let mut stats = self.output_stats(calibration, &traced)?;
             offsets.push(
@@ -594,10 +605,18 @@ impl QuantNet {
                     .filter_map(|((&(layer, _), s), float)| {
                         let l = &self.layers[layer?];
                         let step = if layer == Some(last) { l.scale_out * LOGIT_RANGE / 127.0 } else { l.scale_out };
-                        Some((0..l.c_out).map(|co| (s.0[co] / s.2 - float[co]).abs() / step as f64).fold(0.0, f64::max))
+                        Some(
+                            (0..l.c_out)
+                                .map(|co| (s.sum[co] / s.n - float[co]).abs() / step as f64)
+                                .fold(0.0, f64::max),
+                        )
                     })
                     .fold(0.0, f64::max),
             );
+            let now = offsets[offsets.len() - 1];
+            if best.as_ref().is_none_or(|(b, _)| now < *b) {
+                best = Some((now, self.layers.clone()));
+            }
             if sweep == sweeps {
                 break;
             }
@@ -607,7 +626,7 @@ impl QuantNet {
                     // The layers before this one changed: measure again.
                     stats = self.output_stats(calibration, &traced)?;
                 }
-                let (sum, above, n) = &stats[t];
+                let ChannelStats { sum, above, n } = &stats[t];
                 let l = &mut self.layers[i];
                 for co in 0..l.c_out {
                     let offset = sum[co] / n - float_means[t][co];
@@ -622,17 +641,21 @@ impl QuantNet {
                 }
             }
         }
+        // A channel clipped at 127 or mostly cut by its ReLU moves less than
+        // the correction assumes, so a sweep can overshoot: keep the best.
+        if let Some((_, layers)) = best {
+            self.layers = layers;
+        }
         Ok(offsets)
     }
 
-    /// Per traced tensor, over the reference's forward passes on
-    /// `calibration`: per-channel sums, per-channel counts of values above
-    /// zero, and the number of values per channel.
+    /// Per traced tensor, its [`ChannelStats`] over the reference's forward
+    /// passes on `calibration`.
     fn output_stats(
         &self,
         calibration: &[[Vec<u8>; 4]],
         traced: &[(Option<usize>, usize)],
-    ) -> Result<Vec<(Vec<f64>, Vec<f64>, f64)>, String> {
+    ) -> Result<Vec<ChannelStats>, String> {
         use rayon::prelude::*;
         calibration
             .par_iter()
@@ -646,15 +669,15 @@ impl QuantNet {
                         for px in v.chunks_exact(c) {
                             above.iter_mut().zip(px).for_each(|(a, &x)| *a += (x > 0.0) as u8 as f64);
                         }
-                        (sum, above, n)
+                        ChannelStats { sum, above, n }
                     })
                     .collect::<Vec<_>>()
             })
             .reduce_with(|mut a, b| {
                 for (x, y) in a.iter_mut().zip(b) {
-                    x.0.iter_mut().zip(&y.0).for_each(|(p, q)| *p += q);
-                    x.1.iter_mut().zip(&y.1).for_each(|(p, q)| *p += q);
-                    x.2 += y.2;
+                    x.sum.iter_mut().zip(&y.sum).for_each(|(p, q)| *p += q);
+                    x.above.iter_mut().zip(&y.above).for_each(|(p, q)| *p += q);
+                    x.n += y.n;
                 }
                 a
             })
