@@ -32,10 +32,11 @@ pub struct Args {
     /// calibration values (clipping the rare tail), `none` keeps it.
     #[arg(long, value_enum, default_value_t = Clip::LeastSquares)]
     clip: Clip,
-    /// Passes of empirical bias correction: the int8 reference runs on the
-    /// calibration captures and each channel's mean offset from the float
-    /// network comes off its bias (0: only the analytic correction of the
-    /// weights' rounding).
+    /// Sweeps of empirical bias correction: layer by layer, the int8
+    /// reference runs on the calibration captures and each channel's mean
+    /// offset from the float network comes off its bias (0: only the
+    /// analytic correction of the weights' rounding). One sweep takes about
+    /// as long as 11 reference passes over the calibration captures.
     #[arg(long, default_value_t = Calibration::default().bias_passes)]
     bias_passes: usize,
     /// Cross-layer range equalization, 0..=1: each channel of an activation
@@ -83,8 +84,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     std::fs::write(&a.out, &e.bytes).with_context(|| format!("writing {}", a.out.display()))?;
     let offsets: Vec<String> = e.bias_offsets.iter().map(|o| format!("{o:.2}")).collect();
     println!(
-        "wrote {} ({} bytes; calibrated on {} captures of {} in {:.1} s; largest channel mean offset from float, \
-         in output steps, per bias pass: {})",
+        "wrote {} ({} bytes; calibrated on {} captures of {} in {:.1} s; largest channel mean offset from float \
+         in output steps, before and after each bias-correction sweep: {})",
         a.out.display(),
         e.bytes.len(),
         e.captures,

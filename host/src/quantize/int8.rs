@@ -413,7 +413,7 @@ fn dense_layer(
 impl QuantNet {
     /// Calibrate on `calibration` (each four RGB8 views of side `view_side`)
     /// as `options` say, and quantize. Also returns the bias correction's
-    /// largest remaining mean offset (in output steps) before each pass and
+    /// largest remaining mean offset (in output steps) before each sweep and
     /// after the last.
     pub fn quantize(
         net: &FloatNet,
