@@ -138,7 +138,8 @@ fn the_int8_network_follows_the_float_network() {
 #[test]
 fn empirical_bias_correction_shrinks_the_mean_offsets() {
     // Each channel's mean through the int8 pipeline moves towards the float
-    // network's; equalized or not, the function stays the float network's.
+    // network's, with and without equalization, and the export keeps the
+    // sweep that came closest.
     let dir = tempfile::tempdir().unwrap();
     let (net, _, _, set) = random_blob(16, 5, dir.path());
     for equalize in [0.0, 0.5] {

@@ -47,7 +47,7 @@ pub struct Exported {
     /// Captures calibrated on.
     pub captures: usize,
     /// Largest per-channel mean offset from the float network, in output
-    /// steps, before each bias-correction pass and after the last.
+    /// steps, before each bias-correction sweep and after the last.
     pub bias_offsets: Vec<f64>,
 }
 
