@@ -1,21 +1,22 @@
-//! Which rounding costs the int8 logits the most ([`qat::error_budget`]):
+//! Which rounding costs the int8 logits the most ([`budget::error_budget`]):
 //! the mean square logit error against float with only the weights rounded,
 //! only one activation tensor at a time, all but one, and everything, on the
-//! int8 grid the export calibrates (equalized as the export does). The weights are rounded with the biases
-//! the export's bias correction gives them (`SWEEPS` empirical sweeps after
-//! the analytic correction, default as the export: 1).
+//! int8 grid `handcount export` calibrates with its defaults (the same
+//! captures, equalized alike). The weights are rounded with the biases the
+//! export's bias correction gives them (`SWEEPS` empirical sweeps after the
+//! analytic correction, default as the export: 1).
 //!
 //!     cargo run --release -p handcount --example int8_budget -- MODEL.bpk CALIBRATION_SET EVAL_SET [N]
 use handcount::dataset::{LoadOptions, load};
-use handcount::quantize::{float::FloatNet, int8::Calibration, int8::QuantNet, qat};
-use handcount::train::{Backend, load_model, trained_run};
+use handcount::quantize::{self, budget, float::FloatNet, int8::Calibration, int8::QuantNet};
+use handcount::train::{Backend, HeldOut, load_model, trained_run};
 use std::path::Path;
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     anyhow::ensure!(args.len() >= 3, "usage: int8_budget MODEL.bpk CALIBRATION_SET EVAL_SET [N]");
     let model = Path::new(&args[0]);
-    let (config, _) = trained_run(model)?;
+    let (config, held_out) = trained_run(model)?;
     let device = Backend::Flex.device();
     let net = FloatNet::fold(&load_model(model, config.max_count + 1, &device)?, config.fourier_weight);
     let options = LoadOptions { size: config.view_size, require_counts: false, skip_bad: false };
@@ -23,16 +24,18 @@ fn main() -> anyhow::Result<()> {
     let set = load(Path::new(&args[2]), &options)?;
     let n: usize = args.get(3).map_or(Ok(500), |s| s.parse())?;
     let c = Calibration::default();
-    let step = (calibration.len() / c.captures).max(1);
-    let picked: Vec<[Vec<u8>; 4]> =
-        (0..c.captures.min(calibration.len())).map(|k| calibration.pixels[k * step].clone()).collect();
+    let exclude = match held_out {
+        HeldOut::Names(n) => n,
+        HeldOut::Indices(_) => vec![],
+    };
+    let picked = quantize::calibration_captures(&calibration, c.captures, &exclude).map_err(anyhow::Error::msg)?;
     let side = config.view_size as usize;
     let eq = QuantNet::equalized(&net, &picked, side, c.equalize);
     let sweeps: usize = std::env::var("SWEEPS").map_or(Ok(c.bias_passes), |s| s.parse())?;
     let ptq = Calibration { equalize: 0.0, bias_passes: sweeps, ..c };
     let q = QuantNet::quantize(&eq, &picked, side, &ptq).map_err(anyhow::Error::msg)?.0;
     let grid = q.grid();
-    let corrected = qat::with_int8_biases(&eq, &q).map_err(anyhow::Error::msg)?;
+    let corrected = budget::with_int8_biases(&eq, &q).map_err(anyhow::Error::msg)?;
     let names = [
         "stem",
         "b1.conv1",
@@ -48,7 +51,7 @@ fn main() -> anyhow::Result<()> {
         "fc1",
     ];
     let idx: Vec<usize> = (0..n.min(set.len())).collect();
-    for (name, mse) in qat::error_budget(&eq, &corrected, &grid, &set, &idx) {
+    for (name, mse) in budget::error_budget(&eq, &corrected, &grid, &set, &idx).map_err(anyhow::Error::msg)? {
         // "tensor K" and "all but K": name tensor K.
         let label = match name.rsplit_once(' ').and_then(|(head, k)| Some((head, names.get(k.parse::<usize>().ok()?)?)))
         {

@@ -5,12 +5,12 @@
 //!
 //!     cargo run --release -p handcount --example ptq_sweep -- MODEL.bpk CALIBRATION_SET FRESH_SET...
 //!
-//! `CONFIGS=0:0,1:0.5` (default): comma-separated
-//! `bias_sweeps:equalize[:fine_tune_epochs[:fine_tune_lr]]` settings. `FLIPS=1`: also list every capture whose count flips, with the
+//! `CONFIGS=0:0,1:0.5` (default): comma-separated `bias_sweeps:equalize`
+//! settings. `FLIPS=1`: also list every capture whose count flips, with the
 //! float top-2 margin and the int8 logit error and their ranks among all
 //! captures (near-ties or large errors?).
 use handcount::dataset::{Dataset, LoadOptions, load};
-use handcount::quantize::{self, float::FloatNet, float::tiled_input, int8::Calibration, qat::FineTune};
+use handcount::quantize::{self, float::FloatNet, float::tiled_input, int8::Calibration};
 use handcount::train::{Backend, HeldOut, load_model, trained_run};
 use rayon::prelude::*;
 use std::path::Path;
@@ -51,26 +51,12 @@ fn main() -> anyhow::Result<()> {
     }
     let flips = std::env::var_os("FLIPS").is_some();
     for setting in std::env::var("CONFIGS").unwrap_or("0:0,1:0.5".into()).split(',') {
-        let f: Vec<&str> = setting.split(':').collect();
-        let field = |i: usize, default: &str| f.get(i).copied().unwrap_or(default).to_string();
-        let (sweeps, alpha, epochs, lr) = (field(0, "0"), field(1, "0"), field(2, "0"), field(3, "1e-4"));
-        let fine_tune = (epochs != "0")
-            .then(|| -> anyhow::Result<FineTune> {
-                Ok(FineTune { epochs: epochs.parse()?, lr: lr.parse()?, ..FineTune::default() })
-            })
-            .transpose()?;
-        let c =
-            Calibration { bias_passes: sweeps.parse()?, equalize: alpha.parse()?, fine_tune, ..Calibration::default() };
+        let (sweeps, alpha) = setting.split_once(':').unwrap_or((setting, "0"));
+        let c = Calibration { bias_passes: sweeps.parse()?, equalize: alpha.parse()?, ..Calibration::default() };
         let t = std::time::Instant::now();
-        let bar = indicatif::ProgressBar::new(0);
-        let e = quantize::export(&net, &calibration, &c, &exclude, &bar).map_err(anyhow::Error::msg)?;
-        bar.finish_and_clear();
+        let e = quantize::export(&net, &calibration, &c, &exclude).map_err(anyhow::Error::msg)?;
         let m = quantize::parse(&e.bytes).map_err(anyhow::Error::msg)?;
-        let mut line = format!(
-            "bias sweeps {sweeps}, equalize {alpha}, fine-tune {epochs} epochs at lr {lr} (losses {:?}): export {:.1} s",
-            e.fine_tune_losses,
-            t.elapsed().as_secs_f64()
-        );
+        let mut line = format!("bias sweeps {sweeps}, equalize {alpha}: export {:.1} s", t.elapsed().as_secs_f64());
         let scale = e.net.layers.last().map_or(1.0, |l| l.scale_out as f64);
         for (name, set, float) in &sets {
             let idx: Vec<usize> = (0..set.len()).collect();

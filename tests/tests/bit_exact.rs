@@ -5,10 +5,9 @@
 use burn::prelude::*;
 use handcount::dataset::{self, LoadOptions, simulate_to_dir};
 use handcount::quantize::{
-    self, blob,
+    self, blob, budget,
     float::FloatNet,
     int8::{Calibration, QuantNet},
-    qat::FineTune,
     reference,
 };
 use handcount::sim::{CountSpec, ObjectShape, SimConfig};
@@ -92,7 +91,7 @@ fn random_blob(view: u32, seed: u64, dir: &std::path::Path) -> (FloatNet, QuantN
     let set = dataset::load(dir, &LoadOptions { size: view, ..LoadOptions::default() }).unwrap();
     let net = FloatNet::fold(&model, 0.5);
     let options = Calibration { captures: 8, bias_passes: 1, ..Calibration::default() };
-    let e = quantize::export(&net, &set, &options, &[], &ProgressBar::hidden()).unwrap();
+    let e = quantize::export(&net, &set, &options, &[]).unwrap();
     (net, e.net, e.bytes, set)
 }
 
@@ -145,7 +144,7 @@ fn empirical_bias_correction_shrinks_the_mean_offsets() {
     let (net, _, _, set) = random_blob(16, 5, dir.path());
     for equalize in [0.0, 0.5] {
         let options = Calibration { captures: 16, bias_passes: 2, equalize, ..Calibration::default() };
-        let e = quantize::export(&net, &set, &options, &[], &ProgressBar::hidden()).unwrap();
+        let e = quantize::export(&net, &set, &options, &[]).unwrap();
         let o = &e.bias_offsets;
         assert_eq!(o.len(), 3);
         assert!(o[1] < 0.8 * o[0], "equalize {equalize}: largest offsets per sweep {o:?}");
@@ -153,54 +152,34 @@ fn empirical_bias_correction_shrinks_the_mean_offsets() {
         // with that many sweeps gives the same network.
         let kept = (0..3).min_by(|a, b| o[*a].total_cmp(&o[*b])).unwrap();
         let again = Calibration { bias_passes: kept, ..options };
-        assert_eq!(
-            quantize::export(&net, &set, &again, &[], &ProgressBar::hidden()).unwrap().net,
-            e.net,
-            "equalize {equalize}"
-        );
+        assert_eq!(quantize::export(&net, &set, &again, &[]).unwrap().net, e.net, "equalize {equalize}");
     }
-}
-
-/// Relative RMS error of the int8 reference's logits against `net`'s over `set`.
-fn logit_error(net: &FloatNet, q: &QuantNet, set: &dataset::Dataset) -> f64 {
-    let scale = q.layers.last().unwrap().scale_out as f64;
-    let (mut err, mut norm) = (0.0, 0.0);
-    for views in &set.pixels {
-        let want = net.trace(&handcount::quantize::float::tiled_input(views, set.size as usize)).logits;
-        for (a, b) in want.iter().zip(reference::forward(q, views)) {
-            err += (*a as f64 - b as f64 * scale).powi(2);
-            norm += (*a as f64).powi(2);
-        }
-    }
-    (err / norm).sqrt()
 }
 
 #[test]
-fn fine_tuning_on_the_int8_grid_brings_the_logits_closer_to_the_float_ones() {
+fn the_error_budget_emulates_the_integer_pipeline() {
+    // With every part rounded, the float emulation of the int8 network's
+    // rounding gives about the logit error the integer reference has.
     let dir = tempfile::tempdir().unwrap();
-    let (net, ptq, _, set) = random_blob(16, 6, dir.path());
-    let tune = |epochs, lr| {
-        let fine_tune = Some(FineTune { epochs, lr, batch: 8, seed: 1 });
-        let options = Calibration { captures: 8, bias_passes: 1, fine_tune, ..Calibration::default() };
-        quantize::export(&net, &set, &options, &[], &ProgressBar::hidden()).unwrap()
-    };
-    // At learning rate 0 it ends where it starts: post-training quantization
-    // (same grid, same weights, biases but for the input offset's rounding).
-    let start = tune(1, 0.0).net;
-    for ((s, zs), (p, zp)) in start.grid().into_iter().zip(ptq.grid()) {
-        assert!((s - p).abs() <= 1e-6 * p && zs == zp, "grid: {:?} vs {:?}", start.grid(), ptq.grid());
-    }
-    for (a, b) in start.layers.iter().zip(&ptq.layers) {
-        assert_eq!(a.weights, b.weights);
-        for (x, y) in a.bias.iter().zip(&b.bias) {
-            assert!((x - y).abs() as f64 <= 2.0 + 1e-5 * y.abs() as f64, "{:?} vs {:?}", a.bias, b.bias);
+    let (net, _, _, set) = random_blob(16, 6, dir.path());
+    let options = Calibration { captures: 8, bias_passes: 1, equalize: 0.0, ..Calibration::default() };
+    let q = quantize::export(&net, &set, &options, &[]).unwrap().net;
+    let scale = q.layers.last().unwrap().scale_out as f64;
+    let mut mse = 0.0;
+    for views in &set.pixels {
+        let want = net.trace(&handcount::quantize::float::tiled_input(views, 16)).logits;
+        for (a, b) in want.iter().zip(reference::forward(&q, views)) {
+            mse += (*a as f64 - b as f64 * scale).powi(2);
         }
     }
-    let tuned = tune(4, 1e-2);
-    let l = &tuned.fine_tune_losses;
-    assert!(l.len() == 4 && l[3] < l[0], "losses per epoch {l:?}");
-    let (before, after) = (logit_error(&net, &ptq, &set), logit_error(&net, &tuned.net, &set));
-    assert!(after < before, "logit error {before} -> {after}");
+    mse /= (set.len() * q.classes) as f64;
+    let corrected = budget::with_int8_biases(&net, &q).unwrap();
+    let idx: Vec<usize> = (0..set.len()).collect();
+    let parts = budget::error_budget(&net, &corrected, &q.grid(), &set, &idx).unwrap();
+    assert_eq!(parts.len(), 1 + 12 + 12 + 1, "weights, each tensor, all but each, all");
+    let all = parts.last().unwrap().1;
+    assert!(all > 0.7 * mse && all < 1.4 * mse, "emulated {all}, integer pipeline {mse}");
+    assert!(parts.iter().all(|(_, e)| e.is_finite() && *e >= 0.0) && parts[0].1 > 0.0, "{parts:?}");
 }
 
 #[test]

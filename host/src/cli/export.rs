@@ -1,6 +1,6 @@
 use anyhow::Context;
 use handcount::dataset::{LoadOptions, load};
-use handcount::quantize::{export, float::FloatNet, int8::Calibration, parse, qat::FineTune};
+use handcount::quantize::{export, float::FloatNet, int8::Calibration, parse};
 use handcount::train::{Backend, HeldOut, load_model, trained_run};
 use std::path::PathBuf;
 
@@ -47,19 +47,6 @@ pub struct Args {
     /// (0: off).
     #[arg(long, default_value_t = Calibration::default().equalize)]
     equalize: f32,
-    /// Epochs of quantization-aware fine-tuning after calibration (0: none):
-    /// the equalized network is trained with every weight and activation
-    /// rounded to its int8 grid (straight-through gradients) to give the
-    /// float network's logits, on all of the calibration dataset but the
-    /// held-out split; about 100 s per epoch of 6,000 captures of 64 px.
-    /// Off by default: on the shipped models it did not beat the bias
-    /// correction it starts from.
-    #[arg(long, default_value_t = 0)]
-    fine_tune_epochs: usize,
-    /// Adam's learning rate for the fine-tuning, in quantization steps per
-    /// step.
-    #[arg(long, default_value_t = FineTune::default().lr)]
-    fine_tune_lr: f64,
     /// Where to write the blob.
     #[arg(long)]
     out: PathBuf,
@@ -92,16 +79,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         least_squares: a.clip == Clip::LeastSquares,
         bias_passes: a.bias_passes,
         equalize: a.equalize,
-        grid: None,
-        fine_tune: (a.fine_tune_epochs > 0).then(|| FineTune {
-            epochs: a.fine_tune_epochs,
-            lr: a.fine_tune_lr,
-            ..FineTune::default()
-        }),
     };
-    let bar = super::progress_bar(0, "fine-tune");
-    let e = export(&net, &set, &options, &exclude, &bar).map_err(anyhow::Error::msg)?;
-    bar.finish_and_clear();
+    let e = export(&net, &set, &options, &exclude).map_err(anyhow::Error::msg)?;
     parse(&e.bytes).map_err(anyhow::Error::msg)?;
     std::fs::write(&a.out, &e.bytes).with_context(|| format!("writing {}", a.out.display()))?;
     let offsets: Vec<String> = e.bias_offsets.iter().map(|o| format!("{o:.2}")).collect();
@@ -115,9 +94,5 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         t.elapsed().as_secs_f64(),
         offsets.join(" -> ")
     );
-    if !e.fine_tune_losses.is_empty() {
-        let losses: Vec<String> = e.fine_tune_losses.iter().map(|l| format!("{l:.6}")).collect();
-        println!("fine-tuning: mean square logit error (int8 grid vs float) per epoch: {}", losses.join(", "));
-    }
     Ok(())
 }

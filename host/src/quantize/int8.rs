@@ -106,27 +106,11 @@ pub struct Calibration {
     /// Cross-layer range equalization strength, 0..=1 (0: none;
     /// [`FloatNet::equalize`]).
     pub equalize: f32,
-    /// Every activation tensor's `(scale, zero point)` as [`QuantNet::grid`]
-    /// lists them, instead of ranges from calibration (what
-    /// quantization-aware fine-tuning trained the network for). The logits'
-    /// scale still comes from calibration.
-    pub grid: Option<Vec<(f32, i32)>>,
-    /// Quantization-aware fine-tuning after calibration ([`super::export`]
-    /// runs it; none: post-training quantization only).
-    pub fine_tune: Option<super::qat::FineTune>,
 }
 
 impl Default for Calibration {
     fn default() -> Calibration {
-        Calibration {
-            captures: 256,
-            quantile: 1.0,
-            least_squares: true,
-            bias_passes: 1,
-            equalize: 0.5,
-            grid: None,
-            fine_tune: None,
-        }
+        Calibration { captures: 256, quantile: 1.0, least_squares: true, bias_passes: 1, equalize: 0.5 }
     }
 }
 
@@ -237,33 +221,6 @@ impl Ranges {
             fc1: pick(&|r| r.fc1),
             logits: pick(&|r| r.logits),
         }
-    }
-}
-
-impl Range {
-    /// The range whose [`Range::params`] are `(scale, zp)`.
-    fn on_grid((scale, zp): (f32, i32)) -> Range {
-        Range { lo: (-128 - zp) as f32 * scale, hi: (127 - zp) as f32 * scale }
-    }
-}
-
-impl Ranges {
-    /// Replace every range but the logits' by the one of `grid` (the order of
-    /// [`QuantNet::grid`]).
-    fn fix(&mut self, grid: &[(f32, i32)]) -> Result<(), String> {
-        let b = self.blocks.len();
-        if grid.len() != 2 * b + 6 {
-            return Err(format!("a grid of {} tensors for a network with {}", grid.len(), 2 * b + 6));
-        }
-        self.stem = Range::on_grid(grid[0]);
-        for (i, r) in self.blocks.iter_mut().enumerate() {
-            *r = (Range::on_grid(grid[1 + 2 * i]), Range::on_grid(grid[2 + 2 * i]));
-        }
-        let [pooled, head1, projection, z_prime, fc1] = [0, 1, 2, 3, 4].map(|k| grid[1 + 2 * b + k]);
-        (self.pooled, self.head1, self.projection, self.fc1) =
-            (Range::on_grid(pooled), Range::on_grid(head1), Range::on_grid(projection), Range::on_grid(fc1));
-        self.z_prime = Range { lo: -127.0 * z_prime.0, hi: 127.0 * z_prime.0 };
-        Ok(())
     }
 }
 
@@ -480,9 +437,7 @@ impl QuantNet {
         let per_capture: Vec<Ranges> = traces.iter().map(Ranges::of).collect();
         let mut ranges = Ranges::quantile(&per_capture, options.quantile);
         let float_means = traced_means(net, &traces);
-        if let Some(grid) = &options.grid {
-            ranges.fix(grid)?;
-        } else if options.least_squares {
+        if options.least_squares {
             let r = &mut ranges;
             r.stem = r.stem.least_squares(&mut traces.iter().flat_map(|t| t.stem.iter().copied()));
             for b in 0..r.blocks.len() {
@@ -604,8 +559,7 @@ impl QuantNet {
 
     /// The `(scale, zero point)` of every activation tensor the int8 network
     /// writes, in the order of [`Trace::layers`] without the logits (z' is
-    /// symmetric: zero point 0, range -127..=127). [`Calibration::grid`]
-    /// takes it back.
+    /// symmetric: zero point 0, range -127..=127).
     pub fn grid(&self) -> Vec<(f32, i32)> {
         let mut g = vec![];
         for l in &self.layers {

@@ -1,12 +1,13 @@
 //! From a trained float model to the int8 blob the core runs: batch norm
 //! folded ([`float`]), calibration and quantization ([`int8`]), the blob
 //! writer ([`blob`]) and the slow reference forward pass the core is checked
-//! against ([`reference`]).
+//! against ([`reference`]); [`budget`] emulates the int8 rounding part by
+//! part to show what each part costs.
 
 pub mod blob;
+pub mod budget;
 pub mod float;
 pub mod int8;
-pub mod qat;
 pub mod reference;
 
 use crate::dataset::Dataset;
@@ -18,51 +19,30 @@ use handcount_core::forward::{Arena, Kernels, MAX_CLASSES, MAX_VIEW_SIDE};
 /// it (leaving out `exclude`, e.g. a run's held-out split), quantize and write
 /// the blob bytes. Also returns how many captures calibrated it and the bias
 /// correction's remaining offsets ([`int8::QuantNet::quantize`]).
-///
-/// With `options.fine_tune`: equalize, quantize as without (the int8 grid
-/// and bias-corrected biases), fine-tune the equalized network from there on
-/// that grid over all of `set` but `exclude` ([`qat::fine_tune`], `bar`
-/// counts its steps), and quantize the result on the same grid, without a
-/// second bias correction (the fine-tuning has fitted the biases to the
-/// float logits; the intermediate means the correction aims at are the float
-/// network's, which the fine-tuned int8 network need not follow).
 pub fn export(
     net: &float::FloatNet,
     set: &Dataset,
     options: &int8::Calibration,
     exclude: &[String],
-    bar: &indicatif::ProgressBar,
 ) -> Result<Exported, String> {
+    let picked = calibration_captures(set, options.captures, exclude)?;
+    let (net, bias_offsets) = int8::QuantNet::quantize(net, &picked, set.size as usize, options)?;
+    let bytes = blob::to_blob(&net)?;
+    Ok(Exported { net, bytes, captures: picked.len(), bias_offsets })
+}
+
+/// The views of up to `captures` captures of `set` spread evenly over it,
+/// leaving out `exclude`: what [`export`] calibrates on.
+pub fn calibration_captures(set: &Dataset, captures: usize, exclude: &[String]) -> Result<Vec<[Vec<u8>; 4]>, String> {
     let excluded: std::collections::HashSet<&str> = exclude.iter().map(String::as_str).collect();
     let pool: Vec<usize> = (0..set.len()).filter(|&i| !excluded.contains(set.rows[i].capture.as_str())).collect();
     if pool.is_empty() {
         return Err("no calibration captures left".into());
     }
-    let captures = options.captures;
     let step = (pool.len() as f64 / captures.max(1) as f64).max(1.0);
-    let picked: Vec<[Vec<u8>; 4]> = (0..captures.min(pool.len()))
+    Ok((0..captures.min(pool.len()))
         .map(|k| set.pixels[pool[((k as f64 * step) as usize).min(pool.len() - 1)]].clone())
-        .collect();
-    let side = set.size as usize;
-    let (net, bias_offsets, fine_tune_losses) = match &options.fine_tune {
-        None => {
-            let (q, offsets) = int8::QuantNet::quantize(net, &picked, side, options)?;
-            (q, offsets, vec![])
-        }
-        Some(ft) => {
-            let eq = int8::QuantNet::equalized(net, &picked, side, options.equalize);
-            let ptq = int8::Calibration { equalize: 0.0, fine_tune: None, ..options.clone() };
-            let (start, _) = int8::QuantNet::quantize(&eq, &picked, side, &ptq)?;
-            let grid = start.grid();
-            let start = qat::with_int8_biases(&eq, &start)?;
-            let (tuned, losses) = qat::fine_tune(&eq, &start, &grid, set, &pool, ft, bar)?;
-            let fixed = int8::Calibration { grid: Some(grid), bias_passes: 0, ..ptq };
-            let (q, offsets) = int8::QuantNet::quantize(&tuned, &picked, side, &fixed)?;
-            (q, offsets, losses)
-        }
-    };
-    let bytes = blob::to_blob(&net)?;
-    Ok(Exported { net, bytes, captures: picked.len(), bias_offsets, fine_tune_losses })
+        .collect())
 }
 
 /// What [`export`] made.
@@ -76,8 +56,6 @@ pub struct Exported {
     /// Largest per-channel mean offset from the float network, in output
     /// steps, before each bias-correction sweep and after the last.
     pub bias_offsets: Vec<f64>,
-    /// Mean square logit error of each fine-tuning epoch (empty without).
-    pub fine_tune_losses: Vec<f64>,
 }
 
 /// Parse `bytes` for the core's compiled buffer sizes.
