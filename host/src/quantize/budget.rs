@@ -13,7 +13,7 @@
 //! float: their rounding is far below an activation step. With every part
 //! rounded the emulation follows the integer pipeline (tested).
 
-use super::float::{FloatConv, FloatDense, FloatNet};
+use super::float::{FloatConv, FloatDense, FloatNet, TraceOrder};
 use super::int8::{INPUT_SCALE, QuantNet};
 use crate::dataset::Dataset;
 use crate::train::data::{self, Augment, Views};
@@ -193,12 +193,12 @@ pub fn with_int8_biases(net: &FloatNet, q: &QuantNet) -> Result<FloatNet, String
     if q.layers.len() != 3 * b + 6 {
         return Err("the int8 network has other layers than the float one".into());
     }
-    let grid = q.grid();
+    let (grid, o) = (q.grid(), TraceOrder { blocks: b });
     // Scale of each weighted layer's input, in the int8 layer order.
     let mut s_in = vec![INPUT_SCALE];
     for i in 0..b {
-        let block_in = if i == 0 { grid[0].0 } else { grid[2 * i].0 };
-        s_in.extend([block_in, block_in, grid[1 + 2 * i].0]);
+        let block_in = grid[o.block_in(i)].0;
+        s_in.extend([block_in, block_in, grid[o.block_inner(i)].0]);
     }
     let float_bias = |w: &[f32], s_in: f32, bias: &[i32]| -> Vec<f32> {
         let per = w.len() / bias.len();
@@ -219,7 +219,7 @@ pub fn with_int8_biases(net: &FloatNet, q: &QuantNet) -> Result<FloatNet, String
     }
     // Pool, then head1, head2, fc1, fc2 reading pooled, head1, z', fc1.
     let d = 3 * b + 2;
-    let dense_in = [grid[1 + 2 * b].0, grid[2 + 2 * b].0, grid[4 + 2 * b].0, grid[5 + 2 * b].0];
+    let dense_in = [o.pool(), o.head1(), o.z_prime(), o.fc1()].map(|t| grid[t].0);
     for (k, l) in [&mut out.head1, &mut out.head2, &mut out.fc1, &mut out.fc2].into_iter().enumerate() {
         l.bias = float_bias(&l.weights, dense_in[k], &q.layers[d + k].bias);
     }
@@ -241,9 +241,9 @@ pub fn error_budget(
     set: &Dataset,
     captures: &[usize],
 ) -> Result<Vec<(String, f64)>, String> {
-    let b = net.blocks.len();
-    if grid.len() != 2 * b + 6 {
-        return Err(format!("a grid of {} tensors for a network with {}", grid.len(), 2 * b + 6));
+    let tensors = TraceOrder { blocks: net.blocks.len() }.logits();
+    if grid.len() != tensors {
+        return Err(format!("a grid of {} tensors for a network with {tensors}", grid.len()));
     }
     let device = Device::flex();
     let float = Net::new(net, &device);

@@ -161,28 +161,28 @@ impl FloatNet {
             let top = r.iter().fold(0.0f32, |m, v| m.max(*v));
             r.iter().map(|&v| if v > 0.0 { (top / v).powf(alpha).min(16.0) } else { 1.0 }).collect()
         };
-        let b = self.blocks.len();
-        let a = factors(&maxima[0]);
+        let (b, o) = (self.blocks.len(), TraceOrder { blocks: self.blocks.len() });
+        let a = factors(&maxima[TraceOrder::STEM]);
         scale_outputs(&mut self.stem.weights, &mut self.stem.bias, &a);
         let mut input_factors = a;
         for i in 0..b {
             let block = &mut self.blocks[i];
             scale_inputs(&mut block.conv1.weights, &input_factors);
             scale_inputs(&mut block.shortcut.weights, &input_factors);
-            let inner = factors(&maxima[1 + 2 * i]);
+            let inner = factors(&maxima[o.block_inner(i)]);
             scale_outputs(&mut block.conv1.weights, &mut block.conv1.bias, &inner);
             scale_inputs(&mut block.conv2.weights, &inner);
-            let out = factors(&maxima[2 + 2 * i]);
+            let out = factors(&maxima[o.block_out(i)]);
             scale_outputs(&mut block.conv2.weights, &mut block.conv2.bias, &out);
             scale_outputs(&mut block.shortcut.weights, &mut block.shortcut.bias, &out);
             input_factors = out;
         }
         // The pool is a mean: the last block's factors reach head1 as they are.
         scale_inputs(&mut self.head1.weights, &input_factors);
-        let h = factors(&maxima[2 + 2 * b]);
+        let h = factors(&maxima[o.head1()]);
         scale_outputs(&mut self.head1.weights, &mut self.head1.bias, &h);
         scale_inputs(&mut self.head2.weights, &h);
-        let f = factors(&maxima[5 + 2 * b]);
+        let f = factors(&maxima[o.fc1()]);
         scale_outputs(&mut self.fc1.weights, &mut self.fc1.bias, &f);
         scale_inputs(&mut self.fc2.weights, &f);
     }
@@ -304,6 +304,50 @@ impl Trace {
         v.push(("fc1".into(), &self.fc1));
         v.push(("logits".into(), &self.logits));
         v
+    }
+}
+
+/// Where each tensor sits in the order of [`Trace::layers`] (and of
+/// [`super::int8::QuantNet::grid`], which stops before the logits) for a
+/// network of `blocks` residual blocks: the one place that order is spelled
+/// out as indices.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct TraceOrder {
+    pub blocks: usize,
+}
+
+impl TraceOrder {
+    pub const STEM: usize = 0;
+    /// Block `i`'s conv1 output.
+    pub fn block_inner(self, i: usize) -> usize {
+        1 + 2 * i
+    }
+    /// Block `i`'s output.
+    pub fn block_out(self, i: usize) -> usize {
+        2 + 2 * i
+    }
+    /// Block `i`'s input: the stem's output or the block before's.
+    pub fn block_in(self, i: usize) -> usize {
+        if i == 0 { Self::STEM } else { self.block_out(i - 1) }
+    }
+    pub fn pool(self) -> usize {
+        1 + 2 * self.blocks
+    }
+    pub fn head1(self) -> usize {
+        2 + 2 * self.blocks
+    }
+    pub fn projection(self) -> usize {
+        3 + 2 * self.blocks
+    }
+    pub fn z_prime(self) -> usize {
+        4 + 2 * self.blocks
+    }
+    pub fn fc1(self) -> usize {
+        5 + 2 * self.blocks
+    }
+    /// The last; also the number of tensors before it.
+    pub fn logits(self) -> usize {
+        6 + 2 * self.blocks
     }
 }
 
@@ -468,6 +512,23 @@ mod tests {
         {
             assert!((x - a * y).abs() < 1e-3 * (1.0 + x.abs()));
         }
+    }
+
+    #[test]
+    fn the_trace_order_names_the_tensors_trace_layers_lists() {
+        let t = Trace { blocks: vec![(vec![], vec![]); 3], ..Trace::default() };
+        let names: Vec<String> = t.layers().into_iter().map(|(n, _)| n).collect();
+        let o = TraceOrder { blocks: 3 };
+        assert_eq!(names.len(), o.logits() + 1);
+        let at = |i: usize| names[i].as_str();
+        assert_eq!(at(TraceOrder::STEM), "stem");
+        assert_eq!(
+            (at(o.block_inner(1)), at(o.block_out(1)), at(o.block_in(2))),
+            ("block2.conv1", "block2.out", "block2.out")
+        );
+        assert_eq!(at(o.block_in(0)), "stem");
+        let tail = [o.pool(), o.head1(), o.projection(), o.z_prime(), o.fc1(), o.logits()].map(at);
+        assert_eq!(tail, ["pool", "head1", "projection", "z'", "fc1", "logits"]);
     }
 
     #[test]

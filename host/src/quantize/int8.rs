@@ -5,7 +5,7 @@
 //! The result, [`QuantNet`], is what the blob holds, layer by layer in the
 //! blob's execution order.
 
-use super::float::{FloatConv, FloatDense, FloatNet, Map, Trace, tiled_input};
+use super::float::{FloatConv, FloatDense, FloatNet, Map, Trace, TraceOrder, tiled_input};
 
 /// What a layer does (the blob's layer kinds).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -299,15 +299,15 @@ fn traced_means(net: &FloatNet, traces: &[Trace]) -> Vec<Vec<f64>> {
 impl Means {
     /// From the input maps and the [`traced_means`].
     fn of(net: &FloatNet, inputs: &[Map], traced: &[Vec<f64>]) -> Means {
-        let b = net.blocks.len();
+        let (b, o) = (net.blocks.len(), TraceOrder { blocks: net.blocks.len() });
         Means {
             input: channel_means(inputs.iter().map(|m| m.data.as_slice()), net.stem.c_in),
-            stem: traced[0].clone(),
-            blocks: (0..b).map(|i| (traced[1 + 2 * i].clone(), traced[2 + 2 * i].clone())).collect(),
-            pooled: traced[1 + 2 * b].clone(),
-            head1: traced[2 + 2 * b].clone(),
-            z_prime: traced[4 + 2 * b].clone(),
-            fc1: traced[5 + 2 * b].clone(),
+            stem: traced[TraceOrder::STEM].clone(),
+            blocks: (0..b).map(|i| (traced[o.block_inner(i)].clone(), traced[o.block_out(i)].clone())).collect(),
+            pooled: traced[o.pool()].clone(),
+            head1: traced[o.head1()].clone(),
+            z_prime: traced[o.z_prime()].clone(),
+            fc1: traced[o.fc1()].clone(),
         }
     }
 }
