@@ -8,26 +8,19 @@
 //!
 //!     cargo run --release -p handcount --example int8_budget -- MODEL.bpk CALIBRATION_SET EVAL_SET [N]
 use handcount::dataset::{LoadOptions, load};
-use handcount::quantize::{self, budget, float::FloatNet, int8::Calibration, int8::QuantNet};
-use handcount::train::{Backend, HeldOut, load_model, trained_run};
+use handcount::quantize::{self, Trained, budget, int8::Calibration, int8::QuantNet};
 use std::path::Path;
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     anyhow::ensure!(args.len() >= 3, "usage: int8_budget MODEL.bpk CALIBRATION_SET EVAL_SET [N]");
     let model = Path::new(&args[0]);
-    let (config, held_out) = trained_run(model)?;
-    let device = Backend::Flex.device();
-    let net = FloatNet::fold(&load_model(model, config.max_count + 1, &device)?, config.fourier_weight);
+    let Trained { config, net, held_out: exclude } = Trained::load(model)?;
     let options = LoadOptions { size: config.view_size, require_counts: false, skip_bad: false };
     let calibration = load(Path::new(&args[1]), &options)?;
     let set = load(Path::new(&args[2]), &options)?;
     let n: usize = args.get(3).map_or(Ok(500), |s| s.parse())?;
     let c = Calibration::default();
-    let exclude = match held_out {
-        HeldOut::Names(n) => n,
-        HeldOut::Indices(_) => vec![],
-    };
     let picked = quantize::calibration_captures(&calibration, c.captures, &exclude).map_err(anyhow::Error::msg)?;
     let side = config.view_size as usize;
     let eq = QuantNet::equalized(&net, &picked, side, c.equalize);

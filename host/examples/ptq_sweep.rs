@@ -10,8 +10,7 @@
 //! float top-2 margin and the int8 logit error and their ranks among all
 //! captures (near-ties or large errors?).
 use handcount::dataset::{Dataset, LoadOptions, load};
-use handcount::quantize::{self, float::FloatNet, float::tiled_input, int8::Calibration};
-use handcount::train::{Backend, HeldOut, load_model, trained_run};
+use handcount::quantize::{self, Trained, float::tiled_input, int8::Calibration};
 use rayon::prelude::*;
 use std::path::Path;
 
@@ -31,15 +30,9 @@ fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     anyhow::ensure!(args.len() >= 3, "usage: ptq_sweep MODEL.bpk CALIBRATION_SET FRESH_SET...");
     let model = Path::new(&args[0]);
-    let (config, held_out) = trained_run(model)?;
-    let device = Backend::Flex.device();
-    let net = FloatNet::fold(&load_model(model, config.max_count + 1, &device)?, config.fourier_weight);
+    let Trained { config, net, held_out: exclude } = Trained::load(model)?;
     let options = LoadOptions { size: config.view_size, require_counts: false, skip_bad: false };
     let calibration = load(Path::new(&args[1]), &options)?;
-    let exclude = match held_out {
-        HeldOut::Names(n) => n,
-        HeldOut::Indices(_) => vec![],
-    };
     let mut sets: Vec<(String, Dataset, Vec<Vec<f32>>)> = vec![];
     for f in &args[2..] {
         let set = load(Path::new(f), &options)?;

@@ -1,7 +1,6 @@
 use anyhow::Context;
 use handcount::dataset::{LoadOptions, load};
-use handcount::quantize::{export, float::FloatNet, int8::Calibration, parse};
-use handcount::train::{Backend, HeldOut, load_model, trained_run};
+use handcount::quantize::{Trained, export, int8::Calibration, parse};
 use std::path::PathBuf;
 
 /// Quantize a trained float model to an int8 blob (`.hcm`) for the core.
@@ -59,19 +58,12 @@ pub enum Clip {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    let (config, held_out) = trained_run(&a.model)?;
+    let Trained { config, net, held_out: exclude } = Trained::load(&a.model)?;
     anyhow::ensure!(
         config.views == handcount::train::data::Views::Tiled,
         "only tiled-input models can be exported (this one reads single views)"
     );
-    let device = Backend::Flex.device();
-    let model = load_model(&a.model, config.max_count + 1, &device)?;
     let set = load(&a.calibration, &LoadOptions { size: config.view_size, require_counts: false, skip_bad: false })?;
-    let exclude = match held_out {
-        HeldOut::Names(n) => n,
-        HeldOut::Indices(_) => vec![],
-    };
-    let net = FloatNet::fold(&model, config.fourier_weight);
     let t = std::time::Instant::now();
     let options = Calibration {
         captures: a.captures,

@@ -15,6 +15,31 @@ use handcount_core::View;
 use handcount_core::blob::Model;
 use handcount_core::forward::{Arena, Kernels, MAX_CLASSES, MAX_VIEW_SIDE};
 
+/// A trained float model as [`export`] reads it: the options it was trained
+/// with, its network with batch norm folded, and the captures its run held
+/// out by name (to leave out of calibration; none for older runs that kept
+/// only indices).
+pub struct Trained {
+    pub config: crate::train::TrainConfig,
+    pub net: float::FloatNet,
+    pub held_out: Vec<String>,
+}
+
+impl Trained {
+    /// From `model.bpk` and the `train.json` beside it.
+    pub fn load(model: &std::path::Path) -> anyhow::Result<Trained> {
+        use crate::train::{Backend, HeldOut, load_model, trained_run};
+        let (config, held_out) = trained_run(model)?;
+        let device = Backend::Flex.device();
+        let net = float::FloatNet::fold(&load_model(model, config.max_count + 1, &device)?, config.fourier_weight);
+        let held_out = match held_out {
+            HeldOut::Names(n) => n,
+            HeldOut::Indices(_) => vec![],
+        };
+        Ok(Trained { config, net, held_out })
+    }
+}
+
 /// Calibrate on up to `options.captures` captures of `set` spread evenly over
 /// it (leaving out `exclude`, e.g. a run's held-out split), quantize and write
 /// the blob bytes. Also returns how many captures calibrated it and the bias
