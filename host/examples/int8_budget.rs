@@ -29,30 +29,9 @@ fn main() -> anyhow::Result<()> {
     let q = QuantNet::quantize(&eq, &picked, side, &ptq).map_err(anyhow::Error::msg)?.0;
     let grid = q.grid();
     let corrected = budget::with_int8_biases(&eq, &q).map_err(anyhow::Error::msg)?;
-    let names = [
-        "stem",
-        "b1.conv1",
-        "b1.out",
-        "b2.conv1",
-        "b2.out",
-        "b3.conv1",
-        "b3.out",
-        "pool",
-        "head1",
-        "projection",
-        "z'",
-        "fc1",
-    ];
     let idx: Vec<usize> = (0..n.min(set.len())).collect();
     for (name, mse) in budget::error_budget(&eq, &corrected, &grid, &set, &idx).map_err(anyhow::Error::msg)? {
-        // "tensor K" and "all but K": name tensor K.
-        let label = match name.rsplit_once(' ').and_then(|(head, k)| Some((head, names.get(k.parse::<usize>().ok()?)?)))
-        {
-            Some(("tensor", t)) => format!("only {t}"),
-            Some((head, t)) => format!("{head} {t}"),
-            None => name,
-        };
-        println!("{label:>22}: logit MSE {mse:.6}");
+        println!("{name:>26}: logit MSE {mse:.6}");
     }
     Ok(())
 }

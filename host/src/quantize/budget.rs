@@ -14,7 +14,7 @@
 //! rounded the emulation follows the integer pipeline (tested).
 
 use super::float::{FloatConv, FloatDense, FloatNet, TraceOrder};
-use super::int8::{INPUT_SCALE, QuantNet};
+use super::int8::{INPUT_SCALE, QuantNet, input_offset, quantize_weights};
 use crate::dataset::Dataset;
 use crate::train::data::{self, Augment, Views};
 use crate::train::loss::{fourier_features, l2_normalize};
@@ -201,22 +201,14 @@ pub fn with_int8_biases(net: &FloatNet, q: &QuantNet) -> Result<FloatNet, String
         s_in.extend([block_in, block_in, grid[o.block_inner(i)].0]);
     }
     let float_bias = |w: &[f32], s_in: f32, bias: &[i32]| -> Vec<f32> {
-        let per = w.len() / bias.len();
-        (0..bias.len())
-            .map(|co| {
-                let max = w[co * per..(co + 1) * per].iter().fold(0.0f32, |m, v| m.max(v.abs()));
-                let s_w = if max > 0.0 { max / 127.0 } else { 1.0 };
-                (bias[co] as f64 * s_in as f64 * s_w as f64) as f32
-            })
-            .collect()
+        let (steps, _) = quantize_weights(w, bias.len());
+        bias.iter().zip(steps).map(|(&b, s_w)| (b as f64 * s_in as f64 * s_w as f64) as f32).collect()
     };
     for (k, c) in convs.into_iter().enumerate() {
         c.bias = float_bias(&c.weights, s_in[k], &q.layers[k].bias);
     }
-    let taps = out.stem.k * out.stem.k * out.stem.c_in;
-    for co in 0..out.stem.c_out {
-        out.stem.bias[co] -= 0.5 * INPUT_SCALE * out.stem.weights[co * taps..(co + 1) * taps].iter().sum::<f32>();
-    }
+    let offset = input_offset(&out.stem);
+    out.stem.bias.iter_mut().zip(offset).for_each(|(b, o)| *b -= o);
     // Pool, then head1, head2, fc1, fc2 reading pooled, head1, z', fc1.
     let d = 3 * b + 2;
     let dense_in = [o.pool(), o.head1(), o.z_prime(), o.fc1()].map(|t| grid[t].0);
@@ -227,8 +219,9 @@ pub fn with_int8_biases(net: &FloatNet, q: &QuantNet) -> Result<FloatNet, String
 }
 
 /// What rounding each part costs: the mean square logit error against float
-/// of `net` on `captures` of `set` with only the weights rounded, only each
-/// activation tensor in turn (on `grid`, the order of [`QuantNet::grid`]),
+/// of `net` on `captures` of `set`, named by case ("weights", "only T",
+/// "all but T", "all"; T as [`super::float::Trace::layers`] names tensors) with only the
+/// weights rounded, only each activation tensor in turn (on `grid`, the order of [`QuantNet::grid`]),
 /// everything but each activation tensor in turn, and everything. Where
 /// weights are rounded, the biases are `corrected`'s ([`with_int8_biases`]
 /// of the exported network: corrected for the rounding). The parts' sum
@@ -250,11 +243,12 @@ pub fn error_budget(
     let corrected = Net::new(corrected, &device);
     let none = Rounded { grid, only: None, except: None, weights: false };
     let mut cases: Vec<(String, Rounded)> = vec![("weights".into(), Rounded { grid: &[], weights: true, ..none })];
-    for k in 0..grid.len() {
-        cases.push((format!("tensor {k}"), Rounded { only: Some(k), ..none }));
+    let names = TraceOrder { blocks: net.blocks.len() }.names();
+    for (k, name) in names.iter().enumerate().take(grid.len()) {
+        cases.push((format!("only {name}"), Rounded { only: Some(k), ..none }));
     }
-    for k in 0..grid.len() {
-        cases.push((format!("all but {k}"), Rounded { except: Some(k), weights: true, ..none }));
+    for (k, name) in names.iter().enumerate().take(grid.len()) {
+        cases.push((format!("all but {name}"), Rounded { except: Some(k), weights: true, ..none }));
     }
     cases.push(("all".into(), Rounded { weights: true, ..none }));
     let mut sums = vec![0.0f64; cases.len()];

@@ -349,6 +349,11 @@ impl TraceOrder {
     pub fn logits(self) -> usize {
         6 + 2 * self.blocks
     }
+    /// Every tensor's name, as [`Trace::layers`] gives them.
+    pub fn names(self) -> Vec<String> {
+        let t = Trace { blocks: vec![(vec![], vec![]); self.blocks], ..Trace::default() };
+        t.layers().into_iter().map(|(n, _)| n).collect()
+    }
 }
 
 /// The network input from four RGB8 views tiled 2x2, normalised as training
@@ -516,9 +521,8 @@ mod tests {
 
     #[test]
     fn the_trace_order_names_the_tensors_trace_layers_lists() {
-        let t = Trace { blocks: vec![(vec![], vec![]); 3], ..Trace::default() };
-        let names: Vec<String> = t.layers().into_iter().map(|(n, _)| n).collect();
         let o = TraceOrder { blocks: 3 };
+        let names = o.names();
         assert_eq!(names.len(), o.logits() + 1);
         let at = |i: usize| names[i].as_str();
         assert_eq!(at(TraceOrder::STEM), "stem");

@@ -333,8 +333,16 @@ fn corrected_bias(w: &[f32], b: &[f32], scales: &[f32], q: &[i8], x_mean: &[f64]
         .collect()
 }
 
+/// What the int8 input's half-step offset (`q = v - 128` against training's
+/// `v - 127.5`) moves each of the stem's output channels by: the part of
+/// the int8 stem's bias that is not the float one.
+pub(super) fn input_offset(stem: &FloatConv) -> Vec<f32> {
+    let taps = stem.k * stem.k * stem.c_in;
+    (0..stem.c_out).map(|co| 0.5 * INPUT_SCALE * stem.weights[co * taps..(co + 1) * taps].iter().sum::<f32>()).collect()
+}
+
 /// Symmetric per-channel weights: scales and int8 values.
-fn quantize_weights(w: &[f32], c_out: usize) -> (Vec<f32>, Vec<i8>) {
+pub(super) fn quantize_weights(w: &[f32], c_out: usize) -> (Vec<f32>, Vec<i8>) {
     let per = w.len() / c_out;
     let mut scales = Vec::with_capacity(c_out);
     let mut q = Vec::with_capacity(w.len());
@@ -456,11 +464,9 @@ impl QuantNet {
 
         // The stem with the input's half-step offset folded into its bias.
         let mut stem = net.stem.clone();
-        let taps = stem.k * stem.k * stem.c_in;
         let offset = 0.5 * INPUT_SCALE;
-        for co in 0..stem.c_out {
-            stem.bias[co] += offset * stem.weights[co * taps..(co + 1) * taps].iter().sum::<f32>();
-        }
+        let input_offsets = input_offset(&stem);
+        stem.bias.iter_mut().zip(input_offsets).for_each(|(b, o)| *b += o);
         let input = (INPUT_SCALE, 0);
         let mut layers = Vec::new();
         let stem_out = ranges.stem.params();
