@@ -6,19 +6,19 @@
 #
 #   scripts/export-models.sh [WORK_DIR] [SHAPES...]   (needs jq; HANDCOUNT=binary)
 #
-# Calibration: 256 captures of the model's own training set (seed 11, its
-# held-out tenth left out); fresh test set: 2,000 captures, seed 12, the
-# paper's count distribution (the same sets scripts/train-models.sh makes).
+# Calibration: 256 captures of a simulated `--counts paper` set of seed 11
+# (no training epoch and no test set draws from it); fresh test set: 2,000
+# captures, seed 12, the paper's count distribution (the set
+# scripts/train-models.sh scores).
 set -euo pipefail
 work=${1:-/tmp/handcount-export}
 shift || true
 shapes=${*:-sphere cylinder cube}
 bin=${HANDCOUNT:-target/release/handcount}
-declare -A train_n=([sphere]=6300 [cylinder]=10799 [cube]=1800)
 mkdir -p "$work"
 for shape in $shapes; do
-  train="$work/$shape-train" fresh="$work/$shape-fresh"
-  [[ -d "$train" ]] || $bin simulate --shape "$shape" --n "${train_n[$shape]}" --seed 11 --counts paper --out "$train"
+  train="$work/$shape-calibration" fresh="$work/$shape-fresh"
+  [[ -d "$train" ]] || $bin simulate --shape "$shape" --n 2000 --seed 11 --counts paper --out "$train"
   [[ -d "$fresh" ]] || $bin simulate --shape "$shape" --n 2000 --seed 12 --counts paper --out "$fresh"
   $bin export --model "models/$shape/model.bpk" --calibration "$train" --captures 256 --out "models/$shape.hcm"
   $bin verify --model "models/$shape.hcm" --data "$fresh" --float "models/$shape/model.bpk" --report "$work/$shape-verify.json" \
@@ -30,7 +30,7 @@ for shape in $shapes; do
     --slurpfile f "models/$shape/eval-fresh.json" --slurpfile dt "$train/dataset.json" '{
       model: ($shape + " int8 blob for handcount-core"), file: ("../" + $shape + ".hcm"), bytes: ($bytes | tonumber),
       source: "model.bpk (this folder)", exported_at_commit: $commit,
-      calibration: { data: $dt[0].options, captures: 256, held_out_left_out: true,
+      calibration: { data: $dt[0].options, captures: 256,
                      ranges: "max of per-capture extremes, narrowed to the least-squares range",
                      equalization: "cross-layer, each channel scaled by (widest channel range / its range)^0.5",
                      bias_correction: "per channel: sum (w_q - w) * E[x], then one sweep of empirical correction (int8 reference mean vs float mean, layer by layer)" },
@@ -38,8 +38,17 @@ for shape in $shapes; do
                     int8_float_agreement: $v[0].int8_float_agreement,
                     int8: { accuracy: $q[0].accuracy, rmse: $q[0].rmse, over_count_rate: $q[0].over_count_rate,
                             under_count_rate: $q[0].under_count_rate, per_count_accuracy: $q[0].per_count_accuracy },
+                    decision_helper: $q[0].decision,
                     float: { accuracy: $f[0].accuracy, rmse: $f[0].rmse } },
       goals: { int8_float_agreement: 0.995, accuracy_within: 0.005 }
     }' > "models/$shape/int8.json"
   jq -c '{shape: "'"$shape"'", agreement: .fresh_test.int8_float_agreement, int8: .fresh_test.int8.accuracy, float: .fresh_test.float.accuracy}' "models/$shape/int8.json"
+  pct() { jq -r "$1 * 10000 | round / 100" "models/$shape/int8.json"; }
+  card="models/$shape/README.md"
+  sed -i '/^## Int8 blob/,$d' "$card"
+  cat >> "$card" <<MD
+## Int8 blob
+
+\`../$shape.hcm\` ($(jq -r .bytes "models/$shape/int8.json") bytes), exported from this checkpoint by \`scripts/export-models.sh\`; its card is \`int8.json\` (calibration set, method, figures). On the fresh 2,000-capture set: the core equals the host reference on $(jq -r '"\(.fresh_test.core_equals_reference) / \(.fresh_test.captures)"' "models/$shape/int8.json") captures, int8 count = float count on $(pct .fresh_test.int8_float_agreement) %, int8 accuracy $(pct .fresh_test.int8.accuracy) %, over-count $(pct .fresh_test.int8.over_count_rate) % (\`confusion-int8-fresh.png\`). With the decision helper at its defaults (over-count cost $(jq -r .fresh_test.decision_helper.over_cost "models/$shape/int8.json"), minimum confidence $(jq -r .fresh_test.decision_helper.min_confidence "models/$shape/int8.json")) the arm looks again on $(pct .fresh_test.decision_helper.look_again_rate) % of the captures and acts on the rest, over-counting $(pct .fresh_test.decision_helper.acted_over_count_rate) % of all captures.
+MD
 done

@@ -1,57 +1,89 @@
 #!/usr/bin/env bash
 # Copy a finished training run into models/<shape>/ and write its model card
-# (card.json for tools, README.md for people) from the run's own reports.
+# (card.json for tools, README.md for people) from the run's own reports:
+# options, training minutes, the learning curve (held-out accuracy against
+# training minutes), and the scores on a fresh `--counts paper` set and a
+# fresh balanced set.
 #
-#   [SOURCE_COMMIT=abc1234] scripts/model-card.sh SHAPE RUN_DIR TRAIN_DATA FRESH_DATA   (needs jq)
+#   [SOURCE_COMMIT=abc1234] scripts/model-card.sh SHAPE RUN_DIR FRESH_DATA BALANCED_DATA   (needs jq)
 set -euo pipefail
-shape=$1 run=$2 train=$3 fresh=$4
+shape=$1 run=$2 fresh=$3 balanced=$4
 out=models/$shape
 mkdir -p "$out"
-cp "$run"/{model.bpk,train.json,curves.png,eval-held-out.json,eval-fresh.json,confusion-held-out.png,confusion-fresh.png} "$out/"
+rm -f "$out"/{eval-held-out.json,confusion-held-out.png}  # folder-split runs only
+cp "$run"/{model.bpk,train.json,curves.png,eval-fresh.json,eval-balanced.json,confusion-fresh.png,confusion-balanced.png} "$out/"
 commit=${SOURCE_COMMIT:-$(git rev-parse --short HEAD)}  # the commit the training binary was built from
 jq -n --arg shape "$shape" --arg commit "$commit" \
-  --slurpfile t "$run/train.json" --slurpfile h "$run/eval-held-out.json" --slurpfile f "$run/eval-fresh.json" \
-  --slurpfile dt "$train/dataset.json" --slurpfile df "$fresh/dataset.json" '{
-    model: ($shape + " float checkpoint (Burn burnpack), SupCon + Fourier"),
+  --slurpfile t "$run/train.json" --slurpfile f "$run/eval-fresh.json" --slurpfile b "$run/eval-balanced.json" \
+  --slurpfile df "$fresh/dataset.json" --slurpfile db "$balanced/dataset.json" '
+  def scores(e): { captures: e.captures, accuracy: e.accuracy, rmse: e.rmse, over_count_rate: e.over_count_rate,
+                   under_count_rate: e.under_count_rate, per_count_accuracy: e.per_count_accuracy };
+  {
+    model: ($shape + " float checkpoint (Burn burnpack), SupCon + Fourier, fine-tuned end to end"),
     file: "model.bpk",
     source_commit: $commit,
-    training: { config: $t[0].config, minutes: ($t[0].report.seconds / 60), macs_per_capture: $t[0].macs_per_input,
-                machine: "2-core x86_64 dev machine, one core (flex backend is single-threaded here)" },
-    training_data: { generator: $dt[0].generator, options: $dt[0].options, per_count: $dt[0].report.per_count },
+    training: { config: $t[0].config, minutes: ($t[0].history // $t[0].report.history | last.minutes),
+                macs_per_capture: $t[0].macs_per_input,
+                machine: ("2-core x86_64 dev machine, both cores (" + ($t[0].config.replicas | tostring) + " replicas)") },
+    curve: [ $t[0].report.history[] | { stage, epoch, minutes, loss,
+             held_out_accuracy: (.test_accuracy // .probe_accuracy), measure: (if .stage == 1 then "centroid probe" else "classifier" end) } ],
     fresh_test_data: { options: $df[0].options, per_count: $df[0].report.per_count },
-    held_out: { captures: $h[0].captures, accuracy: $h[0].accuracy, rmse: $h[0].rmse,
-                over_count_rate: $h[0].over_count_rate, under_count_rate: $h[0].under_count_rate,
-                per_count_accuracy: $h[0].per_count_accuracy },
-    fresh: { captures: $f[0].captures, accuracy: $f[0].accuracy, rmse: $f[0].rmse,
-             over_count_rate: $f[0].over_count_rate, under_count_rate: $f[0].under_count_rate,
-             per_count_accuracy: $f[0].per_count_accuracy },
-    targets: { accuracy: 0.97, rmse: 0.2 }
+    balanced_test_data: { options: $db[0].options, per_count: $db[0].report.per_count },
+    fresh: scores($f[0]),
+    balanced: scores($b[0]),
+    targets: { accuracy: 0.97, rmse: 0.2, over_count_rate: 0.02, balanced_per_count: 0.9 }
   }' > "$out/card.json"
 pct() { jq -r "$1 * 1000 | round / 10" "$out/card.json"; }
 num() { jq -r "$1 * 1000 | round / 1000" "$out/card.json"; }
-cat > "$out/README.md" <<MD
+sim() { jq -r ".training.config.simulate.$1" "$out/card.json"; }
+met() {  # met ACC RMSE OVER BALANCED_MIN
+  jq -r "if .fresh.accuracy >= .targets.accuracy and .fresh.rmse <= .targets.rmse and .fresh.over_count_rate <= .targets.over_count_rate
+         and ([.balanced.per_count_accuracy[] | select(. != null)] | min) >= .targets.balanced_per_count then \"met\" else \"**not met**\" end" "$out/card.json"
+}
+{
+cat <<MD
 # $shape model (float)
 
 \`model.bpk\`: the $shape counting network (residual CNN encoder, projection
 head, Fourier term, dense classifier; $(jq -r .training.macs_per_capture "$out/card.json") multiply-accumulates per
-capture), trained with \`handcount train\` (SupCon with the Fourier term, then
-the classifier) at commit \`$commit\` in $(jq -r ".training.minutes * 10 | round / 10" "$out/card.json") minutes on one core of the 2-core dev
-machine. Full options in \`train.json\` and \`card.json\`.
+capture), trained with \`handcount train --simulate $shape\` at commit \`$commit\`
+in $(jq -r ".training.minutes * 10 | round / 10" "$out/card.json") minutes on the 2-core dev machine (both cores,
+$(jq -r .training.config.replicas "$out/card.json") replicas): SupCon with the Fourier term ($(jq -r .training.config.contrastive_epochs "$out/card.json") epochs), the classifier on the
+frozen encoder ($(jq -r .training.config.classifier_epochs "$out/card.json")), then everything end to end ($(jq -r .training.config.finetune_epochs "$out/card.json")), $(jq -r .training.config.schedule "$out/card.json") learning
+rate. Full options in \`train.json\` and \`card.json\`.
 
-Data: $(jq -r .training_data.options.n "$out/card.json") simulated captures, \`--counts paper\`, seed
-$(jq -r .training_data.options.seed "$out/card.json"), 64x64 views (per count: $(jq -c .training_data.per_count "$out/card.json"));
-9:1 split by capture (training seed $(jq -r .training.config.seed "$out/card.json")). Fresh test set: 2,000 captures,
-\`--counts paper\`, seed $(jq -r .fresh_test_data.options.seed "$out/card.json").
+Data: every epoch $(sim captures_per_epoch) fresh simulated captures, counts balanced (training
+stream seed $(sim seed)); held out: a fixed set of $(sim held_out_captures) captures, \`--counts $(sim held_out_counts)\`,
+seed $(sim held_out_seed). Test sets (seeds no training saw): 2,000 captures \`--counts paper\`, seed
+$(jq -r .fresh_test_data.options.seed "$out/card.json"), and 2,000 balanced captures, seed $(jq -r .balanced_test_data.options.seed "$out/card.json").
 
 | test set | captures | accuracy | RMSE | over-count | under-count |
 | --- | --- | --- | --- | --- | --- |
-| held-out split | $(jq -r .held_out.captures "$out/card.json") | $(pct .held_out.accuracy) % | $(num .held_out.rmse) | $(pct .held_out.over_count_rate) % | $(pct .held_out.under_count_rate) % |
-| fresh, seed $(jq -r .fresh_test_data.options.seed "$out/card.json") | $(jq -r .fresh.captures "$out/card.json") | $(pct .fresh.accuracy) % | $(num .fresh.rmse) | $(pct .fresh.over_count_rate) % | $(pct .fresh.under_count_rate) % |
+| fresh, \`--counts paper\`, seed $(jq -r .fresh_test_data.options.seed "$out/card.json") | $(jq -r .fresh.captures "$out/card.json") | $(pct .fresh.accuracy) % | $(num .fresh.rmse) | $(pct .fresh.over_count_rate) % | $(pct .fresh.under_count_rate) % |
+| fresh, balanced, seed $(jq -r .balanced_test_data.options.seed "$out/card.json") | $(jq -r .balanced.captures "$out/card.json") | $(pct .balanced.accuracy) % | $(num .balanced.rmse) | $(pct .balanced.over_count_rate) % | $(pct .balanced.under_count_rate) % |
 
-Targets: accuracy >= 97 %, RMSE <= 0.2 — **not met** (see docs/TRAINING.md).
-Confusion matrices: \`confusion-held-out.png\`, \`confusion-fresh.png\`; curves:
-\`curves.png\`. Reproduce with \`scripts/train-models.sh /tmp/hc $shape\`; score with
+Balanced set, right per count 0..5: $(jq -r '[.balanced.per_count_accuracy[] | if . == null then "-" else (. * 1000 | round / 10 | tostring) + " %" end] | join(" / ")' "$out/card.json").
 
-    handcount eval --model models/$shape/model.bpk --data DIR [--held-out]
+Targets (accuracy >= 97 %, RMSE <= 0.2, over-count <= 2 % on the paper set,
+every count >= 90 % on the balanced set): $(met). Confusion matrices:
+\`confusion-fresh.png\`, \`confusion-balanced.png\`.
+
+## Learning curve
+
+Held-out accuracy against training minutes (stage 1: nearest-centroid probe
+of z'; stages 2 and 3: the classifier), from \`train.json\`:
+
+![curves](curves.png)
+
+| stage | epoch | minutes | loss | held-out accuracy |
+| --- | --- | --- | --- | --- |
 MD
+jq -r '.curve[] | "| \(.stage) | \(.epoch) | \(.minutes * 10 | round / 10) | \(.loss * 1000 | round / 1000) | \(if .held_out_accuracy == null then "-" else (.held_out_accuracy * 1000 | round / 10 | tostring) + " %" end) |"' "$out/card.json"
+cat <<MD
+
+Reproduce with \`scripts/train-models.sh /tmp/hc $shape\`; score with
+
+    handcount eval --model models/$shape/model.bpk --data DIR
+MD
+} > "$out/README.md"
 echo "wrote $out"

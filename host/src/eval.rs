@@ -26,6 +26,46 @@ pub struct Metrics {
     pub confusion: Vec<Vec<usize>>,
 }
 
+/// What a robot that follows the decision helper does: it acts on a count
+/// unless the helper marks it uncertain, and then looks again. Rates are
+/// shares of all captures.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct DecisionMetrics {
+    pub captures: usize,
+    pub over_cost: f32,
+    pub min_confidence: f32,
+    /// Marked uncertain: the arm looks again.
+    pub look_again_rate: f64,
+    /// Acted on with a count that is too high (the costly error).
+    pub acted_over_count_rate: f64,
+    /// Acted on with a count that is too low.
+    pub acted_under_count_rate: f64,
+    /// Right among the captures acted on.
+    pub acted_accuracy: f64,
+}
+
+/// [`DecisionMetrics`] of `decided` (count, uncertain) against `truth`.
+pub fn decision_metrics(
+    truth: &[u32],
+    decided: &[(u32, bool)],
+    over_cost: f32,
+    min_confidence: f32,
+) -> DecisionMetrics {
+    assert_eq!(truth.len(), decided.len(), "one decision per capture");
+    let n = truth.len();
+    let acted: Vec<(u32, u32)> = truth.iter().zip(decided).filter(|(_, d)| !d.1).map(|(&t, d)| (t, d.0)).collect();
+    let frac = |k: usize, of: usize| if of == 0 { 0.0 } else { k as f64 / of as f64 };
+    DecisionMetrics {
+        captures: n,
+        over_cost,
+        min_confidence,
+        look_again_rate: frac(n - acted.len(), n),
+        acted_over_count_rate: frac(acted.iter().filter(|(t, p)| p > t).count(), n),
+        acted_under_count_rate: frac(acted.iter().filter(|(t, p)| p < t).count(), n),
+        acted_accuracy: frac(acted.iter().filter(|(t, p)| p == t).count(), acted.len()),
+    }
+}
+
 /// Metrics for `truth` and `pred` over counts `0..classes` (larger values are
 /// folded into the last class of the matrix but scored exactly).
 pub fn metrics(truth: &[u32], pred: &[u32], classes: usize) -> Metrics {

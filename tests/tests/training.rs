@@ -3,7 +3,8 @@
 
 use handcount::dataset::{self, LoadOptions, simulate_to_dir};
 use handcount::sim::{CountSpec, ObjectShape, SimConfig};
-use handcount::train::{Backend, Objective, TrainConfig, load_model, predict, train};
+use handcount::train::source::SimulatedData;
+use handcount::train::{Backend, Objective, Schedule, TrainConfig, load_model, predict, train, train_for};
 use indicatif::ProgressBar;
 
 /// Burn's random generator is per device and process-wide: tests that train
@@ -48,7 +49,7 @@ fn a_tiny_run_lowers_both_losses_and_its_model_predicts() {
     let data = tempfile::tempdir().unwrap();
     let run = tempfile::tempdir().unwrap();
     let set = tiny_set(data.path());
-    let report = train(&set, &config(), run.path(), false, &ProgressBar::hidden()).expect("trains");
+    let report = train(Some(&set), &config(), run.path(), false, &ProgressBar::hidden()).expect("trains");
     let stage = |s: u8| report.history.iter().filter(|e| e.stage == s).map(|e| e.loss).collect::<Vec<_>>();
     let (s1, s2) = (stage(1), stage(2));
     assert_eq!((s1.len(), s2.len()), (4, 4));
@@ -71,18 +72,18 @@ fn resuming_an_interrupted_run_ends_where_the_whole_run_ends() {
     let set = tiny_set(data.path());
     let cfg = TrainConfig { contrastive_epochs: 2, classifier_epochs: 1, objective: Objective::Supcon, ..config() };
     let whole = tempfile::tempdir().unwrap();
-    let a = train(&set, &cfg, whole.path(), false, &ProgressBar::hidden()).unwrap();
+    let a = train(Some(&set), &cfg, whole.path(), false, &ProgressBar::hidden()).unwrap();
 
     // The same run, stopped after its first epoch: train a 1-epoch run with the
     // same seed, then resume it under the full configuration.
     let part = tempfile::tempdir().unwrap();
     let first = TrainConfig { contrastive_epochs: 1, classifier_epochs: 0, ..cfg.clone() };
-    train(&set, &first, part.path(), false, &ProgressBar::hidden()).unwrap();
+    train(Some(&set), &first, part.path(), false, &ProgressBar::hidden()).unwrap();
     // A resumed run refuses a checkpoint made with other options...
-    assert!(train(&set, &cfg, part.path(), true, &ProgressBar::hidden()).is_err());
+    assert!(train(Some(&set), &cfg, part.path(), true, &ProgressBar::hidden()).is_err());
     // ...so rewrite the checkpoint's options to the full run's, as if killed.
     handcount::train::retag_checkpoint(part.path(), &cfg).unwrap();
-    let b = train(&set, &cfg, part.path(), true, &ProgressBar::hidden()).unwrap();
+    let b = train(Some(&set), &cfg, part.path(), true, &ProgressBar::hidden()).unwrap();
     assert_eq!(a.history.len(), b.history.len());
     for (x, y) in a.history.iter().zip(&b.history) {
         assert_eq!((x.stage, x.epoch), (y.stage, y.epoch));
@@ -112,11 +113,112 @@ fn single_view_mode_trains_on_each_view_and_takes_the_largest_count() {
         classifier_epochs: 2,
         ..config()
     };
-    let report = train(&set, &cfg, run.path(), false, &ProgressBar::hidden()).expect("trains");
+    let report = train(Some(&set), &cfg, run.path(), false, &ProgressBar::hidden()).expect("trains");
     // Four samples per training capture: the step count shows it.
     assert_eq!(report.history.len(), 3);
     let device = Backend::Flex.device();
     let model = load_model(&report.model_path, 4, &device).unwrap();
     let pred = predict(&model, &set, &[0, 1, 2], &cfg, &device);
     assert_eq!(pred.len(), 3);
+}
+
+fn simulated(config: &TrainConfig) -> TrainConfig {
+    TrainConfig {
+        simulate: Some(SimulatedData {
+            shape: ObjectShape::Sphere,
+            captures_per_epoch: 24,
+            seed: 31,
+            held_out_captures: 12,
+            held_out_seed: 32,
+            held_out_counts: CountSpec::Balanced,
+        }),
+        replicas: 2,
+        schedule: Schedule::Cosine,
+        warmup_steps: 1,
+        ..config.clone()
+    }
+}
+
+#[test]
+fn a_simulated_run_draws_fresh_balanced_captures_every_epoch_and_resumes_exactly() {
+    let _turn = one_at_a_time();
+    let cfg = simulated(&TrainConfig { contrastive_epochs: 2, classifier_epochs: 1, finetune_epochs: 1, ..config() });
+    let sim = cfg.simulate.clone().unwrap();
+    // Epochs are disjoint stretches of the training stream, counts exactly balanced,
+    // and none of them is the held-out set.
+    let (e0, e1) = (sim.epoch(0, 16, 3, true).unwrap(), sim.epoch(1, 16, 3, false).unwrap());
+    let held = sim.held_out(16, 3).unwrap();
+    let names = |s: &dataset::Dataset| s.rows.iter().map(|r| r.capture.clone()).collect::<Vec<_>>();
+    assert!(names(&e0).iter().all(|n| !names(&e1).contains(n)));
+    assert!(e0.pixels.iter().all(|p| !e1.pixels.contains(p) && !held.pixels.contains(p)));
+    for c in 0..4 {
+        assert_eq!(e0.rows.iter().filter(|r| r.count == Some(c)).count(), 6);
+    }
+    // Made on one thread or on the pool, an epoch is the same.
+    assert_eq!(sim.epoch(1, 16, 3, true).unwrap().pixels, e1.pixels);
+
+    let whole = tempfile::tempdir().unwrap();
+    let a = train(None, &cfg, whole.path(), false, &ProgressBar::hidden()).unwrap();
+    assert_eq!(a.history.iter().map(|e| e.stage).collect::<Vec<_>>(), vec![1, 1, 2, 3]);
+    assert!(a.history.iter().filter(|e| e.stage >= 2).all(|e| e.test_accuracy.is_some()));
+    assert!(a.history.windows(2).all(|w| w[1].minutes >= w[0].minutes));
+
+    // The same run stopped after its first epoch (the learning-rate schedule
+    // spans the whole run, so a shorter configuration would not stand in).
+    let part = tempfile::tempdir().unwrap();
+    let stopped = train_for(None, &cfg, part.path(), false, &ProgressBar::hidden(), Some(1)).unwrap();
+    assert!(!stopped.finished && stopped.history.len() == 1 && !part.path().join("model.bpk").exists());
+    let b = train(None, &cfg, part.path(), true, &ProgressBar::hidden()).unwrap();
+    assert!(b.finished);
+    assert_eq!(a.history.len(), b.history.len());
+    for (x, y) in a.history.iter().zip(&b.history) {
+        assert_eq!((x.stage, x.epoch), (y.stage, y.epoch));
+        assert!((x.loss - y.loss).abs() < 1e-5 * x.loss.abs().max(1.0), "{x:?} vs {y:?}");
+        assert_eq!(x.test_accuracy, y.test_accuracy);
+    }
+    // Training from the simulator and from a folder at once is refused.
+    let data = tempfile::tempdir().unwrap();
+    let set = tiny_set(data.path());
+    assert!(train(Some(&set), &cfg, part.path(), false, &ProgressBar::hidden()).is_err());
+}
+
+#[test]
+fn sharded_contrastive_gradients_are_those_of_the_whole_batch_loss() {
+    use burn::prelude::*;
+    use handcount::train::{loss, model::CountModel, step};
+    let _turn = one_at_a_time();
+    let device = Backend::Flex.device();
+    device.seed(3);
+    let model = CountModel::new(4, &device);
+    let x = Tensor::<4>::random([8, 3, 32, 32], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
+    let labels = [0u32, 0, 1, 1, 2, 2, 3, 3];
+    let (value, grads) = step::supcon(&model, x.clone(), &labels, 0.5, 0.1, 2);
+
+    // The same function in one graph on one thread: each half through the
+    // encoder on its own (batch norm per shard), then the loss over both.
+    let halves: Vec<Tensor<2>> = step::shard_ranges(8, 2)
+        .into_iter()
+        .map(|r| loss::fourier_features(model.embedder.project(x.clone().slice(r)), 0.5))
+        .collect();
+    let l = loss::supcon_loss(Tensor::cat(halves, 0), &labels, 0.1);
+    assert!((l.clone().into_scalar::<f32>() as f64 - value).abs() < 1e-5);
+    let direct = burn::optim::GradientsParams::from_grads(l.backward(), &model);
+    let stem = model.embedder.encoder.stem_weight_id();
+    let (a, b) = (grads.get::<4>(stem).unwrap(), direct.get::<4>(stem).unwrap());
+    let scale = b.clone().abs().max().into_scalar::<f32>();
+    let diff = (a - b).abs().max().into_scalar::<f32>();
+    assert!(scale > 0.0 && diff <= 1e-4 * scale, "largest difference {diff} of {scale}");
+    assert_eq!(grads.len(), direct.len());
+}
+
+#[test]
+fn shards_cover_the_batch_and_the_cosine_schedule_warms_up_and_decays() {
+    use handcount::train::step::shard_ranges;
+    assert_eq!(shard_ranges(32, 2), vec![0..16, 16..32]);
+    assert_eq!(shard_ranges(5, 2), vec![0..2, 2..5]);
+    assert_eq!(shard_ranges(1, 4), vec![0..1]);
+    let lr = |t| Schedule::Cosine.lr(1e-3, t, 100, 10);
+    assert!((lr(0) - 1e-4).abs() < 1e-9 && lr(9) > lr(5));
+    assert!(lr(10) > lr(50) && lr(50) > lr(99) && lr(99) < 1e-5);
+    assert_eq!(Schedule::Constant.lr(1e-3, 50, 100, 10), 1e-3);
 }

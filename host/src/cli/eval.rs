@@ -2,7 +2,9 @@ use anyhow::Context;
 use handcount::dataset::{LoadOptions, load};
 use handcount::eval::metrics;
 use handcount::quantize;
-use handcount::train::{Backend, HeldOut, load_model, predict, trained_run};
+use handcount::sim::{CountSpec, ObjectShape};
+use handcount::train::{Backend, HeldOut, adjust_prior, load_model, predict, trained_run};
+use handcount_core::decide::CostModel;
 use std::path::PathBuf;
 
 /// Evaluate a model on any capture dataset: per-count accuracy, overall
@@ -26,28 +28,75 @@ pub struct Args {
     /// the `train.json` beside the model); DATA must be that run's dataset.
     #[arg(long)]
     held_out: bool,
+    /// Float models: correct the balanced counts the model was trained on for
+    /// captures met with these count frequencies (`paper`: the source paper's
+    /// for the shape the data holds, `balanced`, or weights `w0,w1,...`), by
+    /// shifting the classifier's output biases (`train::adjust_prior`).
+    #[arg(long)]
+    prior: Option<CountSpec>,
 }
 
-/// Score an int8 blob with the core.
-fn run_blob(a: &Args) -> anyhow::Result<handcount::eval::Metrics> {
+/// Score an int8 blob with the core: its counts, and what the decision
+/// helper at its defaults does with them.
+fn run_blob(a: &Args) -> anyhow::Result<(handcount::eval::Metrics, handcount::eval::DecisionMetrics)> {
     anyhow::ensure!(!a.held_out, "--held-out needs a float model (its train.json lists the split)");
+    anyhow::ensure!(a.prior.is_none(), "--prior applies to float models; export a prior-corrected one for the core");
     let bytes = std::fs::read(&a.model).with_context(|| format!("reading {}", a.model.display()))?;
     let model = quantize::parse(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", a.model.display()))?;
     let set =
         load(&a.data, &LoadOptions { size: model.view_side as u32, require_counts: true, ..LoadOptions::default() })?;
-    quantize::core_metrics(&model, &set).map_err(anyhow::Error::msg)
+    let m = quantize::core_metrics(&model, &set).map_err(anyhow::Error::msg)?;
+    let d = quantize::core_decision_metrics(&model, &set, &CostModel::default()).map_err(anyhow::Error::msg)?;
+    Ok((m, d))
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     if a.model.extension().is_some_and(|e| e == "hcm") {
-        let m = run_blob(&a)?;
-        return report(&a, &m);
+        let (m, d) = run_blob(&a)?;
+        println!(
+            "decision helper (over-cost {}, min confidence {}): looks again on {:.1} %, acts on the rest: \
+             {:.2} % right, over-counts {:.2} % and under-counts {:.2} % of all captures",
+            d.over_cost,
+            d.min_confidence,
+            100.0 * d.look_again_rate,
+            100.0 * d.acted_accuracy,
+            100.0 * d.acted_over_count_rate,
+            100.0 * d.acted_under_count_rate
+        );
+        return report(&a, &m, Some(&d));
     }
     let (config, held_out) = trained_run(&a.model)?;
+    if let (true, Some(sim)) = (a.held_out, &config.simulate) {
+        anyhow::bail!(
+            "{} was trained on simulated captures; its held-out set is simulated, not a split of a folder: \
+             write it with `{}` and score it without --held-out",
+            a.model.display(),
+            sim.held_out_command(config.view_size, config.max_count)
+        );
+    }
     let set = load(&a.data, &LoadOptions { size: config.view_size, require_counts: true, ..LoadOptions::default() })?;
     let device = Backend::Flex.device();
     let classes = config.max_count + 1;
-    let model = load_model(&a.model, classes, &device)?;
+    let mut model = load_model(&a.model, classes, &device)?;
+    if let Some(prior) = &a.prior {
+        let shape = set
+            .rows
+            .iter()
+            .find_map(|r| r.shape.as_deref())
+            .and_then(|name| ObjectShape::ALL.into_iter().find(|s| s.name() == name))
+            .or(config.simulate.as_ref().map(|s| s.shape));
+        let shape = match (shape, prior) {
+            (Some(shape), _) => shape,
+            // Only `paper` depends on the shape.
+            (None, CountSpec::Paper) => anyhow::bail!(
+                "--prior paper: neither {} (its `shape` column) nor the model's train.json names a shape",
+                a.data.display()
+            ),
+            (None, _) => ObjectShape::Sphere,
+        };
+        let trained = CountSpec::Balanced.probabilities(shape, config.max_count);
+        model = adjust_prior(model, &trained, &prior.probabilities(shape, config.max_count));
+    }
     let not_in_data = |what: String| {
         anyhow::anyhow!("held-out capture {what} is not in {} (is it the run's dataset?)", a.data.display())
     };
@@ -70,13 +119,21 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let pred = predict(&model, &set, &idx, &config, &device);
     let truth: Vec<u32> = idx.iter().map(|&i| set.rows[i].count.unwrap_or(0)).collect();
     let m = metrics(&truth, &pred, classes);
-    report(&a, &m)
+    report(&a, &m, None)
 }
 
-fn report(a: &Args, m: &handcount::eval::Metrics) -> anyhow::Result<()> {
+fn report(
+    a: &Args,
+    m: &handcount::eval::Metrics,
+    decisions: Option<&handcount::eval::DecisionMetrics>,
+) -> anyhow::Result<()> {
     print!("{}", m.table());
     if let Some(path) = &a.report {
         let mut json = serde_json::to_value(m)?;
+        if let Some(d) = decisions {
+            json["decision"] = serde_json::to_value(d)?;
+        }
+        json["prior"] = serde_json::json!(a.prior.as_ref().map(|p| p.to_string()));
         json["model"] = serde_json::json!(a.model);
         json["data"] = serde_json::json!(a.data);
         json["held_out_only"] = serde_json::json!(a.held_out);

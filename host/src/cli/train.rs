@@ -1,22 +1,48 @@
 use anyhow::Context;
 use handcount::dataset::{LoadOptions, load};
+use handcount::sim::{CountSpec, ObjectShape};
 use handcount::train::data::Views;
-use handcount::train::{Backend, Objective, TrainConfig, train};
+use handcount::train::source::SimulatedData;
+use handcount::train::{Backend, Objective, Schedule, TrainConfig, train_for};
 use std::path::PathBuf;
 
-/// Train a counting model on a capture dataset (Burn, CPU).
+/// Train a counting model (Burn, CPU), on a capture dataset or on fresh
+/// simulated captures every epoch.
 ///
 /// Stage 1 trains the CNN encoder and projection head with the supervised
 /// contrastive loss on z' = z + w1*F(z) (F: DFT magnitude of the projection);
-/// stage 2 freezes them and trains a dense classifier with cross-entropy.
-/// Adam, lr 1e-3, batch 32, rare counts oversampled, seeded 9:1 split. Writes
-/// a checkpoint after every epoch (`--resume` continues a killed run),
-/// `model.bpk` and `train.json` into --out.
+/// stage 2 freezes them and trains a dense classifier with cross-entropy;
+/// an optional stage 3 fine-tunes everything end to end. Adam, batch 32,
+/// each count drawn equally often. From a folder: a seeded 9:1 split. From
+/// the simulator (`--simulate SHAPE`): every epoch a new balanced set made on
+/// a background thread while the last one trains, and a fixed held-out set of
+/// its own seed. Each batch is split over `--replicas` threads. Writes a
+/// checkpoint after every epoch (`--resume` continues a killed run and repeats
+/// what the uninterrupted run would have done), `model.bpk`, `train.json` and
+/// `curves.png` into --out.
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// Dataset folder (capture format).
-    #[arg(long)]
-    data: PathBuf,
+    /// Dataset folder (capture format) to train on.
+    #[arg(long, required_unless_present = "simulate", conflicts_with = "simulate")]
+    data: Option<PathBuf>,
+    /// Train on fresh simulated captures of this shape instead of a folder.
+    #[arg(long, value_enum)]
+    simulate: Option<ObjectShape>,
+    /// Fresh simulated captures per epoch (with --simulate), counts balanced.
+    #[arg(long, default_value_t = 20_000)]
+    captures_per_epoch: usize,
+    /// Seed of the simulated training stream.
+    #[arg(long, default_value_t = 100)]
+    sim_seed: u64,
+    /// Captures in the fixed simulated held-out set (with --simulate).
+    #[arg(long, default_value_t = 1000)]
+    held_out_captures: usize,
+    /// Seed of the simulated held-out set (keep it apart from your test seeds).
+    #[arg(long, default_value_t = 101)]
+    held_out_seed: u64,
+    /// Count distribution of the simulated held-out set.
+    #[arg(long, default_value = "paper")]
+    held_out_counts: CountSpec,
     /// Run folder for checkpoints, the model and its report.
     #[arg(long)]
     out: PathBuf,
@@ -28,6 +54,21 @@ pub struct Args {
     /// Stage-2 epochs (classifier).
     #[arg(long, default_value_t = 8)]
     classifier_epochs: usize,
+    /// Stage-3 epochs: encoder, head and classifier fine-tuned end to end
+    /// with cross-entropy at --finetune-lr (0: no stage 3).
+    #[arg(long, default_value_t = 0)]
+    finetune_epochs: usize,
+    #[arg(long, default_value_t = 1e-4)]
+    finetune_lr: f64,
+    /// Learning rate over each stage: constant, or warm-up then cosine decay.
+    #[arg(long, value_enum, default_value = "cosine")]
+    schedule: Schedule,
+    /// Warm-up steps at the start of each stage (cosine schedule).
+    #[arg(long, default_value_t = 100)]
+    warmup_steps: usize,
+    /// Shards of each batch, each on its own thread (2 uses both cores here).
+    #[arg(long, default_value_t = 2)]
+    replicas: usize,
     #[arg(long, default_value_t = 32)]
     batch: usize,
     #[arg(long, default_value_t = 1e-3)]
@@ -62,11 +103,31 @@ pub struct Args {
     /// Continue from the run folder's last checkpoint.
     #[arg(long)]
     resume: bool,
+    /// Train this many epochs (over all stages) in this process, then stop;
+    /// `--resume` continues. For sessions shorter than the run.
+    #[arg(long)]
+    stop_after_epochs: Option<usize>,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    let set = load(&a.data, &LoadOptions { size: a.size, require_counts: true, skip_bad: false })?;
-    println!("loaded {} captures from {} in {:.2} s", set.len(), a.data.display(), set.load_time.as_secs_f64());
+    anyhow::ensure!(a.replicas >= 1, "--replicas must be at least 1");
+    anyhow::ensure!(a.batch >= 2 * a.replicas, "--batch {} is too small for {} replicas", a.batch, a.replicas);
+    let set = match &a.data {
+        Some(dir) => {
+            let set = load(dir, &LoadOptions { size: a.size, require_counts: true, skip_bad: false })?;
+            println!("loaded {} captures from {} in {:.2} s", set.len(), dir.display(), set.load_time.as_secs_f64());
+            Some(set)
+        }
+        None => None,
+    };
+    let simulate = a.simulate.map(|shape| SimulatedData {
+        shape,
+        captures_per_epoch: a.captures_per_epoch,
+        seed: a.sim_seed,
+        held_out_captures: a.held_out_captures,
+        held_out_seed: a.held_out_seed,
+        held_out_counts: a.held_out_counts.clone(),
+    });
     let config = TrainConfig {
         objective: a.objective,
         contrastive_epochs: a.contrastive_epochs,
@@ -83,22 +144,27 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         max_count: a.max,
         view_size: a.size,
         views: a.views,
+        simulate,
+        replicas: a.replicas,
+        schedule: a.schedule,
+        warmup_steps: a.warmup_steps,
+        finetune_epochs: a.finetune_epochs,
+        finetune_lr: a.finetune_lr,
     };
     let bar = super::progress_bar(0, "train");
-    let report =
-        train(&set, &config, &a.out, a.resume, &bar).with_context(|| format!("training into {}", a.out.display()))?;
+    let report = train_for(set.as_ref(), &config, &a.out, a.resume, &bar, a.stop_after_epochs)
+        .with_context(|| format!("training into {}", a.out.display()))?;
     bar.finish_and_clear();
-    let pct = |a: Option<f64>| a.map(|a| format!("{:6.2} %", 100.0 * a)).unwrap_or_else(|| "     -  ".into());
     for e in &report.history {
+        println!("{}", handcount::train::epoch_line(e));
+    }
+    if !report.finished {
         println!(
-            "stage {} epoch {:>3}  loss {:.4}  train acc {}  test acc {}  {:.1} s",
-            e.stage,
-            e.epoch,
-            e.loss,
-            pct(e.train_accuracy),
-            pct(e.test_accuracy),
-            e.seconds
+            "stopped after {} epochs as asked; continue with the same options and --resume ({})",
+            report.history.len(),
+            report.model_path.display()
         );
+        return Ok(());
     }
     println!("wrote {} ({:.1} min)", report.model_path.display(), report.seconds / 60.0);
     Ok(())

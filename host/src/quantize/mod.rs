@@ -101,6 +101,17 @@ pub fn core_logits_with(
     captures: &[usize],
     kernels: Kernels,
 ) -> Result<Vec<Vec<i32>>, String> {
+    Ok(core_run(model, set, captures, kernels)?.iter().map(|l| l.values[..l.classes].to_vec()).collect())
+}
+
+/// The core's outputs (logits with their scale) for each capture of `set`
+/// listed in `captures` (rayon, one arena per worker).
+pub fn core_run(
+    model: &Model,
+    set: &Dataset,
+    captures: &[usize],
+    kernels: Kernels,
+) -> Result<Vec<handcount_core::forward::Logits>, String> {
     use rayon::prelude::*;
     captures
         .par_iter()
@@ -111,9 +122,7 @@ pub fn core_logits_with(
                 for v in View::ALL {
                     arena.put_view(model, v, &set.pixels[i][v.index()]).map_err(|e| format!("{e:?}"))?;
                 }
-                let l =
-                    arena.infer_with(model, kernels).map_err(|e| format!("capture {}: {e:?}", set.rows[i].capture))?;
-                Ok(l.values[..l.classes].to_vec())
+                arena.infer_with(model, kernels).map_err(|e| format!("capture {}: {e:?}", set.rows[i].capture))
             },
         )
         .collect()
@@ -157,4 +166,24 @@ pub fn core_metrics(model: &Model, set: &Dataset) -> Result<crate::eval::Metrics
     let pred: Vec<u32> = core_logits(model, set, &idx)?.iter().map(|l| argmax(l)).collect();
     let truth: Vec<u32> = set.rows.iter().map(|r| r.count.unwrap_or(0)).collect();
     Ok(crate::eval::metrics(&truth, &pred, model.classes))
+}
+
+/// What the core's decision helper ([`handcount_core::decide`]) does with
+/// `set` under `costs`: how often the arm would look again, and the over- and
+/// under-counts among the captures it would act on.
+pub fn core_decision_metrics(
+    model: &Model,
+    set: &Dataset,
+    costs: &handcount_core::decide::CostModel,
+) -> Result<crate::eval::DecisionMetrics, String> {
+    let idx: Vec<usize> = (0..set.len()).collect();
+    let decided: Vec<(u32, bool)> = core_run(model, set, &idx, Kernels::best())?
+        .iter()
+        .map(|l| {
+            let d = handcount_core::decide::decide(l, costs);
+            (d.count as u32, d.uncertain)
+        })
+        .collect();
+    let truth: Vec<u32> = set.rows.iter().map(|r| r.count.unwrap_or(0)).collect();
+    Ok(crate::eval::decision_metrics(&truth, &decided, costs.over_cost, costs.min_confidence))
 }

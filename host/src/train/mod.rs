@@ -12,12 +12,15 @@
 pub mod data;
 pub mod loss;
 pub mod model;
+pub mod profile;
+pub mod source;
+pub mod step;
 
 use crate::dataset::Dataset;
 use anyhow::Context;
 use burn::module::Module;
 use burn::nn::loss::CrossEntropyLossConfig;
-use burn::optim::{AdamConfig, GradientsParams};
+use burn::optim::AdamConfig;
 use burn::prelude::*;
 use data::{Augment, Views};
 use indicatif::ProgressBar;
@@ -87,6 +90,55 @@ pub struct TrainConfig {
     pub view_size: u32,
     /// Tiled input, or each view alone with the largest count taken.
     pub views: Views,
+    /// Train on fresh simulated captures every epoch instead of a dataset folder.
+    #[serde(default)]
+    pub simulate: Option<source::SimulatedData>,
+    /// Shards of each batch, each on its own thread and model copy ([`step`]).
+    #[serde(default = "one")]
+    pub replicas: usize,
+    /// Learning rate over each stage's steps.
+    #[serde(default)]
+    pub schedule: Schedule,
+    /// Steps of linear warm-up at the start of each stage (cosine schedule).
+    #[serde(default)]
+    pub warmup_steps: usize,
+    /// Epochs of end-to-end fine-tuning (encoder, head and classifier, with
+    /// cross-entropy) after stage 2 of SupCon.
+    #[serde(default)]
+    pub finetune_epochs: usize,
+    /// Learning rate of that fine-tuning.
+    #[serde(default = "finetune_lr")]
+    pub finetune_lr: f64,
+}
+
+/// How the learning rate moves over a stage.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Schedule {
+    /// `--lr` throughout.
+    #[default]
+    Constant,
+    /// Linear warm-up over `warmup_steps`, then cosine decay to zero at the
+    /// stage's last step.
+    Cosine,
+}
+
+impl Schedule {
+    /// The learning rate at step `t` of a stage of `total` steps.
+    pub fn lr(self, base: f64, t: usize, total: usize, warmup: usize) -> f64 {
+        match self {
+            Schedule::Constant => base,
+            Schedule::Cosine => {
+                let warm = if warmup > 0 { ((t + 1) as f64 / warmup as f64).min(1.0) } else { 1.0 };
+                let progress = t as f64 / total.max(1) as f64;
+                base * warm * 0.5 * (1.0 + (std::f64::consts::PI * progress.min(1.0)).cos())
+            }
+        }
+    }
+}
+
+fn finetune_lr() -> f64 {
+    1e-4
 }
 
 impl Default for TrainConfig {
@@ -107,6 +159,12 @@ impl Default for TrainConfig {
             max_count: 5,
             view_size: 64,
             views: Views::Tiled,
+            simulate: None,
+            replicas: 1,
+            schedule: Schedule::Constant,
+            warmup_steps: 0,
+            finetune_epochs: 0,
+            finetune_lr: finetune_lr(),
         }
     }
 }
@@ -123,9 +181,18 @@ pub struct EpochLog {
     pub loss: f64,
     /// Accuracy on the training batches (stage 2 only).
     pub train_accuracy: Option<f64>,
-    /// Accuracy on the held-out split at the end of the epoch (stage 2 only).
+    /// Accuracy on the held-out split at the end of the epoch (stages 2 and 3).
     pub test_accuracy: Option<f64>,
+    /// Stage 1: nearest-centroid accuracy of `z'` on the held-out split
+    /// (centroids from training captures), the encoder's progress before any
+    /// classifier exists.
+    #[serde(default)]
+    pub probe_accuracy: Option<f64>,
     pub seconds: f64,
+    /// Training minutes from the run's start to the end of this epoch (over
+    /// resumes: the minutes of each process that trained it, added up).
+    #[serde(default)]
+    pub minutes: f64,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -149,6 +216,8 @@ pub struct TrainReport {
     pub test_captures: Vec<String>,
     pub model_path: PathBuf,
     pub seconds: f64,
+    /// Every epoch done and the model written (see [`train_for`]).
+    pub finished: bool,
 }
 
 fn write_atomically(path: &Path, parts: &[&[u8]]) -> std::io::Result<()> {
@@ -236,6 +305,23 @@ pub fn load_model(path: &Path, classes: usize, device: &Device) -> anyhow::Resul
     CountModel::new(classes, device).try_load_record(record).map_err(|e| anyhow::anyhow!("{}: {e:?}", path.display()))
 }
 
+/// Shift the classifier's output biases by `ln(target_c / trained_c)` per
+/// count. A model trained on `trained` count frequencies (balanced) then
+/// predicts the most probable count for captures met with `target`'s
+/// frequencies (Bayes' rule on its softmax; the "logit adjustment" of Menon et
+/// al. 2021). Counts with no target weight keep a floor of 1e-6.
+pub fn adjust_prior(mut model: CountModel, trained: &[f64], target: &[f64]) -> CountModel {
+    let shift: Vec<f32> = trained.iter().zip(target).map(|(&p, &q)| (q.max(1e-6) / p.max(1e-6)).ln() as f32).collect();
+    if let Some(bias) = model.classifier.fc2.bias.take() {
+        let n = shift.len();
+        model.classifier.fc2.bias = Some(bias.map(|b| {
+            let device = b.device();
+            b + Tensor::<1>::from_data(TensorData::new(shift, [n]), &device)
+        }));
+    }
+    model
+}
+
 /// Predicted counts for the captures `captures` of `set`, in batches; with
 /// single views, the largest of each capture's four predictions.
 pub fn predict(
@@ -258,6 +344,59 @@ pub fn predict(
     per_sample.chunks(config.views.per_capture()).map(|c| c.iter().copied().max().unwrap_or(0)).collect()
 }
 
+/// `z'` of the `samples` of `set` (no augmentation), one row per sample.
+fn embed(model: &CountModel, set: &Dataset, samples: &[usize], config: &TrainConfig, device: &Device) -> Vec<Vec<f32>> {
+    let embedder = model.embedder.valid();
+    let device = device.clone().inner();
+    let mut rng = crate::sim::capture_rng(0, 0);
+    let mut rows = Vec::with_capacity(samples.len());
+    for chunk in samples.chunks(64) {
+        let x = data::batch(set, config.views, chunk, Augment::NONE, &mut rng, &device);
+        let z = loss::fourier_features(embedder.project(x), config.fourier_weight);
+        let flat: Vec<f32> = z.into_data().iter::<f32>().collect();
+        rows.extend(flat.chunks(model::PROJECTION).map(|r| r.to_vec()));
+    }
+    rows
+}
+
+/// Captures of the training set whose `z'` the stage-1 probe averages per count.
+const PROBE_CAPTURES: usize = 600;
+
+/// How far stage 1 has come without a classifier: each held-out capture
+/// gets the count whose mean training `z'` is nearest (by dot product) to its own.
+fn centroid_probe(
+    model: &CountModel,
+    set: &Dataset,
+    order: &[usize],
+    labels: &[u32],
+    held: &HeldOutSet,
+    config: &TrainConfig,
+    device: &Device,
+) -> Option<f64> {
+    if config.views != Views::Tiled || held.captures.is_empty() {
+        return None;
+    }
+    let classes = config.max_count + 1;
+    let probe: Vec<usize> = order.iter().copied().take(PROBE_CAPTURES).collect();
+    let mut centroids = vec![vec![0.0f32; model::PROJECTION]; classes];
+    for (z, &i) in embed(model, set, &probe, config, device).iter().zip(&probe) {
+        centroids[labels[i] as usize].iter_mut().zip(z).for_each(|(c, v)| *c += v);
+    }
+    let right = embed(model, &held.set, &held.captures, config, device)
+        .iter()
+        .zip(&held.captures)
+        .filter(|(z, i)| {
+            let score = |c: &Vec<f32>| {
+                c.iter().zip(z.iter()).map(|(a, b)| a * b).sum::<f32>()
+                    / c.iter().map(|a| a * a).sum::<f32>().sqrt().max(1e-12)
+            };
+            let best = (0..classes).max_by(|&a, &b| score(&centroids[a]).total_cmp(&score(&centroids[b]))).unwrap_or(0);
+            best as u32 == held.labels[**i]
+        })
+        .count();
+    Some(right as f64 / held.captures.len() as f64)
+}
+
 /// Batches used to re-estimate batch-norm statistics.
 const RECALIBRATION_BATCHES: usize = 30;
 
@@ -265,16 +404,22 @@ const RECALIBRATION_BATCHES: usize = 30;
 /// weights: forward passes in training mode over `samples`, no weight update.
 /// During training the running averages trail weights that are still moving,
 /// and inference with them scored far below the same model on batch statistics
-/// (42 against 58 of 64 captures in one run); the frozen encoder of stage 2 and
-/// the saved model both read them.
+/// (42 against 58 of 64 captures in one run); the frozen encoder of stage 2,
+/// the stage-1 probe and the saved model read them.
 fn recalibrate_batch_norm(model: &CountModel, set: &Dataset, samples: &[usize], config: &TrainConfig, device: &Device) {
     let mut rng = crate::sim::capture_rng(config.seed ^ 0xba7c, 0);
     let aug = if config.augment { Augment::DEFAULT } else { Augment::NONE };
     let mut order = samples.to_vec();
     order.shuffle(&mut rng);
-    for chunk in order.chunks(config.batch).take(RECALIBRATION_BATCHES) {
+    // Fold in updates still pending on other threads (the replicas' shards
+    // run on rayon's workers), so that none of them lands afterwards.
+    let _ = model.embedder.valid();
+    for (k, chunk) in order.chunks(config.batch).take(RECALIBRATION_BATCHES).enumerate() {
         let x = data::batch(set, config.views, chunk, aug, &mut rng, device);
-        let _ = model.embedder.project(x);
+        // Momentum 1/(k+1): the statistics become the plain mean over these
+        // batches, with nothing left of the values before (which depend on
+        // how the replicas' updates interleaved), so a resumed run matches.
+        let _ = model.embedder.with_bn_momentum(1.0 / (k + 1) as f64).project(x);
     }
     model.embedder.sync_running_stats();
 }
@@ -295,33 +440,80 @@ fn labels_of(set: &Dataset, max_count: usize) -> anyhow::Result<Vec<u32>> {
         .collect()
 }
 
-/// Train on `set`, writing checkpoints, `model.bpk` and `train.json` into `out`.
-/// With `resume`, continue from `out/checkpoint.bin`.
+/// The held-out captures of a run: its dataset's test split, or the fixed
+/// simulated set of a simulated run.
+struct HeldOutSet<'a> {
+    set: std::borrow::Cow<'a, Dataset>,
+    captures: Vec<usize>,
+    labels: Vec<u32>,
+}
+
+/// Train on `set` (a dataset folder, split 9:1), or with `set = None` on
+/// fresh simulated captures every epoch (`config.simulate`), writing
+/// checkpoints, `model.bpk` and `train.json` into `out`. With `resume`,
+/// continue from `out/checkpoint.bin`.
 pub fn train(
-    set: &Dataset,
+    set: Option<&Dataset>,
     config: &TrainConfig,
     out: &Path,
     resume: bool,
     bar: &ProgressBar,
 ) -> anyhow::Result<TrainReport> {
+    train_for(set, config, out, resume, bar, None)
+}
+
+/// [`train`], stopping after `epochs` more epochs (over all stages) when
+/// given: a session of fixed length trains what fits and a later one resumes
+/// the checkpoint (`report.finished` is false, no model is written yet).
+pub fn train_for(
+    set: Option<&Dataset>,
+    config: &TrainConfig,
+    out: &Path,
+    resume: bool,
+    bar: &ProgressBar,
+    epochs: Option<usize>,
+) -> anyhow::Result<TrainReport> {
     let start = Instant::now();
+    let mut budget = epochs.unwrap_or(usize::MAX);
     std::fs::create_dir_all(out)?;
-    anyhow::ensure!(
-        set.size == config.view_size,
-        "the dataset was loaded at {} px, the options say {}",
-        set.size,
-        config.view_size
-    );
-    let labels = labels_of(set, config.max_count)?;
     let classes = config.max_count + 1;
     let device = config.backend.device();
     device.seed(config.seed);
-    let (train_idx, test_idx) = data::split(set.len(), config.test_share, config.seed);
-    anyhow::ensure!(!train_idx.is_empty(), "no captures to train on");
-    // Training samples: captures, or each capture's four views with its count.
     let per = config.views.per_capture();
-    let train_samples = config.views.samples(&train_idx);
-    let sample_labels: Vec<u32> = (0..set.len() * per).map(|s| labels[s / per]).collect();
+    let mut feed = None;
+    // The training captures of a folder run, fixed for every epoch.
+    let mut folder: Option<(&Dataset, Vec<usize>, Vec<u32>)> = None;
+    let held_out = match (set, &config.simulate) {
+        (Some(set), None) => {
+            anyhow::ensure!(
+                set.size == config.view_size,
+                "the dataset was loaded at {} px, the options say {}",
+                set.size,
+                config.view_size
+            );
+            let labels = labels_of(set, config.max_count)?;
+            let (train_idx, test_idx) = data::split(set.len(), config.test_share, config.seed);
+            anyhow::ensure!(!train_idx.is_empty(), "no captures to train on");
+            let sample_labels: Vec<u32> = (0..set.len() * per).map(|s| labels[s / per]).collect();
+            folder = Some((set, config.views.samples(&train_idx), sample_labels));
+            HeldOutSet { set: std::borrow::Cow::Borrowed(set), captures: test_idx, labels }
+        }
+        (None, Some(sim)) => {
+            anyhow::ensure!(sim.captures_per_epoch > 0, "--captures-per-epoch must be at least 1");
+            bar.set_message("simulating the held-out set");
+            let held = sim.held_out(config.view_size, config.max_count)?;
+            let labels = labels_of(&held, config.max_count)?;
+            feed = Some(source::EpochFeed::new(sim.clone(), config.view_size, config.max_count));
+            HeldOutSet { captures: (0..held.len()).collect(), set: std::borrow::Cow::Owned(held), labels }
+        }
+        (Some(_), Some(_)) => anyhow::bail!("train from a dataset folder or from the simulator, not both"),
+        (None, None) => anyhow::bail!("no training captures: give a dataset folder or simulator options"),
+    };
+    let train_len = match (&folder, &config.simulate) {
+        (Some((_, samples, _)), _) => samples.len(),
+        (None, Some(sim)) => sim.captures_per_epoch * per,
+        (None, None) => 0,
+    };
 
     let mut model = CountModel::new(classes, &device);
     let mut history = Vec::new();
@@ -337,20 +529,26 @@ pub fn train(
         done = (head.stage, head.epochs_done);
         optim_bytes = Some(optim);
     }
+    // Training minutes before this process started (a resumed run's curve goes on).
+    let minutes_before = history.last().map_or(0.0, |e: &EpochLog| e.minutes);
 
     let aug = if config.augment { Augment::DEFAULT } else { Augment::NONE };
     let stages: Vec<(u8, usize)> = match config.objective {
-        Objective::Supcon => vec![(1, config.contrastive_epochs), (2, config.classifier_epochs)],
+        Objective::Supcon => {
+            vec![(1, config.contrastive_epochs), (2, config.classifier_epochs), (3, config.finetune_epochs)]
+        }
         Objective::CrossEntropy => vec![(2, config.contrastive_epochs + config.classifier_epochs)],
     };
+    // A simulated run's epochs are numbered over all stages: each draws its own captures.
+    let epoch_offset = |stage: u8| stages.iter().take_while(|s| s.0 != stage).map(|s| s.1).sum::<usize>();
     // Stage 1 draws `batch / views` samples per step and repeats each `views` times.
     let views = if config.objective == Objective::Supcon { config.contrastive_views.clamp(1, config.batch) } else { 1 };
     let per_step = |stage: u8| if stage == 1 { (config.batch / views).max(1) } else { config.batch };
-    let steps_per_epoch = |stage: u8| train_samples.len().div_ceil(per_step(stage));
+    let steps_per_epoch = |stage: u8| train_len.div_ceil(per_step(stage));
     bar.set_length(stages.iter().map(|&(s, e)| (e * steps_per_epoch(s)) as u64).sum());
 
     for &(stage, epochs) in &stages {
-        if stage < done.0 || (stage == done.0 && done.1 >= epochs && epochs > 0) {
+        if stage < done.0 || (stage == done.0 && done.1 >= epochs && epochs > 0) || epochs == 0 {
             bar.inc((epochs * steps_per_epoch(stage)) as u64);
             continue;
         }
@@ -363,48 +561,70 @@ pub fn train(
                 .map_err(|e| anyhow::anyhow!("optimizer state: {e:?}"))?;
         }
         let ce = CrossEntropyLossConfig::new().init(&device);
-        // Stage 2 of SupCon reads a frozen encoder and head: take their
-        // inference copy once, not per batch.
-        let frozen = if stage == 2 && config.objective == Objective::Supcon {
-            recalibrate_batch_norm(&model, set, &train_samples, config, &device);
-            Some(model.embedder.valid())
-        } else {
-            None
-        };
+        let base_lr = if stage == 3 { config.finetune_lr } else { config.lr };
+        let total_steps = epochs * steps_per_epoch(stage);
+        let mut frozen = None;
         for epoch in first..epochs {
+            if budget == 0 {
+                return Ok(TrainReport {
+                    history,
+                    test_indices: Vec::new(),
+                    test_captures: Vec::new(),
+                    model_path: out.join(CHECKPOINT),
+                    seconds: start.elapsed().as_secs_f64(),
+                    finished: false,
+                });
+            }
+            budget -= 1;
             let t0 = Instant::now();
+            let fresh;
+            let (set, pool, sample_labels) = match (&folder, feed.as_mut()) {
+                (Some((set, samples, labels)), _) => (*set, samples.clone(), std::borrow::Cow::Borrowed(labels)),
+                (None, Some(feed)) => {
+                    bar.set_message(format!("stage {stage} epoch {}/{epochs}: simulating", epoch + 1));
+                    fresh = feed.take(epoch_offset(stage) + epoch)?;
+                    let labels = labels_of(&fresh, config.max_count)?;
+                    let samples = config.views.samples(&(0..fresh.len()).collect::<Vec<_>>());
+                    let sample_labels: Vec<u32> = (0..fresh.len() * per).map(|s| labels[s / per]).collect();
+                    (&fresh, samples, std::borrow::Cow::Owned(sample_labels))
+                }
+                (None, None) => unreachable!("checked above"),
+            };
+            // Stage 2 of SupCon reads a frozen encoder and head: re-estimate
+            // their batch-norm statistics and take their inference copy once.
+            // (A run resumed inside stage 2 has them in its checkpoint already.)
+            if stage == 2 && config.objective == Objective::Supcon && frozen.is_none() {
+                if epoch == 0 {
+                    recalibrate_batch_norm(&model, set, &pool, config, &device);
+                }
+                frozen = Some(model.embedder.valid());
+            }
             let mut rng = crate::sim::capture_rng(config.seed ^ (stage as u64) << 32, epoch);
             // Dropout draws from the device's generator: reseed it per epoch too.
             device.seed(rng.random());
-            let order = data::balanced_epoch(&train_samples, &sample_labels, &mut rng);
+            let order = data::balanced_epoch(&pool, &sample_labels, &mut rng);
             let (mut loss_sum, mut steps, mut correct, mut seen) = (0.0f64, 0usize, 0usize, 0usize);
-            for chunk in data::batches(&order, config.batch, if stage == 1 { views } else { 1 }) {
+            for (k, chunk) in data::batches(&order, config.batch, if stage == 1 { views } else { 1 }).enumerate() {
                 let chunk = &chunk[..];
                 let x = data::batch(set, config.views, chunk, aug, &mut rng, &device);
                 let y: Vec<u32> = chunk.iter().map(|&i| sample_labels[i]).collect();
-                let loss = if stage == 1 {
-                    let z = loss::fourier_features(model.embedder.project(x), config.fourier_weight);
-                    loss::supcon_loss(z, &y, config.temperature)
+                let (value, grads) = if stage == 1 {
+                    step::supcon(&model, x, &y, config.fourier_weight, config.temperature, config.replicas)
                 } else {
-                    let logits = if let Some(embedder) = &frozen {
-                        let z = embedder.project(x.inner()).detach();
-                        let z = loss::fourier_features(z, config.fourier_weight).autodiff();
-                        model.classifier.forward(z)
-                    } else {
-                        model.forward(x, config.fourier_weight)
+                    let w = config.fourier_weight;
+                    let (value, right, grads) = match &frozen {
+                        Some(embedder) if stage == 2 => {
+                            step::classifier(&model, embedder, x, &y, &ce, w, config.replicas)
+                        }
+                        _ => step::cross_entropy(&model, x, &y, &ce, w, config.replicas),
                     };
-                    let pred = logits.clone().argmax(1).into_data().iter::<i64>().collect::<Vec<_>>();
-                    correct += pred.iter().zip(&y).filter(|(p, t)| **p as u32 == **t).count();
+                    correct += right;
                     seen += y.len();
-                    let targets = Tensor::<1, Int>::from_data(
-                        TensorData::new(y.iter().map(|&v| v as i64).collect::<Vec<_>>(), [y.len()]),
-                        &device,
-                    );
-                    ce.forward(logits, targets)
+                    (value, grads)
                 };
-                let value = loss.clone().into_scalar::<f32>() as f64;
-                let grads = GradientsParams::from_grads(loss.backward(), &model);
-                model = optim.step(config.lr, model, grads);
+                let lr =
+                    config.schedule.lr(base_lr, epoch * steps_per_epoch(stage) + k, total_steps, config.warmup_steps);
+                model = optim.step(lr, model, grads);
                 loss_sum += value;
                 steps += 1;
                 bar.set_message(format!(
@@ -414,12 +634,20 @@ pub fn train(
                 ));
                 bar.inc(1);
             }
-            if stage == 2 && config.objective == Objective::CrossEntropy {
-                recalibrate_batch_norm(&model, set, &train_samples, config, &device);
+            if stage == 3 || (stage == 2 && config.objective == Objective::CrossEntropy) {
+                recalibrate_batch_norm(&model, set, &pool, config, &device);
             }
-            let test_accuracy = (stage == 2 && !test_idx.is_empty()).then(|| {
-                let pred = predict(&model, set, &test_idx, config, &device);
-                pred.iter().zip(&test_idx).filter(|(p, i)| **p == labels[**i]).count() as f64 / test_idx.len() as f64
+            let probe_accuracy = if stage == 1 {
+                // Inference reads the running statistics, which trail the weights.
+                recalibrate_batch_norm(&model, set, &pool, config, &device);
+                centroid_probe(&model, set, &order, &sample_labels, &held_out, config, &device)
+            } else {
+                None
+            };
+            let test_accuracy = (stage >= 2 && !held_out.captures.is_empty()).then(|| {
+                let pred = predict(&model, &held_out.set, &held_out.captures, config, &device);
+                let right = pred.iter().zip(&held_out.captures).filter(|(p, i)| **p == held_out.labels[**i]).count();
+                right as f64 / held_out.captures.len() as f64
             });
             history.push(EpochLog {
                 stage,
@@ -427,8 +655,16 @@ pub fn train(
                 loss: loss_sum / steps.max(1) as f64,
                 train_accuracy: (seen > 0).then(|| correct as f64 / seen as f64),
                 test_accuracy,
+                probe_accuracy,
                 seconds: t0.elapsed().as_secs_f64(),
+                minutes: minutes_before + start.elapsed().as_secs_f64() / 60.0,
             });
+            let line = epoch_line(history.last().expect("pushed above"));
+            if bar.is_hidden() {
+                eprintln!("{line}");
+            } else {
+                bar.println(line);
+            }
             let optim_state = optim.into_bytes().map_err(|e| anyhow::anyhow!("{e:?}"))?;
             let header =
                 CheckpointHeader { config: config.clone(), stage, epochs_done: epoch + 1, history: history.clone() };
@@ -442,54 +678,85 @@ pub fn train(
     let tmp = out.join("model.bpk.tmp");
     model.clone().save_file(&tmp).map_err(|e| anyhow::anyhow!("{e:?}"))?;
     std::fs::rename(&tmp, &model_path)?;
-    let test_captures = test_idx.iter().map(|&i| set.rows[i].capture.clone()).collect();
+    let test_captures = match &config.simulate {
+        None => held_out.captures.iter().map(|&i| held_out.set.rows[i].capture.clone()).collect(),
+        Some(_) => Vec::new(),
+    };
+    let test_indices = if config.simulate.is_none() { held_out.captures.clone() } else { Vec::new() };
     let report = TrainReport {
         history,
-        test_indices: test_idx,
+        test_indices,
         test_captures,
         model_path,
         seconds: start.elapsed().as_secs_f64(),
+        finished: true,
     };
-    let side = config.views.input_side(set.size as usize);
+    let side = config.views.input_side(config.view_size as usize);
     let json = serde_json::json!({ "config": config, "report": report, "macs_per_input": model::macs(side, classes) });
     write_atomically(&out.join("train.json"), &[serde_json::to_string_pretty(&json)?.as_bytes()])?;
     curves(&report.history).save(out.join("curves.png"))?;
     Ok(report)
 }
 
-/// Training curves: loss per stage, and accuracy on training batches and the
-/// held-out split, against the epoch counted over both stages.
+/// One epoch's figures as a line of text.
+pub fn epoch_line(e: &EpochLog) -> String {
+    let pct = |a: Option<f64>| a.map(|a| format!("{:6.2} %", 100.0 * a)).unwrap_or_else(|| "     -  ".into());
+    format!(
+        "stage {} epoch {:>3}  loss {:.4}  train acc {}  held-out acc {}  probe {}  {:.1} s  ({:.1} min)",
+        e.stage,
+        e.epoch,
+        e.loss,
+        pct(e.train_accuracy),
+        pct(e.test_accuracy),
+        pct(e.probe_accuracy),
+        e.seconds,
+        e.minutes
+    )
+}
+
+/// Training curves against training minutes: loss per stage, and accuracy
+/// (stage 1: the nearest-centroid probe on the held-out set; stages 2 and 3:
+/// the classifier on the held-out set and on the training batches).
 pub fn curves(history: &[EpochLog]) -> image::RgbImage {
     use crate::plot::{Series, panel, side_by_side};
     use image::Rgb;
-    let x = |i: usize| (i + 1) as f64;
-    let of = |stage: u8, f: fn(&EpochLog) -> f64| {
-        history.iter().enumerate().filter(|(_, e)| e.stage == stage).map(|(i, e)| (x(i), f(e))).collect::<Vec<_>>()
+    // Older runs recorded no minutes: fall back to the epoch number.
+    let timed = history.iter().any(|e| e.minutes > 0.0);
+    let x = |i: usize, e: &EpochLog| if timed { e.minutes } else { (i + 1) as f64 };
+    let of = |stages: &[u8], f: fn(&EpochLog) -> Option<f64>| {
+        history
+            .iter()
+            .enumerate()
+            .filter(|(_, e)| stages.contains(&e.stage))
+            .filter_map(|(i, e)| f(e).map(|v| (x(i, e), v)))
+            .collect::<Vec<_>>()
     };
+    let axis = if timed { "training minutes" } else { "epoch" };
     let loss = panel(
         "loss",
-        "epoch",
+        axis,
         &[
-            Series { label: "SupCon (stage 1)", colour: Rgb([30, 90, 200]), points: of(1, |e| e.loss) },
-            Series { label: "cross-entropy (stage 2)", colour: Rgb([200, 40, 40]), points: of(2, |e| e.loss) },
+            Series { label: "SupCon (stage 1)", colour: Rgb([30, 90, 200]), points: of(&[1], |e| Some(e.loss)) },
+            Series {
+                label: "cross-entropy (stages 2, 3)",
+                colour: Rgb([200, 40, 40]),
+                points: of(&[2, 3], |e| Some(e.loss)),
+            },
         ],
         420,
         280,
     );
     let acc = panel(
         "accuracy",
-        "epoch",
+        axis,
         &[
             Series {
-                label: "train batches",
-                colour: Rgb([40, 150, 60]),
-                points: of(2, |e| e.train_accuracy.unwrap_or(f64::NAN)),
+                label: "held-out, centroid probe",
+                colour: Rgb([30, 90, 200]),
+                points: of(&[1], |e| e.probe_accuracy),
             },
-            Series {
-                label: "held-out split",
-                colour: Rgb([0, 0, 0]),
-                points: of(2, |e| e.test_accuracy.unwrap_or(f64::NAN)),
-            },
+            Series { label: "train batches", colour: Rgb([40, 150, 60]), points: of(&[2, 3], |e| e.train_accuracy) },
+            Series { label: "held-out", colour: Rgb([0, 0, 0]), points: of(&[2, 3], |e| e.test_accuracy) },
         ],
         420,
         280,

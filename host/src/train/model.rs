@@ -25,6 +25,9 @@ pub const PROJECTION: usize = 128;
 /// Channels of the stem and the three residual stages.
 pub const WIDTHS: [usize; 4] = [16, 24, 48, 64];
 
+/// Whether strided 1x1 convolutions take [`ConvBn::conv_forward`]'s direct path (the profile compares both).
+pub static FAST_STRIDED_1X1: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
+
 /// conv 3x3 (+ batch norm) with the given stride, "same" padding.
 #[derive(Module, Debug)]
 pub struct ConvBn {
@@ -45,8 +48,28 @@ impl ConvBn {
         }
     }
 
-    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        self.bn.forward(self.conv.forward(x))
+    pub(crate) fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        self.bn.forward(self.conv_forward(x))
+    }
+
+    /// The convolution. A strided 1x1 convolution is computed as the 1x1
+    /// convolution of every `stride`-th pixel: the same numbers, and on the
+    /// flex backend it takes the direct matrix-product path instead of im2col
+    /// (`examples/step_profile`).
+    pub(crate) fn conv_forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let [k, _] = self.conv.kernel_size;
+        let [s, _] = self.conv.stride;
+        if k == 1 && s > 1 && FAST_STRIDED_1X1.load(std::sync::atomic::Ordering::Relaxed) {
+            let x = x.slice(burn::tensor::s![.., .., ..;s as isize, ..;s as isize]);
+            let options = burn::tensor::ops::ConvOptions::new([1, 1], [0, 0], [1, 1], 1);
+            return burn::tensor::module::conv2d(
+                x,
+                self.conv.weight.val(),
+                self.conv.bias.as_ref().map(|b| b.val()),
+                options,
+            );
+        }
+        self.conv.forward(x)
     }
 
     fn sync(&self) {
@@ -113,6 +136,11 @@ impl Encoder {
         }
     }
 
+    /// The id of the stem convolution's weights (tests compare gradients by it).
+    pub fn stem_weight_id(&self) -> burn::module::ParamId {
+        self.stem.conv.weight.id
+    }
+
     /// `[B, 3, H, W]` -> `[B, FEATURES]`.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<2> {
         let mut y = self.relu.forward(self.stem.forward(x));
@@ -155,11 +183,28 @@ impl Embedder {
         self.head_bn.running_var.value_sync();
     }
 
+    /// A copy whose batch norms update their running statistics with
+    /// `momentum` (the statistics themselves are shared with `self`).
+    pub fn with_bn_momentum(&self, momentum: f64) -> Embedder {
+        let mut e = self.clone();
+        e.encoder.stem.bn.momentum = momentum;
+        for b in &mut e.encoder.blocks {
+            for c in [&mut b.conv1, &mut b.conv2, &mut b.shortcut] {
+                c.bn.momentum = momentum;
+            }
+        }
+        e.head_bn.momentum = momentum;
+        e
+    }
+
+    /// The projection head on pooled features: `[B, FEATURES]` -> `[B, PROJECTION]`.
+    pub fn head(&self, h: Tensor<2>) -> Tensor<2> {
+        self.head2.forward(self.relu.forward(self.head_bn.forward(self.head1.forward(h))))
+    }
+
     /// The L2-normalised projection `z`, `[B, PROJECTION]`.
     pub fn project(&self, x: Tensor<4>) -> Tensor<2> {
-        let h = self.encoder.forward(x);
-        let z = self.head2.forward(self.relu.forward(self.head_bn.forward(self.head1.forward(h))));
-        super::loss::l2_normalize(z)
+        super::loss::l2_normalize(self.head(self.encoder.forward(x)))
     }
 }
 
@@ -222,4 +267,23 @@ pub fn macs(side: usize, classes: usize) -> u64 {
     total += (FEATURES * PROJECTION + PROJECTION * PROJECTION) as u64;
     total += (PROJECTION * 64 + 64 * classes) as u64;
     total
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_direct_strided_1x1_path_computes_the_strided_convolution() {
+        let device = Device::flex();
+        let c = ConvBn::new(5, 7, 1, 2, &device);
+        for side in [8, 9] {
+            let x = Tensor::<4>::random([2, 5, side, side], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
+            let direct = c.conv_forward(x.clone());
+            let reference = c.conv.forward(x);
+            assert_eq!(direct.dims(), reference.dims());
+            let diff = (direct - reference).abs().max().into_scalar::<f32>();
+            assert!(diff < 1e-5, "largest difference {diff}");
+        }
+    }
 }

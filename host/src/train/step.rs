@@ -1,0 +1,154 @@
+//! One optimisation step's gradients, computed over `replicas` shards of the
+//! batch on as many threads (data parallelism on the CPU's cores).
+//!
+//! Burn's flex backend runs this network's backward pass on one thread, so a
+//! second core only helps when a second shard works beside the first. Each
+//! shard runs on its own copy of the model ([`Module::fork`]: the same
+//! parameters as new autodiff leaves, so the two graphs stay apart and their
+//! backward passes do not wait for one graph lock) and batch norm normalises
+//! each shard with its own statistics (ghost batch norm; the running
+//! statistics are Burn's per-thread [`burn::module::RunningState`], averaged on
+//! sync). Gradients of the shards are summed per parameter.
+//!
+//! The contrastive loss couples every pair of captures in the batch, so a
+//! step takes three phases: each shard's forward pass to `z'` (in parallel);
+//! the loss (and the classifier, where it trains) on the whole batch's `z'`
+//! and its gradient with respect to `z'` (small, on one thread, so dropout
+//! draws its masks in one order and a resumed run repeats them); then each
+//! shard's backward pass from its rows of that gradient, as the backward of
+//! `sum(z' * dL/dz')` (in parallel). This is exactly the gradient of the loss
+//! over the whole batch.
+
+use super::loss;
+use super::model::CountModel;
+use burn::module::Module;
+use burn::nn::loss::CrossEntropyLoss;
+use burn::optim::{GradientsAccumulator, GradientsParams};
+use burn::prelude::*;
+use rayon::prelude::*;
+
+/// Row ranges of `n` rows split into `parts` nearly equal shards (none empty).
+pub fn shard_ranges(n: usize, parts: usize) -> Vec<std::ops::Range<usize>> {
+    let parts = parts.clamp(1, n.max(1));
+    (0..parts).map(|k| (k * n / parts)..((k + 1) * n / parts)).filter(|r| !r.is_empty()).collect()
+}
+
+/// The model for each shard: the model itself first, then forks of it.
+fn replicas(model: &CountModel, n: usize) -> Vec<CountModel> {
+    let device = model.devices().into_iter().next().unwrap_or_else(Device::default);
+    (0..n).map(|k| if k == 0 { model.clone() } else { model.clone().fork(&device) }).collect()
+}
+
+/// The step split at `z'`: each shard's forward pass to its rows of `z'` (in
+/// parallel), then `head` on the whole batch's `z'` on this thread (the loss,
+/// with any layers after `z'`; their randomness, dropout, is drawn in one
+/// order), then each shard's backward pass from its rows of `dL/dz'` (in
+/// parallel). `head` returns the loss and, for accuracy, the logits if it has
+/// any. Returns the loss, those logits and the gradients.
+fn split_at_projection(
+    model: &CountModel,
+    x: Tensor<4>,
+    fourier_weight: f32,
+    shards: usize,
+    head: impl FnOnce(Tensor<2>) -> (Tensor<1>, Option<Tensor<2>>),
+) -> (f64, Option<Tensor<2>>, GradientsParams) {
+    let ranges = shard_ranges(x.dims()[0], shards);
+    let models = replicas(model, ranges.len());
+    let inputs: Vec<Tensor<4>> = ranges.iter().map(|r| x.clone().slice(r.clone())).collect();
+    let z: Vec<Tensor<2>> = models
+        .par_iter()
+        .zip(inputs)
+        .map(|(m, x)| loss::fourier_features(m.embedder.project(x), fourier_weight))
+        .collect();
+    let whole = Tensor::cat(z.iter().map(|z| z.clone().detach()).collect(), 0).require_grad();
+    let (l, logits) = head(whole.clone());
+    let value = l.clone().into_scalar::<f32>() as f64;
+    let mut head_grads = l.backward();
+    let dz = whole.grad_remove(&mut head_grads).expect("z' takes part in the loss");
+    let mut grads: Vec<_> = z
+        .into_par_iter()
+        .zip(ranges)
+        .map(|(z, r)| {
+            let upstream = Tensor::from_inner(dz.clone().slice(r)).detach();
+            (z * upstream).sum().backward()
+        })
+        .collect();
+    // The layers after z' (the classifier, if any) have their gradients in
+    // the head's graph, on `model`'s own parameters.
+    let mut all = vec![model.clone()];
+    all.extend(models);
+    grads.insert(0, head_grads);
+    let mut acc = GradientsAccumulator::<CountModel>::new();
+    for (m, g) in all.iter().zip(grads) {
+        acc.accumulate(model, GradientsParams::from_grads(g, m));
+    }
+    (value, logits, acc.grads())
+}
+
+/// Stage 1: SupCon (with the Fourier term) over the whole batch `x` with
+/// `labels`, gradients of the encoder and head. Returns the loss and gradients.
+pub fn supcon(
+    model: &CountModel,
+    x: Tensor<4>,
+    labels: &[u32],
+    fourier_weight: f32,
+    temperature: f32,
+    shards: usize,
+) -> (f64, GradientsParams) {
+    let (value, _, grads) =
+        split_at_projection(model, x, fourier_weight, shards, |z| (loss::supcon_loss(z, labels, temperature), None));
+    (value, grads)
+}
+
+fn targets(labels: &[u32], device: &Device) -> Tensor<1, Int> {
+    Tensor::from_data(TensorData::new(labels.iter().map(|&v| v as i64).collect::<Vec<_>>(), [labels.len()]), device)
+}
+
+fn correct(logits: &Tensor<2>, labels: &[u32]) -> usize {
+    let pred = logits.clone().argmax(1).into_data();
+    pred.iter::<i64>().zip(labels).filter(|(p, t)| *p as u32 == **t).count()
+}
+
+/// Cross-entropy of the whole model (encoder, head, classifier) end to end,
+/// split at `z'` as in [`supcon`]. Returns the loss, the number of right
+/// predictions and the gradients.
+pub fn cross_entropy(
+    model: &CountModel,
+    x: Tensor<4>,
+    labels: &[u32],
+    ce: &CrossEntropyLoss,
+    fourier_weight: f32,
+    shards: usize,
+) -> (f64, usize, GradientsParams) {
+    let device = x.device();
+    let (value, logits, grads) = split_at_projection(model, x, fourier_weight, shards, |z| {
+        let logits = model.classifier.forward(z);
+        (ce.forward(logits.clone(), targets(labels, &device)), Some(logits))
+    });
+    (value, logits.map_or(0, |l| correct(&l, labels)), grads)
+}
+
+/// Cross-entropy of the classifier alone on a frozen embedder (stage 2): the
+/// embedder's forward passes in parallel shards, without gradients, then the
+/// classifier on the whole batch.
+pub fn classifier(
+    model: &CountModel,
+    frozen: &super::model::Embedder,
+    x: Tensor<4>,
+    labels: &[u32],
+    ce: &CrossEntropyLoss,
+    fourier_weight: f32,
+    shards: usize,
+) -> (f64, usize, GradientsParams) {
+    let device = x.device();
+    let x = x.inner();
+    let ranges = shard_ranges(labels.len(), shards);
+    let z: Vec<_> = ranges
+        .into_par_iter()
+        .map(|r| loss::fourier_features(frozen.project(x.clone().slice(r)), fourier_weight))
+        .collect();
+    let logits = model.classifier.forward(Tensor::from_inner(Tensor::cat(z, 0)).detach());
+    let l = ce.forward(logits.clone(), targets(labels, &device));
+    let value = l.clone().into_scalar::<f32>() as f64;
+    (value, correct(&logits, labels), GradientsParams::from_grads(l.backward(), model))
+}
