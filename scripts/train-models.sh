@@ -15,9 +15,9 @@ shapes=${*:-sphere cylinder cube}
 bin=${HANDCOUNT:-target/release/handcount}
 cargo build --release -p handcount
 mkdir -p "$work"
-# Stage-1, stage-2 and stage-3 epochs of 20,000 captures (about 80 minutes a
-# shape on the 2-core dev machine).
-epochs=(--contrastive-epochs 18 --classifier-epochs 2 --finetune-epochs 3)
+# Stage-1, stage-2 and stage-3 epochs of 20,000 captures (about 90 minutes a
+# shape on the 2-core dev machine when nothing else runs).
+epochs=(--contrastive-epochs 12 --classifier-epochs 2 --finetune-epochs 2)
 for shape in $shapes; do
   fresh="$work/$shape-fresh" balanced="$work/$shape-balanced"
   [[ -d "$fresh" ]] || $bin simulate --shape "$shape" --n 2000 --seed 12 --counts paper --out "$fresh"

@@ -6,8 +6,9 @@ use std::path::PathBuf;
 /// Quantize a trained float model to an int8 blob (`.hcm`) for the core.
 ///
 /// Batch norm is folded into the layers, channel ranges are equalized across
-/// layers, activation ranges are taken on calibration captures (by default the
-/// model's own training data, its held-out split left out), weights are
+/// layers, activation ranges are taken on calibration captures (any labelled
+/// or unlabelled set kept apart from the test sets; a folder run's held-out
+/// split is left out of its own data), weights are
 /// quantized per output channel, biases are corrected for the mean shift int8
 /// causes, and the blob is written with a CRC (layout: the `handcount_core::blob` docs; numeric contract:
 /// the `handcount_core::quant` docs). The blob is parsed back by the core
