@@ -35,7 +35,7 @@ pub fn shard_ranges(n: usize, parts: usize) -> Vec<std::ops::Range<usize>> {
 
 /// The model for each shard: the model itself first, then forks of it.
 fn replicas(model: &CountModel, n: usize) -> Vec<CountModel> {
-    let device = model.devices().into_iter().next().unwrap_or_else(Device::default);
+    let device = model.devices().into_iter().next().unwrap_or_default();
     (0..n).map(|k| if k == 0 { model.clone() } else { model.clone().fork(&device) }).collect()
 }
 
