@@ -4,7 +4,7 @@
 //! `cargo run --release -p handcount --example step_profile [REPS]`.
 //! Run it pinned for a one-core figure: `taskset -c 0 ... --example step_profile`.
 use burn::optim::AdamConfig;
-use handcount::sim::{ObjectShape, SimConfig};
+use handcount::sim::ObjectShape;
 use handcount::train::source::SimulatedData;
 use handcount::train::{Backend, model::CountModel, profile, step};
 use std::time::Instant;
@@ -27,7 +27,6 @@ fn main() {
     println!("rayon threads: {}", rayon::current_num_threads());
     println!("{}", profile::table(&profile::stage1(&set, 32, 64, reps, &device)));
     println!("simulator, one thread: {:.2} ms per capture ({:.0} captures/s)", 1e3 * per_capture, 1.0 / per_capture);
-    let _ = SimConfig::default();
 
     // Whole steps, as `train` runs them.
     let labels: Vec<u32> = (0..32u32).map(|i| (i / 2) % 6).collect();

@@ -197,4 +197,19 @@ mod tests {
         assert_eq!(m.per_count_accuracy, vec![Some(0.5), None, None]);
         assert!((m.rmse - 2.0f64.sqrt()).abs() < 1e-12);
     }
+
+    #[test]
+    fn decisions_split_into_look_agains_and_acted_on_errors() {
+        // truth, (count, uncertain): one right, one over, one under, two looked at again.
+        let truth = [1, 2, 3, 0, 4];
+        let decided = [(1, false), (3, false), (2, false), (2, true), (4, true)];
+        let d = decision_metrics(&truth, &decided, 3.0, 0.8);
+        assert_eq!(d.captures, 5);
+        assert!((d.look_again_rate - 0.4).abs() < 1e-12);
+        assert!((d.acted_over_count_rate - 0.2).abs() < 1e-12);
+        assert!((d.acted_under_count_rate - 0.2).abs() < 1e-12);
+        assert!((d.acted_accuracy - 1.0 / 3.0).abs() < 1e-12);
+        // Nothing acted on: no accuracy to divide by zero for.
+        assert_eq!(decision_metrics(&[1], &[(0, true)], 3.0, 0.8).acted_accuracy, 0.0);
+    }
 }

@@ -40,14 +40,15 @@ pub struct Args {
 /// helper at its defaults does with them.
 fn run_blob(a: &Args) -> anyhow::Result<(handcount::eval::Metrics, handcount::eval::DecisionMetrics)> {
     anyhow::ensure!(!a.held_out, "--held-out needs a float model (its train.json lists the split)");
-    anyhow::ensure!(a.prior.is_none(), "--prior applies to float models; export a prior-corrected one for the core");
+    anyhow::ensure!(
+        a.prior.is_none(),
+        "--prior applies to float models (model.bpk); a blob counts with the classifier it was exported with"
+    );
     let bytes = std::fs::read(&a.model).with_context(|| format!("reading {}", a.model.display()))?;
     let model = quantize::parse(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", a.model.display()))?;
     let set =
         load(&a.data, &LoadOptions { size: model.view_side as u32, require_counts: true, ..LoadOptions::default() })?;
-    let m = quantize::core_metrics(&model, &set).map_err(anyhow::Error::msg)?;
-    let d = quantize::core_decision_metrics(&model, &set, &CostModel::default()).map_err(anyhow::Error::msg)?;
-    Ok((m, d))
+    quantize::core_scores(&model, &set, &CostModel::default()).map_err(anyhow::Error::msg)
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {

@@ -440,6 +440,12 @@ fn labels_of(set: &Dataset, max_count: usize) -> anyhow::Result<Vec<u32>> {
         .collect()
 }
 
+/// Each sample's count from its capture's (`per` samples a capture: the
+/// tiled input, or each of the four views).
+fn per_sample(labels: &[u32], per: usize) -> Vec<u32> {
+    labels.iter().flat_map(|&l| std::iter::repeat_n(l, per)).collect()
+}
+
 /// The held-out captures of a run: its dataset's test split, or the fixed
 /// simulated set of a simulated run.
 struct HeldOutSet<'a> {
@@ -494,8 +500,7 @@ pub fn train_for(
             let labels = labels_of(set, config.max_count)?;
             let (train_idx, test_idx) = data::split(set.len(), config.test_share, config.seed);
             anyhow::ensure!(!train_idx.is_empty(), "no captures to train on");
-            let sample_labels: Vec<u32> = (0..set.len() * per).map(|s| labels[s / per]).collect();
-            folder = Some((set, config.views.samples(&train_idx), sample_labels));
+            folder = Some((set, config.views.samples(&train_idx), per_sample(&labels, per)));
             HeldOutSet { set: std::borrow::Cow::Borrowed(set), captures: test_idx, labels }
         }
         (None, Some(sim)) => {
@@ -583,10 +588,9 @@ pub fn train_for(
                 (None, Some(feed)) => {
                     bar.set_message(format!("stage {stage} epoch {}/{epochs}: simulating", epoch + 1));
                     fresh = feed.take(epoch_offset(stage) + epoch)?;
-                    let labels = labels_of(&fresh, config.max_count)?;
+                    let labels = per_sample(&labels_of(&fresh, config.max_count)?, per);
                     let samples = config.views.samples(&(0..fresh.len()).collect::<Vec<_>>());
-                    let sample_labels: Vec<u32> = (0..fresh.len() * per).map(|s| labels[s / per]).collect();
-                    (&fresh, samples, std::borrow::Cow::Owned(sample_labels))
+                    (&fresh, samples, std::borrow::Cow::Owned(labels))
                 }
                 (None, None) => unreachable!("checked above"),
             };
@@ -678,11 +682,14 @@ pub fn train_for(
     let tmp = out.join("model.bpk.tmp");
     model.clone().save_file(&tmp).map_err(|e| anyhow::anyhow!("{e:?}"))?;
     std::fs::rename(&tmp, &model_path)?;
-    let test_captures = match &config.simulate {
-        None => held_out.captures.iter().map(|&i| held_out.set.rows[i].capture.clone()).collect(),
-        Some(_) => Vec::new(),
+    // A folder run names its held-out split; a simulated run's is its own set.
+    let (test_indices, test_captures) = match &config.simulate {
+        None => (
+            held_out.captures.clone(),
+            held_out.captures.iter().map(|&i| held_out.set.rows[i].capture.clone()).collect(),
+        ),
+        Some(_) => (Vec::new(), Vec::new()),
     };
-    let test_indices = if config.simulate.is_none() { held_out.captures.clone() } else { Vec::new() };
     let report = TrainReport {
         history,
         test_indices,

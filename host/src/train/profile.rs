@@ -12,7 +12,6 @@ use super::data::{self, Augment, Views};
 use super::loss;
 use super::model::{ConvBn, CountModel};
 use crate::dataset::Dataset;
-use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::prelude::*;
 use std::time::Instant;
@@ -146,7 +145,6 @@ pub fn stage1(set: &Dataset, batch: usize, view: usize, reps: usize, device: &De
         })
         .collect();
     parts.push(Part { name: "batch assembly + augmentation".into(), forward: median(times), backward: 0.0 });
-    let _ = model.num_params();
     parts
 }
 
