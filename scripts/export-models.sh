@@ -9,8 +9,13 @@
 # Calibration: 256 captures of a simulated `--counts paper` set of seed 11
 # (no training epoch and no test set draws from it); fresh test set: 2,000
 # captures, seed 12, the paper's count distribution (the set
-# scripts/train-models.sh scores).
+# scripts/train-models.sh scores). Count prior: the float models are trained
+# on balanced counts; the blob's classifier is corrected for the paper's count
+# frequencies (PRIOR=paper, the default; PRIOR=balanced keeps it as trained),
+# and the int8/float agreement compares it with the float model corrected the
+# same way.
 set -euo pipefail
+prior=${PRIOR:-paper}
 work=${1:-/tmp/handcount-export}
 shift || true
 shapes=${*:-sphere cylinder cube}
@@ -20,16 +25,18 @@ for shape in $shapes; do
   train="$work/$shape-calibration" fresh="$work/$shape-fresh"
   [[ -d "$train" ]] || $bin simulate --shape "$shape" --n 2000 --seed 11 --counts paper --out "$train"
   [[ -d "$fresh" ]] || $bin simulate --shape "$shape" --n 2000 --seed 12 --counts paper --out "$fresh"
-  $bin export --model "models/$shape/model.bpk" --calibration "$train" --captures 256 --out "models/$shape.hcm"
-  $bin verify --model "models/$shape.hcm" --data "$fresh" --float "models/$shape/model.bpk" --report "$work/$shape-verify.json" \
+  $bin export --model "models/$shape/model.bpk" --calibration "$train" --captures 256 --prior "$prior" --out "models/$shape.hcm"
+  $bin verify --model "models/$shape.hcm" --data "$fresh" --float "models/$shape/model.bpk" --prior "$prior" --report "$work/$shape-verify.json" \
     || echo "warning: $shape: the core and the reference differ"
   $bin eval --model "models/$shape.hcm" --data "$fresh" --report "$work/$shape-int8-fresh.json" \
     --confusion "models/$shape/confusion-int8-fresh.png" > /dev/null
+  $bin eval --model "models/$shape/model.bpk" --data "$fresh" --prior "$prior" --report "$work/$shape-float-fresh.json" > /dev/null
   jq -n --arg shape "$shape" --arg commit "$(git rev-parse --short HEAD)" --arg bytes "$(stat -c %s "models/$shape.hcm")" \
-    --slurpfile v "$work/$shape-verify.json" --slurpfile q "$work/$shape-int8-fresh.json" \
-    --slurpfile f "models/$shape/eval-fresh.json" --slurpfile dt "$train/dataset.json" '{
+    --arg prior "$prior" --slurpfile v "$work/$shape-verify.json" --slurpfile q "$work/$shape-int8-fresh.json" \
+    --slurpfile f "$work/$shape-float-fresh.json" --slurpfile dt "$train/dataset.json" '{
       model: ($shape + " int8 blob for handcount-core"), file: ("../" + $shape + ".hcm"), bytes: ($bytes | tonumber),
       source: "model.bpk (this folder)", exported_at_commit: $commit,
+      count_prior: ("classifier corrected from the balanced training counts to `" + $prior + "` (export --prior)"),
       calibration: { data: $dt[0].options, captures: 256,
                      ranges: "max of per-capture extremes, narrowed to the least-squares range",
                      equalization: "cross-layer, each channel scaled by (widest channel range / its range)^0.5",
@@ -39,10 +46,10 @@ for shape in $shapes; do
                     int8: { accuracy: $q[0].accuracy, rmse: $q[0].rmse, over_count_rate: $q[0].over_count_rate,
                             under_count_rate: $q[0].under_count_rate, per_count_accuracy: $q[0].per_count_accuracy },
                     decision_helper: $q[0].decision,
-                    float: { accuracy: $f[0].accuracy, rmse: $f[0].rmse } },
+                    float_same_prior: { accuracy: $f[0].accuracy, rmse: $f[0].rmse } },
       goals: { int8_float_agreement: 0.995, accuracy_within: 0.005 }
     }' > "models/$shape/int8.json"
-  jq -c '{shape: "'"$shape"'", agreement: .fresh_test.int8_float_agreement, int8: .fresh_test.int8.accuracy, float: .fresh_test.float.accuracy}' "models/$shape/int8.json"
+  jq -c '{shape: "'"$shape"'", agreement: .fresh_test.int8_float_agreement, int8: .fresh_test.int8.accuracy, float: .fresh_test.float_same_prior.accuracy}' "models/$shape/int8.json"
   pct() { jq -r "$1 * 10000 | round / 100" "models/$shape/int8.json"; }
   card="models/$shape/README.md"
   sed -i '/^## Int8 blob/,$d' "$card"
@@ -50,6 +57,6 @@ for shape in $shapes; do
 
 ## Int8 blob
 
-\`../$shape.hcm\` ($(jq -r .bytes "models/$shape/int8.json") bytes), exported from this checkpoint by \`scripts/export-models.sh\`; its card is \`int8.json\` (calibration set, method, figures). On the fresh 2,000-capture set: the core equals the host reference on $(jq -r '"\(.fresh_test.core_equals_reference) / \(.fresh_test.captures)"' "models/$shape/int8.json") captures, int8 count = float count on $(pct .fresh_test.int8_float_agreement) %, int8 accuracy $(pct .fresh_test.int8.accuracy) %, over-count $(pct .fresh_test.int8.over_count_rate) % (\`confusion-int8-fresh.png\`). With the decision helper at its defaults (over-count cost $(jq -r .fresh_test.decision_helper.over_cost "models/$shape/int8.json"), minimum confidence $(jq -r '.fresh_test.decision_helper.min_confidence * 100 | round / 100' "models/$shape/int8.json")) the arm looks again on $(pct .fresh_test.decision_helper.look_again_rate) % of the captures and acts on the rest, over-counting $(pct .fresh_test.decision_helper.acted_over_count_rate) % of all captures.
+\`../$shape.hcm\` ($(jq -r .bytes "models/$shape/int8.json") bytes), exported from this checkpoint by \`scripts/export-models.sh\` with its classifier corrected for the \`$prior\` count prior (\`export --prior\`); its card is \`int8.json\` (calibration set, method, figures). On the fresh 2,000-capture set: the core equals the host reference on $(jq -r '"\(.fresh_test.core_equals_reference) / \(.fresh_test.captures)"' "models/$shape/int8.json") captures, int8 count = float count on $(pct .fresh_test.int8_float_agreement) %, int8 accuracy $(pct .fresh_test.int8.accuracy) %, over-count $(pct .fresh_test.int8.over_count_rate) % (\`confusion-int8-fresh.png\`). With the decision helper at its defaults (over-count cost $(jq -r .fresh_test.decision_helper.over_cost "models/$shape/int8.json"), minimum confidence $(jq -r '.fresh_test.decision_helper.min_confidence * 100 | round / 100' "models/$shape/int8.json")) the arm looks again on $(pct .fresh_test.decision_helper.look_again_rate) % of the captures and acts on the rest, over-counting $(pct .fresh_test.decision_helper.acted_over_count_rate) % of all captures.
 MD
 done

@@ -19,7 +19,8 @@ jq -n --arg shape "$shape" --arg commit "$commit" \
   def scores(e): { captures: e.captures, accuracy: e.accuracy, rmse: e.rmse, over_count_rate: e.over_count_rate,
                    under_count_rate: e.under_count_rate, per_count_accuracy: e.per_count_accuracy };
   {
-    model: ($shape + " float checkpoint (Burn burnpack), SupCon + Fourier, fine-tuned end to end"),
+    model: ($shape + " float checkpoint (Burn burnpack), SupCon + Fourier"
+            + (if $t[0].config.finetune_epochs > 0 then ", fine-tuned end to end" else "" end)),
     file: "model.bpk",
     source_commit: $commit,
     training: { config: $t[0].config, minutes: ($t[0].history // $t[0].report.history | last.minutes),
@@ -49,7 +50,7 @@ head, Fourier term, dense classifier; $(jq -r .training.macs_per_capture "$out/c
 capture), trained with \`handcount train --simulate $shape\` at commit \`$commit\`
 in $(jq -r ".training.minutes * 10 | round / 10" "$out/card.json") minutes on the 2-core dev machine (both cores,
 $(jq -r .training.config.replicas "$out/card.json") replicas): SupCon with the Fourier term ($(jq -r .training.config.contrastive_epochs "$out/card.json") epochs), the classifier on the
-frozen encoder ($(jq -r .training.config.classifier_epochs "$out/card.json")), then everything end to end ($(jq -r .training.config.finetune_epochs "$out/card.json")), $(jq -r .training.config.schedule "$out/card.json") learning
+frozen encoder ($(jq -r .training.config.classifier_epochs "$out/card.json"))$(jq -r 'if .training.config.finetune_epochs > 0 then ", then everything end to end (\(.training.config.finetune_epochs))" else " (no end-to-end stage)" end' "$out/card.json"), $(jq -r .training.config.schedule "$out/card.json") learning
 rate. Full options in \`train.json\` and \`card.json\`.
 
 Data: every epoch $(sim captures_per_epoch) fresh simulated captures, counts balanced (training

@@ -9,7 +9,8 @@
 //!    0  4  magic "HCM1"
 //!    4  2  format version (FORMAT_VERSION)
 //!    6  2  header length (32)
-//!    8  4  total length of the blob, CRC included
+//!    8  4  total length of the blob, CRC included (exactly the bytes parsed:
+//!          a longer slice is refused)
 //!   12  2  view side (pixels; the input is the 2x2 tiling, twice that)
 //!   14  1  classes (counts 0..classes)
 //!   15  1  layers in the table
@@ -58,6 +59,9 @@ pub const MAX_LAYERS: usize = 32;
 pub enum BlobError {
     /// Shorter than its header, table or stated length.
     Truncated,
+    /// Longer than its stated length (a second blob, or bytes appended):
+    /// refused rather than read as the first part alone.
+    TrailingBytes,
     BadMagic,
     UnsupportedVersion(u16),
     /// The stored CRC differs from the computed one.
@@ -189,6 +193,9 @@ impl<'a> Model<'a> {
         let total = u32_at(bytes, 8) as usize;
         if total > bytes.len() {
             return Err(BlobError::Truncated);
+        }
+        if total < bytes.len() && total >= HEADER_LEN + 4 {
+            return Err(BlobError::TrailingBytes);
         }
         if total < HEADER_LEN + 4 {
             return Err(BlobError::BadHeader(8));
@@ -455,7 +462,7 @@ mod tests {
     #[test]
     fn a_well_formed_blob_parses_and_reads_back() {
         let b = emit(&NET, 16, 3);
-        let m = Model::parse(&b, 64, 8).expect("parses");
+        let m = Model::parse(&b[..total(&b)], 64, 8).expect("parses");
         assert_eq!((m.view_side, m.classes, m.layers, m.fourier_weight), (16, 3, 7, 0.5));
         let l = m.layer(1).unwrap();
         assert_eq!((l.kind, l.k, l.stride, l.c_in, l.c_out), (LayerKind::Shortcut, 1, 2, 4, 6));
@@ -486,7 +493,7 @@ mod tests {
             let mut b = emit(&NET, 16, 3);
             edit(&mut b);
             recrc(&mut b);
-            assert_eq!(Model::parse(&b, 64, 8).unwrap_err(), want);
+            assert_eq!(Model::parse(&b[..total(&b)], 64, 8).unwrap_err(), want);
         };
         check(&|b| b[0] = b'X', BlobError::BadMagic);
         check(&|b| b[4] = 9, BlobError::UnsupportedVersion(9));
@@ -521,7 +528,21 @@ mod tests {
     #[test]
     fn a_blob_too_big_for_the_compiled_buffers_is_refused() {
         let b = emit(&NET, 16, 3);
-        assert_eq!(Model::parse(&b, 8, 8).unwrap_err(), BlobError::BadHeader(12));
-        assert_eq!(Model::parse(&b, 64, 2).unwrap_err(), BlobError::BadHeader(14));
+        let b = &b[..total(&b)];
+        assert_eq!(Model::parse(b, 8, 8).unwrap_err(), BlobError::BadHeader(12));
+        assert_eq!(Model::parse(b, 64, 2).unwrap_err(), BlobError::BadHeader(14));
+    }
+
+    #[test]
+    fn bytes_after_the_stated_length_are_refused() {
+        let b = emit(&NET, 16, 3);
+        let n = total(&b);
+        assert!(Model::parse(&b[..n], 64, 8).is_ok());
+        assert_eq!(Model::parse(&b[..n + 1], 64, 8).unwrap_err(), BlobError::TrailingBytes);
+        // Two blobs back to back are not read as the first.
+        let mut two = [0u8; 8192];
+        two[..n].copy_from_slice(&b[..n]);
+        two[n..2 * n].copy_from_slice(&b[..n]);
+        assert_eq!(Model::parse(&two[..2 * n], 64, 8).unwrap_err(), BlobError::TrailingBytes);
     }
 }

@@ -4,15 +4,69 @@
 
 use crate::forward::{Logits, MAX_CLASSES};
 
-/// How to weigh mistakes.
+/// How to weigh mistakes. Made only through [`CostModel::new`] (or
+/// `default`), so a decision never runs on a cost that switches a safety
+/// check off: a NaN, infinite, zero or negative over-count cost, or a minimum
+/// confidence outside (0, 1].
 #[derive(Clone, Copy, Debug, PartialEq)]
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
 pub struct CostModel {
-    /// Cost of saying one object too many, relative to one too few (three
-    /// sugar cubes asked, four in the coffee: over-counting is worse).
-    pub over_cost: f32,
-    /// Below this probability of the chosen count the decision is `uncertain`.
-    pub min_confidence: f32,
+    over_cost: f32,
+    min_confidence: f32,
+}
+
+/// Why [`CostModel::new`] refused its arguments.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum CostError {
+    /// The over-count cost is not a number in (0, [`CostModel::MAX_OVER_COST`]].
+    OverCost,
+    /// The minimum confidence is not a number in (0, 1].
+    MinConfidence,
+}
+
+impl CostError {
+    pub const fn message(self) -> &'static str {
+        match self {
+            CostError::OverCost => "the over-count cost must be a number above 0 and at most 1e6",
+            CostError::MinConfidence => "the minimum confidence must be a number above 0 and at most 1",
+        }
+    }
+}
+
+impl core::fmt::Display for CostError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(self.message())
+    }
+}
+
+impl CostModel {
+    /// The largest over-count cost accepted (beyond it the expected costs
+    /// could overflow `f32`).
+    pub const MAX_OVER_COST: f32 = 1e6;
+
+    /// `over_cost`: the cost of saying one object too many, relative to one
+    /// too few (three sugar cubes asked, four in the coffee: over-counting is
+    /// worse). `min_confidence`: below this probability of the chosen count
+    /// the decision is `uncertain` (1: always look again).
+    pub fn new(over_cost: f32, min_confidence: f32) -> Result<CostModel, CostError> {
+        // Written so that NaN fails every test.
+        if !(over_cost > 0.0 && over_cost <= Self::MAX_OVER_COST) {
+            return Err(CostError::OverCost);
+        }
+        if !(min_confidence > 0.0 && min_confidence <= 1.0) {
+            return Err(CostError::MinConfidence);
+        }
+        Ok(CostModel { over_cost, min_confidence })
+    }
+
+    pub fn over_cost(&self) -> f32 {
+        self.over_cost
+    }
+
+    pub fn min_confidence(&self) -> f32 {
+        self.min_confidence
+    }
 }
 
 impl Default for CostModel {
@@ -35,6 +89,50 @@ pub struct Decision {
     pub uncertain: bool,
     pub probabilities: [f32; MAX_CLASSES],
     pub classes: usize,
+}
+
+/// What the firmware image and `handcount count` both print for a decision,
+/// in the same words (so a log line means one thing wherever it came from):
+///
+/// ```text
+/// count 1 (most probable 2, p = 0.450)
+/// decision: look again (p = 0.450 < 0.800) before dropping
+/// ```
+///
+/// or, when the decision is confident, `decision: act on 1`. `count` is the
+/// count to act on (the lowest expected cost), not the most probable one.
+/// Probabilities are printed to three decimals without float formatting
+/// (which the image does not link).
+pub struct Report<'a> {
+    pub decision: &'a Decision,
+    pub costs: &'a CostModel,
+}
+
+/// `p` in [0, 1] as `0.ddd`.
+struct Milli(f32);
+
+impl core::fmt::Display for Milli {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        let m = (self.0.clamp(0.0, 1.0) * 1000.0 + 0.5) as u32;
+        write!(f, "{}.{:03}", m / 1000, m % 1000)
+    }
+}
+
+impl core::fmt::Display for Report<'_> {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        let d = self.decision;
+        writeln!(f, "count {} (most probable {}, p = {})", d.count, d.most_probable, Milli(d.confidence))?;
+        if d.uncertain {
+            write!(
+                f,
+                "decision: look again (p = {} < {}) before dropping",
+                Milli(d.confidence),
+                Milli(self.costs.min_confidence)
+            )
+        } else {
+            write!(f, "decision: act on {}", d.count)
+        }
+    }
 }
 
 /// Softmax of `scale * (l - max l)` with `libm::expf`, summed upwards.
@@ -112,10 +210,40 @@ mod tests {
         assert_eq!(d.count, 1);
         assert!(d.uncertain);
         // With symmetric costs the most probable count wins.
-        let d = decide(&l, &CostModel { over_cost: 1.0, min_confidence: 0.5 });
+        let d = decide(&l, &CostModel::new(1.0, 0.5).unwrap());
         assert_eq!((d.count, d.uncertain), (2, false));
         // A confident answer is not uncertain.
         let d = decide(&logits(&[0, 0, 1000], 0.01), &CostModel::default());
         assert_eq!((d.count, d.uncertain), (2, false));
+    }
+
+    #[test]
+    fn the_report_says_the_count_to_act_on_and_whether_to_look_again() {
+        extern crate std;
+        use std::string::ToString;
+        let costs = CostModel::default();
+        let d = decide(&logits(&[-1000, 0, 20], 0.01), &costs);
+        assert_eq!(
+            Report { decision: &d, costs: &costs }.to_string(),
+            "count 1 (most probable 2, p = 0.450)\ndecision: look again (p = 0.450 < 0.800) before dropping"
+        );
+        let d = decide(&logits(&[0, 0, 1000], 0.01), &costs);
+        assert_eq!(
+            Report { decision: &d, costs: &costs }.to_string(),
+            "count 2 (most probable 2, p = 1.000)\ndecision: act on 2"
+        );
+    }
+
+    #[test]
+    fn costs_that_would_switch_a_check_off_are_refused() {
+        for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 0.0, -1.0, 2e6] {
+            assert_eq!(CostModel::new(bad, 0.8), Err(CostError::OverCost), "over cost {bad}");
+        }
+        for bad in [f32::NAN, f32::INFINITY, 0.0, -1.0, 1.01] {
+            assert_eq!(CostModel::new(3.0, bad), Err(CostError::MinConfidence), "min confidence {bad}");
+        }
+        let d = CostModel::default();
+        assert_eq!(CostModel::new(d.over_cost(), d.min_confidence()), Ok(d));
+        assert!(CostModel::new(0.5, 1.0).is_ok());
     }
 }

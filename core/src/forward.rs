@@ -331,7 +331,8 @@ mod tests {
     #[test]
     fn four_views_in_any_order_give_the_same_logits() {
         let blob = emit(&NET, 16, 3);
-        let model = Model::parse(&blob, MAX_VIEW_SIDE, MAX_CLASSES).unwrap();
+        let len = u32::from_le_bytes(blob[8..12].try_into().unwrap()) as usize;
+        let model = Model::parse(&blob[..len], MAX_VIEW_SIDE, MAX_CLASSES).unwrap();
         let mut arena = Arena::new();
         assert_eq!(arena.infer(&model), Err(InferenceError::MissingViews));
         for (k, v) in View::ALL.into_iter().enumerate() {
@@ -350,7 +351,8 @@ mod tests {
     #[test]
     fn every_kernel_set_gives_the_same_logits_and_an_inference_uses_up_the_views() {
         let blob = emit(&NET, 16, 3);
-        let model = Model::parse(&blob, MAX_VIEW_SIDE, MAX_CLASSES).unwrap();
+        let len = u32::from_le_bytes(blob[8..12].try_into().unwrap()) as usize;
+        let model = Model::parse(&blob[..len], MAX_VIEW_SIDE, MAX_CLASSES).unwrap();
         let mut arena = Arena::new();
         let mut run = |kernels: Kernels, seed: u8| {
             for v in View::ALL {
@@ -387,7 +389,7 @@ mod tests {
             }
             let crc = crc32fast::hash(&b[..total - 4]);
             b[total - 4..total].copy_from_slice(&crc.to_le_bytes());
-            if let Ok(model) = Model::parse(&b, MAX_VIEW_SIDE, MAX_CLASSES) {
+            if let Ok(model) = Model::parse(&b[..total], MAX_VIEW_SIDE, MAX_CLASSES) {
                 arena.clear();
                 for v in View::ALL {
                     let f = [rand() as u8; MAX_VIEW_SIDE * MAX_VIEW_SIDE * 3];

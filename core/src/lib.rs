@@ -18,6 +18,7 @@ pub mod blob;
 pub mod decide;
 pub mod forward;
 pub mod fourier;
+pub mod frames;
 pub mod kernels;
 pub mod quant;
 

@@ -6,10 +6,11 @@
 #![no_std]
 #![no_main]
 
-use handcount_core::View;
 use handcount_core::blob::Model;
-use handcount_core::decide::{CostModel, decide};
+use handcount_core::decide::{CostModel, Report, decide};
 use handcount_core::forward::{Arena, Kernels, MAX_CLASSES, MAX_VIEW_SIDE};
+use handcount_core::frames::{self, FrameError};
+use handcount_firmware::ERROR;
 
 /// The model blob, embedded at build time (build.rs picks the file).
 static MODEL: &[u8] = include_bytes!(env!("HANDCOUNT_FIRMWARE_MODEL_PATH"));
@@ -19,6 +20,8 @@ trait Console {
     fn write(&mut self, bytes: &[u8]);
     /// Fill `buf` completely; false at end of input.
     fn read_exact(&mut self, buf: &mut [u8]) -> bool;
+    /// Nothing more to read.
+    fn at_end(&mut self) -> bool;
 }
 
 /// A tiny formatter for the protocol lines (no `core::fmt` machinery needed,
@@ -49,8 +52,9 @@ macro_rules! event {
     }};
 }
 
-/// Why the image stops early (exit status 2, 3, 4). The fields are read
-/// through `Debug` / `defmt::Format` when the failure is logged.
+/// Why the image stops early (exit status 2 to 6, [`Failure::status`]). The
+/// fields are read through `Debug` / `defmt::Format` when the failure is
+/// logged.
 #[allow(dead_code)]
 #[derive(Clone, Copy, Debug)]
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
@@ -58,9 +62,28 @@ enum Failure {
     Blob(handcount_core::blob::BlobError),
     ShortInput,
     Inference(handcount_core::forward::InferenceError),
+    Stream(FrameError),
+    /// Bytes after the trailer.
+    TrailingInput,
 }
 
-/// One capture: parse the model, stream the four views in, infer, report.
+impl Failure {
+    /// 2: the embedded blob does not parse; 3: the input ended early; 4: the
+    /// inference failed; 5: the frames do not fit the model (view size); 6: a
+    /// malformed stream (header, view order, CRC, bytes after the end).
+    fn status(self) -> i32 {
+        match self {
+            Failure::Blob(_) => 2,
+            Failure::ShortInput => 3,
+            Failure::Inference(_) => 4,
+            Failure::Stream(FrameError::WrongSide { .. }) => 5,
+            Failure::Stream(_) | Failure::TrailingInput => 6,
+        }
+    }
+}
+
+/// One capture: parse the model, check the stream's header against it,
+/// stream the four views in, check the trailer and the end, infer, report.
 fn run<C: Console>(
     c: &mut C,
     arena: &mut Arena,
@@ -69,27 +92,38 @@ fn run<C: Console>(
 ) -> Result<(), Failure> {
     let model = Model::parse(MODEL, MAX_VIEW_SIDE, MAX_CLASSES).map_err(Failure::Blob)?;
     event!(c, "model {} px views, {} counts, {} layers", model.view_side, model.classes, model.layers);
-    let len = model.view_side * model.view_side * 3;
+    let mut header = [0u8; frames::HEADER_LEN];
+    if !c.read_exact(&mut header) {
+        return Err(Failure::ShortInput);
+    }
+    let header = frames::Header::parse(&header).map_err(Failure::Stream)?;
+    header.check_side(model.view_side).map_err(Failure::Stream)?;
+    let len = header.frame_len();
     arena.clear();
-    // The views arrive one after another as the arm turns the hand; the core
-    // says when the fourth is in, and only then does the inference run.
-    let mut views = View::ALL.into_iter();
-    let mut k = 0;
-    loop {
-        let v = views.next().ok_or(Failure::ShortInput)?;
+    // The views arrive one after another as the arm turns the hand, each put
+    // into the arena as it comes; the inference runs only once the trailer
+    // has vouched for all four.
+    let mut crc = frames::FramesCrc::default();
+    for (k, v) in header.order.into_iter().enumerate() {
         if !c.read_exact(&mut frame[..len]) {
             return Err(Failure::ShortInput);
         }
-        let complete = arena.put_view(&model, v, &frame[..len]).map_err(Failure::Inference)?;
-        k += 1;
-        say!(c, "view {} in ({} of 4)", v.name(), k);
-        if complete {
-            break;
-        }
+        crc.update(&frame[..len]);
+        arena.put_view(&model, v, &frame[..len]).map_err(Failure::Inference)?;
+        say!(c, "view {} in ({} of 4)", v.name(), k + 1);
+    }
+    let mut trailer = [0u8; frames::TRAILER_LEN];
+    if !c.read_exact(&mut trailer) {
+        return Err(Failure::ShortInput);
+    }
+    crc.check(&trailer).map_err(Failure::Stream)?;
+    if !c.at_end() {
+        return Err(Failure::TrailingInput);
     }
     let logits = infer_measured(c, arena, &model, kernels)?;
-    let d = decide(&logits, &CostModel::default());
-    say!(c, "{}{}", handcount_firmware::COUNT, d.most_probable);
+    let costs = CostModel::default();
+    let d = decide(&logits, &costs);
+    say!(c, "{}", Report { decision: &d, costs: &costs });
     {
         let _ = core::fmt::Write::write_str(&mut Line(c), handcount_firmware::LOGITS);
         for (i, v) in logits.values[..logits.classes].iter().enumerate() {
@@ -97,15 +131,7 @@ fn run<C: Console>(
         }
         c.write(b"\n");
     }
-    let milli = (d.confidence * 1000.0) as u32;
-    say!(
-        c,
-        "decision {} confidence 0.{:03} uncertain {}",
-        d.count,
-        milli.min(999),
-        if d.uncertain { "yes" } else { "no" }
-    );
-    event!(c, "counted {} (decision {})", d.most_probable as u32, d.count as u32);
+    event!(c, "counted {} (most probable {})", d.count as u32, d.most_probable as u32);
     Ok(())
 }
 
@@ -182,6 +208,9 @@ mod sys {
                 buf = &mut buf[n as usize..];
             }
             true
+        }
+        fn at_end(&mut self) -> bool {
+            read(0, &mut [0u8; 1]) <= 0
         }
     }
 }
@@ -306,12 +335,16 @@ extern "C" fn main_linux(sp: *const usize) -> ! {
         Ok(()) => sys::exit(0),
         Err(e) => {
             event!(&mut out, "failed: {:?}", e);
-            let code = match e {
-                Failure::Blob(_) => 2,
-                Failure::ShortInput => 3,
-                Failure::Inference(_) => 4,
-            };
-            sys::exit(code)
+            match e {
+                Failure::Stream(FrameError::WrongSide { frames, model }) => {
+                    say!(&mut out, "{}the frames are {} px a side, the model reads {} px", ERROR, frames, model)
+                }
+                Failure::Stream(f) => say!(&mut out, "{}{}", ERROR, f.message()),
+                Failure::TrailingInput => say!(&mut out, "{}input goes on after the capture's trailer", ERROR),
+                Failure::ShortInput => say!(&mut out, "{}the input ended before the capture did", ERROR),
+                Failure::Blob(_) | Failure::Inference(_) => {}
+            }
+            sys::exit(e.status())
         }
     }
 }
@@ -369,7 +402,8 @@ mod board {
     use defmt_rtt as _;
 
     unsafe extern "C" {
-        /// Block until the next view's `len` bytes are in `buf`; false if the link failed.
+        /// Block until the capture stream's next `len` bytes (header, a view, the trailer)
+        /// are in `buf`; false if the link failed.
         fn board_read_frame(buf: *mut u8, len: usize) -> bool;
         /// Send a result line to the robot controller.
         fn board_send(bytes: *const u8, len: usize);
@@ -385,6 +419,11 @@ mod board {
         fn read_exact(&mut self, buf: &mut [u8]) -> bool {
             // SAFETY: the slice is valid and writable for `len` bytes.
             unsafe { board_read_frame(buf.as_mut_ptr(), buf.len()) }
+        }
+        fn at_end(&mut self) -> bool {
+            // The link carries one capture after another: a capture ends at
+            // its trailer, and the next header starts the next one.
+            true
         }
     }
 

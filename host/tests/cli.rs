@@ -162,3 +162,118 @@ fn train_then_eval_writes_a_model_curves_and_a_report() {
     assert_eq!(json["captures"], 2);
     assert_eq!(json["held_out_only"], true);
 }
+
+/// A file of the workspace (shipped models, golden captures).
+fn workspace(path: &str) -> String {
+    format!("{}/../{path}", env!("CARGO_MANIFEST_DIR"))
+}
+
+#[test]
+fn unsafe_or_out_of_range_options_are_refused_with_the_option_named() {
+    let (model, capture) = (workspace("models/sphere.hcm"), workspace("tests/golden/sphere/c000003"));
+    // Costs that would switch the look-again check or the over-count weight off.
+    for (flag, value) in [
+        ("--min-confidence", "nan"),
+        ("--min-confidence", "0"),
+        ("--min-confidence", "-1"),
+        ("--min-confidence", "1.5"),
+        ("--over-cost", "nan"),
+        ("--over-cost", "inf"),
+        ("--over-cost", "0"),
+        ("--over-cost", "-1"),
+    ] {
+        let o = handcount(&["count", "--model", &model, &capture, &format!("{flag}={value}")]);
+        assert!(!o.status.success() && text(&o).contains(flag), "{flag} {value}: {}", text(&o));
+        assert!(o.stdout.is_empty(), "{flag} {value} counted: {}", text(&o));
+    }
+    let o = handcount(&["count", "--model", &model, &capture, "--min-confidence", "0.5", "--over-cost", "2"]);
+    assert!(o.status.success() && text(&o).contains("decision:"), "{}", text(&o));
+
+    // Numeric options that used to panic, abort or train to NaN.
+    let t = tempfile::tempdir().unwrap();
+    let run = t.path().join("run");
+    let run = run.to_str().unwrap();
+    let train = |extra: &[&str]| {
+        let mut args = vec!["train", "--simulate", "sphere", "--captures-per-epoch", "64", "--out", run];
+        args.extend(extra);
+        handcount(&args)
+    };
+    for (extra, says) in [
+        (&["--batch", "0"][..], "--batch 0"),
+        (&["--size", "0"], "--size 0"),
+        (&["--lr", "nan"], "--lr NaN"),
+        (&["--temperature", "0"], "--temperature 0"),
+        (&["--max", "40"], "--max 40"),
+    ] {
+        let o = train(extra);
+        assert!(!o.status.success() && text(&o).contains(says), "{extra:?}: {}", text(&o));
+        assert!(!text(&o).contains("panicked"), "{extra:?}: {}", text(&o));
+    }
+    assert!(!Path::new(run).join("checkpoint.bin").exists(), "nothing trained");
+    for cmd in ["check", "frames"] {
+        let o = handcount(&[cmd, &capture, "--size", "100000"]);
+        assert!(!o.status.success() && text(&o).contains("100000"), "{cmd}: {}", text(&o));
+    }
+
+    // A dataset of no captures is not a pass.
+    let empty = t.path().join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    std::fs::write(empty.join("labels.csv"), b"capture,count\n").unwrap();
+    for cmd in ["eval", "verify"] {
+        let o = handcount(&[cmd, "--model", &model, "--data", empty.to_str().unwrap()]);
+        assert!(!o.status.success() && text(&o).contains("no captures"), "{cmd}: {}", text(&o));
+    }
+}
+
+#[test]
+fn a_closed_pipe_ends_the_command_quietly() {
+    // `true` exits at once, so the count is written into a pipe with no reader.
+    let script = format!(
+        "'{}' count --model '{}' '{}' | true",
+        env!("CARGO_BIN_EXE_handcount"),
+        workspace("models/sphere.hcm"),
+        workspace("tests/golden/sphere/c000003")
+    );
+    let o = Command::new("sh").arg("-c").arg(&script).output().expect("runs");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!err.contains("panicked") && !err.contains("Broken pipe"), "{err}");
+}
+
+#[test]
+fn nothing_is_overwritten_unless_asked_and_force_leaves_a_consistent_folder() {
+    let t = tempfile::tempdir().unwrap();
+    let sim = |dir: &Path, n: &str, extra: &[&str]| {
+        let mut args = vec!["simulate", "--n", n, "--size", "16", "--out", dir.to_str().unwrap()];
+        args.extend(extra);
+        handcount(&args)
+    };
+    // A folder holding someone's files is never written into, --force or not.
+    let theirs = t.path().join("theirs");
+    std::fs::create_dir_all(&theirs).unwrap();
+    std::fs::write(theirs.join("notes.txt"), b"keep me").unwrap();
+    for extra in [&[][..], &["--force"][..]] {
+        let o = sim(&theirs, "4", extra);
+        assert!(!o.status.success() && text(&o).contains("notes.txt"), "{extra:?}: {}", text(&o));
+    }
+    assert_eq!(files(&theirs).len(), 1);
+
+    // A simulated dataset is replaced only with --force, and then wholly.
+    let data = t.path().join("data");
+    assert!(sim(&data, "6", &[]).status.success());
+    let o = sim(&data, "3", &[]);
+    assert!(!o.status.success() && text(&o).contains("--force"), "{}", text(&o));
+    let o = sim(&data, "3", &["--force"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let captures = std::fs::read_dir(&data).unwrap().filter(|e| e.as_ref().unwrap().path().is_dir()).count();
+    assert_eq!(captures, 3, "no stale captures beside the new labels.csv");
+    let o = handcount(&["check", data.to_str().unwrap(), "--size", "16"]);
+    assert!(o.status.success() && !text(&o).contains("ignored"), "{}", text(&o));
+
+    // A training run is not started over in place without --force.
+    let run = t.path().join("run");
+    std::fs::create_dir_all(&run).unwrap();
+    std::fs::write(run.join("checkpoint.bin"), b"an earlier run").unwrap();
+    let o = handcount(&["train", "--data", data.to_str().unwrap(), "--out", run.to_str().unwrap(), "--size", "16"]);
+    assert!(!o.status.success() && text(&o).contains("--resume") && text(&o).contains("--force"), "{}", text(&o));
+    assert_eq!(std::fs::read(run.join("checkpoint.bin")).unwrap(), b"an earlier run");
+}

@@ -1,10 +1,13 @@
 //! The freestanding firmware image, built as CI would build it and run as a
-//! process on the golden captures (four raw RGB8 frames on standard input),
-//! prints the golden logits bit for bit, with both kernel sets; and reports
-//! a stack depth inside the footprint budget.
+//! process on the golden captures (a capture stream on standard input:
+//! header, four raw RGB8 frames, trailer), prints the golden logits bit for
+//! bit, with both kernel sets; reports a stack depth inside the footprint
+//! budget; and refuses streams that do not fit its model or are malformed.
 
 use handcount::dataset::{self, LoadOptions};
-use handcount_firmware::{COUNT, LOGITS, STACK_PEAK};
+use handcount_core::View;
+use handcount_core::frames::{FramesCrc, Header};
+use handcount_firmware::{COUNT, DECISION, ERROR, LOGITS, STACK_PEAK};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -32,14 +35,35 @@ fn build_image_with(model: &Path, features: &str) -> PathBuf {
     target.join("firmware/handcount-firmware")
 }
 
-/// Run the image on one capture's frames; its standard output.
-fn run_image(image: &Path, frames: &[u8], args: &[&str]) -> String {
+/// The capture stream of `views` (in `View::ALL` order), sent in `order`,
+/// as `handcount frames` writes it.
+fn stream(views: &[Vec<u8>; 4], side: u16, order: [View; 4]) -> Vec<u8> {
+    let header = Header { side, order };
+    let mut bytes = header.emit().to_vec();
+    let mut crc = FramesCrc::default();
+    for v in order {
+        crc.update(&views[v.index()]);
+        bytes.extend(&views[v.index()]);
+    }
+    bytes.extend(crc.trailer());
+    bytes
+}
+
+/// Run the image on `input`; its exit status and standard output.
+fn run_image_status(image: &Path, input: &[u8], args: &[&str]) -> (Option<i32>, String) {
     let mut child =
         Command::new(image).args(args).stdin(Stdio::piped()).stdout(Stdio::piped()).spawn().expect("image starts");
-    child.stdin.take().unwrap().write_all(frames).unwrap();
+    // The image may stop reading early (a refused header): a closed pipe is fine.
+    let _ = child.stdin.take().unwrap().write_all(input);
     let out = child.wait_with_output().unwrap();
-    assert!(out.status.success(), "image exit status {:?}", out.status);
-    String::from_utf8(out.stdout).unwrap()
+    (out.status.code(), String::from_utf8(out.stdout).unwrap())
+}
+
+/// Run the image on one capture stream; its standard output.
+fn run_image(image: &Path, input: &[u8], args: &[&str]) -> String {
+    let (status, out) = run_image_status(image, input, args);
+    assert_eq!(status, Some(0), "image exit status:\n{out}");
+    out
 }
 
 fn field<'a>(out: &'a str, prefix: &str) -> &'a str {
@@ -57,14 +81,19 @@ fn the_firmware_image_prints_the_golden_logits_for_every_shipped_model() {
         let golden: serde_json::Value =
             serde_json::from_slice(&std::fs::read(golden_dir.join("logits.json")).unwrap()).unwrap();
         for (i, row) in set.rows.iter().enumerate() {
-            let frames: Vec<u8> = set.pixels[i].concat();
+            let frames = stream(&set.pixels[i], 64, View::ALL);
             let want: Vec<i32> = serde_json::from_value(golden["logits"][&row.capture].clone()).unwrap();
             for args in [&[][..], &["portable"][..]] {
                 let out = run_image(&image, &frames, args);
                 let logits: Vec<i32> = field(&out, LOGITS).split(' ').map(|v| v.parse().unwrap()).collect();
                 assert_eq!(logits, want, "{shape} {} {args:?}:\n{out}", row.capture);
+                // The count line names the count to act on and the most probable one.
                 let argmax = (0..want.len()).fold(0, |b, c| if want[c] > want[b] { c } else { b });
-                assert_eq!(field(&out, COUNT), argmax.to_string());
+                let count = field(&out, COUNT);
+                assert!(count.contains(&format!("(most probable {argmax}, p = ")), "{out}");
+                let act = count.split(' ').next().unwrap();
+                let decision = field(&out, DECISION);
+                assert!(decision == format!("act on {act}") || decision.starts_with("look again (p = "), "{out}");
                 assert_eq!(out.lines().filter(|l| l.starts_with("view ")).count(), 4, "one line per streamed view");
                 let stack: usize = field(&out, STACK_PEAK).parse().unwrap();
                 assert!(stack > 0 && stack < 64 * 1024, "stack {stack} bytes");
@@ -76,12 +105,43 @@ fn the_firmware_image_prints_the_golden_logits_for_every_shipped_model() {
 }
 
 #[test]
-fn the_image_fails_cleanly_on_short_input() {
+fn the_image_refuses_streams_that_do_not_fit_its_model_or_are_malformed() {
     let image = build_image(&root().join("models/sphere.hcm"));
-    let mut child = Command::new(&image).stdin(Stdio::piped()).stdout(Stdio::piped()).spawn().unwrap();
-    child.stdin.take().unwrap().write_all(&[7u8; 64 * 64 * 3 + 10]).unwrap();
-    let out = child.wait_with_output().unwrap();
-    assert_eq!(out.status.code(), Some(3), "{}", String::from_utf8_lossy(&out.stdout));
+    let set = dataset::load(&root().join("tests/golden/sphere"), &LoadOptions::default()).unwrap();
+    let views = &set.pixels[3];
+    let good = stream(views, 64, View::ALL);
+    let logits = |out: &str| field(out, LOGITS).to_string();
+    let want = logits(&run_image(&image, &good, &[]));
+
+    // Views sent in another order, and said so, count the same.
+    let shuffled = stream(views, 64, [View::Right, View::Left, View::Back, View::Front]);
+    assert_eq!(logits(&run_image(&image, &shuffled, &[])), want);
+
+    // Frames of another size than the model's: refused before counting (5).
+    let big = dataset::load(&root().join("tests/golden/sphere"), &LoadOptions { size: 96, ..LoadOptions::default() })
+        .unwrap();
+    let (status, out) = run_image_status(&image, &stream(&big.pixels[3], 96, View::ALL), &[]);
+    assert_eq!(status, Some(5), "{out}");
+    assert!(field(&out, ERROR).contains("96 px") && !out.contains(COUNT), "{out}");
+
+    // Malformed streams (6) and short ones (3), none counted.
+    let mut flipped = good.clone();
+    flipped[16 + 1000] ^= 1;
+    let mut trailing = good.clone();
+    trailing.push(0);
+    let raw: Vec<u8> = views.concat();
+    for (what, input, code) in [
+        ("a corrupted frame", flipped, 6),
+        ("a byte after the trailer", trailing, 6),
+        ("bare frames, no header", raw, 6),
+        ("no trailer", good[..good.len() - 8].to_vec(), 3),
+        ("half a frame", good[..16 + 64 * 64 * 3 / 2].to_vec(), 3),
+        ("nothing", vec![], 3),
+    ] {
+        let (status, out) = run_image_status(&image, &input, &[]);
+        assert_eq!(status, Some(code), "{what}:\n{out}");
+        assert!(out.contains(ERROR) && !out.contains(COUNT), "{what}:\n{out}");
+    }
 }
 
 #[test]
@@ -96,7 +156,7 @@ fn the_defmt_image_logs_frames_and_still_counts() {
         serde_json::from_slice(&std::fs::read(golden_dir.join("logits.json")).unwrap()).unwrap();
     let mut child =
         Command::new(&image).stdin(Stdio::piped()).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
-    child.stdin.take().unwrap().write_all(&set.pixels[0].concat()).unwrap();
+    child.stdin.take().unwrap().write_all(&stream(&set.pixels[0], 64, View::ALL)).unwrap();
     let out = child.wait_with_output().unwrap();
     assert!(out.status.success());
     let stdout = String::from_utf8(out.stdout).unwrap();

@@ -4,7 +4,9 @@
 use handcount::dataset::{self, LoadOptions, simulate_to_dir};
 use handcount::sim::{CountSpec, ObjectShape, SimConfig};
 use handcount::train::source::SimulatedData;
-use handcount::train::{Backend, Objective, Schedule, TrainConfig, load_model, predict, train, train_for};
+use handcount::train::{
+    Backend, Objective, Schedule, TrainConfig, load_model, load_with_prior, predict, train, train_for,
+};
 use indicatif::ProgressBar;
 
 /// Burn's random generator is per device and process-wide: tests that train
@@ -63,6 +65,16 @@ fn a_tiny_run_lowers_both_losses_and_its_model_predicts() {
     let pred = predict(&model, &set, &idx, &config(), &device);
     assert_eq!(pred.len(), set.len());
     assert!(pred.iter().all(|&p| p <= 3));
+    assert!(pred.contains(&3), "half the set holds 3: {pred:?}");
+
+    // A prior correction: `balanced` is what the run trained on (no change);
+    // all the weight on 0 objects moves every count to 0.
+    let corrected = |prior: CountSpec| {
+        let m = load_with_prior(&report.model_path, &config(), Some(&prior), set.shape(), &device).expect("loads");
+        predict(&m, &set, &idx, &config(), &device)
+    };
+    assert_eq!(corrected(CountSpec::Balanced), pred);
+    assert!(corrected(CountSpec::Weights(vec![1.0, 0.0, 0.0, 0.0])).iter().all(|&p| p == 0));
 }
 
 #[test]

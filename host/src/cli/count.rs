@@ -2,7 +2,7 @@ use anyhow::Context;
 use handcount::dataset::read::{decode_view, find_view};
 use handcount::quantize;
 use handcount_core::View;
-use handcount_core::decide::{CostModel, decide};
+use handcount_core::decide::{CostModel, Report, decide};
 use handcount_core::forward::Arena;
 use std::path::PathBuf;
 
@@ -17,12 +17,24 @@ pub struct Args {
     model: PathBuf,
     /// A capture folder: back, front, left and right views (PNG or JPEG).
     capture: PathBuf,
-    /// Cost of one object too many, relative to one too few.
-    #[arg(long, default_value_t = CostModel::default().over_cost)]
+    /// Cost of one object too many, relative to one too few (above 0, at
+    /// most 1e6).
+    #[arg(long, default_value_t = CostModel::default().over_cost(), value_parser = over_cost)]
     over_cost: f32,
-    /// Below this probability of the chosen count, the decision is "uncertain".
-    #[arg(long, default_value_t = CostModel::default().min_confidence)]
+    /// Below this probability of the chosen count, the decision is
+    /// "uncertain" (above 0, at most 1; 1 always looks again).
+    #[arg(long, default_value_t = CostModel::default().min_confidence(), value_parser = min_confidence)]
     min_confidence: f32,
+}
+
+fn over_cost(s: &str) -> Result<f32, String> {
+    let v: f32 = s.parse().map_err(|e| format!("{e}"))?;
+    CostModel::new(v, CostModel::default().min_confidence()).map(|c| c.over_cost()).map_err(|e| e.to_string())
+}
+
+fn min_confidence(s: &str) -> Result<f32, String> {
+    let v: f32 = s.parse().map_err(|e| format!("{e}"))?;
+    CostModel::new(CostModel::default().over_cost(), v).map(|c| c.min_confidence()).map_err(|e| e.to_string())
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
@@ -34,18 +46,13 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         arena.put_view(&model, v, &rgb).map_err(|e| anyhow::anyhow!("{}: {e:?}", v.name()))?;
     }
     let logits = arena.infer(&model).map_err(|e| anyhow::anyhow!("inference: {e:?}"))?;
-    let d = decide(&logits, &CostModel { over_cost: a.over_cost, min_confidence: a.min_confidence });
-    println!("count {} (most probable {}, p = {:.3})", d.count, d.most_probable, d.confidence);
+    let costs = CostModel::new(a.over_cost, a.min_confidence).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let d = decide(&logits, &costs);
+    // The same two lines the firmware image prints (`decide::Report`).
+    println!("{}", Report { decision: &d, costs: &costs });
     let probs: Vec<String> = (0..d.classes).map(|c| format!("{c}: {:.3}", d.probabilities[c])).collect();
     println!("probabilities {}", probs.join("  "));
-    println!("logits {:?} x {:e}", &logits.values[..logits.classes], logits.scale);
-    println!(
-        "decision: {}",
-        if d.uncertain {
-            format!("uncertain (p = {:.2} < {}): look again before dropping", d.confidence, a.min_confidence)
-        } else {
-            format!("act on {}", d.count)
-        }
-    );
+    let logits_text: Vec<String> = logits.values[..logits.classes].iter().map(i32::to_string).collect();
+    println!("logits {} (scale {:e})", logits_text.join(" "), logits.scale);
     Ok(())
 }

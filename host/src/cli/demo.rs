@@ -1,5 +1,5 @@
 use anyhow::Context;
-use handcount::dataset::{LoadOptions, load, simulate_to_dir};
+use handcount::dataset::{LoadOptions, load, prepare_output, simulate_to_dir};
 use handcount::preview::{SheetOptions, contact_sheet};
 use handcount::quantize;
 use handcount::sim::{CountSpec, ObjectShape, SimConfig};
@@ -33,6 +33,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     for shape in ObjectShape::ALL {
         let dir = a.out.join(shape.name());
         let config = SimConfig { shape, n: a.n, seed: a.seed, counts: CountSpec::Paper, ..SimConfig::default() };
+        // A demo run replaces its own earlier datasets, and nothing else.
+        prepare_output(&dir, true)?;
         let bar = super::progress_bar(a.n as u64, shape.name());
         let report = simulate_to_dir(&config, &dir, &bar).with_context(|| format!("writing {}", dir.display()))?;
         bar.finish_and_clear();

@@ -2,8 +2,8 @@ use anyhow::Context;
 use handcount::dataset::{LoadOptions, load};
 use handcount::eval::metrics;
 use handcount::quantize;
-use handcount::sim::{CountSpec, ObjectShape};
-use handcount::train::{Backend, HeldOut, adjust_prior, load_model, predict, trained_run};
+use handcount::sim::CountSpec;
+use handcount::train::{Backend, HeldOut, load_with_prior, predict, trained_run};
 use handcount_core::decide::CostModel;
 use std::path::PathBuf;
 
@@ -42,12 +42,14 @@ fn run_blob(a: &Args) -> anyhow::Result<(handcount::eval::Metrics, handcount::ev
     anyhow::ensure!(!a.held_out, "--held-out needs a float model (its train.json lists the split)");
     anyhow::ensure!(
         a.prior.is_none(),
-        "--prior applies to float models (model.bpk); a blob counts with the classifier it was exported with"
+        "--prior applies to float models (model.bpk); a blob counts with the prior it was exported with \
+         (`handcount export --prior`)"
     );
     let bytes = std::fs::read(&a.model).with_context(|| format!("reading {}", a.model.display()))?;
     let model = quantize::parse(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", a.model.display()))?;
     let set =
         load(&a.data, &LoadOptions { size: model.view_side as u32, require_counts: true, ..LoadOptions::default() })?;
+    anyhow::ensure!(!set.is_empty(), "{} holds no captures to score", a.data.display());
     quantize::core_scores(&model, &set, &CostModel::default()).map_err(anyhow::Error::msg)
 }
 
@@ -78,26 +80,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let set = load(&a.data, &LoadOptions { size: config.view_size, require_counts: true, ..LoadOptions::default() })?;
     let device = Backend::Flex.device();
     let classes = config.max_count + 1;
-    let mut model = load_model(&a.model, classes, &device)?;
-    if let Some(prior) = &a.prior {
-        let shape = set
-            .rows
-            .iter()
-            .find_map(|r| r.shape.as_deref())
-            .and_then(|name| ObjectShape::ALL.into_iter().find(|s| s.name() == name))
-            .or(config.simulate.as_ref().map(|s| s.shape));
-        let shape = match (shape, prior) {
-            (Some(shape), _) => shape,
-            // Only `paper` depends on the shape.
-            (None, CountSpec::Paper) => anyhow::bail!(
-                "--prior paper: neither {} (its `shape` column) nor the model's train.json names a shape",
-                a.data.display()
-            ),
-            (None, _) => ObjectShape::Sphere,
-        };
-        let trained = CountSpec::Balanced.probabilities(shape, config.max_count);
-        model = adjust_prior(model, &trained, &prior.probabilities(shape, config.max_count));
-    }
+    let model = load_with_prior(&a.model, &config, a.prior.as_ref(), set.shape(), &device)?;
     let not_in_data = |what: String| {
         anyhow::anyhow!("held-out capture {what} is not in {} (is it the run's dataset?)", a.data.display())
     };

@@ -1,6 +1,7 @@
 use anyhow::Context;
 use handcount::dataset::{LoadOptions, load};
 use handcount::quantize::{Trained, export, int8::Calibration, parse};
+use handcount::sim::CountSpec;
 use std::path::PathBuf;
 
 /// Quantize a trained float model to an int8 blob (`.hcm`) for the core.
@@ -47,6 +48,13 @@ pub struct Args {
     /// (0: off).
     #[arg(long, default_value_t = Calibration::default().equalize)]
     equalize: f32,
+    /// Correct the classifier, trained on balanced counts, for the count
+    /// frequencies the robot will meet (`paper`: the source paper's for the
+    /// calibration data's shape, or the run's simulated shape; `balanced`:
+    /// as trained; weights `w0,w1,...`) before quantizing: the blob's scores
+    /// and the decision helper's probabilities are then those of that prior.
+    #[arg(long)]
+    prior: Option<CountSpec>,
     /// Where to write the blob.
     #[arg(long)]
     out: PathBuf,
@@ -59,12 +67,13 @@ pub enum Clip {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    let Trained { config, net, held_out: exclude } = Trained::load(&a.model)?;
+    let (config, _) = handcount::train::trained_run(&a.model)?;
     anyhow::ensure!(
         config.views == handcount::train::data::Views::Tiled,
         "only tiled-input models can be exported (this one reads single views)"
     );
     let set = load(&a.calibration, &LoadOptions { size: config.view_size, require_counts: false, skip_bad: false })?;
+    let Trained { net, held_out: exclude, .. } = Trained::load_with_prior(&a.model, a.prior.as_ref(), set.shape())?;
     let t = std::time::Instant::now();
     let options = Calibration {
         captures: a.captures,
@@ -78,9 +87,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     std::fs::write(&a.out, &e.bytes).with_context(|| format!("writing {}", a.out.display()))?;
     let offsets: Vec<String> = e.bias_offsets.iter().map(|o| format!("{o:.2}")).collect();
     println!(
-        "wrote {} ({} bytes; calibrated on {} captures of {} in {:.1} s; largest channel mean offset from float \
-         in output steps, before and after each bias-correction sweep: {})",
+        "wrote {} ({} bytes; count prior: {}; calibrated on {} captures of {} in {:.1} s; largest channel mean \
+         offset from float in output steps, before and after each bias-correction sweep: {})",
         a.out.display(),
+        a.prior.as_ref().map_or("balanced, as trained".to_string(), |p| p.to_string()),
         e.bytes.len(),
         e.captures,
         a.calibration.display(),

@@ -1,5 +1,5 @@
 use anyhow::{Context, bail};
-use handcount::dataset::simulate_to_dir;
+use handcount::dataset::{OutputError, simulate_to_dir};
 use handcount::sim::{CountSpec, ObjectShape, SimConfig};
 use std::path::PathBuf;
 
@@ -40,22 +40,26 @@ pub struct Args {
     /// Print the occlusion statistics per count.
     #[arg(long)]
     stats: bool,
-    /// Write into a folder that already holds a dataset.
+    /// Replace the dataset this command wrote into --out before (its captures,
+    /// labels.csv and dataset.json are removed first). A folder holding
+    /// anything else is never written into.
     #[arg(long)]
     force: bool,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    if a.size < 8 || a.size > 1024 {
-        bail!("--size {} is out of range 8..=1024", a.size);
+    let sides = handcount::dataset::VIEW_SIDES;
+    if !sides.contains(&a.size) {
+        bail!("--size {} is out of range {sides:?}", a.size);
     }
     if a.max == 0 || a.max > 31 {
         bail!("--max {} is out of range 1..=31", a.max);
     }
-    if a.out.join("labels.csv").exists() && !a.force {
-        bail!("{} already holds a dataset (labels.csv); pass --force to write over it", a.out.display());
-    }
     let config = SimConfig { shape: a.shape, n: a.n, seed: a.seed, size: a.size, max_count: a.max, counts: a.counts };
+    match handcount::dataset::prepare_output(&a.out, a.force) {
+        Err(e @ OutputError::Simulated(_)) => bail!("{e}; pass --force to replace it"),
+        r => r?,
+    }
     let pool = rayon::ThreadPoolBuilder::new().num_threads(a.threads.unwrap_or(0)).build()?;
     let bar = super::progress_bar(a.n as u64, "simulate");
     let report = pool

@@ -107,19 +107,12 @@ pub struct Args {
     /// `--resume` continues. For sessions shorter than the run.
     #[arg(long)]
     stop_after_epochs: Option<usize>,
+    /// Start over in an --out that already holds a run, replacing it.
+    #[arg(long, conflicts_with = "resume")]
+    force: bool,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    anyhow::ensure!(a.replicas >= 1, "--replicas must be at least 1");
-    anyhow::ensure!(a.batch >= 2 * a.replicas, "--batch {} is too small for {} replicas", a.batch, a.replicas);
-    let set = match &a.data {
-        Some(dir) => {
-            let set = load(dir, &LoadOptions { size: a.size, require_counts: true, skip_bad: false })?;
-            println!("loaded {} captures from {} in {:.2} s", set.len(), dir.display(), set.load_time.as_secs_f64());
-            Some(set)
-        }
-        None => None,
-    };
     let simulate = a.simulate.map(|shape| SimulatedData {
         shape,
         captures_per_epoch: a.captures_per_epoch,
@@ -150,6 +143,33 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         warmup_steps: a.warmup_steps,
         finetune_epochs: a.finetune_epochs,
         finetune_lr: a.finetune_lr,
+    };
+    // Bad options stop here, before any data is read or simulated.
+    config.check()?;
+    let earlier = ["checkpoint.bin", "model.bpk"].into_iter().find(|f| a.out.join(f).exists());
+    if let (Some(file), false, false) = (earlier, a.resume, a.force) {
+        anyhow::bail!(
+            "{} already holds a training run ({file}): pass --resume to continue it, or --force to start over \
+             and replace it",
+            a.out.display()
+        );
+    }
+    if a.force {
+        // Nothing of the replaced run may outlive it beside the new one.
+        for file in ["checkpoint.bin", "model.bpk", "train.json", "curves.png"] {
+            let path = a.out.join(file);
+            if path.exists() {
+                std::fs::remove_file(&path).with_context(|| format!("removing {}", path.display()))?;
+            }
+        }
+    }
+    let set = match &a.data {
+        Some(dir) => {
+            let set = load(dir, &LoadOptions { size: a.size, require_counts: true, skip_bad: false })?;
+            println!("loaded {} captures from {} in {:.2} s", set.len(), dir.display(), set.load_time.as_secs_f64());
+            Some(set)
+        }
+        None => None,
     };
     let bar = super::progress_bar(0, "train");
     let report = train_for(set.as_ref(), &config, &a.out, a.resume, &bar, a.stop_after_epochs)

@@ -1,7 +1,8 @@
 use anyhow::Context;
 use handcount::dataset::{LoadOptions, load};
 use handcount::quantize::{self, blob::from_blob};
-use handcount::train::{Backend, load_model, predict, trained_run};
+use handcount::sim::CountSpec;
+use handcount::train::{Backend, load_with_prior, predict, trained_run};
 use std::path::PathBuf;
 
 /// Check the no_std core against the host: the core's logits against the slow
@@ -19,6 +20,11 @@ pub struct Args {
     /// The float model the blob was exported from (`model.bpk`).
     #[arg(long)]
     float: Option<PathBuf>,
+    /// With --float: correct the float model for this count prior first, as
+    /// the blob was with `handcount export --prior` (`paper`, `balanced`,
+    /// weights `w0,w1,...`).
+    #[arg(long, requires = "float")]
+    prior: Option<CountSpec>,
     /// Check only the first N captures.
     #[arg(long)]
     n: Option<usize>,
@@ -42,6 +48,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let set =
         load(&a.data, &LoadOptions { size: model.view_side as u32, require_counts: false, ..LoadOptions::default() })?;
     let idx: Vec<usize> = (0..a.n.unwrap_or(set.len()).min(set.len())).collect();
+    anyhow::ensure!(!idx.is_empty(), "no captures to check in {} (--n {:?})", a.data.display(), a.n);
     let t = std::time::Instant::now();
     let core = quantize::core_logits(&model, &set, &idx).map_err(anyhow::Error::msg)?;
     let reference = quantize::reference_logits(&net, &set, &idx);
@@ -70,7 +77,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     if let Some(float) = &a.float {
         let (config, _) = trained_run(float)?;
         let device = Backend::Flex.device();
-        let fmodel = load_model(float, config.max_count + 1, &device)?;
+        let fmodel = load_with_prior(float, &config, a.prior.as_ref(), set.shape(), &device)?;
         let fpred = predict(&fmodel, &set, &idx, &config, &device);
         if a.layers {
             layer_errors(&fmodel, &config, &net, &set, &idx);

@@ -34,6 +34,8 @@ pub enum DatasetError {
     MissingView { dir: PathBuf, view: &'static str },
     #[error("{path}: cannot decode image: {message}")]
     BadImage { path: PathBuf, message: String },
+    #[error("view side {size} px is out of range {:?} (--size)", super::VIEW_SIDES)]
+    BadViewSide { size: u32 },
 }
 
 /// One line of `labels.csv`.
@@ -142,6 +144,14 @@ impl Dataset {
         self.rows.is_empty()
     }
 
+    /// The object shape the captures name in their `shape` column (the first
+    /// row that names a known one), if any.
+    pub fn shape(&self) -> Option<crate::sim::ObjectShape> {
+        self.rows.iter().find_map(|r| {
+            r.shape.as_deref().and_then(|name| crate::sim::ObjectShape::ALL.into_iter().find(|s| s.name() == name))
+        })
+    }
+
     /// Bytes of image data held.
     pub fn bytes(&self) -> usize {
         self.pixels.len() * 4 * (self.size * self.size * 3) as usize
@@ -159,6 +169,9 @@ pub fn find_view(dir: &Path, view: View) -> Result<PathBuf, DatasetError> {
 
 /// Decode one image file to RGB8 at `size` x `size`.
 pub fn decode_view(path: &Path, size: u32) -> Result<Vec<u8>, DatasetError> {
+    if !super::VIEW_SIDES.contains(&size) {
+        return Err(DatasetError::BadViewSide { size });
+    }
     let bad = |message: String| DatasetError::BadImage { path: path.to_owned(), message };
     let bytes = std::fs::read(path).map_err(|source| DatasetError::Io { path: path.to_owned(), source })?;
     let img = image::load_from_memory(&bytes).map_err(|e| bad(e.to_string()))?.to_rgb8();
@@ -184,6 +197,9 @@ fn load_capture(root: &Path, labels: &Path, row: &LabelRow, size: u32) -> Result
 
 /// Load the dataset in `dir`: check `labels.csv`, decode every listed capture.
 pub fn load(dir: &Path, options: &LoadOptions) -> Result<Dataset, DatasetError> {
+    if !super::VIEW_SIDES.contains(&options.size) {
+        return Err(DatasetError::BadViewSide { size: options.size });
+    }
     let start = Instant::now();
     let rows = read_labels(dir)?;
     let labels = dir.join(LABELS);

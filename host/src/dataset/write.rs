@@ -14,7 +14,7 @@ use rayon::prelude::*;
 use serde::Serialize;
 use std::fmt::Write as _;
 use std::io::Write as _;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 /// Encode an RGB8 image as PNG (fast deflate: these are small, noisy images).
@@ -28,6 +28,64 @@ pub fn encode_png(rgb: &[u8], size: u32) -> Vec<u8> {
 
 fn write(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     std::fs::write(path, bytes).map_err(|e| std::io::Error::new(e.kind(), format!("{}: {e}", path.display())))
+}
+
+/// The `generator` that `dataset.json` names for a simulated dataset.
+pub const GENERATOR: &str = "handcount simulate";
+
+/// Why [`prepare_output`] will not write into a folder.
+#[derive(Debug, thiserror::Error)]
+pub enum OutputError {
+    #[error("{0} already holds a simulated dataset")]
+    Simulated(PathBuf),
+    #[error(
+        "{path} is not empty and is not a dataset this simulator wrote (it holds {entry}): choose an empty or new folder"
+    )]
+    Foreign { path: PathBuf, entry: String },
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+}
+
+/// Make `out` ready for a simulation without losing anyone's data. An absent
+/// or empty folder is used as it is. A dataset this simulator wrote
+/// (`dataset.json` names [`GENERATOR`], and the folder holds nothing but its
+/// capture folders, `labels.csv` and `dataset.json`) is cleared when
+/// `replace`, so no stale capture is left behind that the new labels.csv
+/// does not list; without `replace` it is refused. Anything else is refused.
+pub fn prepare_output(out: &Path, replace: bool) -> Result<(), OutputError> {
+    let io = |path: &Path| {
+        let path = path.to_owned();
+        move |source| OutputError::Io { path, source }
+    };
+    let entries: Vec<std::fs::DirEntry> = match std::fs::read_dir(out) {
+        Ok(d) => d.collect::<std::io::Result<_>>().map_err(io(out))?,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(io(out)(e)),
+    };
+    if entries.is_empty() {
+        return Ok(());
+    }
+    let simulated = std::fs::read(out.join(METADATA))
+        .ok()
+        .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
+        .is_some_and(|m| m["generator"] == GENERATOR);
+    let ours = |e: &std::fs::DirEntry| {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let capture = name.len() == 7 && name.starts_with('c') && name[1..].bytes().all(|b| b.is_ascii_digit());
+        (capture && e.path().is_dir()) || name == LABELS || name == METADATA
+    };
+    if let Some(other) = entries.iter().find(|e| !simulated || !ours(e)) {
+        let entry = other.file_name().to_string_lossy().into_owned();
+        return Err(OutputError::Foreign { path: out.to_owned(), entry });
+    }
+    if !replace {
+        return Err(OutputError::Simulated(out.to_owned()));
+    }
+    for e in entries {
+        let path = e.path();
+        if path.is_dir() { std::fs::remove_dir_all(&path) } else { std::fs::remove_file(&path) }.map_err(io(&path))?;
+    }
+    Ok(())
 }
 
 /// The capture's folder name for index `i`.
@@ -134,7 +192,7 @@ pub fn simulate_to_dir(config: &SimConfig, out: &Path, progress: &ProgressBar) -
     let report = SimulationReport { captures: config.n, per_count, occluded_per_count, elapsed: start.elapsed() };
     let meta = Metadata {
         format: 1,
-        generator: "handcount simulate",
+        generator: GENERATOR,
         generator_version: env!("CARGO_PKG_VERSION"),
         seed: config.seed,
         options: config,

@@ -48,6 +48,18 @@ pub struct FloatNet {
     pub fourier_weight: f32,
 }
 
+impl FloatNet {
+    /// Every weight and bias is a finite number (a run that diverged to NaN
+    /// has saved weights that would quantize to a blob of zeros).
+    pub fn is_finite(&self) -> bool {
+        let convs = [&self.stem].into_iter().chain(self.blocks.iter().flat_map(|b| [&b.shortcut, &b.conv1, &b.conv2]));
+        let dense = [&self.head1, &self.head2, &self.fc1, &self.fc2];
+        convs.flat_map(|c| c.weights.iter().chain(&c.bias)).all(|v| v.is_finite())
+            && dense.iter().flat_map(|d| d.weights.iter().chain(&d.bias)).all(|v| v.is_finite())
+            && self.fourier_weight.is_finite()
+    }
+}
+
 fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
     t.into_data().iter::<f32>().collect()
 }

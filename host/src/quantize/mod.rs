@@ -28,10 +28,26 @@ pub struct Trained {
 impl Trained {
     /// From `model.bpk` and the `train.json` beside it.
     pub fn load(model: &std::path::Path) -> anyhow::Result<Trained> {
-        use crate::train::{Backend, HeldOut, load_model, trained_run};
+        Self::load_with_prior(model, None, None)
+    }
+
+    /// The same, its classifier corrected for the count prior `prior` of
+    /// captures of `data_shape` ([`crate::train::load_with_prior`]).
+    pub fn load_with_prior(
+        model: &std::path::Path,
+        prior: Option<&crate::sim::CountSpec>,
+        data_shape: Option<crate::sim::ObjectShape>,
+    ) -> anyhow::Result<Trained> {
+        use crate::train::{Backend, HeldOut, load_with_prior, trained_run};
         let (config, held_out) = trained_run(model)?;
         let device = Backend::Flex.device();
-        let net = float::FloatNet::fold(&load_model(model, config.max_count + 1, &device)?, config.fourier_weight);
+        let net =
+            float::FloatNet::fold(&load_with_prior(model, &config, prior, data_shape, &device)?, config.fourier_weight);
+        anyhow::ensure!(
+            net.is_finite(),
+            "{} holds weights that are not finite numbers (its training diverged): retrain it, e.g. with a smaller --lr",
+            model.display()
+        );
         let held_out = match held_out {
             HeldOut::Names(n) => n,
             HeldOut::Indices(_) => vec![],
@@ -187,6 +203,6 @@ pub fn core_scores(
         .collect();
     Ok((
         crate::eval::metrics(&truth, &pred, model.classes),
-        crate::eval::decision_metrics(&truth, &decided, costs.over_cost, costs.min_confidence),
+        crate::eval::decision_metrics(&truth, &decided, costs.over_cost(), costs.min_confidence()),
     ))
 }

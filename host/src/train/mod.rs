@@ -173,6 +173,57 @@ fn one() -> usize {
     1
 }
 
+impl TrainConfig {
+    /// Refuse options a run cannot train with (named as `handcount train`'s
+    /// flags), before anything is simulated or written: they would panic deep
+    /// inside Burn, allocate without bound, or train to NaN.
+    pub fn check(&self) -> anyhow::Result<()> {
+        use anyhow::ensure;
+        let sides = crate::dataset::VIEW_SIDES;
+        ensure!(sides.contains(&self.view_size), "--size {} is out of range {sides:?}", self.view_size);
+        ensure!((2..=4096).contains(&self.batch), "--batch {} is out of range 2..=4096", self.batch);
+        ensure!(
+            (1..=self.batch).contains(&self.contrastive_views),
+            "--contrastive-views {} is out of range 1..=--batch ({})",
+            self.contrastive_views,
+            self.batch
+        );
+        ensure!((1..=64).contains(&self.replicas), "--replicas {} is out of range 1..=64", self.replicas);
+        ensure!(
+            self.batch >= 2 * self.replicas,
+            "--batch {} is too small for {} replicas (each needs 2 captures or more)",
+            self.batch,
+            self.replicas
+        );
+        let classes = handcount_core::forward::MAX_CLASSES;
+        ensure!((1..classes).contains(&self.max_count), "--max {} is out of range 1..={}", self.max_count, classes - 1);
+        for (flag, v) in [("--lr", self.lr), ("--finetune-lr", self.finetune_lr)] {
+            ensure!(v > 0.0 && v <= 1.0, "{flag} {v} must be a number above 0 and at most 1");
+        }
+        ensure!(
+            self.temperature >= 0.01 && self.temperature <= 10.0,
+            "--temperature {} must be a number in 0.01..=10 (SupCon divides by it)",
+            self.temperature
+        );
+        ensure!(
+            self.fourier_weight.is_finite() && self.fourier_weight.abs() <= 10.0,
+            "--fourier-weight {} must be a number in -10..=10",
+            self.fourier_weight
+        );
+        ensure!((0.0..0.9).contains(&self.test_share), "the test share {} is out of range 0..0.9", self.test_share);
+        if let Some(sim) = &self.simulate {
+            ensure!(
+                sim.captures_per_epoch >= self.batch,
+                "--captures-per-epoch {} is less than one batch (--batch {})",
+                sim.captures_per_epoch,
+                self.batch
+            );
+            ensure!(sim.held_out_captures >= 1, "--held-out-captures must be at least 1");
+        }
+        Ok(())
+    }
+}
+
 /// One epoch's figures.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EpochLog {
@@ -250,7 +301,9 @@ fn write_checkpoint(dir: &Path, header: &CheckpointHeader, weights: &[u8], optim
 fn load_checkpoint(dir: &Path) -> anyhow::Result<(CheckpointHeader, Vec<u8>, Vec<u8>)> {
     let path = dir.join(CHECKPOINT);
     let mut bytes = Vec::new();
-    std::fs::File::open(&path)?.read_to_end(&mut bytes)?;
+    std::fs::File::open(&path)
+        .and_then(|mut f| f.read_to_end(&mut bytes))
+        .with_context(|| format!("--resume: cannot read the checkpoint {}", path.display()))?;
     let bad = || anyhow::anyhow!("{}: not a handcount checkpoint (truncated or corrupt)", path.display());
     if bytes.len() < 8 || &bytes[..8] != MAGIC {
         return Err(bad());
@@ -320,6 +373,33 @@ pub fn adjust_prior(mut model: CountModel, trained: &[f64], target: &[f64]) -> C
         }));
     }
     model
+}
+
+/// The model of a trained run, its classifier corrected (when `prior` is
+/// given) from the balanced counts every run trains on to the count
+/// frequencies `prior` names, for captures of `data_shape` (the data's
+/// `shape` column; else the shape a simulated run trained on). Only `paper`
+/// depends on the shape.
+pub fn load_with_prior(
+    path: &Path,
+    config: &TrainConfig,
+    prior: Option<&crate::sim::CountSpec>,
+    data_shape: Option<crate::sim::ObjectShape>,
+    device: &Device,
+) -> anyhow::Result<CountModel> {
+    use crate::sim::{CountSpec, ObjectShape};
+    let model = load_model(path, config.max_count + 1, device)?;
+    let Some(prior) = prior else { return Ok(model) };
+    let shape = match (data_shape.or(config.simulate.as_ref().map(|s| s.shape)), prior) {
+        (Some(shape), _) => shape,
+        (None, CountSpec::Paper) => anyhow::bail!(
+            "--prior paper needs the shape: neither the data (its `shape` column) nor {}'s train.json names one",
+            path.display()
+        ),
+        (None, _) => ObjectShape::Sphere,
+    };
+    let trained = CountSpec::Balanced.probabilities(shape, config.max_count);
+    Ok(adjust_prior(model, &trained, &prior.probabilities(shape, config.max_count)))
 }
 
 /// Predicted counts for the captures `captures` of `set`, in batches; with
@@ -479,6 +559,7 @@ pub fn train_for(
     bar: &ProgressBar,
     epochs: Option<usize>,
 ) -> anyhow::Result<TrainReport> {
+    config.check()?;
     let start = Instant::now();
     let mut budget = epochs.unwrap_or(usize::MAX);
     std::fs::create_dir_all(out)?;
@@ -626,6 +707,16 @@ pub fn train_for(
                     seen += y.len();
                     (value, grads)
                 };
+                // A diverged run stops here, before the step, so the last
+                // checkpoint (the previous epoch's) stays the last good one.
+                anyhow::ensure!(
+                    value.is_finite(),
+                    "stage {stage} epoch {} step {}: the loss is {value}: training diverged (try a smaller --lr or a \
+                     larger --temperature); the last good checkpoint, if any, is kept in {}",
+                    epoch + 1,
+                    k + 1,
+                    out.display()
+                );
                 let lr =
                     config.schedule.lr(base_lr, epoch * steps_per_epoch(stage) + k, total_steps, config.warmup_steps);
                 model = optim.step(lr, model, grads);
