@@ -15,10 +15,18 @@ shapes=${*:-sphere cylinder cube}
 bin=${HANDCOUNT:-target/release/handcount}
 cargo build --release -p handcount
 mkdir -p "$work"
-# Stage-1, stage-2 and stage-3 epochs of 20,000 captures (about 90 minutes a
-# shape on the 2-core dev machine when nothing else runs).
-epochs=(--contrastive-epochs 12 --classifier-epochs 2 --finetune-epochs 2)
+# Stage-1, stage-2 and stage-3 epochs of 20,000 captures (about 70-90 minutes
+# a shape on the 2-core dev machine when nothing else runs). The sphere run
+# had two end-to-end epochs (stage 3); they did not help (held-out 92.2 % after
+# stage 2, 91.7 / 91.8 % after), so the later runs stop after stage 2.
+epochs_for() {
+  case $1 in
+    sphere) echo --contrastive-epochs 12 --classifier-epochs 2 --finetune-epochs 2 ;;
+    *) echo --contrastive-epochs 12 --classifier-epochs 2 --finetune-epochs 0 ;;
+  esac
+}
 for shape in $shapes; do
+  read -ra epochs <<< "$(epochs_for "$shape")"
   fresh="$work/$shape-fresh" balanced="$work/$shape-balanced"
   [[ -d "$fresh" ]] || $bin simulate --shape "$shape" --n 2000 --seed 12 --counts paper --out "$fresh"
   [[ -d "$balanced" ]] || $bin simulate --shape "$shape" --n 2000 --seed 15 --counts balanced --out "$balanced"

@@ -215,6 +215,11 @@ fn unsafe_or_out_of_range_options_are_refused_with_the_option_named() {
         assert!(!o.status.success() && text(&o).contains("100000"), "{cmd}: {}", text(&o));
     }
 
+    // More count weights than counts.
+    let o = handcount(&["simulate", "--max", "2", "--counts", "1,1,1,1", "--out", run]);
+    assert!(!o.status.success() && text(&o).contains("--counts gives 4 weights"), "{}", text(&o));
+    assert!(!Path::new(run).exists(), "nothing written");
+
     // A dataset of no captures is not a pass.
     let empty = t.path().join("empty");
     std::fs::create_dir_all(&empty).unwrap();

@@ -192,3 +192,32 @@ fn contact_sheet_shows_every_capture_asked_for() {
     let k = (16 * 32 + 16) * 3;
     assert_eq!(px, [expect[k], expect[k + 1], expect[k + 2]]);
 }
+
+#[test]
+fn signed_counts_repeated_columns_and_ambiguous_views_are_refused() {
+    let d = valid_set();
+    write_labels(d.path(), "capture,count\nc000000,+2\n");
+    assert!(matches!(load(d.path()).unwrap_err(), DatasetError::BadCount { line: 2, .. }));
+    write_labels(d.path(), "capture,count,count\nc000000,1,2\n");
+    assert!(matches!(load(d.path()).unwrap_err(), DatasetError::DuplicateColumn { column: "count", .. }));
+
+    let d = valid_set();
+    let back = d.path().join("c000001/back.png");
+    std::fs::copy(&back, d.path().join("c000001/back.jpg")).unwrap();
+    let e = load(d.path()).unwrap_err();
+    assert!(matches!(&e, DatasetError::AmbiguousView { view: "back", .. }), "{e}");
+    std::fs::remove_file(d.path().join("c000001/back.jpg")).unwrap();
+    std::fs::remove_file(&back).unwrap();
+    std::fs::create_dir(&back).unwrap();
+    let e = load(d.path()).unwrap_err();
+    assert!(matches!(&e, DatasetError::ViewNotAFile { view: "back", .. }), "{e}");
+}
+
+#[test]
+fn unlabelled_captures_may_come_without_a_count_column() {
+    let d = valid_set();
+    write_labels(d.path(), "capture,shape\nc000000,cube\nc000001,cube\n");
+    let set = dataset::load(d.path(), &LoadOptions { require_counts: false, ..LoadOptions::default() }).unwrap();
+    assert_eq!(set.rows.iter().map(|r| r.count).collect::<Vec<_>>(), vec![None, None]);
+    assert!(matches!(load(d.path()).unwrap_err(), DatasetError::MissingColumn { column: "count", .. }));
+}

@@ -36,9 +36,17 @@ pub struct Args {
     prior: Option<CountSpec>,
 }
 
+/// Minimum confidences of the trade-off table `eval` prints for a blob (the
+/// helper's default among them).
+const TRADE_OFF_CONFIDENCES: [f32; 6] = [0.5, 0.6, 0.7, 0.8, 0.9, 0.95];
+
 /// Score an int8 blob with the core: its counts, and what the decision
-/// helper at its defaults does with them.
-fn run_blob(a: &Args) -> anyhow::Result<(handcount::eval::Metrics, handcount::eval::DecisionMetrics)> {
+/// helper does at its defaults and, over-count cost unchanged, at each of
+/// [`TRADE_OFF_CONFIDENCES`].
+fn run_blob(
+    a: &Args,
+) -> anyhow::Result<(handcount::eval::Metrics, handcount::eval::DecisionMetrics, Vec<handcount::eval::DecisionMetrics>)>
+{
     anyhow::ensure!(!a.held_out, "--held-out needs a float model (its train.json lists the split)");
     anyhow::ensure!(
         a.prior.is_none(),
@@ -50,12 +58,47 @@ fn run_blob(a: &Args) -> anyhow::Result<(handcount::eval::Metrics, handcount::ev
     let set =
         load(&a.data, &LoadOptions { size: model.view_side as u32, require_counts: true, ..LoadOptions::default() })?;
     anyhow::ensure!(!set.is_empty(), "{} holds no captures to score", a.data.display());
-    quantize::core_scores(&model, &set, &CostModel::default()).map_err(anyhow::Error::msg)
+    counts_within(&set, model.classes, a)?;
+    let default = CostModel::default();
+    let mut costs = vec![default];
+    for c in TRADE_OFF_CONFIDENCES {
+        costs.push(CostModel::new(default.over_cost(), c).expect("valid by construction"));
+    }
+    let (m, mut d) = quantize::core_scores(&model, &set, &costs).map_err(anyhow::Error::msg)?;
+    let at_default = d.remove(0);
+    Ok((m, at_default, d))
+}
+
+/// Every labelled count is one the model can say (a count above its largest
+/// class would be scored as wrong without a word about why).
+fn counts_within(set: &handcount::dataset::Dataset, classes: usize, a: &Args) -> anyhow::Result<()> {
+    match set.rows.iter().find(|r| r.count.is_some_and(|c| c as usize >= classes)) {
+        Some(r) => anyhow::bail!(
+            "{}: line {}: capture {} holds {} objects, but {} counts 0..={} only",
+            a.data.join(handcount::dataset::LABELS).display(),
+            r.line,
+            r.capture,
+            r.count.unwrap_or(0),
+            a.model.display(),
+            classes - 1
+        ),
+        None => Ok(()),
+    }
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     if a.model.extension().is_some_and(|e| e == "hcm") {
-        let (m, d) = run_blob(&a)?;
+        let (m, d, trade_off) = run_blob(&a)?;
+        println!("decision helper, over-cost {}: minimum confidence -> looks again, over-counts acted on", d.over_cost);
+        for t in &trade_off {
+            println!(
+                "  {:.2} -> {:5.1} % {:6.2} %{}",
+                t.min_confidence,
+                100.0 * t.look_again_rate,
+                100.0 * t.acted_over_count_rate,
+                if t.min_confidence == d.min_confidence { "  (default)" } else { "" }
+            );
+        }
         println!(
             "decision helper (over-cost {}, min confidence {}): looks again on {:.1} %, acts on the rest: \
              {:.2} % right, over-counts {:.2} % and under-counts {:.2} % of all captures",
@@ -66,7 +109,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             100.0 * d.acted_over_count_rate,
             100.0 * d.acted_under_count_rate
         );
-        return report(&a, &m, Some(&d));
+        return report(&a, &m, Some((&d, &trade_off)));
     }
     let (config, held_out) = trained_run(&a.model)?;
     if let (true, Some(sim)) = (a.held_out, &config.simulate) {
@@ -80,6 +123,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let set = load(&a.data, &LoadOptions { size: config.view_size, require_counts: true, ..LoadOptions::default() })?;
     let device = Backend::Flex.device();
     let classes = config.max_count + 1;
+    counts_within(&set, classes, &a)?;
     let model = load_with_prior(&a.model, &config, a.prior.as_ref(), set.shape(), &device)?;
     let not_in_data = |what: String| {
         anyhow::anyhow!("held-out capture {what} is not in {} (is it the run's dataset?)", a.data.display())
@@ -109,13 +153,14 @@ pub fn run(a: Args) -> anyhow::Result<()> {
 fn report(
     a: &Args,
     m: &handcount::eval::Metrics,
-    decisions: Option<&handcount::eval::DecisionMetrics>,
+    decisions: Option<(&handcount::eval::DecisionMetrics, &[handcount::eval::DecisionMetrics])>,
 ) -> anyhow::Result<()> {
     print!("{}", m.table());
     if let Some(path) = &a.report {
         let mut json = serde_json::to_value(m)?;
-        if let Some(d) = decisions {
+        if let Some((d, trade_off)) = decisions {
             json["decision"] = serde_json::to_value(d)?;
+            json["decision_trade_off"] = serde_json::to_value(trade_off)?;
         }
         json["prior"] = serde_json::json!(a.prior.as_ref().map(|p| p.to_string()));
         json["model"] = serde_json::json!(a.model);

@@ -90,8 +90,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "wrote {} ({} bytes; count prior: {}; calibrated on {} captures of {} in {:.1} s; largest channel mean \
          offset from float in output steps, before and after each bias-correction sweep: {})",
         a.out.display(),
-        a.prior.as_ref().map_or("balanced, as trained".to_string(), |p| p.to_string()),
         e.bytes.len(),
+        a.prior.as_ref().map_or("balanced, as trained".to_string(), |p| p.to_string()),
         e.captures,
         a.calibration.display(),
         t.elapsed().as_secs_f64(),

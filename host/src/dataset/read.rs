@@ -36,6 +36,12 @@ pub enum DatasetError {
     BadImage { path: PathBuf, message: String },
     #[error("view side {size} px is out of range {:?} (--size)", super::VIEW_SIDES)]
     BadViewSide { size: u32 },
+    #[error("{path}: header names the `{column}` column twice")]
+    DuplicateColumn { path: PathBuf, column: &'static str },
+    #[error("{dir}: two `{view}` views ({first} and {second}): keep one")]
+    AmbiguousView { dir: PathBuf, view: &'static str, first: String, second: String },
+    #[error("{path}: the `{view}` view is not a file")]
+    ViewNotAFile { path: PathBuf, view: &'static str },
 }
 
 /// One line of `labels.csv`.
@@ -48,8 +54,14 @@ pub struct LabelRow {
     pub shape: Option<String>,
 }
 
-/// Read and check `DIR/labels.csv`.
+/// Read and check `DIR/labels.csv` (which must have a `count` column).
 pub fn read_labels(dir: &Path) -> Result<Vec<LabelRow>, DatasetError> {
+    read_labels_with(dir, true)
+}
+
+/// The same; without `need_counts`, a file with no `count` column lists
+/// unlabelled captures (the capture format allows it).
+fn read_labels_with(dir: &Path, need_counts: bool) -> Result<Vec<LabelRow>, DatasetError> {
     let path = dir.join(LABELS);
     let file = std::fs::File::open(&path).map_err(|source| DatasetError::Io { path: path.clone(), source })?;
     let mut reader = csv::ReaderBuilder::new().trim(csv::Trim::All).flexible(false).from_reader(file);
@@ -59,18 +71,23 @@ pub fn read_labels(dir: &Path) -> Result<Vec<LabelRow>, DatasetError> {
         message: e.to_string(),
     };
     let headers = reader.headers().map_err(|e| csv_err(e, &path))?.clone();
-    let col = |name: &'static str| headers.iter().position(|h| h.trim_start_matches('\u{feff}') == name);
+    let named = |h: &str, name: &str| h.trim_start_matches('\u{feff}') == name;
+    for column in ["capture", "count", "shape"] {
+        if headers.iter().filter(|h| named(h, column)).count() > 1 {
+            return Err(DatasetError::DuplicateColumn { path, column });
+        }
+    }
+    let col = |name: &'static str| headers.iter().position(|h| named(h, name));
     let found = || headers.iter().collect::<Vec<_>>().join(",");
     let capture_col = col("capture").ok_or_else(|| DatasetError::MissingColumn {
         path: path.clone(),
         column: "capture",
         found: found(),
     })?;
-    let count_col = col("count").ok_or_else(|| DatasetError::MissingColumn {
-        path: path.clone(),
-        column: "count",
-        found: found(),
-    })?;
+    let count_col = col("count");
+    if count_col.is_none() && need_counts {
+        return Err(DatasetError::MissingColumn { path, column: "count", found: found() });
+    }
     let shape_col = col("shape");
 
     let mut rows = Vec::new();
@@ -86,15 +103,14 @@ pub fn read_labels(dir: &Path) -> Result<Vec<LabelRow>, DatasetError> {
             return Err(DatasetError::DuplicateCapture { path, line, name, first });
         }
         seen.insert(name.clone(), line);
-        let raw = record.get(count_col).unwrap_or("");
+        let raw = count_col.and_then(|c| record.get(c)).unwrap_or("");
         let count = if raw.is_empty() {
             None
         } else {
-            Some(raw.parse::<u32>().map_err(|_| DatasetError::BadCount {
-                path: path.clone(),
-                line,
-                value: raw.to_string(),
-            })?)
+            // Digits only: Rust's parser would take `+2`.
+            let digits = raw.len() <= 9 && raw.bytes().all(|b| b.is_ascii_digit());
+            let bad = || DatasetError::BadCount { path: path.clone(), line, value: raw.to_string() };
+            Some(if digits { raw.parse::<u32>().map_err(|_| bad())? } else { return Err(bad()) })
         };
         let shape = shape_col.and_then(|c| record.get(c)).filter(|s| !s.is_empty()).map(str::to_string);
         rows.push(LabelRow { line, capture: name, count, shape });
@@ -160,11 +176,20 @@ impl Dataset {
 
 /// The file holding view `view` of the capture in `dir`.
 pub fn find_view(dir: &Path, view: View) -> Result<PathBuf, DatasetError> {
-    IMAGE_EXTENSIONS
-        .iter()
-        .map(|ext| dir.join(format!("{}.{ext}", view.name())))
-        .find(|p| p.is_file())
-        .ok_or_else(|| DatasetError::MissingView { dir: dir.to_owned(), view: view.name() })
+    let present: Vec<PathBuf> =
+        IMAGE_EXTENSIONS.iter().map(|ext| dir.join(format!("{}.{ext}", view.name()))).filter(|p| p.exists()).collect();
+    let name = |p: &Path| p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    match present.as_slice() {
+        [] => Err(DatasetError::MissingView { dir: dir.to_owned(), view: view.name() }),
+        [one] if one.is_file() => Ok(one.clone()),
+        [one] => Err(DatasetError::ViewNotAFile { path: one.clone(), view: view.name() }),
+        [first, second, ..] => Err(DatasetError::AmbiguousView {
+            dir: dir.to_owned(),
+            view: view.name(),
+            first: name(first),
+            second: name(second),
+        }),
+    }
 }
 
 /// Decode one image file to RGB8 at `size` x `size`.
@@ -201,7 +226,7 @@ pub fn load(dir: &Path, options: &LoadOptions) -> Result<Dataset, DatasetError> 
         return Err(DatasetError::BadViewSide { size: options.size });
     }
     let start = Instant::now();
-    let rows = read_labels(dir)?;
+    let rows = read_labels_with(dir, options.require_counts)?;
     let labels = dir.join(LABELS);
     if let Some(r) = rows.iter().find(|r| options.require_counts && r.count.is_none()) {
         return Err(DatasetError::MissingCount { path: labels, line: r.line, name: r.capture.clone() });

@@ -169,7 +169,7 @@ struct Metadata<'a> {
 pub fn simulate_to_dir(config: &SimConfig, out: &Path, progress: &ProgressBar) -> std::io::Result<SimulationReport> {
     let start = Instant::now();
     std::fs::create_dir_all(out)?;
-    let stats: Vec<(usize, bool)> = (0..config.n)
+    let stats: std::io::Result<Vec<(usize, bool)>> = (0..config.n)
         .into_par_iter()
         .map(|i| {
             let capture =
@@ -178,7 +178,14 @@ pub fn simulate_to_dir(config: &SimConfig, out: &Path, progress: &ProgressBar) -
             progress.inc(1);
             Ok((capture.count, capture.heavily_occluded()))
         })
-        .collect::<std::io::Result<_>>()?;
+        .collect();
+    // A failed simulation leaves no partial dataset behind (no labels.csv was
+    // written yet; the captures it wrote go).
+    let stats = stats.inspect_err(|_| {
+        for i in 0..config.n {
+            let _ = std::fs::remove_dir_all(out.join(capture_name(i)));
+        }
+    })?;
 
     let mut labels = String::from("capture,count,shape\n");
     let mut per_count = vec![0; config.max_count + 1];

@@ -178,31 +178,34 @@ pub fn mismatches(captures: &[usize], core: &[Vec<i32>], reference: &[Vec<i32>])
 /// The core's counts (largest logit) on `set` and their metrics against the
 /// labels (`set` loaded with counts required).
 pub fn core_metrics(model: &Model, set: &Dataset) -> Result<crate::eval::Metrics, String> {
-    Ok(core_scores(model, set, &handcount_core::decide::CostModel::default())?.0)
+    Ok(core_scores(model, set, &[])?.0)
 }
 
 /// From one run of the core over `set`: the metrics of its counts (largest
-/// logit), and what its decision helper ([`handcount_core::decide`]) does
-/// under `costs`: how often the arm would look again, and the over- and
-/// under-counts among the captures it would act on.
+/// logit), and, for each of `costs`, what its decision helper
+/// ([`handcount_core::decide`]) does: how often the arm would look again, and
+/// the over- and under-counts among the captures it would act on.
 pub fn core_scores(
     model: &Model,
     set: &Dataset,
-    costs: &handcount_core::decide::CostModel,
-) -> Result<(crate::eval::Metrics, crate::eval::DecisionMetrics), String> {
+    costs: &[handcount_core::decide::CostModel],
+) -> Result<(crate::eval::Metrics, Vec<crate::eval::DecisionMetrics>), String> {
     let idx: Vec<usize> = (0..set.len()).collect();
     let logits = core_run(model, set, &idx, Kernels::best())?;
     let truth: Vec<u32> = set.rows.iter().map(|r| r.count.unwrap_or(0)).collect();
     let pred: Vec<u32> = logits.iter().map(|l| argmax(&l.values[..l.classes])).collect();
-    let decided: Vec<(u32, bool)> = logits
+    let decisions = costs
         .iter()
-        .map(|l| {
-            let d = handcount_core::decide::decide(l, costs);
-            (d.count as u32, d.uncertain)
+        .map(|costs| {
+            let decided: Vec<(u32, bool)> = logits
+                .iter()
+                .map(|l| {
+                    let d = handcount_core::decide::decide(l, costs);
+                    (d.count as u32, d.uncertain)
+                })
+                .collect();
+            crate::eval::decision_metrics(&truth, &decided, costs.over_cost(), costs.min_confidence())
         })
         .collect();
-    Ok((
-        crate::eval::metrics(&truth, &pred, model.classes),
-        crate::eval::decision_metrics(&truth, &decided, costs.over_cost(), costs.min_confidence()),
-    ))
+    Ok((crate::eval::metrics(&truth, &pred, model.classes), decisions))
 }
