@@ -31,9 +31,15 @@ for shape in $shapes; do
   [[ -d "$fresh" ]] || $bin simulate --shape "$shape" --n 2000 --seed 12 --counts paper --out "$fresh"
   [[ -d "$balanced" ]] || $bin simulate --shape "$shape" --n 2000 --seed 15 --counts balanced --out "$balanced"
   run="$work/runs/$shape"
-  resume=(); [[ -f "$run/checkpoint.bin" && ! -f "$run/model.bpk" ]] && resume=(--resume)
-  [[ -f "$run/model.bpk" ]] || \
-    $bin train --simulate "$shape" --captures-per-epoch 20000 "${epochs[@]}" --out "$run" "${resume[@]}"
+  # One process trains at most RESTART_EVERY epochs (2), then the run goes on
+  # in a fresh one with --resume (which repeats the uninterrupted run
+  # exactly): in a long-lived process Burn's autodiff bookkeeping makes every
+  # epoch slower than the one before (docs/TRAINING.md, "A slowdown").
+  until [[ -f "$run/model.bpk" ]]; do
+    resume=(); [[ -f "$run/checkpoint.bin" ]] && resume=(--resume)
+    $bin train --simulate "$shape" --captures-per-epoch 20000 "${epochs[@]}" --out "$run" \
+      --stop-after-epochs "${RESTART_EVERY:-2}" "${resume[@]}"
+  done
   $bin eval --model "$run/model.bpk" --data "$fresh" --report "$run/eval-fresh.json" --confusion "$run/confusion-fresh.png"
   $bin eval --model "$run/model.bpk" --data "$balanced" \
     --report "$run/eval-balanced.json" --confusion "$run/confusion-balanced.png"
