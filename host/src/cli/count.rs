@@ -45,11 +45,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let path = find_view(&a.capture, v)?;
         // The capture format's policy: views of another size are resized to
         // the model's (triangle filter), never cropped; say so.
-        if let Ok((w, h)) = image::image_dimensions(&path) {
-            if (w, h) != (model.view_side as u32, model.view_side as u32) {
-                let side = model.view_side;
-                println!("note: {} is {w}x{h} px, resized to the model's {side}x{side}", path.display());
-            }
+        if let Ok((w, h)) = image::image_dimensions(&path)
+            && (w, h) != (model.view_side as u32, model.view_side as u32)
+        {
+            let side = model.view_side;
+            println!("note: {} is {w}x{h} px, resized to the model's {side}x{side}", path.display());
         }
         let rgb = decode_view(&path, model.view_side as u32)?;
         arena.put_view(&model, v, &rgb).map_err(|e| anyhow::anyhow!("{}: {e:?}", v.name()))?;

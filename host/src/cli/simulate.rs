@@ -55,10 +55,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     if a.max == 0 || a.max > 31 {
         bail!("--max {} is out of range 1..=31", a.max);
     }
-    if let CountSpec::Weights(w) = &a.counts {
-        if w.len() > a.max + 1 {
-            bail!("--counts gives {} weights but --max {} allows counts 0..={} only", w.len(), a.max, a.max);
-        }
+    if let CountSpec::Weights(w) = &a.counts
+        && w.len() > a.max + 1
+    {
+        bail!("--counts gives {} weights but --max {} allows counts 0..={} only", w.len(), a.max, a.max);
     }
     let config = SimConfig { shape: a.shape, n: a.n, seed: a.seed, size: a.size, max_count: a.max, counts: a.counts };
     match handcount::dataset::prepare_output(&a.out, a.force) {
