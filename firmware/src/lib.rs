@@ -22,7 +22,16 @@
 //! input ended early, 4 the inference failed, 5 the frames are not the
 //! model's view size, 6 a malformed stream (header, view order, CRC, bytes
 //! after the trailer), each with an `error:` line saying which.
+//!
+//! [`run`] is the whole protocol over any [`Console`]; the image's entry
+//! points (`src/main.rs`) give it standard input and output or a board's link,
+//! and the fuzz target `firmware_stream` gives it arbitrary bytes.
 #![no_std]
+
+use handcount_core::blob::Model;
+use handcount_core::decide::{CostModel, Report, decide};
+use handcount_core::forward::{Arena, Kernels, MAX_CLASSES, MAX_VIEW_SIDE};
+use handcount_core::frames::{self, FrameError};
 
 pub use handcount_core::View;
 
@@ -36,3 +45,175 @@ pub const DECISION: &str = "decision: ";
 pub const ERROR: &str = "error: ";
 /// Prefix of the stack line (bytes of stack the inference used, by painting).
 pub const STACK_PEAK: &str = "stack_peak_bytes ";
+
+/// Where the stream comes from and the lines go: standard input and output
+/// on the Linux image, the camera link on a board, memory in the tests and
+/// the fuzz target.
+pub trait Console {
+    fn write(&mut self, bytes: &[u8]);
+    /// Fill `buf` completely; false at end of input.
+    fn read_exact(&mut self, buf: &mut [u8]) -> bool;
+    /// Nothing more to read.
+    fn at_end(&mut self) -> bool;
+    /// Paint the stack below the caller before the inference; returns a mark
+    /// for [`Console::stack_used`]. The default measures nothing.
+    fn paint_stack(&mut self) -> usize {
+        0
+    }
+    /// Bytes of stack the inference used below `mark` (0 when not measured).
+    fn stack_used(&mut self, _mark: usize) -> usize {
+        0
+    }
+}
+
+/// A tiny formatter for the protocol lines (no `core::fmt` machinery needed,
+/// but it is cheap enough to use: see `Line`).
+#[doc(hidden)]
+pub struct Line<'a, C: Console>(pub &'a mut C);
+
+impl<C: Console> core::fmt::Write for Line<'_, C> {
+    fn write_str(&mut self, s: &str) -> core::fmt::Result {
+        self.0.write(s.as_bytes());
+        Ok(())
+    }
+}
+
+#[macro_export]
+#[doc(hidden)]
+macro_rules! say {
+    ($c:expr, $($arg:tt)*) => {{
+        let _ = core::fmt::Write::write_fmt(&mut $crate::Line($c), format_args!($($arg)*));
+        $c.write(b"\n");
+    }};
+}
+
+/// Log an event: through defmt with the `defmt` feature, else as text on the console.
+#[macro_export]
+#[doc(hidden)]
+macro_rules! event {
+    ($c:expr, $fmt:literal $(, $arg:expr)*) => {{
+        #[cfg(feature = "defmt")]
+        defmt::info!($fmt $(, $arg)*);
+        #[cfg(not(feature = "defmt"))]
+        $crate::say!($c, concat!("# ", $fmt) $(, $arg)*);
+    }};
+}
+
+/// Why the image stops early (exit status 2 to 6, [`Failure::status`]). The
+/// fields are read through `Debug` / `defmt::Format` when the failure is
+/// logged.
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum Failure {
+    Blob(handcount_core::blob::BlobError),
+    ShortInput,
+    Inference(handcount_core::forward::InferenceError),
+    Stream(FrameError),
+    /// Bytes after the trailer.
+    TrailingInput,
+}
+
+impl Failure {
+    /// 2: the embedded blob does not parse; 3: the input ended early; 4: the
+    /// inference failed; 5: the frames do not fit the model (view size); 6: a
+    /// malformed stream (header, view order, CRC, bytes after the end).
+    pub fn status(self) -> i32 {
+        match self {
+            Failure::Blob(_) => 2,
+            Failure::ShortInput => 3,
+            Failure::Inference(_) => 4,
+            Failure::Stream(FrameError::WrongSide { .. }) => 5,
+            Failure::Stream(_) | Failure::TrailingInput => 6,
+        }
+    }
+}
+
+/// One capture: parse the model `blob`, check the stream's header against
+/// it, stream the four views in, check the trailer and the end, infer,
+/// report. On an error nothing has been counted; [`say_failure`] writes its
+/// `error:` line.
+pub fn run<C: Console>(
+    c: &mut C,
+    blob: &[u8],
+    arena: &mut Arena,
+    frame: &mut [u8; MAX_VIEW_SIDE * MAX_VIEW_SIDE * 3],
+    kernels: Kernels,
+) -> Result<(), Failure> {
+    let model = Model::parse(blob, MAX_VIEW_SIDE, MAX_CLASSES).map_err(Failure::Blob)?;
+    crate::event!(c, "model {} px views, {} counts, {} layers", model.view_side, model.classes, model.layers);
+    let mut header = [0u8; frames::HEADER_LEN];
+    if !c.read_exact(&mut header) {
+        return Err(Failure::ShortInput);
+    }
+    let header = frames::Header::parse(&header).map_err(Failure::Stream)?;
+    header.check_side(model.view_side).map_err(Failure::Stream)?;
+    let len = header.frame_len();
+    arena.clear();
+    // The views arrive one after another as the arm turns the hand, each put
+    // into the arena as it comes; the inference runs only once the trailer
+    // has vouched for all four.
+    let mut crc = frames::FramesCrc::default();
+    for (k, v) in header.order.into_iter().enumerate() {
+        if !c.read_exact(&mut frame[..len]) {
+            return Err(Failure::ShortInput);
+        }
+        crc.update(&frame[..len]);
+        arena.put_view(&model, v, &frame[..len]).map_err(Failure::Inference)?;
+        crate::say!(c, "view {} in ({} of 4)", v.name(), k + 1);
+    }
+    let mut trailer = [0u8; frames::TRAILER_LEN];
+    if !c.read_exact(&mut trailer) {
+        return Err(Failure::ShortInput);
+    }
+    crc.check(&trailer).map_err(Failure::Stream)?;
+    if !c.at_end() {
+        return Err(Failure::TrailingInput);
+    }
+    let logits = infer_measured(c, arena, &model, kernels)?;
+    let costs = CostModel::default();
+    let d = decide(&logits, &costs);
+    crate::say!(c, "{}", Report { decision: &d, costs: &costs });
+    {
+        let _ = core::fmt::Write::write_str(&mut Line(c), LOGITS);
+        for (i, v) in logits.values[..logits.classes].iter().enumerate() {
+            say_inline(c, if i == 0 { "" } else { " " }, *v);
+        }
+        c.write(b"\n");
+    }
+    crate::event!(c, "counted {} (most probable {})", d.count as u32, d.most_probable as u32);
+    Ok(())
+}
+
+fn say_inline<C: Console>(c: &mut C, sep: &str, v: i32) {
+    let _ = core::fmt::Write::write_fmt(&mut Line(c), format_args!("{sep}{v}"));
+}
+
+/// Run the inference with the stack below painted (where the console can),
+/// and report how deep it went.
+#[inline(never)]
+fn infer_measured<C: Console>(
+    c: &mut C,
+    arena: &mut Arena,
+    model: &Model,
+    kernels: Kernels,
+) -> Result<handcount_core::forward::Logits, Failure> {
+    let mark = c.paint_stack();
+    let logits = arena.infer_with(model, kernels).map_err(Failure::Inference);
+    let used = c.stack_used(mark);
+    crate::say!(c, "{}{}", STACK_PEAK, used);
+    logits
+}
+
+/// The `error:` line for a stream the image refused (a blob or inference
+/// failure has only its exit status and the logged event).
+pub fn say_failure<C: Console>(c: &mut C, e: Failure) {
+    match e {
+        Failure::Stream(FrameError::WrongSide { frames, model }) => {
+            crate::say!(c, "{}the frames are {} px a side, the model reads {} px", ERROR, frames, model)
+        }
+        Failure::Stream(f) => crate::say!(c, "{}{}", ERROR, f.message()),
+        Failure::TrailingInput => crate::say!(c, "{}input goes on after the capture's trailer", ERROR),
+        Failure::ShortInput => crate::say!(c, "{}the input ended before the capture did", ERROR),
+        Failure::Blob(_) | Failure::Inference(_) => {}
+    }
+}

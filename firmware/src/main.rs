@@ -6,153 +6,11 @@
 #![no_std]
 #![no_main]
 
-use handcount_core::blob::Model;
-use handcount_core::decide::{CostModel, Report, decide};
-use handcount_core::forward::{Arena, Kernels, MAX_CLASSES, MAX_VIEW_SIDE};
-use handcount_core::frames::{self, FrameError};
-use handcount_firmware::ERROR;
+use handcount_core::forward::{Arena, Kernels, MAX_VIEW_SIDE};
+use handcount_firmware::{Console, event, run, say_failure};
 
 /// The model blob, embedded at build time (build.rs picks the file).
 static MODEL: &[u8] = include_bytes!(env!("HANDCOUNT_FIRMWARE_MODEL_PATH"));
-
-/// Where the console goes: standard output on Linux.
-trait Console {
-    fn write(&mut self, bytes: &[u8]);
-    /// Fill `buf` completely; false at end of input.
-    fn read_exact(&mut self, buf: &mut [u8]) -> bool;
-    /// Nothing more to read.
-    fn at_end(&mut self) -> bool;
-}
-
-/// A tiny formatter for the protocol lines (no `core::fmt` machinery needed,
-/// but it is cheap enough to use: see `Line`).
-struct Line<'a, C: Console>(&'a mut C);
-
-impl<C: Console> core::fmt::Write for Line<'_, C> {
-    fn write_str(&mut self, s: &str) -> core::fmt::Result {
-        self.0.write(s.as_bytes());
-        Ok(())
-    }
-}
-
-macro_rules! say {
-    ($c:expr, $($arg:tt)*) => {{
-        let _ = core::fmt::Write::write_fmt(&mut Line($c), format_args!($($arg)*));
-        $c.write(b"\n");
-    }};
-}
-
-/// Log an event: through defmt with the `defmt` feature, else as text on the console.
-macro_rules! event {
-    ($c:expr, $fmt:literal $(, $arg:expr)*) => {{
-        #[cfg(feature = "defmt")]
-        defmt::info!($fmt $(, $arg)*);
-        #[cfg(not(feature = "defmt"))]
-        say!($c, concat!("# ", $fmt) $(, $arg)*);
-    }};
-}
-
-/// Why the image stops early (exit status 2 to 6, [`Failure::status`]). The
-/// fields are read through `Debug` / `defmt::Format` when the failure is
-/// logged.
-#[allow(dead_code)]
-#[derive(Clone, Copy, Debug)]
-#[cfg_attr(feature = "defmt", derive(defmt::Format))]
-enum Failure {
-    Blob(handcount_core::blob::BlobError),
-    ShortInput,
-    Inference(handcount_core::forward::InferenceError),
-    Stream(FrameError),
-    /// Bytes after the trailer.
-    TrailingInput,
-}
-
-impl Failure {
-    /// 2: the embedded blob does not parse; 3: the input ended early; 4: the
-    /// inference failed; 5: the frames do not fit the model (view size); 6: a
-    /// malformed stream (header, view order, CRC, bytes after the end).
-    fn status(self) -> i32 {
-        match self {
-            Failure::Blob(_) => 2,
-            Failure::ShortInput => 3,
-            Failure::Inference(_) => 4,
-            Failure::Stream(FrameError::WrongSide { .. }) => 5,
-            Failure::Stream(_) | Failure::TrailingInput => 6,
-        }
-    }
-}
-
-/// One capture: parse the model, check the stream's header against it,
-/// stream the four views in, check the trailer and the end, infer, report.
-fn run<C: Console>(
-    c: &mut C,
-    arena: &mut Arena,
-    frame: &mut [u8; MAX_VIEW_SIDE * MAX_VIEW_SIDE * 3],
-    kernels: Kernels,
-) -> Result<(), Failure> {
-    let model = Model::parse(MODEL, MAX_VIEW_SIDE, MAX_CLASSES).map_err(Failure::Blob)?;
-    event!(c, "model {} px views, {} counts, {} layers", model.view_side, model.classes, model.layers);
-    let mut header = [0u8; frames::HEADER_LEN];
-    if !c.read_exact(&mut header) {
-        return Err(Failure::ShortInput);
-    }
-    let header = frames::Header::parse(&header).map_err(Failure::Stream)?;
-    header.check_side(model.view_side).map_err(Failure::Stream)?;
-    let len = header.frame_len();
-    arena.clear();
-    // The views arrive one after another as the arm turns the hand, each put
-    // into the arena as it comes; the inference runs only once the trailer
-    // has vouched for all four.
-    let mut crc = frames::FramesCrc::default();
-    for (k, v) in header.order.into_iter().enumerate() {
-        if !c.read_exact(&mut frame[..len]) {
-            return Err(Failure::ShortInput);
-        }
-        crc.update(&frame[..len]);
-        arena.put_view(&model, v, &frame[..len]).map_err(Failure::Inference)?;
-        say!(c, "view {} in ({} of 4)", v.name(), k + 1);
-    }
-    let mut trailer = [0u8; frames::TRAILER_LEN];
-    if !c.read_exact(&mut trailer) {
-        return Err(Failure::ShortInput);
-    }
-    crc.check(&trailer).map_err(Failure::Stream)?;
-    if !c.at_end() {
-        return Err(Failure::TrailingInput);
-    }
-    let logits = infer_measured(c, arena, &model, kernels)?;
-    let costs = CostModel::default();
-    let d = decide(&logits, &costs);
-    say!(c, "{}", Report { decision: &d, costs: &costs });
-    {
-        let _ = core::fmt::Write::write_str(&mut Line(c), handcount_firmware::LOGITS);
-        for (i, v) in logits.values[..logits.classes].iter().enumerate() {
-            say_inline(c, if i == 0 { "" } else { " " }, *v);
-        }
-        c.write(b"\n");
-    }
-    event!(c, "counted {} (most probable {})", d.count as u32, d.most_probable as u32);
-    Ok(())
-}
-
-fn say_inline<C: Console>(c: &mut C, sep: &str, v: i32) {
-    let _ = core::fmt::Write::write_fmt(&mut Line(c), format_args!("{sep}{v}"));
-}
-
-/// Run the inference with the stack below painted, and report how deep it went.
-#[inline(never)]
-fn infer_measured<C: Console>(
-    c: &mut C,
-    arena: &mut Arena,
-    model: &Model,
-    kernels: Kernels,
-) -> Result<handcount_core::forward::Logits, Failure> {
-    let painted = stack::paint();
-    let logits = arena.infer_with(model, kernels).map_err(Failure::Inference);
-    let used = stack::used(painted);
-    say!(c, "{}{}", handcount_firmware::STACK_PEAK, used);
-    logits
-}
 
 #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
 mod sys {
@@ -190,6 +48,12 @@ mod sys {
     pub struct Stdio;
 
     impl super::Console for Stdio {
+        fn paint_stack(&mut self) -> usize {
+            super::stack::paint()
+        }
+        fn stack_used(&mut self, mark: usize) -> usize {
+            super::stack::used(mark)
+        }
         fn write(&mut self, mut bytes: &[u8]) {
             while !bytes.is_empty() {
                 let n = write(1, bytes);
@@ -331,19 +195,11 @@ extern "C" fn main_linux(sp: *const usize) -> ! {
     let (arena, frame) = unsafe { (&mut *core::ptr::addr_of_mut!(ARENA), &mut *core::ptr::addr_of_mut!(FRAME)) };
     let mut out = sys::Stdio;
     event!(&mut out, "kernels {:?}", kernels);
-    match run(&mut out, arena, frame, kernels) {
+    match run(&mut out, MODEL, arena, frame, kernels) {
         Ok(()) => sys::exit(0),
         Err(e) => {
             event!(&mut out, "failed: {:?}", e);
-            match e {
-                Failure::Stream(FrameError::WrongSide { frames, model }) => {
-                    say!(&mut out, "{}the frames are {} px a side, the model reads {} px", ERROR, frames, model)
-                }
-                Failure::Stream(f) => say!(&mut out, "{}{}", ERROR, f.message()),
-                Failure::TrailingInput => say!(&mut out, "{}input goes on after the capture's trailer", ERROR),
-                Failure::ShortInput => say!(&mut out, "{}the input ended before the capture did", ERROR),
-                Failure::Blob(_) | Failure::Inference(_) => {}
-            }
+            say_failure(&mut out, e);
             sys::exit(e.status())
         }
     }
@@ -432,7 +288,7 @@ mod board {
         // SAFETY: `main` runs once and is the only user of these statics.
         let (arena, frame) = unsafe { (&mut *core::ptr::addr_of_mut!(ARENA), &mut *core::ptr::addr_of_mut!(FRAME)) };
         loop {
-            if let Err(e) = run(&mut Link, arena, frame, Kernels::Portable) {
+            if let Err(e) = run(&mut Link, super::MODEL, arena, frame, Kernels::Portable) {
                 defmt::error!("capture failed: {}", e);
             }
         }

@@ -3,6 +3,8 @@
 
 use std::path::Path;
 
+pub mod fuzz;
+
 /// Every file under `dir`, as (path relative to `dir`, bytes), sorted by path.
 pub fn tree_bytes(dir: &Path) -> Vec<(String, Vec<u8>)> {
     fn walk(root: &Path, dir: &Path, out: &mut Vec<(String, Vec<u8>)>) {

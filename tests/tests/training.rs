@@ -104,6 +104,59 @@ fn resuming_an_interrupted_run_ends_where_the_whole_run_ends() {
 }
 
 #[test]
+fn a_run_killed_after_any_epoch_and_resumed_is_the_uninterrupted_run_bit_for_bit() {
+    let _turn = one_at_a_time();
+    let data = tempfile::tempdir().unwrap();
+    let set = tiny_set(data.path());
+    // Two epochs of each stage but the last: the stops below fall inside
+    // stage 1, at 1 -> 2, inside stage 2 and at 2 -> 3.
+    let cfg = TrainConfig { contrastive_epochs: 2, classifier_epochs: 2, finetune_epochs: 1, replicas: 2, ..config() };
+    let whole = tempfile::tempdir().unwrap();
+    let a = train(Some(&set), &cfg, whole.path(), false, &ProgressBar::hidden()).unwrap();
+    assert_eq!(a.history.iter().map(|e| e.stage).collect::<Vec<_>>(), vec![1, 1, 2, 2, 3]);
+    // Every parameter and batch-norm statistic, in the model's visiting order
+    // (the file's bytes differ: Burn stores each parameter's random id).
+    struct Collect(Vec<Vec<f32>>);
+    impl burn::module::ModuleVisitor for Collect {
+        fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<burn::Tensor<D>>) {
+            self.0.push(param.val().into_data().iter::<f32>().collect());
+        }
+    }
+    let weights = |dir: &std::path::Path| {
+        use burn::module::Module;
+        let model = load_model(&dir.join("model.bpk"), 4, &Backend::Flex.device()).unwrap();
+        let mut all = Collect(Vec::new());
+        model.visit(&mut all);
+        all.0
+    };
+    let expected = weights(whole.path());
+    for stop in 1..a.history.len() {
+        let part = tempfile::tempdir().unwrap();
+        let stopped = train_for(Some(&set), &cfg, part.path(), false, &ProgressBar::hidden(), Some(stop)).unwrap();
+        assert!(!stopped.finished && stopped.history.len() == stop);
+        let b = train(Some(&set), &cfg, part.path(), true, &ProgressBar::hidden()).unwrap();
+        let figures = |r: &handcount::train::TrainReport| {
+            r.history.iter().map(|e| (e.stage, e.epoch, e.loss, e.test_accuracy, e.probe_accuracy)).collect::<Vec<_>>()
+        };
+        assert_eq!(figures(&a), figures(&b), "stopped after epoch {stop}");
+        assert!(expected == weights(part.path()), "stopped after epoch {stop}: the weights differ");
+    }
+
+    // A checkpoint is tied to the captures it trained on: resuming on other
+    // captures with the same options is refused, naming both.
+    let part = tempfile::tempdir().unwrap();
+    train_for(Some(&set), &cfg, part.path(), false, &ProgressBar::hidden(), Some(1)).unwrap();
+    let mut other = set.clone();
+    other.pixels[0][0][0] ^= 1;
+    let err = train(Some(&other), &cfg, part.path(), true, &ProgressBar::hidden()).unwrap_err().to_string();
+    assert!(err.contains("other captures") && err.contains("crc32"), "{err}");
+    // --resume without a checkpoint names the file it looked for.
+    let empty = tempfile::tempdir().unwrap();
+    let err = format!("{:#}", train(Some(&set), &cfg, empty.path(), true, &ProgressBar::hidden()).unwrap_err());
+    assert!(err.contains("checkpoint.bin"), "{err}");
+}
+
+#[test]
 fn the_model_fits_the_edge_budget() {
     use burn::module::Module;
     use handcount::train::model::{self, CountModel};

@@ -63,8 +63,15 @@ pub fn read_labels(dir: &Path) -> Result<Vec<LabelRow>, DatasetError> {
 /// unlabelled captures (the capture format allows it).
 fn read_labels_with(dir: &Path, need_counts: bool) -> Result<Vec<LabelRow>, DatasetError> {
     let path = dir.join(LABELS);
-    let file = std::fs::File::open(&path).map_err(|source| DatasetError::Io { path: path.clone(), source })?;
-    let mut reader = csv::ReaderBuilder::new().trim(csv::Trim::All).flexible(false).from_reader(file);
+    let text = std::fs::read(&path).map_err(|source| DatasetError::Io { path: path.clone(), source })?;
+    parse_labels(&text, &path, need_counts)
+}
+
+/// Check the text of a `labels.csv` (`path` names it in errors). Without
+/// `need_counts`, a file with no `count` column is accepted.
+pub fn parse_labels(text: &[u8], path: &Path, need_counts: bool) -> Result<Vec<LabelRow>, DatasetError> {
+    let path = path.to_owned();
+    let mut reader = csv::ReaderBuilder::new().trim(csv::Trim::All).flexible(false).from_reader(text);
     let csv_err = |e: csv::Error, path: &Path| DatasetError::Csv {
         path: path.to_owned(),
         line: e.position().map(|p| p.line()).unwrap_or(1),
@@ -160,6 +167,22 @@ impl Dataset {
         self.rows.is_empty()
     }
 
+    /// What the dataset holds, as a short text: the number of captures and a
+    /// CRC-32 over their names, counts and decoded pixels. A training run's
+    /// checkpoint records it, so `--resume` on other captures is refused.
+    pub fn fingerprint(&self) -> String {
+        let mut h = crc32fast::Hasher::new();
+        for (row, views) in self.rows.iter().zip(&self.pixels) {
+            h.update(row.capture.as_bytes());
+            h.update(&[0]);
+            h.update(&row.count.map_or(u32::MAX, |c| c).to_le_bytes());
+            for v in views {
+                h.update(v);
+            }
+        }
+        format!("{} captures at {} px, crc32 {:08x}", self.len(), self.size, h.finalize())
+    }
+
     /// The object shape the captures name in their `shape` column (the first
     /// row that names a known one), if any.
     pub fn shape(&self) -> Option<crate::sim::ObjectShape> {
@@ -194,12 +217,18 @@ pub fn find_view(dir: &Path, view: View) -> Result<PathBuf, DatasetError> {
 
 /// Decode one image file to RGB8 at `size` x `size`.
 pub fn decode_view(path: &Path, size: u32) -> Result<Vec<u8>, DatasetError> {
+    let bytes = std::fs::read(path).map_err(|source| DatasetError::Io { path: path.to_owned(), source })?;
+    decode_view_bytes(&bytes, path, size)
+}
+
+/// Decode an image file's bytes (`path` names it in errors) to RGB8 at
+/// `size` x `size`.
+pub fn decode_view_bytes(bytes: &[u8], path: &Path, size: u32) -> Result<Vec<u8>, DatasetError> {
     if !super::VIEW_SIDES.contains(&size) {
         return Err(DatasetError::BadViewSide { size });
     }
     let bad = |message: String| DatasetError::BadImage { path: path.to_owned(), message };
-    let bytes = std::fs::read(path).map_err(|source| DatasetError::Io { path: path.to_owned(), source })?;
-    let img = image::load_from_memory(&bytes).map_err(|e| bad(e.to_string()))?.to_rgb8();
+    let img = image::load_from_memory(bytes).map_err(|e| bad(e.to_string()))?.to_rgb8();
     let img = if img.width() == size && img.height() == size {
         img
     } else {

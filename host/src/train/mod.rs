@@ -253,6 +253,10 @@ struct CheckpointHeader {
     stage: u8,
     epochs_done: usize,
     history: Vec<EpochLog>,
+    /// [`Dataset::fingerprint`] of a folder run's captures (a simulated run's
+    /// are fixed by its options); absent in checkpoints made before it existed.
+    #[serde(default)]
+    data: Option<String>,
 }
 
 const CHECKPOINT: &str = "checkpoint.bin";
@@ -601,6 +605,7 @@ pub fn train_for(
         (None, None) => 0,
     };
 
+    let data_identity = folder.as_ref().map(|(set, _, _)| set.fingerprint());
     let mut model = CountModel::new(classes, &device);
     let mut history = Vec::new();
     let mut done = (1u8, 0usize);
@@ -608,6 +613,13 @@ pub fn train_for(
     if resume {
         let (head, weights, optim) = load_checkpoint(out)?;
         anyhow::ensure!(head.config == *config, "{}: the checkpoint was made with other options", out.display());
+        if let (Some(was), Some(now)) = (&head.data, &data_identity) {
+            anyhow::ensure!(
+                was == now,
+                "{}: the checkpoint was trained on other captures ({was}); --data now holds {now}",
+                out.display()
+            );
+        }
         let record = burn::store::ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(weights))
             .map_err(|e| anyhow::anyhow!("{e:?}"))?;
         model = model.try_load_record(record).map_err(|e| anyhow::anyhow!("{e:?}"))?;
@@ -761,8 +773,13 @@ pub fn train_for(
                 bar.println(line);
             }
             let optim_state = optim.into_bytes().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-            let header =
-                CheckpointHeader { config: config.clone(), stage, epochs_done: epoch + 1, history: history.clone() };
+            let header = CheckpointHeader {
+                config: config.clone(),
+                stage,
+                epochs_done: epoch + 1,
+                history: history.clone(),
+                data: data_identity.clone(),
+            };
             save_checkpoint(out, &header, &model, &optim_state)?;
         }
         done = (stage + 1, 0);

@@ -1,0 +1,3 @@
+//! See handcount_tests::fuzz::blob_forward for the input layout and what is checked.
+#![no_main]
+libfuzzer_sys::fuzz_target!(|data: &[u8]| handcount_tests::fuzz::blob_forward(data));
