@@ -219,6 +219,14 @@ fn unsafe_or_out_of_range_options_are_refused_with_the_option_named() {
     let o = handcount(&["simulate", "--max", "2", "--counts", "1,1,1,1", "--out", run]);
     assert!(!o.status.success() && text(&o).contains("--counts gives 4 weights"), "{}", text(&o));
     assert!(!Path::new(run).exists(), "nothing written");
+    // More objects than the simulated hand holds: refused before anything is written.
+    for (shape, max) in [("cube", "8"), ("cylinder", "13"), ("sphere", "16")] {
+        let o = handcount(&["simulate", "--shape", shape, "--max", max, "--counts", "balanced", "--out", run]);
+        assert!(!o.status.success() && text(&o).contains(&format!("--max {max} is out of range")), "{}", text(&o));
+        assert!(!Path::new(run).exists(), "nothing written");
+    }
+    let o = handcount(&["train", "--simulate", "cube", "--captures-per-epoch", "64", "--max", "9", "--out", run]);
+    assert!(!o.status.success() && text(&o).contains("at most 7 cubes"), "{}", text(&o));
 
     // A dataset of no captures is not a pass.
     let empty = t.path().join("empty");

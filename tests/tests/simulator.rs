@@ -127,3 +127,23 @@ fn paper_counts_follow_the_papers_imbalance() {
         assert!(c == 1 || c == 3, "count {c}");
     }
 }
+
+#[test]
+fn each_shape_settles_its_largest_count_and_larger_ones_are_refused_up_front() {
+    use handcount::sim::simulate_with_count;
+    for shape in ObjectShape::ALL {
+        let most = shape.max_count();
+        let config =
+            SimConfig { shape, size: 16, max_count: most, counts: CountSpec::Balanced, ..SimConfig::default() };
+        config.check().expect("the largest count is allowed");
+        for index in 0..20 {
+            let mut rng = capture_rng(77, index);
+            let c = simulate_with_count(&config, index, most, &mut rng)
+                .unwrap_or_else(|e| panic!("{shape:?} x{most}, capture {index}: {e}"));
+            assert_eq!(c.count, most);
+        }
+        let more = SimConfig { max_count: most + 1, ..config };
+        let err = more.check().unwrap_err().to_string();
+        assert!(err.contains(&format!("1..={most}")), "{err}");
+    }
+}

@@ -48,19 +48,8 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    let sides = handcount::dataset::VIEW_SIDES;
-    if !sides.contains(&a.size) {
-        bail!("--size {} is out of range {sides:?}", a.size);
-    }
-    if a.max == 0 || a.max > 31 {
-        bail!("--max {} is out of range 1..=31", a.max);
-    }
-    if let CountSpec::Weights(w) = &a.counts
-        && w.len() > a.max + 1
-    {
-        bail!("--counts gives {} weights but --max {} allows counts 0..={} only", w.len(), a.max, a.max);
-    }
     let config = SimConfig { shape: a.shape, n: a.n, seed: a.seed, size: a.size, max_count: a.max, counts: a.counts };
+    config.check()?;
     match handcount::dataset::prepare_output(&a.out, a.force) {
         Err(e @ OutputError::Simulated(_)) => bail!("{e}; pass --force to replace it"),
         r => r?,

@@ -129,6 +129,33 @@ pub struct SimConfig {
     pub counts: CountSpec,
 }
 
+impl SimConfig {
+    /// Options the simulator can honour: a view side in
+    /// [`crate::dataset::VIEW_SIDES`], `max_count` within what the hand holds
+    /// ([`ObjectShape::max_count`]), no more count weights than counts.
+    pub fn check(&self) -> anyhow::Result<()> {
+        let sides = crate::dataset::VIEW_SIDES;
+        anyhow::ensure!(sides.contains(&self.size), "--size {} is out of range {sides:?}", self.size);
+        let most = self.shape.max_count();
+        anyhow::ensure!(
+            (1..=most).contains(&self.max_count),
+            "--max {} is out of range 1..={most}: the simulated hand holds at most {most} {}s",
+            self.max_count,
+            self.shape.name()
+        );
+        if let CountSpec::Weights(w) = &self.counts {
+            anyhow::ensure!(
+                w.len() <= self.max_count + 1,
+                "--counts gives {} weights but --max {} allows counts 0..={} only",
+                w.len(),
+                self.max_count,
+                self.max_count
+            );
+        }
+        Ok(())
+    }
+}
+
 impl Default for SimConfig {
     fn default() -> Self {
         SimConfig { shape: ObjectShape::Sphere, n: 100, seed: 0, size: 64, max_count: 5, counts: CountSpec::Paper }

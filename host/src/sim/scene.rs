@@ -101,6 +101,19 @@ impl ObjectShape {
         }
     }
 
+    /// The most objects the simulated hand holds: 15 spheres, 12 cylinders,
+    /// 7 cubes. Settling one more fails for some captures (measured over 100
+    /// captures at each count; the simulator test settles 20 at each
+    /// maximum), so `simulate` and `train --simulate` refuse a larger `--max`
+    /// before writing anything.
+    pub const fn max_count(self) -> usize {
+        match self {
+            ObjectShape::Sphere => 15,
+            ObjectShape::Cylinder => 12,
+            ObjectShape::Cube => 7,
+        }
+    }
+
     /// Radius of the smallest ball around the object's centre that holds it.
     pub fn bounding_radius(self) -> f32 {
         match self {
