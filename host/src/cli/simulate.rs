@@ -27,7 +27,8 @@ pub struct Args {
     /// Side of each square view in pixels.
     #[arg(long, default_value_t = 64)]
     size: u32,
-    /// Largest count drawn.
+    /// Largest count drawn: at most 15 spheres, 12 cylinders or 7 cubes (what
+    /// the simulated hand holds; `ObjectShape::max_count`).
     #[arg(long, default_value_t = 5)]
     max: usize,
     /// Count distribution: `paper` (the source paper's imbalance for the
