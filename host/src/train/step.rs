@@ -3,8 +3,8 @@
 //!
 //! Burn's flex backend runs this network's backward pass on one thread, so a
 //! second core only helps when a second shard works beside the first. Each
-//! shard runs on its own copy of the model ([`Module::fork`]: the same
-//! parameters as new autodiff leaves, so the two graphs stay apart and their
+//! shard runs on its own copy of the model (the same parameters as new
+//! autodiff leaves, [`NewLeaves`], so the two graphs stay apart and their
 //! backward passes do not wait for one graph lock) and batch norm normalises
 //! each shard with its own statistics (ghost batch norm; the running
 //! statistics are Burn's per-thread [`burn::module::RunningState`], averaged on
@@ -21,7 +21,7 @@
 
 use super::loss;
 use super::model::CountModel;
-use burn::module::Module;
+use burn::module::{Module, ModuleMapper, Param};
 use burn::nn::loss::CrossEntropyLoss;
 use burn::optim::{GradientsAccumulator, GradientsParams};
 use burn::prelude::*;
@@ -33,10 +33,24 @@ pub fn shard_ranges(n: usize, parts: usize) -> Vec<std::ops::Range<usize>> {
     (0..parts).map(|k| (k * n / parts)..((k + 1) * n / parts)).filter(|r| !r.is_empty()).collect()
 }
 
-/// The model for each shard: the model itself first, then forks of it.
+/// Every parameter as a new autodiff leaf of the same value and id
+/// (`detach` keeps `require_grad`). Not `Module::fork`: Burn 0.22.1's fork
+/// moves each parameter with a tracked `to_device`, and those nodes stayed
+/// in Burn's graph map for the rest of the process, so every later
+/// `backward()` swept a longer map (a trivial backward took 6.5 us before
+/// and 150 us after 200 two-replica steps; `examples/graph_growth.rs`).
+struct NewLeaves;
+
+impl ModuleMapper for NewLeaves {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        param.map(|t| t.detach())
+    }
+}
+
+/// The model for each shard: the model itself first, then copies of it
+/// whose parameters are new leaves ([`NewLeaves`]).
 fn replicas(model: &CountModel, n: usize) -> Vec<CountModel> {
-    let device = model.devices().into_iter().next().unwrap_or_default();
-    (0..n).map(|k| if k == 0 { model.clone() } else { model.clone().fork(&device) }).collect()
+    (0..n).map(|k| if k == 0 { model.clone() } else { model.clone().map(&mut NewLeaves) }).collect()
 }
 
 /// The step split at `z'`: each shard's forward pass to its rows of `z'` (in
