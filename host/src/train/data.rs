@@ -194,6 +194,12 @@ pub fn batch<R: Rng>(
     rng: &mut R,
     device: &Device,
 ) -> Tensor<4> {
+    Tensor::from_data(batch_data(set, views, samples, aug, rng), device)
+}
+
+/// [`batch`]'s values, before they become a tensor: what the training loop's
+/// batch-assembly thread makes while the model trains on the batch before.
+pub fn batch_data<R: Rng>(set: &Dataset, views: Views, samples: &[usize], aug: Augment, rng: &mut R) -> TensorData {
     let side = views.input_side(set.size as usize);
     let per = 3 * side * side;
     let mut data = vec![0.0f32; samples.len() * per];
@@ -207,7 +213,7 @@ pub fn batch<R: Rng>(
             }
         }
     }
-    Tensor::from_data(TensorData::new(data, [samples.len(), 3, side, side]), device)
+    TensorData::new(data, [samples.len(), 3, side, side])
 }
 
 #[cfg(test)]

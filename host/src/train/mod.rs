@@ -708,46 +708,69 @@ pub fn train_for(
             device.seed(rng.random());
             let order = data::balanced_epoch(&pool, &sample_labels, &mut rng);
             let (mut loss_sum, mut steps, mut correct, mut seen) = (0.0f64, 0usize, 0usize, 0usize);
-            for (k, chunk) in data::batches(&order, config.batch, if stage == 1 { views } else { 1 }).enumerate() {
-                let chunk = &chunk[..];
-                let x = data::batch(set, config.views, chunk, aug, &mut rng, &device);
-                let y: Vec<u32> = chunk.iter().map(|&i| sample_labels[i]).collect();
-                let (value, grads) = if stage == 1 {
-                    step::supcon(&model, x, &y, config.fourier_weight, config.temperature, config.replicas)
-                } else {
-                    let w = config.fourier_weight;
-                    let (value, right, grads) = match &frozen {
-                        Some(embedder) if stage == 2 => {
-                            step::classifier(&model, embedder, x, &y, &ce, w, config.replicas)
+            let chunks: Vec<Vec<usize>> =
+                data::batches(&order, config.batch, if stage == 1 { views } else { 1 }).collect();
+            // Batches are assembled and augmented on a thread of their own, in
+            // order and from the epoch's generator as before (so the run is
+            // the same), while the model trains on the batch before.
+            model = std::thread::scope(|scope| -> anyhow::Result<CountModel> {
+                let mut model = model;
+                let (tx, rx) = std::sync::mpsc::sync_channel(2);
+                let chunks_ref = &chunks;
+                let mut batch_rng = rng;
+                scope.spawn(move || {
+                    for chunk in chunks_ref {
+                        if tx.send(data::batch_data(set, config.views, chunk, aug, &mut batch_rng)).is_err() {
+                            break;
                         }
-                        _ => step::cross_entropy(&model, x, &y, &ce, w, config.replicas),
+                    }
+                });
+                for (k, (chunk, x)) in chunks.iter().zip(rx).enumerate() {
+                    let chunk = &chunk[..];
+                    let x = Tensor::from_data(x, &device);
+                    let y: Vec<u32> = chunk.iter().map(|&i| sample_labels[i]).collect();
+                    let (value, grads) = if stage == 1 {
+                        step::supcon(&model, x, &y, config.fourier_weight, config.temperature, config.replicas)
+                    } else {
+                        let w = config.fourier_weight;
+                        let (value, right, grads) = match &frozen {
+                            Some(embedder) if stage == 2 => {
+                                step::classifier(&model, embedder, x, &y, &ce, w, config.replicas)
+                            }
+                            _ => step::cross_entropy(&model, x, &y, &ce, w, config.replicas),
+                        };
+                        correct += right;
+                        seen += y.len();
+                        (value, grads)
                     };
-                    correct += right;
-                    seen += y.len();
-                    (value, grads)
-                };
-                // A diverged run stops here, before the step, so the last
-                // checkpoint (the previous epoch's) stays the last good one.
-                anyhow::ensure!(
-                    value.is_finite(),
-                    "stage {stage} epoch {} step {}: the loss is {value}: training diverged (try a smaller --lr or a \
-                     larger --temperature); the last good checkpoint, if any, is kept in {}",
-                    epoch + 1,
-                    k + 1,
-                    out.display()
-                );
-                let lr =
-                    config.schedule.lr(base_lr, epoch * steps_per_epoch(stage) + k, total_steps, config.warmup_steps);
-                model = optim.step(lr, model, grads);
-                loss_sum += value;
-                steps += 1;
-                bar.set_message(format!(
-                    "stage {stage} epoch {}/{epochs} loss {:.3}",
-                    epoch + 1,
-                    loss_sum / steps as f64
-                ));
-                bar.inc(1);
-            }
+                    // A diverged run stops here, before the step, so the last
+                    // checkpoint (the previous epoch's) stays the last good one.
+                    anyhow::ensure!(
+                        value.is_finite(),
+                        "stage {stage} epoch {} step {}: the loss is {value}: training diverged (try a smaller --lr \
+                         or a larger --temperature); the last good checkpoint, if any, is kept in {}",
+                        epoch + 1,
+                        k + 1,
+                        out.display()
+                    );
+                    let lr = config.schedule.lr(
+                        base_lr,
+                        epoch * steps_per_epoch(stage) + k,
+                        total_steps,
+                        config.warmup_steps,
+                    );
+                    model = optim.step(lr, model, grads);
+                    loss_sum += value;
+                    steps += 1;
+                    bar.set_message(format!(
+                        "stage {stage} epoch {}/{epochs} loss {:.3}",
+                        epoch + 1,
+                        loss_sum / steps as f64
+                    ));
+                    bar.inc(1);
+                }
+                Ok(model)
+            })?;
             if stage == 3 || (stage == 2 && config.objective == Objective::CrossEntropy) {
                 recalibrate_batch_norm(&model, set, &pool, config, &device);
             }
