@@ -76,8 +76,7 @@ impl Default for CostModel {
 }
 
 /// The count to act on.
-#[derive(Clone, Copy, Debug, PartialEq)]
-#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+#[derive(Clone, Debug, PartialEq)]
 pub struct Decision {
     /// The most probable count.
     pub most_probable: usize,
@@ -87,8 +86,26 @@ pub struct Decision {
     pub confidence: f32,
     /// `confidence` is below the threshold: look again before acting.
     pub uncertain: bool,
-    pub probabilities: [f32; MAX_CLASSES],
-    pub classes: usize,
+    /// Probability of each count, 0..classes.
+    pub probabilities: Probabilities,
+}
+
+/// One probability per count (as many as the logits).
+pub type Probabilities = heapless::Vec<f32, MAX_CLASSES>;
+
+#[cfg(feature = "defmt")]
+impl defmt::Format for Decision {
+    fn format(&self, f: defmt::Formatter) {
+        defmt::write!(
+            f,
+            "Decision {{ count: {}, most_probable: {}, confidence: {}, uncertain: {}, probabilities: {=[?]} }}",
+            self.count,
+            self.most_probable,
+            self.confidence,
+            self.uncertain,
+            self.probabilities.as_slice()
+        )
+    }
 }
 
 /// What the firmware image and `handcount count` both print for a decision,
@@ -136,17 +153,14 @@ impl core::fmt::Display for Report<'_> {
 }
 
 /// Softmax of `scale * (l - max l)` with `libm::expf`, summed upwards.
-pub fn probabilities(logits: &Logits) -> [f32; MAX_CLASSES] {
-    let n = logits.classes.min(MAX_CLASSES);
-    let mut p = [0.0f32; MAX_CLASSES];
-    let max = logits.values[..n].iter().copied().max().unwrap_or(0);
-    let mut sum = 0.0f32;
-    for (p, &l) in p[..n].iter_mut().zip(&logits.values[..n]) {
-        *p = libm::expf(logits.scale * (l as i64 - max as i64) as f32);
-        sum += *p;
-    }
+pub fn probabilities(logits: &Logits) -> Probabilities {
+    let max = logits.values.iter().copied().max().unwrap_or(0);
+    // The same capacity as the logits: every push fits.
+    let mut p: Probabilities =
+        logits.values.iter().map(|&l| libm::expf(logits.scale * (l as i64 - max as i64) as f32)).collect();
+    let sum: f32 = p.iter().sum();
     if sum > 0.0 {
-        for v in &mut p[..n] {
+        for v in &mut p {
             *v /= sum;
         }
     }
@@ -155,8 +169,12 @@ pub fn probabilities(logits: &Logits) -> [f32; MAX_CLASSES] {
 
 /// Decide from `logits` under `costs`.
 pub fn decide(logits: &Logits, costs: &CostModel) -> Decision {
-    let n = logits.classes.clamp(1, MAX_CLASSES);
     let p = probabilities(logits);
+    let n = p.len();
+    // No logits (no model gives none): nothing to act on.
+    if n == 0 {
+        return Decision { most_probable: 0, count: 0, confidence: 0.0, uncertain: true, probabilities: p };
+    }
     let mut most_probable = 0;
     for c in 1..n {
         if p[c] > p[most_probable] {
@@ -178,7 +196,6 @@ pub fn decide(logits: &Logits, costs: &CostModel) -> Decision {
         confidence: p[count],
         uncertain: p[count] < costs.min_confidence,
         probabilities: p,
-        classes: n,
     }
 }
 
@@ -187,9 +204,7 @@ mod tests {
     use super::*;
 
     fn logits(v: &[i32], scale: f32) -> Logits {
-        let mut values = [0; MAX_CLASSES];
-        values[..v.len()].copy_from_slice(v);
-        Logits { values, classes: v.len(), scale }
+        Logits { values: heapless::Vec::from_slice(v).unwrap(), scale }
     }
 
     #[test]

@@ -9,6 +9,13 @@
 //! layers work on small vectors on the stack. After the layer flagged as the
 //! projection comes the f32 Fourier stage ([`crate::fourier`]); the last layer
 //! gives i32 logits.
+//!
+//! Bounded collections: the logits are a `heapless::Vec` of at most
+//! [`MAX_CLASSES`] (a longer last layer is an error, not a cut). The
+//! per-channel scratch (biases, requantization, the pooled vector) stays
+//! plain arrays of [`MAX_CHANNELS`]: the kernels write them through `&mut`
+//! slices of the layer's channel count, which a `heapless::Vec` would first
+//! have to be filled to, with nothing gained.
 
 use crate::View;
 use crate::blob::{LayerKind, Model};
@@ -58,14 +65,28 @@ pub enum InferenceError {
     Kernel(u8, KernelError),
 }
 
-/// The result of one inference.
-#[derive(Clone, Copy, Debug, PartialEq)]
-#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+/// The result of one inference: one i32 logit per count the model knows, at
+/// `scale` (what the bit-exactness checks compare). At most [`MAX_CLASSES`]:
+/// a model with more is refused ([`InferenceError::Unsupported`]), never cut.
+#[derive(Clone, Debug, PartialEq)]
 pub struct Logits {
-    /// i32 logits at `scale` (what the bit-exactness checks compare).
-    pub values: [i32; MAX_CLASSES],
-    pub classes: usize,
+    pub values: heapless::Vec<i32, MAX_CLASSES>,
     pub scale: f32,
+}
+
+impl Logits {
+    /// The number of counts (0..classes).
+    pub fn classes(&self) -> usize {
+        self.values.len()
+    }
+}
+
+// heapless 0.8 formats with defmt 0.3 only; the firmware logs with defmt 1.
+#[cfg(feature = "defmt")]
+impl defmt::Format for Logits {
+    fn format(&self, f: defmt::Formatter) {
+        defmt::write!(f, "Logits {{ values: {=[?]}, scale: {} }}", self.values.as_slice(), self.scale)
+    }
 }
 
 /// Which convolution kernels an inference runs. Both give the same logits,
@@ -208,7 +229,7 @@ impl Arena {
         let mut vector = [0i8; MAX_CHANNELS];
         let mut vector_len = 0usize;
         let mut vector_zp = 0i32;
-        let mut logits = Logits { values: [0; MAX_CLASSES], classes: model.classes, scale: 1.0 };
+        let mut logits = Logits { values: heapless::Vec::new(), scale: 1.0 };
         let mut rq = [Requant::ZERO; MAX_CHANNELS];
         let mut rq_sc = [Requant::ZERO; MAX_CHANNELS];
         let mut bias = [0i32; MAX_CHANNELS];
@@ -282,11 +303,8 @@ impl Arena {
                     kernels::dense_accumulate(&vector[..vector_len], vector_zp, l.weights, &bias, &mut acc[..l.c_out])
                         .map_err(|e| InferenceError::Kernel(tag, e))?;
                     if i + 1 == model.layers {
-                        if l.c_out > MAX_CLASSES {
-                            return Err(InferenceError::Unsupported(tag));
-                        }
                         for c in 0..l.c_out {
-                            logits.values[c] = rq[c].rescale(acc[c]);
+                            logits.values.push(rq[c].rescale(acc[c])).map_err(|_| InferenceError::Unsupported(tag))?;
                         }
                         logits.scale = l.scale_out;
                         return Ok(logits);
@@ -339,7 +357,7 @@ mod tests {
             assert_eq!(arena.put_view(&model, v, &frame(k as u8)).unwrap(), k == 3);
         }
         let a = arena.infer(&model).unwrap();
-        assert_eq!(a.classes, 3);
+        assert_eq!(a.classes(), 3);
         let mut again = Arena::new();
         for (k, v) in View::ALL.into_iter().enumerate().rev() {
             again.put_view(&model, v, &frame(k as u8)).unwrap();

@@ -21,7 +21,8 @@
 //! Exit status 0 when it counted; 2 the embedded blob does not parse, 3 the
 //! input ended early, 4 the inference failed, 5 the frames are not the
 //! model's view size, 6 a malformed stream (header, view order, CRC, bytes
-//! after the trailer), each with an `error:` line saying which.
+//! after the trailer), 7 a result line longer than its buffer (none is),
+//! each with an `error:` line saying which.
 //!
 //! [`run`] is the whole protocol over any [`Console`]; the image's entry
 //! points (`src/main.rs`) give it standard input and output or a board's link,
@@ -66,25 +67,47 @@ pub trait Console {
     }
 }
 
-/// A tiny formatter for the protocol lines (no `core::fmt` machinery needed,
-/// but it is cheap enough to use: see `Line`).
-#[doc(hidden)]
-pub struct Line<'a, C: Console>(pub &'a mut C);
+/// Longest line the image prints, newline included. The longest it makes
+/// is the logits line: the prefix and [`MAX_CLASSES`] values of up to 11
+/// characters, space-separated, 199 bytes.
+pub const LINE_CAPACITY: usize = 256;
 
-impl<C: Console> core::fmt::Write for Line<'_, C> {
-    fn write_str(&mut self, s: &str) -> core::fmt::Result {
-        self.0.write(s.as_bytes());
-        Ok(())
-    }
+/// One output line, formatted into a fixed buffer and written in one piece
+/// (one `write` system call per line on the Linux image).
+pub type LineBuf = heapless::String<LINE_CAPACITY>;
+
+/// Write `args` and a newline as one line. A line that does not fit
+/// [`LINE_CAPACITY`] is not written: [`Failure::LineTooLong`].
+pub fn say_line<C: Console>(c: &mut C, args: core::fmt::Arguments) -> Result<(), Failure> {
+    let mut line = LineBuf::new();
+    core::fmt::Write::write_fmt(&mut line, args).map_err(|_| Failure::LineTooLong)?;
+    line.push('\n').map_err(|_| Failure::LineTooLong)?;
+    c.write(line.as_bytes());
+    Ok(())
 }
 
+/// `say!(console, "format", args...)`: [`say_line`].
 #[macro_export]
 #[doc(hidden)]
 macro_rules! say {
-    ($c:expr, $($arg:tt)*) => {{
-        let _ = core::fmt::Write::write_fmt(&mut $crate::Line($c), format_args!($($arg)*));
-        $c.write(b"\n");
-    }};
+    ($c:expr, $($arg:tt)*) => {
+        $crate::say_line($c, format_args!($($arg)*))
+    };
+}
+
+/// Values separated by single spaces.
+struct Spaced<'a>(&'a [i32]);
+
+impl core::fmt::Display for Spaced<'_> {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        for (i, v) in self.0.iter().enumerate() {
+            if i > 0 {
+                f.write_str(" ")?;
+            }
+            write!(f, "{v}")?;
+        }
+        Ok(())
+    }
 }
 
 /// Log an event: through defmt with the `defmt` feature, else as text on the console.
@@ -94,12 +117,14 @@ macro_rules! event {
     ($c:expr, $fmt:literal $(, $arg:expr)*) => {{
         #[cfg(feature = "defmt")]
         defmt::info!($fmt $(, $arg)*);
+        // A log line that does not fit is left out; it says nothing the
+        // result lines do not.
         #[cfg(not(feature = "defmt"))]
-        $crate::say!($c, concat!("# ", $fmt) $(, $arg)*);
+        let _ = $crate::say!($c, concat!("# ", $fmt) $(, $arg)*);
     }};
 }
 
-/// Why the image stops early (exit status 2 to 6, [`Failure::status`]). The
+/// Why the image stops early (exit status 2 to 7, [`Failure::status`]). The
 /// fields are read through `Debug` / `defmt::Format` when the failure is
 /// logged.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -111,12 +136,16 @@ pub enum Failure {
     Stream(FrameError),
     /// Bytes after the trailer.
     TrailingInput,
+    /// A result line longer than [`LINE_CAPACITY`] (none is, for a model of
+    /// at most [`MAX_CLASSES`] counts).
+    LineTooLong,
 }
 
 impl Failure {
     /// 2: the embedded blob does not parse; 3: the input ended early; 4: the
     /// inference failed; 5: the frames do not fit the model (view size); 6: a
-    /// malformed stream (header, view order, CRC, bytes after the end).
+    /// malformed stream (header, view order, CRC, bytes after the end); 7: a
+    /// result line did not fit its buffer.
     pub fn status(self) -> i32 {
         match self {
             Failure::Blob(_) => 2,
@@ -124,6 +153,7 @@ impl Failure {
             Failure::Inference(_) => 4,
             Failure::Stream(FrameError::WrongSide { .. }) => 5,
             Failure::Stream(_) | Failure::TrailingInput => 6,
+            Failure::LineTooLong => 7,
         }
     }
 }
@@ -159,7 +189,7 @@ pub fn run<C: Console>(
         }
         crc.update(&frame[..len]);
         arena.put_view(&model, v, &frame[..len]).map_err(Failure::Inference)?;
-        crate::say!(c, "view {} in ({} of 4)", v.name(), k + 1);
+        crate::say!(c, "view {} in ({} of 4)", v.name(), k + 1)?;
     }
     let mut trailer = [0u8; frames::TRAILER_LEN];
     if !c.read_exact(&mut trailer) {
@@ -172,20 +202,10 @@ pub fn run<C: Console>(
     let logits = infer_measured(c, arena, &model, kernels)?;
     let costs = CostModel::default();
     let d = decide(&logits, &costs);
-    crate::say!(c, "{}", Report { decision: &d, costs: &costs });
-    {
-        let _ = core::fmt::Write::write_str(&mut Line(c), LOGITS);
-        for (i, v) in logits.values[..logits.classes].iter().enumerate() {
-            say_inline(c, if i == 0 { "" } else { " " }, *v);
-        }
-        c.write(b"\n");
-    }
+    crate::say!(c, "{}", Report { decision: &d, costs: &costs })?;
+    crate::say!(c, "{}{}", LOGITS, Spaced(&logits.values))?;
     crate::event!(c, "counted {} (most probable {})", d.count as u32, d.most_probable as u32);
     Ok(())
-}
-
-fn say_inline<C: Console>(c: &mut C, sep: &str, v: i32) {
-    let _ = core::fmt::Write::write_fmt(&mut Line(c), format_args!("{sep}{v}"));
 }
 
 /// Run the inference with the stack below painted (where the console can),
@@ -200,20 +220,22 @@ fn infer_measured<C: Console>(
     let mark = c.paint_stack();
     let logits = arena.infer_with(model, kernels).map_err(Failure::Inference);
     let used = c.stack_used(mark);
-    crate::say!(c, "{}{}", STACK_PEAK, used);
+    crate::say!(c, "{}{}", STACK_PEAK, used)?;
     logits
 }
 
 /// The `error:` line for a stream the image refused (a blob or inference
 /// failure has only its exit status and the logged event).
 pub fn say_failure<C: Console>(c: &mut C, e: Failure) {
-    match e {
+    // Each of these lines fits its buffer: the result cannot fail.
+    let _ = match e {
         Failure::Stream(FrameError::WrongSide { frames, model }) => {
             crate::say!(c, "{}the frames are {} px a side, the model reads {} px", ERROR, frames, model)
         }
         Failure::Stream(f) => crate::say!(c, "{}{}", ERROR, f.message()),
         Failure::TrailingInput => crate::say!(c, "{}input goes on after the capture's trailer", ERROR),
         Failure::ShortInput => crate::say!(c, "{}the input ended before the capture did", ERROR),
-        Failure::Blob(_) | Failure::Inference(_) => {}
-    }
+        Failure::LineTooLong => crate::say!(c, "{}a result line is longer than {} bytes", ERROR, LINE_CAPACITY),
+        Failure::Blob(_) | Failure::Inference(_) => Ok(()),
+    };
 }

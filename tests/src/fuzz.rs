@@ -77,7 +77,7 @@ pub fn blob_forward(data: &[u8]) {
         }
         let logits = arena.infer_with(&model, kernels);
         if let Ok(l) = &logits {
-            assert_eq!(l.classes, model.classes);
+            assert_eq!(l.classes(), model.classes);
             let d = decide(l, &CostModel::default());
             assert!((d.count as usize) < model.classes && (d.most_probable as usize) < model.classes);
         }

@@ -49,7 +49,7 @@ fn shipped_blobs_reproduce_their_golden_logits_in_the_core_and_the_reference() {
                     arena.put_view(&model, v, &set.pixels[i][v.index()]).unwrap();
                 }
                 let l = arena.infer_with(&model, kernels).unwrap();
-                assert_eq!(l.values[..l.classes], want[..], "{}: {kernels:?} on {}", shape.name(), row.capture);
+                assert_eq!(l.values[..], want[..], "{}: {kernels:?} on {}", shape.name(), row.capture);
             }
             assert_eq!(
                 reference::forward(&net, &set.pixels[i]),

@@ -166,3 +166,20 @@ fn the_defmt_image_logs_frames_and_still_counts() {
     assert!(!stdout.contains("# "), "events go to defmt, not to the text console");
     assert!(out.stderr.len() >= 3 && out.stderr.contains(&0), "rzCOBS frames end in 0: {:?}", out.stderr);
 }
+
+/// The image's lines are bounded buffers (`heapless::String`): one that does
+/// not fit is a typed failure with its own exit status, and nothing of it is
+/// written.
+#[test]
+fn a_line_longer_than_its_buffer_is_refused_whole() {
+    use handcount_firmware::{Failure, LINE_CAPACITY, say_line};
+    use handcount_tests::fuzz::MemoryConsole;
+    let mut c = MemoryConsole { input: &[], output: Vec::new() };
+    let fits = "x".repeat(LINE_CAPACITY - 1);
+    assert_eq!(say_line(&mut c, format_args!("{fits}")), Ok(()));
+    assert_eq!(c.output.len(), LINE_CAPACITY);
+    let long = "x".repeat(LINE_CAPACITY);
+    assert_eq!(say_line(&mut c, format_args!("{long}")), Err(Failure::LineTooLong));
+    assert_eq!(c.output.len(), LINE_CAPACITY, "nothing of the long line is written");
+    assert_eq!(Failure::LineTooLong.status(), 7);
+}

@@ -59,9 +59,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let d = decide(&logits, &costs);
     // The same two lines the firmware image prints (`decide::Report`).
     println!("{}", Report { decision: &d, costs: &costs });
-    let probs: Vec<String> = (0..d.classes).map(|c| format!("{c}: {:.3}", d.probabilities[c])).collect();
+    let probs: Vec<String> = d.probabilities.iter().enumerate().map(|(c, p)| format!("{c}: {p:.3}")).collect();
     println!("probabilities {}", probs.join("  "));
-    let logits_text: Vec<String> = logits.values[..logits.classes].iter().map(i32::to_string).collect();
+    let logits_text: Vec<String> = logits.values.iter().map(i32::to_string).collect();
     println!("logits {} (scale {:e})", logits_text.join(" "), logits.scale);
     Ok(())
 }

@@ -117,7 +117,7 @@ pub fn core_logits_with(
     captures: &[usize],
     kernels: Kernels,
 ) -> Result<Vec<Vec<i32>>, String> {
-    Ok(core_run(model, set, captures, kernels)?.iter().map(|l| l.values[..l.classes].to_vec()).collect())
+    Ok(core_run(model, set, captures, kernels)?.iter().map(|l| l.values.to_vec()).collect())
 }
 
 /// The core's outputs (logits with their scale) for each capture of `set`
@@ -193,7 +193,7 @@ pub fn core_scores(
     let idx: Vec<usize> = (0..set.len()).collect();
     let logits = core_run(model, set, &idx, Kernels::best())?;
     let truth: Vec<u32> = set.rows.iter().map(|r| r.count.unwrap_or(0)).collect();
-    let pred: Vec<u32> = logits.iter().map(|l| argmax(&l.values[..l.classes])).collect();
+    let pred: Vec<u32> = logits.iter().map(|l| argmax(&l.values)).collect();
     let decisions = costs
         .iter()
         .map(|costs| {
