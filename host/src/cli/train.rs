@@ -146,7 +146,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     };
     // Bad options stop here, before any data is read or simulated.
     config.check()?;
-    let earlier = ["checkpoint.bin", "model.bpk"].into_iter().find(|f| a.out.join(f).exists());
+    use handcount::train::run_files;
+    let earlier = [run_files::CHECKPOINT, run_files::MODEL].into_iter().find(|f| a.out.join(f).exists());
     if let (Some(file), false, false) = (earlier, a.resume, a.force) {
         anyhow::bail!(
             "{} already holds a training run ({file}): pass --resume to continue it, or --force to start over \
@@ -156,7 +157,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     }
     if a.force {
         // Nothing of the replaced run may outlive it beside the new one.
-        for file in ["checkpoint.bin", "model.bpk", "train.json", "curves.png"] {
+        for file in run_files::ALL {
             let path = a.out.join(file);
             if path.exists() {
                 std::fs::remove_file(&path).with_context(|| format!("removing {}", path.display()))?;

@@ -266,7 +266,18 @@ struct CheckpointHeader {
     data: Option<String>,
 }
 
-const CHECKPOINT: &str = "checkpoint.bin";
+/// The files of a training run's folder: the checkpoint after every epoch,
+/// then the model, its history and options, and the curves.
+pub mod run_files {
+    pub const CHECKPOINT: &str = "checkpoint.bin";
+    pub const MODEL: &str = "model.bpk";
+    pub const REPORT: &str = "train.json";
+    pub const CURVES: &str = "curves.png";
+    /// Every file a run writes (what `train --force` removes first).
+    pub const ALL: [&str; 4] = [CHECKPOINT, MODEL, REPORT, CURVES];
+}
+use run_files::CHECKPOINT;
+
 const MAGIC: &[u8; 8] = b"HCCKPT01";
 
 /// A finished run.
@@ -349,7 +360,7 @@ pub enum HeldOut {
 /// The options a model was trained with and the captures its run held out,
 /// from the `train.json` beside it.
 pub fn trained_run(model: &Path) -> anyhow::Result<(TrainConfig, HeldOut)> {
-    let path = model.with_file_name("train.json");
+    let path = model.with_file_name(run_files::REPORT);
     let text = std::fs::read_to_string(&path)
         .with_context(|| format!("{}: needed beside the model for its options", path.display()))?;
     let json: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}", path.display()))?;
@@ -816,7 +827,7 @@ pub fn train_for(
     }
 
     model.embedder.sync_running_stats();
-    let model_path = out.join("model.bpk");
+    let model_path = out.join(run_files::MODEL);
     let tmp = out.join("model.bpk.tmp");
     model.clone().save_file(&tmp).map_err(|e| anyhow::anyhow!("{e:?}"))?;
     std::fs::rename(&tmp, &model_path)?;
@@ -838,8 +849,8 @@ pub fn train_for(
     };
     let side = config.views.input_side(config.view_size as usize);
     let json = serde_json::json!({ "config": config, "report": report, "macs_per_input": model::macs(side, classes) });
-    write_atomically(&out.join("train.json"), &[serde_json::to_string_pretty(&json)?.as_bytes()])?;
-    curves(&report.history).save(out.join("curves.png"))?;
+    write_atomically(&out.join(run_files::REPORT), &[serde_json::to_string_pretty(&json)?.as_bytes()])?;
+    curves(&report.history).save(out.join(run_files::CURVES))?;
     Ok(report)
 }
 
