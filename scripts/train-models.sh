@@ -31,14 +31,15 @@ for shape in $shapes; do
   [[ -d "$fresh" ]] || $bin simulate --shape "$shape" --n 2000 --seed 12 --counts paper --out "$fresh"
   [[ -d "$balanced" ]] || $bin simulate --shape "$shape" --n 2000 --seed 15 --counts balanced --out "$balanced"
   run="$work/runs/$shape"
-  # One process trains at most RESTART_EVERY epochs (2), then the run goes on
-  # in a fresh one with --resume (which repeats the uninterrupted run
-  # exactly): in a long-lived process Burn's autodiff bookkeeping makes every
-  # epoch slower than the one before (docs/TRAINING.md, "A slowdown").
+  # One process trains at most RESTART_EVERY epochs (default: the whole run),
+  # then the run goes on in a fresh one with --resume (which repeats the
+  # uninterrupted run exactly). Restarts were a workaround for a slowdown in
+  # long-lived processes, fixed since (docs/TRAINING.md, "A slowdown"); each
+  # costs a few minutes, the next epoch's captures simulated in the foreground.
   until [[ -f "$run/model.bpk" ]]; do
     resume=(); [[ -f "$run/checkpoint.bin" ]] && resume=(--resume)
     $bin train --simulate "$shape" --captures-per-epoch 20000 "${epochs[@]}" --out "$run" \
-      --stop-after-epochs "${RESTART_EVERY:-2}" "${resume[@]}"
+      --stop-after-epochs "${RESTART_EVERY:-1000}" "${resume[@]}"
   done
   $bin eval --model "$run/model.bpk" --data "$fresh" --report "$run/eval-fresh.json" --confusion "$run/confusion-fresh.png"
   $bin eval --model "$run/model.bpk" --data "$balanced" \
