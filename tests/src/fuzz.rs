@@ -149,11 +149,37 @@ pub static FUZZ_BLOB: LazyLock<Vec<u8>> = LazyLock::new(|| {
 /// The view side of [`FUZZ_BLOB`].
 pub const FUZZ_SIDE: usize = 16;
 
+/// Set a capture stream's header CRC to its header bytes and, where the
+/// stream is long enough for the side its header names, the trailer's CRC to
+/// its frames, so that mutations reach the checks and the inference behind
+/// the CRCs.
+pub fn fix_up_stream(stream: &mut [u8]) {
+    use handcount_core::frames::{HEADER_LEN, TRAILER_LEN, field};
+    if stream.len() < HEADER_LEN {
+        return;
+    }
+    let crc = crc32fast::hash(&stream[..field::HEADER_CRC.start]);
+    stream[field::HEADER_CRC].copy_from_slice(&crc.to_le_bytes());
+    let side = u16::from_le_bytes([stream[field::SIDE.start], stream[field::SIDE.start + 1]]) as usize;
+    let end = HEADER_LEN + 4 * side * side * 3;
+    if stream.len() >= end + TRAILER_LEN {
+        let crc = crc32fast::hash(&stream[HEADER_LEN..end]);
+        let at = end + field::FRAMES_CRC.start;
+        stream[at..at + 4].copy_from_slice(&crc.to_le_bytes());
+    }
+}
+
 /// The firmware's input protocol over arbitrary bytes, with [`FUZZ_BLOB`]
-/// embedded. It counts (a `count` line, no error) or refuses (a status 3, 5
+/// embedded. Input: one flag byte (bit 0: [`fix_up_stream`]), then the
+/// stream. It counts (a `count` line, no error) or refuses (a status 3, 5
 /// or 6 and an `error:` line, no count); nothing else.
 pub fn firmware_stream(data: &[u8]) {
-    let mut c = MemoryConsole { input: data, output: Vec::new() };
+    let Some((&flags, stream)) = data.split_first() else { return };
+    let mut stream = stream.to_vec();
+    if flags & 1 != 0 {
+        fix_up_stream(&mut stream);
+    }
+    let mut c = MemoryConsole { input: &stream, output: Vec::new() };
     let mut frame = [0u8; MAX_VIEW_SIDE * MAX_VIEW_SIDE * 3];
     let result = run(&mut c, &FUZZ_BLOB, &mut arena(), &mut frame, Kernels::best());
     let text = String::from_utf8(c.output.clone()).expect("the image writes text");
