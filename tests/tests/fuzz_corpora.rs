@@ -40,31 +40,22 @@ fn the_seeds_go_past_the_parsers() {
     use handcount_tests::fuzz::{FUZZ_BLOB, MemoryConsole};
     let stream = inputs("firmware_stream").into_iter().find(|(n, _)| n.ends_with("c000003-16px")).expect("seed").1;
     assert_eq!(stream[0], 1, "the seed asks for the CRC fix-up");
-    let mut c = MemoryConsole { input: &stream[1..], output: Vec::new() };
-    let mut frame = [0u8; handcount_core::forward::MAX_VIEW_SIDE * handcount_core::forward::MAX_VIEW_SIDE * 3];
-    handcount_firmware::run(
-        &mut c,
-        &FUZZ_BLOB,
-        &mut handcount_tests::fuzz::arena(),
-        &mut frame,
-        handcount_core::forward::Kernels::Portable,
-    )
-    .expect("the seed stream counts");
-    assert!(String::from_utf8(c.output).unwrap().lines().any(|l| l.starts_with(COUNT)));
+    // The image's protocol on a stream, with the fuzz target's blob: its lines.
+    let count = |stream: &[u8]| {
+        let mut c = MemoryConsole { input: stream, output: Vec::new() };
+        let mut frame = [0u8; handcount_core::forward::MAX_VIEW_SIDE * handcount_core::forward::MAX_VIEW_SIDE * 3];
+        let kernels = handcount_core::forward::Kernels::Portable;
+        handcount_firmware::run(&mut c, &FUZZ_BLOB, &mut handcount_tests::fuzz::arena(), &mut frame, kernels)
+            .map(|()| String::from_utf8(c.output).unwrap())
+    };
+    let lines = count(&stream[1..]).expect("the seed stream counts");
+    assert!(lines.lines().any(|l| l.starts_with(COUNT)));
     // With the fix-up, a stream whose pixels the fuzzer changed still passes
     // its CRCs and reaches the inference.
     let mut mutated = stream[1..].to_vec();
     mutated[100] ^= 0xff;
     handcount_tests::fuzz::fix_up_stream(&mut mutated);
-    let mut c = MemoryConsole { input: &mutated, output: Vec::new() };
-    handcount_firmware::run(
-        &mut c,
-        &FUZZ_BLOB,
-        &mut handcount_tests::fuzz::arena(),
-        &mut frame,
-        handcount_core::forward::Kernels::Portable,
-    )
-    .expect("a fixed-up stream counts");
+    assert!(count(&mutated).expect("a fixed-up stream counts").lines().any(|l| l.starts_with(COUNT)));
 
     let blob = inputs("blob_forward").into_iter().find(|(n, _)| n.ends_with("sphere-16px")).expect("seed").1;
     let len = u32::from_le_bytes(blob[1..5].try_into().unwrap()) as usize;
