@@ -136,13 +136,7 @@ impl SimConfig {
     pub fn check(&self) -> anyhow::Result<()> {
         let sides = crate::dataset::VIEW_SIDES;
         anyhow::ensure!(sides.contains(&self.size), "--size {} is out of range {sides:?}", self.size);
-        let most = self.shape.max_count();
-        anyhow::ensure!(
-            (1..=most).contains(&self.max_count),
-            "--max {} is out of range 1..={most}: the simulated hand holds at most {most} {}s",
-            self.max_count,
-            self.shape.name()
-        );
+        self.shape.check_max_count(self.max_count)?;
         if let CountSpec::Weights(w) = &self.counts {
             anyhow::ensure!(
                 w.len() <= self.max_count + 1,

@@ -114,6 +114,17 @@ impl ObjectShape {
         }
     }
 
+    /// `--max` within 1..=[`ObjectShape::max_count`], or why not.
+    pub fn check_max_count(self, max: usize) -> anyhow::Result<()> {
+        let most = self.max_count();
+        anyhow::ensure!(
+            (1..=most).contains(&max),
+            "--max {max} is out of range 1..={most}: the simulated hand holds at most {most} {}s",
+            self.name()
+        );
+        Ok(())
+    }
+
     /// Radius of the smallest ball around the object's centre that holds it.
     pub fn bounding_radius(self) -> f32 {
         match self {

@@ -219,13 +219,7 @@ impl TrainConfig {
                 self.batch
             );
             ensure!(sim.held_out_captures >= 1, "--held-out-captures must be at least 1");
-            let most = sim.shape.max_count();
-            ensure!(
-                self.max_count <= most,
-                "--max {} is out of range 1..={most}: the simulated hand holds at most {most} {}s",
-                self.max_count,
-                sim.shape.name()
-            );
+            sim.shape.check_max_count(self.max_count)?;
         }
         Ok(())
     }
