@@ -1,25 +1,33 @@
-//! The int8 forward pass over a caller-provided arena of fixed size.
+//! The int8 forward pass over a caller-provided arena of fixed size, in two
+//! steps as in TensorFlow Lite Micro (allocate, then invoke):
 //!
-//! The four RGB8 views are tiled 2x2 into the arena's input region (`q = v -
-//! 128`, scale and zero point from the blob header), one view at a time if they
-//! stream in. The layers of the blob then run in order: each convolution writes
-//! into one of three slots of the arena that holds nothing still needed (the
-//! input region is split into two of them once the stem has read it), a
-//! shortcut is fused into the block's second convolution, and pool and dense
-//! layers work on small vectors on the stack. After the layer flagged as the
-//! projection comes the f32 Fourier stage ([`crate::fourier`]); the last layer
-//! gives i32 logits.
+//! 1. [`Plan::new`], once per model: walks the parsed layer chain and fixes
+//!    each layer's arena slots (a model that plans cannot run out of arena),
+//!    its biases and requantization multipliers (decoded from the blob once),
+//!    and, for the x86 SIMD kernels, the weights in their layout
+//!    ([`crate::kernels::packed`]), made by [`pack_weights`] into storage the
+//!    caller provides (a `Vec` on the host, bytes packed at build time in the
+//!    firmware image) and checked against the blob by its header.
+//! 2. [`Arena::infer`], per capture: the four RGB8 views, tiled 2x2 into the
+//!    arena's input region (`q = v - 128`) as they arrive, then the planned
+//!    steps in order; nothing is copied, decoded or repacked.
+//!
+//! Each convolution writes into one of three slots of the arena that holds
+//! nothing still needed (the input region is split into two of them once the
+//! stem has read it), a shortcut is fused into the block's second
+//! convolution, and pool and dense layers work on small vectors on the
+//! stack. After the layer flagged as the projection comes the f32 Fourier
+//! stage ([`crate::fourier`]); the last layer gives i32 logits.
 //!
 //! Bounded collections: the logits are a `heapless::Vec` of at most
-//! [`MAX_CLASSES`] (a longer last layer is an error, not a cut). The
-//! per-channel scratch (biases, requantization, the pooled vector) stays
-//! plain arrays of [`MAX_CHANNELS`]: the kernels write them through `&mut`
-//! slices of the layer's channel count, which a `heapless::Vec` would first
-//! have to be filled to, with nothing gained.
+//! [`MAX_CLASSES`] (a longer last layer is an error, not a cut). The plan's
+//! per-channel values are fixed arrays of [`PLAN_CHANNELS`] (all layers'
+//! output channels together) that the kernels read as slices.
 
 use crate::View;
-use crate::blob::{LayerKind, Model};
+use crate::blob::{LayerKind, MAX_LAYERS, Model};
 use crate::fourier;
+use crate::kernels::packed::{self, PackedConv, PackedShortcut};
 use crate::kernels::{self, Conv, KernelError, MAX_CHANNELS, Shortcut, Tensor};
 use crate::quant::Requant;
 
@@ -34,6 +42,9 @@ pub const INPUT_LEN: usize = 3 * (2 * MAX_VIEW_SIDE) * (2 * MAX_VIEW_SIDE);
 pub const WIDE_LEN: usize = MAX_VIEW_SIDE * MAX_VIEW_SIDE * 16;
 /// Bytes of the whole arena (114,688 for 64 px views).
 pub const ARENA_LEN: usize = INPUT_LEN + WIDE_LEN;
+/// Output channels of all layers together that a plan holds biases and
+/// multipliers for (the shipped network has 814).
+pub const PLAN_CHANNELS: usize = 1024;
 
 /// The working memory of one inference. Keep it in a `static` or on a stack
 /// that can hold it; nothing is allocated.
@@ -49,7 +60,7 @@ impl Default for Arena {
     }
 }
 
-/// Why an inference could not run.
+/// Why an inference could not run. (Size problems are found by the plan.)
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
 pub enum InferenceError {
@@ -57,17 +68,36 @@ pub enum InferenceError {
     FrameSize,
     /// Not all four views have been put in.
     MissingViews,
-    /// A layer's output fits no free slot of the arena.
+    /// The plan is [`Plan::EMPTY`] or for another view side.
+    NotPlanned,
+    /// A kernel refused its arguments (which layer); the plan checked them,
+    /// so this is a bug, reported rather than a panic.
+    Kernel(u8, KernelError),
+}
+
+/// Why a model could not be planned.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum PlanError {
+    /// A layer's output fits no free slot of the arena (which layer).
     ArenaTooSmall(u8),
     /// The layer sequence is not one the executor runs (which layer).
     Unsupported(u8),
-    /// A kernel refused its arguments (which layer).
+    /// More output channels in all than [`PLAN_CHANNELS`] (at which layer).
+    TooManyChannels(u8),
+    /// The kernels' instructions are missing on this CPU.
+    KernelsUnavailable,
+    /// The packed weights are shorter than [`packed_len`] says (bytes needed).
+    PackedTooSmall(usize),
+    /// The packed weights were made for another blob (or are not packed weights).
+    PackedMismatch,
+    /// Packing refused a layer (which layer).
     Kernel(u8, KernelError),
 }
 
 /// The result of one inference: one i32 logit per count the model knows, at
 /// `scale` (what the bit-exactness checks compare). At most [`MAX_CLASSES`]:
-/// a model with more is refused ([`InferenceError::Unsupported`]), never cut.
+/// a model with more is refused ([`PlanError::Unsupported`]), never cut.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Logits {
     pub values: heapless::Vec<i32, MAX_CLASSES>,
@@ -89,14 +119,17 @@ impl defmt::Format for Logits {
     }
 }
 
-/// Which convolution kernels an inference runs. Both give the same logits,
+/// Which convolution kernels an inference runs. All give the same logits,
 /// bit for bit (tested); the choice only changes speed.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
 pub enum Kernels {
-    /// Plain Rust, any target.
+    /// Plain Rust, any target, the blob's weights as they are.
     Portable,
-    /// AVX-512 VNNI ([`kernels::avx512`]), x86_64 CPUs that have it.
+    /// AVX2 ([`kernels::avx2`]), x86_64 CPUs that have it; packed weights.
+    #[cfg(target_arch = "x86_64")]
+    Avx2,
+    /// AVX-512 VNNI ([`kernels::avx512`]), x86_64 CPUs that have it; packed weights.
     #[cfg(target_arch = "x86_64")]
     Avx512Vnni,
 }
@@ -105,10 +138,52 @@ impl Kernels {
     /// The fastest kernels this CPU runs.
     pub fn best() -> Kernels {
         #[cfg(target_arch = "x86_64")]
-        if kernels::avx512::available() {
-            return Kernels::Avx512Vnni;
+        {
+            if kernels::avx512::available() {
+                return Kernels::Avx512Vnni;
+            }
+            if kernels::avx2::available() {
+                return Kernels::Avx2;
+            }
         }
         Kernels::Portable
+    }
+
+    /// Every kernel set this CPU runs, portable first.
+    pub fn available() -> heapless::Vec<Kernels, 3> {
+        let mut all = heapless::Vec::new();
+        let _ = all.push(Kernels::Portable);
+        #[cfg(target_arch = "x86_64")]
+        {
+            if kernels::avx2::available() {
+                let _ = all.push(Kernels::Avx2);
+            }
+            if kernels::avx512::available() {
+                let _ = all.push(Kernels::Avx512Vnni);
+            }
+        }
+        all
+    }
+
+    /// Whether this CPU has the instructions.
+    pub fn runs_here(self) -> bool {
+        Kernels::available().contains(&self)
+    }
+
+    /// Whether the kernels read packed weights and tensors in u8 form.
+    pub fn packed(self) -> bool {
+        self != Kernels::Portable
+    }
+
+    /// Short name (`portable`, `avx2`, `avx512-vnni`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Kernels::Portable => "portable",
+            #[cfg(target_arch = "x86_64")]
+            Kernels::Avx2 => "avx2",
+            #[cfg(target_arch = "x86_64")]
+            Kernels::Avx512Vnni => "avx512-vnni",
+        }
     }
 }
 
@@ -123,6 +198,7 @@ const HALF: usize = INPUT_LEN / 2;
 const SLOTS: [Slot; 3] =
     [Slot { at: INPUT_LEN, len: WIDE_LEN }, Slot { at: 0, len: HALF }, Slot { at: HALF, len: INPUT_LEN - HALF }];
 const INPUT: Slot = Slot { at: 0, len: INPUT_LEN };
+const NO_SLOT: Slot = Slot { at: 0, len: 0 };
 
 fn overlaps(a: Slot, b: Slot) -> bool {
     a.at < b.at + b.len && b.at < a.at + a.len
@@ -151,6 +227,352 @@ fn split(bytes: &mut [i8], out: Slot, a: Slot, b: Option<Slot>) -> Option<(&mut 
             None => &[],
         },
     ))
+}
+
+/// Bytes of the header of packed weights: magic, the blob's CRC, the length.
+pub const PACKED_HEADER_LEN: usize = 12;
+const PACKED_MAGIC: [u8; 4] = *b"HCPW";
+
+/// Bytes [`pack_weights`] writes for `model`: the header and every
+/// convolution's weights in the SIMD kernels' layout.
+pub fn packed_len(model: &Model) -> usize {
+    PACKED_HEADER_LEN
+        + (0..model.layers)
+            .filter_map(|i| model.layer(i))
+            .filter(|l| matches!(l.kind, LayerKind::Conv | LayerKind::Shortcut))
+            .map(|l| packed::packed_len(l.k, l.c_in, l.c_out))
+            .sum::<usize>()
+}
+
+/// Pack `model`'s convolution weights for the SIMD kernels into
+/// `out[..packed_len(model)]` (once, ahead of [`Plan::new`]; the firmware
+/// does it at build time). Returns the bytes written.
+pub fn pack_weights(model: &Model, out: &mut [u8]) -> Result<usize, PlanError> {
+    let need = packed_len(model);
+    if out.len() < need {
+        return Err(PlanError::PackedTooSmall(need));
+    }
+    let blob = model.bytes();
+    out[..4].copy_from_slice(&PACKED_MAGIC);
+    out[4..8].copy_from_slice(&blob[blob.len() - 4..]);
+    out[8..12].copy_from_slice(&(need as u32).to_le_bytes());
+    let mut at = PACKED_HEADER_LEN;
+    for i in 0..model.layers {
+        let l = model.layer(i).ok_or(PlanError::Unsupported(i as u8))?;
+        if matches!(l.kind, LayerKind::Conv | LayerKind::Shortcut) {
+            let len = packed::packed_len(l.k, l.c_in, l.c_out);
+            packed::pack(l.weights, (l.k, l.c_in, l.c_out), &mut out[at..at + len])
+                .map_err(|e| PlanError::Kernel(i as u8, e))?;
+            at += len;
+        }
+    }
+    Ok(need)
+}
+
+/// One convolution (or dense layer) of a step: shape, weights (the blob's,
+/// or packed), where its per-channel values start in the plan, and the input
+/// it reads.
+#[derive(Clone, Copy, Debug)]
+struct Operand<'a> {
+    k: usize,
+    stride: usize,
+    c_in: usize,
+    c_out: usize,
+    weights: &'a [u8],
+    /// First of its `c_out` entries in [`Plan`]'s `bias` and `requant`.
+    at: usize,
+    input: Slot,
+    side: usize,
+    zp_in: i32,
+}
+
+const NO_OPERAND: Operand<'static> =
+    Operand { k: 1, stride: 1, c_in: 0, c_out: 0, weights: &[], at: 0, input: NO_SLOT, side: 0, zp_in: 0 };
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Op {
+    Conv,
+    Pool,
+    Dense,
+}
+
+/// One planned layer (a shortcut conv rides in the conv it is fused into).
+#[derive(Clone, Copy, Debug)]
+struct Step<'a> {
+    layer: u8,
+    op: Op,
+    main: Operand<'a>,
+    shortcut: Option<Operand<'a>>,
+    output: Slot,
+    out_side: usize,
+    zp_out: i32,
+    relu: bool,
+    projection: bool,
+    scale_out: f32,
+}
+
+const NO_STEP: Step<'static> = Step {
+    layer: 0,
+    op: Op::Dense,
+    main: NO_OPERAND,
+    shortcut: None,
+    output: NO_SLOT,
+    out_side: 0,
+    zp_out: 0,
+    relu: false,
+    projection: false,
+    scale_out: 1.0,
+};
+
+/// A model prepared for one kernel set: every step's slots, per-channel
+/// values and weights fixed, checked so that the inference cannot fail for
+/// size reasons. About 17 KiB; keep it in a `static` or on a roomy stack.
+pub struct Plan<'a> {
+    kernels: Kernels,
+    view_side: usize,
+    steps: [Step<'a>; MAX_LAYERS],
+    len: usize,
+    /// Per output channel of every layer: the bias (portable kernels) or
+    /// the u8-form starting accumulator (packed kernels).
+    bias: [i32; PLAN_CHANNELS],
+    /// Per output channel: the requantization (for a shortcut, its
+    /// multiplier to the main accumulator's scale).
+    requant: [Requant; PLAN_CHANNELS],
+    input_zero_point: i32,
+    fourier_weight: f32,
+    classifier_input_scale: f32,
+}
+
+impl<'a> Plan<'a> {
+    /// A plan of nothing (for statics); [`Plan::prepare`] fills it in.
+    pub const EMPTY: Plan<'static> = Plan {
+        kernels: Kernels::Portable,
+        view_side: 0,
+        steps: [NO_STEP; MAX_LAYERS],
+        len: 0,
+        bias: [0; PLAN_CHANNELS],
+        requant: [Requant::ZERO; PLAN_CHANNELS],
+        input_zero_point: 0,
+        fourier_weight: 0.0,
+        classifier_input_scale: 1.0,
+    };
+
+    /// Plan `model` for `kernels`. The packed kernels need `packed` from
+    /// [`pack_weights`] for this very blob; the portable ones ignore it (pass
+    /// `&[]`).
+    pub fn new(model: &Model<'a>, kernels: Kernels, packed: &'a [u8]) -> Result<Plan<'a>, PlanError> {
+        let mut plan = Plan { steps: [NO_STEP; MAX_LAYERS], ..Plan::EMPTY };
+        plan.prepare(model, kernels, packed)?;
+        Ok(plan)
+    }
+
+    /// [`Plan::new`] in place (no plan-sized temporary on the stack). On an
+    /// error the plan is left empty.
+    pub fn prepare(&mut self, model: &Model<'a>, kernels: Kernels, packed: &'a [u8]) -> Result<(), PlanError> {
+        self.len = 0;
+        self.view_side = 0;
+        let result = self.fill(model, kernels, packed);
+        if result.is_err() {
+            self.len = 0;
+            self.view_side = 0;
+        }
+        result
+    }
+
+    fn fill(&mut self, model: &Model<'a>, kernels: Kernels, packed: &'a [u8]) -> Result<(), PlanError> {
+        if !kernels.runs_here() {
+            return Err(PlanError::KernelsUnavailable);
+        }
+        let mut packed_at = PACKED_HEADER_LEN;
+        if kernels.packed() {
+            let need = packed_len(model);
+            let blob = model.bytes();
+            if packed.len() < need {
+                return Err(PlanError::PackedTooSmall(need));
+            }
+            if packed[..4] != PACKED_MAGIC
+                || packed[4..8] != blob[blob.len() - 4..]
+                || packed[8..12] != (need as u32).to_le_bytes()
+            {
+                return Err(PlanError::PackedMismatch);
+            }
+        }
+        self.kernels = kernels;
+        self.input_zero_point = model.input_zero_point;
+        self.fourier_weight = model.fourier_weight;
+        self.classifier_input_scale = model.classifier_input_scale;
+        let mut channels_at = 0usize;
+        let (mut cur, mut side, mut c, mut zp) = (INPUT, 2 * model.view_side, 3usize, model.input_zero_point);
+        // A shortcut waiting for its block's second conv (two layers on).
+        let mut pending: Option<(usize, Operand<'a>)> = None;
+        for i in 0..model.layers {
+            let tag = i as u8;
+            let l = model.layer(i).ok_or(PlanError::Unsupported(tag))?;
+            // The layer's per-channel values, decoded once.
+            if channels_at + l.c_out > PLAN_CHANNELS {
+                return Err(PlanError::TooManyChannels(tag));
+            }
+            let at = channels_at;
+            channels_at += l.c_out;
+            for ch in 0..l.c_out {
+                self.bias[at + ch] = l.bias(ch);
+                self.requant[at + ch] = l.requant(ch);
+            }
+            let spatial = matches!(l.kind, LayerKind::Conv | LayerKind::Shortcut);
+            let mut weights = l.weights;
+            if spatial && kernels.packed() {
+                let len = packed::packed_len(l.k, l.c_in, l.c_out);
+                weights = packed.get(packed_at..packed_at + len).ok_or(PlanError::PackedMismatch)?;
+                packed_at += len;
+                let taps = l.k * l.k * l.c_in;
+                packed::start_values(
+                    l.weights,
+                    &l_bias(&self.bias, at, l.c_out),
+                    taps,
+                    zp,
+                    &mut self.bias[at..at + l.c_out],
+                )
+                .map_err(|e| PlanError::Kernel(tag, e))?;
+            }
+            let operand = Operand {
+                k: l.k,
+                stride: l.stride,
+                c_in: l.c_in,
+                c_out: l.c_out,
+                weights,
+                at,
+                input: cur,
+                side,
+                zp_in: zp,
+            };
+            let mut step = Step {
+                layer: tag,
+                op: Op::Dense,
+                main: operand,
+                shortcut: None,
+                output: NO_SLOT,
+                out_side: 1,
+                zp_out: l.zp_out,
+                relu: l.relu,
+                projection: l.projection,
+                scale_out: l.scale_out,
+            };
+            match l.kind {
+                LayerKind::Shortcut => {
+                    pending = Some((i, operand));
+                    continue;
+                }
+                LayerKind::Conv => {
+                    let fused = pending.filter(|p| p.0 + 2 == i).map(|p| p.1);
+                    let block_in = pending.map(|p| p.1.input);
+                    let out_side = (side + 2 * (l.k / 2) - l.k) / l.stride + 1;
+                    let need = out_side * out_side * l.c_out;
+                    let out = *SLOTS
+                        .iter()
+                        .find(|s| s.len >= need && !overlaps(**s, cur) && block_in.is_none_or(|b| !overlaps(**s, b)))
+                        .ok_or(PlanError::ArenaTooSmall(tag))?;
+                    if let Some(sc) = fused {
+                        let sc_out = (sc.side + 2 * (sc.k / 2) - sc.k) / sc.stride + 1;
+                        if sc.c_out != l.c_out || sc_out != out_side {
+                            return Err(PlanError::Unsupported(tag));
+                        }
+                        pending = None;
+                    }
+                    step.op = Op::Conv;
+                    step.shortcut = fused;
+                    step.output = Slot { at: out.at, len: need };
+                    step.out_side = out_side;
+                    (cur, side, c, zp) = (step.output, out_side, l.c_out, l.zp_out);
+                }
+                LayerKind::GlobalAveragePool => {
+                    if pending.is_some() {
+                        return Err(PlanError::Unsupported(tag));
+                    }
+                    step.op = Op::Pool;
+                    (c, zp) = (l.c_out, l.zp_out);
+                }
+                LayerKind::Dense => {
+                    let last = i + 1 == model.layers;
+                    if l.c_in != c || (l.projection && l.c_out != fourier::N) || (last && l.c_out > MAX_CLASSES) {
+                        return Err(PlanError::Unsupported(tag));
+                    }
+                    (c, zp) = (l.c_out, if l.projection { 0 } else { l.zp_out });
+                }
+            }
+            if l.c_in != step.main.c_in || l.c_out > MAX_CHANNELS {
+                return Err(PlanError::Unsupported(tag));
+            }
+            self.steps[self.len] = step;
+            self.len += 1;
+        }
+        if pending.is_some() || self.len == 0 || self.steps[self.len - 1].op != Op::Dense {
+            return Err(PlanError::Unsupported(model.layers.saturating_sub(1) as u8));
+        }
+        self.view_side = model.view_side;
+        Ok(())
+    }
+
+    /// The kernels this plan runs.
+    pub fn kernels(&self) -> Kernels {
+        self.kernels
+    }
+
+    /// Planned steps (a shortcut rides in its block's second conv).
+    pub fn steps(&self) -> usize {
+        self.len
+    }
+
+    /// Step `i`: the blob layer it ends with, what it is, and its
+    /// multiply-accumulates (`None` past the end).
+    pub fn step(&self, i: usize) -> Option<StepInfo> {
+        let s = self.steps.get(i).filter(|_| i < self.len)?;
+        let conv = |o: &Operand, out_side: usize| (out_side * out_side * o.c_out * o.k * o.k * o.c_in) as u64;
+        let (kind, macs) = match s.op {
+            Op::Conv => {
+                let sc = s.shortcut.map_or(0, |o| conv(&o, s.out_side));
+                (if s.shortcut.is_some() { "conv + shortcut" } else { "conv" }, conv(&s.main, s.out_side) + sc)
+            }
+            Op::Pool => ("global average pool", (s.main.side * s.main.side * s.main.c_in) as u64),
+            Op::Dense => ("dense", (s.main.c_in * s.main.c_out) as u64),
+        };
+        let in_side = if s.op == Op::Dense { 1 } else { s.main.side };
+        Some(StepInfo {
+            layer: s.layer as usize,
+            kind,
+            k: s.main.k,
+            c_in: s.main.c_in,
+            c_out: s.main.c_out,
+            in_side,
+            macs,
+        })
+    }
+
+    /// Multiply-accumulates of one inference (pool additions counted as one each).
+    pub fn macs(&self) -> u64 {
+        (0..self.len).filter_map(|i| self.step(i)).map(|s| s.macs).sum()
+    }
+}
+
+/// What one planned step does (for profiles and reports).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct StepInfo {
+    /// The blob layer it ends with.
+    pub layer: usize,
+    pub kind: &'static str,
+    pub k: usize,
+    pub c_in: usize,
+    pub c_out: usize,
+    /// Input side (1 for dense layers).
+    pub in_side: usize,
+    pub macs: u64,
+}
+
+/// A copy of `c_out` biases (the packed kernels' starting values replace
+/// them in place).
+fn l_bias(bias: &[i32; PLAN_CHANNELS], at: usize, c_out: usize) -> [i32; MAX_CHANNELS] {
+    let mut b = [0i32; MAX_CHANNELS];
+    b[..c_out].copy_from_slice(&bias[at..at + c_out]);
+    b
 }
 
 impl Arena {
@@ -188,144 +610,108 @@ impl Arena {
         self.views_in.iter().all(|&v| v)
     }
 
-    /// Run the model on the views put in, with the fastest kernels this CPU
-    /// runs. The layers overwrite the input, so the views count as used: put
-    /// in four again before the next inference.
-    pub fn infer(&mut self, model: &Model) -> Result<Logits, InferenceError> {
-        self.infer_with(model, Kernels::best())
+    /// Run the planned model on the views put in. The layers overwrite the
+    /// input, so the views count as used: put in four again before the next
+    /// inference.
+    pub fn infer(&mut self, plan: &Plan) -> Result<Logits, InferenceError> {
+        self.infer_observed(plan, &mut |_| {})
     }
 
-    /// [`Arena::infer`] with the given kernels.
-    pub fn infer_with(&mut self, model: &Model, kernels: Kernels) -> Result<Logits, InferenceError> {
+    /// [`Arena::infer`], calling `after_step(i)` after planned step `i` (a
+    /// profiler reads its clock there; `i` past the last step: the input's
+    /// conversion before step 0 is done).
+    pub fn infer_observed(&mut self, plan: &Plan, after_step: &mut dyn FnMut(usize)) -> Result<Logits, InferenceError> {
         if !self.complete() {
             return Err(InferenceError::MissingViews);
         }
+        if plan.len == 0 {
+            return Err(InferenceError::NotPlanned);
+        }
         self.views_in = [false; 4];
-        // The SIMD kernels keep tensors in u8 form (see `kernels::avx512`).
-        let u8_form = match kernels {
-            Kernels::Portable => false,
-            #[cfg(target_arch = "x86_64")]
-            Kernels::Avx512Vnni => {
-                if !kernels::avx512::available() {
-                    return Err(InferenceError::Kernel(0, KernelError::Unsupported));
-                }
-                let side = 2 * model.view_side;
-                let input = self.bytes.get_mut(..side * side * 3).ok_or(InferenceError::FrameSize)?;
-                kernels::avx512::to_u8_form(input);
-                true
-            }
-        };
-        let conv2d = |x: &Tensor, c: &Conv, s: Option<&Shortcut>, zp: i32, relu: bool, out: &mut [i8]| {
-            #[cfg(target_arch = "x86_64")]
-            if u8_form {
-                return kernels::avx512::conv2d(x, c, s, zp, relu, out);
-            }
-            kernels::conv2d(x, c, s, zp, relu, out)
-        };
-        let mut cur = INPUT;
-        let (mut side, mut channels, mut zp) = (2 * model.view_side, 3usize, model.input_zero_point);
-        // The block input a pending shortcut reads, with its side and zero point.
-        let mut pending: Option<(usize, Slot, usize, i32)> = None;
+        let packed = plan.kernels.packed();
+        if packed {
+            let side = 2 * plan.view_side;
+            let input = self.bytes.get_mut(..side * side * 3).ok_or(InferenceError::NotPlanned)?;
+            packed::to_u8_form(input);
+        }
+        after_step(usize::MAX);
         let mut vector = [0i8; MAX_CHANNELS];
-        let mut vector_len = 0usize;
         let mut vector_zp = 0i32;
         let mut logits = Logits { values: heapless::Vec::new(), scale: 1.0 };
-        let mut rq = [Requant::ZERO; MAX_CHANNELS];
-        let mut rq_sc = [Requant::ZERO; MAX_CHANNELS];
-        let mut bias = [0i32; MAX_CHANNELS];
-        let mut bias_sc = [0i32; MAX_CHANNELS];
-        for i in 0..model.layers {
-            let tag = i as u8;
-            let l = model.layer(i).ok_or(InferenceError::Unsupported(tag))?;
-            for c in 0..l.c_out {
-                rq[c] = l.requant(c);
-                bias[c] = l.bias(c);
+        for (i, step) in plan.steps[..plan.len.min(MAX_LAYERS)].iter().enumerate() {
+            if i > 0 {
+                after_step(i - 1);
             }
-            let conv = Conv { k: l.k, stride: l.stride, c_out: l.c_out, weights: l.weights, bias: &bias, requant: &rq };
-            match l.kind {
-                LayerKind::Shortcut => pending = Some((i, cur, side, zp)),
-                LayerKind::Conv => {
-                    let fused = pending.filter(|p| p.0 + 2 == i);
-                    let block_in = pending.map(|p| p.1);
-                    let out_side = conv.out_side(side);
-                    let need = out_side * out_side * l.c_out;
-                    let out = *SLOTS
-                        .iter()
-                        .find(|s| s.len >= need && !overlaps(**s, cur) && block_in.is_none_or(|b| !overlaps(**s, b)))
-                        .ok_or(InferenceError::ArenaTooSmall(tag))?;
-                    let out = Slot { at: out.at, len: need };
+            let tag = step.layer;
+            let kernel_error = |e| InferenceError::Kernel(tag, e);
+            let m = &step.main;
+            let values = |o: &Operand| {
+                let r = o.at..o.at + o.c_out;
+                (plan.bias.get(r.clone()).unwrap_or(&[]), plan.requant.get(r).unwrap_or(&[]))
+            };
+            let (bias, requant) = values(m);
+            match step.op {
+                Op::Conv => {
                     let (dst, src, sc_src) =
-                        split(&mut self.bytes, out, cur, block_in).ok_or(InferenceError::ArenaTooSmall(tag))?;
-                    let x = Tensor { data: src, h: side, w: side, c: channels, zero_point: zp };
-                    let result = match fused {
-                        Some((j, _, sc_side, sc_zp)) => {
-                            let s = model.layer(j).ok_or(InferenceError::Unsupported(tag))?;
-                            for c in 0..s.c_out {
-                                rq_sc[c] = s.requant(c);
-                                bias_sc[c] = s.bias(c);
-                            }
-                            let shortcut = Shortcut {
-                                input: Tensor { data: sc_src, h: sc_side, w: sc_side, c: s.c_in, zero_point: sc_zp },
-                                conv: Conv {
-                                    k: s.k,
-                                    stride: s.stride,
-                                    c_out: s.c_out,
-                                    weights: s.weights,
-                                    bias: &bias_sc,
-                                    requant: &rq_sc,
-                                },
-                                to_main: &rq_sc,
-                            };
-                            conv2d(&x, &conv, Some(&shortcut), l.zp_out, l.relu, dst)
-                        }
-                        None => conv2d(&x, &conv, None, l.zp_out, l.relu, dst),
-                    };
-                    result.map_err(|e| InferenceError::Kernel(tag, e))?;
-                    if fused.is_some() {
-                        pending = None;
-                    }
-                    (cur, side, channels, zp) = (out, out_side, l.c_out, l.zp_out);
+                        split(&mut self.bytes, step.output, m.input, step.shortcut.map(|s| s.input))
+                            .ok_or(InferenceError::Kernel(tag, KernelError::BufferTooSmall))?;
+                    let x = Tensor { data: src, h: m.side, w: m.side, c: m.c_in, zero_point: m.zp_in };
+                    let sc_x = step.shortcut.map(|s| Tensor {
+                        data: sc_src,
+                        h: s.side,
+                        w: s.side,
+                        c: s.c_in,
+                        zero_point: s.zp_in,
+                    });
+                    run_conv(
+                        plan.kernels,
+                        &x,
+                        m,
+                        (bias, requant),
+                        step.shortcut.zip(sc_x).map(|(s, t)| (s, t, values(&s))),
+                        step,
+                        dst,
+                    )
+                    .map_err(kernel_error)?;
                 }
-                LayerKind::GlobalAveragePool => {
-                    if u8_form {
-                        let t = self.bytes.get_mut(cur.at..cur.at + cur.len).ok_or(InferenceError::Unsupported(tag))?;
-                        #[cfg(target_arch = "x86_64")]
-                        kernels::avx512::to_u8_form(t);
+                Op::Pool => {
+                    let t =
+                        self.bytes.get_mut(m.input.at..m.input.at + m.input.len).ok_or(InferenceError::NotPlanned)?;
+                    if packed {
+                        packed::to_u8_form(t);
                     }
-                    let src = self.bytes.get(cur.at..cur.at + cur.len).ok_or(InferenceError::Unsupported(tag))?;
-                    let x = Tensor { data: src, h: side, w: side, c: channels, zero_point: zp };
-                    kernels::global_average_pool(&x, &rq, l.zp_out, &mut vector)
-                        .map_err(|e| InferenceError::Kernel(tag, e))?;
-                    (vector_len, vector_zp) = (l.c_out, l.zp_out);
+                    let x = Tensor { data: t, h: m.side, w: m.side, c: m.c_in, zero_point: m.zp_in };
+                    kernels::global_average_pool(&x, requant, step.zp_out, &mut vector).map_err(kernel_error)?;
+                    vector_zp = step.zp_out;
                 }
-                LayerKind::Dense => {
+                Op::Dense => {
                     let mut acc = [0i32; MAX_CHANNELS];
-                    kernels::dense_accumulate(&vector[..vector_len], vector_zp, l.weights, &bias, &mut acc[..l.c_out])
-                        .map_err(|e| InferenceError::Kernel(tag, e))?;
-                    if i + 1 == model.layers {
-                        for c in 0..l.c_out {
-                            logits.values.push(rq[c].rescale(acc[c])).map_err(|_| InferenceError::Unsupported(tag))?;
+                    let c_out = m.c_out.min(MAX_CHANNELS);
+                    let x = vector.get(..m.c_in).ok_or(InferenceError::Kernel(tag, KernelError::BadShape))?;
+                    kernels::dense_accumulate(x, vector_zp, m.weights, bias, &mut acc[..c_out])
+                        .map_err(kernel_error)?;
+                    if core::ptr::eq(step, &plan.steps[plan.len - 1]) {
+                        for (a, r) in acc[..c_out].iter().zip(requant) {
+                            logits.values.push(r.rescale(*a)).map_err(|_| kernel_error(KernelError::BadShape))?;
                         }
-                        logits.scale = l.scale_out;
+                        logits.scale = step.scale_out;
+                        after_step(i);
                         return Ok(logits);
                     }
-                    let lo = if l.relu { l.zp_out } else { -128 };
-                    for c in 0..l.c_out {
-                        vector[c] = crate::quant::requantize(acc[c], rq[c], l.zp_out, lo, 127);
+                    let lo = if step.relu { step.zp_out } else { -128 };
+                    for ((v, a), r) in vector.iter_mut().zip(&acc[..c_out]).zip(requant) {
+                        *v = crate::quant::requantize(*a, *r, step.zp_out, lo, 127);
                     }
-                    (vector_len, vector_zp) = (l.c_out, l.zp_out);
-                    if l.projection {
-                        if l.c_out != fourier::N {
-                            return Err(InferenceError::Unsupported(tag));
-                        }
+                    vector_zp = step.zp_out;
+                    if step.projection {
                         let mut q = [0i8; fourier::N];
-                        q.copy_from_slice(&vector[..fourier::N]);
+                        q.copy_from_slice(vector.get(..fourier::N).ok_or(kernel_error(KernelError::BadShape))?);
                         let z = fourier::classifier_input(
                             &q,
-                            l.scale_out,
-                            l.zp_out,
-                            model.fourier_weight,
-                            model.classifier_input_scale,
+                            step.scale_out,
+                            step.zp_out,
+                            plan.fourier_weight,
+                            plan.classifier_input_scale,
                         );
                         vector[..fourier::N].copy_from_slice(&z);
                         vector_zp = 0;
@@ -333,7 +719,65 @@ impl Arena {
                 }
             }
         }
-        Err(InferenceError::Unsupported(model.layers.saturating_sub(1) as u8))
+        Err(InferenceError::NotPlanned)
+    }
+}
+
+/// A fused shortcut as planned: its operand, input tensor, and per-channel
+/// values (starting values or biases, and multipliers to the main scale).
+type PlannedShortcut<'a> = (Operand<'a>, Tensor<'a>, (&'a [i32], &'a [Requant]));
+
+/// One planned convolution through the plan's kernels.
+fn run_conv(
+    kernels: Kernels,
+    x: &Tensor,
+    m: &Operand,
+    (bias, requant): (&[i32], &[Requant]),
+    shortcut: Option<PlannedShortcut>,
+    step: &Step,
+    out: &mut [i8],
+) -> Result<(), KernelError> {
+    let (zp_out, relu) = (step.zp_out, step.relu);
+    match kernels {
+        Kernels::Portable => {
+            let conv = Conv { k: m.k, stride: m.stride, c_out: m.c_out, weights: m.weights, bias, requant };
+            let sc = shortcut.map(|(s, input, (b, r))| Shortcut {
+                input,
+                conv: Conv { k: s.k, stride: s.stride, c_out: s.c_out, weights: s.weights, bias: b, requant: r },
+                to_main: r,
+            });
+            kernels::conv2d(x, &conv, sc.as_ref(), zp_out, relu, out)
+        }
+        #[cfg(target_arch = "x86_64")]
+        Kernels::Avx2 | Kernels::Avx512Vnni => {
+            let conv = PackedConv {
+                k: m.k,
+                stride: m.stride,
+                c_in: m.c_in,
+                c_out: m.c_out,
+                weights: m.weights,
+                init: bias,
+                requant,
+            };
+            let sc = shortcut.map(|(s, input, (b, r))| PackedShortcut {
+                input,
+                conv: PackedConv {
+                    k: s.k,
+                    stride: s.stride,
+                    c_in: s.c_in,
+                    c_out: s.c_out,
+                    weights: s.weights,
+                    init: b,
+                    requant: r,
+                },
+                to_main: r,
+            });
+            if kernels == Kernels::Avx2 {
+                kernels::avx2::conv2d(x, &conv, sc.as_ref(), zp_out, relu, out)
+            } else {
+                kernels::avx512::conv2d(x, &conv, sc.as_ref(), zp_out, relu, out)
+            }
+        }
     }
 }
 
@@ -346,44 +790,75 @@ mod tests {
         core::array::from_fn(|i| (i as u8).wrapping_mul(31).wrapping_add(seed))
     }
 
+    fn model(blob: &[u8]) -> Model<'_> {
+        let len = u32::from_le_bytes(blob[8..12].try_into().unwrap()) as usize;
+        Model::parse(&blob[..len], MAX_VIEW_SIDE, MAX_CLASSES).unwrap()
+    }
+
     #[test]
     fn four_views_in_any_order_give_the_same_logits() {
         let blob = emit(&NET, 16, 3);
-        let len = u32::from_le_bytes(blob[8..12].try_into().unwrap()) as usize;
-        let model = Model::parse(&blob[..len], MAX_VIEW_SIDE, MAX_CLASSES).unwrap();
+        let model = model(&blob);
+        let plan = Plan::new(&model, Kernels::Portable, &[]).unwrap();
         let mut arena = Arena::new();
-        assert_eq!(arena.infer(&model), Err(InferenceError::MissingViews));
+        assert_eq!(arena.infer(&plan), Err(InferenceError::MissingViews));
         for (k, v) in View::ALL.into_iter().enumerate() {
             assert_eq!(arena.put_view(&model, v, &frame(k as u8)).unwrap(), k == 3);
         }
-        let a = arena.infer(&model).unwrap();
+        let a = arena.infer(&plan).unwrap();
         assert_eq!(a.classes(), 3);
         let mut again = Arena::new();
         for (k, v) in View::ALL.into_iter().enumerate().rev() {
             again.put_view(&model, v, &frame(k as u8)).unwrap();
         }
-        assert_eq!(again.infer(&model).unwrap(), a);
+        assert_eq!(again.infer(&plan).unwrap(), a);
         assert_eq!(arena.put_view(&model, View::Back, &[0; 10]), Err(InferenceError::FrameSize));
     }
 
     #[test]
     fn every_kernel_set_gives_the_same_logits_and_an_inference_uses_up_the_views() {
         let blob = emit(&NET, 16, 3);
-        let len = u32::from_le_bytes(blob[8..12].try_into().unwrap()) as usize;
-        let model = Model::parse(&blob[..len], MAX_VIEW_SIDE, MAX_CLASSES).unwrap();
+        let model = model(&blob);
+        let mut packed = [0u8; 8192];
+        let n = pack_weights(&model, &mut packed).unwrap();
+        assert_eq!(n, packed_len(&model));
         let mut arena = Arena::new();
-        let mut run = |kernels: Kernels, seed: u8| {
+        let mut run = |plan: &Plan, seed: u8| {
             for v in View::ALL {
                 arena.put_view(&model, v, &frame(seed.wrapping_add(v.index() as u8))).unwrap();
             }
-            let logits = arena.infer_with(&model, kernels);
-            assert_eq!(arena.infer_with(&model, kernels), Err(InferenceError::MissingViews));
+            let logits = arena.infer(plan);
+            assert_eq!(arena.infer(plan), Err(InferenceError::MissingViews));
             logits
         };
-        for seed in [0, 77, 200] {
-            let portable = run(Kernels::Portable, seed).unwrap();
-            assert_eq!(run(Kernels::best(), seed).unwrap(), portable);
+        let portable = Plan::new(&model, Kernels::Portable, &[]).unwrap();
+        for kernels in Kernels::available() {
+            let plan = Plan::new(&model, kernels, &packed[..n]).unwrap();
+            assert_eq!(plan.kernels(), kernels);
+            for seed in [0, 77, 200] {
+                assert_eq!(run(&plan, seed).unwrap(), run(&portable, seed).unwrap(), "{kernels:?}");
+            }
         }
+    }
+
+    #[test]
+    fn a_plan_refuses_packed_weights_of_another_blob_or_too_few() {
+        let blob = emit(&NET, 16, 3);
+        let model = model(&blob);
+        let mut packed = [0u8; 8192];
+        let n = pack_weights(&model, &mut packed).unwrap();
+        assert_eq!(pack_weights(&model, &mut packed[..n - 1]), Err(PlanError::PackedTooSmall(n)));
+        if let Some(&simd) = Kernels::available().iter().find(|k| k.packed()) {
+            assert_eq!(Plan::new(&model, simd, &packed[..n - 1]).err(), Some(PlanError::PackedTooSmall(n)));
+            let mut other = packed;
+            other[5] ^= 1; // another blob's CRC
+            assert_eq!(Plan::new(&model, simd, &other[..n]).err(), Some(PlanError::PackedMismatch));
+        }
+        let mut arena = Arena::new();
+        for v in View::ALL {
+            arena.put_view(&model, v, &frame(1)).unwrap();
+        }
+        assert_eq!(arena.infer(&Plan::EMPTY), Err(InferenceError::NotPlanned));
     }
 
     #[test]
@@ -398,6 +873,7 @@ mod tests {
             state
         };
         let mut arena = Arena::new();
+        let mut packed = [0u8; 8192];
         let (mut parsed, mut ran) = (0, 0);
         for _ in 0..2000 {
             let mut b = clean;
@@ -408,13 +884,19 @@ mod tests {
             let crc = crc32fast::hash(&b[..total - 4]);
             b[total - 4..total].copy_from_slice(&crc.to_le_bytes());
             if let Ok(model) = Model::parse(&b[..total], MAX_VIEW_SIDE, MAX_CLASSES) {
-                arena.clear();
-                for v in View::ALL {
-                    let f = [rand() as u8; MAX_VIEW_SIDE * MAX_VIEW_SIDE * 3];
-                    let _ = arena.put_view(&model, v, &f[..model.view_side * model.view_side * 3]);
-                }
                 parsed += 1;
-                ran += arena.infer(&model).is_ok() as usize;
+                let Ok(n) = pack_weights(&model, &mut packed) else { continue };
+                for kernels in Kernels::available() {
+                    let Ok(plan) = Plan::new(&model, kernels, &packed[..n]) else { continue };
+                    arena.clear();
+                    for v in View::ALL {
+                        let f = [rand() as u8; MAX_VIEW_SIDE * MAX_VIEW_SIDE * 3];
+                        let _ = arena.put_view(&model, v, &f[..model.view_side * model.view_side * 3]);
+                    }
+                    // Planned means it runs: no size or shape failure is left.
+                    assert!(arena.infer(&plan).is_ok(), "{kernels:?}: planned but failed");
+                    ran += 1;
+                }
             }
         }
         // Most edits land in weights and still parse: the executor saw them.

@@ -36,7 +36,10 @@ pub fn fourier_term(z: &[f32; N]) -> [f32; N] {
 }
 
 /// Steps 1-6: from the projection head's int8 output (`scale`, `zero_point`)
-/// to the classifier's int8 input at scale `out_scale`.
+/// to the classifier's int8 input at scale `out_scale`. Never inlined: its
+/// f32 buffers are on the stack only while it runs, not beside a
+/// convolution's in the executor's frame.
+#[inline(never)]
 pub fn classifier_input(q: &[i8; N], scale: f32, zero_point: i32, fourier_weight: f32, out_scale: f32) -> [i8; N] {
     let mut z = [0.0f32; N];
     for (v, &q) in z.iter_mut().zip(q) {

@@ -3,15 +3,17 @@
 //! `#![no_std]`, no allocator, never panics on any input. It holds the facts
 //! that the host and the edge board must agree on (the four camera views and
 //! the order in which they are tiled) and the int8 network, along the data path:
-//! [`blob`] (the model as a checked view over bytes) -> [`forward`] (views
-//! into the arena, layers in order) -> [`kernels`] (int8 ops) and [`fourier`]
+//! [`blob`] (the model as a checked view over bytes) -> [`forward`] (a plan
+//! made once per model, then views into the arena and the planned layers in
+//! order) -> [`kernels`] (int8 ops: portable, AVX2, AVX-512 VNNI) and [`fourier`]
 //! (the f32 stage with microfft), all following the contract in [`quant`].
 //! [`decide`] turns logits into the count to act on. The host (`handcount`)
 //! exports the blobs and holds a slow reference of every op written from
 //! [`quant`]; the workspace tests check the core against it bit for bit.
 #![no_std]
-// Unsafe code only in `kernels::avx512` (SIMD intrinsics), each block with its
-// SAFETY argument; everything else is safe Rust.
+// Unsafe code only in `kernels::avx2` and `kernels::avx512` (SIMD
+// intrinsics) and `kernels::packed::as_u8`, each block with its SAFETY
+// argument; everything else is safe Rust.
 #![deny(unsafe_code)]
 
 pub mod blob;

@@ -18,7 +18,7 @@
 //! logits -565786 -220931 230621 383884 -553906 -714736
 //! ```
 //!
-//! Exit status 0 when it counted; 2 the embedded blob does not parse, 3 the
+//! Exit status 0 when it counted; 2 the embedded blob does not parse or plan, 3 the
 //! input ended early, 4 the inference failed, 5 the frames are not the
 //! model's view size, 6 a malformed stream (header, view order, CRC, bytes
 //! after the trailer), 7 a result line longer than its buffer (none is),
@@ -31,7 +31,7 @@
 
 use handcount_core::blob::Model;
 use handcount_core::decide::{CostModel, Report, decide};
-use handcount_core::forward::{Arena, Kernels, MAX_CLASSES, MAX_VIEW_SIDE};
+use handcount_core::forward::{Arena, Kernels, MAX_CLASSES, MAX_VIEW_SIDE, Plan};
 use handcount_core::frames::{self, FrameError};
 
 pub use handcount_core::View;
@@ -116,7 +116,10 @@ impl core::fmt::Display for Spaced<'_> {
 macro_rules! event {
     ($c:expr, $fmt:literal $(, $arg:expr)*) => {{
         #[cfg(feature = "defmt")]
-        defmt::info!($fmt $(, $arg)*);
+        {
+            let _ = &$c; // logged through defmt, not the console
+            defmt::info!($fmt $(, $arg)*);
+        }
         // A log line that does not fit is left out; it says nothing the
         // result lines do not.
         #[cfg(not(feature = "defmt"))]
@@ -131,6 +134,9 @@ macro_rules! event {
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
 pub enum Failure {
     Blob(handcount_core::blob::BlobError),
+    /// The blob parses but the executor cannot plan it (or the packed
+    /// weights are not this blob's).
+    Plan(handcount_core::forward::PlanError),
     ShortInput,
     Inference(handcount_core::forward::InferenceError),
     Stream(FrameError),
@@ -142,13 +148,13 @@ pub enum Failure {
 }
 
 impl Failure {
-    /// 2: the embedded blob does not parse; 3: the input ended early; 4: the
+    /// 2: the embedded blob does not parse or plan; 3: the input ended early; 4: the
     /// inference failed; 5: the frames do not fit the model (view size); 6: a
     /// malformed stream (header, view order, CRC, bytes after the end); 7: a
     /// result line did not fit its buffer.
     pub fn status(self) -> i32 {
         match self {
-            Failure::Blob(_) => 2,
+            Failure::Blob(_) | Failure::Plan(_) => 2,
             Failure::ShortInput => 3,
             Failure::Inference(_) => 4,
             Failure::Stream(FrameError::WrongSide { .. }) => 5,
@@ -158,19 +164,46 @@ impl Failure {
     }
 }
 
-/// One capture: parse the model `blob`, check the stream's header against
-/// it, stream the four views in, check the trailer and the end, infer,
-/// report. On an error nothing has been counted; [`say_failure`] writes its
-/// `error:` line.
-pub fn run<C: Console>(
+/// Parse the model `blob` and plan it for `kernels` into `plan` (once,
+/// before the first capture; `packed`: the blob's weights packed for the
+/// SIMD kernels, `&[]` for the portable ones).
+pub fn prepare<'a, C: Console>(
     c: &mut C,
-    blob: &[u8],
-    arena: &mut Arena,
-    frame: &mut [u8; MAX_VIEW_SIDE * MAX_VIEW_SIDE * 3],
+    blob: &'a [u8],
+    packed: &'a [u8],
     kernels: Kernels,
-) -> Result<(), Failure> {
+    plan: &mut Plan<'a>,
+) -> Result<Model<'a>, Failure> {
     let model = Model::parse(blob, MAX_VIEW_SIDE, MAX_CLASSES).map_err(Failure::Blob)?;
     crate::event!(c, "model {} px views, {} counts, {} layers", model.view_side, model.classes, model.layers);
+    plan.prepare(&model, kernels, packed).map_err(Failure::Plan)?;
+    Ok(model)
+}
+
+/// [`prepare`], then one capture ([`count`]).
+pub fn run<'a, C: Console>(
+    c: &mut C,
+    (blob, packed): (&'a [u8], &'a [u8]),
+    kernels: Kernels,
+    plan: &mut Plan<'a>,
+    arena: &mut Arena,
+    frame: &mut [u8; MAX_VIEW_SIDE * MAX_VIEW_SIDE * 3],
+) -> Result<(), Failure> {
+    let model = prepare(c, blob, packed, kernels, plan)?;
+    count(c, &model, plan, arena, frame)
+}
+
+/// One capture: check the stream's header against the model, stream the
+/// four views in, check the trailer and the end, infer, report. On an error
+/// nothing has been counted; [`say_failure`] writes its `error:` line.
+pub fn count<C: Console>(
+    c: &mut C,
+    model: &Model,
+    plan: &Plan,
+    arena: &mut Arena,
+    frame: &mut [u8; MAX_VIEW_SIDE * MAX_VIEW_SIDE * 3],
+) -> Result<(), Failure> {
+    let model = *model;
     let mut header = [0u8; frames::HEADER_LEN];
     if !c.read_exact(&mut header) {
         return Err(Failure::ShortInput);
@@ -199,7 +232,7 @@ pub fn run<C: Console>(
     if !c.at_end() {
         return Err(Failure::TrailingInput);
     }
-    let logits = infer_measured(c, arena, &model, kernels)?;
+    let logits = infer_measured(c, arena, plan)?;
     let costs = CostModel::default();
     let d = decide(&logits, &costs);
     crate::say!(c, "{}", Report { decision: &d, costs: &costs })?;
@@ -214,14 +247,23 @@ pub fn run<C: Console>(
 fn infer_measured<C: Console>(
     c: &mut C,
     arena: &mut Arena,
-    model: &Model,
-    kernels: Kernels,
+    plan: &Plan,
 ) -> Result<handcount_core::forward::Logits, Failure> {
     let mark = c.paint_stack();
-    let logits = arena.infer_with(model, kernels).map_err(Failure::Inference);
+    let logits = infer_alone(arena, plan).map_err(Failure::Inference);
     let used = c.stack_used(mark);
     crate::say!(c, "{}{}", STACK_PEAK, used)?;
     logits
+}
+
+/// The inference in a frame of its own, below the painted mark (inlined into
+/// its caller, its locals would sit above the mark, unmeasured).
+#[inline(never)]
+fn infer_alone(
+    arena: &mut Arena,
+    plan: &Plan,
+) -> Result<handcount_core::forward::Logits, handcount_core::forward::InferenceError> {
+    arena.infer(plan)
 }
 
 /// The `error:` line for a stream the image refused (a blob or inference
@@ -236,6 +278,6 @@ pub fn say_failure<C: Console>(c: &mut C, e: Failure) {
         Failure::TrailingInput => crate::say!(c, "{}input goes on after the capture's trailer", ERROR),
         Failure::ShortInput => crate::say!(c, "{}the input ended before the capture did", ERROR),
         Failure::LineTooLong => crate::say!(c, "{}a result line is longer than {} bytes", ERROR, LINE_CAPACITY),
-        Failure::Blob(_) | Failure::Inference(_) => Ok(()),
+        Failure::Blob(_) | Failure::Plan(_) | Failure::Inference(_) => Ok(()),
     };
 }

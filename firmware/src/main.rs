@@ -6,11 +6,14 @@
 #![no_std]
 #![no_main]
 
-use handcount_core::forward::{Arena, Kernels, MAX_VIEW_SIDE};
+use handcount_core::forward::{Arena, Kernels, MAX_VIEW_SIDE, Plan};
 use handcount_firmware::{Console, event, run, say_failure};
 
 /// The model blob, embedded at build time (build.rs picks the file).
 static MODEL: &[u8] = include_bytes!(env!("HANDCOUNT_FIRMWARE_MODEL_PATH"));
+/// Its weights packed for the x86 SIMD kernels, made at build time (empty on
+/// other targets): flash, not RAM.
+static PACKED: &[u8] = include_bytes!(env!("HANDCOUNT_FIRMWARE_PACKED_PATH"));
 
 #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
 mod sys {
@@ -172,6 +175,7 @@ mod stack {
 }
 
 static mut ARENA: Arena = Arena::new();
+static mut PLAN: Plan<'static> = Plan::EMPTY;
 static mut FRAME: [u8; MAX_VIEW_SIDE * MAX_VIEW_SIDE * 3] = [0; MAX_VIEW_SIDE * MAX_VIEW_SIDE * 3];
 
 /// The entry point after `_start` (`sp`: the process's initial stack, argc
@@ -192,10 +196,16 @@ extern "C" fn main_linux(sp: *const usize) -> ! {
     };
     let kernels = if portable { Kernels::Portable } else { Kernels::best() };
     // SAFETY: single-threaded image, and these are the only references made.
-    let (arena, frame) = unsafe { (&mut *core::ptr::addr_of_mut!(ARENA), &mut *core::ptr::addr_of_mut!(FRAME)) };
+    let (arena, frame, plan) = unsafe {
+        (
+            &mut *core::ptr::addr_of_mut!(ARENA),
+            &mut *core::ptr::addr_of_mut!(FRAME),
+            &mut *core::ptr::addr_of_mut!(PLAN),
+        )
+    };
     let mut out = sys::Stdio;
     event!(&mut out, "kernels {:?}", kernels);
-    match run(&mut out, MODEL, arena, frame, kernels) {
+    match run(&mut out, (MODEL, PACKED), kernels, plan, arena, frame) {
         Ok(()) => sys::exit(0),
         Err(e) => {
             event!(&mut out, "failed: {:?}", e);
@@ -253,9 +263,10 @@ mod board {
     //! the x86_64 target and none can be downloaded (firmware/README.md has
     //! the build command). The board support package provides the two
     //! functions below.
-    use super::{ARENA, Console, FRAME, Kernels, run};
+    use super::{ARENA, Console, FRAME, Kernels, PLAN};
     use cortex_m_rt::entry;
     use defmt_rtt as _;
+    use handcount_firmware::{count, prepare};
 
     unsafe extern "C" {
         /// Block until the capture stream's next `len` bytes (header, a view, the trailer)
@@ -286,9 +297,23 @@ mod board {
     #[entry]
     fn main() -> ! {
         // SAFETY: `main` runs once and is the only user of these statics.
-        let (arena, frame) = unsafe { (&mut *core::ptr::addr_of_mut!(ARENA), &mut *core::ptr::addr_of_mut!(FRAME)) };
+        let (arena, frame, plan) = unsafe {
+            (
+                &mut *core::ptr::addr_of_mut!(ARENA),
+                &mut *core::ptr::addr_of_mut!(FRAME),
+                &mut *core::ptr::addr_of_mut!(PLAN),
+            )
+        };
+        // Parsed and planned once; then one capture after another.
+        let model = match prepare(&mut Link, super::MODEL, &[], Kernels::Portable, plan) {
+            Ok(model) => model,
+            Err(e) => loop {
+                defmt::error!("the embedded model cannot run: {}", e);
+                cortex_m::asm::wfi();
+            },
+        };
         loop {
-            if let Err(e) = run(&mut Link, super::MODEL, arena, frame, Kernels::Portable) {
+            if let Err(e) = count(&mut Link, &model, plan, arena, frame) {
                 defmt::error!("capture failed: {}", e);
             }
         }

@@ -1,7 +1,8 @@
-//! One four-view inference: the no_std int8 core (views put in, layers run,
-//! logits) with its portable kernels and, where the CPU has them, its AVX-512
-//! VNNI kernels, beside the same network in f32 with Burn (flex, batch 1), on
-//! the shipped sphere model and a golden capture, in one run.
+//! One four-view inference: the no_std int8 core (views put in, planned
+//! layers run, logits) with every kernel set this CPU runs (portable, AVX2,
+//! AVX-512 VNNI), beside the same network in f32 with Burn (flex, batch 1),
+//! and the same int8 network exported to ONNX (`handcount export-onnx`) run
+//! by tract, on the shipped sphere model and a golden capture, in one run.
 //!
 //!     RAYON_NUM_THREADS=1 cargo bench -p handcount --bench inference
 //!
@@ -12,7 +13,7 @@ use criterion::{Criterion, criterion_group, criterion_main};
 use handcount::dataset::{self, LoadOptions};
 use handcount::train::{Backend, data, load_model, trained_run};
 use handcount_core::View;
-use handcount_core::forward::{Arena, Kernels};
+use handcount_core::forward::Kernels;
 use std::hint::black_box;
 use std::path::PathBuf;
 
@@ -22,23 +23,37 @@ fn inference(c: &mut Criterion) {
     let model = handcount::quantize::parse(&bytes).expect("parses");
     let set = dataset::load(&root.join("tests/golden/sphere"), &LoadOptions::default()).expect("golden captures");
     let views = &set.pixels[3];
-    let mut arena = Box::new(Arena::new());
+    let mut arena = Box::new(handcount_core::forward::Arena::new());
+    let packed = handcount::quantize::packed_weights(&model).expect("packs");
 
     let mut group = c.benchmark_group("one_capture_64px");
     group.sample_size(30);
-    let mut kernels = vec![("core_int8_portable", Kernels::Portable)];
-    if Kernels::best() != Kernels::Portable {
-        kernels.push(("core_int8_avx512_vnni", Kernels::best()));
-    }
-    for (name, k) in kernels {
-        group.bench_function(name, |b| {
+    for k in Kernels::available() {
+        let plan = handcount::quantize::plan(&model, k, &packed).expect("plans");
+        group.bench_function(format!("core_int8_{}", k.name().replace('-', "_")), |b| {
             b.iter(|| {
                 arena.clear();
                 for v in View::ALL {
                     arena.put_view(&model, v, &views[v.index()]).unwrap();
                 }
-                black_box(arena.infer_with(&model, k).unwrap())
+                black_box(arena.infer(&plan).unwrap())
             })
+        });
+    }
+
+    {
+        use tract_onnx::prelude::*;
+        let onnx = handcount::quantize::onnx::export(&bytes).expect("exports");
+        let tract = tract_onnx::onnx()
+            .model_for_read(&mut &onnx[..])
+            .and_then(|m| m.into_optimized())
+            .and_then(|m| m.into_runnable())
+            .expect("tract runs the exported graph");
+        let side = model.view_side;
+        let flat: Vec<u8> = views.iter().flatten().copied().collect();
+        let input: Tensor = tract_ndarray::Array4::from_shape_vec((4, side, side, 3), flat).unwrap().into();
+        group.bench_function("tract_onnx_qdq_int8", |b| {
+            b.iter(|| black_box(tract.run(tvec!(input.clone().into())).unwrap()))
         });
     }
 

@@ -11,7 +11,7 @@ use std::sync::{LazyLock, Mutex};
 use handcount_core::View;
 use handcount_core::blob::Model;
 use handcount_core::decide::{CostModel, decide};
-use handcount_core::forward::{Arena, Kernels, MAX_CLASSES, MAX_VIEW_SIDE};
+use handcount_core::forward::{self, Arena, Kernels, MAX_CLASSES, MAX_VIEW_SIDE, Plan};
 use handcount_firmware::{COUNT, Console, Failure, run};
 
 /// A fuzz target's body: panics only on a bug.
@@ -66,16 +66,24 @@ pub fn blob_forward(data: &[u8]) {
     };
     let mut arena = arena();
     let mut results = Vec::new();
-    let mut kernel_sets = vec![Kernels::Portable];
-    if Kernels::best() != Kernels::Portable {
-        kernel_sets.push(Kernels::best());
-    }
-    for kernels in kernel_sets {
+    let mut packed = vec![0u8; forward::packed_len(&model)];
+    forward::pack_weights(&model, &mut packed).expect("a parsed model packs");
+    for kernels in Kernels::available() {
+        // A model that parses may still be one the executor cannot plan
+        // (too many channels in all): refused, and then for every kernel set.
+        let plan = match Plan::new(&model, kernels, &packed) {
+            Ok(plan) => Box::new(plan),
+            Err(e) => {
+                results.push((kernels, Err(e)));
+                continue;
+            }
+        };
         arena.clear();
         for v in View::ALL {
             arena.put_view(&model, v, &view).expect("a parsed model takes views of its side");
         }
-        let logits = arena.infer_with(&model, kernels);
+        // Once planned, nothing can fail for size reasons.
+        let logits = Ok(arena.infer(&plan).expect("a planned model runs"));
         if let Ok(l) = &logits {
             assert_eq!(l.classes(), model.classes);
             let d = decide(l, &CostModel::default());
@@ -146,6 +154,15 @@ pub static FUZZ_BLOB: LazyLock<Vec<u8>> = LazyLock::new(|| {
     blob
 });
 
+/// [`FUZZ_BLOB`]'s weights packed for the SIMD kernels (as the firmware's
+/// build script packs them).
+pub static FUZZ_PACKED: LazyLock<Vec<u8>> = LazyLock::new(|| {
+    let model = Model::parse(&FUZZ_BLOB, MAX_VIEW_SIDE, MAX_CLASSES).expect("the fuzz blob parses");
+    let mut packed = vec![0u8; forward::packed_len(&model)];
+    forward::pack_weights(&model, &mut packed).expect("and packs");
+    packed
+});
+
 /// The view side of [`FUZZ_BLOB`].
 pub const FUZZ_SIDE: usize = 16;
 
@@ -181,7 +198,8 @@ pub fn firmware_stream(data: &[u8]) {
     }
     let mut c = MemoryConsole { input: &stream, output: Vec::new() };
     let mut frame = [0u8; MAX_VIEW_SIDE * MAX_VIEW_SIDE * 3];
-    let result = run(&mut c, &FUZZ_BLOB, &mut arena(), &mut frame, Kernels::best());
+    let mut plan: Box<Plan> = Box::new(Plan::EMPTY);
+    let result = run(&mut c, (&FUZZ_BLOB, &FUZZ_PACKED), Kernels::best(), &mut plan, &mut arena(), &mut frame);
     let text = String::from_utf8(c.output.clone()).expect("the image writes text");
     let counted = text.lines().any(|l| l.starts_with(COUNT));
     match result {

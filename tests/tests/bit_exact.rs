@@ -40,16 +40,18 @@ fn shipped_blobs_reproduce_their_golden_logits_in_the_core_and_the_reference() {
         let idx: Vec<usize> = (0..set.len()).collect();
         let core = quantize::core_logits(&model, &set, &idx).unwrap();
         let mut arena = Box::new(Arena::new());
+        let packed = quantize::packed_weights(&model).unwrap();
+        let plans: Vec<_> = Kernels::available().iter().map(|&k| quantize::plan(&model, k, &packed).unwrap()).collect();
         for (i, row) in set.rows.iter().enumerate() {
             let want: Vec<i32> = serde_json::from_value(golden["logits"][&row.capture].clone()).unwrap();
             assert_eq!(core[i], want, "{}: core on {}", shape.name(), row.capture);
-            // Both kernel sets (the fastest this CPU has may be the portable one).
-            for kernels in [Kernels::Portable, Kernels::best()] {
+            // Every kernel set this CPU runs (portable, AVX2, AVX-512 VNNI).
+            for plan in &plans {
                 for v in View::ALL {
                     arena.put_view(&model, v, &set.pixels[i][v.index()]).unwrap();
                 }
-                let l = arena.infer_with(&model, kernels).unwrap();
-                assert_eq!(l.values[..], want[..], "{}: {kernels:?} on {}", shape.name(), row.capture);
+                let l = arena.infer(plan).unwrap();
+                assert_eq!(l.values[..], want[..], "{}: {:?} on {}", shape.name(), plan.kernels(), row.capture);
             }
             assert_eq!(
                 reference::forward(&net, &set.pixels[i]),
@@ -68,6 +70,11 @@ fn shipped_blobs_reproduce_their_golden_logits_in_the_core_and_the_reference() {
 /// calibrated on a few simulated captures and quantized.
 fn random_blob(view: u32, seed: u64, dir: &std::path::Path) -> (FloatNet, QuantNet, Vec<u8>, dataset::Dataset) {
     let device = Backend::Flex.device();
+    // The device's random generator is one for the whole process: tests on
+    // other threads drawing from it between the seed and the last draw
+    // would make the network depend on timing. One seeded build at a time.
+    static SEEDED: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let guard = SEEDED.lock().unwrap_or_else(|e| e.into_inner());
     device.seed(seed);
     let model = CountModel::new(6, &device);
     for _ in 0..2 {
@@ -79,6 +86,7 @@ fn random_blob(view: u32, seed: u64, dir: &std::path::Path) -> (FloatNet, QuantN
         let _ = model.embedder.project(x);
     }
     model.embedder.sync_running_stats();
+    drop(guard);
     let cfg = SimConfig {
         shape: ObjectShape::Cube,
         n: 24,
@@ -104,7 +112,7 @@ fn random_networks_run_bit_exact_in_the_core() {
         assert_eq!(blob::from_blob(&bytes).unwrap(), q, "the blob round-trips through the host reader");
         let idx: Vec<usize> = (0..set.len()).collect();
         let reference = quantize::reference_logits(&q, &set, &idx);
-        for kernels in [Kernels::Portable, Kernels::best()] {
+        for kernels in Kernels::available() {
             let core = quantize::core_logits_with(&model, &set, &idx, kernels).unwrap();
             let bad = quantize::mismatches(&idx, &core, &reference);
             assert!(

@@ -45,7 +45,9 @@ fn the_seeds_go_past_the_parsers() {
         let mut c = MemoryConsole { input: stream, output: Vec::new() };
         let mut frame = [0u8; handcount_core::forward::MAX_VIEW_SIDE * handcount_core::forward::MAX_VIEW_SIDE * 3];
         let kernels = handcount_core::forward::Kernels::Portable;
-        handcount_firmware::run(&mut c, &FUZZ_BLOB, &mut handcount_tests::fuzz::arena(), &mut frame, kernels)
+        let mut plan = Box::new(handcount_core::forward::Plan::EMPTY);
+        let arena = &mut handcount_tests::fuzz::arena();
+        handcount_firmware::run(&mut c, (&FUZZ_BLOB, &[]), kernels, &mut plan, arena, &mut frame)
             .map(|()| String::from_utf8(c.output).unwrap())
     };
     let lines = count(&stream[1..]).expect("the seed stream counts");

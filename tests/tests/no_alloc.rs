@@ -5,7 +5,7 @@ use handcount::dataset::{self, LoadOptions};
 use handcount_core::View;
 use handcount_core::blob::Model;
 use handcount_core::decide::{CostModel, decide};
-use handcount_core::forward::{Arena, MAX_CLASSES, MAX_VIEW_SIDE};
+use handcount_core::forward::{self, Arena, Kernels, MAX_CLASSES, MAX_VIEW_SIDE, Plan};
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -38,13 +38,18 @@ fn one_inference_allocates_nothing() {
     let bytes = std::fs::read(root.join("models/sphere.hcm")).expect("the shipped sphere blob");
     let set = dataset::load(&root.join("tests/golden/sphere"), &LoadOptions::default()).unwrap();
     let mut arena = Box::new(Arena::new());
+    // Storage the caller provides: the plan and the packed weights.
+    let mut plan: Box<Plan> = Box::new(Plan::EMPTY);
+    let mut packed = vec![0u8; 256 * 1024];
 
     WATCHING.with(|w| w.set(true));
     let model = Model::parse(&bytes, MAX_VIEW_SIDE, MAX_CLASSES).unwrap();
+    let n = forward::pack_weights(&model, &mut packed).unwrap();
+    plan.prepare(&model, Kernels::best(), &packed[..n]).unwrap();
     for v in View::ALL {
         arena.put_view(&model, v, &set.pixels[0][v.index()]).unwrap();
     }
-    let logits = arena.infer(&model).unwrap();
+    let logits = arena.infer(&plan).unwrap();
     let decision = decide(&logits, &CostModel::default());
     WATCHING.with(|w| w.set(false));
 

@@ -4,8 +4,21 @@
 
 use crate::quant::{Requant, requantize};
 
+pub mod packed;
+
+#[cfg(target_arch = "x86_64")]
+pub mod avx2;
 #[cfg(target_arch = "x86_64")]
 pub mod avx512;
+
+/// XCR0: which register states the OS saves (for the SIMD kernels' checks).
+#[cfg(target_arch = "x86_64")]
+#[allow(unsafe_code)]
+#[target_feature(enable = "xsave")]
+unsafe fn xcr0() -> u64 {
+    // SAFETY: the caller checked XSAVE support.
+    unsafe { core::arch::x86_64::_xgetbv(0) }
+}
 
 /// Widest layer the kernels hold accumulators for (channels).
 pub const MAX_CHANNELS: usize = 128;
@@ -115,12 +128,22 @@ impl Conv<'_> {
         acc: &mut [[i32; MAX_CHANNELS]; BLOCK],
     ) {
         let taps = self.k * self.k * x.c;
+        // Dot products over whole vectors of 8 taps: the patch's tail past
+        // `taps` is zero, so reading the next weight row there adds nothing
+        // (the stem's 27 taps become 32, with no scalar remainder loop). The
+        // last rows, whose padded span would leave the weights, stay exact.
+        let padded = taps.next_multiple_of(8).min(MAX_TAPS);
         for (p, patch) in patches.iter_mut().enumerate() {
             self.gather(x, oy, (ox0 + p).min(ow - 1), patch);
+            patch[taps..padded].fill(0);
         }
-        let [a0, a1, a2, a3] = patches.each_ref().map(|p| &p[..taps]);
-        let rows = self.weights.chunks_exact(taps).zip(&self.bias[..self.c_out]);
-        for (co, (w, &bias)) in rows.enumerate() {
+        let [a0, a1, a2, a3] = patches.each_ref().map(|p| &p[..padded]);
+        for (co, &bias) in self.bias[..self.c_out].iter().enumerate() {
+            let start = co * taps;
+            let w = match self.weights.get(start..start + padded) {
+                Some(w) => w,
+                None => &self.weights[start..start + taps],
+            };
             let s = dot4([a0, a1, a2, a3], w);
             for (a, s) in acc.iter_mut().zip(s) {
                 // Wrapping, as the SIMD kernels' lanes do: exact whenever the
@@ -217,6 +240,11 @@ fn check_conv(
 /// [`BLOCK`] along a row: their patches are gathered (zero point removed, as
 /// i16) and each weight row is read once for the block, four i32 sums the
 /// compiler vectorises into i16 multiply-adds.
+///
+/// Never inlined: its ~13 KiB of patches and accumulators then sit on the
+/// stack only while it runs, not in the frame of a caller that runs the
+/// SIMD kernels instead.
+#[inline(never)]
 pub fn conv2d(
     x: &Tensor,
     conv: &Conv,
@@ -299,6 +327,140 @@ pub fn dense_accumulate(
         *a = bias[co].saturating_add(dot(&centred[..c_in], &weights[co * c_in..][..c_in]));
     }
     Ok(())
+}
+
+/// The SIMD kernels' shared tests: random convolutions through the portable
+/// kernel and through one packed kernel must give the same bytes.
+#[cfg(all(test, target_arch = "x86_64"))]
+pub(crate) mod testing {
+    use super::packed::{self, PackedConv, PackedShortcut, to_u8_form};
+    use super::*;
+
+    /// A packed kernel's signature (`avx2::conv2d`, `avx512::conv2d`).
+    pub type PackedKernel =
+        fn(&Tensor, &PackedConv, Option<&PackedShortcut>, i32, bool, &mut [i8]) -> Result<(), KernelError>;
+
+    /// xorshift: the same pseudo-random bytes on every run.
+    struct Rand(u32);
+    impl Rand {
+        fn next(&mut self) -> u32 {
+            self.0 ^= self.0 << 13;
+            self.0 ^= self.0 >> 17;
+            self.0 ^= self.0 << 5;
+            self.0
+        }
+        fn i8s<const N: usize>(&mut self) -> [i8; N] {
+            core::array::from_fn(|_| self.next() as i8)
+        }
+        fn requant(&mut self) -> Requant {
+            match self.next() % 8 {
+                0 => Requant::ZERO,
+                1 => Requant { m: i32::MAX, n: 1 + (self.next() % 8) as u8 }, // saturates
+                _ => Requant { m: (1 << 30) + (self.next() >> 2) as i32, n: 8 + (self.next() % 16) as u8 },
+            }
+        }
+    }
+
+    /// One random convolution (with or without a shortcut) through both
+    /// kernels; returns whether they agree.
+    #[allow(clippy::too_many_arguments)]
+    fn both_agree(
+        simd: PackedKernel,
+        r: &mut Rand,
+        side: usize,
+        c_in: usize,
+        c_out: usize,
+        k: usize,
+        stride: usize,
+        fused: bool,
+    ) -> bool {
+        let x_data: [i8; 16 * 16 * 24] = r.i8s();
+        let sc_data: [i8; 16 * 16 * 24] = r.i8s();
+        let mut w: [u8; 9 * 24 * 40] = core::array::from_fn(|_| r.next() as u8);
+        for b in &mut w {
+            if *b == 0x80 {
+                *b = 0; // the blob never holds -128
+            }
+        }
+        let bias: [i32; 40] = core::array::from_fn(|_| (r.next() as i32) >> 12);
+        let bias_sc: [i32; 40] = core::array::from_fn(|_| (r.next() as i32) >> 12);
+        let rq: [Requant; 40] = core::array::from_fn(|_| r.requant());
+        let to_main: [Requant; 40] = core::array::from_fn(|_| r.requant());
+        let zp = |r: &mut Rand| (r.next() % 256) as i32 - 128;
+        let x = Tensor { data: &x_data[..side * side * c_in], h: side, w: side, c: c_in, zero_point: zp(r) };
+        let conv = Conv { k, stride, c_out, weights: &w, bias: &bias, requant: &rq };
+        let (sc_side, sc_c) = (side, 16);
+        let sc_input =
+            Tensor { data: &sc_data[..sc_side * sc_side * sc_c], h: sc_side, w: sc_side, c: sc_c, zero_point: zp(r) };
+        let sc_conv = Conv { k: 1, stride, c_out, weights: &w, bias: &bias_sc, requant: &rq };
+        let shortcut = Shortcut { input: sc_input, conv: sc_conv, to_main: &to_main };
+        let (zp_out, relu) = (zp(r), r.next().is_multiple_of(2));
+        let n = conv.out_side(side) * conv.out_side(side) * c_out;
+        let mut want = [0i8; 16 * 16 * 40];
+        conv2d(&x, &conv, fused.then_some(&shortcut), zp_out, relu, &mut want[..n]).unwrap();
+
+        let mut pw = [0u8; packed::packed_len(3, 24, 48)];
+        let mut init = [0i32; 40];
+        packed::pack(&w, (k, c_in, c_out), &mut pw).unwrap();
+        packed::start_values(&w, &bias, k * k * c_in, x.zero_point, &mut init[..c_out]).unwrap();
+        let mut pw_sc = [0u8; packed::packed_len(1, 16, 48)];
+        let mut init_sc = [0i32; 40];
+        packed::pack(&w, (1, sc_c, c_out), &mut pw_sc).unwrap();
+        packed::start_values(&w, &bias_sc, sc_c, sc_input.zero_point, &mut init_sc[..c_out]).unwrap();
+        let mut xu = x_data;
+        to_u8_form(&mut xu);
+        let mut su = sc_data;
+        to_u8_form(&mut su);
+        let xu_t = Tensor { data: &xu[..side * side * c_in], ..x };
+        let pconv = PackedConv { k, stride, c_in, c_out, weights: &pw, init: &init, requant: &rq };
+        let psc = PackedShortcut {
+            input: Tensor { data: &su[..sc_side * sc_side * sc_c], ..sc_input },
+            conv: PackedConv { k: 1, stride, c_in: sc_c, c_out, weights: &pw_sc, init: &init_sc, requant: &rq },
+            to_main: &to_main,
+        };
+        let mut got = [0i8; 16 * 16 * 40];
+        simd(&xu_t, &pconv, fused.then_some(&psc), zp_out, relu, &mut got[..n]).unwrap();
+        to_u8_form(&mut got[..n]);
+        got[..n] == want[..n]
+    }
+
+    /// Every shape the network uses and awkward ones (3 and 17 channels, one
+    /// pixel); returns the number of cases (each asserted).
+    pub fn random_convolutions_agree(simd: PackedKernel) -> usize {
+        let mut r = Rand(0x9e37_79b9);
+        let mut cases = 0;
+        for &(c_in, c_out) in &[(3, 16), (16, 24), (24, 24), (24, 40), (8, 3), (1, 17)] {
+            for &(k, stride) in &[(3, 1), (3, 2), (1, 2), (1, 1)] {
+                for &side in &[1, 2, 5, 8, 16] {
+                    for fused in [false, true] {
+                        assert!(
+                            both_agree(simd, &mut r, side, c_in, c_out, k, stride, fused),
+                            "c_in {c_in} c_out {c_out} k {k} stride {stride} side {side} shortcut {fused}"
+                        );
+                        cases += 1;
+                    }
+                }
+            }
+        }
+        cases
+    }
+
+    /// Short buffers, bad zero points, mismatched channels: the portable
+    /// kernel's errors, never a panic.
+    pub fn bad_arguments_are_refused(simd: PackedKernel) {
+        let x = Tensor { data: &[0; 8], h: 3, w: 3, c: 1, zero_point: 0 };
+        let w = [0u8; packed::packed_len(3, 1, 1)];
+        let conv =
+            PackedConv { k: 3, stride: 1, c_in: 1, c_out: 1, weights: &w, init: &[0], requant: &[Requant::ZERO] };
+        assert_eq!(simd(&x, &conv, None, 0, false, &mut [0; 9]), Err(KernelError::BufferTooSmall));
+        let x = Tensor { data: &[0; 9], ..x };
+        assert_eq!(simd(&x, &conv, None, 0, false, &mut [0; 8]), Err(KernelError::BufferTooSmall));
+        assert_eq!(simd(&x, &conv, None, 300, false, &mut [0; 9]), Err(KernelError::BadZeroPoint));
+        let short = PackedConv { weights: &w[..10], ..conv };
+        assert_eq!(simd(&x, &short, None, 0, false, &mut [0; 9]), Err(KernelError::BufferTooSmall));
+        let other = PackedConv { c_in: 2, ..conv };
+        assert_eq!(simd(&x, &other, None, 0, false, &mut [0; 9]), Err(KernelError::BadShape));
+    }
 }
 
 #[cfg(test)]

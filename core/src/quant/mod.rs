@@ -1,8 +1,8 @@
 //! The numeric contract of the int8 network. This text is the specification:
 //! the host's reference kernels (`handcount::quantize::reference`) are written
 //! from it, not from this module's code, and the two must agree bit for bit.
-//! So must the core's kernel sets with each other (the portable ones and
-//! `kernels::avx512`): every sum below is exact, so the order in which a
+//! So must the core's kernel sets with each other (the portable ones,
+//! `kernels::avx2` and `kernels::avx512`): every sum below is exact, so the order in which a
 //! kernel adds its products cannot change a result.
 //!
 //! # Tensors

@@ -40,6 +40,9 @@ fn min_confidence(s: &str) -> Result<f32, String> {
 pub fn run(a: Args) -> anyhow::Result<()> {
     let bytes = std::fs::read(&a.model).with_context(|| format!("reading {}", a.model.display()))?;
     let model = quantize::parse(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", a.model.display()))?;
+    let kernels = handcount_core::forward::Kernels::best();
+    let packed = quantize::packed_weights(&model).map_err(|e| anyhow::anyhow!(e))?;
+    let plan = quantize::plan(&model, kernels, &packed).map_err(|e| anyhow::anyhow!(e))?;
     let mut arena = Box::new(Arena::new());
     for v in View::ALL {
         let path = find_view(&a.capture, v)?;
@@ -54,7 +57,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let rgb = decode_view(&path, model.view_side as u32)?;
         arena.put_view(&model, v, &rgb).map_err(|e| anyhow::anyhow!("{}: {e:?}", v.name()))?;
     }
-    let logits = arena.infer(&model).map_err(|e| anyhow::anyhow!("inference: {e:?}"))?;
+    let logits = arena.infer(&plan).map_err(|e| anyhow::anyhow!("inference: {e:?}"))?;
     let costs = CostModel::new(a.over_cost, a.min_confidence).map_err(|e| anyhow::anyhow!("{e}"))?;
     let d = decide(&logits, &costs);
     // The same two lines the firmware image prints (`decide::Report`).

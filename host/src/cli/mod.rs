@@ -1,10 +1,12 @@
 //! Subcommands, one file each: parse, call the library, print.
 
+mod bench;
 mod check;
 mod count;
 mod demo;
 mod eval;
 mod export;
+mod export_onnx;
 mod frames;
 mod preview;
 mod simulate;
@@ -19,8 +21,10 @@ use clap::{Parser, Subcommand};
 /// format (docs/CAPTURE_FORMAT.md), `preview` draws a contact sheet of any
 /// capture dataset, `check` loads one as training does and reports on it,
 /// `train` and `eval` make and score a float model, `export` quantizes it to
-/// the int8 blob the no_std core runs, `count` and `verify` run it, `frames`
-/// feeds a capture to the firmware image, `demo` runs the whole job on this machine.
+/// the int8 blob the no_std core runs (`export-onnx` writes it as ONNX),
+/// `count` and `verify` run it, `bench`
+/// times it, `frames` feeds a capture to the firmware image, `demo` runs the
+/// whole job on this machine.
 #[derive(Parser, Debug)]
 #[command(name = "handcount", version, about, long_about)]
 pub struct Cli {
@@ -37,8 +41,10 @@ pub enum Command {
     Train(train::Args),
     Eval(eval::Args),
     Export(export::Args),
+    ExportOnnx(export_onnx::Args),
     Count(count::Args),
     Verify(verify::Args),
+    Bench(bench::Args),
     Frames(frames::Args),
 }
 
@@ -51,8 +57,10 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Train(a) => train::run(a),
         Command::Eval(a) => eval::run(a),
         Command::Export(a) => export::run(a),
+        Command::ExportOnnx(a) => export_onnx::run(a),
         Command::Count(a) => count::run(a),
         Command::Verify(a) => verify::run(a),
+        Command::Bench(a) => bench::run(a),
         Command::Frames(a) => frames::run(a),
     }
 }

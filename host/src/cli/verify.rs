@@ -72,7 +72,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     }
     let mut report = serde_json::json!({
         "model": a.model, "data": a.data, "captures": idx.len(), "bit_exact": idx.len() - bad.len(),
-        "kernels": format!("{:?}", handcount_core::forward::Kernels::best()),
+        "kernels": handcount_core::forward::Kernels::best().name(),
     });
     if let Some(float) = &a.float {
         let (config, _) = trained_run(float)?;

@@ -704,7 +704,12 @@ impl QuantNet {
                     })
                     .collect::<Vec<_>>()
             })
-            .reduce_with(|mut a, b| {
+            .collect::<Vec<_>>()
+            // Summed in capture order, not in rayon's (work-stealing) order:
+            // f64 sums that depend on the split made the biases, and the
+            // blob, differ from run to run.
+            .into_iter()
+            .reduce(|mut a, b| {
                 for (x, y) in a.iter_mut().zip(b) {
                     x.sum.iter_mut().zip(&y.sum).for_each(|(p, q)| *p += q);
                     x.above.iter_mut().zip(&y.above).for_each(|(p, q)| *p += q);

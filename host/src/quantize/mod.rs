@@ -8,12 +8,13 @@ pub mod blob;
 pub mod budget;
 pub mod float;
 pub mod int8;
+pub mod onnx;
 pub mod reference;
 
 use crate::dataset::Dataset;
 use handcount_core::View;
 use handcount_core::blob::Model;
-use handcount_core::forward::{Arena, Kernels, MAX_CLASSES, MAX_VIEW_SIDE};
+use handcount_core::forward::{self, Arena, Kernels, MAX_CLASSES, MAX_VIEW_SIDE, Plan};
 
 /// A trained float model as [`export`] reads it: the options it was trained
 /// with, its network with batch norm folded, and the captures its run held
@@ -104,6 +105,24 @@ pub fn parse(bytes: &[u8]) -> Result<Model<'_>, String> {
     Model::parse(bytes, MAX_VIEW_SIDE, MAX_CLASSES).map_err(|e| format!("not a usable model blob: {e:?}"))
 }
 
+/// `model`'s convolution weights packed for the core's SIMD kernels
+/// ([`forward::pack_weights`]), made once per model.
+pub fn packed_weights(model: &Model) -> Result<Vec<u8>, String> {
+    let mut packed = vec![0u8; forward::packed_len(model)];
+    forward::pack_weights(model, &mut packed).map_err(|e| format!("packing the weights: {e:?}"))?;
+    Ok(packed)
+}
+
+/// `model` planned for `kernels` ([`Plan::new`]; `packed` from
+/// [`packed_weights`], unused by the portable kernels), boxed: a plan is
+/// about 17 KiB.
+pub fn plan<'a>(model: &Model<'a>, kernels: Kernels, packed: &'a [u8]) -> Result<Box<Plan<'a>>, String> {
+    let mut plan: Box<Plan<'a>> = Box::new(Plan::EMPTY);
+    plan.prepare(model, kernels, packed)
+        .map_err(|e| format!("planning the model for {} kernels: {e:?}", kernels.name()))?;
+    Ok(plan)
+}
+
 /// The core's i32 logits for each capture of `set` listed in `captures`
 /// (rayon, one arena per worker), with the fastest kernels this CPU runs.
 pub fn core_logits(model: &Model, set: &Dataset, captures: &[usize]) -> Result<Vec<Vec<i32>>, String> {
@@ -129,6 +148,9 @@ pub fn core_run(
     kernels: Kernels,
 ) -> Result<Vec<handcount_core::forward::Logits>, String> {
     use rayon::prelude::*;
+    let packed = if kernels.packed() { packed_weights(model)? } else { Vec::new() };
+    let plan = plan(model, kernels, &packed)?;
+    let plan = &*plan;
     captures
         .par_iter()
         .map_init(
@@ -138,7 +160,7 @@ pub fn core_run(
                 for v in View::ALL {
                     arena.put_view(model, v, &set.pixels[i][v.index()]).map_err(|e| format!("{e:?}"))?;
                 }
-                arena.infer_with(model, kernels).map_err(|e| format!("capture {}: {e:?}", set.rows[i].capture))
+                arena.infer(plan).map_err(|e| format!("capture {}: {e:?}", set.rows[i].capture))
             },
         )
         .collect()

@@ -1,0 +1,366 @@
+//! The convolution on x86_64 CPUs with AVX2 (no AVX-512), bit-exact with the
+//! portable [`super::conv2d`].
+//!
+//! Same tensors (u8 form) and packed weights as [`super::avx512`]
+//! ([`super::packed`]). AVX2 has no u8 x i8 dot product that cannot saturate
+//! (`vpmaddubsw` saturates at i16), so each 64-byte weight group is widened
+//! to i16 once (`vpmovsxbw`, four registers of 4 channels x 4 taps) and
+//! multiplied with the pixel's 4 taps, also widened and repeated in every
+//! 64-bit lane, by `vpmaddwd` (i16 pairs summed into i32, exact). A pixel's
+//! 16 channels then sit in four registers as two partial sums each (taps
+//! 0+1 and 2+3 of every group), added across lanes only once at the end.
+//! Up to [`PIXELS`] pixels share each widened weight group.
+//!
+//! The requantization is the contract's in i64: `vpmuldq` on the even and the
+//! odd i32 lanes, the arithmetic shift built from the logical one
+//! (`x >> n = ((x + 2^63) >>> n) - 2^(63 - n)`), clamps by compare and blend.
+//!
+//! Used only when [`available`] says the CPU and OS support AVX2 (chosen at
+//! run time by `cpuid`); the same tests run against it as against the others.
+#![allow(unsafe_code)]
+
+use super::packed::{self, GROUP, Geometry, PackedConv, PackedShortcut, Source, as_u8, gather};
+use super::{KernelError, MAX_CHANNELS, Tensor};
+use crate::quant::Requant;
+use core::arch::x86_64::*;
+use core::sync::atomic::{AtomicU8, Ordering};
+
+/// Pixels whose accumulators are computed together (four registers each).
+pub const PIXELS: usize = 2;
+const LANES: usize = packed::LANES;
+const MAX_TAPS: usize = 9 * MAX_CHANNELS;
+
+static DETECTED: AtomicU8 = AtomicU8::new(0);
+
+/// Whether this CPU and its OS run the AVX2 kernel (AVX2, and the OS saving
+/// the YMM registers). Detected once.
+pub fn available() -> bool {
+    if cfg!(target_feature = "avx2") {
+        return true;
+    }
+    match DETECTED.load(Ordering::Relaxed) {
+        1 => false,
+        2 => true,
+        _ => {
+            let yes = detect();
+            DETECTED.store(if yes { 2 } else { 1 }, Ordering::Relaxed);
+            yes
+        }
+    }
+}
+
+fn detect() -> bool {
+    #[allow(unused_unsafe)] // `__cpuid_count` is safe in newer compilers
+    // SAFETY: cpuid exists on every x86_64 CPU.
+    let (leaf1, leaf7) = unsafe { (__cpuid_count(1, 0), __cpuid_count(7, 0)) };
+    let os = leaf1.ecx & (1 << 27) != 0 && leaf1.ecx & (1 << 28) != 0; // OSXSAVE, AVX
+    if !(os && leaf7.ebx & (1 << 5) != 0) {
+        return false;
+    }
+    // SAFETY: the CPU supports XSAVE and the OS enabled it (checked above).
+    let xcr0 = unsafe { super::xcr0() };
+    xcr0 & 0b110 == 0b110 // SSE and AVX state
+}
+
+/// [`super::conv2d`] over tensors in u8 form with packed weights (as
+/// [`super::avx512::conv2d`]). Returns [`KernelError::Unsupported`] when
+/// [`available`] is false.
+pub fn conv2d(
+    x: &Tensor,
+    conv: &PackedConv,
+    shortcut: Option<&PackedShortcut>,
+    zp_out: i32,
+    relu: bool,
+    out: &mut [i8],
+) -> Result<(), KernelError> {
+    let (oh, ow) = packed::check(x, conv, shortcut, zp_out, out)?;
+    if !available() {
+        return Err(KernelError::Unsupported);
+    }
+    // SAFETY: the CPU has AVX2 (just checked) and `packed::check` validated
+    // every shape, length and zero point the kernel relies on.
+    unsafe { conv_u8(x, conv, shortcut, zp_out, relu, out, (oh, ow)) };
+    Ok(())
+}
+
+/// One pixel's 16 channels as pair sums: register `q` holds channels
+/// `4q..4q + 4`, two i32 each.
+type Acc = [__m256i; 4];
+
+/// Requantization constants of 8 channels, split into the even and the odd
+/// channels (each in the low half of a 64-bit lane): `m`, `2^(n-1)`, `n`
+/// and `2^(63-n)`.
+#[derive(Clone, Copy)]
+struct Quant8 {
+    m: [__m256i; 2],
+    round: [__m256i; 2],
+    n: [__m256i; 2],
+    offset: [__m256i; 2],
+}
+
+#[target_feature(enable = "avx2")]
+fn quant8(rq: &[Requant], co0: usize, c_out: usize) -> Quant8 {
+    let mut v = [[0i64; 4]; 8]; // m, round, n, offset for even, then odd
+    for lane in 0..8 {
+        let (m, n) = match rq.get(co0 + lane).filter(|_| co0 + lane < c_out) {
+            Some(r) => (r.m as i64, r.n.clamp(1, 62) as i64), // as `Requant::rescale` does
+            None => (0, 1),
+        };
+        let (parity, i) = (lane % 2, lane / 2);
+        v[parity][i] = m;
+        v[2 + parity][i] = 1 << (n - 1);
+        v[4 + parity][i] = n;
+        v[6 + parity][i] = 1 << (63 - n);
+    }
+    // SAFETY: each load reads 32 bytes from a 32-byte array.
+    let load = |a: &[i64; 4]| unsafe { _mm256_loadu_si256(a.as_ptr().cast()) };
+    Quant8 {
+        m: [load(&v[0]), load(&v[1])],
+        round: [load(&v[2]), load(&v[3])],
+        n: [load(&v[4]), load(&v[5])],
+        offset: [load(&v[6]), load(&v[7])],
+    }
+}
+
+/// The even (`parity` 0) or odd i32 lanes of `a`, sign-extended to i64.
+#[target_feature(enable = "avx2")]
+fn lanes64(a: __m256i, parity: usize) -> __m256i {
+    let a = if parity == 0 { a } else { _mm256_srli_epi64::<32>(a) };
+    _mm256_mul_epi32(a, _mm256_set1_epi64x(1))
+}
+
+/// `(a * m + 2^(n-1)) >> n` on four i64 lanes whose low halves hold the i32
+/// values (the contract's rescale before its saturation).
+#[target_feature(enable = "avx2")]
+fn rescale(a: __m256i, q: &Quant8, parity: usize) -> __m256i {
+    let p = _mm256_add_epi64(_mm256_mul_epi32(a, q.m[parity]), q.round[parity]);
+    let biased = _mm256_xor_si256(p, _mm256_set1_epi64x(i64::MIN));
+    _mm256_sub_epi64(_mm256_srlv_epi64(biased, q.n[parity]), q.offset[parity])
+}
+
+#[target_feature(enable = "avx2")]
+fn clamp(v: __m256i, lo: i64, hi: i64) -> __m256i {
+    let (lo, hi) = (_mm256_set1_epi64x(lo), _mm256_set1_epi64x(hi));
+    let v = _mm256_blendv_epi8(v, lo, _mm256_cmpgt_epi64(lo, v));
+    _mm256_blendv_epi8(v, hi, _mm256_cmpgt_epi64(v, hi))
+}
+
+/// Output values `0..=255` (u8 form) of 8 channels: the contract's
+/// `clamp(zp_out + rescale(acc + rescale_sc(acc_sc)), lo, 127)`, the
+/// shortcut's term and the sum saturated to i32 as `i32::saturating_add`
+/// does; as 8 i32 lanes in channel order.
+#[target_feature(enable = "avx2")]
+fn output8(acc: __m256i, sc: Option<(__m256i, &Quant8)>, q: &Quant8, zp_out: i32, lo: i32) -> __m256i {
+    let (i32_lo, i32_hi) = (i32::MIN as i64, i32::MAX as i64);
+    let mut half = [acc; 2];
+    for (parity, h) in half.iter_mut().enumerate() {
+        let v = match sc {
+            Some((s, sq)) => {
+                let s = if parity == 0 { s } else { _mm256_srli_epi64::<32>(s) };
+                let add = clamp(rescale(s, sq, parity), i32_lo, i32_hi);
+                clamp(_mm256_add_epi64(lanes64(acc, parity), add), i32_lo, i32_hi)
+            }
+            // `rescale` reads only the low halves: no need to widen.
+            None if parity == 0 => acc,
+            None => _mm256_srli_epi64::<32>(acc),
+        };
+        // rescale saturates to i32 and then adds zp_out saturating; clamping
+        // the i64 result to [lo, 127] - zp_out first is the same.
+        let v = clamp(rescale(v, q, parity), (lo - zp_out) as i64, (127 - zp_out) as i64);
+        *h = _mm256_add_epi64(v, _mm256_set1_epi64x(zp_out as i64 + 128));
+    }
+    _mm256_blend_epi32::<0b1010_1010>(half[0], _mm256_slli_epi64::<32>(half[1]))
+}
+
+/// Sixteen channels' i32 sums in order (two registers) from a pixel's pair
+/// sums, plus the starting accumulators `init`.
+#[target_feature(enable = "avx2")]
+fn reduce(acc: &Acc, init: &[__m256i; 2]) -> [__m256i; 2] {
+    // hadd gives [c0 c1 c4 c5 | c2 c3 c6 c7]; the 64-bit permute restores the order.
+    let lo = _mm256_permute4x64_epi64::<0b11_01_10_00>(_mm256_hadd_epi32(acc[0], acc[1]));
+    let hi = _mm256_permute4x64_epi64::<0b11_01_10_00>(_mm256_hadd_epi32(acc[2], acc[3]));
+    [_mm256_add_epi32(lo, init[0]), _mm256_add_epi32(hi, init[1])]
+}
+
+/// The pair sums of up to [`PIXELS`] pixels of one channel block.
+#[target_feature(enable = "avx2")]
+fn accumulate(src: &Source, packed: &[u8]) -> [Acc; PIXELS] {
+    let zero = [_mm256_setzero_si256(); 4];
+    match src.bases.len() {
+        1 => {
+            let a = accumulate_n::<1>(src, packed);
+            [a[0], zero]
+        }
+        2 => accumulate_n::<2>(src, packed),
+        _ => [zero; PIXELS],
+    }
+}
+
+#[target_feature(enable = "avx2")]
+fn accumulate_n<const P: usize>(src: &Source, packed: &[u8]) -> [Acc; P] {
+    let mut acc = [[_mm256_setzero_si256(); 4]; P];
+    // Every read below is inside `src.bytes` and `packed`: checked here once.
+    if !src.in_bounds::<P>(packed) {
+        return acc;
+    }
+    let g = src.groups_per_tap;
+    let bases: [usize; P] = core::array::from_fn(|j| src.bases[j]);
+    let x = src.bytes.as_ptr();
+    let mut wp = packed.as_ptr();
+    for &off in src.offsets {
+        for gi in 0..g {
+            // SAFETY: `wp` advances one 64-byte group per step, offsets.len()
+            // * g steps in all, within `packed` (checked above).
+            let w = unsafe {
+                [
+                    _mm256_cvtepi8_epi16(_mm_loadu_si128(wp.cast())),
+                    _mm256_cvtepi8_epi16(_mm_loadu_si128(wp.add(16).cast())),
+                    _mm256_cvtepi8_epi16(_mm_loadu_si128(wp.add(32).cast())),
+                    _mm256_cvtepi8_epi16(_mm_loadu_si128(wp.add(48).cast())),
+                ]
+            };
+            wp = wp.wrapping_add(GROUP);
+            for j in 0..P {
+                // SAFETY: bases[j] + off + 4 * gi + 4 <= bases[j] + last <=
+                // bytes.len() (offsets ascend; checked above).
+                let a = unsafe { x.add(bases[j] + off + 4 * gi).cast::<i32>().read_unaligned() };
+                let a = _mm256_broadcastq_epi64(_mm_cvtepu8_epi16(_mm_cvtsi32_si128(a)));
+                for q in 0..4 {
+                    acc[j][q] = _mm256_add_epi32(acc[j][q], _mm256_madd_epi16(a, w[q]));
+                }
+            }
+        }
+    }
+    acc
+}
+
+/// Pair sums of the pixels `xs` of row `oy` for one convolution: read
+/// directly when every window is inside the input, else gathered.
+#[target_feature(enable = "avx2")]
+fn accumulate_pixels(
+    bytes: &[u8],
+    g: &Geometry,
+    zp: i32,
+    (oy, xs): (usize, &[usize]),
+    packed: &[u8],
+    patches: &mut [u8; PIXELS * MAX_TAPS],
+) -> [Acc; PIXELS] {
+    let mut bases = [0usize; PIXELS];
+    let mut offsets = [0usize; 9];
+    let n = xs.len().min(PIXELS);
+    if xs.iter().all(|&ox| g.direct(oy, ox)) {
+        g.direct_offsets(oy, &xs[..n], &mut bases, &mut offsets);
+        let src = Source { bytes, bases: &bases[..n], offsets: &offsets[..g.k * g.k], groups_per_tap: g.c_in / 4 };
+        return accumulate(&src, packed);
+    }
+    for (j, &ox) in xs.iter().take(n).enumerate() {
+        gather(bytes, g, zp, oy, ox, &mut patches[j * g.taps..(j + 1) * g.taps]);
+        bases[j] = j * g.taps;
+    }
+    let src = Source { bytes: &patches[..], bases: &bases[..n], offsets: &[0], groups_per_tap: g.taps / 4 };
+    accumulate(&src, packed)
+}
+
+#[target_feature(enable = "avx2")]
+fn load_init(v: &[i32]) -> [__m256i; 2] {
+    let mut a = [0i32; LANES];
+    let n = v.len().min(LANES);
+    a[..n].copy_from_slice(&v[..n]);
+    // SAFETY: each load reads 32 bytes from the 64-byte array.
+    unsafe { [_mm256_loadu_si256(a.as_ptr().cast()), _mm256_loadu_si256(a.as_ptr().add(8).cast())] }
+}
+
+/// The 16 output bytes of one pixel's channel block, in order.
+#[target_feature(enable = "avx2")]
+fn pack_bytes(lo: __m256i, hi: __m256i) -> [u8; LANES] {
+    // i32 -> i16: [lo0-3 hi0-3 | lo4-7 hi4-7], reordered to [lo | hi].
+    let w = _mm256_permute4x64_epi64::<0b11_01_10_00>(_mm256_packs_epi32(lo, hi));
+    // i16 -> u8 (all in 0..=255): both 128-bit halves' 8 bytes, side by side.
+    let b = _mm256_permute4x64_epi64::<0b11_01_10_00>(_mm256_packus_epi16(w, w));
+    let mut out = [0u8; LANES];
+    // SAFETY: writes 16 bytes into a 16-byte array.
+    unsafe { _mm_storeu_si128(out.as_mut_ptr().cast(), _mm256_castsi256_si128(b)) };
+    out
+}
+
+#[target_feature(enable = "avx2")]
+fn conv_u8(
+    x: &Tensor,
+    conv: &PackedConv,
+    shortcut: Option<&PackedShortcut>,
+    zp_out: i32,
+    relu: bool,
+    out: &mut [i8],
+    (oh, ow): (usize, usize),
+) {
+    let lo = if relu { zp_out } else { -128 };
+    let g = Geometry::of(x, conv);
+    let bytes = as_u8(x.data);
+    let sc = shortcut.map(|s| (s, Geometry::of(&s.input, &s.conv), as_u8(s.input.data)));
+    let mut patches = [0u8; PIXELS * MAX_TAPS];
+    let c_out = conv.c_out;
+    for co0 in (0..c_out).step_by(LANES) {
+        let lanes = LANES.min(c_out - co0);
+        let block = co0 / LANES;
+        let weights = &conv.weights[block * g.block_len()..][..g.block_len()];
+        let init = load_init(&conv.init[co0..c_out]);
+        let q = [quant8(conv.requant, co0, c_out), quant8(conv.requant, co0 + 8, c_out)];
+        let sc_block = sc.map(|(s, sg, sb)| {
+            let w = &s.conv.weights[block * sg.block_len()..][..sg.block_len()];
+            let sq = [quant8(s.to_main, co0, c_out), quant8(s.to_main, co0 + 8, c_out)];
+            (s, sg, sb, w, load_init(&s.conv.init[co0..c_out]), sq)
+        });
+        for oy in 0..oh {
+            let mut ox = 0;
+            while ox < ow {
+                let direct = g.direct(oy, ox);
+                let mut xs = [0usize; PIXELS];
+                let mut n = 0;
+                while n < PIXELS && ox < ow && g.direct(oy, ox) == direct {
+                    xs[n] = ox;
+                    n += 1;
+                    ox += 1;
+                }
+                let xs = &xs[..n];
+                let acc = accumulate_pixels(bytes, &g, x.zero_point, (oy, xs), weights, &mut patches);
+                let mut acc_sc = None;
+                if let Some((s, sg, sb, w, init, sq)) = &sc_block {
+                    let a = accumulate_pixels(sb, sg, s.input.zero_point, (oy, xs), w, &mut patches);
+                    acc_sc = Some((a, init, sq));
+                }
+                for (j, &px) in xs.iter().enumerate() {
+                    let sums = reduce(&acc[j], &init);
+                    let sc_sums = acc_sc.as_ref().map(|(a, init, sq)| (reduce(&a[j], init), *sq));
+                    let mut halves = [_mm256_setzero_si256(); 2];
+                    for (h, v) in halves.iter_mut().enumerate() {
+                        let sc_h = sc_sums.as_ref().map(|(s, sq)| (s[h], &sq[h]));
+                        *v = output8(sums[h], sc_h, &q[h], zp_out, lo);
+                    }
+                    let b = pack_bytes(halves[0], halves[1]);
+                    let dst = &mut out[(oy * ow + px) * c_out + co0..][..lanes];
+                    for (d, &v) in dst.iter_mut().zip(&b[..lanes]) {
+                        *d = v as i8;
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_avx2_kernel_matches_the_portable_one_bit_for_bit() {
+        if !available() {
+            return; // nothing to compare on this CPU
+        }
+        assert_eq!(super::super::testing::random_convolutions_agree(conv2d), 240);
+    }
+
+    #[test]
+    fn bad_arguments_are_the_portable_kernels_errors() {
+        super::super::testing::bad_arguments_are_refused(conv2d);
+    }
+}
