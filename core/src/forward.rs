@@ -361,7 +361,7 @@ impl<'a> Plan<'a> {
     /// [`pack_weights`] for this very blob; the portable ones ignore it (pass
     /// `&[]`).
     pub fn new(model: &Model<'a>, kernels: Kernels, packed: &'a [u8]) -> Result<Plan<'a>, PlanError> {
-        let mut plan = Plan { steps: [NO_STEP; MAX_LAYERS], ..Plan::EMPTY };
+        let mut plan: Plan<'a> = Plan::EMPTY;
         plan.prepare(model, kernels, packed)?;
         Ok(plan)
     }
@@ -427,7 +427,7 @@ impl<'a> Plan<'a> {
                 let taps = l.k * l.k * l.c_in;
                 packed::start_values(
                     l.weights,
-                    &l_bias(&self.bias, at, l.c_out),
+                    &biases_of(&self.bias, at, l.c_out),
                     taps,
                     zp,
                     &mut self.bias[at..at + l.c_out],
@@ -569,7 +569,7 @@ pub struct StepInfo {
 
 /// A copy of `c_out` biases (the packed kernels' starting values replace
 /// them in place).
-fn l_bias(bias: &[i32; PLAN_CHANNELS], at: usize, c_out: usize) -> [i32; MAX_CHANNELS] {
+fn biases_of(bias: &[i32; PLAN_CHANNELS], at: usize, c_out: usize) -> [i32; MAX_CHANNELS] {
     let mut b = [0i32; MAX_CHANNELS];
     b[..c_out].copy_from_slice(&bias[at..at + c_out]);
     b

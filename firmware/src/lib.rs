@@ -12,7 +12,7 @@
 //!
 //! ```text
 //! view back in (1 of 4)        ... one line per view
-//! stack_peak_bytes 41234
+//! stack_peak_bytes 6735
 //! count 3 (most probable 3, p = 0.912)
 //! decision: act on 3
 //! logits -565786 -220931 230621 383884 -553906 -714736

@@ -290,3 +290,44 @@ fn nothing_is_overwritten_unless_asked_and_force_leaves_a_consistent_folder() {
     assert!(!o.status.success() && text(&o).contains("--resume") && text(&o).contains("--force"), "{}", text(&o));
     assert_eq!(std::fs::read(run.join("checkpoint.bin")).unwrap(), b"an earlier run");
 }
+
+#[test]
+fn bench_times_every_kernel_set_this_cpu_runs_and_refuses_others() {
+    let model = workspace("models/sphere.hcm");
+    let t = tempfile::tempdir().unwrap();
+    let report = t.path().join("bench.json");
+    let o = handcount(&["bench", "--model", &model, "--runs", "3", "--layers", "--report", report.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", text(&o));
+    let out = text(&o);
+    assert!(out.contains("23.63 M multiply-accumulates"), "{out}");
+    assert!(out.lines().any(|l| l.starts_with("portable ")), "{out}");
+    assert!(out.contains("per step (median)") && out.contains("conv + shortcut"), "{out}");
+    let json: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    let timings = json["timings"].as_array().unwrap();
+    assert_eq!(timings[0]["kernels"], "portable");
+    assert!(
+        timings.iter().all(|t| t["median_us"].as_f64().unwrap() > 0.0 && t["steps_us"].as_array().unwrap().len() == 12)
+    );
+    let o = handcount(&["bench", "--model", &model, "--kernels", "sse9"]);
+    assert!(!o.status.success() && text(&o).contains("unknown kernel set"), "{}", text(&o));
+    let o = handcount(&["bench", "--model", &model, "--runs", "0"]);
+    assert!(!o.status.success(), "{}", text(&o));
+}
+
+#[test]
+fn export_onnx_writes_a_graph_and_keeps_an_existing_file() {
+    let model = workspace("models/cube.hcm");
+    let t = tempfile::tempdir().unwrap();
+    let out = t.path().join("cube.onnx");
+    let o = handcount(&["export-onnx", "--model", &model, "--out", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", text(&o));
+    let first = std::fs::read(&out).unwrap();
+    assert!(first.len() > 150_000, "{} bytes", first.len());
+    std::fs::write(&out, b"mine").unwrap();
+    let o = handcount(&["export-onnx", "--model", &model, "--out", out.to_str().unwrap()]);
+    assert!(!o.status.success() && text(&o).contains("--force"), "{}", text(&o));
+    assert_eq!(std::fs::read(&out).unwrap(), b"mine");
+    let o = handcount(&["export-onnx", "--model", &model, "--out", out.to_str().unwrap(), "--force"]);
+    assert!(o.status.success());
+    assert_eq!(std::fs::read(&out).unwrap(), first, "the same blob exports the same bytes");
+}

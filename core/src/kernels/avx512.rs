@@ -17,7 +17,7 @@
 //! build enables `avx512vnni`). The same tests run against both kernels.
 #![allow(unsafe_code)]
 
-use super::packed::{self, GROUP, Geometry, PackedConv, PackedShortcut, Source, as_u8, gather};
+use super::packed::{self, GROUP, Geometry, PackedConv, PackedShortcut, Source, as_u8};
 use super::{KernelError, MAX_CHANNELS, Tensor};
 use crate::quant::Requant;
 use core::arch::x86_64::*;
@@ -208,35 +208,18 @@ fn accumulate_n<const P: usize>(src: &Source, packed: &[u8], init: __m512i) -> [
     acc
 }
 
-/// Accumulators of the pixels `xs` of row `oy` for one convolution: read
-/// directly when every window is inside the input, else gathered.
-#[allow(clippy::too_many_arguments)]
+/// Accumulators of the pixels `xs` of row `oy` for one convolution.
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
 fn accumulate_pixels(
-    bytes: &[u8],
+    input: (&[u8], i32),
     g: &Geometry,
-    zp: i32,
-    oy: usize,
-    xs: &[usize],
+    row: (usize, &[usize]),
     packed: &[u8],
     init: __m512i,
     patches: &mut [u8; PIXELS * MAX_TAPS],
 ) -> [__m512i; PIXELS] {
-    let mut bases = [0usize; PIXELS];
-    let mut offsets = [0usize; 9];
-    let n = xs.len().min(PIXELS);
-    if xs.iter().all(|&ox| g.direct(oy, ox)) {
-        g.direct_offsets(oy, &xs[..n], &mut bases, &mut offsets);
-        let src = Source { bytes, bases: &bases[..n], offsets: &offsets[..g.k * g.k], groups_per_tap: g.c_in / 4 };
-        return accumulate(&src, packed, init);
-    }
-    for (j, &ox) in xs.iter().take(n).enumerate() {
-        gather(bytes, g, zp, oy, ox, &mut patches[j * g.taps..(j + 1) * g.taps]);
-        bases[j] = j * g.taps;
-    }
-    // A gathered patch is one contiguous run of groups.
-    let src = Source { bytes: &patches[..], bases: &bases[..n], offsets: &[0], groups_per_tap: g.taps / 4 };
-    accumulate(&src, packed, init)
+    let (mut bases, mut offsets) = ([0usize; PIXELS], [0usize; 9]);
+    accumulate(&g.source(input, row, patches, &mut bases, &mut offsets), packed, init)
 }
 
 #[target_feature(enable = "avx512f")]
@@ -275,22 +258,12 @@ fn conv_u8(
             (s, sg, sb, w, load_i32x16(&s.conv.init[co0..c_out]), lanes64(s.to_main, co0, c_out))
         });
         for oy in 0..oh {
-            // Runs of pixels with the same way of reading: border, inside, border.
-            let mut ox = 0;
-            while ox < ow {
-                let direct = g.direct(oy, ox);
-                let mut xs = [0usize; PIXELS];
-                let mut n = 0;
-                while n < PIXELS && ox < ow && g.direct(oy, ox) == direct {
-                    xs[n] = ox;
-                    n += 1;
-                    ox += 1;
-                }
+            for (xs, n) in g.runs::<PIXELS>(oy, ow) {
                 let xs = &xs[..n];
-                let acc = accumulate_pixels(bytes, &g, x.zero_point, oy, xs, weights, init_v, &mut patches);
+                let acc = accumulate_pixels((bytes, x.zero_point), &g, (oy, xs), weights, init_v, &mut patches);
                 let mut acc_sc = None;
                 if let Some((s, sg, sb, w, init, q)) = &sc_block {
-                    let a = accumulate_pixels(sb, sg, s.input.zero_point, oy, xs, w, *init, &mut patches);
+                    let a = accumulate_pixels((sb, s.input.zero_point), sg, (oy, xs), w, *init, &mut patches);
                     acc_sc = Some((a, q));
                 }
                 for (j, &px) in xs.iter().enumerate() {

@@ -219,19 +219,34 @@ fn check_conv(
     if let Some(s) = shortcut {
         s.input.check()?;
         s.conv.check(s.input.c)?;
-        if s.conv.k > 3
-            || s.conv.c_out != conv.c_out
-            || s.conv.out_side(s.input.h) != oh
-            || s.conv.out_side(s.input.w) != ow
-            || s.to_main.len() < conv.c_out
-        {
+        if s.conv.k > 3 {
             return Err(KernelError::BadShape);
         }
     }
-    if out.len() < oh * ow * conv.c_out {
+    let sc =
+        shortcut.map(|s| (s.conv.c_out, (s.conv.out_side(s.input.h), s.conv.out_side(s.input.w)), s.to_main.len()));
+    check_fit(conv.c_out, (oh, ow), sc, out)?;
+    Ok((oh, ow))
+}
+
+/// What every convolution kernel checks once its convolutions are: a fused
+/// shortcut (`c_out`, output sides, multipliers) lands exactly on the main
+/// output, and `out` holds it.
+pub(crate) fn check_fit(
+    c_out: usize,
+    (oh, ow): (usize, usize),
+    shortcut: Option<(usize, (usize, usize), usize)>,
+    out: &[i8],
+) -> Result<(), KernelError> {
+    if let Some((sc_c_out, sides, to_main)) = shortcut
+        && (sc_c_out != c_out || sides != (oh, ow) || to_main < c_out)
+    {
+        return Err(KernelError::BadShape);
+    }
+    if out.len() < oh * ow * c_out {
         return Err(KernelError::BufferTooSmall);
     }
-    Ok((oh, ow))
+    Ok(())
 }
 
 /// Run `conv` over `x` into `out` (`out_side^2 * c_out`), with an optional

@@ -108,17 +108,10 @@ pub fn check(
     let (oh, ow) = (conv.out_side(x.h), conv.out_side(x.w));
     if let Some(s) = shortcut {
         s.conv.check(&s.input)?;
-        if s.conv.c_out != conv.c_out
-            || s.conv.out_side(s.input.h) != oh
-            || s.conv.out_side(s.input.w) != ow
-            || s.to_main.len() < conv.c_out
-        {
-            return Err(KernelError::BadShape);
-        }
     }
-    if out.len() < oh * ow * conv.c_out {
-        return Err(KernelError::BufferTooSmall);
-    }
+    let sc =
+        shortcut.map(|s| (s.conv.c_out, (s.conv.out_side(s.input.h), s.conv.out_side(s.input.w)), s.to_main.len()));
+    super::check_fit(conv.c_out, (oh, ow), sc, out)?;
     Ok((oh, ow))
 }
 
@@ -298,6 +291,55 @@ impl Source<'_, '_> {
             && self.bases.iter().all(|&b| b + last <= self.bytes.len())
             && self.offsets.windows(2).all(|o| o[0] <= o[1])
             && self.offsets.len() * g * GROUP <= packed.len()
+    }
+}
+
+impl Geometry {
+    /// The output pixels of row `oy` (of `ow`) in runs of at most `P` that
+    /// are read the same way (border, inside, border): each run's pixels
+    /// and their number.
+    pub fn runs<const P: usize>(&self, oy: usize, ow: usize) -> impl Iterator<Item = ([usize; P], usize)> + '_ {
+        let mut ox = 0;
+        core::iter::from_fn(move || {
+            if ox >= ow {
+                return None;
+            }
+            let direct = self.direct(oy, ox);
+            let mut xs = [0usize; P];
+            let mut n = 0;
+            while n < P && ox < ow && self.direct(oy, ox) == direct {
+                xs[n] = ox;
+                n += 1;
+                ox += 1;
+            }
+            Some((xs, n))
+        })
+    }
+
+    /// Where the accumulation reads the pixels `xs` of row `oy`: straight
+    /// from the tensor `bytes` when every window is inside it, else from
+    /// their patches gathered into `patches` (one contiguous run of groups
+    /// each). `bases` and `offsets` hold what the source points at.
+    pub fn source<'a, 'b>(
+        &self,
+        (bytes, zp): (&'a [u8], i32),
+        (oy, xs): (usize, &[usize]),
+        patches: &'a mut [u8],
+        bases: &'b mut [usize],
+        offsets: &'b mut [usize; 9],
+    ) -> Source<'a, 'b> {
+        let n = xs.len().min(bases.len());
+        if xs.iter().all(|&ox| self.direct(oy, ox)) {
+            self.direct_offsets(oy, &xs[..n], bases, offsets);
+            let taps = self.k * self.k;
+            return Source { bytes, bases: &bases[..n], offsets: &offsets[..taps], groups_per_tap: self.c_in / 4 };
+        }
+        for (j, &ox) in xs.iter().take(n).enumerate() {
+            gather(bytes, self, zp, oy, ox, &mut patches[j * self.taps..(j + 1) * self.taps]);
+            bases[j] = j * self.taps;
+        }
+        offsets[0] = 0;
+        Source { bytes: patches, bases: &bases[..n], offsets: &offsets[..1], groups_per_tap: self.taps / 4 }
     }
 }
 
