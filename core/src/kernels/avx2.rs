@@ -182,22 +182,25 @@ fn reduce(acc: &Acc, init: &[__m256i; 2]) -> [__m256i; 2] {
     [_mm256_add_epi32(lo, init[0]), _mm256_add_epi32(hi, init[1])]
 }
 
-/// The pair sums of up to [`PIXELS`] pixels of one channel block.
+/// The pair sums of up to [`PIXELS`] pixels of one channel block whose
+/// first `lanes` channels are real (a block of at most 8, the tail of a
+/// 24-channel layer, skips the four registers of zero weights: exact, they
+/// would add nothing).
 #[target_feature(enable = "avx2")]
-fn accumulate(src: &Source, packed: &[u8]) -> [Acc; PIXELS] {
+fn accumulate(src: &Source, packed: &[u8], lanes: usize) -> [Acc; PIXELS] {
     let zero = [_mm256_setzero_si256(); 4];
-    match src.bases.len() {
-        1 => {
-            let a = accumulate_n::<1>(src, packed);
-            [a[0], zero]
-        }
-        2 => accumulate_n::<2>(src, packed),
+    match (src.bases.len(), lanes <= 8) {
+        (1, false) => [accumulate_n::<1, 4>(src, packed)[0], zero],
+        (1, true) => [accumulate_n::<1, 2>(src, packed)[0], zero],
+        (2, false) => accumulate_n::<2, 4>(src, packed),
+        (2, true) => accumulate_n::<2, 2>(src, packed),
         _ => [zero; PIXELS],
     }
 }
 
+/// `P` pixels, the first `Q` of the four 4-channel quarters.
 #[target_feature(enable = "avx2")]
-fn accumulate_n<const P: usize>(src: &Source, packed: &[u8]) -> [Acc; P] {
+fn accumulate_n<const P: usize, const Q: usize>(src: &Source, packed: &[u8]) -> [Acc; P] {
     let mut acc = [[_mm256_setzero_si256(); 4]; P];
     // Every read below is inside `src.bytes` and `packed`: checked here once.
     if !src.in_bounds::<P>(packed) {
@@ -209,23 +212,20 @@ fn accumulate_n<const P: usize>(src: &Source, packed: &[u8]) -> [Acc; P] {
     let mut wp = packed.as_ptr();
     for &off in src.offsets {
         for gi in 0..g {
-            // SAFETY: `wp` advances one 64-byte group per step, offsets.len()
-            // * g steps in all, within `packed` (checked above).
-            let w = unsafe {
-                [
-                    _mm256_cvtepi8_epi16(_mm_loadu_si128(wp.cast())),
-                    _mm256_cvtepi8_epi16(_mm_loadu_si128(wp.add(16).cast())),
-                    _mm256_cvtepi8_epi16(_mm_loadu_si128(wp.add(32).cast())),
-                    _mm256_cvtepi8_epi16(_mm_loadu_si128(wp.add(48).cast())),
-                ]
-            };
+            let mut w = [_mm256_setzero_si256(); 4];
+            for (q, w) in w.iter_mut().enumerate().take(Q) {
+                // SAFETY: `wp` advances one 64-byte group per step,
+                // offsets.len() * g steps in all, within `packed` (checked
+                // above); quarter q is bytes 16q..16q + 16 of the group.
+                *w = unsafe { _mm256_cvtepi8_epi16(_mm_loadu_si128(wp.add(16 * q).cast())) };
+            }
             wp = wp.wrapping_add(GROUP);
             for j in 0..P {
                 // SAFETY: bases[j] + off + 4 * gi + 4 <= bases[j] + last <=
                 // bytes.len() (offsets ascend; checked above).
                 let a = unsafe { x.add(bases[j] + off + 4 * gi).cast::<i32>().read_unaligned() };
                 let a = _mm256_broadcastq_epi64(_mm_cvtepu8_epi16(_mm_cvtsi32_si128(a)));
-                for q in 0..4 {
+                for q in 0..Q {
                     acc[j][q] = _mm256_add_epi32(acc[j][q], _mm256_madd_epi16(a, w[q]));
                 }
             }
@@ -240,11 +240,11 @@ fn accumulate_pixels(
     input: (&[u8], i32),
     g: &Geometry,
     row: (usize, &[usize]),
-    packed: &[u8],
+    (packed, lanes): (&[u8], usize),
     patches: &mut [u8; PIXELS * MAX_TAPS],
 ) -> [Acc; PIXELS] {
     let (mut bases, mut offsets) = ([0usize; PIXELS], [0usize; 9]);
-    accumulate(&g.source(input, row, patches, &mut bases, &mut offsets), packed)
+    accumulate(&g.source(input, row, patches, &mut bases, &mut offsets), packed, lanes)
 }
 
 #[target_feature(enable = "avx2")]
@@ -299,10 +299,10 @@ fn conv_u8(
         for oy in 0..oh {
             for (xs, n) in g.runs::<PIXELS>(oy, ow) {
                 let xs = &xs[..n];
-                let acc = accumulate_pixels((bytes, x.zero_point), &g, (oy, xs), weights, &mut patches);
+                let acc = accumulate_pixels((bytes, x.zero_point), &g, (oy, xs), (weights, lanes), &mut patches);
                 let mut acc_sc = None;
                 if let Some((s, sg, sb, w, init, sq)) = &sc_block {
-                    let a = accumulate_pixels((sb, s.input.zero_point), sg, (oy, xs), w, &mut patches);
+                    let a = accumulate_pixels((sb, s.input.zero_point), sg, (oy, xs), (w, lanes), &mut patches);
                     acc_sc = Some((a, init, sq));
                 }
                 for (j, &px) in xs.iter().enumerate() {
