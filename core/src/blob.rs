@@ -264,7 +264,7 @@ impl<'a> Model<'a> {
             }
             match l.kind {
                 LayerKind::Conv => {
-                    side = (side + 2 * (l.k / 2) - l.k) / l.stride + 1;
+                    side = crate::kernels::out_side(side, l.k, l.stride);
                     // No output may be larger than the arena's largest slot.
                     if side * side * l.c_out > crate::forward::WIDE_LEN {
                         return Err(unsupported);

@@ -425,14 +425,8 @@ impl<'a> Plan<'a> {
                 weights = packed.get(packed_at..packed_at + len).ok_or(PlanError::PackedMismatch)?;
                 packed_at += len;
                 let taps = l.k * l.k * l.c_in;
-                packed::start_values(
-                    l.weights,
-                    &biases_of(&self.bias, at, l.c_out),
-                    taps,
-                    zp,
-                    &mut self.bias[at..at + l.c_out],
-                )
-                .map_err(|e| PlanError::Kernel(tag, e))?;
+                packed::start_values(l.weights, taps, zp, &mut self.bias[at..at + l.c_out])
+                    .map_err(|e| PlanError::Kernel(tag, e))?;
             }
             let operand = Operand {
                 k: l.k,
@@ -465,14 +459,14 @@ impl<'a> Plan<'a> {
                 LayerKind::Conv => {
                     let fused = pending.filter(|p| p.0 + 2 == i).map(|p| p.1);
                     let block_in = pending.map(|p| p.1.input);
-                    let out_side = (side + 2 * (l.k / 2) - l.k) / l.stride + 1;
+                    let out_side = kernels::out_side(side, l.k, l.stride);
                     let need = out_side * out_side * l.c_out;
                     let out = *SLOTS
                         .iter()
                         .find(|s| s.len >= need && !overlaps(**s, cur) && block_in.is_none_or(|b| !overlaps(**s, b)))
                         .ok_or(PlanError::ArenaTooSmall(tag))?;
                     if let Some(sc) = fused {
-                        let sc_out = (sc.side + 2 * (sc.k / 2) - sc.k) / sc.stride + 1;
+                        let sc_out = kernels::out_side(sc.side, sc.k, sc.stride);
                         if sc.c_out != l.c_out || sc_out != out_side {
                             return Err(PlanError::Unsupported(tag));
                         }
@@ -499,7 +493,7 @@ impl<'a> Plan<'a> {
                     (c, zp) = (l.c_out, if l.projection { 0 } else { l.zp_out });
                 }
             }
-            if l.c_in != step.main.c_in || l.c_out > MAX_CHANNELS {
+            if l.c_out > MAX_CHANNELS {
                 return Err(PlanError::Unsupported(tag));
             }
             self.steps[self.len] = step;
@@ -565,14 +559,6 @@ pub struct StepInfo {
     /// Input side (1 for dense layers).
     pub in_side: usize,
     pub macs: u64,
-}
-
-/// A copy of `c_out` biases (the packed kernels' starting values replace
-/// them in place).
-fn biases_of(bias: &[i32; PLAN_CHANNELS], at: usize, c_out: usize) -> [i32; MAX_CHANNELS] {
-    let mut b = [0i32; MAX_CHANNELS];
-    b[..c_out].copy_from_slice(&bias[at..at + c_out]);
-    b
 }
 
 impl Arena {

@@ -203,7 +203,6 @@ pub fn count<C: Console>(
     arena: &mut Arena,
     frame: &mut [u8; MAX_VIEW_SIDE * MAX_VIEW_SIDE * 3],
 ) -> Result<(), Failure> {
-    let model = *model;
     let mut header = [0u8; frames::HEADER_LEN];
     if !c.read_exact(&mut header) {
         return Err(Failure::ShortInput);
@@ -221,7 +220,7 @@ pub fn count<C: Console>(
             return Err(Failure::ShortInput);
         }
         crc.update(&frame[..len]);
-        arena.put_view(&model, v, &frame[..len]).map_err(Failure::Inference)?;
+        arena.put_view(model, v, &frame[..len]).map_err(Failure::Inference)?;
         crate::say!(c, "view {} in ({} of 4)", v.name(), k + 1)?;
     }
     let mut trailer = [0u8; frames::TRAILER_LEN];

@@ -20,6 +20,13 @@ unsafe fn xcr0() -> u64 {
     unsafe { core::arch::x86_64::_xgetbv(0) }
 }
 
+/// Output side of a `k x k` convolution with "same" padding `k / 2` over an
+/// input side `s` (stride at least 1): the one formula the parser, the plan
+/// and the kernels use.
+pub const fn out_side(s: usize, k: usize, stride: usize) -> usize {
+    (s + 2 * (k / 2) - k) / if stride == 0 { 1 } else { stride } + 1
+}
+
 /// Widest layer the kernels hold accumulators for (channels).
 pub const MAX_CHANNELS: usize = 128;
 
@@ -78,7 +85,7 @@ pub struct Conv<'a> {
 impl Conv<'_> {
     /// Output side for an input side `s`.
     pub fn out_side(&self, s: usize) -> usize {
-        (s + 2 * (self.k / 2) - self.k) / self.stride.max(1) + 1
+        out_side(s, self.k, self.stride)
     }
 
     fn check(&self, c_in: usize) -> Result<(), KernelError> {
@@ -417,11 +424,13 @@ pub(crate) mod testing {
         let mut pw = [0u8; packed::packed_len(3, 24, 48)];
         let mut init = [0i32; 40];
         packed::pack(&w, (k, c_in, c_out), &mut pw).unwrap();
-        packed::start_values(&w, &bias, k * k * c_in, x.zero_point, &mut init[..c_out]).unwrap();
+        init[..c_out].copy_from_slice(&bias[..c_out]);
+        packed::start_values(&w, k * k * c_in, x.zero_point, &mut init[..c_out]).unwrap();
         let mut pw_sc = [0u8; packed::packed_len(1, 16, 48)];
         let mut init_sc = [0i32; 40];
         packed::pack(&w, (1, sc_c, c_out), &mut pw_sc).unwrap();
-        packed::start_values(&w, &bias_sc, sc_c, sc_input.zero_point, &mut init_sc[..c_out]).unwrap();
+        init_sc[..c_out].copy_from_slice(&bias_sc[..c_out]);
+        packed::start_values(&w, sc_c, sc_input.zero_point, &mut init_sc[..c_out]).unwrap();
         let mut xu = x_data;
         to_u8_form(&mut xu);
         let mut su = sc_data;

@@ -69,7 +69,7 @@ pub struct PackedShortcut<'a> {
 impl PackedConv<'_> {
     /// Output side for an input side `s` ("same" padding `k / 2`).
     pub fn out_side(&self, s: usize) -> usize {
-        (s + 2 * (self.k / 2) - self.k) / self.stride.max(1) + 1
+        super::out_side(s, self.k, self.stride)
     }
 
     fn check(&self, x: &Tensor) -> Result<(), KernelError> {
@@ -138,26 +138,21 @@ pub fn pack(weights: &[u8], (k, c_in, c_out): (usize, usize, usize), packed: &mu
     Ok(())
 }
 
-/// Each output channel's starting accumulator for tensors in u8 form:
-/// `init[c] = bias[c] - (zp_in + 128) * sum w[c]` over the `taps` weights of
-/// channel `c` (blob order, bytes read as i8), for `init.len()` channels.
-pub fn start_values(
-    weights: &[u8],
-    bias: &[i32],
-    taps: usize,
-    zp_in: i32,
-    init: &mut [i32],
-) -> Result<(), KernelError> {
+/// Each output channel's starting accumulator for tensors in u8 form, in
+/// place: `values` holds the biases of its channels and becomes
+/// `bias[c] - (zp_in + 128) * sum w[c]` over the `taps` weights of channel
+/// `c` (blob order, bytes read as i8).
+pub fn start_values(weights: &[u8], taps: usize, zp_in: i32, values: &mut [i32]) -> Result<(), KernelError> {
     if taps == 0 {
         return Err(KernelError::BadShape);
     }
-    if weights.len() < taps * init.len() || bias.len() < init.len() {
+    if weights.len() < taps * values.len() {
         return Err(KernelError::BufferTooSmall);
     }
-    for ((v, row), &b) in init.iter_mut().zip(weights.chunks_exact(taps)).zip(bias) {
+    for (v, row) in values.iter_mut().zip(weights.chunks_exact(taps)) {
         let sum: i32 = row.iter().map(|&w| w as i8 as i32).sum();
         // Wrapping, like the accumulators: exact whenever the true sum fits.
-        *v = b.wrapping_sub((zp_in + 128).wrapping_mul(sum));
+        *v = v.wrapping_sub((zp_in + 128).wrapping_mul(sum));
     }
     Ok(())
 }
@@ -171,11 +166,10 @@ mod tests {
         // 3x3 over 3 channels (27 taps, 7 groups), 17 outputs: two blocks.
         let (k, c_in, c_out) = (3, 3, 17);
         let w: [u8; 27 * 17] = core::array::from_fn(|i| (i % 127) as u8);
-        let bias = [10i32; 17];
         let mut packed = [0xffu8; packed_len(3, 3, 17)];
-        let mut init = [0i32; 17];
+        let mut init = [10i32; 17]; // the biases, made starting values in place
         pack(&w, (k, c_in, c_out), &mut packed).unwrap();
-        start_values(&w, &bias, 27, -3, &mut init).unwrap();
+        start_values(&w, 27, -3, &mut init).unwrap();
         assert_eq!(packed.len(), 2 * 7 * 64);
         for co in 0..c_out {
             for t in 0..27 {
@@ -189,7 +183,7 @@ mod tests {
         assert_eq!(packed[6 * 64 + 3], 0);
         assert!(packed[7 * 64..].chunks(4).skip(1).step_by(16).all(|g| g == [0; 4]));
         assert_eq!(pack(&w, (k, c_in, c_out), &mut packed[..100]), Err(KernelError::BufferTooSmall));
-        assert_eq!(start_values(&w, &bias, 28, 0, &mut init), Err(KernelError::BufferTooSmall));
+        assert_eq!(start_values(&w, 28, 0, &mut init), Err(KernelError::BufferTooSmall));
     }
 }
 

@@ -210,7 +210,7 @@ pub struct Map {
 
 impl FloatConv {
     pub fn out_side(&self, side: usize) -> usize {
-        (side + 2 * (self.k / 2) - self.k) / self.stride + 1
+        handcount_core::kernels::out_side(side, self.k, self.stride)
     }
 
     pub fn forward(&self, x: &Map) -> Map {
