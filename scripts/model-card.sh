@@ -26,7 +26,8 @@ jq -n --arg shape "$shape" --arg commit "$commit" \
     training: { config: $t[0].config, minutes: ($t[0].history // $t[0].report.history | last.minutes),
                 macs_per_capture: $t[0].macs_per_input,
                 machine: ("2-core x86_64 dev machine, both cores (" + ($t[0].config.replicas | tostring) + " replicas)") },
-    curve: [ $t[0].report.history[] | { stage, epoch, minutes, loss,
+    init: $t[0].config.init, init_comparison: $t[0].report.init_comparison,
+    curve: [ $t[0].report.history[] | { stage, epoch, minutes, loss, inherited: (.inherited // false),
              held_out_accuracy: (.test_accuracy // .probe_accuracy), measure: (if .stage == 1 then "centroid probe" else "classifier" end) } ],
     fresh_test_data: { options: $df[0].options, per_count: $df[0].report.per_count },
     balanced_test_data: { options: $db[0].options, per_count: $db[0].report.per_count },
@@ -52,6 +53,7 @@ in $(jq -r ".training.minutes * 10 | round / 10" "$out/card.json") minutes on th
 $(jq -r .training.config.replicas "$out/card.json") replicas): SupCon with the Fourier term ($(jq -r .training.config.contrastive_epochs "$out/card.json") epochs), the classifier on the
 frozen encoder ($(jq -r .training.config.classifier_epochs "$out/card.json"))$(jq -r 'if .training.config.finetune_epochs > 0 then ", then everything end to end (\(.training.config.finetune_epochs))" else " (no end-to-end stage)" end' "$out/card.json"), $(jq -r .training.config.schedule "$out/card.json") learning
 rate. Full options in \`train.json\` and \`card.json\`.
+$(jq -r 'if .init == null then "" else "\nContinued from a trained model (`--init`): \(.init), whose own run is the\nfirst part of the curve below (marked *inherited*); the minutes count both runs.\nOn this run'"'"'s held-out set: \(.init_comparison.before * 1000 | round / 10) % at the start, \(.init_comparison.after * 1000 | round / 10) % after.\n" end' "$out/card.json")
 
 Data: every epoch $(sim captures_per_epoch) fresh simulated captures, counts balanced (training
 stream seed $(sim seed)); held out: a fixed set of $(sim held_out_captures) captures, \`--counts $(sim held_out_counts)\`,
@@ -79,7 +81,7 @@ of z'; stages 2 and 3: the classifier), from \`train.json\`:
 | stage | epoch | minutes | loss | held-out accuracy |
 | --- | --- | --- | --- | --- |
 MD
-jq -r '.curve[] | "| \(.stage) | \(.epoch) | \(.minutes * 10 | round / 10) | \(.loss * 1000 | round / 1000) | \(if .held_out_accuracy == null then "-" else (.held_out_accuracy * 1000 | round / 10 | tostring) + " %" end) |"' "$out/card.json"
+jq -r '.curve[] | "| \(.stage) | \(.epoch)\(if .inherited then " (inherited)" else "" end) | \(.minutes * 10 | round / 10) | \(.loss * 1000 | round / 1000) | \(if .held_out_accuracy == null then "-" else (.held_out_accuracy * 1000 | round / 10 | tostring) + " %" end) |"' "$out/card.json"
 cat <<MD
 
 Reproduce with \`scripts/train-models.sh /tmp/hc $shape\`; score with

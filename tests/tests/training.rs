@@ -287,3 +287,47 @@ fn shards_cover_the_batch_and_the_cosine_schedule_warms_up_and_decays() {
     assert!(lr(10) > lr(50) && lr(50) > lr(99) && lr(99) < 1e-5);
     assert_eq!(Schedule::Constant.lr(1e-3, 50, 100, 10), 1e-3);
 }
+
+#[test]
+fn a_run_started_from_a_trained_model_continues_it_and_compares_both() {
+    let _turn = one_at_a_time();
+    let data = tempfile::tempdir().unwrap();
+    let set = tiny_set(data.path());
+    let first = tempfile::tempdir().unwrap();
+    let cfg = TrainConfig { contrastive_epochs: 3, classifier_epochs: 2, ..config() };
+    let a = train(Some(&set), &cfg, first.path(), false, &ProgressBar::hidden()).unwrap();
+    assert_eq!(a.init_comparison, None);
+
+    let init = first.path().join("model.bpk");
+    let more =
+        TrainConfig { contrastive_epochs: 1, classifier_epochs: 1, init: Some(init.clone()), seed: 6, ..cfg.clone() };
+    let second = tempfile::tempdir().unwrap();
+    let b = train(Some(&set), &more, second.path(), false, &ProgressBar::hidden()).unwrap();
+    // The first run's epochs are carried over, marked, and the minutes go on from them.
+    let (inherited, own): (Vec<_>, Vec<_>) = b.history.iter().partition(|e| e.inherited);
+    assert_eq!(inherited.len(), a.history.len());
+    assert_eq!(own.iter().map(|e| e.stage).collect::<Vec<_>>(), vec![1, 2]);
+    assert!(b.history.windows(2).all(|w| w[1].minutes >= w[0].minutes));
+    // It starts from the trained weights: its contrastive loss starts near
+    // where the first run's ended, not where a fresh model starts.
+    let stage1 =
+        |h: &[&handcount::train::EpochLog]| h.iter().filter(|e| e.stage == 1).map(|e| e.loss).collect::<Vec<_>>();
+    let (was, now) = (stage1(&inherited), stage1(&own));
+    assert!(now[0] < was[0], "continued loss {now:?} against the first run's {was:?}");
+    let c = b.init_comparison.expect("an --init run compares both models");
+    assert!((0.0..=1.0).contains(&c.before) && (0.0..=1.0).contains(&c.after));
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(second.path().join("train.json")).unwrap()).unwrap();
+    assert!(json["report"]["init_comparison"]["before"].is_number());
+    assert_eq!(json["config"]["init"].as_str(), Some(init.to_str().unwrap()));
+
+    // A model trained for another input or another Fourier weight is refused.
+    for other in [
+        TrainConfig { views: handcount::train::data::Views::SingleMax, ..more.clone() },
+        TrainConfig { fourier_weight: 0.25, ..more.clone() },
+    ] {
+        let dir = tempfile::tempdir().unwrap();
+        let e = train(Some(&set), &other, dir.path(), false, &ProgressBar::hidden()).unwrap_err();
+        assert!(format!("{e:#}").contains("--init"), "{e:#}");
+    }
+}

@@ -100,6 +100,14 @@ pub struct Args {
     /// Turn off augmentation (colour jitter, noise, per-view shifts).
     #[arg(long)]
     no_augment: bool,
+    /// Start from a trained model (model.bpk, with its train.json beside it)
+    /// instead of fresh weights: every stage then continues from it (give
+    /// stage-1 epochs to go on training the encoder on new captures, 0 to
+    /// retrain only the classifier or fine-tune). Use a new --sim-seed so that
+    /// no capture the model trained on is drawn again. The run's report
+    /// compares both models on the held-out captures.
+    #[arg(long)]
+    init: Option<PathBuf>,
     /// Continue from the run folder's last checkpoint.
     #[arg(long)]
     resume: bool,
@@ -143,6 +151,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         warmup_steps: a.warmup_steps,
         finetune_epochs: a.finetune_epochs,
         finetune_lr: a.finetune_lr,
+        init: a.init.clone(),
     };
     // Bad options stop here, before any data is read or simulated.
     config.check()?;
@@ -186,6 +195,20 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             report.model_path.display()
         );
         return Ok(());
+    }
+    if let Some(c) = report.init_comparison {
+        let pct = |a: f64| 100.0 * a;
+        if c.worse() {
+            println!(
+                "WARNING: this run made the model worse on its held-out captures: {:.2} % -> {:.2} %; the starting \
+                 model {} is unchanged",
+                pct(c.before),
+                pct(c.after),
+                a.init.as_ref().map_or(String::new(), |p| p.display().to_string())
+            );
+        } else {
+            println!("held-out accuracy {:.2} % at the start (--init), {:.2} % now", pct(c.before), pct(c.after));
+        }
     }
     println!("wrote {} ({:.1} min)", report.model_path.display(), report.seconds / 60.0);
     Ok(())

@@ -8,9 +8,9 @@ use handcount_core::View;
 use rand::Rng;
 use rand::seq::SliceRandom;
 
-/// Per-channel normalisation of 8-bit input: `(x / 255 - MEAN) / STD`.
-pub const MEAN: f32 = 0.5;
-pub const STD: f32 = 0.25;
+/// Per-channel normalisation of 8-bit input: `(x / 255 - MEAN) / STD`
+/// (the network's input contract, `handcount-net`).
+pub use handcount_net::{MEAN, STD};
 
 /// A seeded split of capture indices into (train, test); `test_share` of the
 /// captures (at least one when there are two or more) go to test.

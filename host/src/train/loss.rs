@@ -2,18 +2,9 @@
 //! "L_out" form) on the projection with the Fourier term added.
 //!
 //! # The Fourier term
-//! `F(z)_k = |sum_n z_n exp(-2 pi i k n / N)| / sqrt(N)` for `k = 0..N`: the
-//! magnitude of the DFT of the projection, over all `N` bins. For a real `z` that
-//! is the magnitude of the real FFT (bins `0..=N/2`) mirrored to length `N`
-//! (`|X[N-k]| = |X[k]|`), so it adds to `z` element by element. Why this one:
-//! it is real, so `z' = w0*z + w1*F(z)` needs no choice of how to fold complex
-//! numbers; it is invariant to circular shifts of `z`, so it adds a view of the
-//! projection's *pattern* rather than its coordinates; and the `1/sqrt(N)`
-//! makes `|F(z)| = |z|` (Parseval), so `w0` and `w1` weigh like against like.
-//! `w0 = 1`; `w1` is `--fourier-weight` (0 gives plain SupCon). `z'` is
-//! L2-normalised again before the loss. Here `F` is two matrix products with
-//! fixed cosine and sine tables, which differentiate on every backend; the core
-//! computes the same numbers with an FFT.
+//! `z' = normalize(z + w1 * F(z))`, `F` the DFT magnitude of the projection
+//! over `sqrt(N)`: defined, and its choice explained, with the network
+//! (`handcount_net`'s docs), since inference computes it too.
 //!
 //! # SupCon
 //! With similarities `s_ij = z'_i . z'_j / T`, positives `P(i)` = the other
@@ -25,42 +16,9 @@
 
 use burn::prelude::*;
 
-/// Divide each row by its L2 norm (plus a tiny floor).
-pub fn l2_normalize(z: Tensor<2>) -> Tensor<2> {
-    let norm = z.clone().powf_scalar(2.0).sum_dim(1).sqrt().clamp_min(1e-12);
-    z / norm
-}
-
-/// Cosine and sine tables of the `n`-point DFT, as `[n, n]` matrices.
-fn dft_tables(n: usize, device: &Device) -> (Tensor<2>, Tensor<2>) {
-    let mut c = Vec::with_capacity(n * n);
-    let mut s = Vec::with_capacity(n * n);
-    for j in 0..n {
-        for k in 0..n {
-            let a = -2.0 * std::f64::consts::PI * ((j * k) % n) as f64 / n as f64;
-            c.push(a.cos() as f32);
-            s.push(a.sin() as f32);
-        }
-    }
-    (Tensor::from_data(TensorData::new(c, [n, n]), device), Tensor::from_data(TensorData::new(s, [n, n]), device))
-}
-
-/// `F(z)`: DFT magnitude over all bins, divided by `sqrt(N)`; `[B, N]` -> `[B, N]`.
-pub fn fourier_term(z: Tensor<2>) -> Tensor<2> {
-    let [_, n] = z.dims();
-    let (c, s) = dft_tables(n, &z.device());
-    let re = z.clone().matmul(c);
-    let im = z.matmul(s);
-    (re.powf_scalar(2.0) + im.powf_scalar(2.0) + 1e-12).sqrt() / (n as f32).sqrt()
-}
-
-/// `z' = normalize(z + w1 * F(z))`; with `w1 = 0`, just `normalize(z)`.
-pub fn fourier_features(z: Tensor<2>, fourier_weight: f32) -> Tensor<2> {
-    if fourier_weight == 0.0 {
-        return l2_normalize(z);
-    }
-    l2_normalize(z.clone() + fourier_term(z) * fourier_weight)
-}
+/// The projection's normalisation and the Fourier term live with the network
+/// (`handcount-net`), which inference needs too.
+pub use handcount_net::{fourier_features, fourier_term, l2_normalize};
 
 /// Supervised contrastive loss of a batch of embeddings `z` (rows L2-normalised)
 /// with integer `labels`, at `temperature`.

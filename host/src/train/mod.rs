@@ -109,6 +109,12 @@ pub struct TrainConfig {
     /// Learning rate of that fine-tuning.
     #[serde(default = "finetune_lr")]
     pub finetune_lr: f64,
+    /// Start from this trained model (a `model.bpk` with its `train.json`
+    /// beside it) instead of fresh weights: a finished run continued on new
+    /// captures, or a shipped model fine-tuned on recorded ones. Its run's
+    /// curve is carried over ([`EpochLog::inherited`]).
+    #[serde(default)]
+    pub init: Option<PathBuf>,
 }
 
 /// How the learning rate moves over a stage.
@@ -165,6 +171,7 @@ impl Default for TrainConfig {
             warmup_steps: 0,
             finetune_epochs: 0,
             finetune_lr: finetune_lr(),
+            init: None,
         }
     }
 }
@@ -245,6 +252,10 @@ pub struct EpochLog {
     /// resumes: the minutes of each process that trained it, added up).
     #[serde(default)]
     pub minutes: f64,
+    /// An epoch of the `--init` model's own run, carried over so that the
+    /// curve and the minutes cover all the training the model had.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub inherited: bool,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -285,6 +296,59 @@ pub struct TrainReport {
     pub seconds: f64,
     /// Every epoch done and the model written (see [`train_for`]).
     pub finished: bool,
+    /// With `--init`: the starting model's and the trained model's accuracy
+    /// on this run's held-out captures (training may have made it worse).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub init_comparison: Option<InitComparison>,
+}
+
+/// How a run that started from a trained model compares with that model.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct InitComparison {
+    pub before: f64,
+    pub after: f64,
+}
+
+impl InitComparison {
+    /// The trained model counts fewer held-out captures right than it started with.
+    pub fn worse(&self) -> bool {
+        self.after < self.before
+    }
+}
+
+/// The model a `--init` run starts from and its run's epochs, refused when
+/// it cannot be the start of `config`'s run (other classes, input or Fourier
+/// weight: the weights would not mean what the run assumes).
+fn initial_model(path: &Path, config: &TrainConfig, device: &Device) -> anyhow::Result<(CountModel, Vec<EpochLog>)> {
+    let (was, _) = trained_run(path).with_context(|| format!("--init {}", path.display()))?;
+    let differs = |what: &str, a: String, b: String| {
+        anyhow::anyhow!("--init {}: that model was trained with {what} {a}, this run has {b}", path.display())
+    };
+    if was.max_count != config.max_count {
+        return Err(differs("--max", was.max_count.to_string(), config.max_count.to_string()));
+    }
+    if was.view_size != config.view_size {
+        return Err(differs("--size", was.view_size.to_string(), config.view_size.to_string()));
+    }
+    if was.views != config.views {
+        return Err(differs("--views", format!("{:?}", was.views), format!("{:?}", config.views)));
+    }
+    if was.fourier_weight != config.fourier_weight {
+        return Err(differs("--fourier-weight", was.fourier_weight.to_string(), config.fourier_weight.to_string()));
+    }
+    let model = load_model(path, config.max_count + 1, device).with_context(|| format!("--init {}", path.display()))?;
+    let text = std::fs::read_to_string(path.with_file_name(run_files::REPORT))?;
+    let json: serde_json::Value = serde_json::from_str(&text)?;
+    let mut history: Vec<EpochLog> = serde_json::from_value(json["report"]["history"].clone()).unwrap_or_default();
+    history.iter_mut().for_each(|e| e.inherited = true);
+    Ok((model, history))
+}
+
+/// Share of `held`'s captures `model` counts right.
+fn held_out_accuracy(model: &CountModel, held: &HeldOutSet, config: &TrainConfig, device: &Device) -> f64 {
+    let pred = predict(model, &held.set, &held.captures, config, device);
+    let right = pred.iter().zip(&held.captures).filter(|(p, i)| **p == held.labels[**i]).count();
+    right as f64 / held.captures.len().max(1) as f64
 }
 
 fn write_atomically(path: &Path, parts: &[&[u8]]) -> std::io::Result<()> {
@@ -638,6 +702,8 @@ pub fn train_for(
         history = head.history;
         done = (head.stage, head.epochs_done);
         optim_bytes = Some(optim);
+    } else if let Some(init) = &config.init {
+        (model, history) = initial_model(init, config, &device)?;
     }
     // Training minutes before this process started (a resumed run's curve goes on).
     let minutes_before = history.last().map_or(0.0, |e: &EpochLog| e.minutes);
@@ -683,6 +749,7 @@ pub fn train_for(
                     model_path: out.join(CHECKPOINT),
                     seconds: start.elapsed().as_secs_f64(),
                     finished: false,
+                    init_comparison: None,
                 });
             }
             budget -= 1;
@@ -786,11 +853,8 @@ pub fn train_for(
             } else {
                 None
             };
-            let test_accuracy = (stage >= 2 && !held_out.captures.is_empty()).then(|| {
-                let pred = predict(&model, &held_out.set, &held_out.captures, config, &device);
-                let right = pred.iter().zip(&held_out.captures).filter(|(p, i)| **p == held_out.labels[**i]).count();
-                right as f64 / held_out.captures.len() as f64
-            });
+            let test_accuracy = (stage >= 2 && !held_out.captures.is_empty())
+                .then(|| held_out_accuracy(&model, &held_out, config, &device));
             history.push(EpochLog {
                 stage,
                 epoch: epoch + 1,
@@ -800,6 +864,7 @@ pub fn train_for(
                 probe_accuracy,
                 seconds: t0.elapsed().as_secs_f64(),
                 minutes: minutes_before + start.elapsed().as_secs_f64() / 60.0,
+                inherited: false,
             });
             let line = epoch_line(history.last().expect("pushed above"));
             if bar.is_hidden() {
@@ -833,6 +898,17 @@ pub fn train_for(
         ),
         Some(_) => (Vec::new(), Vec::new()),
     };
+    // Both models on the same held-out captures: what the run bought, or lost.
+    let init_comparison = match &config.init {
+        Some(init) if !held_out.captures.is_empty() => {
+            let before = load_model(init, classes, &device)?;
+            Some(InitComparison {
+                before: held_out_accuracy(&before, &held_out, config, &device),
+                after: held_out_accuracy(&model, &held_out, config, &device),
+            })
+        }
+        _ => None,
+    };
     let report = TrainReport {
         history,
         test_indices,
@@ -840,6 +916,7 @@ pub fn train_for(
         model_path,
         seconds: start.elapsed().as_secs_f64(),
         finished: true,
+        init_comparison,
     };
     let side = config.views.input_side(config.view_size as usize);
     let json = serde_json::json!({ "config": config, "report": report, "macs_per_input": model::macs(side, classes) });
@@ -861,7 +938,7 @@ pub fn epoch_line(e: &EpochLog) -> String {
         pct(e.probe_accuracy),
         e.seconds,
         e.minutes
-    )
+    ) + if e.inherited { "  (--init model's run)" } else { "" }
 }
 
 /// Training curves against training minutes: loss per stage, and accuracy

@@ -1,0 +1,365 @@
+#![no_std]
+//! The counting network: a small residual CNN encoder over the 2x2-tiled
+//! views, a projection head, the Fourier term, and a dense classifier.
+//!
+//! ```text
+//! tiled views [3, 2S, 2S] -> encoder -> h [FEATURES]
+//!   -> projection head (MLP) -> z = normalize(.) [PROJECTION]
+//!   -> z' = normalize(w0 * z + w1 * F(z))          (the Fourier term, below)
+//!   stage 1: supervised contrastive loss on z'
+//!   stage 2: classifier(z') -> logits over counts 0..=max, encoder+head frozen
+//! ```
+//! The classifier reads `z'`, so the Fourier term is part of inference and the
+//! core computes it too (an FFT of a power-of-two vector, `PROJECTION`).
+//!
+//! This crate is the network's one definition: host training trains it (with
+//! std, the flex or ndarray backend and autodiff, which the host turns on),
+//! quantization folds it into the int8 blob, and the float edge image
+//! (`handcount-firmware`, feature `float-image`) runs it without std. It
+//! turns on no Burn backend and no std itself.
+//!
+//! # The input
+//! Each view's 8-bit RGB pixels become `(x / 255 - MEAN) / STD` per channel,
+//! channel-major, the four views tiled 2x2 (`handcount_core::View::tile`'s
+//! places; [`put_view`]).
+//!
+//! # The Fourier term
+//! `F(z)_k = |sum_n z_n exp(-2 pi i k n / N)| / sqrt(N)` for `k = 0..N`: the
+//! magnitude of the DFT of the projection, over all `N` bins. For a real `z` that
+//! is the magnitude of the real FFT (bins `0..=N/2`) mirrored to length `N`
+//! (`|X[N-k]| = |X[k]|`), so it adds to `z` element by element. Why this one:
+//! it is real, so `z' = w0*z + w1*F(z)` needs no choice of how to fold complex
+//! numbers; it is invariant to circular shifts of `z`, so it adds a view of the
+//! projection's *pattern* rather than its coordinates; and the `1/sqrt(N)`
+//! makes `|F(z)| = |z|` (Parseval), so `w0` and `w1` weigh like against like.
+//! `w0 = 1`; `w1` is `--fourier-weight` (0 gives plain SupCon). `z'` is
+//! L2-normalised again before the loss. Here `F` is two matrix products with
+//! fixed cosine and sine tables, which differentiate on every backend; the core
+//! computes the same numbers with an FFT.
+
+use burn::module::Module;
+use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::pool::{AdaptiveAvgPool2d, AdaptiveAvgPool2dConfig};
+use burn::nn::{BatchNorm, BatchNormConfig, Dropout, DropoutConfig, Linear, LinearConfig, PaddingConfig2d, Relu};
+use burn::prelude::*;
+
+extern crate alloc;
+use alloc::vec::Vec;
+
+/// Length of the encoder's feature vector (a power of two).
+pub const FEATURES: usize = 64;
+/// Length of the projection (a power of two: the core FFTs it).
+pub const PROJECTION: usize = 128;
+
+/// Channels of the stem and the three residual stages.
+pub const WIDTHS: [usize; 4] = [16, 24, 48, 64];
+
+/// Whether strided 1x1 convolutions take [`ConvBn::conv_forward`]'s direct path (the profile compares both).
+pub static FAST_STRIDED_1X1: core::sync::atomic::AtomicBool = core::sync::atomic::AtomicBool::new(true);
+
+/// conv 3x3 (+ batch norm) with the given stride, "same" padding.
+#[derive(Module, Debug)]
+pub struct ConvBn {
+    pub conv: Conv2d,
+    pub bn: BatchNorm,
+}
+
+impl ConvBn {
+    fn new(c_in: usize, c_out: usize, kernel: usize, stride: usize, device: &Device) -> Self {
+        let pad = kernel / 2;
+        ConvBn {
+            conv: Conv2dConfig::new([c_in, c_out], [kernel, kernel])
+                .with_stride([stride, stride])
+                .with_padding(PaddingConfig2d::Explicit(pad, pad, pad, pad))
+                .with_bias(false)
+                .init(device),
+            bn: BatchNormConfig::new(c_out).init(device),
+        }
+    }
+
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        self.bn.forward(self.conv_forward(x))
+    }
+
+    /// The convolution. A strided 1x1 convolution is computed as the 1x1
+    /// convolution of every `stride`-th pixel: the same numbers, and on the
+    /// flex backend it takes the direct matrix-product path instead of im2col
+    /// (`examples/step_profile`).
+    pub fn conv_forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let [k, _] = self.conv.kernel_size;
+        let [s, _] = self.conv.stride;
+        if k == 1 && s > 1 && FAST_STRIDED_1X1.load(core::sync::atomic::Ordering::Relaxed) {
+            let x = x.slice(burn::tensor::s![.., .., ..;s as isize, ..;s as isize]);
+            let options = burn::tensor::ops::ConvOptions::new([1, 1], [0, 0], [1, 1], 1);
+            return burn::tensor::module::conv2d(
+                x,
+                self.conv.weight.val(),
+                self.conv.bias.as_ref().map(|b| b.val()),
+                options,
+            );
+        }
+        self.conv.forward(x)
+    }
+
+    fn sync(&self) {
+        self.bn.running_mean.value_sync();
+        self.bn.running_var.value_sync();
+    }
+}
+
+/// A residual block that halves the resolution: two 3x3 convs, 1x1 shortcut.
+#[derive(Module, Debug)]
+pub struct DownBlock {
+    pub conv1: ConvBn,
+    pub conv2: ConvBn,
+    pub shortcut: ConvBn,
+    relu: Relu,
+}
+
+impl DownBlock {
+    fn new(c_in: usize, c_out: usize, device: &Device) -> Self {
+        DownBlock {
+            conv1: ConvBn::new(c_in, c_out, 3, 2, device),
+            conv2: ConvBn::new(c_out, c_out, 3, 1, device),
+            shortcut: ConvBn::new(c_in, c_out, 1, 2, device),
+            relu: Relu::new(),
+        }
+    }
+
+    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let y = self.relu.forward(self.conv1.forward(x.clone()));
+        let y = self.conv2.forward(y);
+        self.relu.forward(y + self.shortcut.forward(x))
+    }
+}
+
+/// The CNN encoder: stem (stride 2) and three down blocks, global average pool.
+#[derive(Module, Debug)]
+pub struct Encoder {
+    pub stem: ConvBn,
+    pub blocks: Vec<DownBlock>,
+    pool: AdaptiveAvgPool2d,
+    relu: Relu,
+}
+
+impl Encoder {
+    pub fn new(device: &Device) -> Self {
+        let blocks = (0..3).map(|i| DownBlock::new(WIDTHS[i], WIDTHS[i + 1], device)).collect();
+        Encoder {
+            stem: ConvBn::new(3, WIDTHS[0], 3, 2, device),
+            blocks,
+            pool: AdaptiveAvgPool2dConfig::new([1, 1]).init(),
+            relu: Relu::new(),
+        }
+    }
+
+    /// Apply batch norm's last pending running-statistics update. Burn keeps
+    /// the newest update aside until the next one, so a record taken without
+    /// this misses one step (a resumed run would then drift from the whole one).
+    pub fn sync_running_stats(&self) {
+        self.stem.sync();
+        for b in &self.blocks {
+            b.conv1.sync();
+            b.conv2.sync();
+            b.shortcut.sync();
+        }
+    }
+
+    /// The id of the stem convolution's weights (tests compare gradients by it).
+    pub fn stem_weight_id(&self) -> burn::module::ParamId {
+        self.stem.conv.weight.id
+    }
+
+    /// `[B, 3, H, W]` -> `[B, FEATURES]`.
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<2> {
+        let mut y = self.relu.forward(self.stem.forward(x));
+        for b in &self.blocks {
+            y = b.forward(y);
+        }
+        self.pool.forward(y).flatten(1, 3)
+    }
+}
+
+/// Encoder, projection head and the Fourier term: the part stage 1 trains.
+#[derive(Module, Debug)]
+pub struct Embedder {
+    pub encoder: Encoder,
+    pub head1: Linear,
+    /// Batch norm inside the head centres the all-positive pooled features
+    /// across the batch; without it the projections start nearly parallel and
+    /// SupCon sits on its collapsed plateau, ln(M - 1).
+    pub head_bn: BatchNorm,
+    pub head2: Linear,
+    relu: Relu,
+}
+
+impl Embedder {
+    pub fn new(device: &Device) -> Self {
+        Embedder {
+            encoder: Encoder::new(device),
+            head1: LinearConfig::new(FEATURES, PROJECTION).init(device),
+            head_bn: BatchNormConfig::new(PROJECTION).init(device),
+            head2: LinearConfig::new(PROJECTION, PROJECTION).init(device),
+            relu: Relu::new(),
+        }
+    }
+
+    /// Apply every batch norm's pending running-statistics update (see
+    /// [`Encoder::sync_running_stats`]).
+    pub fn sync_running_stats(&self) {
+        self.encoder.sync_running_stats();
+        self.head_bn.running_mean.value_sync();
+        self.head_bn.running_var.value_sync();
+    }
+
+    /// A copy whose batch norms update their running statistics with
+    /// `momentum` (the statistics themselves are shared with `self`).
+    pub fn with_bn_momentum(&self, momentum: f64) -> Embedder {
+        let mut e = self.clone();
+        e.encoder.stem.bn.momentum = momentum;
+        for b in &mut e.encoder.blocks {
+            for c in [&mut b.conv1, &mut b.conv2, &mut b.shortcut] {
+                c.bn.momentum = momentum;
+            }
+        }
+        e.head_bn.momentum = momentum;
+        e
+    }
+
+    /// The projection head on pooled features: `[B, FEATURES]` -> `[B, PROJECTION]`.
+    pub fn head(&self, h: Tensor<2>) -> Tensor<2> {
+        self.head2.forward(self.relu.forward(self.head_bn.forward(self.head1.forward(h))))
+    }
+
+    /// The L2-normalised projection `z`, `[B, PROJECTION]`.
+    pub fn project(&self, x: Tensor<4>) -> Tensor<2> {
+        crate::l2_normalize(self.head(self.encoder.forward(x)))
+    }
+}
+
+/// Dense classifier over `z'`: hidden layer with dropout, logits over counts.
+#[derive(Module, Debug)]
+pub struct Classifier {
+    pub fc1: Linear,
+    dropout: Dropout,
+    pub fc2: Linear,
+    relu: Relu,
+}
+
+impl Classifier {
+    pub fn new(classes: usize, device: &Device) -> Self {
+        Classifier {
+            fc1: LinearConfig::new(PROJECTION, 64).init(device),
+            dropout: DropoutConfig::new(0.2).init(),
+            fc2: LinearConfig::new(64, classes).init(device),
+            relu: Relu::new(),
+        }
+    }
+
+    pub fn forward(&self, z: Tensor<2>) -> Tensor<2> {
+        self.fc2.forward(self.dropout.forward(self.relu.forward(self.fc1.forward(z))))
+    }
+}
+
+/// The whole counting model.
+#[derive(Module, Debug)]
+pub struct CountModel {
+    pub embedder: Embedder,
+    pub classifier: Classifier,
+}
+
+impl CountModel {
+    pub fn new(classes: usize, device: &Device) -> Self {
+        CountModel { embedder: Embedder::new(device), classifier: Classifier::new(classes, device) }
+    }
+
+    /// Logits over counts for a batch of tiled inputs.
+    pub fn forward(&self, x: Tensor<4>, fourier_weight: f32) -> Tensor<2> {
+        let z = self.embedder.project(x);
+        self.classifier.forward(crate::fourier_features(z, fourier_weight))
+    }
+}
+
+/// Multiply-accumulates of one forward pass of the encoder, projection head and
+/// classifier at input side `side` (the tiled image), by counting each layer.
+pub fn macs(side: usize, classes: usize) -> u64 {
+    let mut total = 0u64;
+    let conv =
+        |out_side: usize, c_in: usize, c_out: usize, k: usize| (out_side * out_side * c_out * c_in * k * k) as u64;
+    let mut s = side.div_ceil(2);
+    total += conv(s, 3, WIDTHS[0], 3);
+    for i in 0..3 {
+        let (ci, co) = (WIDTHS[i], WIDTHS[i + 1]);
+        s = s.div_ceil(2);
+        total += conv(s, ci, co, 3) + conv(s, co, co, 3) + conv(s, ci, co, 1);
+    }
+    total += (FEATURES * PROJECTION + PROJECTION * PROJECTION) as u64;
+    total += (PROJECTION * 64 + 64 * classes) as u64;
+    total
+}
+
+/// Per-channel normalisation of 8-bit input: `(x / 255 - MEAN) / STD`.
+pub const MEAN: f32 = 0.5;
+pub const STD: f32 = 0.25;
+
+/// One input value from one 8-bit pixel channel.
+pub fn input_value(x: u8) -> f32 {
+    (x as f32 / 255.0 - MEAN) / STD
+}
+
+/// Write one view (`side` x `side` RGB, row-major, 3 bytes a pixel) into
+/// the channel-major tiled input `out` (`3 * (2 side)^2` values) at tile
+/// column `tc`, row `tr`. Returns false, writing nothing, when the sizes do
+/// not fit.
+pub fn put_view(out: &mut [f32], side: usize, (tc, tr): (usize, usize), pixels: &[u8]) -> bool {
+    let full = 2 * side;
+    if pixels.len() != 3 * side * side || out.len() != 3 * full * full || tc > 1 || tr > 1 {
+        return false;
+    }
+    for y in 0..side {
+        for x in 0..side {
+            let dst = (tr * side + y) * full + tc * side + x;
+            for ch in 0..3 {
+                out[ch * full * full + dst] = input_value(pixels[(y * side + x) * 3 + ch]);
+            }
+        }
+    }
+    true
+}
+
+/// Divide each row by its L2 norm (plus a tiny floor).
+pub fn l2_normalize(z: Tensor<2>) -> Tensor<2> {
+    let norm = z.clone().powf_scalar(2.0).sum_dim(1).sqrt().clamp_min(1e-12);
+    z / norm
+}
+
+/// Cosine and sine tables of the `n`-point DFT, as `[n, n]` matrices.
+fn dft_tables(n: usize, device: &Device) -> (Tensor<2>, Tensor<2>) {
+    let mut c = Vec::with_capacity(n * n);
+    let mut s = Vec::with_capacity(n * n);
+    for j in 0..n {
+        for k in 0..n {
+            let a = -2.0 * core::f64::consts::PI * ((j * k) % n) as f64 / n as f64;
+            c.push(libm::cos(a) as f32);
+            s.push(libm::sin(a) as f32);
+        }
+    }
+    (Tensor::from_data(TensorData::new(c, [n, n]), device), Tensor::from_data(TensorData::new(s, [n, n]), device))
+}
+
+/// `F(z)`: DFT magnitude over all bins, divided by `sqrt(N)`; `[B, N]` -> `[B, N]`.
+pub fn fourier_term(z: Tensor<2>) -> Tensor<2> {
+    let [_, n] = z.dims();
+    let (c, s) = dft_tables(n, &z.device());
+    let re = z.clone().matmul(c);
+    let im = z.matmul(s);
+    (re.powf_scalar(2.0) + im.powf_scalar(2.0) + 1e-12).sqrt() / libm::sqrtf(n as f32)
+}
+
+/// `z' = normalize(z + w1 * F(z))`; with `w1 = 0`, just `normalize(z)`.
+pub fn fourier_features(z: Tensor<2>, fourier_weight: f32) -> Tensor<2> {
+    if fourier_weight == 0.0 {
+        return l2_normalize(z);
+    }
+    l2_normalize(z.clone() + fourier_term(z) * fourier_weight)
+}
