@@ -5,22 +5,33 @@
 # the inference on a golden capture, and reports the deepest byte touched),
 # for the portable kernels (what a board runs) and the fastest on this CPU.
 #
-#   scripts/footprint.sh [MODEL.hcm]     (default models/sphere.hcm)
+#   scripts/footprint.sh [--float] [MODEL.hcm]     (default models/sphere.hcm)
 #
 # Budgets: flash (code + read-only data) <= 512 KiB, static RAM + stack
 # <= 192 KiB, no heap (the image has no allocator).
+#
+# --float: also build the float comparison image (firmware/float-image: the
+# same network in f32 on Burn's ndarray backend, no std, with a heap) with
+# the float model beside the blob (models/<shape>/model.bpk), and print both
+# side by side, with the heap the float image used (counted by its
+# allocator) and the latency of one inference on this machine, pinned to
+# core 1 (`taskset -c 1`): the int8 core by `handcount bench` (median of
+# 1,000), the float image by its own `time` (median of 51).
 set -euo pipefail
+float=0
+[[ ${1:-} == --float ]] && { float=1; shift; }
 model=$(realpath "${1:-models/sphere.hcm}")
 bin=${HANDCOUNT:-target/release/handcount}
 HANDCOUNT_FIRMWARE_MODEL=$model cargo build -q -p handcount-firmware --features image --profile firmware
 image=target/firmware/handcount-firmware
 capture=tests/golden/sphere/c000003
 [[ -x $bin ]] || cargo build -q --release -p handcount
-sec() { size -A -d "$image" | awk -v s="$1" '$1 == s { n = $2 } END { print n + 0 }'; }
-text=$(sec .text); rodata=$(( $(sec .rodata) + $(sec .eh_frame) + $(sec .eh_frame_hdr) ))
-data=$(( $(sec .data.rel.ro) + $(sec .got) + $(sec .data) ))
-bss=$(sec .bss)
-stack() { $bin frames "$capture" | "$image" "$@" | awk '$1 == "stack_peak_bytes" { print $2 }'; }
+sec() { size -A -d "$2" | awk -v s="$1" '$1 == s { n = $2 } END { print n + 0 }'; }
+text=$(sec .text "$image"); rodata=$(( $(sec .rodata "$image") + $(sec .eh_frame "$image") + $(sec .eh_frame_hdr "$image") ))
+data=$(( $(sec .data.rel.ro "$image") + $(sec .got "$image") + $(sec .data "$image") ))
+bss=$(sec .bss "$image")
+line() { awk -v p="$1" '$1 == p { print $2 }'; }
+stack() { $bin frames "$capture" | "$image" "$@" | line stack_peak_bytes; }
 stack_portable=$(stack portable) stack_best=$(stack)
 flash=$(( text + rodata + data )) ram=$(( data + bss ))
 kib() { awk -v b="$1" 'BEGIN { printf "%7.1f KiB", b / 1024 }'; }
@@ -35,4 +46,33 @@ printf '%-40s %s   (budget 512 KiB)\n' "flash = code + read-only + data" "$(kib 
 worst=$(( stack_best > stack_portable ? stack_best : stack_portable ))
 printf '%-40s %s   (budget 192 KiB)\n' "RAM = static + worst stack" "$(kib $(( ram + worst )))"
 printf '%-40s %s\n' "heap" "none (no allocator linked)"
-(( flash <= 512 * 1024 && ram + worst <= 192 * 1024 )) && echo "within budget" || { echo "OVER BUDGET"; exit 1; }
+within=1; (( flash <= 512 * 1024 && ram + worst <= 192 * 1024 )) || within=0
+(( within )) && echo "within budget" || echo "OVER BUDGET"
+
+if (( float )); then
+  bpk=$(dirname "$model")/$(basename "$model" .hcm)/model.bpk
+  HANDCOUNT_FIRMWARE_FLOAT_MODEL=$bpk cargo build -q --manifest-path firmware/float-image/Cargo.toml --profile firmware
+  fimage=firmware/float-image/target/firmware/handcount-firmware-float
+  heap_region=$(( 16 << 20 ))  # heap::BYTES in firmware/float-image/src/main.rs, inside .bss
+  ftext=$(sec .text "$fimage"); frodata=$(( $(sec .rodata "$fimage") + $(sec .eh_frame "$fimage") + $(sec .eh_frame_hdr "$fimage") ))
+  fdata=$(( $(sec .data.rel.ro "$fimage") + $(sec .got "$fimage") + $(sec .data "$fimage") ))
+  fbss=$(( $(sec .bss "$fimage") - heap_region ))
+  fout=$($bin frames "$capture" | taskset -c 1 "$fimage" time)
+  fstack=$(line stack_peak_bytes <<< "$fout") fheap=$(line heap_peak_bytes <<< "$fout")
+  fms=$(line infer_ns_median <<< "$fout" | awk '{ printf "%.2f ms", $1 / 1e6 }')
+  ims() { taskset -c 1 $bin bench --model "$model" --kernels "$1" --runs 1000 --report /tmp/footprint-bench.json > /dev/null
+          jq -r '.timings[0].median_us' /tmp/footprint-bench.json | awk '{ printf "%.2f ms", $1 / 1e3 }'; }
+  echo
+  printf '%-34s %14s %14s\n' "" "int8 image" "float image"
+  printf '%-34s %14s %14s\n' "image file" "$(stat -c %s "$image") B" "$(stat -c %s "$fimage") B"
+  printf '%-34s %14s %14s\n' "code (.text)" "$(kib "$text")" "$(kib "$ftext")"
+  printf '%-34s %14s %14s\n' "read-only data (model inside)" "$(kib "$rodata")" "$(kib "$frodata")"
+  printf '%-34s %14s %14s\n' "flash = code + read-only + data" "$(kib "$flash")" "$(kib $(( ftext + frodata + fdata )))"
+  printf '%-34s %14s %14s\n' "static RAM (.bss, no heap region)" "$(kib "$bss")" "$(kib "$fbss")"
+  printf '%-34s %14s %14s\n' "heap, peak (counted)" "none" "$(kib "$fheap")"
+  printf '%-34s %14s %14s\n' "stack, inference (portable int8)" "$(kib "$stack_portable")" "$(kib "$fstack")"
+  printf '%-34s %14s %14s\n' "RAM = data + static + heap + stack" "$(kib $(( ram + stack_portable )))" "$(kib $(( fdata + fbss + fheap + fstack )))"
+  printf '%-34s %14s %14s\n' "inference, portable int8 / float" "$(ims portable)" "$fms"
+  printf '%-34s %14s %14s\n' "inference, fastest int8 here" "$(ims best)" ""
+fi
+(( within ))

@@ -46,6 +46,10 @@ pub const DECISION: &str = "decision: ";
 pub const ERROR: &str = "error: ";
 /// Prefix of the stack line (bytes of stack the inference used, by painting).
 pub const STACK_PEAK: &str = "stack_peak_bytes ";
+/// Prefix of the float image's heap line (the most bytes allocated at once).
+pub const HEAP_PEAK: &str = "heap_peak_bytes ";
+/// Prefix of the float image's timing line (`time`: median nanoseconds of an inference).
+pub const INFER_NS: &str = "infer_ns_median ";
 
 /// Where the stream comes from and the lines go: standard input and output
 /// on the Linux image, the camera link on a board, memory in the tests and
@@ -95,10 +99,10 @@ macro_rules! say {
     };
 }
 
-/// Values separated by single spaces.
-struct Spaced<'a>(&'a [i32]);
+/// Values separated by single spaces (the logits lines of both images).
+pub struct Spaced<'a, T>(pub &'a [T]);
 
-impl core::fmt::Display for Spaced<'_> {
+impl<T: core::fmt::Display> core::fmt::Display for Spaced<'_, T> {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
         for (i, v) in self.0.iter().enumerate() {
             if i > 0 {
@@ -203,24 +207,47 @@ pub fn count<C: Console>(
     arena: &mut Arena,
     frame: &mut [u8; MAX_VIEW_SIDE * MAX_VIEW_SIDE * 3],
 ) -> Result<(), Failure> {
+    arena.clear();
+    receive(c, model.view_side, frame, |v, pixels| {
+        arena.put_view(model, v, pixels).map(|_| ()).map_err(Failure::Inference)
+    })?;
+    let logits = infer_measured(c, arena, plan)?;
+    let costs = CostModel::default();
+    let d = decide(&logits, &costs);
+    crate::say!(c, "{}", Report { decision: &d, costs: &costs })?;
+    crate::say!(c, "{}{}", LOGITS, Spaced(&logits.values))?;
+    crate::event!(c, "counted {} (most probable {})", d.count as u32, d.most_probable as u32);
+    Ok(())
+}
+
+/// Read one capture stream of views `view_side` px a side: the header
+/// (checked against that side), the four views one after another into
+/// `frame`, each handed to `put` as it comes (as the arm turns the hand),
+/// the trailer (the views' CRC) and the end of input. The caller may infer
+/// only when this returns `Ok`: then the trailer has vouched for all four.
+pub fn receive<C: Console>(
+    c: &mut C,
+    view_side: usize,
+    frame: &mut [u8; MAX_VIEW_SIDE * MAX_VIEW_SIDE * 3],
+    mut put: impl FnMut(View, &[u8]) -> Result<(), Failure>,
+) -> Result<(), Failure> {
     let mut header = [0u8; frames::HEADER_LEN];
     if !c.read_exact(&mut header) {
         return Err(Failure::ShortInput);
     }
     let header = frames::Header::parse(&header).map_err(Failure::Stream)?;
-    header.check_side(model.view_side).map_err(Failure::Stream)?;
+    header.check_side(view_side).map_err(Failure::Stream)?;
     let len = header.frame_len();
-    arena.clear();
-    // The views arrive one after another as the arm turns the hand, each put
-    // into the arena as it comes; the inference runs only once the trailer
-    // has vouched for all four.
     let mut crc = frames::FramesCrc::default();
     for (k, v) in header.order.into_iter().enumerate() {
-        if !c.read_exact(&mut frame[..len]) {
+        // A side the buffer cannot hold is refused like any other wrong side.
+        let wrong = FrameError::WrongSide { frames: header.side, model: view_side.min(u16::MAX as usize) as u16 };
+        let Some(frame) = frame.get_mut(..len) else { return Err(Failure::Stream(wrong)) };
+        if !c.read_exact(frame) {
             return Err(Failure::ShortInput);
         }
-        crc.update(&frame[..len]);
-        arena.put_view(model, v, &frame[..len]).map_err(Failure::Inference)?;
+        crc.update(frame);
+        put(v, frame)?;
         crate::say!(c, "view {} in ({} of 4)", v.name(), k + 1)?;
     }
     let mut trailer = [0u8; frames::TRAILER_LEN];
@@ -231,12 +258,6 @@ pub fn count<C: Console>(
     if !c.at_end() {
         return Err(Failure::TrailingInput);
     }
-    let logits = infer_measured(c, arena, plan)?;
-    let costs = CostModel::default();
-    let d = decide(&logits, &costs);
-    crate::say!(c, "{}", Report { decision: &d, costs: &costs })?;
-    crate::say!(c, "{}{}", LOGITS, Spaced(&logits.values))?;
-    crate::event!(c, "counted {} (most probable {})", d.count as u32, d.most_probable as u32);
     Ok(())
 }
 

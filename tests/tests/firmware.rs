@@ -7,7 +7,7 @@
 use handcount::dataset::{self, LoadOptions};
 use handcount_core::View;
 use handcount_core::frames::{FramesCrc, Header};
-use handcount_firmware::{COUNT, DECISION, ERROR, LOGITS, STACK_PEAK};
+use handcount_firmware::{COUNT, DECISION, ERROR, HEAP_PEAK, LOGITS, STACK_PEAK};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -23,16 +23,25 @@ fn build_image(model: &Path) -> PathBuf {
 }
 
 fn build_image_with(model: &Path, features: &str) -> PathBuf {
-    let target = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("firmware-{}", features.replace(',', "-")));
+    let args = ["-p", "handcount-firmware", "--features", features];
+    firmware_build(&format!("firmware-{}", features.replace(',', "-")), &args, ("HANDCOUNT_FIRMWARE_MODEL", model))
+        .join("firmware/handcount-firmware")
+}
+
+/// `cargo build --locked --profile firmware ARGS` with `var` set, into a
+/// target dir of its own (`name`); returns that dir.
+fn firmware_build(name: &str, args: &[&str], (var, value): (&str, &Path)) -> PathBuf {
+    let target = Path::new(env!("CARGO_TARGET_TMPDIR")).join(name);
     let status = Command::new(env!("CARGO"))
         .current_dir(root())
-        .args(["build", "-q", "--locked", "-p", "handcount-firmware", "--features", features, "--profile", "firmware"])
+        .args(["build", "-q", "--locked", "--profile", "firmware"])
+        .args(args)
         .env("CARGO_TARGET_DIR", &target)
-        .env("HANDCOUNT_FIRMWARE_MODEL", model)
+        .env(var, value)
         .status()
         .expect("cargo runs");
-    assert!(status.success(), "the firmware image builds");
-    target.join("firmware/handcount-firmware")
+    assert!(status.success(), "cargo build {args:?} with {var}={}", value.display());
+    target
 }
 
 /// The capture stream of `views` (in `View::ALL` order), sent in `order`,
@@ -182,4 +191,56 @@ fn a_line_longer_than_its_buffer_is_refused_whole() {
     assert_eq!(say_line(&mut c, format_args!("{long}")), Err(Failure::LineTooLong));
     assert_eq!(c.output.len(), LINE_CAPACITY, "nothing of the long line is written");
     assert_eq!(Failure::LineTooLong.status(), 7);
+}
+
+/// Build the float comparison image (its own workspace, firmware/float-image)
+/// with the float model `bpk` embedded.
+fn build_float_image(bpk: &Path) -> PathBuf {
+    let manifest = root().join("firmware/float-image/Cargo.toml");
+    let args = ["--manifest-path", manifest.to_str().unwrap()];
+    firmware_build("firmware-float", &args, ("HANDCOUNT_FIRMWARE_FLOAT_MODEL", bpk))
+        .join("firmware/handcount-firmware-float")
+}
+
+/// The float image (Burn's ndarray backend, no std) gives the host's float
+/// model's logits on every golden capture: each within 1e-4 of the largest
+/// logit's magnitude (the two run the same f32 network on different Burn
+/// backends, so the sums round differently), and the same count.
+#[test]
+fn the_float_image_counts_as_the_host_float_model_on_every_golden_capture() {
+    use burn::prelude::*;
+    use handcount::train::data::{Augment, Views, batch};
+    let mut checked = 0;
+    for shape in ["sphere", "cylinder", "cube"] {
+        let bpk = root().join("models").join(shape).join("model.bpk");
+        let image = build_float_image(&bpk);
+        let (config, _) = handcount::train::trained_run(&bpk).unwrap();
+        let device = handcount::train::Backend::Flex.device();
+        let model = handcount::train::load_model(&bpk, config.max_count + 1, &device).unwrap().valid();
+        let set = dataset::load(&root().join("tests/golden").join(shape), &LoadOptions::default()).unwrap();
+        for (i, row) in set.rows.iter().enumerate() {
+            let x = batch(
+                &set,
+                Views::Tiled,
+                &[i],
+                Augment::NONE,
+                &mut handcount::sim::capture_rng(0, 0),
+                &device.clone().inner(),
+            );
+            let want: Vec<f32> = model.forward(x, config.fourier_weight).into_data().to_vec().unwrap();
+            let out = run_image(&image, &stream(&set.pixels[i], 64, View::ALL), &[]);
+            let got: Vec<f32> = field(&out, LOGITS).split(' ').map(|v| v.parse().unwrap()).collect();
+            assert_eq!(got.len(), want.len(), "{out}");
+            let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+            for (g, w) in got.iter().zip(&want) {
+                assert!((g - w).abs() <= 1e-4 * scale, "{shape} {}: {got:?} against {want:?}", row.capture);
+            }
+            let argmax = (0..want.len()).fold(0, |b, c| if want[c] > want[b] { c } else { b });
+            assert_eq!(field(&out, COUNT), argmax.to_string(), "{out}");
+            let heap: usize = field(&out, HEAP_PEAK).parse().unwrap();
+            assert!(heap > 0, "the float image allocates: {out}");
+            checked += 1;
+        }
+    }
+    assert_eq!(checked, 18);
 }
