@@ -65,7 +65,9 @@ pub struct ConvBn {
 }
 
 impl ConvBn {
-    fn new(c_in: usize, c_out: usize, kernel: usize, stride: usize, device: &Device) -> Self {
+    /// A `kernel` x `kernel` convolution (no bias: batch norm follows) of
+    /// `c_in` to `c_out` channels at `stride`, and its batch norm.
+    pub fn new(c_in: usize, c_out: usize, kernel: usize, stride: usize, device: &Device) -> Self {
         let pad = kernel / 2;
         ConvBn {
             conv: Conv2dConfig::new([c_in, c_out], [kernel, kernel])

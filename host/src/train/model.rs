@@ -7,6 +7,7 @@ pub use handcount_net::*;
 #[cfg(test)]
 mod tests {
     use super::*;
+    use burn::prelude::*;
 
     #[test]
     fn the_direct_strided_1x1_path_computes_the_strided_convolution() {
