@@ -7,6 +7,9 @@ use handcount_core::blob::Model;
 use handcount_core::forward::{MAX_CLASSES, MAX_VIEW_SIDE, pack_weights, packed_len};
 use std::path::PathBuf;
 
+#[path = "build_link.rs"]
+mod link;
+
 fn main() {
     let root = PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").unwrap()).join("..");
     println!("cargo:rerun-if-env-changed=HANDCOUNT_FIRMWARE_MODEL");
@@ -34,9 +37,7 @@ fn main() {
     println!("cargo:rustc-env=HANDCOUNT_FIRMWARE_PACKED_PATH={}", out.display());
     let os = std::env::var("CARGO_CFG_TARGET_OS").unwrap_or_default();
     if arch == "x86_64" && os == "linux" {
-        for arg in ["-nostartfiles", "-nostdlib", "-static", "-no-pie", "-Wl,--gc-sections", "-Wl,--build-id=none"] {
-            println!("cargo:rustc-link-arg-bins={arg}");
-        }
+        link::freestanding_linux();
         // defmt's linker script (from the defmt crate's build output, on the
         // search path) places the interned format strings in the non-loaded
         // `.defmt` section the decoder reads.

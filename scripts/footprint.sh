@@ -27,9 +27,10 @@ image=target/firmware/handcount-firmware
 capture=tests/golden/sphere/c000003
 [[ -x $bin ]] || cargo build -q --release -p handcount
 sec() { size -A -d "$2" | awk -v s="$1" '$1 == s { n = $2 } END { print n + 0 }'; }
-text=$(sec .text "$image"); rodata=$(( $(sec .rodata "$image") + $(sec .eh_frame "$image") + $(sec .eh_frame_hdr "$image") ))
-data=$(( $(sec .data.rel.ro "$image") + $(sec .got "$image") + $(sec .data "$image") ))
-bss=$(sec .bss "$image")
+# code, read-only data (unwind tables with it), initialised data, .bss of an image
+parts() { echo "$(sec .text "$1") $(( $(sec .rodata "$1") + $(sec .eh_frame "$1") + $(sec .eh_frame_hdr "$1") ))" \
+               "$(( $(sec .data.rel.ro "$1") + $(sec .got "$1") + $(sec .data "$1") )) $(sec .bss "$1")"; }
+read -r text rodata data bss <<< "$(parts "$image")"
 line() { awk -v p="$1" '$1 == p { print $2 }'; }
 stack() { $bin frames "$capture" | "$image" "$@" | line stack_peak_bytes; }
 stack_portable=$(stack portable) stack_best=$(stack)
@@ -54,9 +55,8 @@ if (( float )); then
   HANDCOUNT_FIRMWARE_FLOAT_MODEL=$bpk cargo build -q --manifest-path firmware/float-image/Cargo.toml --profile firmware
   fimage=firmware/float-image/target/firmware/handcount-firmware-float
   heap_region=$(( 16 << 20 ))  # heap::BYTES in firmware/float-image/src/main.rs, inside .bss
-  ftext=$(sec .text "$fimage"); frodata=$(( $(sec .rodata "$fimage") + $(sec .eh_frame "$fimage") + $(sec .eh_frame_hdr "$fimage") ))
-  fdata=$(( $(sec .data.rel.ro "$fimage") + $(sec .got "$fimage") + $(sec .data "$fimage") ))
-  fbss=$(( $(sec .bss "$fimage") - heap_region ))
+  read -r ftext frodata fdata fbss <<< "$(parts "$fimage")"
+  fbss=$(( fbss - heap_region ))
   fout=$($bin frames "$capture" | taskset -c 1 "$fimage" time)
   fstack=$(line stack_peak_bytes <<< "$fout") fheap=$(line heap_peak_bytes <<< "$fout")
   fms=$(line infer_ns_median <<< "$fout" | awk '{ printf "%.2f ms", $1 / 1e6 }')

@@ -1,9 +1,11 @@
-//! Link as the int8 image links (../build.rs: no C runtime, no libc, a
-//! static non-PIE executable entered at our `_start`), and embed the float
+//! Link as the int8 image links (../build_link.rs), and embed the float
 //! model (`HANDCOUNT_FIRMWARE_FLOAT_MODEL`, default the sphere model's
 //! `model.bpk`) with its classes, Fourier weight and view side from the
 //! `train.json` beside it, as `OUT_DIR/float_model.rs`.
 use std::path::PathBuf;
+
+#[path = "../build_link.rs"]
+mod link;
 
 fn main() {
     let root = PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").unwrap()).join("../..");
@@ -46,8 +48,6 @@ fn main() {
     let arch = std::env::var("CARGO_CFG_TARGET_ARCH").unwrap_or_default();
     let os = std::env::var("CARGO_CFG_TARGET_OS").unwrap_or_default();
     if arch == "x86_64" && os == "linux" {
-        for arg in ["-nostartfiles", "-nostdlib", "-static", "-no-pie", "-Wl,--gc-sections", "-Wl,--build-id=none"] {
-            println!("cargo:rustc-link-arg-bins={arg}");
-        }
+        link::freestanding_linux();
     }
 }

@@ -320,7 +320,8 @@ impl InitComparison {
 /// it cannot be the start of `config`'s run (other classes, input or Fourier
 /// weight: the weights would not mean what the run assumes).
 fn initial_model(path: &Path, config: &TrainConfig, device: &Device) -> anyhow::Result<(CountModel, Vec<EpochLog>)> {
-    let (was, _) = trained_run(path).with_context(|| format!("--init {}", path.display()))?;
+    let json = run_report(path).with_context(|| format!("--init {}", path.display()))?;
+    let (was, _) = trained_run_of(&json, path).with_context(|| format!("--init {}", path.display()))?;
     let differs = |what: &str, a: String, b: String| {
         anyhow::anyhow!("--init {}: that model was trained with {what} {a}, this run has {b}", path.display())
     };
@@ -337,8 +338,6 @@ fn initial_model(path: &Path, config: &TrainConfig, device: &Device) -> anyhow::
         return Err(differs("--fourier-weight", was.fourier_weight.to_string(), config.fourier_weight.to_string()));
     }
     let model = load_model(path, config.max_count + 1, device).with_context(|| format!("--init {}", path.display()))?;
-    let text = std::fs::read_to_string(path.with_file_name(run_files::REPORT))?;
-    let json: serde_json::Value = serde_json::from_str(&text)?;
     let mut history: Vec<EpochLog> = serde_json::from_value(json["report"]["history"].clone()).unwrap_or_default();
     history.iter_mut().for_each(|e| e.inherited = true);
     Ok((model, history))
@@ -418,10 +417,20 @@ pub enum HeldOut {
 /// The options a model was trained with and the captures its run held out,
 /// from the `train.json` beside it.
 pub fn trained_run(model: &Path) -> anyhow::Result<(TrainConfig, HeldOut)> {
+    trained_run_of(&run_report(model)?, model)
+}
+
+/// The `train.json` beside `model`, parsed.
+fn run_report(model: &Path) -> anyhow::Result<serde_json::Value> {
     let path = model.with_file_name(run_files::REPORT);
     let text = std::fs::read_to_string(&path)
         .with_context(|| format!("{}: needed beside the model for its options", path.display()))?;
-    let json: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{}", path.display()))
+}
+
+/// [`trained_run`] from `model`'s parsed `train.json`.
+fn trained_run_of(json: &serde_json::Value, model: &Path) -> anyhow::Result<(TrainConfig, HeldOut)> {
+    let path = model.with_file_name(run_files::REPORT);
     let config = serde_json::from_value(json["config"].clone())
         .with_context(|| format!("{}: no training options", path.display()))?;
     let report = &json["report"];
