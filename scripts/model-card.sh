@@ -5,7 +5,10 @@
 # training minutes), and the scores on a fresh `--counts paper` set and a
 # fresh balanced set.
 #
-#   [SOURCE_COMMIT=abc1234] scripts/model-card.sh SHAPE RUN_DIR FRESH_DATA BALANCED_DATA   (needs jq)
+#   [SOURCE_COMMIT=abc1234] [INIT_NOTE="..."] scripts/model-card.sh SHAPE RUN_DIR FRESH_DATA BALANCED_DATA   (needs jq)
+#
+# INIT_NOTE: for a run continued with --init, what its starting model was
+# (its path in train.json may be a temporary copy).
 set -euo pipefail
 shape=$1 run=$2 fresh=$3 balanced=$4
 out=models/$shape
@@ -53,7 +56,7 @@ in $(jq -r ".training.minutes * 10 | round / 10" "$out/card.json") minutes on th
 $(jq -r .training.config.replicas "$out/card.json") replicas): SupCon with the Fourier term ($(jq -r .training.config.contrastive_epochs "$out/card.json") epochs), the classifier on the
 frozen encoder ($(jq -r .training.config.classifier_epochs "$out/card.json"))$(jq -r 'if .training.config.finetune_epochs > 0 then ", then everything end to end (\(.training.config.finetune_epochs))" else " (no end-to-end stage)" end' "$out/card.json"), $(jq -r .training.config.schedule "$out/card.json") learning
 rate. Full options in \`train.json\` and \`card.json\`.
-$(jq -r 'if .init == null then "" else "\nContinued from a trained model (`--init`): \(.init), whose own run is the\nfirst part of the curve below (marked *inherited*); the minutes count both runs.\nOn this run'"'"'s held-out set: \(.init_comparison.before * 1000 | round / 10) % at the start, \(.init_comparison.after * 1000 | round / 10) % after.\n" end' "$out/card.json")
+$(jq -r 'if .init == null then "" else "\nContinued from a trained model (`--init`): \(.init)'"${INIT_NOTE:+ ($INIT_NOTE)}"', whose own run is the\nfirst part of the curve below (marked *inherited*); the minutes count both runs.\nOn this run'"'"'s held-out set: \(.init_comparison.before * 1000 | round / 10) % at the start, \(.init_comparison.after * 1000 | round / 10) % after.\n" end' "$out/card.json")
 
 Data: every epoch $(sim captures_per_epoch) fresh simulated captures, counts balanced (training
 stream seed $(sim seed)); held out: a fixed set of $(sim held_out_captures) captures, \`--counts $(sim held_out_counts)\`,

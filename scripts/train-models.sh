@@ -5,7 +5,9 @@
 # of 1,000 `--counts paper` captures, seed 101), both cores (two replicas);
 # then score a fresh 2,000-capture `--counts paper` test set (seed 12) and a
 # fresh 2,000-capture balanced set (seed 15), and copy the run into models/
-# with its model card. A killed run resumes where it stopped (checkpoints
+# with its model card. Where a shape's model was then trained on from that
+# model (`--init`, a warm restart on a training stream of its own, seed 200),
+# the script does the same and ships the continued run. A killed run resumes where it stopped (checkpoints
 # after every epoch); run the script again.
 #
 #   scripts/train-models.sh [WORK_DIR] [SHAPE...]     (default: /tmp/hc, all three)
@@ -25,8 +27,27 @@ epochs_for() {
     *) echo --contrastive-epochs 12 --classifier-epochs 2 --finetune-epochs 0 ;;
   esac
 }
+# The continuation, per shape (empty: none): the cube model gained about one
+# held-out point from 8 more stage-1 epochs at a lower learning rate
+# (docs/TRAINING.md).
+continue_for() {
+  case $1 in
+    cube) echo --sim-seed 200 --contrastive-epochs 8 --classifier-epochs 2 --finetune-epochs 0 --lr 3e-4 ;;
+    *) echo ;;
+  esac
+}
+# train RUN ARGS...: train into RUN until its model exists, resuming.
+train() {
+  local run=$1; shift
+  until [[ -f "$run/model.bpk" ]]; do
+    resume=(); [[ -f "$run/checkpoint.bin" ]] && resume=(--resume)
+    $bin train --simulate "$shape" --captures-per-epoch 20000 "$@" --out "$run" \
+      --stop-after-epochs "${RESTART_EVERY:-1000}" "${resume[@]}"
+  done
+}
 for shape in $shapes; do
   read -ra epochs <<< "$(epochs_for "$shape")"
+  read -ra more <<< "$(continue_for "$shape")"
   fresh="$work/$shape-fresh" balanced="$work/$shape-balanced"
   [[ -d "$fresh" ]] || $bin simulate --shape "$shape" --n 2000 --seed 12 --counts paper --out "$fresh"
   [[ -d "$balanced" ]] || $bin simulate --shape "$shape" --n 2000 --seed 15 --counts balanced --out "$balanced"
@@ -36,11 +57,11 @@ for shape in $shapes; do
   # uninterrupted run exactly). Restarts were a workaround for a slowdown in
   # long-lived processes, fixed since (docs/TRAINING.md, "A slowdown"); each
   # costs a few minutes, the next epoch's captures simulated in the foreground.
-  until [[ -f "$run/model.bpk" ]]; do
-    resume=(); [[ -f "$run/checkpoint.bin" ]] && resume=(--resume)
-    $bin train --simulate "$shape" --captures-per-epoch 20000 "${epochs[@]}" --out "$run" \
-      --stop-after-epochs "${RESTART_EVERY:-1000}" "${resume[@]}"
-  done
+  train "$run" "${epochs[@]}"
+  if (( ${#more[@]} )); then
+    train "$run-continued" --init "$run/model.bpk" "${more[@]}"
+    run="$run-continued"
+  fi
   $bin eval --model "$run/model.bpk" --data "$fresh" --report "$run/eval-fresh.json" --confusion "$run/confusion-fresh.png"
   $bin eval --model "$run/model.bpk" --data "$balanced" \
     --report "$run/eval-balanced.json" --confusion "$run/confusion-balanced.png"

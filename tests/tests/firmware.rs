@@ -24,17 +24,17 @@ fn build_image(model: &Path) -> PathBuf {
 
 fn build_image_with(model: &Path, features: &str) -> PathBuf {
     let args = ["-p", "handcount-firmware", "--features", features];
-    firmware_build(&format!("firmware-{}", features.replace(',', "-")), &args, ("HANDCOUNT_FIRMWARE_MODEL", model))
-        .join("firmware/handcount-firmware")
+    let name = format!("firmware-{}", features.replace(',', "-"));
+    firmware_build(&name, "firmware", &args, ("HANDCOUNT_FIRMWARE_MODEL", model)).join("firmware/handcount-firmware")
 }
 
-/// `cargo build --locked --profile firmware ARGS` with `var` set, into a
+/// `cargo build --locked --profile PROFILE ARGS` with `var` set, into a
 /// target dir of its own (`name`); returns that dir.
-fn firmware_build(name: &str, args: &[&str], (var, value): (&str, &Path)) -> PathBuf {
+fn firmware_build(name: &str, profile: &str, args: &[&str], (var, value): (&str, &Path)) -> PathBuf {
     let target = Path::new(env!("CARGO_TARGET_TMPDIR")).join(name);
     let status = Command::new(env!("CARGO"))
         .current_dir(root())
-        .args(["build", "-q", "--locked", "--profile", "firmware"])
+        .args(["build", "-q", "--locked", "--profile", profile])
         .args(args)
         .env("CARGO_TARGET_DIR", &target)
         .env(var, value)
@@ -194,12 +194,14 @@ fn a_line_longer_than_its_buffer_is_refused_whole() {
 }
 
 /// Build the float comparison image (its own workspace, firmware/float-image)
-/// with the float model `bpk` embedded.
+/// with the float model `bpk` embedded, in that workspace's `float-check`
+/// profile: the shipped profile's code without its fat LTO of Burn (most of
+/// this test's time), the same logits.
 fn build_float_image(bpk: &Path) -> PathBuf {
     let manifest = root().join("firmware/float-image/Cargo.toml");
     let args = ["--manifest-path", manifest.to_str().unwrap()];
-    firmware_build("firmware-float", &args, ("HANDCOUNT_FIRMWARE_FLOAT_MODEL", bpk))
-        .join("firmware/handcount-firmware-float")
+    firmware_build("firmware-float", "float-check", &args, ("HANDCOUNT_FIRMWARE_FLOAT_MODEL", bpk))
+        .join("float-check/handcount-firmware-float")
 }
 
 /// The float image (Burn's ndarray backend, no std) gives the host's float
@@ -227,7 +229,7 @@ fn the_float_image_counts_as_the_host_float_model_on_every_golden_capture() {
                 &mut handcount::sim::capture_rng(0, 0),
                 &device.clone().inner(),
             );
-            let want: Vec<f32> = model.forward(x, config.fourier_weight).into_data().to_vec().unwrap();
+            let want: Vec<f32> = model.forward(x, config.fourier_weight).into_data().try_to_vec().unwrap();
             let out = run_image(&image, &stream(&set.pixels[i], 64, View::ALL), &[]);
             let got: Vec<f32> = field(&out, LOGITS).split(' ').map(|v| v.parse().unwrap()).collect();
             assert_eq!(got.len(), want.len(), "{out}");
