@@ -7,7 +7,7 @@
 //! (dev profile; docs/TRAINING.md, "A slowdown in long-lived processes").
 use burn::optim::AdamConfig;
 use burn::prelude::*;
-use handcount::train::{Backend, step};
+use handcount::train::{Backend, loss, step};
 use std::time::Instant;
 
 const EVERY: usize = 25;
@@ -49,7 +49,7 @@ fn main() {
         }
         let x = Tensor::<4>::random([16, 3, 32, 32], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
         let grads = match mode.as_str() {
-            "supcon" => step::supcon(&model, x, &labels, 0.5, 0.1, replicas).1,
+            "supcon" => step::supcon(&model, x, &labels, 0.5, 0.1, replicas, &mut loss::Memory::new(0)).1,
             "classifier" => step::classifier(&model, &frozen, x, &labels, &ce, 0.5, replicas).2,
             _ => step::cross_entropy(&model, x, &labels, &ce, 0.5, replicas).2,
         };

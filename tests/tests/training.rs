@@ -109,8 +109,16 @@ fn a_run_killed_after_any_epoch_and_resumed_is_the_uninterrupted_run_bit_for_bit
     let data = tempfile::tempdir().unwrap();
     let set = tiny_set(data.path());
     // Two epochs of each stage but the last: the stops below fall inside
-    // stage 1, at 1 -> 2, inside stage 2 and at 2 -> 3.
-    let cfg = TrainConfig { contrastive_epochs: 2, classifier_epochs: 2, finetune_epochs: 1, replicas: 2, ..config() };
+    // stage 1, at 1 -> 2, inside stage 2 and at 2 -> 3. With a SupCon memory
+    // of earlier batches (emptied at each epoch, so resuming repeats it).
+    let cfg = TrainConfig {
+        contrastive_epochs: 2,
+        classifier_epochs: 2,
+        finetune_epochs: 1,
+        replicas: 2,
+        memory: 24,
+        ..config()
+    };
     let whole = tempfile::tempdir().unwrap();
     let a = train(Some(&set), &cfg, whole.path(), false, &ProgressBar::hidden()).unwrap();
     assert_eq!(a.history.iter().map(|e| e.stage).collect::<Vec<_>>(), vec![1, 1, 2, 2, 3]);
@@ -257,7 +265,7 @@ fn sharded_contrastive_gradients_are_those_of_the_whole_batch_loss() {
     let model = CountModel::new(4, &device);
     let x = Tensor::<4>::random([8, 3, 32, 32], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
     let labels = [0u32, 0, 1, 1, 2, 2, 3, 3];
-    let (value, grads) = step::supcon(&model, x.clone(), &labels, 0.5, 0.1, 2);
+    let (value, grads) = step::supcon(&model, x.clone(), &labels, 0.5, 0.1, 2, &mut loss::Memory::new(0));
 
     // The same function in one graph on one thread: each half through the
     // encoder on its own (batch norm per shard), then the loss over both.
@@ -274,6 +282,26 @@ fn sharded_contrastive_gradients_are_those_of_the_whole_batch_loss() {
     let diff = (a - b).abs().max().into_scalar::<f32>();
     assert!(scale > 0.0 && diff <= 1e-4 * scale, "largest difference {diff} of {scale}");
     assert_eq!(grads.len(), direct.len());
+
+    // With a memory: the step remembers the batch's z' and uses it as keys
+    // in the next step, as the loss with those keys over the whole batch.
+    let mut memory = loss::Memory::new(12);
+    step::supcon(&model, x.clone(), &labels, 0.5, 0.1, 2, &mut memory);
+    assert_eq!(memory.len(), 8);
+    let (keys, key_labels) = memory.keys(&device).unwrap();
+    let (value, grads) = step::supcon(&model, x.clone(), &labels, 0.5, 0.1, 2, &mut memory);
+    assert_eq!(memory.len(), 12, "full: the oldest rows went");
+    let halves: Vec<Tensor<2>> = step::shard_ranges(8, 2)
+        .into_iter()
+        .map(|r| loss::fourier_features(model.embedder.project(x.clone().slice(r)), 0.5))
+        .collect();
+    let l = loss::supcon_loss_with(Tensor::cat(halves, 0), &labels, Some((keys, &key_labels)), 0.1);
+    assert!((l.clone().into_scalar::<f32>() as f64 - value).abs() < 1e-5);
+    let direct = burn::optim::GradientsParams::from_grads(l.backward(), &model);
+    let (a, b) = (grads.get::<4>(stem).unwrap(), direct.get::<4>(stem).unwrap());
+    let scale = b.clone().abs().max().into_scalar::<f32>();
+    let diff = (a - b).abs().max().into_scalar::<f32>();
+    assert!(scale > 0.0 && diff <= 1e-4 * scale, "with memory: largest difference {diff} of {scale}");
 }
 
 #[test]

@@ -80,6 +80,13 @@ pub struct Args {
     /// (SupCon's multi-view batches; 1 = each capture once).
     #[arg(long, default_value_t = 2)]
     contrastive_views: usize,
+    /// SupCon memory: rows of z' from this many earlier stage-1 rows of the
+    /// epoch join each batch's loss as further keys, without gradient
+    /// (cross-batch memory; more positives and negatives of the rare counts
+    /// per step for one small matrix product; 0 = none). Emptied at each
+    /// epoch, so --resume still repeats the run.
+    #[arg(long, default_value_t = 0)]
+    memory: usize,
     /// w1 in z' = z + w1*F(z); 0 is plain SupCon.
     #[arg(long, default_value_t = 0.5)]
     fourier_weight: f32,
@@ -152,6 +159,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         finetune_epochs: a.finetune_epochs,
         finetune_lr: a.finetune_lr,
         init: a.init.clone(),
+        memory: a.memory,
     };
     // Bad options stop here, before any data is read or simulated.
     config.check()?;

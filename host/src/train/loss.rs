@@ -13,8 +13,20 @@
 //!      -1/|P(i)| sum_{p in P(i)} log( exp(s_ip) / sum_{a in A(i)} exp(s_ia) )`.
 //! The row maximum is subtracted before `exp` (it cancels in the ratio), and
 //! anchors without a positive in the batch are left out of the mean.
+//!
+//! # Memory of earlier batches
+//! A batch of 64 rows holds about ten of each count, few of the hard ones
+//! side by side. With a [`Memory`] (`handcount train --memory N`, cross-batch
+//! memory as in Wang et al. 2020, "Cross-Batch Memory for Embedding
+//! Learning"), `A(i)` and `P(i)` also range over the last `N` rows of `z'`
+//! from earlier steps of the epoch, kept without gradient: more positives and
+//! negatives per anchor at the cost of one `m x (m + N)` product. Those rows
+//! were computed by slightly older weights; at training's learning rates they
+//! drift slowly enough (the paper's finding), and the memory starts empty at
+//! every epoch so a resumed run repeats the uninterrupted one.
 
 use burn::prelude::*;
+use std::collections::VecDeque;
 
 /// The projection's normalisation and the Fourier term live with the network
 /// (`handcount-net`), which inference needs too.
@@ -23,29 +35,49 @@ pub use handcount_net::{fourier_features, fourier_term, l2_normalize};
 /// Supervised contrastive loss of a batch of embeddings `z` (rows L2-normalised)
 /// with integer `labels`, at `temperature`.
 pub fn supcon_loss(z: Tensor<2>, labels: &[u32], temperature: f32) -> Tensor<1> {
+    supcon_loss_with(z, labels, None, temperature)
+}
+
+/// [`supcon_loss`] with the rows of a [`Memory`] as further keys (no
+/// gradient flows into them): `keys` is `([k, d] rows, k labels)`.
+pub fn supcon_loss_with(
+    z: Tensor<2>,
+    labels: &[u32],
+    keys: Option<(Tensor<2>, &[u32])>,
+    temperature: f32,
+) -> Tensor<1> {
     let [m, _] = z.dims();
     assert_eq!(labels.len(), m, "one label per embedding");
     let device = z.device();
-    let sim = z.clone().matmul(z.transpose()) / temperature;
+    let (keys, key_labels) = match keys {
+        Some((rows, key_labels)) if !key_labels.is_empty() => {
+            assert_eq!(rows.dims()[0], key_labels.len(), "one label per memory row");
+            let all: Vec<u32> = labels.iter().chain(key_labels).copied().collect();
+            (Tensor::cat(vec![z.clone(), rows.detach()], 0), all)
+        }
+        _ => (z.clone(), labels.to_vec()),
+    };
+    let n = key_labels.len();
+    let sim = z.matmul(keys.transpose()) / temperature; // [m, n]
     // Stability: subtract each row's maximum (a constant per row, no gradient needed).
     let row_max = sim.clone().max_dim(1).detach();
     let sim = sim - row_max;
 
-    let mut others = vec![1.0f32; m * m];
-    let mut positives = vec![0.0f32; m * m];
+    let mut others = vec![1.0f32; m * n];
+    let mut positives = vec![0.0f32; m * n];
     for i in 0..m {
-        others[i * m + i] = 0.0;
-        for j in 0..m {
-            if i != j && labels[i] == labels[j] {
-                positives[i * m + j] = 1.0;
+        others[i * n + i] = 0.0;
+        for j in 0..n {
+            if i != j && labels[i] == key_labels[j] {
+                positives[i * n + j] = 1.0;
             }
         }
     }
-    let pos_count: Vec<f32> = positives.chunks(m).map(|r| r.iter().sum()).collect();
+    let pos_count: Vec<f32> = positives.chunks(n).map(|r| r.iter().sum()).collect();
     let valid: Vec<f32> = pos_count.iter().map(|&c| if c > 0.0 { 1.0 } else { 0.0 }).collect();
     let n_valid: f32 = valid.iter().sum();
-    let others = Tensor::<2>::from_data(TensorData::new(others, [m, m]), &device);
-    let positives = Tensor::<2>::from_data(TensorData::new(positives, [m, m]), &device);
+    let others = Tensor::<2>::from_data(TensorData::new(others, [m, n]), &device);
+    let positives = Tensor::<2>::from_data(TensorData::new(positives, [m, n]), &device);
     let pos_count =
         Tensor::<1>::from_data(TensorData::new(pos_count.iter().map(|c| c.max(1.0)).collect(), [m]), &device);
     let valid = Tensor::<1>::from_data(TensorData::new(valid, [m]), &device);
@@ -54,6 +86,56 @@ pub fn supcon_loss(z: Tensor<2>, labels: &[u32], temperature: f32) -> Tensor<1> 
     let log_prob = sim - denom;
     let mean_log_prob_pos = (log_prob * positives).sum_dim(1).squeeze_dim::<1>(1) / pos_count;
     -(mean_log_prob_pos * valid).sum() / n_valid.max(1.0)
+}
+
+/// The last `capacity` rows of `z'` (and their labels) from earlier steps,
+/// oldest first out: the extra keys of [`supcon_loss_with`].
+#[derive(Debug)]
+pub struct Memory {
+    capacity: usize,
+    rows: VecDeque<(Vec<f32>, u32)>,
+}
+
+impl Memory {
+    /// An empty memory of `capacity` rows (0: no memory, [`Memory::keys`] is `None`).
+    pub fn new(capacity: usize) -> Self {
+        Memory { capacity, rows: VecDeque::with_capacity(capacity) }
+    }
+
+    /// Rows held now.
+    pub fn len(&self) -> usize {
+        self.rows.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.rows.is_empty()
+    }
+
+    /// Remember a batch's rows of `z'` (`[m, d]`, taken without gradient) with
+    /// their labels, dropping the oldest beyond capacity.
+    pub fn push(&mut self, z: &Tensor<2>, labels: &[u32]) {
+        if self.capacity == 0 {
+            return;
+        }
+        let [m, d] = z.dims();
+        assert_eq!(labels.len(), m, "one label per row");
+        let data: Vec<f32> = z.clone().detach().into_data().try_to_vec().expect("f32 rows");
+        for (row, &label) in data.chunks(d).zip(labels) {
+            if self.rows.len() == self.capacity {
+                self.rows.pop_front();
+            }
+            self.rows.push_back((row.to_vec(), label));
+        }
+    }
+
+    /// The rows as a `[k, d]` tensor on `device` and their labels, or `None`
+    /// while empty.
+    pub fn keys(&self, device: &Device) -> Option<(Tensor<2>, Vec<u32>)> {
+        let d = self.rows.front()?.0.len();
+        let data: Vec<f32> = self.rows.iter().flat_map(|(r, _)| r.iter().copied()).collect();
+        let labels = self.rows.iter().map(|&(_, l)| l).collect();
+        Some((Tensor::from_data(TensorData::new(data, [self.rows.len(), d]), device), labels))
+    }
 }
 
 #[cfg(test)]
@@ -76,19 +158,88 @@ mod tests {
 
     /// The loss as the text above defines it, in f64, loop by loop.
     fn reference(z: &[Vec<f64>], labels: &[u32], t: f64) -> f64 {
+        reference_with(z, labels, &[], &[], t)
+    }
+
+    /// The same with memory rows `mem` (labels `mem_labels`) as further keys:
+    /// key `j` is `z[j]` for `j < m`, then `mem[j - m]`.
+    fn reference_with(z: &[Vec<f64>], labels: &[u32], mem: &[Vec<f64>], mem_labels: &[u32], t: f64) -> f64 {
         let m = z.len();
+        let keys: Vec<&Vec<f64>> = z.iter().chain(mem).collect();
+        let key_labels: Vec<u32> = labels.iter().chain(mem_labels).copied().collect();
         let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>() / t;
         let (mut total, mut anchors) = (0.0, 0);
         for i in 0..m {
-            let pos: Vec<usize> = (0..m).filter(|&p| p != i && labels[p] == labels[i]).collect();
+            let pos: Vec<usize> = (0..keys.len()).filter(|&p| p != i && key_labels[p] == labels[i]).collect();
             if pos.is_empty() {
                 continue;
             }
-            let denom: f64 = (0..m).filter(|&a| a != i).map(|a| dot(&z[i], &z[a]).exp()).sum();
-            total += -pos.iter().map(|&p| (dot(&z[i], &z[p]).exp() / denom).ln()).sum::<f64>() / pos.len() as f64;
+            let denom: f64 = (0..keys.len()).filter(|&a| a != i).map(|a| dot(&z[i], keys[a]).exp()).sum();
+            total += -pos.iter().map(|&p| (dot(&z[i], keys[p]).exp() / denom).ln()).sum::<f64>() / pos.len() as f64;
             anchors += 1;
         }
         total / anchors.max(1) as f64
+    }
+
+    fn unit_rows(n: usize, d: usize, seed: u64) -> Vec<Vec<f64>> {
+        use rand::Rng;
+        let mut rng = crate::sim::capture_rng(seed, seed);
+        (0..n)
+            .map(|_| {
+                let v: Vec<f64> = (0..d).map(|_| rng.random_range(-1.0..1.0)).collect();
+                let n = v.iter().map(|x| x * x).sum::<f64>().sqrt();
+                v.into_iter().map(|x| x / n).collect()
+            })
+            .collect()
+    }
+
+    fn f32_tensor(rows: &[Vec<f64>], device: &Device) -> Tensor<2> {
+        let data: Vec<f32> = rows.iter().flatten().map(|&x| x as f32).collect();
+        Tensor::from_data(TensorData::new(data, [rows.len(), rows[0].len()]), device)
+    }
+
+    #[test]
+    fn supcon_with_memory_matches_the_loop_reference_and_takes_no_gradient_into_it() {
+        let (z, mem) = (unit_rows(6, 5, 3), unit_rows(9, 5, 4));
+        let labels = [0, 1, 2, 0, 1, 3];
+        // Count 4 only in the memory (no positive there for any anchor); count 3
+        // once in the batch: its anchor has positives only in the memory.
+        let mem_labels = [3, 0, 4, 1, 3, 2, 2, 0, 4];
+        let device = Device::flex().autodiff();
+        let zt = f32_tensor(&z, &device).require_grad();
+        let mt = f32_tensor(&mem, &device).require_grad();
+        for t in [0.5f32, 0.1] {
+            let l = supcon_loss_with(zt.clone(), &labels, Some((mt.clone(), &mem_labels)), t);
+            let r = reference_with(&z, &labels, &mem, &mem_labels, t as f64);
+            let got = l.clone().into_scalar::<f32>() as f64;
+            assert!((got - r).abs() < 1e-4 * r.max(1.0), "T={t}: {got} vs {r}");
+            assert!((r - reference(&z, &labels, t as f64)).abs() > 1e-3, "the memory changes the loss");
+            let grads = l.backward();
+            assert!(zt.grad(&grads).is_some(), "the batch rows get a gradient");
+            assert!(mt.grad(&grads).is_none(), "the memory rows do not");
+        }
+        // Without memory rows it is the plain loss.
+        let flex = Device::flex();
+        let none = supcon_loss_with(f32_tensor(&z, &flex), &labels, None, 0.1);
+        assert_eq!(value(none), value(supcon_loss(f32_tensor(&z, &flex), &labels, 0.1)));
+    }
+
+    #[test]
+    fn the_memory_keeps_the_newest_rows_up_to_its_capacity() {
+        let device = Device::flex();
+        let batch =
+            |first: f32| Tensor::<2>::from_data(TensorData::new(vec![first, 0.0, first + 1.0, 0.0], [2, 2]), &device);
+        let mut memory = Memory::new(3);
+        assert!(memory.keys(&device).is_none());
+        memory.push(&batch(1.0), &[0, 1]);
+        memory.push(&batch(3.0), &[2, 3]);
+        assert_eq!(memory.len(), 3);
+        let (rows, labels) = memory.keys(&device).unwrap();
+        assert_eq!(labels, [1, 2, 3], "oldest dropped first");
+        assert_eq!(rows.into_data().try_to_vec::<f32>().unwrap(), [2.0, 0.0, 3.0, 0.0, 4.0, 0.0]);
+        let mut off = Memory::new(0);
+        off.push(&batch(1.0), &[0, 1]);
+        assert!(off.is_empty() && off.keys(&device).is_none());
     }
 
     #[test]

@@ -115,6 +115,10 @@ pub struct TrainConfig {
     /// curve is carried over ([`EpochLog::inherited`]).
     #[serde(default)]
     pub init: Option<PathBuf>,
+    /// Rows of `z'` from earlier stage-1 steps of the epoch kept as further
+    /// SupCon keys ([`loss::Memory`]; 0: none).
+    #[serde(default)]
+    pub memory: usize,
 }
 
 /// How the learning rate moves over a stage.
@@ -172,6 +176,7 @@ impl Default for TrainConfig {
             finetune_epochs: 0,
             finetune_lr: finetune_lr(),
             init: None,
+            memory: 0,
         }
     }
 }
@@ -195,6 +200,7 @@ impl TrainConfig {
             self.contrastive_views,
             self.batch
         );
+        ensure!(self.memory <= 65536, "--memory {} is out of range 0..=65536", self.memory);
         ensure!((1..=64).contains(&self.replicas), "--replicas {} is out of range 1..=64", self.replicas);
         ensure!(
             self.batch >= 2 * self.replicas,
@@ -789,6 +795,8 @@ pub fn train_for(
             device.seed(rng.random());
             let order = data::balanced_epoch(&pool, &sample_labels, &mut rng);
             let (mut loss_sum, mut steps, mut correct, mut seen) = (0.0f64, 0usize, 0usize, 0usize);
+            // Empty at each epoch's start, so a resumed run repeats this one.
+            let mut memory = loss::Memory::new(if stage == 1 { config.memory } else { 0 });
             let chunks: Vec<Vec<usize>> =
                 data::batches(&order, config.batch, if stage == 1 { views } else { 1 }).collect();
             // Batches are assembled and augmented on a thread of their own, in
@@ -811,7 +819,15 @@ pub fn train_for(
                     let x = Tensor::from_data(x, &device);
                     let y: Vec<u32> = chunk.iter().map(|&i| sample_labels[i]).collect();
                     let (value, grads) = if stage == 1 {
-                        step::supcon(&model, x, &y, config.fourier_weight, config.temperature, config.replicas)
+                        step::supcon(
+                            &model,
+                            x,
+                            &y,
+                            config.fourier_weight,
+                            config.temperature,
+                            config.replicas,
+                            &mut memory,
+                        )
                     } else {
                         let w = config.fourier_weight;
                         let (value, right, grads) = match &frozen {

@@ -100,7 +100,9 @@ fn split_at_projection(
 }
 
 /// Stage 1: SupCon (with the Fourier term) over the whole batch `x` with
-/// `labels`, gradients of the encoder and head. Returns the loss and gradients.
+/// `labels`, gradients of the encoder and head, and the rows of `memory` as
+/// further keys; the batch's `z'` is then pushed into `memory`. Returns the
+/// loss and gradients.
 pub fn supcon(
     model: &CountModel,
     x: Tensor<4>,
@@ -108,9 +110,16 @@ pub fn supcon(
     fourier_weight: f32,
     temperature: f32,
     shards: usize,
+    memory: &mut loss::Memory,
 ) -> (f64, GradientsParams) {
-    let (value, _, grads) =
-        split_at_projection(model, x, fourier_weight, shards, |z| (loss::supcon_loss(z, labels, temperature), None));
+    let keys = memory.keys(&x.device());
+    let mut batch_z = None;
+    let (value, _, grads) = split_at_projection(model, x, fourier_weight, shards, |z| {
+        batch_z = Some(z.clone());
+        let keys = keys.as_ref().map(|(rows, labels)| (rows.clone(), &labels[..]));
+        (loss::supcon_loss_with(z, labels, keys, temperature), None)
+    });
+    memory.push(&batch_z.expect("the head saw z'"), labels);
     (value, grads)
 }
 
