@@ -27,11 +27,13 @@ epochs_for() {
     *) echo --contrastive-epochs 12 --classifier-epochs 2 --finetune-epochs 0 ;;
   esac
 }
-# The continuation, per shape (empty: none): the cube model gained about one
-# held-out point from 8 more stage-1 epochs at a lower learning rate
+# The continuation, per shape (empty: none): 8 more stage-1 epochs at a
+# lower learning rate took the cube model's held-out accuracy from 96.2 to
+# 97.0 % and, at batch 64, the sphere model's from 91.8 to 93.8 %
 # (docs/TRAINING.md).
 continue_for() {
   case $1 in
+    sphere) echo --sim-seed 200 --contrastive-epochs 8 --classifier-epochs 2 --finetune-epochs 0 --batch 64 --lr 4e-4 ;;
     cube) echo --sim-seed 200 --contrastive-epochs 8 --classifier-epochs 2 --finetune-epochs 0 --lr 3e-4 ;;
     *) echo ;;
   esac

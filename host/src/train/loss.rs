@@ -183,7 +183,7 @@ mod tests {
 
     fn unit_rows(n: usize, d: usize, seed: u64) -> Vec<Vec<f64>> {
         use rand::Rng;
-        let mut rng = crate::sim::capture_rng(seed, seed);
+        let mut rng = crate::sim::capture_rng(seed, 0);
         (0..n)
             .map(|_| {
                 let v: Vec<f64> = (0..d).map(|_| rng.random_range(-1.0..1.0)).collect();
