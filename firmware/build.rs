@@ -12,11 +12,7 @@ mod link;
 
 fn main() {
     let root = PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").unwrap()).join("..");
-    println!("cargo:rerun-if-env-changed=HANDCOUNT_FIRMWARE_MODEL");
-    let model = match std::env::var("HANDCOUNT_FIRMWARE_MODEL") {
-        Ok(p) => PathBuf::from(p),
-        Err(_) => root.join("models/sphere.hcm"),
-    };
+    let model = link::model_file("HANDCOUNT_FIRMWARE_MODEL", root.join("models/sphere.hcm"));
     let model = model.canonicalize().unwrap_or(model);
     println!("cargo:rerun-if-changed={}", model.display());
     println!("cargo:rustc-env=HANDCOUNT_FIRMWARE_MODEL_PATH={}", model.display());

@@ -9,11 +9,7 @@ mod link;
 
 fn main() {
     let root = PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").unwrap()).join("../..");
-    println!("cargo:rerun-if-env-changed=HANDCOUNT_FIRMWARE_FLOAT_MODEL");
-    let model = match std::env::var("HANDCOUNT_FIRMWARE_FLOAT_MODEL") {
-        Ok(p) => PathBuf::from(p),
-        Err(_) => root.join("models/sphere/model.bpk"),
-    };
+    let model = link::model_file("HANDCOUNT_FIRMWARE_FLOAT_MODEL", root.join("models/sphere/model.bpk"));
     let model = model.canonicalize().unwrap_or_else(|e| panic!("{}: {e}", model.display()));
     let report = model.with_file_name("train.json");
     println!("cargo:rerun-if-changed={}", model.display());

@@ -795,8 +795,9 @@ pub fn train_for(
             device.seed(rng.random());
             let order = data::balanced_epoch(&pool, &sample_labels, &mut rng);
             let (mut loss_sum, mut steps, mut correct, mut seen) = (0.0f64, 0usize, 0usize, 0usize);
-            // Empty at each epoch's start, so a resumed run repeats this one.
-            let mut memory = loss::Memory::new(if stage == 1 { config.memory } else { 0 });
+            // Stage 1's keys of earlier batches: empty at each epoch's start,
+            // so a resumed run repeats this one.
+            let mut memory = loss::Memory::new(config.memory);
             let chunks: Vec<Vec<usize>> =
                 data::batches(&order, config.batch, if stage == 1 { views } else { 1 }).collect();
             // Batches are assembled and augmented on a thread of their own, in
