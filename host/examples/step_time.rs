@@ -1,6 +1,7 @@
 //! Time one batch-32 stage-1 training step (forward, SupCon + Fourier loss,
 //! backward, Adam) on each CPU backend, at the default 64x64 views (tiled
-//! 128x128): `cargo run --release --example step_time`. Prints medians.
+//! 128x128): `cargo run --release --example step_time` (add `--features
+//! ndarray` for Burn's ndarray backend beside flex). Prints medians.
 use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::prelude::*;
@@ -15,7 +16,7 @@ fn main() {
         m.num_params(),
         handcount::train::model::macs(128, 6) as f64 / 1e6
     );
-    for backend in [Backend::Flex, Backend::Ndarray] {
+    for backend in [Backend::Flex, Backend::Ndarray].into_iter().filter(|b| b.available()) {
         let device = backend.device();
         device.seed(1);
         let mut model = CountModel::new(6, &device);

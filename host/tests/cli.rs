@@ -209,6 +209,11 @@ fn unsafe_or_out_of_range_options_are_refused_with_the_option_named() {
         assert!(!o.status.success() && text(&o).contains(says), "{extra:?}: {}", text(&o));
         assert!(!text(&o).contains("panicked"), "{extra:?}: {}", text(&o));
     }
+    if !cfg!(feature = "ndarray") {
+        let o = train(&["--backend", "ndarray"]);
+        assert!(!o.status.success() && text(&o).contains("--features ndarray"), "{}", text(&o));
+        assert!(!text(&o).contains("panicked"), "{}", text(&o));
+    }
     assert!(!Path::new(run).join("checkpoint.bin").exists(), "nothing trained");
     for cmd in ["check", "frames"] {
         let o = handcount(&[cmd, &capture, "--size", "100000"]);

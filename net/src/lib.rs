@@ -13,10 +13,10 @@
 //! core computes it too (an FFT of a power-of-two vector, `PROJECTION`).
 //!
 //! This crate is the network's one definition: host training trains it (with
-//! std, the flex or ndarray backend and autodiff, which the host turns on),
-//! quantization folds it into the int8 blob, and the float edge image
-//! (`handcount-firmware`, feature `float-image`) runs it without std. It
-//! turns on no Burn backend and no std itself.
+//! std, the flex backend, ndarray as a feature, and autodiff, which the host
+//! turns on), quantization folds it into the int8 blob, and the float edge
+//! image (`firmware/float-image/`) runs it without std. It turns on no Burn
+//! backend and no std itself.
 //!
 //! # The input
 //! Each view's 8-bit RGB pixels become `(x / 255 - MEAN) / STD` per channel,

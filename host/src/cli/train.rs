@@ -95,6 +95,8 @@ pub struct Args {
     /// Largest count the classifier predicts.
     #[arg(long, default_value_t = 5)]
     max: usize,
+    /// CPU backend: flex (Burn's pure-Rust one, fast here) or ndarray (needs
+    /// handcount built with `--features ndarray`).
     #[arg(long, value_enum, default_value = "flex")]
     backend: Backend,
     /// Input: the four views tiled 2x2, or each view alone with the largest

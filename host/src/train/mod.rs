@@ -38,17 +38,26 @@ use std::time::Instant;
 pub enum Backend {
     /// Burn's pure-Rust CPU backend.
     Flex,
-    /// Burn's ndarray backend (deprecated upstream).
+    /// Burn's ndarray backend (deprecated upstream; the `ndarray` feature).
     Ndarray,
 }
 
 impl Backend {
-    /// The device, with gradients.
+    /// Whether this build has the backend (ndarray is a cargo feature).
+    pub fn available(self) -> bool {
+        self == Backend::Flex || cfg!(feature = "ndarray")
+    }
+
+    /// The device, with gradients. Panics for a backend this build lacks
+    /// ([`Backend::available`]; [`TrainConfig::check`] refuses it first).
     pub fn device(self) -> Device {
         #[allow(deprecated)]
         let d = match self {
             Backend::Flex => Device::flex(),
+            #[cfg(feature = "ndarray")]
             Backend::Ndarray => Device::ndarray(),
+            #[cfg(not(feature = "ndarray"))]
+            Backend::Ndarray => panic!("this handcount is built without the ndarray feature"),
         };
         d.autodiff()
     }
@@ -199,6 +208,10 @@ impl TrainConfig {
             "--contrastive-views {} is out of range 1..=--batch ({})",
             self.contrastive_views,
             self.batch
+        );
+        ensure!(
+            self.backend.available(),
+            "--backend ndarray needs handcount built with it: cargo build --release -p handcount --features ndarray"
         );
         ensure!(self.memory <= 65536, "--memory {} is out of range 0..=65536", self.memory);
         ensure!((1..=64).contains(&self.replicas), "--replicas {} is out of range 1..=64", self.replicas);
