@@ -48,10 +48,66 @@ use crate::quant::Requant;
 
 pub const MAGIC: [u8; 4] = *b"HCM1";
 pub const FORMAT_VERSION: u16 = 1;
-pub const HEADER_LEN: usize = 32;
-pub const LAYER_LEN: usize = 32;
+pub const HEADER_LEN: usize = field::CLASSIFIER_INPUT_SCALE.end;
+pub const LAYER_LEN: usize = field::layer::RESERVED_TAIL.end;
+/// Bytes of one output channel's requantization entry (`m`, `n`, padding).
+pub const REQUANT_LEN: usize = 8;
+/// The CRC trailer.
+pub const CRC_LEN: usize = 4;
 /// Most layers a blob may list.
 pub const MAX_LAYERS: usize = 32;
+
+/// Byte ranges of the fields in the table above: the one place the layout's
+/// offsets are written in code. [`Model::parse`], [`Header::emit`],
+/// [`LayerRecord::emit`] and [`seal`] read and write through them.
+pub mod field {
+    use core::ops::Range;
+    pub const MAGIC: Range<usize> = 0..4;
+    pub const VERSION: Range<usize> = 4..6;
+    pub const HEADER_LEN: Range<usize> = 6..8;
+    pub const TOTAL_LEN: Range<usize> = 8..12;
+    pub const VIEW_SIDE: Range<usize> = 12..14;
+    pub const CLASSES: usize = 14;
+    pub const LAYERS: usize = 15;
+    pub const FOURIER_WEIGHT: Range<usize> = 16..20;
+    pub const INPUT_SCALE: Range<usize> = 20..24;
+    pub const INPUT_ZERO_POINT: usize = 24;
+    pub const RESERVED: Range<usize> = 25..28;
+    pub const CLASSIFIER_INPUT_SCALE: Range<usize> = 28..32;
+
+    /// A layer record's fields, from the record's start.
+    pub mod layer {
+        use core::ops::Range;
+        pub const KIND: usize = 0;
+        pub const FLAGS: usize = 1;
+        pub const KERNEL: usize = 2;
+        pub const STRIDE: usize = 3;
+        pub const C_IN: Range<usize> = 4..6;
+        pub const C_OUT: Range<usize> = 6..8;
+        pub const ZP_IN: usize = 8;
+        pub const ZP_OUT: usize = 9;
+        pub const RESERVED: Range<usize> = 10..12;
+        pub const SCALE_OUT: Range<usize> = 12..16;
+        pub const WEIGHTS: Range<usize> = 16..20;
+        pub const BIAS: Range<usize> = 20..24;
+        pub const REQUANT: Range<usize> = 24..28;
+        pub const RESERVED_TAIL: Range<usize> = 28..32;
+    }
+
+    /// A requantization entry's fields.
+    pub mod requant {
+        use core::ops::Range;
+        pub const M: Range<usize> = 0..4;
+        pub const N: usize = 4;
+        pub const PADDING: Range<usize> = 5..8;
+    }
+}
+
+/// Bits of a layer record's flags byte.
+pub mod flag {
+    pub const RELU: u8 = 1;
+    pub const PROJECTION: u8 = 2;
+}
 
 /// Why a blob was refused.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -85,6 +141,124 @@ pub enum LayerKind {
     Shortcut,
     GlobalAveragePool,
     Dense,
+}
+
+impl LayerKind {
+    /// The kind byte of a layer record.
+    pub const fn code(self) -> u8 {
+        match self {
+            LayerKind::Conv => 1,
+            LayerKind::Shortcut => 2,
+            LayerKind::GlobalAveragePool => 3,
+            LayerKind::Dense => 4,
+        }
+    }
+
+    pub const fn from_code(code: u8) -> Option<LayerKind> {
+        match code {
+            1 => Some(LayerKind::Conv),
+            2 => Some(LayerKind::Shortcut),
+            3 => Some(LayerKind::GlobalAveragePool),
+            4 => Some(LayerKind::Dense),
+            _ => None,
+        }
+    }
+}
+
+/// The header's values, to write a blob ([`Header::emit`]); the magic,
+/// version, header length, total length and CRC are the layout's own
+/// ([`seal`] writes the last two).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Header {
+    pub view_side: u16,
+    pub classes: u8,
+    pub layers: u8,
+    pub fourier_weight: f32,
+    pub input_scale: f32,
+    pub input_zero_point: i8,
+    pub classifier_input_scale: f32,
+}
+
+impl Header {
+    pub fn emit(&self) -> [u8; HEADER_LEN] {
+        let mut b = [0u8; HEADER_LEN];
+        b[field::MAGIC].copy_from_slice(&MAGIC);
+        b[field::VERSION].copy_from_slice(&FORMAT_VERSION.to_le_bytes());
+        b[field::HEADER_LEN].copy_from_slice(&(HEADER_LEN as u16).to_le_bytes());
+        b[field::VIEW_SIDE].copy_from_slice(&self.view_side.to_le_bytes());
+        b[field::CLASSES] = self.classes;
+        b[field::LAYERS] = self.layers;
+        b[field::FOURIER_WEIGHT].copy_from_slice(&self.fourier_weight.to_le_bytes());
+        b[field::INPUT_SCALE].copy_from_slice(&self.input_scale.to_le_bytes());
+        b[field::INPUT_ZERO_POINT] = self.input_zero_point as u8;
+        b[field::CLASSIFIER_INPUT_SCALE].copy_from_slice(&self.classifier_input_scale.to_le_bytes());
+        b
+    }
+}
+
+/// One layer record's values, to write a blob ([`LayerRecord::emit`]):
+/// section offsets from the blob's start (ignored for a pool's weights and
+/// biases, which it has none of).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LayerRecord {
+    pub kind: LayerKind,
+    pub relu: bool,
+    pub projection: bool,
+    pub k: u8,
+    pub stride: u8,
+    pub c_in: u16,
+    pub c_out: u16,
+    pub zp_in: i8,
+    pub zp_out: i8,
+    pub scale_out: f32,
+    pub weights: u32,
+    pub bias: u32,
+    pub requant: u32,
+}
+
+impl LayerRecord {
+    pub fn emit(&self) -> [u8; LAYER_LEN] {
+        use field::layer as f;
+        let mut r = [0u8; LAYER_LEN];
+        r[f::KIND] = self.kind.code();
+        r[f::FLAGS] = if self.relu { flag::RELU } else { 0 } | if self.projection { flag::PROJECTION } else { 0 };
+        r[f::KERNEL] = self.k;
+        r[f::STRIDE] = self.stride;
+        r[f::C_IN].copy_from_slice(&self.c_in.to_le_bytes());
+        r[f::C_OUT].copy_from_slice(&self.c_out.to_le_bytes());
+        r[f::ZP_IN] = self.zp_in as u8;
+        r[f::ZP_OUT] = self.zp_out as u8;
+        r[f::SCALE_OUT].copy_from_slice(&self.scale_out.to_le_bytes());
+        if self.kind != LayerKind::GlobalAveragePool {
+            r[f::WEIGHTS].copy_from_slice(&self.weights.to_le_bytes());
+            r[f::BIAS].copy_from_slice(&self.bias.to_le_bytes());
+        }
+        r[f::REQUANT].copy_from_slice(&self.requant.to_le_bytes());
+        r
+    }
+}
+
+/// One output channel's requantization entry (`M = m * 2^-n`).
+pub fn emit_requant(r: Requant) -> [u8; REQUANT_LEN] {
+    let mut e = [0u8; REQUANT_LEN];
+    e[field::requant::M].copy_from_slice(&r.m.to_le_bytes());
+    e[field::requant::N] = r.n;
+    e
+}
+
+/// Finish a blob whose last [`CRC_LEN`] bytes are the CRC's place: write
+/// the total length into the header and the CRC of every byte before it.
+pub fn seal(blob: &mut [u8]) -> Result<(), BlobError> {
+    let total = blob.len();
+    if total < HEADER_LEN + CRC_LEN {
+        return Err(BlobError::Truncated);
+    }
+    let stated = u32::try_from(total).map_err(|_| BlobError::BadHeader(field::TOTAL_LEN.start as u8))?;
+    blob[field::TOTAL_LEN].copy_from_slice(&stated.to_le_bytes());
+    let body = total - CRC_LEN;
+    let crc = crc32fast::hash(&blob[..body]);
+    blob[body..].copy_from_slice(&crc.to_le_bytes());
+    Ok(())
 }
 
 fn u16_at(b: &[u8], at: usize) -> u16 {
@@ -125,10 +299,10 @@ impl Layer<'_> {
 
     /// Requantization of output channel `c`.
     pub fn requant(&self, c: usize) -> Requant {
-        if (c + 1) * 8 <= self.requant.len() {
-            Requant { m: u32_at(self.requant, c * 8) as i32, n: self.requant[c * 8 + 4] }
-        } else {
-            Requant::ZERO
+        use field::requant as f;
+        match self.requant.get(c * REQUANT_LEN..(c + 1) * REQUANT_LEN) {
+            Some(e) => Requant { m: u32_at(e, f::M.start) as i32, n: e[f::N] },
+            None => Requant::ZERO,
         }
     }
 }
@@ -141,7 +315,7 @@ impl Layer<'_> {
         !self.weights.contains(&0x80)
             && (0..self.c_out).all(|c| {
                 self.requant(c).is_valid()
-                    && self.requant[c * 8 + 5..c * 8 + 8].iter().all(|&z| z == 0)
+                    && self.requant[c * REQUANT_LEN..][field::requant::PADDING].iter().all(|&z| z == 0)
                     && self.bias(c).unsigned_abs() < 1 << 30
             })
     }
@@ -177,60 +351,63 @@ impl<'a> Model<'a> {
     /// Check everything; `max_side` and `max_classes` are the sizes the
     /// caller's buffers were compiled for.
     pub fn parse(bytes: &'a [u8], max_side: usize, max_classes: usize) -> Result<Model<'a>, BlobError> {
-        if bytes.len() < HEADER_LEN + 4 {
+        use field as f;
+        // A header field out of range, named by its offset.
+        let bad = |at: usize| BlobError::BadHeader(at as u8);
+        if bytes.len() < HEADER_LEN + CRC_LEN {
             return Err(BlobError::Truncated);
         }
-        if bytes[..4] != MAGIC {
+        if bytes[f::MAGIC] != MAGIC {
             return Err(BlobError::BadMagic);
         }
-        let version = u16_at(bytes, 4);
+        let version = u16_at(bytes, f::VERSION.start);
         if version != FORMAT_VERSION {
             return Err(BlobError::UnsupportedVersion(version));
         }
-        if u16_at(bytes, 6) as usize != HEADER_LEN {
-            return Err(BlobError::BadHeader(6));
+        if u16_at(bytes, f::HEADER_LEN.start) as usize != HEADER_LEN {
+            return Err(bad(f::HEADER_LEN.start));
         }
-        let total = u32_at(bytes, 8) as usize;
+        let total = u32_at(bytes, f::TOTAL_LEN.start) as usize;
         if total > bytes.len() {
             return Err(BlobError::Truncated);
         }
-        if total < bytes.len() && total >= HEADER_LEN + 4 {
+        if total < bytes.len() && total >= HEADER_LEN + CRC_LEN {
             return Err(BlobError::TrailingBytes);
         }
-        if total < HEADER_LEN + 4 {
-            return Err(BlobError::BadHeader(8));
+        if total < HEADER_LEN + CRC_LEN {
+            return Err(bad(f::TOTAL_LEN.start));
         }
         let bytes = &bytes[..total];
-        let body = total - 4;
+        let body = total - CRC_LEN;
         if crc32fast::hash(&bytes[..body]) != u32_at(bytes, body) {
             return Err(BlobError::BadCrc);
         }
-        let view_side = u16_at(bytes, 12) as usize;
+        let view_side = u16_at(bytes, f::VIEW_SIDE.start) as usize;
         if view_side == 0 || view_side > max_side {
-            return Err(BlobError::BadHeader(12));
+            return Err(bad(f::VIEW_SIDE.start));
         }
-        let classes = bytes[14] as usize;
+        let classes = bytes[f::CLASSES] as usize;
         if classes < 2 || classes > max_classes {
-            return Err(BlobError::BadHeader(14));
+            return Err(bad(f::CLASSES));
         }
-        let layers = bytes[15] as usize;
+        let layers = bytes[f::LAYERS] as usize;
         if layers == 0 || layers > MAX_LAYERS {
-            return Err(BlobError::BadHeader(15));
+            return Err(bad(f::LAYERS));
         }
-        let fourier_weight = f32_at(bytes, 16);
+        let fourier_weight = f32_at(bytes, f::FOURIER_WEIGHT.start);
         if !fourier_weight.is_finite() || fourier_weight < 0.0 {
-            return Err(BlobError::BadHeader(16));
+            return Err(bad(f::FOURIER_WEIGHT.start));
         }
-        let input_scale = f32_at(bytes, 20);
+        let input_scale = f32_at(bytes, f::INPUT_SCALE.start);
         if !finite_positive(input_scale) {
-            return Err(BlobError::BadHeader(20));
+            return Err(bad(f::INPUT_SCALE.start));
         }
-        if bytes[25..28].iter().any(|&b| b != 0) {
-            return Err(BlobError::BadHeader(25));
+        if bytes[f::RESERVED].iter().any(|&b| b != 0) {
+            return Err(bad(f::RESERVED.start));
         }
-        let classifier_input_scale = f32_at(bytes, 28);
+        let classifier_input_scale = f32_at(bytes, f::CLASSIFIER_INPUT_SCALE.start);
         if !finite_positive(classifier_input_scale) || classifier_input_scale > 1.0 {
-            return Err(BlobError::BadHeader(28));
+            return Err(bad(f::CLASSIFIER_INPUT_SCALE.start));
         }
         if HEADER_LEN + layers * LAYER_LEN > body {
             return Err(BlobError::Truncated);
@@ -242,7 +419,7 @@ impl<'a> Model<'a> {
             layers,
             fourier_weight,
             input_scale,
-            input_zero_point: bytes[24] as i8 as i32,
+            input_zero_point: bytes[f::INPUT_ZERO_POINT] as i8 as i32,
             classifier_input_scale,
         };
         for i in 0..layers {
@@ -314,20 +491,19 @@ impl<'a> Model<'a> {
         if i >= self.layers {
             return None;
         }
+        use field::layer as f;
         let b = self.bytes;
         let r = b.get(HEADER_LEN + i * LAYER_LEN..HEADER_LEN + (i + 1) * LAYER_LEN)?;
-        let kind = match r[0] {
-            1 => LayerKind::Conv,
-            2 => LayerKind::Shortcut,
-            3 => LayerKind::GlobalAveragePool,
-            4 => LayerKind::Dense,
-            _ => return None,
-        };
-        if r[1] & !3 != 0 || u16_at(r, 10) != 0 || u32_at(r, 28) != 0 {
+        let kind = LayerKind::from_code(r[f::KIND])?;
+        let flags = r[f::FLAGS];
+        if flags & !(flag::RELU | flag::PROJECTION) != 0
+            || r[f::RESERVED].iter().any(|&z| z != 0)
+            || r[f::RESERVED_TAIL].iter().any(|&z| z != 0)
+        {
             return None;
         }
-        let (k, stride) = (r[2] as usize, r[3] as usize);
-        let (c_in, c_out) = (u16_at(r, 4) as usize, u16_at(r, 6) as usize);
+        let (k, stride) = (r[f::KERNEL] as usize, r[f::STRIDE] as usize);
+        let (c_in, c_out) = (u16_at(r, f::C_IN.start) as usize, u16_at(r, f::C_OUT.start) as usize);
         if c_in == 0 || c_out == 0 || c_in > MAX_CHANNELS || c_out > MAX_CHANNELS {
             return None;
         }
@@ -341,29 +517,32 @@ impl<'a> Model<'a> {
         if kind == LayerKind::GlobalAveragePool && c_in != c_out {
             return None;
         }
-        if r[1] & 2 != 0 && (kind != LayerKind::Dense || c_out != crate::fourier::N) {
+        if flags & flag::PROJECTION != 0 && (kind != LayerKind::Dense || c_out != crate::fourier::N) {
             return None;
         }
-        let scale_out = f32_at(r, 12);
+        let scale_out = f32_at(r, f::SCALE_OUT.start);
         if !finite_positive(scale_out) {
             return None;
         }
         let (weights, bias) = if kind == LayerKind::GlobalAveragePool {
             (&b[..0], &b[..0])
         } else {
-            (section(b, u32_at(r, 16), c_out * k * k * c_in)?, section(b, u32_at(r, 20), 4 * c_out)?)
+            (
+                section(b, u32_at(r, f::WEIGHTS.start), c_out * k * k * c_in)?,
+                section(b, u32_at(r, f::BIAS.start), 4 * c_out)?,
+            )
         };
-        let requant = section(b, u32_at(r, 24), 8 * c_out)?;
+        let requant = section(b, u32_at(r, f::REQUANT.start), REQUANT_LEN * c_out)?;
         Some(Layer {
             kind,
-            relu: r[1] & 1 != 0,
-            projection: r[1] & 2 != 0,
+            relu: flags & flag::RELU != 0,
+            projection: flags & flag::PROJECTION != 0,
             k,
             stride,
             c_in,
             c_out,
-            zp_in: r[8] as i8 as i32,
-            zp_out: r[9] as i8 as i32,
+            zp_in: r[f::ZP_IN] as i8 as i32,
+            zp_out: r[f::ZP_OUT] as i8 as i32,
             scale_out,
             weights,
             bias,
@@ -387,49 +566,56 @@ impl<'a> Model<'a> {
 pub(crate) mod test_blob {
     use super::*;
 
-    /// A tiny emitter for tests: layers given as (kind, flags, k, stride, c_in, c_out).
+    /// A tiny emitter for tests, on the layout's own writers: layers given
+    /// as (kind code, flags, k, stride, c_in, c_out).
     pub fn emit(layers: &[(u8, u8, u8, u8, u16, u16)], side: u16, classes: u8) -> [u8; 8192] {
         let mut b = [0u8; 8192];
-        b[..4].copy_from_slice(&MAGIC);
-        b[4..6].copy_from_slice(&FORMAT_VERSION.to_le_bytes());
-        b[6..8].copy_from_slice(&(HEADER_LEN as u16).to_le_bytes());
-        b[12..14].copy_from_slice(&side.to_le_bytes());
-        b[14] = classes;
-        b[15] = layers.len() as u8;
-        b[16..20].copy_from_slice(&0.5f32.to_le_bytes());
-        b[20..24].copy_from_slice(&(1.0f32 / 64.0).to_le_bytes());
-        b[28..32].copy_from_slice(&(1.0f32 / 127.0).to_le_bytes());
+        let header = Header {
+            view_side: side,
+            classes,
+            layers: layers.len() as u8,
+            fourier_weight: 0.5,
+            input_scale: 1.0 / 64.0,
+            input_zero_point: 0,
+            classifier_input_scale: 1.0 / 127.0,
+        };
+        b[..HEADER_LEN].copy_from_slice(&header.emit());
         let mut at = HEADER_LEN + layers.len() * LAYER_LEN;
         for (i, &(kind, flags, k, stride, c_in, c_out)) in layers.iter().enumerate() {
-            let r = HEADER_LEN + i * LAYER_LEN;
-            b[r] = kind;
-            b[r + 1] = flags;
-            b[r + 2] = k;
-            b[r + 3] = stride;
-            b[r + 4..r + 6].copy_from_slice(&c_in.to_le_bytes());
-            b[r + 6..r + 8].copy_from_slice(&c_out.to_le_bytes());
-            b[r + 12..r + 16].copy_from_slice(&0.1f32.to_le_bytes());
+            let kind = LayerKind::from_code(kind).expect("a known kind");
+            let mut record = LayerRecord {
+                kind,
+                relu: flags & flag::RELU != 0,
+                projection: flags & flag::PROJECTION != 0,
+                k,
+                stride,
+                c_in,
+                c_out,
+                zp_in: 0,
+                zp_out: 0,
+                scale_out: 0.1,
+                weights: 0,
+                bias: 0,
+                requant: 0,
+            };
             let (c_in, c_out, k) = (c_in as usize, c_out as usize, k as usize);
-            if kind != 3 {
-                b[r + 16..r + 20].copy_from_slice(&(at as u32).to_le_bytes());
+            if kind != LayerKind::GlobalAveragePool {
+                record.weights = at as u32;
                 for w in 0..c_out * k * k * c_in {
                     b[at + w] = (w % 7) as u8;
                 }
                 at = (at + c_out * k * k * c_in).next_multiple_of(4);
-                b[r + 20..r + 24].copy_from_slice(&(at as u32).to_le_bytes());
+                record.bias = at as u32;
                 at += 4 * c_out;
             }
-            b[r + 24..r + 28].copy_from_slice(&(at as u32).to_le_bytes());
-            for c in 0..c_out {
-                b[at + 8 * c..at + 8 * c + 4].copy_from_slice(&(1u32 << 30).to_le_bytes());
-                b[at + 8 * c + 4] = 40;
+            record.requant = at as u32;
+            for _ in 0..c_out {
+                b[at..at + REQUANT_LEN].copy_from_slice(&emit_requant(Requant { m: 1 << 30, n: 40 }));
+                at += REQUANT_LEN;
             }
-            at += 8 * c_out;
+            b[HEADER_LEN + i * LAYER_LEN..][..LAYER_LEN].copy_from_slice(&record.emit());
         }
-        let total = at + 4;
-        b[8..12].copy_from_slice(&(total as u32).to_le_bytes());
-        let crc = crc32fast::hash(&b[..at]);
-        b[at..total].copy_from_slice(&crc.to_le_bytes());
+        seal(&mut b[..at + CRC_LEN]).expect("room for the header");
         b
     }
 

@@ -33,6 +33,9 @@ fn shipped_blobs_reproduce_their_golden_logits_in_the_core_and_the_reference() {
         let bytes = std::fs::read(&blob_path).unwrap();
         let model = quantize::parse(&bytes).expect("the shipped blob parses");
         let net = blob::from_blob(&bytes).expect("the host reads it too");
+        // The writer on the core's layout writes the shipped bytes back from
+        // what the documentation-written reader read.
+        assert!(blob::to_blob(&net).unwrap() == bytes, "{}: the writer reproduces the shipped blob", shape.name());
         let set = dataset::load(&golden_dir, &LoadOptions { size: model.view_side as u32, ..LoadOptions::default() })
             .expect("golden captures load");
         let golden: serde_json::Value =
@@ -72,7 +75,9 @@ fn random_blob(view: u32, seed: u64, dir: &std::path::Path) -> (FloatNet, QuantN
     let device = Backend::Flex.device();
     // The device's random generator is one for the whole process: tests on
     // other threads drawing from it between the seed and the last draw
-    // would make the network depend on timing. One seeded build at a time.
+    // would make the network depend on timing (an empirical-bias test failed
+    // so once, its classifier drawn after the lock). One seeded build at a
+    // time.
     static SEEDED: std::sync::Mutex<()> = std::sync::Mutex::new(());
     let guard = SEEDED.lock().unwrap_or_else(|e| e.into_inner());
     device.seed(seed);
@@ -86,6 +91,9 @@ fn random_blob(view: u32, seed: u64, dir: &std::path::Path) -> (FloatNet, QuantN
         let _ = model.embedder.project(x);
     }
     model.embedder.sync_running_stats();
+    // Burn initialises parameters lazily, at first use: fold (which reads
+    // every one, the classifier's too) before another test may draw.
+    let net = FloatNet::fold(&model, 0.5);
     drop(guard);
     let cfg = SimConfig {
         shape: ObjectShape::Cube,
@@ -97,7 +105,6 @@ fn random_blob(view: u32, seed: u64, dir: &std::path::Path) -> (FloatNet, QuantN
     };
     simulate_to_dir(&cfg, dir, &ProgressBar::hidden()).unwrap();
     let set = dataset::load(dir, &LoadOptions { size: view, ..LoadOptions::default() }).unwrap();
-    let net = FloatNet::fold(&model, 0.5);
     let options = Calibration { captures: 8, bias_passes: 1, ..Calibration::default() };
     let e = quantize::export(&net, &set, &options, &[]).unwrap();
     (net, e.net, e.bytes, set)

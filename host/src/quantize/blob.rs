@@ -1,12 +1,19 @@
-//! The blob writer, from the byte layout documented in `handcount_core::blob`
-//! (written there once): header, layer table, 4-aligned sections, CRC-32.
+//! The `.hcm` blob on the host. The writer is built on the core's layout
+//! (`handcount_core::blob`: its field ranges, header and record emitters and
+//! `seal`), the one owner of the byte layout. The reader is the independent
+//! check: written from the layout's documentation, not from the core's
+//! parser, it reads a blob back into a [`QuantNet`] for the reference forward
+//! pass, checking every length and offset and saying what is wrong in a
+//! [`ReadError`] instead of indexing blindly.
 
-use super::int8::{Kind, QuantNet};
+use super::int8::{Kind, QuantLayer, QuantNet};
+use handcount_core::blob::{
+    self as layout, CRC_LEN, HEADER_LEN, LAYER_LEN, LayerKind, LayerRecord, MAX_LAYERS, REQUANT_LEN,
+};
+use handcount_core::quant::Requant;
 
-const HEADER_LEN: usize = 32;
-const LAYER_LEN: usize = 32;
-/// The blob format version this writer emits.
-pub const FORMAT_VERSION: u16 = 1;
+/// The blob format version this writer emits (the core's).
+pub const FORMAT_VERSION: u16 = layout::FORMAT_VERSION;
 
 fn align4(v: &mut Vec<u8>) {
     while !v.len().is_multiple_of(4) {
@@ -14,144 +21,324 @@ fn align4(v: &mut Vec<u8>) {
     }
 }
 
+fn layer_kind(kind: Kind) -> LayerKind {
+    match kind {
+        Kind::Conv => LayerKind::Conv,
+        Kind::Shortcut => LayerKind::Shortcut,
+        Kind::Pool => LayerKind::GlobalAveragePool,
+        Kind::Dense => LayerKind::Dense,
+    }
+}
+
 /// The `.hcm` bytes of `net`.
 pub fn to_blob(net: &QuantNet) -> Result<Vec<u8>, String> {
     let n = net.layers.len();
-    if n == 0 || n > 32 {
-        return Err(format!("{n} layers: a blob holds 1 to 32"));
+    if n == 0 || n > MAX_LAYERS {
+        return Err(format!("{n} layers: a blob holds 1 to {MAX_LAYERS}"));
     }
-    let mut b = vec![0u8; HEADER_LEN + n * LAYER_LEN];
-    b[..4].copy_from_slice(b"HCM1");
-    b[4..6].copy_from_slice(&FORMAT_VERSION.to_le_bytes());
-    b[6..8].copy_from_slice(&(HEADER_LEN as u16).to_le_bytes());
-    b[12..14].copy_from_slice(&u16::try_from(net.view_side).map_err(|_| "view side over 65535")?.to_le_bytes());
-    b[14] = u8::try_from(net.classes).map_err(|_| "over 255 classes")?;
-    b[15] = n as u8;
-    b[16..20].copy_from_slice(&net.fourier_weight.to_le_bytes());
-    b[20..24].copy_from_slice(&net.input_scale.to_le_bytes());
-    b[24] = net.input_zero_point as i8 as u8;
-    b[28..32].copy_from_slice(&net.classifier_input_scale.to_le_bytes());
+    let header = layout::Header {
+        view_side: u16::try_from(net.view_side).map_err(|_| "view side over 65535")?,
+        classes: u8::try_from(net.classes).map_err(|_| "over 255 classes")?,
+        layers: n as u8,
+        fourier_weight: net.fourier_weight,
+        input_scale: net.input_scale,
+        input_zero_point: i8::try_from(net.input_zero_point).map_err(|_| "input zero point outside i8")?,
+        classifier_input_scale: net.classifier_input_scale,
+    };
+    let mut b = header.emit().to_vec();
+    b.resize(HEADER_LEN + n * LAYER_LEN, 0);
+    let offset = |b: &Vec<u8>| u32::try_from(b.len()).map_err(|_| "blob over 4 GiB".to_string());
     for (i, l) in net.layers.iter().enumerate() {
-        let r = HEADER_LEN + i * LAYER_LEN;
-        b[r] = match l.kind {
-            Kind::Conv => 1,
-            Kind::Shortcut => 2,
-            Kind::Pool => 3,
-            Kind::Dense => 4,
+        let small = |v: usize, what: &str| -> Result<u16, String> {
+            u16::try_from(v).map_err(|_| format!("layer {i}: {what} {v} over 65535"))
         };
-        b[r + 1] = l.relu as u8 | (l.projection as u8) << 1;
-        b[r + 2] = l.k as u8;
-        b[r + 3] = l.stride as u8;
-        b[r + 4..r + 6].copy_from_slice(&(l.c_in as u16).to_le_bytes());
-        b[r + 6..r + 8].copy_from_slice(&(l.c_out as u16).to_le_bytes());
-        b[r + 8] = l.zp_in as i8 as u8;
-        b[r + 9] = l.zp_out as i8 as u8;
-        b[r + 12..r + 16].copy_from_slice(&l.scale_out.to_le_bytes());
+        let zp = |v: i32, what: &str| -> Result<i8, String> {
+            i8::try_from(v).map_err(|_| format!("layer {i}: {what} zero point {v} outside i8"))
+        };
+        let mut record = LayerRecord {
+            kind: layer_kind(l.kind),
+            relu: l.relu,
+            projection: l.projection,
+            k: u8::try_from(l.k).map_err(|_| format!("layer {i}: kernel {}", l.k))?,
+            stride: u8::try_from(l.stride).map_err(|_| format!("layer {i}: stride {}", l.stride))?,
+            c_in: small(l.c_in, "input channels")?,
+            c_out: small(l.c_out, "output channels")?,
+            zp_in: zp(l.zp_in, "input")?,
+            zp_out: zp(l.zp_out, "output")?,
+            scale_out: l.scale_out,
+            weights: 0,
+            bias: 0,
+            requant: 0,
+        };
         if l.kind != Kind::Pool {
             align4(&mut b);
-            let at = b.len() as u32;
-            b[r + 16..r + 20].copy_from_slice(&at.to_le_bytes());
+            record.weights = offset(&b)?;
             b.extend(l.weights.iter().map(|&w| w as u8));
             align4(&mut b);
-            let at = b.len() as u32;
-            b[r + 20..r + 24].copy_from_slice(&at.to_le_bytes());
+            record.bias = offset(&b)?;
             for v in &l.bias {
                 b.extend_from_slice(&v.to_le_bytes());
             }
         }
         align4(&mut b);
-        let at = b.len() as u32;
-        b[r + 24..r + 28].copy_from_slice(&at.to_le_bytes());
+        record.requant = offset(&b)?;
         for &(m, n) in &l.requant {
-            b.extend_from_slice(&m.to_le_bytes());
-            b.extend_from_slice(&[n, 0, 0, 0]);
+            b.extend_from_slice(&layout::emit_requant(Requant { m, n }));
         }
+        b[HEADER_LEN + i * LAYER_LEN..][..LAYER_LEN].copy_from_slice(&record.emit());
     }
     align4(&mut b);
-    let total = b.len() + 4;
-    b[8..12].copy_from_slice(&(total as u32).to_le_bytes());
-    let crc = crc32fast::hash(&b);
-    b.extend_from_slice(&crc.to_le_bytes());
+    b.resize(b.len() + CRC_LEN, 0);
+    layout::seal(&mut b).map_err(|e| format!("sealing the blob: {e:?}"))?;
     Ok(b)
 }
 
-fn u16_at(b: &[u8], at: usize) -> Result<u16, String> {
-    b.get(at..at + 2).map(|s| u16::from_le_bytes([s[0], s[1]])).ok_or_else(|| format!("truncated at byte {at}"))
+/// Why [`from_blob`] refused a blob.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum ReadError {
+    #[error("not an HCM1 blob (magic {0:02x?})")]
+    BadMagic(Vec<u8>),
+    #[error("blob format version {0}, this reader knows 1")]
+    UnsupportedVersion(u16),
+    #[error("{what} needs bytes {at}..{end}, the blob has {len}")]
+    Truncated { what: String, at: usize, end: usize, len: usize },
+    #[error("header length field {0}, the layout's is 32")]
+    BadHeaderLength(u16),
+    #[error("stated length {stated} for a {len}-byte blob")]
+    BadLength { stated: usize, len: usize },
+    #[error("CRC mismatch: stored {stored:08x}, computed {computed:08x}")]
+    BadCrc { stored: u32, computed: u32 },
+    #[error("{0} layers: a blob holds 1 to 32")]
+    BadLayerCount(usize),
+    #[error("layer {layer}: unknown kind {kind}")]
+    BadKind { layer: usize, kind: u8 },
+    #[error("layer {layer}: {what} at {at} (length {len}) is not inside the blob's {body} data bytes")]
+    BadSection { layer: usize, what: &'static str, at: usize, len: usize, body: usize },
 }
-fn u32_at(b: &[u8], at: usize) -> Result<u32, String> {
-    b.get(at..at + 4)
-        .map(|s| u32::from_le_bytes([s[0], s[1], s[2], s[3]]))
-        .ok_or_else(|| format!("truncated at byte {at}"))
+
+/// Little-endian reads that say what was cut off.
+struct Reader<'a> {
+    b: &'a [u8],
+}
+
+impl Reader<'_> {
+    fn bytes<const N: usize>(&self, at: usize, what: &str) -> Result<[u8; N], ReadError> {
+        let end = at.saturating_add(N);
+        self.b.get(at..end).and_then(|s| s.try_into().ok()).ok_or_else(|| ReadError::Truncated {
+            what: what.to_string(),
+            at,
+            end,
+            len: self.b.len(),
+        })
+    }
+    fn u8(&self, at: usize, what: &str) -> Result<u8, ReadError> {
+        Ok(self.bytes::<1>(at, what)?[0])
+    }
+    fn u16(&self, at: usize, what: &str) -> Result<u16, ReadError> {
+        self.bytes(at, what).map(u16::from_le_bytes)
+    }
+    fn u32(&self, at: usize, what: &str) -> Result<u32, ReadError> {
+        self.bytes(at, what).map(u32::from_le_bytes)
+    }
+    fn f32(&self, at: usize, what: &str) -> Result<f32, ReadError> {
+        self.bytes(at, what).map(f32::from_le_bytes)
+    }
 }
 
 /// Read a blob back into a [`QuantNet`] (the host's own reading of the
-/// layout, for the reference forward pass; the core has its own parser).
-pub fn from_blob(b: &[u8]) -> Result<QuantNet, String> {
-    if b.get(..4) != Some(b"HCM1") {
-        return Err("not an HCM1 blob".into());
+/// documented layout, for the reference forward pass; the core has its own
+/// parser). Checks the framing (magic, version, header length, stated
+/// length = the slice's, CRC) and that every record and section lies in the
+/// data before the CRC; the values' ranges are the core parser's to judge.
+pub fn from_blob(b: &[u8]) -> Result<QuantNet, ReadError> {
+    let r = Reader { b };
+    let magic: [u8; 4] = r.bytes(0, "the magic")?;
+    if &magic != b"HCM1" {
+        return Err(ReadError::BadMagic(magic.to_vec()));
     }
-    if u16_at(b, 4)? != FORMAT_VERSION {
-        return Err(format!("format version {}", u16_at(b, 4)?));
+    let version = r.u16(4, "the format version")?;
+    if version != 1 {
+        return Err(ReadError::UnsupportedVersion(version));
     }
-    let total = u32_at(b, 8)? as usize;
-    if total > b.len() || total < HEADER_LEN + 4 {
-        return Err("length field out of range".into());
+    let header_len = r.u16(6, "the header length")?;
+    if header_len != 32 {
+        return Err(ReadError::BadHeaderLength(header_len));
     }
-    if crc32fast::hash(&b[..total - 4]) != u32_at(b, total - 4)? {
-        return Err("CRC mismatch".into());
+    let total = r.u32(8, "the total length")? as usize;
+    if total != b.len() || total < 32 + 4 {
+        return Err(ReadError::BadLength { stated: total, len: b.len() });
     }
-    let n = b[15] as usize;
+    let body = total - 4;
+    let stored = r.u32(body, "the CRC")?;
+    let computed = crc32fast::hash(&b[..body]);
+    if stored != computed {
+        return Err(ReadError::BadCrc { stored, computed });
+    }
+    // From here every read lies in the data before the CRC.
+    let r = Reader { b: &b[..body] };
+    let n = r.u8(15, "the layer count")? as usize;
+    if n == 0 || n > 32 {
+        return Err(ReadError::BadLayerCount(n));
+    }
     let mut layers = Vec::with_capacity(n);
     for i in 0..n {
-        let r = HEADER_LEN + i * LAYER_LEN;
-        let kind = match b.get(r).copied() {
-            Some(1) => Kind::Conv,
-            Some(2) => Kind::Shortcut,
-            Some(3) => Kind::Pool,
-            Some(4) => Kind::Dense,
-            k => return Err(format!("layer {i}: kind {k:?}")),
+        let at = 32 + i * 32;
+        let what = format!("layer {i}'s record");
+        let rec: [u8; 32] = r.bytes(at, &what)?;
+        let kind = match rec[0] {
+            1 => Kind::Conv,
+            2 => Kind::Shortcut,
+            3 => Kind::Pool,
+            4 => Kind::Dense,
+            kind => return Err(ReadError::BadKind { layer: i, kind }),
         };
-        let (k, stride) = (b[r + 2] as usize, b[r + 3] as usize);
-        let (c_in, c_out) = (u16_at(b, r + 4)? as usize, u16_at(b, r + 6)? as usize);
-        let section = |field: usize, len: usize| -> Result<&[u8], String> {
-            let at = u32_at(b, r + field)? as usize;
-            b.get(at..at + len).ok_or_else(|| format!("layer {i}: section at {at} out of bounds"))
+        let field = |lo: usize| u32::from_le_bytes([rec[lo], rec[lo + 1], rec[lo + 2], rec[lo + 3]]);
+        let (k, stride) = (rec[2] as usize, rec[3] as usize);
+        let (c_in, c_out) =
+            (u16::from_le_bytes([rec[4], rec[5]]) as usize, u16::from_le_bytes([rec[6], rec[7]]) as usize);
+        let section = |offset_at: usize, what: &'static str, len: usize| -> Result<&[u8], ReadError> {
+            let at = field(offset_at) as usize;
+            at.checked_add(len).and_then(|end| b[..body].get(at..end)).ok_or(ReadError::BadSection {
+                layer: i,
+                what,
+                at,
+                len,
+                body,
+            })
         };
         let (weights, bias) = if kind == Kind::Pool {
             (vec![], vec![])
         } else {
-            let w = section(16, c_out * k * k * c_in)?.iter().map(|&v| v as i8).collect();
-            let bias =
-                section(20, 4 * c_out)?.chunks_exact(4).map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+            let w = section(16, "weights", c_out * k * k * c_in)?.iter().map(|&v| v as i8).collect();
+            let bias = section(20, "biases", 4 * c_out)?
+                .chunks_exact(4)
+                .map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect();
             (w, bias)
         };
-        let requant = section(24, 8 * c_out)?
-            .chunks_exact(8)
+        let requant = section(24, "requantization", REQUANT_LEN * c_out)?
+            .chunks_exact(REQUANT_LEN)
             .map(|c| (i32::from_le_bytes([c[0], c[1], c[2], c[3]]), c[4]))
             .collect();
-        layers.push(super::int8::QuantLayer {
+        layers.push(QuantLayer {
             kind,
-            relu: b[r + 1] & 1 != 0,
-            projection: b[r + 1] & 2 != 0,
+            relu: rec[1] & 1 != 0,
+            projection: rec[1] & 2 != 0,
             k,
             stride,
             c_in,
             c_out,
-            zp_in: b[r + 8] as i8 as i32,
-            zp_out: b[r + 9] as i8 as i32,
-            scale_out: f32::from_bits(u32_at(b, r + 12)?),
+            zp_in: rec[8] as i8 as i32,
+            zp_out: rec[9] as i8 as i32,
+            scale_out: f32::from_le_bytes([rec[12], rec[13], rec[14], rec[15]]),
             weights,
             bias,
             requant,
         });
     }
     Ok(QuantNet {
-        view_side: u16_at(b, 12)? as usize,
-        classes: b[14] as usize,
-        fourier_weight: f32::from_bits(u32_at(b, 16)?),
-        input_scale: f32::from_bits(u32_at(b, 20)?),
-        input_zero_point: b[24] as i8 as i32,
-        classifier_input_scale: f32::from_bits(u32_at(b, 28)?),
+        view_side: r.u16(12, "the view side")? as usize,
+        classes: r.u8(14, "the class count")? as usize,
+        fourier_weight: r.f32(16, "the Fourier weight")?,
+        input_scale: r.f32(20, "the input scale")?,
+        input_zero_point: r.u8(24, "the input zero point")? as i8 as i32,
+        classifier_input_scale: r.f32(28, "the classifier input scale")?,
         layers,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A small network in the shipped one's shape (stem, one block, pool,
+    /// projection, logits), with values that differ from field to field.
+    fn net() -> QuantNet {
+        let layer = |kind, relu, projection, k, stride, c_in, c_out| QuantLayer {
+            kind,
+            relu,
+            projection,
+            k,
+            stride,
+            c_in,
+            c_out,
+            zp_in: 5,
+            zp_out: 5,
+            scale_out: 0.25,
+            weights: if kind == Kind::Pool {
+                vec![]
+            } else {
+                (0..c_out * k * k * c_in).map(|v| (v % 17) as i8 - 8).collect()
+            },
+            bias: if kind == Kind::Pool { vec![] } else { (0..c_out as i32).map(|v| v * 1000 - 7).collect() },
+            requant: (0..c_out).map(|c| ((1 << 30) + c as i32, 31 + (c % 3) as u8)).collect(),
+        };
+        QuantNet {
+            view_side: 16,
+            classes: 6,
+            fourier_weight: 0.5,
+            input_scale: 1.0 / 63.75,
+            input_zero_point: 5,
+            classifier_input_scale: 1.0 / 127.0,
+            layers: vec![
+                layer(Kind::Conv, true, false, 3, 2, 3, 5), // 135 weight bytes: not 4-aligned
+                layer(Kind::Shortcut, false, false, 1, 2, 5, 6),
+                layer(Kind::Conv, true, false, 3, 2, 5, 6),
+                layer(Kind::Conv, true, false, 3, 1, 6, 6),
+                layer(Kind::Pool, false, false, 1, 1, 6, 6),
+                layer(Kind::Dense, false, true, 1, 1, 6, 128),
+                QuantLayer { zp_in: 0, ..layer(Kind::Dense, false, false, 1, 1, 128, 6) }, // z' at zero point 0
+            ],
+        }
+    }
+
+    #[test]
+    fn a_written_blob_reads_back_and_the_core_parses_it() {
+        let net = net();
+        let b = to_blob(&net).unwrap();
+        assert_eq!(from_blob(&b).unwrap(), net);
+        let m = handcount_core::blob::Model::parse(&b, 64, 8).expect("the core parses the host's blob");
+        assert_eq!((m.view_side, m.classes, m.layers), (16, 6, 7));
+        let l = m.layer(0).unwrap();
+        assert_eq!((l.k, l.stride, l.c_in, l.c_out, l.zp_in, l.zp_out), (3, 2, 3, 5, 5, 5));
+        assert_eq!(l.requant(4), Requant { m: (1 << 30) + 4, n: 32 });
+        assert_eq!(l.bias(2), 1993);
+    }
+
+    #[test]
+    fn every_truncation_and_every_bad_offset_is_an_error_not_a_panic() {
+        let b = to_blob(&net()).unwrap();
+        for len in 0..b.len() {
+            assert!(from_blob(&b[..len]).is_err(), "truncated to {len}");
+        }
+        let mut longer = b.clone();
+        longer.push(0);
+        assert!(matches!(from_blob(&longer), Err(ReadError::BadLength { .. })));
+        // Any record field, even with the CRC made right again: a section
+        // out of bounds is named, never indexed.
+        let reseal = |c: &mut Vec<u8>| layout::seal(c).unwrap();
+        for layer in 0..7 {
+            for (field, v) in [(16, 0xffff_fff0u32), (20, u32::MAX), (24, b.len() as u32 - 6)] {
+                let mut c = b.clone();
+                c[32 + layer * 32 + field..][..4].copy_from_slice(&v.to_le_bytes());
+                reseal(&mut c);
+                if layer == 4 && field != 24 {
+                    assert!(from_blob(&c).is_ok(), "a pool has no weights or biases to point at");
+                } else {
+                    assert!(matches!(from_blob(&c), Err(ReadError::BadSection { .. })), "layer {layer} field {field}");
+                }
+            }
+            let mut c = b.clone();
+            c[32 + layer * 32 + 6..][..2].copy_from_slice(&u16::MAX.to_le_bytes()); // c_out
+            reseal(&mut c);
+            assert!(matches!(from_blob(&c), Err(ReadError::BadSection { .. })), "layer {layer} channels");
+        }
+        let mut c = b.clone();
+        c[15] = 40;
+        reseal(&mut c);
+        assert_eq!(from_blob(&c), Err(ReadError::BadLayerCount(40)));
+        let mut c = b.clone();
+        c[100] ^= 1;
+        assert!(matches!(from_blob(&c), Err(ReadError::BadCrc { .. })));
+    }
 }

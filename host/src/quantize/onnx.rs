@@ -445,6 +445,6 @@ pub fn model(net: &QuantNet) -> Result<ModelProto, String> {
 
 /// The ONNX bytes of the blob `bytes`.
 pub fn export(bytes: &[u8]) -> Result<Vec<u8>, String> {
-    let net = super::blob::from_blob(bytes)?;
+    let net = super::blob::from_blob(bytes).map_err(|e| e.to_string())?;
     Ok(model(&net)?.encode_to_vec())
 }
