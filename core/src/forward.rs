@@ -27,7 +27,9 @@
 use crate::View;
 use crate::blob::{LayerKind, MAX_LAYERS, Model};
 use crate::fourier;
-use crate::kernels::packed::{self, PackedConv, PackedShortcut};
+use crate::kernels::packed;
+#[cfg(target_arch = "x86_64")]
+use crate::kernels::packed::{PackedConv, PackedShortcut};
 use crate::kernels::{self, Conv, KernelError, MAX_CHANNELS, Shortcut, Tensor};
 use crate::quant::Requant;
 

@@ -1,18 +1,21 @@
 //! The freestanding firmware image: `#![no_std]`, `#![no_main]`, no
-//! allocator, no libc. On x86_64 Linux (the only target installed here) it is
-//! a static executable with its own `_start` that talks to the kernel through
-//! raw system calls (`linux::sys`); on an Arm board the same `run` sits behind
-//! `cortex-m-rt`'s entry ([`board`], not built here). See firmware/README.md.
+//! allocator, no libc. On x86_64 Linux it is a static executable with its own
+//! `_start` that talks to the kernel through raw system calls (`linux::sys`);
+//! on an Arm board the same inference sits behind `cortex-m-rt`'s entry
+//! ([`board`]: type-checked for `thumbv7em-none-eabihf`, not linked without
+//! a board's memory map). See firmware/README.md.
 #![no_std]
 #![no_main]
 
 use handcount_core::forward::{Arena, Kernels, MAX_VIEW_SIDE, Plan};
+#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
 use handcount_firmware::{event, run, say_failure};
 
 /// The model blob, embedded at build time (build.rs picks the file).
 static MODEL: &[u8] = include_bytes!(env!("HANDCOUNT_FIRMWARE_MODEL_PATH"));
 /// Its weights packed for the x86 SIMD kernels, made at build time (empty on
 /// other targets): flash, not RAM.
+#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
 static PACKED: &[u8] = include_bytes!(env!("HANDCOUNT_FIRMWARE_PACKED_PATH"));
 
 #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
@@ -58,10 +61,10 @@ extern "C" fn main_linux(sp: *const usize) -> ! {
 mod board {
     //! The wrist board (Cortex-M4F/M7, `thumbv7em-none-eabihf`): cortex-m-rt's
     //! entry, defmt over RTT, the views from the board's camera link, one at a
-    //! time as the arm turns the hand. NOT BUILT HERE: this machine has only
-    //! the x86_64 target and none can be downloaded (firmware/README.md has
-    //! the build command). The board support package provides the two
-    //! functions below.
+    //! time as the arm turns the hand. Type-checked here (`cargo check
+    //! --target thumbv7em-none-eabihf`, firmware/README.md), not linked: the
+    //! board support package provides the memory map and the two functions
+    //! below.
     use super::{ARENA, FRAME, Kernels, PLAN};
     use cortex_m_rt::entry;
     use defmt_rtt as _;

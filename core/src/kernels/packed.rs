@@ -187,6 +187,7 @@ mod tests {
     }
 }
 
+#[cfg(target_arch = "x86_64")]
 /// One convolution's geometry as the SIMD kernels' accumulation loops see it.
 #[derive(Clone, Copy)]
 pub(crate) struct Geometry {
@@ -200,6 +201,7 @@ pub(crate) struct Geometry {
     pub taps: usize,
 }
 
+#[cfg(target_arch = "x86_64")]
 impl Geometry {
     pub fn of(x: &Tensor, conv: &PackedConv) -> Geometry {
         let taps = conv.k * conv.k * x.c;
@@ -234,6 +236,7 @@ impl Geometry {
 
 /// Copy the patch of output pixel (`oy`, `ox`) into `dst` as `[tap][c_in]`,
 /// padding taps holding `zp + 128` (u8 form).
+#[cfg(target_arch = "x86_64")]
 pub(crate) fn gather(bytes: &[u8], g: &Geometry, zp: i32, oy: usize, ox: usize, dst: &mut [u8]) {
     let pad_byte = (zp + 128) as u8;
     let c = g.c_in;
@@ -268,6 +271,7 @@ pub(crate) fn gather(bytes: &[u8], g: &Geometry, zp: i32, oy: usize, ox: usize, 
 
 /// Where an accumulation reads a group of pixels: the bytes, each pixel's
 /// first byte, each tap's offset from it, and 4-byte groups per tap.
+#[cfg(target_arch = "x86_64")]
 pub(crate) struct Source<'a, 'b> {
     pub bytes: &'a [u8],
     pub bases: &'b [usize],
@@ -275,6 +279,7 @@ pub(crate) struct Source<'a, 'b> {
     pub groups_per_tap: usize,
 }
 
+#[cfg(target_arch = "x86_64")]
 impl Source<'_, '_> {
     /// Every read of `P` pixels' groups and of `packed` (one 64-byte group
     /// per tap group) is in bounds.
@@ -288,6 +293,7 @@ impl Source<'_, '_> {
     }
 }
 
+#[cfg(target_arch = "x86_64")]
 impl Geometry {
     /// The output pixels of row `oy` (of `ow`) in runs of at most `P` that
     /// are read the same way (border, inside, border): each run's pixels
@@ -337,6 +343,7 @@ impl Geometry {
     }
 }
 
+#[cfg(target_arch = "x86_64")]
 /// `v` reinterpreted as bytes.
 pub(crate) fn as_u8(x: &[i8]) -> &[u8] {
     // SAFETY: i8 and u8 have the same size, alignment and validity.
