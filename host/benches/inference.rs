@@ -20,16 +20,16 @@ use std::path::PathBuf;
 fn inference(c: &mut Criterion) {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
     let bytes = std::fs::read(root.join("models/sphere.hcm")).expect("models/sphere.hcm");
-    let model = handcount::quantize::parse(&bytes).expect("parses");
+    let model = handcount::eval::inference::parse(&bytes).expect("parses");
     let set = dataset::load(&root.join("tests/golden/sphere"), &LoadOptions::default()).expect("golden captures");
     let views = &set.pixels[3];
     let mut arena = Box::new(handcount_core::forward::Arena::new());
-    let packed = handcount::quantize::packed_weights(&model).expect("packs");
+    let packed = handcount::eval::inference::packed_weights(&model).expect("packs");
 
     let mut group = c.benchmark_group("one_capture_64px");
     group.sample_size(30);
     for k in Kernels::available() {
-        let plan = handcount::quantize::plan(&model, k, &packed).expect("plans");
+        let plan = handcount::eval::inference::plan(&model, k, &packed).expect("plans");
         group.bench_function(format!("core_int8_{}", k.name().replace('-', "_")), |b| {
             b.iter(|| {
                 arena.clear();

@@ -10,6 +10,7 @@
 //! float top-2 margin and the int8 logit error and their ranks among all
 //! captures (near-ties or large errors?).
 use handcount::dataset::{Dataset, LoadOptions, load};
+use handcount::eval::inference;
 use handcount::quantize::{self, Trained, float::tiled_input, int8::Calibration};
 use rayon::prelude::*;
 use std::path::Path;
@@ -48,12 +49,12 @@ fn main() -> anyhow::Result<()> {
         let c = Calibration { bias_passes: sweeps.parse()?, equalize: alpha.parse()?, ..Calibration::default() };
         let t = std::time::Instant::now();
         let e = quantize::export(&net, &calibration, &c, &exclude).map_err(anyhow::Error::msg)?;
-        let m = quantize::parse(&e.bytes).map_err(anyhow::Error::msg)?;
+        let m = inference::parse(&e.bytes).map_err(anyhow::Error::msg)?;
         let mut line = format!("bias sweeps {sweeps}, equalize {alpha}: export {:.1} s", t.elapsed().as_secs_f64());
         let scale = e.net.layers.last().map_or(1.0, |l| l.scale_out as f64);
         for (name, set, float) in &sets {
             let idx: Vec<usize> = (0..set.len()).collect();
-            let int8 = quantize::core_logits(&m, set, &idx).map_err(anyhow::Error::msg)?;
+            let int8 = inference::core_logits(&m, set, &idx).map_err(anyhow::Error::msg)?;
             let errors: Vec<f64> = int8
                 .iter()
                 .zip(float)
@@ -61,7 +62,7 @@ fn main() -> anyhow::Result<()> {
                 .collect();
             let norm: f64 = float.iter().flatten().map(|v| (*v as f64).powi(2)).sum::<f64>().sqrt();
             let error = errors.iter().map(|e| e * e).sum::<f64>().sqrt() / norm;
-            let agree = int8.iter().zip(float).filter(|(q, f)| quantize::argmax(q) == argmax(f)).count();
+            let agree = int8.iter().zip(float).filter(|(q, f)| inference::argmax(q) == argmax(f)).count();
             line += &format!(
                 "  {name}: agreement {:.2} %, logit error {:.3} %",
                 100.0 * agree as f64 / set.len() as f64,
@@ -71,13 +72,13 @@ fn main() -> anyhow::Result<()> {
                 let margins: Vec<f64> = float.iter().map(|f| margin(f)).collect();
                 let rank = |v: &[f64], x: f64| v.iter().filter(|m| **m < x).count();
                 for (i, (q, f)) in
-                    int8.iter().zip(float).enumerate().filter(|(_, (q, f))| quantize::argmax(q) != argmax(f))
+                    int8.iter().zip(float).enumerate().filter(|(_, (q, f))| inference::argmax(q) != argmax(f))
                 {
                     println!(
                         "  {name} capture {i}: float {} -> int8 {}, float margin {:.4} (rank {} of {}), \
                          int8 logit error {:.4} (rank {})",
                         argmax(f),
-                        quantize::argmax(q),
+                        inference::argmax(q),
                         margins[i],
                         rank(&margins, margins[i]),
                         set.len(),

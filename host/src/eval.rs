@@ -2,6 +2,8 @@
 //! over- and under-count rates (over-counting is the costly error), and the
 //! confusion matrix as a table, a PNG and JSON.
 
+pub mod inference;
+
 use crate::preview::draw_text;
 use image::{Rgb, RgbImage};
 use serde::Serialize;

@@ -1,9 +1,11 @@
 //! handcount on the host: the data path from simulation to a deployable model.
 //!
 //! ```text
-//! sim (scene, render, tactile) -> dataset (capture format) -> preview
+//! sim (scene, render, tactile) -> dataset (capture format) -> train (Burn)
+//!     -> quantize (fold, calibrate, int8, blob, ONNX) -> the core (handcount-core)
+//! eval (metrics, confusion, the decision helper), preview and plot beside it
 //! ```
-//! Training, quantization and evaluation join this path in later issues.
+//! The CLI (`src/main.rs`, `cli/`) has one command per step.
 
 pub mod dataset;
 pub mod eval;

@@ -4,6 +4,7 @@
 
 use burn::prelude::*;
 use handcount::dataset::{self, LoadOptions, simulate_to_dir};
+use handcount::eval::inference;
 use handcount::quantize::{
     self, blob, budget,
     float::FloatNet,
@@ -31,7 +32,7 @@ fn shipped_blobs_reproduce_their_golden_logits_in_the_core_and_the_reference() {
             continue;
         }
         let bytes = std::fs::read(&blob_path).unwrap();
-        let model = quantize::parse(&bytes).expect("the shipped blob parses");
+        let model = inference::parse(&bytes).expect("the shipped blob parses");
         let net = blob::from_blob(&bytes).expect("the host reads it too");
         // The writer on the core's layout writes the shipped bytes back from
         // what the documentation-written reader read.
@@ -41,10 +42,11 @@ fn shipped_blobs_reproduce_their_golden_logits_in_the_core_and_the_reference() {
         let golden: serde_json::Value =
             serde_json::from_slice(&std::fs::read(golden_dir.join("logits.json")).unwrap()).unwrap();
         let idx: Vec<usize> = (0..set.len()).collect();
-        let core = quantize::core_logits(&model, &set, &idx).unwrap();
+        let core = inference::core_logits(&model, &set, &idx).unwrap();
         let mut arena = Box::new(Arena::new());
-        let packed = quantize::packed_weights(&model).unwrap();
-        let plans: Vec<_> = Kernels::available().iter().map(|&k| quantize::plan(&model, k, &packed).unwrap()).collect();
+        let packed = inference::packed_weights(&model).unwrap();
+        let plans: Vec<_> =
+            Kernels::available().iter().map(|&k| inference::plan(&model, k, &packed).unwrap()).collect();
         for (i, row) in set.rows.iter().enumerate() {
             let want: Vec<i32> = serde_json::from_value(golden["logits"][&row.capture].clone()).unwrap();
             assert_eq!(core[i], want, "{}: core on {}", shape.name(), row.capture);
@@ -115,12 +117,12 @@ fn random_networks_run_bit_exact_in_the_core() {
     for (view, seed) in [(16, 1), (24, 2), (32, 3)] {
         let dir = tempfile::tempdir().unwrap();
         let (_, q, bytes, set) = random_blob(view, seed, dir.path());
-        let model = quantize::parse(&bytes).unwrap();
+        let model = inference::parse(&bytes).unwrap();
         assert_eq!(blob::from_blob(&bytes).unwrap(), q, "the blob round-trips through the host reader");
         let idx: Vec<usize> = (0..set.len()).collect();
         let reference = quantize::reference_logits(&q, &set, &idx);
         for kernels in Kernels::available() {
-            let core = quantize::core_logits_with(&model, &set, &idx, kernels).unwrap();
+            let core = inference::core_logits_with(&model, &set, &idx, kernels).unwrap();
             let bad = quantize::mismatches(&idx, &core, &reference);
             assert!(
                 bad.is_empty(),

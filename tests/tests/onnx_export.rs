@@ -3,6 +3,7 @@
 //! logits close to the core's (float accumulation and ONNX's rounding make
 //! them not bit for bit).
 use handcount::dataset::{self, LoadOptions};
+use handcount::eval::inference;
 use handcount::quantize;
 use std::path::PathBuf;
 use tract_onnx::prelude::*;
@@ -12,7 +13,7 @@ fn the_exported_graph_counts_the_golden_captures_like_the_core() {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
     for shape in ["sphere", "cylinder", "cube"] {
         let bytes = std::fs::read(root.join(format!("models/{shape}.hcm"))).unwrap();
-        let model = quantize::parse(&bytes).unwrap();
+        let model = inference::parse(&bytes).unwrap();
         let net = quantize::blob::from_blob(&bytes).unwrap();
         let scale = net.layers.last().unwrap().scale_out;
         let onnx = quantize::onnx::export(&bytes).unwrap();
@@ -25,7 +26,7 @@ fn the_exported_graph_counts_the_golden_captures_like_the_core() {
             .expect("and can run it");
         let set = dataset::load(&root.join("tests/golden").join(shape), &LoadOptions::default()).unwrap();
         let idx: Vec<usize> = (0..set.len()).collect();
-        let core = quantize::core_logits(&model, &set, &idx).unwrap();
+        let core = inference::core_logits(&model, &set, &idx).unwrap();
         let side = model.view_side;
         let mut worst_share = 0f32;
         for (i, core) in idx.iter().zip(&core) {
@@ -40,7 +41,7 @@ fn the_exported_graph_counts_the_golden_captures_like_the_core() {
             let argmax = |v: &[f32]| (0..v.len()).fold(0, |b, j| if v[j] > v[b] { j } else { b });
             assert_eq!(
                 argmax(&logits) as u32,
-                quantize::argmax(core),
+                inference::argmax(core),
                 "{shape} {}: ONNX {logits:?}, core {core_real:?}",
                 set.rows[*i].capture
             );

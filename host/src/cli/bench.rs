@@ -1,6 +1,6 @@
 use anyhow::{Context, bail};
 use handcount::dataset::read::{decode_view, find_view};
-use handcount::quantize;
+use handcount::eval::inference;
 use handcount_core::View;
 use handcount_core::forward::{Arena, Kernels, Plan};
 use std::path::PathBuf;
@@ -130,7 +130,7 @@ fn fixed_views(side: usize) -> [Vec<u8>; 4] {
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     let bytes = std::fs::read(&a.model).with_context(|| format!("reading {}", a.model.display()))?;
-    let model = quantize::parse(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", a.model.display()))?;
+    let model = inference::parse(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", a.model.display()))?;
     let sets = kernel_sets(&a.kernels)?;
     let views: [Vec<u8>; 4] = match &a.capture {
         Some(dir) => {
@@ -142,7 +142,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         }
         None => fixed_views(model.view_side),
     };
-    let packed = quantize::packed_weights(&model).map_err(|e| anyhow::anyhow!(e))?;
+    let packed = inference::packed_weights(&model).map_err(|e| anyhow::anyhow!(e))?;
     println!(
         "{}: {} px views, {} layers; {} inferences per kernel set, one thread{}",
         a.model.display(),
@@ -158,7 +158,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let mut macs = 0;
     let mut plans = Vec::new();
     for &k in &sets {
-        let plan = quantize::plan(&model, k, &packed).map_err(|e| anyhow::anyhow!(e))?;
+        let plan = inference::plan(&model, k, &packed).map_err(|e| anyhow::anyhow!(e))?;
         macs = plan.macs();
         let t = time(&plan, &model, &views, a.runs, a.layers);
         timings.push(t);

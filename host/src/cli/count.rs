@@ -1,6 +1,6 @@
 use anyhow::Context;
 use handcount::dataset::read::{decode_view, find_view};
-use handcount::quantize;
+use handcount::eval::inference;
 use handcount_core::View;
 use handcount_core::decide::{CostModel, Report, decide};
 use handcount_core::forward::Arena;
@@ -39,10 +39,10 @@ fn min_confidence(s: &str) -> Result<f32, String> {
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     let bytes = std::fs::read(&a.model).with_context(|| format!("reading {}", a.model.display()))?;
-    let model = quantize::parse(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", a.model.display()))?;
+    let model = inference::parse(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", a.model.display()))?;
     let kernels = handcount_core::forward::Kernels::best();
-    let packed = quantize::packed_weights(&model).map_err(|e| anyhow::anyhow!(e))?;
-    let plan = quantize::plan(&model, kernels, &packed).map_err(|e| anyhow::anyhow!(e))?;
+    let packed = inference::packed_weights(&model).map_err(|e| anyhow::anyhow!(e))?;
+    let plan = inference::plan(&model, kernels, &packed).map_err(|e| anyhow::anyhow!(e))?;
     let mut arena = Box::new(Arena::new());
     for v in View::ALL {
         let path = find_view(&a.capture, v)?;

@@ -1,7 +1,7 @@
 use anyhow::Context;
 use handcount::dataset::{LoadOptions, load, prepare_output, simulate_to_dir};
+use handcount::eval::inference;
 use handcount::preview::{SheetOptions, contact_sheet};
-use handcount::quantize;
 use handcount::sim::{CountSpec, ObjectShape, SimConfig};
 use std::path::PathBuf;
 
@@ -47,9 +47,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let model_path = a.models.join(format!("{}.hcm", shape.name()));
         let counted = if model_path.is_file() {
             let bytes = std::fs::read(&model_path).with_context(|| format!("reading {}", model_path.display()))?;
-            let model = quantize::parse(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", model_path.display()))?;
+            let model = inference::parse(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", model_path.display()))?;
             let set = load(&dir, &LoadOptions { size: model.view_side as u32, ..LoadOptions::default() })?;
-            let m = quantize::core_metrics(&model, &set).map_err(anyhow::Error::msg)?;
+            let m = inference::core_metrics(&model, &set).map_err(anyhow::Error::msg)?;
             let confusion_path = a.out.join(format!("{}-confusion.png", shape.name()));
             m.confusion_image(&format!("{} int8, {} grasps", shape.name(), set.len()))
                 .save(&confusion_path)

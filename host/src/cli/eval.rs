@@ -1,7 +1,7 @@
 use anyhow::Context;
 use handcount::dataset::{LoadOptions, load};
+use handcount::eval::inference;
 use handcount::eval::metrics;
-use handcount::quantize;
 use handcount::sim::CountSpec;
 use handcount::train::{Backend, HeldOut, load_with_prior, predict, trained_run};
 use handcount_core::decide::CostModel;
@@ -54,7 +54,7 @@ fn run_blob(
          (`handcount export --prior`)"
     );
     let bytes = std::fs::read(&a.model).with_context(|| format!("reading {}", a.model.display()))?;
-    let model = quantize::parse(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", a.model.display()))?;
+    let model = inference::parse(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", a.model.display()))?;
     let set =
         load(&a.data, &LoadOptions { size: model.view_side as u32, require_counts: true, ..LoadOptions::default() })?;
     anyhow::ensure!(!set.is_empty(), "{} holds no captures to score", a.data.display());
@@ -64,7 +64,7 @@ fn run_blob(
     for c in TRADE_OFF_CONFIDENCES {
         costs.push(CostModel::new(default.over_cost(), c).expect("valid by construction"));
     }
-    let (m, mut d) = quantize::core_scores(&model, &set, &costs).map_err(anyhow::Error::msg)?;
+    let (m, mut d) = inference::core_scores(&model, &set, &costs).map_err(anyhow::Error::msg)?;
     let at_default = d.remove(0);
     Ok((m, at_default, d))
 }

@@ -1,6 +1,7 @@
 use anyhow::Context;
 use handcount::dataset::{LoadOptions, load};
-use handcount::quantize::{Trained, export, int8::Calibration, parse};
+use handcount::eval::inference::parse;
+use handcount::quantize::{Trained, export, int8::Calibration};
 use handcount::sim::CountSpec;
 use std::path::PathBuf;
 

@@ -1,4 +1,5 @@
 use anyhow::Context;
+use handcount::eval::inference;
 use handcount::quantize;
 use std::path::PathBuf;
 
@@ -24,7 +25,7 @@ pub struct Args {
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     let bytes = std::fs::read(&a.model).with_context(|| format!("reading {}", a.model.display()))?;
-    quantize::parse(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", a.model.display()))?;
+    inference::parse(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", a.model.display()))?;
     if a.out.exists() && !a.force {
         anyhow::bail!("{} exists (use --force to overwrite it)", a.out.display());
     }

@@ -1,5 +1,6 @@
 use anyhow::Context;
 use handcount::dataset::{LoadOptions, load};
+use handcount::eval::inference;
 use handcount::quantize::{self, blob::from_blob};
 use handcount::sim::CountSpec;
 use handcount::train::{Backend, load_with_prior, predict, trained_run};
@@ -43,14 +44,14 @@ pub struct Args {
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     let bytes = std::fs::read(&a.model).with_context(|| format!("reading {}", a.model.display()))?;
-    let model = quantize::parse(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", a.model.display()))?;
+    let model = inference::parse(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", a.model.display()))?;
     let net = from_blob(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", a.model.display()))?;
     let set =
         load(&a.data, &LoadOptions { size: model.view_side as u32, require_counts: false, ..LoadOptions::default() })?;
     let idx: Vec<usize> = (0..a.n.unwrap_or(set.len()).min(set.len())).collect();
     anyhow::ensure!(!idx.is_empty(), "no captures to check in {} (--n {:?})", a.data.display(), a.n);
     let t = std::time::Instant::now();
-    let core = quantize::core_logits(&model, &set, &idx).map_err(anyhow::Error::msg)?;
+    let core = inference::core_logits(&model, &set, &idx).map_err(anyhow::Error::msg)?;
     let reference = quantize::reference_logits(&net, &set, &idx);
     let bad = quantize::mismatches(&idx, &core, &reference);
     println!(
@@ -82,7 +83,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         if a.layers {
             layer_errors(&fmodel, &config, &net, &set, &idx);
         }
-        let agree = core.iter().zip(&fpred).filter(|(l, p)| quantize::argmax(l) == **p).count();
+        let agree = core.iter().zip(&fpred).filter(|(l, p)| inference::argmax(l) == **p).count();
         println!(
             "int8 count = float count on {agree} of {} captures ({:.2} %)",
             idx.len(),
@@ -138,7 +139,7 @@ fn layer_errors(
             agree.extend([
                 argmax(&a.logits) == want,
                 argmax(&b.logits) == want,
-                quantize::argmax(&logits) as usize == want,
+                inference::argmax(&logits) as usize == want,
             ]);
             agree
         })

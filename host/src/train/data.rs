@@ -26,17 +26,6 @@ pub fn split(n: usize, test_share: f64, seed: u64) -> (Vec<usize>, Vec<usize>) {
     (train, test)
 }
 
-/// Per-sample weights that give every count present the same total weight.
-pub fn balanced_weights(labels: &[u32]) -> Vec<f64> {
-    let classes = labels.iter().copied().max().map_or(0, |m| m as usize + 1);
-    let mut counts = vec![0usize; classes];
-    for &l in labels {
-        counts[l as usize] += 1;
-    }
-    let present = counts.iter().filter(|&&c| c > 0).count().max(1);
-    labels.iter().map(|&l| 1.0 / (present as f64 * counts[l as usize] as f64)).collect()
-}
-
 /// One epoch's order of `pool` (indices into the dataset) in which every count
 /// is drawn equally often: each count present gets `len / counts` draws,
 /// rare ones with replacement, then the whole is shuffled.
@@ -219,17 +208,6 @@ pub fn batch_data<R: Rng>(set: &Dataset, views: Views, samples: &[usize], aug: A
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn balanced_weights_give_every_count_the_same_total() {
-        let labels = [0, 0, 0, 1, 2, 2];
-        let w = balanced_weights(&labels);
-        let total = |c: u32| labels.iter().zip(&w).filter(|(l, _)| **l == c).map(|(_, w)| w).sum::<f64>();
-        for c in 0..3 {
-            assert!((total(c) - 1.0 / 3.0).abs() < 1e-12);
-        }
-        assert!((w[0] - 1.0 / 9.0).abs() < 1e-12 && (w[3] - 1.0 / 3.0).abs() < 1e-12);
-    }
 
     #[test]
     fn balanced_epochs_oversample_rare_counts_and_see_everything() {

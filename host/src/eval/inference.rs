@@ -1,0 +1,121 @@
+//! Running the int8 core (`handcount-core`) over datasets on the host: parse
+//! a blob for the core's compiled sizes, pack and plan it, run every capture
+//! (rayon, one arena per worker) and score the counts and the decision
+//! helper. `eval`, `demo`, `count`, `verify` and `bench` go through here.
+
+use crate::dataset::Dataset;
+use handcount_core::View;
+use handcount_core::blob::Model;
+use handcount_core::forward::{self, Arena, Kernels, MAX_CLASSES, MAX_VIEW_SIDE, Plan};
+
+/// Parse `bytes` for the core's compiled buffer sizes.
+pub fn parse(bytes: &[u8]) -> Result<Model<'_>, String> {
+    Model::parse(bytes, MAX_VIEW_SIDE, MAX_CLASSES).map_err(|e| format!("not a usable model blob: {e:?}"))
+}
+
+/// `model`'s convolution weights packed for the core's SIMD kernels
+/// ([`forward::pack_weights`]), made once per model.
+pub fn packed_weights(model: &Model) -> Result<Vec<u8>, String> {
+    let mut packed = vec![0u8; forward::packed_len(model)];
+    forward::pack_weights(model, &mut packed).map_err(|e| format!("packing the weights: {e:?}"))?;
+    Ok(packed)
+}
+
+/// `model` planned for `kernels` ([`Plan::new`]; `packed` from
+/// [`packed_weights`], unused by the portable kernels), boxed: a plan is
+/// about 17 KiB.
+pub fn plan<'a>(model: &Model<'a>, kernels: Kernels, packed: &'a [u8]) -> Result<Box<Plan<'a>>, String> {
+    let mut plan: Box<Plan<'a>> = Box::new(Plan::EMPTY);
+    plan.prepare(model, kernels, packed)
+        .map_err(|e| format!("planning the model for {} kernels: {e:?}", kernels.name()))?;
+    Ok(plan)
+}
+
+/// The core's i32 logits for each capture of `set` listed in `captures`
+/// (rayon, one arena per worker), with the fastest kernels this CPU runs.
+pub fn core_logits(model: &Model, set: &Dataset, captures: &[usize]) -> Result<Vec<Vec<i32>>, String> {
+    core_logits_with(model, set, captures, Kernels::best())
+}
+
+/// [`core_logits`] with the given kernels.
+pub fn core_logits_with(
+    model: &Model,
+    set: &Dataset,
+    captures: &[usize],
+    kernels: Kernels,
+) -> Result<Vec<Vec<i32>>, String> {
+    Ok(core_run(model, set, captures, kernels)?.iter().map(|l| l.values.to_vec()).collect())
+}
+
+/// The core's outputs (logits with their scale) for each capture of `set`
+/// listed in `captures` (rayon, one arena per worker).
+pub fn core_run(
+    model: &Model,
+    set: &Dataset,
+    captures: &[usize],
+    kernels: Kernels,
+) -> Result<Vec<handcount_core::forward::Logits>, String> {
+    use rayon::prelude::*;
+    let packed = if kernels.packed() { packed_weights(model)? } else { Vec::new() };
+    let plan = plan(model, kernels, &packed)?;
+    let plan = &*plan;
+    captures
+        .par_iter()
+        .map_init(
+            || Box::new(Arena::new()),
+            |arena, &i| {
+                arena.clear();
+                for v in View::ALL {
+                    arena.put_view(model, v, &set.pixels[i][v.index()]).map_err(|e| format!("{e:?}"))?;
+                }
+                arena.infer(plan).map_err(|e| format!("capture {}: {e:?}", set.rows[i].capture))
+            },
+        )
+        .collect()
+}
+
+/// Index of the largest logit (the first on ties).
+pub fn argmax(logits: &[i32]) -> u32 {
+    let mut best = 0;
+    for (i, &l) in logits.iter().enumerate() {
+        if l > logits[best] {
+            best = i;
+        }
+    }
+    best as u32
+}
+
+/// The core's counts (largest logit) on `set` and their metrics against the
+/// labels (`set` loaded with counts required).
+pub fn core_metrics(model: &Model, set: &Dataset) -> Result<super::Metrics, String> {
+    Ok(core_scores(model, set, &[])?.0)
+}
+
+/// From one run of the core over `set`: the metrics of its counts (largest
+/// logit), and, for each of `costs`, what its decision helper
+/// ([`handcount_core::decide`]) does: how often the arm would look again, and
+/// the over- and under-counts among the captures it would act on.
+pub fn core_scores(
+    model: &Model,
+    set: &Dataset,
+    costs: &[handcount_core::decide::CostModel],
+) -> Result<(super::Metrics, Vec<super::DecisionMetrics>), String> {
+    let idx: Vec<usize> = (0..set.len()).collect();
+    let logits = core_run(model, set, &idx, Kernels::best())?;
+    let truth: Vec<u32> = set.rows.iter().map(|r| r.count.unwrap_or(0)).collect();
+    let pred: Vec<u32> = logits.iter().map(|l| argmax(&l.values)).collect();
+    let decisions = costs
+        .iter()
+        .map(|costs| {
+            let decided: Vec<(u32, bool)> = logits
+                .iter()
+                .map(|l| {
+                    let d = handcount_core::decide::decide(l, costs);
+                    (d.count as u32, d.uncertain)
+                })
+                .collect();
+            super::decision_metrics(&truth, &decided, costs.over_cost(), costs.min_confidence())
+        })
+        .collect();
+    Ok((super::metrics(&truth, &pred, model.classes), decisions))
+}
