@@ -41,6 +41,11 @@ fn config() -> TrainConfig {
         backend: Backend::Flex,
         seed: 5,
         view_size: 16,
+        // One replica and a constant rate, not the recipe's: a few steps
+        // each, and the simulated runs below set their own.
+        replicas: 1,
+        schedule: Schedule::Constant,
+        warmup_steps: 0,
         ..TrainConfig::default()
     }
 }

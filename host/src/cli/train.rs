@@ -29,82 +29,82 @@ pub struct Args {
     #[arg(long, value_enum)]
     simulate: Option<ObjectShape>,
     /// Fresh simulated captures per epoch (with --simulate), counts balanced.
-    #[arg(long, default_value_t = 20_000)]
+    #[arg(long, default_value_t = sim().captures_per_epoch)]
     captures_per_epoch: usize,
     /// Seed of the simulated training stream.
-    #[arg(long, default_value_t = 100)]
+    #[arg(long, default_value_t = sim().seed)]
     sim_seed: u64,
     /// Captures in the fixed simulated held-out set (with --simulate).
-    #[arg(long, default_value_t = 1000)]
+    #[arg(long, default_value_t = sim().held_out_captures)]
     held_out_captures: usize,
     /// Seed of the simulated held-out set (keep it apart from your test seeds).
-    #[arg(long, default_value_t = 101)]
+    #[arg(long, default_value_t = sim().held_out_seed)]
     held_out_seed: u64,
     /// Count distribution of the simulated held-out set.
-    #[arg(long, default_value = "paper")]
+    #[arg(long, default_value_t = sim().held_out_counts)]
     held_out_counts: CountSpec,
     /// Run folder for checkpoints, the model and its report.
     #[arg(long)]
     out: PathBuf,
-    #[arg(long, value_enum, default_value = "supcon")]
+    #[arg(long, value_enum, default_value_t = recipe().objective)]
     objective: Objective,
     /// Stage-1 epochs (contrastive).
-    #[arg(long, default_value_t = 20)]
+    #[arg(long, default_value_t = recipe().contrastive_epochs)]
     contrastive_epochs: usize,
     /// Stage-2 epochs (classifier).
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = recipe().classifier_epochs)]
     classifier_epochs: usize,
     /// Stage-3 epochs: encoder, head and classifier fine-tuned end to end
     /// with cross-entropy at --finetune-lr (0: no stage 3).
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = recipe().finetune_epochs)]
     finetune_epochs: usize,
-    #[arg(long, default_value_t = 1e-4)]
+    #[arg(long, default_value_t = recipe().finetune_lr)]
     finetune_lr: f64,
     /// Learning rate over each stage: constant, or warm-up then cosine decay.
-    #[arg(long, value_enum, default_value = "cosine")]
+    #[arg(long, value_enum, default_value_t = recipe().schedule)]
     schedule: Schedule,
     /// Warm-up steps at the start of each stage (cosine schedule).
-    #[arg(long, default_value_t = 100)]
+    #[arg(long, default_value_t = recipe().warmup_steps)]
     warmup_steps: usize,
     /// Shards of each batch, each on its own thread (2 uses both cores here).
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, default_value_t = recipe().replicas)]
     replicas: usize,
-    #[arg(long, default_value_t = 32)]
+    #[arg(long, default_value_t = recipe().batch)]
     batch: usize,
-    #[arg(long, default_value_t = 1e-3)]
+    #[arg(long, default_value_t = recipe().lr)]
     lr: f64,
     /// SupCon temperature.
-    #[arg(long, default_value_t = 0.1)]
+    #[arg(long, default_value_t = recipe().temperature)]
     temperature: f32,
     /// Independently augmented copies of each capture in a stage-1 batch
     /// (SupCon's multi-view batches; 1 = each capture once).
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, default_value_t = recipe().contrastive_views)]
     contrastive_views: usize,
     /// SupCon memory: rows of z' from this many earlier stage-1 rows of the
     /// epoch join each batch's loss as further keys, without gradient
     /// (cross-batch memory; more positives and negatives of the rare counts
     /// per step for one small matrix product; 0 = none). Emptied at each
     /// epoch, so --resume still repeats the run.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = recipe().memory)]
     memory: usize,
     /// w1 in z' = z + w1*F(z); 0 is plain SupCon.
-    #[arg(long, default_value_t = 0.5)]
+    #[arg(long, default_value_t = recipe().fourier_weight)]
     fourier_weight: f32,
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = recipe().seed)]
     seed: u64,
     /// Largest count the classifier predicts.
-    #[arg(long, default_value_t = 5)]
+    #[arg(long, default_value_t = recipe().max_count)]
     max: usize,
     /// CPU backend: flex (Burn's pure-Rust one, fast here) or ndarray (needs
     /// handcount built with `--features ndarray`).
-    #[arg(long, value_enum, default_value = "flex")]
+    #[arg(long, value_enum, default_value_t = recipe().backend)]
     backend: Backend,
     /// Input: the four views tiled 2x2, or each view alone with the largest
     /// count taken (the paper's comparison).
-    #[arg(long, value_enum, default_value = "tiled")]
+    #[arg(long, value_enum, default_value_t = recipe().views)]
     views: Views,
     /// Side of each view the model reads (views are resized to it).
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, default_value_t = recipe().view_size)]
     size: u32,
     /// Turn off augmentation (colour jitter, noise, per-view shifts).
     #[arg(long)]
@@ -129,6 +129,16 @@ pub struct Args {
     force: bool,
 }
 
+/// The recipe the flags default to (one place: [`TrainConfig::default`]).
+fn recipe() -> TrainConfig {
+    TrainConfig::default()
+}
+
+/// The simulated stream's defaults ([`SimulatedData::new`]).
+fn sim() -> SimulatedData {
+    SimulatedData::new(ObjectShape::Sphere)
+}
+
 pub fn run(a: Args) -> anyhow::Result<()> {
     let simulate = a.simulate.map(|shape| SimulatedData {
         shape,
@@ -148,7 +158,6 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         contrastive_views: a.contrastive_views,
         fourier_weight: a.fourier_weight,
         seed: a.seed,
-        test_share: 0.1,
         augment: !a.no_augment,
         backend: a.backend,
         max_count: a.max,
@@ -162,6 +171,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         finetune_lr: a.finetune_lr,
         init: a.init.clone(),
         memory: a.memory,
+        ..recipe()
     };
     // Bad options stop here, before any data is read or simulated.
     config.check()?;

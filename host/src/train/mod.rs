@@ -160,6 +160,7 @@ fn finetune_lr() -> f64 {
     1e-4
 }
 
+/// The recipe's defaults: `handcount train`'s flags take theirs from here.
 impl Default for TrainConfig {
     fn default() -> Self {
         TrainConfig {
@@ -179,9 +180,9 @@ impl Default for TrainConfig {
             view_size: 64,
             views: Views::Tiled,
             simulate: None,
-            replicas: 1,
-            schedule: Schedule::Constant,
-            warmup_steps: 0,
+            replicas: 2,
+            schedule: Schedule::Cosine,
+            warmup_steps: 100,
             finetune_epochs: 0,
             finetune_lr: finetune_lr(),
             init: None,

@@ -35,6 +35,20 @@ pub struct SimulatedData {
 }
 
 impl SimulatedData {
+    /// `handcount train --simulate SHAPE`'s defaults: 20,000 captures an
+    /// epoch from stream seed 100, held out 1,000 `--counts paper` captures
+    /// of seed 101.
+    pub fn new(shape: ObjectShape) -> SimulatedData {
+        SimulatedData {
+            shape,
+            captures_per_epoch: 20_000,
+            seed: 100,
+            held_out_captures: 1000,
+            held_out_seed: 101,
+            held_out_counts: CountSpec::Paper,
+        }
+    }
+
     fn sim_config(&self, seed: u64, n: usize, view_size: u32, max_count: usize, counts: CountSpec) -> SimConfig {
         SimConfig { shape: self.shape, n, seed, size: view_size, max_count, counts }
     }
