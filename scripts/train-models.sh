@@ -35,6 +35,7 @@ continue_for() {
   case $1 in
     sphere) echo --sim-seed 200 --contrastive-epochs 8 --classifier-epochs 2 --finetune-epochs 0 --batch 64 --lr 4e-4 ;;
     cube) echo --sim-seed 200 --contrastive-epochs 8 --classifier-epochs 2 --finetune-epochs 0 --lr 3e-4 ;;
+    cylinder) echo --sim-seed 200 --contrastive-epochs 6 --classifier-epochs 2 --finetune-epochs 0 --batch 64 --lr 4e-4 ;;
     *) echo ;;
   esac
 }
