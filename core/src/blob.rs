@@ -217,6 +217,35 @@ pub struct LayerRecord {
 }
 
 impl LayerRecord {
+    /// Read a record: `None` for an unknown kind, an unknown flag bit or a
+    /// reserved byte that is not zero. The values' ranges and the sections
+    /// are [`Model::parse`]'s to check.
+    pub fn parse(r: &[u8; LAYER_LEN]) -> Option<LayerRecord> {
+        use field::layer as f;
+        let flags = r[f::FLAGS];
+        if flags & !(flag::RELU | flag::PROJECTION) != 0
+            || r[f::RESERVED].iter().any(|&z| z != 0)
+            || r[f::RESERVED_TAIL].iter().any(|&z| z != 0)
+        {
+            return None;
+        }
+        Some(LayerRecord {
+            kind: LayerKind::from_code(r[f::KIND])?,
+            relu: flags & flag::RELU != 0,
+            projection: flags & flag::PROJECTION != 0,
+            k: r[f::KERNEL],
+            stride: r[f::STRIDE],
+            c_in: u16_at(r, f::C_IN.start),
+            c_out: u16_at(r, f::C_OUT.start),
+            zp_in: r[f::ZP_IN] as i8,
+            zp_out: r[f::ZP_OUT] as i8,
+            scale_out: f32_at(r, f::SCALE_OUT.start),
+            weights: u32_at(r, f::WEIGHTS.start),
+            bias: u32_at(r, f::BIAS.start),
+            requant: u32_at(r, f::REQUANT.start),
+        })
+    }
+
     pub fn emit(&self) -> [u8; LAYER_LEN] {
         use field::layer as f;
         let mut r = [0u8; LAYER_LEN];
@@ -491,19 +520,12 @@ impl<'a> Model<'a> {
         if i >= self.layers {
             return None;
         }
-        use field::layer as f;
         let b = self.bytes;
         let r = b.get(HEADER_LEN + i * LAYER_LEN..HEADER_LEN + (i + 1) * LAYER_LEN)?;
-        let kind = LayerKind::from_code(r[f::KIND])?;
-        let flags = r[f::FLAGS];
-        if flags & !(flag::RELU | flag::PROJECTION) != 0
-            || r[f::RESERVED].iter().any(|&z| z != 0)
-            || r[f::RESERVED_TAIL].iter().any(|&z| z != 0)
-        {
-            return None;
-        }
-        let (k, stride) = (r[f::KERNEL] as usize, r[f::STRIDE] as usize);
-        let (c_in, c_out) = (u16_at(r, f::C_IN.start) as usize, u16_at(r, f::C_OUT.start) as usize);
+        let rec = LayerRecord::parse(r.try_into().ok()?)?;
+        let kind = rec.kind;
+        let (k, stride) = (rec.k as usize, rec.stride as usize);
+        let (c_in, c_out) = (rec.c_in as usize, rec.c_out as usize);
         if c_in == 0 || c_out == 0 || c_in > MAX_CHANNELS || c_out > MAX_CHANNELS {
             return None;
         }
@@ -517,33 +539,29 @@ impl<'a> Model<'a> {
         if kind == LayerKind::GlobalAveragePool && c_in != c_out {
             return None;
         }
-        if flags & flag::PROJECTION != 0 && (kind != LayerKind::Dense || c_out != crate::fourier::N) {
+        if rec.projection && (kind != LayerKind::Dense || c_out != crate::fourier::N) {
             return None;
         }
-        let scale_out = f32_at(r, f::SCALE_OUT.start);
-        if !finite_positive(scale_out) {
+        if !finite_positive(rec.scale_out) {
             return None;
         }
         let (weights, bias) = if kind == LayerKind::GlobalAveragePool {
             (&b[..0], &b[..0])
         } else {
-            (
-                section(b, u32_at(r, f::WEIGHTS.start), c_out * k * k * c_in)?,
-                section(b, u32_at(r, f::BIAS.start), 4 * c_out)?,
-            )
+            (section(b, rec.weights, c_out * k * k * c_in)?, section(b, rec.bias, 4 * c_out)?)
         };
-        let requant = section(b, u32_at(r, f::REQUANT.start), REQUANT_LEN * c_out)?;
+        let requant = section(b, rec.requant, REQUANT_LEN * c_out)?;
         Some(Layer {
             kind,
-            relu: flags & flag::RELU != 0,
-            projection: flags & flag::PROJECTION != 0,
+            relu: rec.relu,
+            projection: rec.projection,
             k,
             stride,
             c_in,
             c_out,
-            zp_in: r[f::ZP_IN] as i8 as i32,
-            zp_out: r[f::ZP_OUT] as i8 as i32,
-            scale_out,
+            zp_in: rec.zp_in as i32,
+            zp_out: rec.zp_out as i32,
+            scale_out: rec.scale_out,
             weights,
             bias,
             requant,
@@ -709,6 +727,37 @@ mod tests {
             },
             BlobError::BadLayer(6),
         );
+    }
+
+    #[test]
+    fn a_layer_record_reads_back_what_it_wrote_and_refuses_reserved_bits() {
+        let rec = LayerRecord {
+            kind: LayerKind::Dense,
+            relu: false,
+            projection: true,
+            k: 1,
+            stride: 1,
+            c_in: 40,
+            c_out: 128,
+            zp_in: -7,
+            zp_out: 12,
+            scale_out: 0.25,
+            weights: 1024,
+            bias: 6144,
+            requant: 6656,
+        };
+        let bytes = rec.emit();
+        assert_eq!(LayerRecord::parse(&bytes), Some(rec));
+        for (at, bits) in
+            [(field::layer::FLAGS, 4u8), (field::layer::RESERVED.start, 1), (field::layer::RESERVED_TAIL.end - 1, 1)]
+        {
+            let mut bad = bytes;
+            bad[at] |= bits;
+            assert_eq!(LayerRecord::parse(&bad), None, "byte {at}");
+        }
+        let mut unknown = bytes;
+        unknown[field::layer::KIND] = 9;
+        assert_eq!(LayerRecord::parse(&unknown), None);
     }
 
     #[test]
