@@ -7,9 +7,7 @@
 //! [`ReadError`] instead of indexing blindly.
 
 use super::int8::{Kind, QuantLayer, QuantNet};
-use handcount_core::blob::{
-    self as layout, CRC_LEN, HEADER_LEN, LAYER_LEN, LayerKind, LayerRecord, MAX_LAYERS, REQUANT_LEN,
-};
+use handcount_core::blob::{self as layout, CRC_LEN, HEADER_LEN, LAYER_LEN, LayerRecord, MAX_LAYERS, REQUANT_LEN};
 use handcount_core::quant::Requant;
 
 /// The blob format version this writer emits (the core's).
@@ -18,15 +16,6 @@ pub const FORMAT_VERSION: u16 = layout::FORMAT_VERSION;
 fn align4(v: &mut Vec<u8>) {
     while !v.len().is_multiple_of(4) {
         v.push(0);
-    }
-}
-
-fn layer_kind(kind: Kind) -> LayerKind {
-    match kind {
-        Kind::Conv => LayerKind::Conv,
-        Kind::Shortcut => LayerKind::Shortcut,
-        Kind::Pool => LayerKind::GlobalAveragePool,
-        Kind::Dense => LayerKind::Dense,
     }
 }
 
@@ -56,7 +45,7 @@ pub fn to_blob(net: &QuantNet) -> Result<Vec<u8>, String> {
             i8::try_from(v).map_err(|_| format!("layer {i}: {what} zero point {v} outside i8"))
         };
         let mut record = LayerRecord {
-            kind: layer_kind(l.kind),
+            kind: l.kind,
             relu: l.relu,
             projection: l.projection,
             k: u8::try_from(l.k).map_err(|_| format!("layer {i}: kernel {}", l.k))?,
@@ -70,7 +59,7 @@ pub fn to_blob(net: &QuantNet) -> Result<Vec<u8>, String> {
             bias: 0,
             requant: 0,
         };
-        if l.kind != Kind::Pool {
+        if l.kind != Kind::GlobalAveragePool {
             align4(&mut b);
             record.weights = offset(&b)?;
             b.extend(l.weights.iter().map(|&w| w as u8));
@@ -188,7 +177,7 @@ pub fn from_blob(b: &[u8]) -> Result<QuantNet, ReadError> {
         let kind = match rec[0] {
             1 => Kind::Conv,
             2 => Kind::Shortcut,
-            3 => Kind::Pool,
+            3 => Kind::GlobalAveragePool,
             4 => Kind::Dense,
             kind => return Err(ReadError::BadKind { layer: i, kind }),
         };
@@ -206,7 +195,7 @@ pub fn from_blob(b: &[u8]) -> Result<QuantNet, ReadError> {
                 body,
             })
         };
-        let (weights, bias) = if kind == Kind::Pool {
+        let (weights, bias) = if kind == Kind::GlobalAveragePool {
             (vec![], vec![])
         } else {
             let w = section(16, "weights", c_out * k * k * c_in)?.iter().map(|&v| v as i8).collect();
@@ -265,12 +254,16 @@ mod tests {
             zp_in: 5,
             zp_out: 5,
             scale_out: 0.25,
-            weights: if kind == Kind::Pool {
+            weights: if kind == Kind::GlobalAveragePool {
                 vec![]
             } else {
                 (0..c_out * k * k * c_in).map(|v| (v % 17) as i8 - 8).collect()
             },
-            bias: if kind == Kind::Pool { vec![] } else { (0..c_out as i32).map(|v| v * 1000 - 7).collect() },
+            bias: if kind == Kind::GlobalAveragePool {
+                vec![]
+            } else {
+                (0..c_out as i32).map(|v| v * 1000 - 7).collect()
+            },
             requant: (0..c_out).map(|c| ((1 << 30) + c as i32, 31 + (c % 3) as u8)).collect(),
         };
         QuantNet {
@@ -285,7 +278,7 @@ mod tests {
                 layer(Kind::Shortcut, false, false, 1, 2, 5, 6),
                 layer(Kind::Conv, true, false, 3, 2, 5, 6),
                 layer(Kind::Conv, true, false, 3, 1, 6, 6),
-                layer(Kind::Pool, false, false, 1, 1, 6, 6),
+                layer(Kind::GlobalAveragePool, false, false, 1, 1, 6, 6),
                 layer(Kind::Dense, false, true, 1, 1, 6, 128),
                 QuantLayer { zp_in: 0, ..layer(Kind::Dense, false, false, 1, 1, 128, 6) }, // z' at zero point 0
             ],

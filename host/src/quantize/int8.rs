@@ -7,15 +7,8 @@
 
 use super::float::{FloatConv, FloatDense, FloatNet, Map, Trace, TraceOrder, tiled_input};
 
-/// What a layer does (the blob's layer kinds).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Kind {
-    Conv,
-    /// The block's 1x1 shortcut: accumulator added into the block's second conv.
-    Shortcut,
-    Pool,
-    Dense,
-}
+/// What a layer does: the blob's layer kinds, the core's own type.
+pub use handcount_core::blob::LayerKind as Kind;
 
 /// One quantized layer, as the blob's layer record and sections hold it.
 #[derive(Clone, Debug, PartialEq)]
@@ -513,7 +506,7 @@ impl QuantNet {
         let channels = net.head1.c_in;
         let m = block_in.0 as f64 / (pooled.0 as f64 * (side * side) as f64);
         layers.push(QuantLayer {
-            kind: Kind::Pool,
+            kind: Kind::GlobalAveragePool,
             relu: false,
             projection: false,
             k: 1,
@@ -588,7 +581,7 @@ impl QuantNet {
         for (i, l) in self.layers.iter().enumerate() {
             match l.kind {
                 Kind::Shortcut => {}
-                Kind::Pool => t.push((None, l.c_out)),
+                Kind::GlobalAveragePool => t.push((None, l.c_out)),
                 Kind::Conv | Kind::Dense => {
                     t.push((Some(i), l.c_out));
                     if l.projection {

@@ -379,7 +379,7 @@ pub fn model(net: &QuantNet) -> Result<ModelProto, String> {
                 x = g.q(&y, l.scale_out, l.zp_out);
                 s_in = l.scale_out;
             }
-            Kind::Pool => {
+            Kind::GlobalAveragePool => {
                 let xf = g.dq(&x, s_in, l.zp_in);
                 let p = g.op("GlobalAveragePool", &[&xf], &[]);
                 let p = g.q(&p, l.scale_out, l.zp_out);

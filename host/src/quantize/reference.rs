@@ -161,7 +161,7 @@ fn run(net: &QuantNet, views: &[Vec<u8>; 4], mut trace: Option<&mut Vec<Vec<f32>
                 record(&q, l.zp_out, l.scale_out);
                 x = Map { side, c: l.c_out, zp: l.zp_out, q };
             }
-            Kind::Pool => {
+            Kind::GlobalAveragePool => {
                 vector = (0..x.c)
                     .map(|c| {
                         let sum: i64 = (0..x.side * x.side).map(|p| x.q[p * x.c + c] as i64 - x.zp as i64).sum();
