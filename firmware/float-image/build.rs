@@ -1,7 +1,7 @@
 //! Link as the int8 image links (../build_link.rs), and embed the float
 //! model (`HANDCOUNT_FIRMWARE_FLOAT_MODEL`, default the sphere model's
-//! `model.bpk`) with its classes, Fourier weight and view side from the
-//! `train.json` beside it, as `OUT_DIR/float_model.rs`.
+//! `model.bpk`) with the network settings its metadata holds, as
+//! `OUT_DIR/float_model.rs`.
 use std::path::PathBuf;
 
 #[path = "../build_link.rs"]
@@ -11,15 +11,25 @@ fn main() {
     let root = PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").unwrap()).join("../..");
     let model = link::model_file("HANDCOUNT_FIRMWARE_FLOAT_MODEL", root.join("models/sphere/model.bpk"));
     let model = model.canonicalize().unwrap_or_else(|e| panic!("{}: {e}", model.display()));
-    let report = model.with_file_name("train.json");
     println!("cargo:rerun-if-changed={}", model.display());
-    println!("cargo:rerun-if-changed={}", report.display());
-    let text = std::fs::read_to_string(&report).unwrap_or_else(|e| panic!("{}: {e}", report.display()));
-    let json: serde_json::Value = serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", report.display()));
-    let config = &json["config"];
-    let get = |key: &str| config[key].as_f64().unwrap_or_else(|| panic!("{}: no config.{key}", report.display()));
-    let (max_count, weight, side) = (get("max_count"), get("fourier_weight"), get("view_size"));
-    assert_eq!(config["views"].as_str(), Some("tiled"), "{}: the float image runs tiled models", report.display());
+    // The network's settings travel in the burnpack's metadata (the host's
+    // `train::model::save`, key `handcount.net`), as NetConfig's JSON.
+    let bytes = std::fs::read(&model).unwrap_or_else(|e| panic!("{}: {e}", model.display()));
+    let pack = burn_pack::Reader::from_bytes(burn_pack::Bytes::from_bytes_vec(bytes))
+        .unwrap_or_else(|e| panic!("{}: {e:?}", model.display()));
+    let net = pack.metadata().get("handcount.net").unwrap_or_else(|| {
+        panic!("{}: names no network settings (handcount.net); save it with this handcount", model.display())
+    });
+    let json: serde_json::Value = serde_json::from_str(net).unwrap_or_else(|e| panic!("{}: {e}", model.display()));
+    // How the views are laid out is the run's (train.json): this image tiles them.
+    let report = model.with_file_name("train.json");
+    if let Ok(text) = std::fs::read_to_string(&report) {
+        println!("cargo:rerun-if-changed={}", report.display());
+        let run: serde_json::Value = serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", report.display()));
+        let views = run["config"]["views"].as_str();
+        assert_eq!(views, Some("tiled"), "{}: the float image runs tiled models", report.display());
+    }
+    let get = |key: &str| json[key].as_u64().unwrap_or_else(|| panic!("{}: no {key} in handcount.net", model.display()));
     let code = format!(
         "/// The float model's burnpack, in flash, 64-byte aligned: Burn reads\n\
          /// its tensors in place (burnpack aligns them within the file).\n\
@@ -29,16 +39,12 @@ fn main() {
              static BYTES: &Aligned<[u8]> = &Aligned(*include_bytes!({model:?}));\n\
              &BYTES.0\n\
          }};\n\
-         /// Counts 0..CLASSES.\n\
-         const CLASSES: usize = {classes};\n\
-         /// w1 of z' = z + w1 F(z), as the model was trained.\n\
-         const FOURIER_WEIGHT: f32 = {weight:?};\n\
+         /// The network's settings (`handcount_net::NetConfig` as JSON), from the model file.\n\
+         const NET_CONFIG: &str = {net:?};\n\
          /// Side of each view the model reads.\n\
          const VIEW_SIDE: usize = {side};\n",
         model = model.display().to_string(),
-        classes = max_count as usize + 1,
-        weight = weight as f32,
-        side = side as usize,
+        side = get("view_size"),
     );
     std::fs::write(PathBuf::from(std::env::var("OUT_DIR").unwrap()).join("float_model.rs"), code).unwrap();
     let arch = std::env::var("CARGO_CFG_TARGET_ARCH").unwrap_or_default();

@@ -11,7 +11,7 @@
 use burn::prelude::*;
 use criterion::{Criterion, criterion_group, criterion_main};
 use handcount::dataset::{self, LoadOptions};
-use handcount::train::{Backend, data, load_model, trained_run};
+use handcount::train::{Backend, data, load_model};
 use handcount_core::View;
 use handcount_core::forward::Kernels;
 use std::hint::black_box;
@@ -58,19 +58,18 @@ fn inference(c: &mut Criterion) {
     }
 
     let float_path = root.join("models/sphere/model.bpk");
-    let (config, _) = trained_run(&float_path).expect("train.json");
     let device = Backend::Flex.device();
-    let float = load_model(&float_path, config.max_count + 1, &device).expect("float model").valid();
+    let float = load_model(&float_path, &device).expect("float model").valid();
     let inner = device.clone().inner();
     let mut rng = handcount::sim::capture_rng(0, 0);
     group.bench_function("burn_f32_flex_batch1", |b| {
         b.iter(|| {
             let x = data::batch(&set, data::Views::Tiled, &[3], data::Augment::NONE, &mut rng, &inner);
-            black_box(float.forward(x, config.fourier_weight).into_data())
+            black_box(float.forward(x).into_data())
         })
     });
     group.finish();
-    println!("network: {} multiply-accumulates per capture", handcount::train::model::macs(128, 6));
+    println!("network: {} multiply-accumulates per capture", float.config.macs(128));
 }
 
 criterion_group!(benches, inference);

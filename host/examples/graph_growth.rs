@@ -49,9 +49,9 @@ fn main() {
         }
         let x = Tensor::<4>::random([16, 3, 32, 32], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
         let grads = match mode.as_str() {
-            "supcon" => step::supcon(&model, x, &labels, 0.5, 0.1, replicas, &mut loss::Memory::new(0)).1,
-            "classifier" => step::classifier(&model, &frozen, x, &labels, &ce, 0.5, replicas).2,
-            _ => step::cross_entropy(&model, x, &labels, &ce, 0.5, replicas).2,
+            "supcon" => step::supcon(&model, x, &labels, 0.1, replicas, &mut loss::Memory::new(0)).1,
+            "classifier" => step::classifier(&model, &frozen, x, &labels, &ce, replicas).2,
+            _ => step::cross_entropy(&model, x, &labels, &ce, replicas).2,
         };
         model = optim.step(1e-3, model, grads);
     }

@@ -14,7 +14,7 @@ fn main() {
     println!(
         "model: {} parameters, {:.2} M multiply-accumulates per capture (128x128 tiled input)",
         m.num_params(),
-        handcount::train::model::macs(128, 6) as f64 / 1e6
+        m.config.macs(128) as f64 / 1e6
     );
     for backend in [Backend::Flex, Backend::Ndarray].into_iter().filter(|b| b.available()) {
         let device = backend.device();

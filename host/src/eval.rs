@@ -3,6 +3,7 @@
 //! confusion matrix as a table, a PNG and JSON.
 
 pub mod inference;
+pub mod layers;
 
 use crate::preview::draw_text;
 use image::{Rgb, RgbImage};

@@ -204,6 +204,9 @@ fn unsafe_or_out_of_range_options_are_refused_with_the_option_named() {
         (&["--lr", "nan"], "--lr NaN"),
         (&["--temperature", "0"], "--temperature 0"),
         (&["--max", "40"], "--max 40"),
+        (&["--widths", "16,24,48"], "--widths takes four numbers"),
+        (&["--widths", "16,24,48,0"], "--widths [16, 24, 48, 0]"),
+        (&["--widths", "16,24,48,4096"], "--widths [16, 24, 48, 4096]"),
     ] {
         let o = train(extra);
         assert!(!o.status.success() && text(&o).contains(says), "{extra:?}: {}", text(&o));

@@ -37,6 +37,7 @@
 //! fixed cosine and sine tables, which differentiate on every backend; the core
 //! computes the same numbers with an FFT.
 
+use burn::config::Config;
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::pool::{AdaptiveAvgPool2d, AdaptiveAvgPool2dConfig};
@@ -46,13 +47,69 @@ use burn::prelude::*;
 extern crate alloc;
 use alloc::vec::Vec;
 
-/// Length of the encoder's feature vector (a power of two).
-pub const FEATURES: usize = 64;
-/// Length of the projection (a power of two: the core FFTs it).
+/// Length of the projection (a power of two: the core FFTs it, at this length).
 pub const PROJECTION: usize = 128;
 
-/// Channels of the stem and the three residual stages.
-pub const WIDTHS: [usize; 4] = [16, 24, 48, 64];
+/// What fixes the network's shape and what its weights mean. A model is built
+/// from it ([`NetConfig::init`]) and saved with it (the host writes it into
+/// the burnpack's metadata), so a `model.bpk` needs nothing beside it.
+#[derive(Config, Debug)]
+pub struct NetConfig {
+    /// Counts the classifier tells apart: 0..classes.
+    pub classes: usize,
+    /// Side of each view the model was trained on (the tiled input is twice
+    /// that). The convolutions run at any size; the weights mean this one.
+    #[config(default = 64)]
+    pub view_size: usize,
+    /// Channels of the stem and the three residual stages; the last is the
+    /// encoder's feature length. The stem's width sizes the core's arena
+    /// (`handcount_core::forward::WIDE_LEN`), the others its flash and plan.
+    #[config(default = "[16, 24, 48, 64]")]
+    pub widths: [usize; 4],
+    /// Units of the classifier's hidden layer.
+    #[config(default = 64)]
+    pub hidden: usize,
+    /// `w1` of `z' = z + w1 * F(z)` (0: plain SupCon).
+    #[config(default = 0.5)]
+    pub fourier_weight: f32,
+    /// Dropout before the classifier's last layer (training only).
+    #[config(default = 0.2)]
+    pub dropout: f64,
+}
+
+impl NetConfig {
+    /// Length of the encoder's feature vector (the last stage's channels).
+    pub fn features(&self) -> usize {
+        self.widths[3]
+    }
+
+    /// A freshly initialised model of this shape.
+    pub fn init(&self, device: &Device) -> CountModel {
+        CountModel {
+            embedder: Embedder::new(self, device),
+            classifier: Classifier::new(self, device),
+            config: self.clone(),
+        }
+    }
+
+    /// Multiply-accumulates of one forward pass of the encoder, projection
+    /// head and classifier at input side `side` (the tiled image), by counting
+    /// each layer.
+    pub fn macs(&self, side: usize) -> u64 {
+        let w = self.widths;
+        let conv =
+            |out_side: usize, c_in: usize, c_out: usize, k: usize| (out_side * out_side * c_out * c_in * k * k) as u64;
+        let mut s = side.div_ceil(2);
+        let mut total = conv(s, 3, w[0], 3);
+        for i in 0..3 {
+            let (ci, co) = (w[i], w[i + 1]);
+            s = s.div_ceil(2);
+            total += conv(s, ci, co, 3) + conv(s, co, co, 3) + conv(s, ci, co, 1);
+        }
+        total += (self.features() * PROJECTION + PROJECTION * PROJECTION) as u64;
+        total + (PROJECTION * self.hidden + self.hidden * self.classes) as u64
+    }
+}
 
 /// Whether strided 1x1 convolutions take [`ConvBn::conv_forward`]'s direct path (the profile compares both).
 pub static FAST_STRIDED_1X1: core::sync::atomic::AtomicBool = core::sync::atomic::AtomicBool::new(true);
@@ -145,10 +202,11 @@ pub struct Encoder {
 }
 
 impl Encoder {
-    pub fn new(device: &Device) -> Self {
-        let blocks = (0..3).map(|i| DownBlock::new(WIDTHS[i], WIDTHS[i + 1], device)).collect();
+    pub fn new(config: &NetConfig, device: &Device) -> Self {
+        let w = config.widths;
+        let blocks = (0..3).map(|i| DownBlock::new(w[i], w[i + 1], device)).collect();
         Encoder {
-            stem: ConvBn::new(3, WIDTHS[0], 3, 2, device),
+            stem: ConvBn::new(3, w[0], 3, 2, device),
             blocks,
             pool: AdaptiveAvgPool2dConfig::new([1, 1]).init(),
             relu: Relu::new(),
@@ -172,7 +230,7 @@ impl Encoder {
         self.stem.conv.weight.id
     }
 
-    /// `[B, 3, H, W]` -> `[B, FEATURES]`.
+    /// `[B, 3, H, W]` -> `[B, features]`.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<2> {
         let mut y = self.relu.forward(self.stem.forward(x));
         for b in &self.blocks {
@@ -196,10 +254,10 @@ pub struct Embedder {
 }
 
 impl Embedder {
-    pub fn new(device: &Device) -> Self {
+    pub fn new(config: &NetConfig, device: &Device) -> Self {
         Embedder {
-            encoder: Encoder::new(device),
-            head1: LinearConfig::new(FEATURES, PROJECTION).init(device),
+            encoder: Encoder::new(config, device),
+            head1: LinearConfig::new(config.features(), PROJECTION).init(device),
             head_bn: BatchNormConfig::new(PROJECTION).init(device),
             head2: LinearConfig::new(PROJECTION, PROJECTION).init(device),
             relu: Relu::new(),
@@ -228,7 +286,7 @@ impl Embedder {
         e
     }
 
-    /// The projection head on pooled features: `[B, FEATURES]` -> `[B, PROJECTION]`.
+    /// The projection head on pooled features: `[B, features]` -> `[B, PROJECTION]`.
     pub fn head(&self, h: Tensor<2>) -> Tensor<2> {
         self.head2.forward(self.relu.forward(self.head_bn.forward(self.head1.forward(h))))
     }
@@ -249,11 +307,11 @@ pub struct Classifier {
 }
 
 impl Classifier {
-    pub fn new(classes: usize, device: &Device) -> Self {
+    pub fn new(config: &NetConfig, device: &Device) -> Self {
         Classifier {
-            fc1: LinearConfig::new(PROJECTION, 64).init(device),
-            dropout: DropoutConfig::new(0.2).init(),
-            fc2: LinearConfig::new(64, classes).init(device),
+            fc1: LinearConfig::new(PROJECTION, config.hidden).init(device),
+            dropout: DropoutConfig::new(config.dropout).init(),
+            fc2: LinearConfig::new(config.hidden, config.classes).init(device),
             relu: Relu::new(),
         }
     }
@@ -263,41 +321,36 @@ impl Classifier {
     }
 }
 
-/// The whole counting model.
+/// The whole counting model, with the settings it was built from.
 #[derive(Module, Debug)]
 pub struct CountModel {
     pub embedder: Embedder,
     pub classifier: Classifier,
+    /// Not a parameter: saved as the burnpack's metadata, not as a tensor.
+    #[module(skip)]
+    pub config: NetConfig,
 }
 
 impl CountModel {
+    /// A fresh model of the default shape with `classes` counts.
     pub fn new(classes: usize, device: &Device) -> Self {
-        CountModel { embedder: Embedder::new(device), classifier: Classifier::new(classes, device) }
+        NetConfig::new(classes).init(device)
+    }
+
+    /// `w1` of the Fourier term this model was trained with.
+    pub fn fourier_weight(&self) -> f32 {
+        self.config.fourier_weight
+    }
+
+    /// `z'` for a batch of tiled inputs: what SupCon and the classifier read.
+    pub fn features(&self, x: Tensor<4>) -> Tensor<2> {
+        crate::fourier_features(self.embedder.project(x), self.fourier_weight())
     }
 
     /// Logits over counts for a batch of tiled inputs.
-    pub fn forward(&self, x: Tensor<4>, fourier_weight: f32) -> Tensor<2> {
-        let z = self.embedder.project(x);
-        self.classifier.forward(crate::fourier_features(z, fourier_weight))
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<2> {
+        self.classifier.forward(self.features(x))
     }
-}
-
-/// Multiply-accumulates of one forward pass of the encoder, projection head and
-/// classifier at input side `side` (the tiled image), by counting each layer.
-pub fn macs(side: usize, classes: usize) -> u64 {
-    let mut total = 0u64;
-    let conv =
-        |out_side: usize, c_in: usize, c_out: usize, k: usize| (out_side * out_side * c_out * c_in * k * k) as u64;
-    let mut s = side.div_ceil(2);
-    total += conv(s, 3, WIDTHS[0], 3);
-    for i in 0..3 {
-        let (ci, co) = (WIDTHS[i], WIDTHS[i + 1]);
-        s = s.div_ceil(2);
-        total += conv(s, ci, co, 3) + conv(s, co, co, 3) + conv(s, ci, co, 1);
-    }
-    total += (FEATURES * PROJECTION + PROJECTION * PROJECTION) as u64;
-    total += (PROJECTION * 64 + 64 * classes) as u64;
-    total
 }
 
 /// Per-channel normalisation of 8-bit input: `(x / 255 - MEAN) / STD`.

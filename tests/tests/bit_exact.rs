@@ -95,7 +95,7 @@ fn random_blob(view: u32, seed: u64, dir: &std::path::Path) -> (FloatNet, QuantN
     model.embedder.sync_running_stats();
     // Burn initialises parameters lazily, at first use: fold (which reads
     // every one, the classifier's too) before another test may draw.
-    let net = FloatNet::fold(&model, 0.5);
+    let net = FloatNet::fold(&model);
     drop(guard);
     let cfg = SimConfig {
         shape: ObjectShape::Cube,
@@ -238,5 +238,35 @@ fn the_fourier_stage_agrees_with_the_reference() {
         let out = [1.0 / 127.0, 0.003, 0.0011][seed as usize % 3];
         let core = handcount_core::fourier::classifier_input(&q, 0.013, zp, 0.5, out);
         assert_eq!(core.to_vec(), reference::classifier_input(&q, 0.013, zp, 0.5, out), "seed {seed}");
+    }
+}
+
+/// `verify --layers`' analysis on a shipped model: the int8 network's count
+/// agrees with the float one's at every cut on the golden captures (where the
+/// blob and the float model agree), and no layer drifts far once the blob's
+/// range equalization is undone.
+#[test]
+fn the_layer_analysis_of_a_shipped_model_finds_int8_close_to_float() {
+    let bytes = std::fs::read(root().join("models/sphere.hcm")).unwrap();
+    let net = blob::from_blob(&bytes).unwrap();
+    let device = Backend::Flex.device();
+    // The blob was exported with `--prior paper` (its card): the float model too.
+    let bpk = root().join("models/sphere/model.bpk");
+    let (config, _) = handcount::train::trained_run(&bpk).unwrap();
+    let prior = CountSpec::Paper;
+    let float = handcount::train::load_with_prior(&bpk, &config, Some(&prior), Some(ObjectShape::Sphere), &device);
+    let float = FloatNet::fold(&float.unwrap());
+    let set = dataset::load(&root().join("tests/golden/sphere"), &LoadOptions::default()).unwrap();
+    let idx: Vec<usize> = (0..set.len()).collect();
+    let report = handcount::eval::layers::layer_errors(&float, &net, &set, &idx);
+    assert_eq!(report.hybrid.len(), handcount::eval::layers::CUTS.len());
+    for (cut, share) in &report.hybrid {
+        assert!(*share >= 5.0 / 6.0, "int8 to {cut}: {share}");
+    }
+    assert!(!report.relative_rms.is_empty());
+    for (layer, err) in &report.relative_rms {
+        // Compared in the float basis (equalization undone): a few per cent.
+        // In the equalized basis the maps differed by 25-51 %.
+        assert!(err.is_finite() && *err < 0.1, "{layer}: {err}");
     }
 }

@@ -216,9 +216,8 @@ fn the_float_image_counts_as_the_host_float_model_on_every_golden_capture() {
     for shape in ["sphere", "cylinder", "cube"] {
         let bpk = root().join("models").join(shape).join("model.bpk");
         let image = build_float_image(&bpk);
-        let (config, _) = handcount::train::trained_run(&bpk).unwrap();
         let device = handcount::train::Backend::Flex.device();
-        let model = handcount::train::load_model(&bpk, config.max_count + 1, &device).unwrap().valid();
+        let model = handcount::train::load_model(&bpk, &device).unwrap().valid();
         let set = dataset::load(&root().join("tests/golden").join(shape), &LoadOptions::default()).unwrap();
         for (i, row) in set.rows.iter().enumerate() {
             let x = batch(
@@ -229,7 +228,7 @@ fn the_float_image_counts_as_the_host_float_model_on_every_golden_capture() {
                 &mut handcount::sim::capture_rng(0, 0),
                 &device.clone().inner(),
             );
-            let want: Vec<f32> = model.forward(x, config.fourier_weight).into_data().try_to_vec().unwrap();
+            let want: Vec<f32> = model.forward(x).into_data().try_to_vec().unwrap();
             let out = run_image(&image, &stream(&set.pixels[i], 64, View::ALL), &[]);
             let got: Vec<f32> = field(&out, LOGITS).split(' ').map(|v| v.parse().unwrap()).collect();
             assert_eq!(got.len(), want.len(), "{out}");

@@ -65,7 +65,7 @@ fn a_tiny_run_lowers_both_losses_and_its_model_predicts() {
     assert!(run.path().join("model.bpk").is_file() && run.path().join("train.json").is_file());
 
     let device = Backend::Flex.device();
-    let model = load_model(&report.model_path, 4, &device).expect("loads");
+    let model = load_model(&report.model_path, &device).expect("loads");
     let idx: Vec<usize> = (0..set.len()).collect();
     let pred = predict(&model, &set, &idx, &config(), &device);
     assert_eq!(pred.len(), set.len());
@@ -137,7 +137,7 @@ fn a_run_killed_after_any_epoch_and_resumed_is_the_uninterrupted_run_bit_for_bit
     }
     let weights = |dir: &std::path::Path| {
         use burn::module::Module;
-        let model = load_model(&dir.join("model.bpk"), 4, &Backend::Flex.device()).unwrap();
+        let model = load_model(&dir.join("model.bpk"), &Backend::Flex.device()).unwrap();
         let mut all = Collect(Vec::new());
         model.visit(&mut all);
         all.0
@@ -175,8 +175,34 @@ fn the_model_fits_the_edge_budget() {
     use handcount::train::model::{self, CountModel};
     let m = CountModel::new(6, &Backend::Flex.device());
     assert!(m.num_params() <= 300_000, "{} parameters", m.num_params());
-    assert!(model::macs(128, 6) <= 25_000_000, "{} MACs", model::macs(128, 6));
-    assert!(model::FEATURES.is_power_of_two() && model::PROJECTION.is_power_of_two());
+    assert!(m.config.macs(128) <= 25_000_000, "{} MACs", m.config.macs(128));
+    assert!(model::PROJECTION.is_power_of_two());
+}
+
+/// A shipped model file carries the settings its run trained it with, and
+/// loads and counts with nothing beside it (no train.json).
+#[test]
+fn every_shipped_model_file_describes_itself() {
+    use burn::prelude::*;
+    use handcount::train::{model, trained_run};
+    let models = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models");
+    let alone = tempfile::tempdir().unwrap();
+    let device = Backend::Flex.device();
+    for shape in ["sphere", "cylinder", "cube"] {
+        let bpk = models.join(shape).join("model.bpk");
+        let saved = model::saved_config(&bpk).unwrap().unwrap_or_else(|| panic!("{shape}: no settings in the file"));
+        let (run, _) = trained_run(&bpk).unwrap();
+        assert_eq!(saved.to_string(), run.net().to_string(), "{shape}");
+        let copy = alone.path().join(format!("{shape}.bpk"));
+        std::fs::copy(&bpk, &copy).unwrap();
+        let (a, b) = (load_model(&bpk, &device).unwrap().valid(), load_model(&copy, &device).unwrap().valid());
+        let x = Tensor::<4>::random(
+            [2, 3, 128, 128],
+            burn::tensor::Distribution::Normal(0.0, 1.0),
+            &device.clone().inner(),
+        );
+        assert_eq!(a.forward(x.clone()).into_data(), b.forward(x).into_data(), "{shape}");
+    }
 }
 
 #[test]
@@ -195,7 +221,7 @@ fn single_view_mode_trains_on_each_view_and_takes_the_largest_count() {
     // Four samples per training capture: the step count shows it.
     assert_eq!(report.history.len(), 3);
     let device = Backend::Flex.device();
-    let model = load_model(&report.model_path, 4, &device).unwrap();
+    let model = load_model(&report.model_path, &device).unwrap();
     let pred = predict(&model, &set, &[0, 1, 2], &cfg, &device);
     assert_eq!(pred.len(), 3);
 }
@@ -270,7 +296,7 @@ fn sharded_contrastive_gradients_are_those_of_the_whole_batch_loss() {
     let model = CountModel::new(4, &device);
     let x = Tensor::<4>::random([8, 3, 32, 32], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
     let labels = [0u32, 0, 1, 1, 2, 2, 3, 3];
-    let (value, grads) = step::supcon(&model, x.clone(), &labels, 0.5, 0.1, 2, &mut loss::Memory::new(0));
+    let (value, grads) = step::supcon(&model, x.clone(), &labels, 0.1, 2, &mut loss::Memory::new(0));
 
     // The same function in one graph on one thread: each half through the
     // encoder on its own (batch norm per shard), then the loss over both.
@@ -291,10 +317,10 @@ fn sharded_contrastive_gradients_are_those_of_the_whole_batch_loss() {
     // With a memory: the step remembers the batch's z' and uses it as keys
     // in the next step, as the loss with those keys over the whole batch.
     let mut memory = loss::Memory::new(12);
-    step::supcon(&model, x.clone(), &labels, 0.5, 0.1, 2, &mut memory);
+    step::supcon(&model, x.clone(), &labels, 0.1, 2, &mut memory);
     assert_eq!(memory.len(), 8);
     let (keys, key_labels) = memory.keys(&device).unwrap();
-    let (value, grads) = step::supcon(&model, x.clone(), &labels, 0.5, 0.1, 2, &mut memory);
+    let (value, grads) = step::supcon(&model, x.clone(), &labels, 0.1, 2, &mut memory);
     assert_eq!(memory.len(), 12, "full: the oldest rows went");
     let halves: Vec<Tensor<2>> = step::shard_ranges(8, 2)
         .into_iter()

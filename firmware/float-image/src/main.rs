@@ -31,13 +31,14 @@ use burn::prelude::*;
 use burn::store::{BurnpackStore, ModuleSnapshot};
 use handcount_core::forward::MAX_VIEW_SIDE;
 use handcount_firmware::{COUNT, Failure, HEAP_PEAK, INFER_NS, LOGITS, STACK_PEAK, Spaced, receive, say, say_failure};
-use handcount_net::CountModel;
+use burn::config::Config;
+use handcount_net::{CountModel, NetConfig};
 
 #[path = "../../src/linux.rs"]
 mod linux;
 use linux::sys;
 
-// MODEL (the burnpack), CLASSES, FOURIER_WEIGHT and VIEW_SIDE, written by build.rs.
+// MODEL (the burnpack), NET_CONFIG, CLASSES and VIEW_SIDE, written by build.rs.
 include!(concat!(env!("OUT_DIR"), "/float_model.rs"));
 
 mod heap {
@@ -125,7 +126,7 @@ static mut FRAME: [u8; MAX_VIEW_SIDE * MAX_VIEW_SIDE * 3] = [0; MAX_VIEW_SIDE * 
 
 /// The model in flash, loaded for the ndarray backend.
 fn load(device: &Device) -> Option<CountModel> {
-    let mut model = CountModel::new(CLASSES, device);
+    let mut model = NetConfig::load_binary(NET_CONFIG.as_bytes()).ok()?.init(device);
     let mut store = BurnpackStore::from_static(MODEL);
     model.load_from(&mut store).ok()?;
     Some(model)
@@ -137,7 +138,7 @@ fn load(device: &Device) -> Option<CountModel> {
 fn infer(model: &CountModel, input: &[f32], device: &Device) -> Vec<f32> {
     let side = 2 * VIEW_SIDE;
     let x = Tensor::<4>::from_data(TensorData::new(input.to_vec(), [1, 3, side, side]), device);
-    model.forward(x, FOURIER_WEIGHT).into_data().try_to_vec::<f32>().unwrap_or_default()
+    model.forward(x).into_data().try_to_vec::<f32>().unwrap_or_default()
 }
 
 /// The entry point after `linux::_start`: one capture from standard input.

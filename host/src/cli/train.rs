@@ -106,6 +106,11 @@ pub struct Args {
     /// Side of each view the model reads (views are resized to it).
     #[arg(long, default_value_t = recipe().view_size)]
     size: u32,
+    /// Channels of the stem and the three residual stages, comma-separated.
+    /// The stem's width sizes the core's arena (RAM); wider later stages cost
+    /// flash (int8 weights) and time, little RAM (docs/TRAINING.md).
+    #[arg(long, value_delimiter = ',', default_values_t = recipe().widths)]
+    widths: Vec<usize>,
     /// Turn off augmentation (colour jitter, noise, per-view shifts).
     #[arg(long)]
     no_augment: bool,
@@ -162,6 +167,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         backend: a.backend,
         max_count: a.max,
         view_size: a.size,
+        widths: a.widths.as_slice().try_into().context("--widths takes four numbers, as 16,24,48,64")?,
         views: a.views,
         simulate,
         replicas: a.replicas,

@@ -29,8 +29,10 @@ pub struct Args {
     /// Check only the first N captures.
     #[arg(long)]
     n: Option<usize>,
-    /// With --float: each layer's int8 output (dequantized) against the float
-    /// network's, as relative RMS error, to find where int8 loses the count.
+    /// With --float: each layer's int8 output (dequantized, the blob's range
+    /// equalization undone per channel) against the float network's, as
+    /// relative RMS error, and the count when int8 runs up to a layer and
+    /// float after it: where int8 loses the count.
     #[arg(long, requires = "float")]
     layers: bool,
     /// Write the figures (captures, bit-exact captures, int8/float agreement)
@@ -81,7 +83,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let fmodel = load_with_prior(float, &config, a.prior.as_ref(), set.shape(), &device)?;
         let fpred = predict(&fmodel, &set, &idx, &config, &device);
         if a.layers {
-            layer_errors(&fmodel, &config, &net, &set, &idx);
+            layer_errors(&fmodel, &net, &set, &idx);
         }
         let agree = core.iter().zip(&fpred).filter(|(l, p)| inference::argmax(l) == **p).count();
         println!(
@@ -100,74 +102,20 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Print the relative RMS error `||int8 - float|| / ||float||` of every layer,
-/// pooled over the captures, and the fraction of captures where the float
-/// model's top-2 logit margin is below the int8 logits' error.
+/// Print where int8 loses the count ([`handcount::eval::layers`]).
 fn layer_errors(
     fmodel: &handcount::train::model::CountModel,
-    config: &handcount::train::TrainConfig,
     net: &handcount::quantize::int8::QuantNet,
     set: &handcount::dataset::Dataset,
     idx: &[usize],
 ) {
-    use handcount::quantize::float::{FloatNet, tiled_input};
-    use rayon::prelude::*;
-    let float = FloatNet::fold(fmodel, config.fourier_weight);
-    let argmax = |v: &[f32]| (0..v.len()).fold(0, |b, i| if v[i] > v[b] { i } else { b });
-    // int8 up to a point, float after it: which part of the network loses counts.
-    let stages = ["the stem", "block 1", "block 2", "block 3", "the pool", "z'", "the logits"];
-    let hybrid: Vec<Vec<bool>> = idx
-        .par_iter()
-        .map(|&i| {
-            let t = float.trace(&tiled_input(&set.pixels[i], set.size as usize));
-            let (logits, q) = quantize::reference::trace(net, &set.pixels[i]);
-            let want = argmax(&t.logits);
-            let mut agree = vec![];
-            let mut side = 2 * set.size as usize;
-            for (b, conv) in [&float.stem].into_iter().chain(float.blocks.iter().map(|b| &b.conv2)).enumerate() {
-                side = conv.out_side(if b == 0 { side } else { float.blocks[b - 1].conv1.out_side(side) });
-                let out = &q[if b == 0 { 0 } else { 2 * b }];
-                let mut h = t.clone();
-                let y = handcount::quantize::float::Map { side, c: conv.c_out, data: out.clone() };
-                float.blocks_from(b, y, &mut h);
-                agree.push(argmax(&h.logits) == want);
-            }
-            let mut a = t.clone();
-            float.head(q[q.len() - 6].clone(), &mut a);
-            let mut b = t.clone();
-            float.classify(q[q.len() - 3].clone(), &mut b);
-            agree.extend([
-                argmax(&a.logits) == want,
-                argmax(&b.logits) == want,
-                inference::argmax(&logits) as usize == want,
-            ]);
-            agree
-        })
-        .collect();
-    for (k, stage) in stages.iter().enumerate() {
-        let what = format!("int8 to {stage}, float after");
-        let n = hybrid.iter().filter(|h| h[k]).count();
-        println!("{what}: count = float count on {:.2} %", 100.0 * n as f64 / hybrid.len() as f64);
+    let float = handcount::quantize::float::FloatNet::fold(fmodel);
+    let report = handcount::eval::layers::layer_errors(&float, net, set, idx);
+    for (cut, share) in &report.hybrid {
+        println!("int8 to {cut}, float after: count = float count on {:.2} %", 100.0 * share);
     }
-    let per_capture: Vec<Vec<(String, f64, f64)>> = idx
-        .par_iter()
-        .map(|&i| {
-            let t = float.trace(&tiled_input(&set.pixels[i], set.size as usize));
-            let (_, q) = quantize::reference::trace(net, &set.pixels[i]);
-            t.layers()
-                .into_iter()
-                .zip(&q)
-                .map(|((name, f), q)| {
-                    let err: f64 = f.iter().zip(q).map(|(f, q)| ((f - q) as f64).powi(2)).sum();
-                    let norm: f64 = f.iter().map(|f| (*f as f64).powi(2)).sum();
-                    (name, err, norm)
-                })
-                .collect()
-        })
-        .collect();
     println!("{:<14} {:>12}", "layer", "rel. RMS err");
-    for l in 0..per_capture.first().map_or(0, Vec::len) {
-        let (err, norm) = per_capture.iter().fold((0.0, 0.0), |(e, n), c| (e + c[l].1, n + c[l].2));
-        println!("{:<14} {:>11.2} %", per_capture[0][l].0, 100.0 * (err / norm.max(1e-30)).sqrt());
+    for (layer, err) in &report.relative_rms {
+        println!("{layer:<14} {:>11.2} %", 100.0 * err);
     }
 }

@@ -114,7 +114,7 @@ fn fold_dense(l: &Linear, bn: Option<&BatchNorm>) -> FloatDense {
 
 impl FloatNet {
     /// Fold a trained model (its batch-norm running statistics) into plain layers.
-    pub fn fold(model: &CountModel, fourier_weight: f32) -> FloatNet {
+    pub fn fold(model: &CountModel) -> FloatNet {
         let e = &model.embedder;
         FloatNet {
             stem: fold_conv(&e.encoder.stem),
@@ -132,7 +132,7 @@ impl FloatNet {
             head2: fold_dense(&e.head2, None),
             fc1: fold_dense(&model.classifier.fc1, None),
             fc2: fold_dense(&model.classifier.fc2, None),
-            fourier_weight,
+            fourier_weight: model.fourier_weight(),
         }
     }
 }
@@ -493,8 +493,8 @@ mod tests {
         }
         let inner = device.clone().inner();
         let x = Tensor::<4>::from_data(TensorData::new(chw, [1, 3, 32, 32]), &inner);
-        let burn_logits = values(model.valid().forward(x, 0.5));
-        let net = FloatNet::fold(&model, 0.5);
+        let burn_logits = values(model.valid().forward(x));
+        let net = FloatNet::fold(&model);
         let ours = net.trace(&input).logits;
         assert_eq!(ours.len(), 6);
         for (a, b) in ours.iter().zip(&burn_logits) {
@@ -506,7 +506,7 @@ mod tests {
     fn equalization_leaves_the_function_unchanged() {
         let device = Backend::Flex.device();
         device.seed(5);
-        let net = FloatNet::fold(&CountModel::new(6, &device), 0.5);
+        let net = FloatNet::fold(&CountModel::new(6, &device));
         let views: [Vec<u8>; 4] =
             std::array::from_fn(|v| (0..16 * 16 * 3).map(|i| ((i * 11 + v * 70) % 256) as u8).collect());
         let input = tiled_input(&views, 16);

@@ -39,8 +39,7 @@ impl Trained {
         use crate::train::{Backend, HeldOut, load_with_prior, trained_run};
         let (config, held_out) = trained_run(model)?;
         let device = Backend::Flex.device();
-        let net =
-            float::FloatNet::fold(&load_with_prior(model, &config, prior, data_shape, &device)?, config.fourier_weight);
+        let net = float::FloatNet::fold(&load_with_prior(model, &config, prior, data_shape, &device)?);
         anyhow::ensure!(
             net.is_finite(),
             "{} holds weights that are not finite numbers (its training diverged): retrain it, e.g. with a smaller --lr",

@@ -97,6 +97,10 @@ pub struct TrainConfig {
     pub max_count: usize,
     /// Side of each view the model reads (the tiled input is twice that).
     pub view_size: u32,
+    /// Channels of the stem and the three residual stages
+    /// ([`model::NetConfig::widths`]).
+    #[serde(default = "default_widths")]
+    pub widths: [usize; 4],
     /// Tiled input, or each view alone with the largest count taken.
     pub views: Views,
     /// Train on fresh simulated captures every epoch instead of a dataset folder.
@@ -171,13 +175,14 @@ impl Default for TrainConfig {
             lr: 1e-3,
             temperature: 0.1,
             contrastive_views: 2,
-            fourier_weight: 0.5,
+            fourier_weight: model::NetConfig::new(1).fourier_weight,
             seed: 0,
             test_share: 0.1,
             augment: true,
             backend: Backend::Flex,
             max_count: 5,
-            view_size: 64,
+            view_size: model::NetConfig::new(1).view_size as u32,
+            widths: default_widths(),
             views: Views::Tiled,
             simulate: None,
             replicas: 2,
@@ -195,7 +200,19 @@ fn one() -> usize {
     1
 }
 
+fn default_widths() -> [usize; 4] {
+    model::NetConfig::new(1).widths
+}
+
 impl TrainConfig {
+    /// The network this run trains: what its `model.bpk` says of itself.
+    pub fn net(&self) -> model::NetConfig {
+        model::NetConfig::new(self.max_count + 1)
+            .with_view_size(self.view_size as usize)
+            .with_widths(self.widths)
+            .with_fourier_weight(self.fourier_weight)
+    }
+
     /// Refuse options a run cannot train with (named as `handcount train`'s
     /// flags), before anything is simulated or written: they would panic deep
     /// inside Burn, allocate without bound, or train to NaN.
@@ -221,6 +238,12 @@ impl TrainConfig {
             "--batch {} is too small for {} replicas (each needs 2 captures or more)",
             self.batch,
             self.replicas
+        );
+        ensure!(
+            self.widths.iter().all(|w| (1..=handcount_core::kernels::MAX_CHANNELS).contains(w)),
+            "--widths {:?}: each must be in 1..={} (the core's largest layer)",
+            self.widths,
+            handcount_core::kernels::MAX_CHANNELS
         );
         let classes = handcount_core::forward::MAX_CLASSES;
         ensure!((1..classes).contains(&self.max_count), "--max {} is out of range 1..={}", self.max_count, classes - 1);
@@ -249,6 +272,49 @@ impl TrainConfig {
             sim.shape.check_max_count(self.max_count)?;
         }
         Ok(())
+    }
+}
+
+/// What a stage trains.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum StageKind {
+    /// SupCon on `z'`: the encoder and projection head.
+    Contrastive,
+    /// Cross-entropy on the classifier alone, the embedder frozen (its batch
+    /// norm in inference mode, statistics re-estimated first).
+    Classifier,
+    /// Cross-entropy through the whole network.
+    EndToEnd,
+}
+
+/// One stage of a run: its number (what `train.json`, checkpoints and the
+/// epoch seeds record), what it trains, for how many epochs, at what
+/// learning rate.
+#[derive(Clone, Copy, Debug)]
+struct Stage {
+    number: u8,
+    kind: StageKind,
+    epochs: usize,
+    lr: f64,
+}
+
+impl Stage {
+    /// The stages `config` runs, in order. SupCon: 1 contrastive, 2 the
+    /// classifier, 3 the optional end-to-end fine-tuning; cross-entropy alone
+    /// is one end-to-end stage numbered 2 (the classifier's number: it is the
+    /// stage that reports held-out accuracy).
+    fn plan(config: &TrainConfig) -> Vec<Stage> {
+        let stage = |number, kind, epochs, lr| Stage { number, kind, epochs, lr };
+        match config.objective {
+            Objective::Supcon => vec![
+                stage(1, StageKind::Contrastive, config.contrastive_epochs, config.lr),
+                stage(2, StageKind::Classifier, config.classifier_epochs, config.lr),
+                stage(3, StageKind::EndToEnd, config.finetune_epochs, config.finetune_lr),
+            ],
+            Objective::CrossEntropy => {
+                vec![stage(2, StageKind::EndToEnd, config.contrastive_epochs + config.classifier_epochs, config.lr)]
+            }
+        }
     }
 }
 
@@ -345,19 +411,23 @@ fn initial_model(path: &Path, config: &TrainConfig, device: &Device) -> anyhow::
     let differs = |what: &str, a: String, b: String| {
         anyhow::anyhow!("--init {}: that model was trained with {what} {a}, this run has {b}", path.display())
     };
-    if was.max_count != config.max_count {
-        return Err(differs("--max", was.max_count.to_string(), config.max_count.to_string()));
-    }
-    if was.view_size != config.view_size {
-        return Err(differs("--size", was.view_size.to_string(), config.view_size.to_string()));
-    }
     if was.views != config.views {
         return Err(differs("--views", format!("{:?}", was.views), format!("{:?}", config.views)));
     }
-    if was.fourier_weight != config.fourier_weight {
-        return Err(differs("--fourier-weight", was.fourier_weight.to_string(), config.fourier_weight.to_string()));
+    let model = load_model(path, device).with_context(|| format!("--init {}", path.display()))?;
+    let (has, wants) = (&model.config, config.net());
+    if has.classes != wants.classes {
+        return Err(differs("--max", (has.classes - 1).to_string(), config.max_count.to_string()));
     }
-    let model = load_model(path, config.max_count + 1, device).with_context(|| format!("--init {}", path.display()))?;
+    if has.view_size != wants.view_size {
+        return Err(differs("--size", has.view_size.to_string(), config.view_size.to_string()));
+    }
+    if has.widths != wants.widths {
+        return Err(differs("--widths", format!("{:?}", has.widths), format!("{:?}", wants.widths)));
+    }
+    if has.fourier_weight != wants.fourier_weight {
+        return Err(differs("--fourier-weight", has.fourier_weight.to_string(), config.fourier_weight.to_string()));
+    }
     let mut history: Vec<EpochLog> = serde_json::from_value(json["report"]["history"].clone()).unwrap_or_default();
     history.iter_mut().for_each(|e| e.inherited = true);
     Ok((model, history))
@@ -461,10 +531,20 @@ fn trained_run_of(json: &serde_json::Value, model: &Path) -> anyhow::Result<(Tra
     Ok((config, held_out))
 }
 
-/// Load a model saved by [`train`] (`model.bpk`) for inference.
-pub fn load_model(path: &Path, classes: usize, device: &Device) -> anyhow::Result<CountModel> {
-    let record = burn::store::ModuleRecord::load(path).map_err(|e| anyhow::anyhow!("{}: {e:?}", path.display()))?;
-    CountModel::new(classes, device).try_load_record(record).map_err(|e| anyhow::anyhow!("{}: {e:?}", path.display()))
+/// Load a model saved by [`train`] (`model.bpk`): its settings come from the
+/// file itself ([`model::saved_config`]); a file saved before models carried
+/// them takes them from the `train.json` beside it.
+pub fn load_model(path: &Path, device: &Device) -> anyhow::Result<CountModel> {
+    let config = match model::saved_config(path)? {
+        Some(config) => config,
+        None => trained_run(path)
+            .with_context(|| {
+                format!("{}: the file names no network settings, so they come from its run", path.display())
+            })?
+            .0
+            .net(),
+    };
+    model::load_as(path, &config, device)
 }
 
 /// Shift the classifier's output biases by `ln(target_c / trained_c)` per
@@ -497,7 +577,7 @@ pub fn load_with_prior(
     device: &Device,
 ) -> anyhow::Result<CountModel> {
     use crate::sim::{CountSpec, ObjectShape};
-    let model = load_model(path, config.max_count + 1, device)?;
+    let model = load_model(path, device)?;
     let Some(prior) = prior else { return Ok(model) };
     let shape = match (data_shape.or(config.simulate.as_ref().map(|s| s.shape)), prior) {
         (Some(shape), _) => shape,
@@ -527,7 +607,7 @@ pub fn predict(
     let mut per_sample = Vec::with_capacity(samples.len());
     for chunk in samples.chunks(64) {
         let x = data::batch(set, config.views, chunk, Augment::NONE, &mut rng, &device);
-        let logits = model.forward(x, config.fourier_weight);
+        let logits = model.forward(x);
         per_sample.extend(logits.argmax(1).into_data().iter::<i64>().map(|p| p as u32));
     }
     per_sample.chunks(config.views.per_capture()).map(|c| c.iter().copied().max().unwrap_or(0)).collect()
@@ -541,7 +621,7 @@ fn embed(model: &CountModel, set: &Dataset, samples: &[usize], config: &TrainCon
     let mut rows = Vec::with_capacity(samples.len());
     for chunk in samples.chunks(64) {
         let x = data::batch(set, config.views, chunk, Augment::NONE, &mut rng, &device);
-        let z = loss::fourier_features(embedder.project(x), config.fourier_weight);
+        let z = loss::fourier_features(embedder.project(x), model.fourier_weight());
         let flat: Vec<f32> = z.into_data().iter::<f32>().collect();
         rows.extend(flat.chunks(model::PROJECTION).map(|r| r.to_vec()));
     }
@@ -672,7 +752,6 @@ pub fn train_for(
     let start = Instant::now();
     let mut budget = epochs.unwrap_or(usize::MAX);
     std::fs::create_dir_all(out)?;
-    let classes = config.max_count + 1;
     let device = config.backend.device();
     device.seed(config.seed);
     let per = config.views.per_capture();
@@ -711,54 +790,29 @@ pub fn train_for(
     };
 
     let data_identity = folder.as_ref().map(|(set, _, _)| set.fingerprint());
-    let mut model = CountModel::new(classes, &device);
-    let mut history = Vec::new();
-    let mut done = (1u8, 0usize);
-    let mut optim_bytes = None;
-    if resume {
-        let (head, weights, optim) = load_checkpoint(out)?;
-        anyhow::ensure!(head.config == *config, "{}: the checkpoint was made with other options", out.display());
-        if let (Some(was), Some(now)) = (&head.data, &data_identity) {
-            anyhow::ensure!(
-                was == now,
-                "{}: the checkpoint was trained on other captures ({was}); --data now holds {now}",
-                out.display()
-            );
-        }
-        let record = burn::store::ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(weights))
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        model = model.try_load_record(record).map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        history = head.history;
-        done = (head.stage, head.epochs_done);
-        optim_bytes = Some(optim);
-    } else if let Some(init) = &config.init {
-        (model, history) = initial_model(init, config, &device)?;
-    }
+    let Start { mut model, mut history, mut done, optim: mut optim_bytes } =
+        starting_point(config, out, resume, data_identity.as_deref(), &device)?;
     // Training minutes before this process started (a resumed run's curve goes on).
     let minutes_before = history.last().map_or(0.0, |e: &EpochLog| e.minutes);
 
     let aug = if config.augment { Augment::DEFAULT } else { Augment::NONE };
-    let stages: Vec<(u8, usize)> = match config.objective {
-        Objective::Supcon => {
-            vec![(1, config.contrastive_epochs), (2, config.classifier_epochs), (3, config.finetune_epochs)]
-        }
-        Objective::CrossEntropy => vec![(2, config.contrastive_epochs + config.classifier_epochs)],
-    };
+    let stages = Stage::plan(config);
     // A simulated run's epochs are numbered over all stages: each draws its own captures.
-    let epoch_offset = |stage: u8| stages.iter().take_while(|s| s.0 != stage).map(|s| s.1).sum::<usize>();
+    let epoch_offset = |stage: u8| stages.iter().take_while(|s| s.number != stage).map(|s| s.epochs).sum::<usize>();
     // Stage 1 draws `batch / views` samples per step and repeats each `views` times.
     let views = if config.objective == Objective::Supcon { config.contrastive_views.clamp(1, config.batch) } else { 1 };
-    let per_step = |stage: u8| if stage == 1 { (config.batch / views).max(1) } else { config.batch };
-    let steps_per_epoch = |stage: u8| train_len.div_ceil(per_step(stage));
-    bar.set_length(stages.iter().map(|&(s, e)| (e * steps_per_epoch(s)) as u64).sum());
+    let per_step =
+        |kind: StageKind| if kind == StageKind::Contrastive { (config.batch / views).max(1) } else { config.batch };
+    let steps_per_epoch = |kind: StageKind| train_len.div_ceil(per_step(kind));
+    bar.set_length(stages.iter().map(|s| (s.epochs * steps_per_epoch(s.kind)) as u64).sum());
 
-    for &(stage, epochs) in &stages {
+    for &Stage { number: stage, kind, epochs, lr: base_lr } in &stages {
         if stage < done.0 || (stage == done.0 && done.1 >= epochs && epochs > 0) || epochs == 0 {
-            bar.inc((epochs * steps_per_epoch(stage)) as u64);
+            bar.inc((epochs * steps_per_epoch(kind)) as u64);
             continue;
         }
         let first = if stage == done.0 { done.1 } else { 0 };
-        bar.inc((first * steps_per_epoch(stage)) as u64);
+        bar.inc((first * steps_per_epoch(kind)) as u64);
         let mut optim = AdamConfig::new().init();
         if let (Some(bytes), true) = (optim_bytes.take(), stage == done.0 && first > 0) {
             optim = optim
@@ -766,8 +820,7 @@ pub fn train_for(
                 .map_err(|e| anyhow::anyhow!("optimizer state: {e:?}"))?;
         }
         let ce = CrossEntropyLossConfig::new().init(&device);
-        let base_lr = if stage == 3 { config.finetune_lr } else { config.lr };
-        let total_steps = epochs * steps_per_epoch(stage);
+        let total_steps = epochs * steps_per_epoch(kind);
         let mut frozen = None;
         for epoch in first..epochs {
             if budget == 0 {
@@ -798,7 +851,7 @@ pub fn train_for(
             // Stage 2 of SupCon reads a frozen encoder and head: re-estimate
             // their batch-norm statistics and take their inference copy once.
             // (A run resumed inside stage 2 has them in its checkpoint already.)
-            if stage == 2 && config.objective == Objective::Supcon && frozen.is_none() {
+            if kind == StageKind::Classifier && frozen.is_none() {
                 if epoch == 0 {
                     recalibrate_batch_norm(&model, set, &pool, config, &device);
                 }
@@ -813,7 +866,7 @@ pub fn train_for(
             // so a resumed run repeats this one.
             let mut memory = loss::Memory::new(config.memory);
             let chunks: Vec<Vec<usize>> =
-                data::batches(&order, config.batch, if stage == 1 { views } else { 1 }).collect();
+                data::batches(&order, config.batch, if kind == StageKind::Contrastive { views } else { 1 }).collect();
             // Batches are assembled and augmented on a thread of their own, in
             // order and from the epoch's generator as before (so the run is
             // the same), while the model trains on the batch before.
@@ -833,28 +886,25 @@ pub fn train_for(
                     let chunk = &chunk[..];
                     let x = Tensor::from_data(x, &device);
                     let y: Vec<u32> = chunk.iter().map(|&i| sample_labels[i]).collect();
-                    let (value, grads) = if stage == 1 {
-                        step::supcon(
-                            &model,
-                            x,
-                            &y,
-                            config.fourier_weight,
-                            config.temperature,
-                            config.replicas,
-                            &mut memory,
-                        )
-                    } else {
-                        let w = config.fourier_weight;
-                        let (value, right, grads) = match &frozen {
-                            Some(embedder) if stage == 2 => {
-                                step::classifier(&model, embedder, x, &y, &ce, w, config.replicas)
-                            }
-                            _ => step::cross_entropy(&model, x, &y, &ce, w, config.replicas),
-                        };
+                    let (value, right, grads) = match (kind, &frozen) {
+                        (StageKind::Contrastive, _) => {
+                            let (value, grads) =
+                                step::supcon(&model, x, &y, config.temperature, config.replicas, &mut memory);
+                            (value, None, grads)
+                        }
+                        (StageKind::Classifier, Some(embedder)) => {
+                            let (value, right, grads) = step::classifier(&model, embedder, x, &y, &ce, config.replicas);
+                            (value, Some(right), grads)
+                        }
+                        (StageKind::Classifier | StageKind::EndToEnd, _) => {
+                            let (value, right, grads) = step::cross_entropy(&model, x, &y, &ce, config.replicas);
+                            (value, Some(right), grads)
+                        }
+                    };
+                    if let Some(right) = right {
                         correct += right;
                         seen += y.len();
-                        (value, grads)
-                    };
+                    }
                     // A diverged run stops here, before the step, so the last
                     // checkpoint (the previous epoch's) stays the last good one.
                     anyhow::ensure!(
@@ -867,7 +917,7 @@ pub fn train_for(
                     );
                     let lr = config.schedule.lr(
                         base_lr,
-                        epoch * steps_per_epoch(stage) + k,
+                        epoch * steps_per_epoch(kind) + k,
                         total_steps,
                         config.warmup_steps,
                     );
@@ -883,17 +933,17 @@ pub fn train_for(
                 }
                 Ok(model)
             })?;
-            if stage == 3 || (stage == 2 && config.objective == Objective::CrossEntropy) {
+            if kind == StageKind::EndToEnd {
                 recalibrate_batch_norm(&model, set, &pool, config, &device);
             }
-            let probe_accuracy = if stage == 1 {
+            let probe_accuracy = if kind == StageKind::Contrastive {
                 // Inference reads the running statistics, which trail the weights.
                 recalibrate_batch_norm(&model, set, &pool, config, &device);
                 centroid_probe(&model, set, &order, &sample_labels, &held_out, config, &device)
             } else {
                 None
             };
-            let test_accuracy = (stage >= 2 && !held_out.captures.is_empty())
+            let test_accuracy = (kind != StageKind::Contrastive && !held_out.captures.is_empty())
                 .then(|| held_out_accuracy(&model, &held_out, config, &device));
             history.push(EpochLog {
                 stage,
@@ -925,10 +975,66 @@ pub fn train_for(
         done = (stage + 1, 0);
     }
 
+    finish(model, history, config, out, &held_out, start, &device)
+}
+
+/// Where a run starts: fresh weights, its checkpoint (`resume`), or the
+/// trained model of `--init`; with the epochs already done (stage, epochs of
+/// it) and, from a checkpoint, the optimizer's state.
+struct Start {
+    model: CountModel,
+    history: Vec<EpochLog>,
+    done: (u8, usize),
+    optim: Option<Vec<u8>>,
+}
+
+/// The [`Start`] of `config`'s run in `out`. A checkpoint made with other
+/// options, or on other captures than `data_identity` names, is refused.
+fn starting_point(
+    config: &TrainConfig,
+    out: &Path,
+    resume: bool,
+    data_identity: Option<&str>,
+    device: &Device,
+) -> anyhow::Result<Start> {
+    let model = config.net().init(device);
+    if resume {
+        let (head, weights, optim) = load_checkpoint(out)?;
+        anyhow::ensure!(head.config == *config, "{}: the checkpoint was made with other options", out.display());
+        if let (Some(was), Some(now)) = (&head.data, data_identity) {
+            anyhow::ensure!(
+                was == now,
+                "{}: the checkpoint was trained on other captures ({was}); --data now holds {now}",
+                out.display()
+            );
+        }
+        let record = burn::store::ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(weights))
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let model = model.try_load_record(record).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        return Ok(Start { model, history: head.history, done: (head.stage, head.epochs_done), optim: Some(optim) });
+    }
+    let (model, history) = match &config.init {
+        Some(init) => initial_model(init, config, device)?,
+        None => (model, Vec::new()),
+    };
+    Ok(Start { model, history, done: (1, 0), optim: None })
+}
+
+/// The end of a finished run: `model.bpk`, the comparison with the `--init`
+/// model on the held-out captures, `train.json` and `curves.png`.
+fn finish(
+    model: CountModel,
+    history: Vec<EpochLog>,
+    config: &TrainConfig,
+    out: &Path,
+    held_out: &HeldOutSet,
+    start: Instant,
+    device: &Device,
+) -> anyhow::Result<TrainReport> {
     model.embedder.sync_running_stats();
     let model_path = out.join(run_files::MODEL);
     let tmp = out.join("model.bpk.tmp");
-    model.clone().save_file(&tmp).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    model::save(&model, &tmp)?;
     std::fs::rename(&tmp, &model_path)?;
     // A folder run names its held-out split; a simulated run's is its own set.
     let (test_indices, test_captures) = match &config.simulate {
@@ -941,10 +1047,10 @@ pub fn train_for(
     // Both models on the same held-out captures: what the run bought, or lost.
     let init_comparison = match &config.init {
         Some(init) if !held_out.captures.is_empty() => {
-            let before = load_model(init, classes, &device)?;
+            let before = load_model(init, device)?;
             Some(InitComparison {
-                before: held_out_accuracy(&before, &held_out, config, &device),
-                after: held_out_accuracy(&model, &held_out, config, &device),
+                before: held_out_accuracy(&before, held_out, config, device),
+                after: held_out_accuracy(&model, held_out, config, device),
             })
         }
         _ => None,
@@ -959,7 +1065,7 @@ pub fn train_for(
         init_comparison,
     };
     let side = config.views.input_side(config.view_size as usize);
-    let json = serde_json::json!({ "config": config, "report": report, "macs_per_input": model::macs(side, classes) });
+    let json = serde_json::json!({ "config": config, "report": report, "macs_per_input": config.net().macs(side) });
     write_atomically(&out.join(run_files::REPORT), &[serde_json::to_string_pretty(&json)?.as_bytes()])?;
     curves(&report.history).save(out.join(run_files::CURVES))?;
     Ok(report)

@@ -4,10 +4,65 @@
 
 pub use handcount_net::*;
 
+use burn::module::Module;
+use burn::prelude::*;
+use std::path::Path;
+
+/// The burnpack metadata key under which a model file keeps its
+/// [`NetConfig`] (as JSON).
+pub const NET_CONFIG_KEY: &str = "handcount.net";
+
+/// Write `model` to `path` as a burnpack whose metadata holds its
+/// [`NetConfig`], so [`load`] needs nothing beside the file.
+pub fn save(model: &CountModel, path: &Path) -> anyhow::Result<()> {
+    let bytes = model.clone().into_record().into_bytes().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let tensors =
+        burn_pack::Reader::from_bytes(bytes).and_then(|r| r.into_tensors()).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    burn_pack::Writer::new(tensors)
+        .with_metadata(NET_CONFIG_KEY, &model.config.to_string())
+        .auto_extension(false)
+        .write_to_file(path)
+        .map_err(|e| anyhow::anyhow!("{}: {e:?}", path.display()))
+}
+
+/// The [`NetConfig`] a model file was saved with; `None` for a file written
+/// before models described themselves (its `train.json` says, see
+/// [`crate::train::load_model`]).
+pub fn saved_config(path: &Path) -> anyhow::Result<Option<NetConfig>> {
+    let reader = burn_pack::Reader::from_file(path).map_err(|e| anyhow::anyhow!("{}: {e:?}", path.display()))?;
+    let Some(text) = reader.metadata().get(NET_CONFIG_KEY) else { return Ok(None) };
+    let config = NetConfig::load_binary(text.as_bytes())
+        .map_err(|e| anyhow::anyhow!("{}: its network settings ({NET_CONFIG_KEY}) do not read: {e}", path.display()))?;
+    Ok(Some(config))
+}
+
+/// The weights of `path` in a model built from `config`.
+pub fn load_as(path: &Path, config: &NetConfig, device: &Device) -> anyhow::Result<CountModel> {
+    let record = burn::store::ModuleRecord::load(path).map_err(|e| anyhow::anyhow!("{}: {e:?}", path.display()))?;
+    config.init(device).try_load_record(record).map_err(|e| anyhow::anyhow!("{}: {e:?}", path.display()))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-    use burn::prelude::*;
+
+    #[test]
+    fn a_saved_model_describes_itself() {
+        let device = Device::flex();
+        let config = NetConfig::new(4).with_widths([16, 24, 48, 96]).with_fourier_weight(0.25).with_hidden(32);
+        let model = config.init(&device);
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("model.bpk");
+        save(&model, &path).unwrap();
+        let read = saved_config(&path).unwrap().expect("metadata");
+        assert_eq!(read.to_string(), config.to_string());
+        let loaded = load_as(&path, &read, &device).unwrap();
+        let x = Tensor::<4>::random([2, 3, 32, 32], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
+        let (a, b) = (model.valid().forward(x.clone()), loaded.valid().forward(x));
+        assert_eq!(a.into_data(), b.into_data());
+        // The weights refuse a model of another shape.
+        assert!(load_as(&path, &NetConfig::new(4), &device).is_err());
+    }
 
     #[test]
     fn the_direct_strided_1x1_path_computes_the_strided_convolution() {

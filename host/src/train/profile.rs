@@ -55,8 +55,8 @@ fn time_part<const D: usize, const E: usize>(
 /// input is twice that), each part the median of `reps` runs on the current
 /// thread and rayon pool. `set` supplies captures for batch assembly.
 pub fn stage1(set: &Dataset, batch: usize, view: usize, reps: usize, device: &Device) -> Vec<Part> {
-    use super::model::WIDTHS;
     let model = CountModel::new(6, device);
+    let widths = model.config.widths;
     let enc = &model.embedder.encoder;
     let relu = burn::nn::Relu::new();
     let mut parts = Vec::new();
@@ -78,7 +78,7 @@ pub fn stage1(set: &Dataset, batch: usize, view: usize, reps: usize, device: &De
     layer(&mut parts, format!("stem 3x3/2 (3->16, {side} px)"), &enc.stem, [batch, 3, side, side], 2, true);
     side /= 2;
     for (i, b) in enc.blocks.iter().enumerate() {
-        let (ci, co) = (WIDTHS[i], WIDTHS[i + 1]);
+        let (ci, co) = (widths[i], widths[i + 1]);
         let name = |what: &str| format!("block {} {what}", i + 1);
         layer(
             &mut parts,
@@ -109,14 +109,15 @@ pub fn stage1(set: &Dataset, batch: usize, view: usize, reps: usize, device: &De
         }));
         side /= 2;
     }
-    let last = WIDTHS[3];
+    let last = model.config.features();
     parts.push(time_part("global average pool", [batch, last, side, side], reps, device, |x: Tensor<4>| {
         x.mean_dim(3).mean_dim(2).flatten::<2>(1, 3)
     }));
-    parts.push(time_part("projection head", [batch, super::model::FEATURES], reps, device, |h| model.embedder.head(h)));
+    parts.push(time_part("projection head", [batch, last], reps, device, |h| model.embedder.head(h)));
     let labels: Vec<u32> = (0..batch as u32).map(|i| (i / 2) % 6).collect();
     parts.push(time_part("Fourier term + SupCon loss", [batch, super::model::PROJECTION], reps, device, |z| {
-        loss::supcon_loss(loss::fourier_features(loss::l2_normalize(z), 0.5), &labels, 0.1).reshape([1, 1])
+        loss::supcon_loss(loss::fourier_features(loss::l2_normalize(z), model.fourier_weight()), &labels, 0.1)
+            .reshape([1, 1])
     }));
 
     // Adam over every parameter, from a real gradient.

@@ -62,18 +62,13 @@ fn replicas(model: &CountModel, n: usize) -> Vec<CountModel> {
 fn split_at_projection(
     model: &CountModel,
     x: Tensor<4>,
-    fourier_weight: f32,
     shards: usize,
     head: impl FnOnce(Tensor<2>) -> (Tensor<1>, Option<Tensor<2>>),
 ) -> (f64, Option<Tensor<2>>, GradientsParams) {
     let ranges = shard_ranges(x.dims()[0], shards);
     let models = replicas(model, ranges.len());
     let inputs: Vec<Tensor<4>> = ranges.iter().map(|r| x.clone().slice(r.clone())).collect();
-    let z: Vec<Tensor<2>> = models
-        .par_iter()
-        .zip(inputs)
-        .map(|(m, x)| loss::fourier_features(m.embedder.project(x), fourier_weight))
-        .collect();
+    let z: Vec<Tensor<2>> = models.par_iter().zip(inputs).map(|(m, x)| m.features(x)).collect();
     let whole = Tensor::cat(z.iter().map(|z| z.clone().detach()).collect(), 0).require_grad();
     let (l, logits) = head(whole.clone());
     let value = l.clone().into_scalar::<f32>() as f64;
@@ -107,14 +102,13 @@ pub fn supcon(
     model: &CountModel,
     x: Tensor<4>,
     labels: &[u32],
-    fourier_weight: f32,
     temperature: f32,
     shards: usize,
     memory: &mut loss::Memory,
 ) -> (f64, GradientsParams) {
     let keys = memory.keys(&x.device());
     let mut batch_z = None;
-    let (value, _, grads) = split_at_projection(model, x, fourier_weight, shards, |z| {
+    let (value, _, grads) = split_at_projection(model, x, shards, |z| {
         batch_z = Some(z.clone());
         let keys = keys.as_ref().map(|(rows, labels)| (rows.clone(), &labels[..]));
         (loss::supcon_loss_with(z, labels, keys, temperature), None)
@@ -140,11 +134,10 @@ pub fn cross_entropy(
     x: Tensor<4>,
     labels: &[u32],
     ce: &CrossEntropyLoss,
-    fourier_weight: f32,
     shards: usize,
 ) -> (f64, usize, GradientsParams) {
     let device = x.device();
-    let (value, logits, grads) = split_at_projection(model, x, fourier_weight, shards, |z| {
+    let (value, logits, grads) = split_at_projection(model, x, shards, |z| {
         let logits = model.classifier.forward(z);
         (ce.forward(logits.clone(), targets(labels, &device)), Some(logits))
     });
@@ -160,11 +153,11 @@ pub fn classifier(
     x: Tensor<4>,
     labels: &[u32],
     ce: &CrossEntropyLoss,
-    fourier_weight: f32,
     shards: usize,
 ) -> (f64, usize, GradientsParams) {
     let device = x.device();
     let x = x.inner();
+    let fourier_weight = model.fourier_weight();
     let ranges = shard_ranges(labels.len(), shards);
     let z: Vec<_> = ranges
         .into_par_iter()
