@@ -8,7 +8,7 @@
 //!
 //!     cargo run --release -p handcount --example int8_budget -- MODEL.bpk CALIBRATION_SET EVAL_SET [N]
 use handcount::dataset::{LoadOptions, load};
-use handcount::quantize::{self, Trained, budget, int8::Calibration, int8::QuantNet};
+use handcount::quantize::{self, Trained, budget, int8::Calibration, net::QuantNet};
 use std::path::Path;
 
 fn main() -> anyhow::Result<()> {

@@ -5,12 +5,7 @@
 use burn::prelude::*;
 use handcount::dataset::{self, LoadOptions, simulate_to_dir};
 use handcount::eval::inference;
-use handcount::quantize::{
-    self, blob, budget,
-    float::FloatNet,
-    int8::{Calibration, QuantNet},
-    reference,
-};
+use handcount::quantize::{self, blob, budget, float::FloatNet, int8::Calibration, net::QuantNet, reference};
 use handcount::sim::{CountSpec, ObjectShape, SimConfig};
 use handcount::train::{Backend, model::CountModel};
 use handcount_core::View;

@@ -105,7 +105,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
 /// Print where int8 loses the count ([`handcount::eval::layers`]).
 fn layer_errors(
     fmodel: &handcount::train::model::CountModel,
-    net: &handcount::quantize::int8::QuantNet,
+    net: &handcount::quantize::net::QuantNet,
     set: &handcount::dataset::Dataset,
     idx: &[usize],
 ) {

@@ -13,7 +13,7 @@
 
 use crate::dataset::Dataset;
 use crate::quantize::float::{FloatNet, Map, Trace, TraceOrder, tiled_input};
-use crate::quantize::int8::QuantNet;
+use crate::quantize::net::QuantNet;
 use rayon::prelude::*;
 
 /// The figures of [`layer_errors`].

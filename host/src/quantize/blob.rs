@@ -6,7 +6,7 @@
 //! pass, checking every length and offset and saying what is wrong in a
 //! [`ReadError`] instead of indexing blindly.
 
-use super::int8::{Kind, QuantLayer, QuantNet};
+use super::net::{Kind, QuantLayer, QuantNet};
 use handcount_core::blob::{self as layout, CRC_LEN, HEADER_LEN, LAYER_LEN, LayerRecord, MAX_LAYERS, REQUANT_LEN};
 use handcount_core::quant::Requant;
 

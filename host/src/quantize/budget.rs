@@ -14,7 +14,8 @@
 //! rounded the emulation follows the integer pipeline (tested).
 
 use super::float::{FloatConv, FloatDense, FloatNet, TraceOrder};
-use super::int8::{INPUT_SCALE, QuantNet, input_offset, quantize_weights};
+use super::int8::{INPUT_SCALE, input_offset, quantize_weights};
+use super::net::QuantNet;
 use crate::dataset::Dataset;
 use crate::train::data::{self, Augment, Views};
 use crate::train::loss::{fourier_features, l2_normalize};

@@ -320,7 +320,7 @@ impl Trace {
 }
 
 /// Where each tensor sits in the order of [`Trace::layers`] (and of
-/// [`super::int8::QuantNet::grid`], which stops before the logits) for a
+/// [`super::net::QuantNet::grid`], which stops before the logits) for a
 /// network of `blocks` residual blocks: the one place that order is spelled
 /// out as indices.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

@@ -2,47 +2,11 @@
 //! numeric contract written in `handcount_core::quant`: int8 weights symmetric
 //! per output channel, int8 activations per tensor with a zero point from the
 //! range seen on calibration captures, int32 biases, fixed-point multipliers.
-//! The result, [`QuantNet`], is what the blob holds, layer by layer in the
-//! blob's execution order.
+//! The result, [`QuantNet`] ([`super::net`]), is what the blob holds, layer
+//! by layer in the blob's execution order.
 
 use super::float::{FloatConv, FloatDense, FloatNet, Map, Trace, TraceOrder, tiled_input};
-
-/// What a layer does: the blob's layer kinds, the core's own type.
-pub use handcount_core::blob::LayerKind as Kind;
-
-/// One quantized layer, as the blob's layer record and sections hold it.
-#[derive(Clone, Debug, PartialEq)]
-pub struct QuantLayer {
-    pub kind: Kind,
-    pub relu: bool,
-    /// The f32 Fourier stage follows this layer.
-    pub projection: bool,
-    pub k: usize,
-    pub stride: usize,
-    pub c_in: usize,
-    pub c_out: usize,
-    pub zp_in: i32,
-    pub zp_out: i32,
-    pub scale_out: f32,
-    /// `[c_out][k][k][c_in]` (dense: `[c_out][c_in]`); empty for pool.
-    pub weights: Vec<i8>,
-    pub bias: Vec<i32>,
-    /// Per output channel `(m, n)`: `M = m * 2^-n`.
-    pub requant: Vec<(i32, u8)>,
-}
-
-/// The quantized network.
-#[derive(Clone, Debug, PartialEq)]
-pub struct QuantNet {
-    pub view_side: usize,
-    pub classes: usize,
-    pub fourier_weight: f32,
-    pub input_scale: f32,
-    pub input_zero_point: i32,
-    /// Scale of `z'`, the classifier's int8 input.
-    pub classifier_input_scale: f32,
-    pub layers: Vec<QuantLayer>,
-}
+use super::net::{Kind, QuantLayer, QuantNet};
 
 /// The input quantization fixed by the contract: `q = v - 128` for an 8-bit
 /// value `v`, scale `1 / 63.75` (`STD * 255`), zero point 0. Training

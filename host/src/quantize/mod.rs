@@ -8,6 +8,7 @@ pub mod blob;
 pub mod budget;
 pub mod float;
 pub mod int8;
+pub mod net;
 pub mod onnx;
 pub mod reference;
 
@@ -56,7 +57,7 @@ impl Trained {
 /// Calibrate on up to `options.captures` captures of `set` spread evenly over
 /// it (leaving out `exclude`, e.g. a run's held-out split), quantize and write
 /// the blob bytes. Also returns how many captures calibrated it and the bias
-/// correction's remaining offsets ([`int8::QuantNet::quantize`]).
+/// correction's remaining offsets ([`net::QuantNet::quantize`]).
 pub fn export(
     net: &float::FloatNet,
     set: &Dataset,
@@ -64,7 +65,7 @@ pub fn export(
     exclude: &[String],
 ) -> Result<Exported, String> {
     let picked = calibration_captures(set, options.captures, exclude)?;
-    let (net, bias_offsets) = int8::QuantNet::quantize(net, &picked, set.size as usize, options)?;
+    let (net, bias_offsets) = net::QuantNet::quantize(net, &picked, set.size as usize, options)?;
     let bytes = blob::to_blob(&net)?;
     Ok(Exported { net, bytes, captures: picked.len(), bias_offsets })
 }
@@ -86,7 +87,7 @@ pub fn calibration_captures(set: &Dataset, captures: usize, exclude: &[String]) 
 /// What [`export`] made.
 #[derive(Clone, Debug)]
 pub struct Exported {
-    pub net: int8::QuantNet,
+    pub net: net::QuantNet,
     /// The blob.
     pub bytes: Vec<u8>,
     /// Captures calibrated on.
@@ -100,7 +101,7 @@ pub struct Exported {
 pub type Mismatch = (usize, Vec<i32>, Vec<i32>);
 
 /// The reference's logits for each capture of `set` listed in `captures`.
-pub fn reference_logits(net: &int8::QuantNet, set: &Dataset, captures: &[usize]) -> Vec<Vec<i32>> {
+pub fn reference_logits(net: &net::QuantNet, set: &Dataset, captures: &[usize]) -> Vec<Vec<i32>> {
     use rayon::prelude::*;
     captures.par_iter().map(|&i| reference::forward(net, &set.pixels[i])).collect()
 }

@@ -24,7 +24,7 @@
 //! The ONNX messages are the subset of `onnx.proto` this needs, declared
 //! with prost (field numbers from onnx.proto3, IR version 7).
 
-use super::int8::{Kind, QuantLayer, QuantNet};
+use super::net::{Kind, QuantLayer, QuantNet};
 use prost::Message;
 
 /// The ONNX messages used, with onnx.proto3's field numbers.

@@ -4,7 +4,7 @@
 //! parse of the blob is under test too. Wide integers (i128) everywhere, so
 //! nothing here can wrap where the contract does not say so.
 
-use super::int8::{Kind, QuantLayer, QuantNet};
+use super::net::{Kind, QuantLayer, QuantNet};
 
 /// `(a * m + 2^(n-1)) >> n`, saturated to i32.
 pub fn rescale(a: i64, (m, n): (i32, u8)) -> i32 {
