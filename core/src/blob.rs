@@ -131,6 +131,25 @@ pub enum BlobError {
     Unsupported(u8),
 }
 
+impl core::fmt::Display for BlobError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            BlobError::Truncated => f.write_str("shorter than its header, layer table or stated length"),
+            BlobError::TrailingBytes => f.write_str("longer than its stated length"),
+            BlobError::BadMagic => f.write_str("not a model blob (no HCM1 magic)"),
+            BlobError::UnsupportedVersion(v) => write!(f, "format version {v}, this core reads {FORMAT_VERSION}"),
+            BlobError::BadCrc => f.write_str("its CRC does not match its bytes (damaged)"),
+            BlobError::BadHeader(at) => write!(f, "header field at byte {at} out of range"),
+            BlobError::BadLayer(l) => write!(f, "layer {l}: its record is out of range or inconsistent"),
+            BlobError::Unsupported(l) => {
+                write!(f, "layer {l}: the layers do not chain, or need larger buffers than this core was built with")
+            }
+        }
+    }
+}
+
+impl core::error::Error for BlobError {}
+
 /// What a layer does.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]

@@ -97,6 +97,39 @@ pub enum PlanError {
     Kernel(u8, KernelError),
 }
 
+impl core::fmt::Display for InferenceError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            InferenceError::FrameSize => f.write_str("a view is not side x side x 3 bytes for the model's view side"),
+            InferenceError::MissingViews => f.write_str("not all four views are in"),
+            InferenceError::NotPlanned => f.write_str("the plan is empty or for another model"),
+            InferenceError::Kernel(l, e) => write!(f, "layer {l}: {e} (a bug: the plan checked it)"),
+        }
+    }
+}
+
+impl core::error::Error for InferenceError {}
+
+impl core::fmt::Display for PlanError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            PlanError::ArenaTooSmall(l) => write!(f, "layer {l}: its output fits no free slot of the arena"),
+            PlanError::Unsupported(l) => write!(f, "layer {l}: a layer sequence the executor does not run"),
+            PlanError::TooManyChannels(l) => write!(
+                f,
+                "layer {l}: the layers up to it have more output channels together than the plan holds \
+                 (PLAN_CHANNELS = {PLAN_CHANNELS})"
+            ),
+            PlanError::KernelsUnavailable => f.write_str("these kernels need instructions this CPU lacks"),
+            PlanError::PackedTooSmall(n) => write!(f, "the packed weights are shorter than the {n} bytes needed"),
+            PlanError::PackedMismatch => f.write_str("the packed weights were made for another blob"),
+            PlanError::Kernel(l, e) => write!(f, "layer {l}: packing refused it: {e}"),
+        }
+    }
+}
+
+impl core::error::Error for PlanError {}
+
 /// The result of one inference: one i32 logit per count the model knows, at
 /// `scale` (what the bit-exactness checks compare). At most [`MAX_CLASSES`]:
 /// a model with more is refused ([`PlanError::Unsupported`]), never cut.

@@ -85,6 +85,16 @@ fn bad_arguments_and_bad_data_give_clear_errors() {
     assert!(!o.status.success() && text(&o).contains("labels.csv"), "{}", text(&o));
     let o = handcount(&["--help"]);
     assert!(o.status.success() && text(&o).contains("simulate") && text(&o).contains("preview"));
+    // A damaged blob: the core's refusal in words, not a Debug dump.
+    let mut blob = std::fs::read(workspace("models/sphere.hcm")).unwrap();
+    let at = blob.len() / 2;
+    blob[at] ^= 0x40;
+    let damaged = t.path().join("damaged.hcm");
+    std::fs::write(&damaged, &blob).unwrap();
+    let capture = workspace("tests/golden/sphere/c000003");
+    let o = handcount(&["count", "--model", damaged.to_str().unwrap(), &capture]);
+    assert!(!o.status.success() && text(&o).contains("CRC does not match"), "{}", text(&o));
+    assert!(!text(&o).contains("BadCrc") && !text(&o).contains("panicked"), "{}", text(&o));
 }
 
 #[test]

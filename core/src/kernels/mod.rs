@@ -45,6 +45,19 @@ pub enum KernelError {
     Unsupported,
 }
 
+impl core::fmt::Display for KernelError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(match self {
+            KernelError::BufferTooSmall => "a buffer is shorter than its shape",
+            KernelError::BadShape => "a shape the kernels do not run (channels, zero size or kernel)",
+            KernelError::BadZeroPoint => "a zero point outside -128..=127",
+            KernelError::Unsupported => "these kernels need instructions this CPU lacks",
+        })
+    }
+}
+
+impl core::error::Error for KernelError {}
+
 /// One int8 tensor view: `h * w * c` values, channels innermost.
 #[derive(Clone, Copy, Debug)]
 pub struct Tensor<'a> {

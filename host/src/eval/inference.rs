@@ -5,35 +5,48 @@
 
 use crate::dataset::Dataset;
 use handcount_core::View;
-use handcount_core::blob::Model;
-use handcount_core::forward::{self, Arena, Kernels, MAX_CLASSES, MAX_VIEW_SIDE, Plan};
+use handcount_core::blob::{BlobError, Model};
+use handcount_core::forward::{self, Arena, InferenceError, Kernels, MAX_CLASSES, MAX_VIEW_SIDE, Plan, PlanError};
+
+/// Why the core could not run a blob over a dataset: the core's own errors,
+/// with what the host was doing.
+#[derive(Debug, thiserror::Error)]
+pub enum CoreError {
+    #[error("not a usable model blob: {0}")]
+    Blob(#[from] BlobError),
+    #[error("packing the weights: {0}")]
+    Pack(#[source] PlanError),
+    #[error("planning the model for {kernels} kernels: {source}")]
+    Plan { kernels: &'static str, source: PlanError },
+    #[error("capture {capture}: {source}")]
+    Inference { capture: String, source: InferenceError },
+}
 
 /// Parse `bytes` for the core's compiled buffer sizes.
-pub fn parse(bytes: &[u8]) -> Result<Model<'_>, String> {
-    Model::parse(bytes, MAX_VIEW_SIDE, MAX_CLASSES).map_err(|e| format!("not a usable model blob: {e:?}"))
+pub fn parse(bytes: &[u8]) -> Result<Model<'_>, CoreError> {
+    Ok(Model::parse(bytes, MAX_VIEW_SIDE, MAX_CLASSES)?)
 }
 
 /// `model`'s convolution weights packed for the core's SIMD kernels
 /// ([`forward::pack_weights`]), made once per model.
-pub fn packed_weights(model: &Model) -> Result<Vec<u8>, String> {
+pub fn packed_weights(model: &Model) -> Result<Vec<u8>, CoreError> {
     let mut packed = vec![0u8; forward::packed_len(model)];
-    forward::pack_weights(model, &mut packed).map_err(|e| format!("packing the weights: {e:?}"))?;
+    forward::pack_weights(model, &mut packed).map_err(CoreError::Pack)?;
     Ok(packed)
 }
 
 /// `model` planned for `kernels` ([`Plan::new`]; `packed` from
 /// [`packed_weights`], unused by the portable kernels), boxed: a plan is
 /// about 17 KiB.
-pub fn plan<'a>(model: &Model<'a>, kernels: Kernels, packed: &'a [u8]) -> Result<Box<Plan<'a>>, String> {
+pub fn plan<'a>(model: &Model<'a>, kernels: Kernels, packed: &'a [u8]) -> Result<Box<Plan<'a>>, CoreError> {
     let mut plan: Box<Plan<'a>> = Box::new(Plan::EMPTY);
-    plan.prepare(model, kernels, packed)
-        .map_err(|e| format!("planning the model for {} kernels: {e:?}", kernels.name()))?;
+    plan.prepare(model, kernels, packed).map_err(|source| CoreError::Plan { kernels: kernels.name(), source })?;
     Ok(plan)
 }
 
 /// The core's i32 logits for each capture of `set` listed in `captures`
 /// (rayon, one arena per worker), with the fastest kernels this CPU runs.
-pub fn core_logits(model: &Model, set: &Dataset, captures: &[usize]) -> Result<Vec<Vec<i32>>, String> {
+pub fn core_logits(model: &Model, set: &Dataset, captures: &[usize]) -> Result<Vec<Vec<i32>>, CoreError> {
     core_logits_with(model, set, captures, Kernels::best())
 }
 
@@ -43,7 +56,7 @@ pub fn core_logits_with(
     set: &Dataset,
     captures: &[usize],
     kernels: Kernels,
-) -> Result<Vec<Vec<i32>>, String> {
+) -> Result<Vec<Vec<i32>>, CoreError> {
     Ok(core_run(model, set, captures, kernels)?.iter().map(|l| l.values.to_vec()).collect())
 }
 
@@ -54,7 +67,7 @@ pub fn core_run(
     set: &Dataset,
     captures: &[usize],
     kernels: Kernels,
-) -> Result<Vec<handcount_core::forward::Logits>, String> {
+) -> Result<Vec<handcount_core::forward::Logits>, CoreError> {
     use rayon::prelude::*;
     let packed = if kernels.packed() { packed_weights(model)? } else { Vec::new() };
     let plan = plan(model, kernels, &packed)?;
@@ -65,10 +78,11 @@ pub fn core_run(
             || Box::new(Arena::new()),
             |arena, &i| {
                 arena.clear();
+                let failed = |source| CoreError::Inference { capture: set.rows[i].capture.clone(), source };
                 for v in View::ALL {
-                    arena.put_view(model, v, &set.pixels[i][v.index()]).map_err(|e| format!("{e:?}"))?;
+                    arena.put_view(model, v, &set.pixels[i][v.index()]).map_err(failed)?;
                 }
-                arena.infer(plan).map_err(|e| format!("capture {}: {e:?}", set.rows[i].capture))
+                arena.infer(plan).map_err(failed)
             },
         )
         .collect()
@@ -87,7 +101,7 @@ pub fn argmax(logits: &[i32]) -> u32 {
 
 /// The core's counts (largest logit) on `set` and their metrics against the
 /// labels (`set` loaded with counts required).
-pub fn core_metrics(model: &Model, set: &Dataset) -> Result<super::Metrics, String> {
+pub fn core_metrics(model: &Model, set: &Dataset) -> Result<super::Metrics, CoreError> {
     Ok(core_scores(model, set, &[])?.0)
 }
 
@@ -99,7 +113,7 @@ pub fn core_scores(
     model: &Model,
     set: &Dataset,
     costs: &[handcount_core::decide::CostModel],
-) -> Result<(super::Metrics, Vec<super::DecisionMetrics>), String> {
+) -> Result<(super::Metrics, Vec<super::DecisionMetrics>), CoreError> {
     let idx: Vec<usize> = (0..set.len()).collect();
     let logits = core_run(model, set, &idx, Kernels::best())?;
     let truth: Vec<u32> = set.rows.iter().map(|r| r.count.unwrap_or(0)).collect();
