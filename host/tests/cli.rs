@@ -97,6 +97,22 @@ fn bad_arguments_and_bad_data_give_clear_errors() {
     assert!(!text(&o).contains("BadCrc") && !text(&o).contains("panicked"), "{}", text(&o));
 }
 
+/// A model file carries its network settings: `eval` and `export` take one
+/// with no `train.json` beside it.
+#[test]
+fn a_model_file_alone_is_enough_to_evaluate_and_export() {
+    let t = tempfile::tempdir().unwrap();
+    let alone = t.path().join("model.bpk");
+    std::fs::copy(workspace("models/sphere/model.bpk"), &alone).unwrap();
+    let golden = workspace("tests/golden/sphere");
+    let o = handcount(&["eval", "--model", alone.to_str().unwrap(), "--data", &golden]);
+    assert!(o.status.success() && text(&o).contains("overall accuracy"), "{}", text(&o));
+    let blob = t.path().join("m.hcm");
+    let args = ["export", "--model", alone.to_str().unwrap(), "--calibration", &golden, "--captures", "6"];
+    let o = handcount(&[&args[..], &["--out", blob.to_str().unwrap()]].concat());
+    assert!(o.status.success() && blob.is_file(), "{}", text(&o));
+}
+
 #[test]
 fn train_then_eval_writes_a_model_curves_and_a_report() {
     let t = tempfile::tempdir().unwrap();

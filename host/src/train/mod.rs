@@ -205,6 +205,18 @@ fn default_widths() -> [usize; 4] {
 }
 
 impl TrainConfig {
+    /// The recipe's defaults for a model of shape `net`: what a model file
+    /// alone tells of its run.
+    pub fn for_net(net: &model::NetConfig) -> TrainConfig {
+        TrainConfig {
+            max_count: net.classes.saturating_sub(1),
+            view_size: net.view_size as u32,
+            widths: net.widths,
+            fourier_weight: net.fourier_weight,
+            ..TrainConfig::default()
+        }
+    }
+
     /// The network this run trains: what its `model.bpk` says of itself.
     pub fn net(&self) -> model::NetConfig {
         model::NetConfig::new(self.max_count + 1)
@@ -406,8 +418,9 @@ impl InitComparison {
 /// it cannot be the start of `config`'s run (other classes, input or Fourier
 /// weight: the weights would not mean what the run assumes).
 fn initial_model(path: &Path, config: &TrainConfig, device: &Device) -> anyhow::Result<(CountModel, Vec<EpochLog>)> {
-    let json = run_report(path).with_context(|| format!("--init {}", path.display()))?;
-    let (was, _) = trained_run_of(&json, path).with_context(|| format!("--init {}", path.display()))?;
+    let (was, _) = trained_run(path).with_context(|| format!("--init {}", path.display()))?;
+    // The run's curve, when its train.json is there (a model file alone has none).
+    let json = path.with_file_name(run_files::REPORT).exists().then(|| run_report(path)).transpose()?;
     let differs = |what: &str, a: String, b: String| {
         anyhow::anyhow!("--init {}: that model was trained with {what} {a}, this run has {b}", path.display())
     };
@@ -428,7 +441,8 @@ fn initial_model(path: &Path, config: &TrainConfig, device: &Device) -> anyhow::
     if has.fourier_weight != wants.fourier_weight {
         return Err(differs("--fourier-weight", has.fourier_weight.to_string(), config.fourier_weight.to_string()));
     }
-    let mut history: Vec<EpochLog> = serde_json::from_value(json["report"]["history"].clone()).unwrap_or_default();
+    let mut history: Vec<EpochLog> =
+        json.and_then(|j| serde_json::from_value(j["report"]["history"].clone()).ok()).unwrap_or_default();
     history.iter_mut().for_each(|e| e.inherited = true);
     Ok((model, history))
 }
@@ -505,8 +519,15 @@ pub enum HeldOut {
 }
 
 /// The options a model was trained with and the captures its run held out,
-/// from the `train.json` beside it.
+/// from the `train.json` beside it; for a model file alone, what the file
+/// says of itself (tiled views, the recipe's defaults otherwise, nothing
+/// held out).
 pub fn trained_run(model: &Path) -> anyhow::Result<(TrainConfig, HeldOut)> {
+    if !model.with_file_name(run_files::REPORT).exists()
+        && let Some(net) = model::saved_config(model)?
+    {
+        return Ok((TrainConfig::for_net(&net), HeldOut::Names(Vec::new())));
+    }
     trained_run_of(&run_report(model)?, model)
 }
 
