@@ -64,7 +64,7 @@ fn run_blob(
     for c in TRADE_OFF_CONFIDENCES {
         costs.push(CostModel::new(default.over_cost(), c).expect("valid by construction"));
     }
-    let (m, mut d) = inference::core_scores(&model, &set, &costs).map_err(anyhow::Error::msg)?;
+    let (m, mut d) = inference::core_scores(&model, &set, &costs)?;
     let at_default = d.remove(0);
     Ok((m, at_default, d))
 }

@@ -83,8 +83,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         bias_passes: a.bias_passes,
         equalize: a.equalize,
     };
-    let e = export(&net, &set, &options, &exclude).map_err(anyhow::Error::msg)?;
-    parse(&e.bytes).map_err(anyhow::Error::msg)?;
+    let e = export(&net, &set, &options, &exclude)?;
+    parse(&e.bytes)?;
     std::fs::write(&a.out, &e.bytes).with_context(|| format!("writing {}", a.out.display()))?;
     let offsets: Vec<String> = e.bias_offsets.iter().map(|o| format!("{o:.2}")).collect();
     println!(

@@ -53,7 +53,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let idx: Vec<usize> = (0..a.n.unwrap_or(set.len()).min(set.len())).collect();
     anyhow::ensure!(!idx.is_empty(), "no captures to check in {} (--n {:?})", a.data.display(), a.n);
     let t = std::time::Instant::now();
-    let core = inference::core_logits(&model, &set, &idx).map_err(anyhow::Error::msg)?;
+    let core = inference::core_logits(&model, &set, &idx)?;
     let reference = quantize::reference_logits(&net, &set, &idx);
     let bad = quantize::mismatches(&idx, &core, &reference);
     println!(

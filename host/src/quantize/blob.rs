@@ -6,6 +6,7 @@
 //! pass, checking every length and offset and saying what is wrong in a
 //! [`ReadError`] instead of indexing blindly.
 
+use super::QuantizeError;
 use super::net::{Kind, QuantLayer, QuantNet};
 use handcount_core::blob::{self as layout, CRC_LEN, HEADER_LEN, LAYER_LEN, LayerRecord, MAX_LAYERS, REQUANT_LEN};
 use handcount_core::quant::Requant;
@@ -20,40 +21,34 @@ fn align4(v: &mut Vec<u8>) {
 }
 
 /// The `.hcm` bytes of `net`.
-pub fn to_blob(net: &QuantNet) -> Result<Vec<u8>, String> {
+pub fn to_blob(net: &QuantNet) -> Result<Vec<u8>, QuantizeError> {
     let n = net.layers.len();
     if n == 0 || n > MAX_LAYERS {
-        return Err(format!("{n} layers: a blob holds 1 to {MAX_LAYERS}"));
+        return Err(QuantizeError::LayerCount(n));
     }
     let header = layout::Header {
-        view_side: u16::try_from(net.view_side).map_err(|_| "view side over 65535")?,
-        classes: u8::try_from(net.classes).map_err(|_| "over 255 classes")?,
+        view_side: fit(net.view_side as i64, "the view side")?,
+        classes: fit(net.classes as i64, "the class count")?,
         layers: n as u8,
         fourier_weight: net.fourier_weight,
         input_scale: net.input_scale,
-        input_zero_point: i8::try_from(net.input_zero_point).map_err(|_| "input zero point outside i8")?,
+        input_zero_point: fit(net.input_zero_point as i64, "the input zero point")?,
         classifier_input_scale: net.classifier_input_scale,
     };
     let mut b = header.emit().to_vec();
     b.resize(HEADER_LEN + n * LAYER_LEN, 0);
-    let offset = |b: &Vec<u8>| u32::try_from(b.len()).map_err(|_| "blob over 4 GiB".to_string());
+    let offset = |b: &Vec<u8>| fit::<u32>(b.len() as i64, "the blob's length");
     for (i, l) in net.layers.iter().enumerate() {
-        let small = |v: usize, what: &str| -> Result<u16, String> {
-            u16::try_from(v).map_err(|_| format!("layer {i}: {what} {v} over 65535"))
-        };
-        let zp = |v: i32, what: &str| -> Result<i8, String> {
-            i8::try_from(v).map_err(|_| format!("layer {i}: {what} zero point {v} outside i8"))
-        };
         let mut record = LayerRecord {
             kind: l.kind,
             relu: l.relu,
             projection: l.projection,
-            k: u8::try_from(l.k).map_err(|_| format!("layer {i}: kernel {}", l.k))?,
-            stride: u8::try_from(l.stride).map_err(|_| format!("layer {i}: stride {}", l.stride))?,
-            c_in: small(l.c_in, "input channels")?,
-            c_out: small(l.c_out, "output channels")?,
-            zp_in: zp(l.zp_in, "input")?,
-            zp_out: zp(l.zp_out, "output")?,
+            k: fit(l.k as i64, &format!("layer {i}: kernel"))?,
+            stride: fit(l.stride as i64, &format!("layer {i}: stride"))?,
+            c_in: fit(l.c_in as i64, &format!("layer {i}: input channels"))?,
+            c_out: fit(l.c_out as i64, &format!("layer {i}: output channels"))?,
+            zp_in: fit(l.zp_in as i64, &format!("layer {i}: input zero point"))?,
+            zp_out: fit(l.zp_out as i64, &format!("layer {i}: output zero point"))?,
             scale_out: l.scale_out,
             weights: 0,
             bias: 0,
@@ -78,8 +73,13 @@ pub fn to_blob(net: &QuantNet) -> Result<Vec<u8>, String> {
     }
     align4(&mut b);
     b.resize(b.len() + CRC_LEN, 0);
-    layout::seal(&mut b).map_err(|e| format!("sealing the blob: {e:?}"))?;
+    layout::seal(&mut b).map_err(QuantizeError::Seal)?;
     Ok(b)
+}
+
+/// `value` in the blob field's integer type, or which field it overflows.
+fn fit<T: TryFrom<i64>>(value: i64, field: &str) -> Result<T, QuantizeError> {
+    T::try_from(value).map_err(|_| QuantizeError::DoesNotFit { field: field.to_string(), value })
 }
 
 /// Why [`from_blob`] refused a blob.

@@ -13,6 +13,7 @@
 //! float: their rounding is far below an activation step. With every part
 //! rounded the emulation follows the integer pipeline (tested).
 
+use super::QuantizeError;
 use super::float::{FloatConv, FloatDense, FloatNet, TraceOrder};
 use super::int8::{INPUT_SCALE, input_offset, quantize_weights};
 use super::net::QuantNet;
@@ -184,7 +185,7 @@ impl Net {
 /// `net` with the biases of its quantized version `q` (bias-corrected) in
 /// float, the stem's without the input's half-step offset that quantization
 /// folds in (the biases [`error_budget`] rounds the weights with).
-pub fn with_int8_biases(net: &FloatNet, q: &QuantNet) -> Result<FloatNet, String> {
+pub fn with_int8_biases(net: &FloatNet, q: &QuantNet) -> Result<FloatNet, QuantizeError> {
     let mut out = net.clone();
     let b = net.blocks.len();
     let mut convs: Vec<&mut FloatConv> = vec![&mut out.stem];
@@ -192,7 +193,7 @@ pub fn with_int8_biases(net: &FloatNet, q: &QuantNet) -> Result<FloatNet, String
         convs.extend([&mut blk.shortcut, &mut blk.conv1, &mut blk.conv2]);
     }
     if q.layers.len() != 3 * b + 6 {
-        return Err("the int8 network has other layers than the float one".into());
+        return Err(QuantizeError::Mismatch("the int8 network has other layers than the float one".into()));
     }
     let (grid, o) = (q.grid(), TraceOrder { blocks: b });
     // Scale of each weighted layer's input, in the int8 layer order.
@@ -234,10 +235,10 @@ pub fn error_budget(
     grid: &[(f32, i32)],
     set: &Dataset,
     captures: &[usize],
-) -> Result<Vec<(String, f64)>, String> {
+) -> Result<Vec<(String, f64)>, QuantizeError> {
     let tensors = TraceOrder { blocks: net.blocks.len() }.logits();
     if grid.len() != tensors {
-        return Err(format!("a grid of {} tensors for a network with {tensors}", grid.len()));
+        return Err(QuantizeError::Mismatch(format!("a grid of {} tensors for a network with {tensors}", grid.len())));
     }
     let device = Device::flex();
     let float = Net::new(net, &device);

@@ -5,6 +5,7 @@
 //! The result, [`QuantNet`] ([`super::net`]), is what the blob holds, layer
 //! by layer in the blob's execution order.
 
+use super::QuantizeError;
 use super::float::{FloatConv, FloatDense, FloatNet, Map, Trace, TraceOrder, tiled_input};
 use super::net::{Kind, QuantLayer, QuantNet};
 
@@ -19,9 +20,9 @@ const LOGIT_RANGE: f32 = (1 << 20) as f32;
 
 /// `M` as `(m, n)` with `m` in `2^30..2^31` and `n` in `1..=62`; multipliers
 /// too small for `n <= 62` become 0 (they would round every input to 0).
-pub fn quantize_multiplier(real: f64) -> Result<(i32, u8), String> {
+pub fn quantize_multiplier(real: f64) -> Result<(i32, u8), QuantizeError> {
     if !(real.is_finite() && real >= 0.0) {
-        return Err(format!("multiplier {real} is not a finite non-negative number"));
+        return Err(QuantizeError::BadMultiplier(real));
     }
     if real == 0.0 {
         return Ok((0, 1));
@@ -40,7 +41,7 @@ pub fn quantize_multiplier(real: f64) -> Result<(i32, u8), String> {
         return Ok((0, 1));
     }
     if n < 1 {
-        return Err(format!("multiplier {real} is too large (over 2^30)"));
+        return Err(QuantizeError::MultiplierTooLarge(real));
     }
     Ok((m as i32, n as u8))
 }
@@ -318,7 +319,7 @@ fn quantize_bias(b: &[f32], acc_scales: &[f32]) -> Vec<i32> {
     b.iter().zip(acc_scales).map(|(b, s)| (*b as f64 / *s as f64).round().clamp(-LIMIT, LIMIT) as i32).collect()
 }
 
-fn multipliers(real: impl Iterator<Item = f64>) -> Result<Vec<(i32, u8)>, String> {
+fn multipliers(real: impl Iterator<Item = f64>) -> Result<Vec<(i32, u8)>, QuantizeError> {
     real.map(quantize_multiplier).collect()
 }
 
@@ -332,7 +333,7 @@ fn weighted(
     (s_out, zp_out): (f32, i32),
     relu: bool,
     x_mean: &[f64],
-) -> Result<(QuantLayer, Vec<f32>), String> {
+) -> Result<(QuantLayer, Vec<f32>), QuantizeError> {
     let (ws, weights) = quantize_weights(w, c_out);
     let acc: Vec<f32> = ws.iter().map(|w| s_in * w).collect();
     let bias = quantize_bias(&corrected_bias(w, b, &ws, &weights, x_mean), &acc);
@@ -361,7 +362,7 @@ fn conv_layer(
     output: (f32, i32),
     relu: bool,
     x_mean: &[f64],
-) -> Result<(QuantLayer, Vec<f32>), String> {
+) -> Result<(QuantLayer, Vec<f32>), QuantizeError> {
     weighted(Kind::Conv, (c.k, c.stride, c.c_in, c.c_out), (&c.weights, &c.bias), input, output, relu, x_mean)
 }
 
@@ -371,7 +372,7 @@ fn dense_layer(
     output: (f32, i32),
     relu: bool,
     x_mean: &[f64],
-) -> Result<QuantLayer, String> {
+) -> Result<QuantLayer, QuantizeError> {
     Ok(weighted(Kind::Dense, (1, 1, d.c_in, d.c_out), (&d.weights, &d.bias), input, output, relu, x_mean)?.0)
 }
 
@@ -385,9 +386,9 @@ impl QuantNet {
         calibration: &[[Vec<u8>; 4]],
         view_side: usize,
         options: &Calibration,
-    ) -> Result<(QuantNet, Vec<f64>), String> {
+    ) -> Result<(QuantNet, Vec<f64>), QuantizeError> {
         if calibration.is_empty() {
-            return Err("no calibration captures".into());
+            return Err(QuantizeError::NoCalibration);
         }
         use rayon::prelude::*;
         let equalized;
@@ -575,10 +576,10 @@ impl QuantNet {
         calibration: &[[Vec<u8>; 4]],
         float_means: &[Vec<f64>],
         sweeps: usize,
-    ) -> Result<Vec<f64>, String> {
+    ) -> Result<Vec<f64>, QuantizeError> {
         let traced = self.traced_layers();
         if traced.len() != float_means.len() || traced.iter().zip(float_means).any(|((_, c), m)| *c != m.len()) {
-            return Err("the float trace and the int8 network have different tensors".into());
+            return Err(QuantizeError::Mismatch("the float trace and the int8 network have different tensors".into()));
         }
         let last = self.layers.len() - 1;
         let mut offsets: Vec<f64> = vec![];
@@ -643,7 +644,7 @@ impl QuantNet {
         &self,
         calibration: &[[Vec<u8>; 4]],
         traced: &[(Option<usize>, usize)],
-    ) -> Result<Vec<ChannelStats>, String> {
+    ) -> Result<Vec<ChannelStats>, QuantizeError> {
         use rayon::prelude::*;
         calibration
             .par_iter()
@@ -674,7 +675,7 @@ impl QuantNet {
                 }
                 a
             })
-            .ok_or_else(|| "no calibration captures".to_string())
+            .ok_or(QuantizeError::NoCalibration)
     }
 }
 

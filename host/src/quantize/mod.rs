@@ -14,6 +14,26 @@ pub mod reference;
 
 use crate::dataset::Dataset;
 
+/// Why quantizing a network or writing its blob failed.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum QuantizeError {
+    #[error("no calibration captures (none given, or the run held them all out)")]
+    NoCalibration,
+    #[error("multiplier {0} is not a finite non-negative number")]
+    BadMultiplier(f64),
+    #[error("multiplier {0} is too large (over 2^30)")]
+    MultiplierTooLarge(f64),
+    /// Two descriptions of one network disagree (a bug, reported).
+    #[error("{0}")]
+    Mismatch(String),
+    #[error("{0} layers: a blob holds 1 to {max}", max = handcount_core::blob::MAX_LAYERS)]
+    LayerCount(usize),
+    #[error("{field} {value} does not fit the blob's field")]
+    DoesNotFit { field: String, value: i64 },
+    #[error("sealing the blob: {0}")]
+    Seal(handcount_core::blob::BlobError),
+}
+
 /// A trained float model as [`export`] reads it: the options it was trained
 /// with, its network with batch norm folded, and the captures its run held
 /// out by name (to leave out of calibration; none for older runs that kept
@@ -63,7 +83,7 @@ pub fn export(
     set: &Dataset,
     options: &int8::Calibration,
     exclude: &[String],
-) -> Result<Exported, String> {
+) -> Result<Exported, QuantizeError> {
     let picked = calibration_captures(set, options.captures, exclude)?;
     let (net, bias_offsets) = net::QuantNet::quantize(net, &picked, set.size as usize, options)?;
     let bytes = blob::to_blob(&net)?;
@@ -72,11 +92,15 @@ pub fn export(
 
 /// The views of up to `captures` captures of `set` spread evenly over it,
 /// leaving out `exclude`: what [`export`] calibrates on.
-pub fn calibration_captures(set: &Dataset, captures: usize, exclude: &[String]) -> Result<Vec<[Vec<u8>; 4]>, String> {
+pub fn calibration_captures(
+    set: &Dataset,
+    captures: usize,
+    exclude: &[String],
+) -> Result<Vec<[Vec<u8>; 4]>, QuantizeError> {
     let excluded: std::collections::HashSet<&str> = exclude.iter().map(String::as_str).collect();
     let pool: Vec<usize> = (0..set.len()).filter(|&i| !excluded.contains(set.rows[i].capture.as_str())).collect();
     if pool.is_empty() {
-        return Err("no calibration captures left".into());
+        return Err(QuantizeError::NoCalibration);
     }
     let step = (pool.len() as f64 / captures.max(1) as f64).max(1.0);
     Ok((0..captures.min(pool.len()))
