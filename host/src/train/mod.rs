@@ -736,6 +736,114 @@ fn per_sample(labels: &[u32], per: usize) -> Vec<u32> {
     labels.iter().flat_map(|&l| std::iter::repeat_n(l, per)).collect()
 }
 
+/// Where an epoch stands: its stage, its number in it, and its first step
+/// among the stage's steps (for the learning-rate schedule).
+struct EpochPlace {
+    stage: Stage,
+    epoch: usize,
+    first_step: usize,
+    total_steps: usize,
+}
+
+/// An epoch's batches: sample indices into `set`, their counts, and the
+/// augmentation and its generator.
+struct EpochBatches<'a> {
+    set: &'a Dataset,
+    chunks: &'a [Vec<usize>],
+    labels: &'a [u32],
+    aug: Augment,
+    rng: rand_chacha::ChaCha8Rng,
+}
+
+/// What an epoch's steps add up to.
+struct EpochSums {
+    loss: f64,
+    steps: usize,
+    /// Right predictions and predictions made (the cross-entropy stages).
+    correct: usize,
+    seen: usize,
+}
+
+/// One epoch of `place.stage`: a step of its objective ([`step`]) on each
+/// batch, in order. Batches are assembled and augmented on a thread of their
+/// own, in order and from the epoch's generator (so the run is the same),
+/// while the model trains on the batch before. A diverged loss stops the run
+/// before its step, so the last checkpoint stays the last good one.
+#[allow(clippy::too_many_arguments)]
+fn train_epoch(
+    model: CountModel,
+    optim: &mut burn::optim::ModuleOptimizer,
+    place: &EpochPlace,
+    batches: EpochBatches,
+    frozen: Option<&model::Embedder>,
+    config: &TrainConfig,
+    device: &Device,
+    bar: &ProgressBar,
+    out: &Path,
+) -> anyhow::Result<(CountModel, EpochSums)> {
+    let Stage { number: stage, kind, epochs, lr: base_lr } = place.stage;
+    let EpochBatches { set, chunks, labels, aug, rng } = batches;
+    let ce = CrossEntropyLossConfig::new().init(device);
+    // Stage 1's keys of earlier batches: empty at each epoch's start, so a
+    // resumed run repeats this one.
+    let mut memory = loss::Memory::new(config.memory);
+    let mut sums = EpochSums { loss: 0.0, steps: 0, correct: 0, seen: 0 };
+    let model = std::thread::scope(|scope| -> anyhow::Result<CountModel> {
+        let mut model = model;
+        let (tx, rx) = std::sync::mpsc::sync_channel(2);
+        let mut batch_rng = rng;
+        scope.spawn(move || {
+            for chunk in chunks {
+                if tx.send(data::batch_data(set, config.views, chunk, aug, &mut batch_rng)).is_err() {
+                    break;
+                }
+            }
+        });
+        for (k, (chunk, x)) in chunks.iter().zip(rx).enumerate() {
+            let x = Tensor::from_data(x, device);
+            let y: Vec<u32> = chunk.iter().map(|&i| labels[i]).collect();
+            let (value, right, grads) = match (kind, frozen) {
+                (StageKind::Contrastive, _) => {
+                    let (value, grads) = step::supcon(&model, x, &y, config.temperature, config.replicas, &mut memory);
+                    (value, None, grads)
+                }
+                (StageKind::Classifier, Some(embedder)) => {
+                    let (value, right, grads) = step::classifier(&model, embedder, x, &y, &ce, config.replicas);
+                    (value, Some(right), grads)
+                }
+                (StageKind::Classifier | StageKind::EndToEnd, _) => {
+                    let (value, right, grads) = step::cross_entropy(&model, x, &y, &ce, config.replicas);
+                    (value, Some(right), grads)
+                }
+            };
+            if let Some(right) = right {
+                sums.correct += right;
+                sums.seen += y.len();
+            }
+            anyhow::ensure!(
+                value.is_finite(),
+                "stage {stage} epoch {} step {}: the loss is {value}: training diverged (try a smaller --lr \
+                 or a larger --temperature); the last good checkpoint, if any, is kept in {}",
+                place.epoch + 1,
+                k + 1,
+                out.display()
+            );
+            let lr = config.schedule.lr(base_lr, place.first_step + k, place.total_steps, config.warmup_steps);
+            model = optim.step(lr, model, grads);
+            sums.loss += value;
+            sums.steps += 1;
+            bar.set_message(format!(
+                "stage {stage} epoch {}/{epochs} loss {:.3}",
+                place.epoch + 1,
+                sums.loss / sums.steps as f64
+            ));
+            bar.inc(1);
+        }
+        Ok(model)
+    })?;
+    Ok((model, sums))
+}
+
 /// The held-out captures of a run: its dataset's test split, or the fixed
 /// simulated set of a simulated run.
 struct HeldOutSet<'a> {
@@ -827,7 +935,8 @@ pub fn train_for(
     let steps_per_epoch = |kind: StageKind| train_len.div_ceil(per_step(kind));
     bar.set_length(stages.iter().map(|s| (s.epochs * steps_per_epoch(s.kind)) as u64).sum());
 
-    for &Stage { number: stage, kind, epochs, lr: base_lr } in &stages {
+    for &current in &stages {
+        let Stage { number: stage, kind, epochs, .. } = current;
         if stage < done.0 || (stage == done.0 && done.1 >= epochs && epochs > 0) || epochs == 0 {
             bar.inc((epochs * steps_per_epoch(kind)) as u64);
             continue;
@@ -840,7 +949,6 @@ pub fn train_for(
                 .from_bytes(burn::tensor::Bytes::from_bytes_vec(bytes))
                 .map_err(|e| anyhow::anyhow!("optimizer state: {e:?}"))?;
         }
-        let ce = CrossEntropyLossConfig::new().init(&device);
         let total_steps = epochs * steps_per_epoch(kind);
         let mut frozen = None;
         for epoch in first..epochs {
@@ -882,78 +990,14 @@ pub fn train_for(
             // Dropout draws from the device's generator: reseed it per epoch too.
             device.seed(rng.random());
             let order = data::balanced_epoch(&pool, &sample_labels, &mut rng);
-            let (mut loss_sum, mut steps, mut correct, mut seen) = (0.0f64, 0usize, 0usize, 0usize);
-            // Stage 1's keys of earlier batches: empty at each epoch's start,
-            // so a resumed run repeats this one.
-            let mut memory = loss::Memory::new(config.memory);
             let chunks: Vec<Vec<usize>> =
                 data::batches(&order, config.batch, if kind == StageKind::Contrastive { views } else { 1 }).collect();
-            // Batches are assembled and augmented on a thread of their own, in
-            // order and from the epoch's generator as before (so the run is
-            // the same), while the model trains on the batch before.
-            model = std::thread::scope(|scope| -> anyhow::Result<CountModel> {
-                let mut model = model;
-                let (tx, rx) = std::sync::mpsc::sync_channel(2);
-                let chunks_ref = &chunks;
-                let mut batch_rng = rng;
-                scope.spawn(move || {
-                    for chunk in chunks_ref {
-                        if tx.send(data::batch_data(set, config.views, chunk, aug, &mut batch_rng)).is_err() {
-                            break;
-                        }
-                    }
-                });
-                for (k, (chunk, x)) in chunks.iter().zip(rx).enumerate() {
-                    let chunk = &chunk[..];
-                    let x = Tensor::from_data(x, &device);
-                    let y: Vec<u32> = chunk.iter().map(|&i| sample_labels[i]).collect();
-                    let (value, right, grads) = match (kind, &frozen) {
-                        (StageKind::Contrastive, _) => {
-                            let (value, grads) =
-                                step::supcon(&model, x, &y, config.temperature, config.replicas, &mut memory);
-                            (value, None, grads)
-                        }
-                        (StageKind::Classifier, Some(embedder)) => {
-                            let (value, right, grads) = step::classifier(&model, embedder, x, &y, &ce, config.replicas);
-                            (value, Some(right), grads)
-                        }
-                        (StageKind::Classifier | StageKind::EndToEnd, _) => {
-                            let (value, right, grads) = step::cross_entropy(&model, x, &y, &ce, config.replicas);
-                            (value, Some(right), grads)
-                        }
-                    };
-                    if let Some(right) = right {
-                        correct += right;
-                        seen += y.len();
-                    }
-                    // A diverged run stops here, before the step, so the last
-                    // checkpoint (the previous epoch's) stays the last good one.
-                    anyhow::ensure!(
-                        value.is_finite(),
-                        "stage {stage} epoch {} step {}: the loss is {value}: training diverged (try a smaller --lr \
-                         or a larger --temperature); the last good checkpoint, if any, is kept in {}",
-                        epoch + 1,
-                        k + 1,
-                        out.display()
-                    );
-                    let lr = config.schedule.lr(
-                        base_lr,
-                        epoch * steps_per_epoch(kind) + k,
-                        total_steps,
-                        config.warmup_steps,
-                    );
-                    model = optim.step(lr, model, grads);
-                    loss_sum += value;
-                    steps += 1;
-                    bar.set_message(format!(
-                        "stage {stage} epoch {}/{epochs} loss {:.3}",
-                        epoch + 1,
-                        loss_sum / steps as f64
-                    ));
-                    bar.inc(1);
-                }
-                Ok(model)
-            })?;
+            let place = EpochPlace { stage: current, epoch, first_step: epoch * steps_per_epoch(kind), total_steps };
+            let batches = EpochBatches { set, chunks: &chunks, labels: &sample_labels, aug, rng };
+            let sums;
+            (model, sums) =
+                train_epoch(model, &mut optim, &place, batches, frozen.as_ref(), config, &device, bar, out)?;
+            let EpochSums { loss: loss_sum, steps, correct, seen } = sums;
             if kind == StageKind::EndToEnd {
                 recalibrate_batch_norm(&model, set, &pool, config, &device);
             }
