@@ -38,7 +38,7 @@ use handcount_net::{CountModel, NetConfig};
 mod linux;
 use linux::sys;
 
-// MODEL (the burnpack), NET_CONFIG, CLASSES and VIEW_SIDE, written by build.rs.
+// MODEL (the burnpack), NET_CONFIG and VIEW_SIDE, written by build.rs.
 include!(concat!(env!("OUT_DIR"), "/float_model.rs"));
 
 mod heap {

@@ -49,15 +49,19 @@ pub fn layer_errors(float: &FloatNet, net: &QuantNet, set: &Dataset, idx: &[usiz
         })
         .collect();
     let Some(first) = pairs.first() else { return LayerReport { hybrid: vec![], relative_rms: vec![] } };
-    let layers = first.float.layers().len().min(first.int8.len());
-    // Channels of each traced tensor: a map's last dimension, a vector's length.
-    let channels: Vec<usize> = (0..layers).map(|l| channels_of(float, order, l, first.int8[l].len())).collect();
+    let names: Vec<String> = first.float.layers().into_iter().map(|(name, _)| name).collect();
+    // Each capture's float tensors, in the trace order.
+    let float_layers: Vec<Vec<&[f32]>> =
+        pairs.iter().map(|p| p.float.layers().into_iter().map(|(_, t)| t).collect()).collect();
+    let layers = names.len().min(first.int8.len());
+    // Channels of each traced tensor (a map's last dimension, a vector's length).
+    let channels: Vec<usize> = net.traced_layers().iter().map(|&(_, c)| c).collect();
     let scales: Vec<Vec<f64>> = (0..layers)
         .map(|l| {
             let c = channels[l];
             let (mut qf, mut ff) = (vec![0.0f64; c], vec![0.0f64; c]);
-            for p in &pairs {
-                for (j, (q, f)) in p.int8[l].iter().zip(p.float.layers()[l].1).enumerate() {
+            for (p, f) in pairs.iter().zip(&float_layers) {
+                for (j, (q, f)) in p.int8[l].iter().zip(f[l]).enumerate() {
                     qf[j % c] += (*q as f64) * (*f as f64);
                     ff[j % c] += (*f as f64) * (*f as f64);
                 }
@@ -104,33 +108,16 @@ pub fn layer_errors(float: &FloatNet, net: &QuantNet, set: &Dataset, idx: &[usiz
     let relative_rms = (0..layers)
         .map(|l| {
             let (mut err, mut norm) = (0.0f64, 0.0f64);
-            for p in &pairs {
-                for (q, f) in unscaled(l, &p.int8[l]).iter().zip(p.float.layers()[l].1) {
+            for (p, f) in pairs.iter().zip(&float_layers) {
+                for (q, f) in unscaled(l, &p.int8[l]).iter().zip(f[l]) {
                     err += ((q - f) as f64).powi(2);
                     norm += (*f as f64).powi(2);
                 }
             }
-            (first.float.layers()[l].0.clone(), (err / norm.max(1e-30)).sqrt())
+            (names[l].clone(), (err / norm.max(1e-30)).sqrt())
         })
         .collect();
     LayerReport { hybrid, relative_rms }
-}
-
-/// Channels of traced tensor `l` (`len` values): a conv layer's output
-/// channels for the maps, the length itself for the vectors.
-fn channels_of(float: &FloatNet, order: TraceOrder, l: usize, len: usize) -> usize {
-    if l == TraceOrder::STEM {
-        return float.stem.c_out;
-    }
-    for (i, b) in float.blocks.iter().enumerate() {
-        if l == order.block_inner(i) {
-            return b.conv1.c_out;
-        }
-        if l == order.block_out(i) {
-            return b.conv2.c_out;
-        }
-    }
-    len
 }
 
 /// Side of block `b`'s input map (`b = 0`: the stem's output) at `view_side`.

@@ -541,7 +541,7 @@ impl QuantNet {
     /// For each tensor of [`super::reference::trace`] (the order of
     /// [`Trace::layers`]): the index of the layer whose bias sets it (none
     /// for the pool and z') and its channel count.
-    fn traced_layers(&self) -> Vec<(Option<usize>, usize)> {
+    pub(crate) fn traced_layers(&self) -> Vec<(Option<usize>, usize)> {
         let mut t = vec![];
         for (i, l) in self.layers.iter().enumerate() {
             match l.kind {
