@@ -50,6 +50,11 @@ use alloc::vec::Vec;
 /// Length of the projection (a power of two: the core FFTs it, at this length).
 pub const PROJECTION: usize = 128;
 
+/// Total stride of the encoder (the stem and the three stages halve the
+/// side each): its last map has one cell per `OUTPUT_STRIDE` x
+/// `OUTPUT_STRIDE` input pixels, 4 x 4 cells a 64 px view.
+pub const OUTPUT_STRIDE: usize = 16;
+
 /// What fixes the network's shape and what its weights mean. A model is built
 /// from it ([`NetConfig::init`]) and saved with it (the host writes it into
 /// the burnpack's metadata), so a `model.bpk` needs nothing beside it.
@@ -88,6 +93,7 @@ impl NetConfig {
         CountModel {
             embedder: Embedder::new(self, device),
             classifier: Classifier::new(self, device),
+            density: None,
             config: self.clone(),
         }
     }
@@ -232,11 +238,22 @@ impl Encoder {
 
     /// `[B, 3, H, W]` -> `[B, features]`.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<2> {
+        self.pool(self.last_map(x))
+    }
+
+    /// `[B, 3, H, W]` -> the last stage's map `[B, features, H / 16, W / 16]`
+    /// ([`OUTPUT_STRIDE`]), before the pool.
+    pub fn last_map(&self, x: Tensor<4>) -> Tensor<4> {
         let mut y = self.relu.forward(self.stem.forward(x));
         for b in &self.blocks {
             y = b.forward(y);
         }
-        self.pool.forward(y).flatten(1, 3)
+        y
+    }
+
+    /// The global average pool of a [`Self::last_map`]: `[B, features]`.
+    pub fn pool(&self, map: Tensor<4>) -> Tensor<2> {
+        self.pool.forward(map).flatten(1, 3)
     }
 }
 
@@ -293,7 +310,13 @@ impl Embedder {
 
     /// The L2-normalised projection `z`, `[B, PROJECTION]`.
     pub fn project(&self, x: Tensor<4>) -> Tensor<2> {
-        crate::l2_normalize(self.head(self.encoder.forward(x)))
+        self.project_with_map(x).0
+    }
+
+    /// [`Self::project`], and the encoder's last map it was pooled from.
+    pub fn project_with_map(&self, x: Tensor<4>) -> (Tensor<2>, Tensor<4>) {
+        let map = self.encoder.last_map(x);
+        (crate::l2_normalize(self.head(self.encoder.pool(map.clone()))), map)
     }
 }
 
@@ -326,6 +349,11 @@ impl Classifier {
 pub struct CountModel {
     pub embedder: Embedder,
     pub classifier: Classifier,
+    /// Training only: a 1x1 convolution from the encoder's last map to one
+    /// object density per cell, for the auxiliary loss that teaches the
+    /// encoder where the objects are (the host's `--density-weight`). `None`
+    /// in every saved model; inference, the quantizer and the core never read it.
+    pub density: Option<Conv2d>,
     /// Not a parameter: saved as the burnpack's metadata, not as a tensor.
     #[module(skip)]
     pub config: NetConfig,
@@ -350,6 +378,20 @@ impl CountModel {
     /// Logits over counts for a batch of tiled inputs.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<2> {
         self.classifier.forward(self.features(x))
+    }
+
+    /// This model with a fresh density head (see [`Self::density`]).
+    pub fn with_density_head(mut self, device: &Device) -> Self {
+        self.density = Some(Conv2dConfig::new([self.config.features(), 1], [1, 1]).init(device));
+        self
+    }
+
+    /// `z'` and, when the model has a density head, its density map
+    /// `[B, 1, H / 16, W / 16]`.
+    pub fn features_and_density(&self, x: Tensor<4>) -> (Tensor<2>, Option<Tensor<4>>) {
+        let (z, map) = self.embedder.project_with_map(x);
+        let density = self.density.as_ref().map(|head| head.forward(map));
+        (crate::fourier_features(z, self.fourier_weight()), density)
     }
 }
 

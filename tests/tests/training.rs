@@ -287,6 +287,39 @@ fn a_simulated_run_draws_fresh_balanced_captures_every_epoch_and_resumes_exactly
 }
 
 #[test]
+fn a_density_run_trains_its_head_resumes_exactly_and_saves_the_plain_network() {
+    let _turn = one_at_a_time();
+    let cfg = simulated(&TrainConfig { contrastive_epochs: 2, classifier_epochs: 1, density_weight: 1.0, ..config() });
+    let whole = tempfile::tempdir().unwrap();
+    let a = train(None, &cfg, whole.path(), false, &ProgressBar::hidden()).unwrap();
+    let density: Vec<f64> = a.history.iter().filter_map(|e| e.density_loss).collect();
+    assert_eq!(density.len(), 2, "each stage-1 epoch reports its density loss");
+    assert!(density.iter().all(|d| d.is_finite() && *d > 0.0), "{density:?}");
+    assert!(a.history.iter().filter(|e| e.stage == 2).all(|e| e.density_loss.is_none()));
+    // Stopped after one epoch and resumed (the head is in the checkpoint): the same run.
+    let part = tempfile::tempdir().unwrap();
+    train_for(None, &cfg, part.path(), false, &ProgressBar::hidden(), Some(1)).unwrap();
+    let b = train(None, &cfg, part.path(), true, &ProgressBar::hidden()).unwrap();
+    for (x, y) in a.history.iter().zip(&b.history) {
+        assert!((x.loss - y.loss).abs() < 1e-5 * x.loss.abs().max(1.0), "{x:?} vs {y:?}");
+        assert_eq!(x.density_loss.map(|d| (d * 1e4).round()), y.density_loss.map(|d| (d * 1e4).round()));
+    }
+    // The saved model is the usual network: no head in the file, and it
+    // counts like a model of the plain shape.
+    let bytes = std::fs::read(&a.model_path).unwrap();
+    assert!(!bytes.windows(7).any(|w| w == b"density"), "the density head was saved");
+    let device = Backend::Flex.device();
+    let model = load_model(&a.model_path, &device).unwrap();
+    assert!(model.density.is_none());
+    // Without simulated captures there are no object marks to learn from.
+    let data = tempfile::tempdir().unwrap();
+    let set = tiny_set(data.path());
+    let folder = TrainConfig { density_weight: 1.0, ..config() };
+    let err = train(Some(&set), &folder, part.path(), false, &ProgressBar::hidden()).unwrap_err();
+    assert!(err.to_string().contains("--density-weight needs --simulate"), "{err}");
+}
+
+#[test]
 fn sharded_contrastive_gradients_are_those_of_the_whole_batch_loss() {
     use burn::prelude::*;
     use handcount::train::{loss, model::CountModel, step};

@@ -24,6 +24,10 @@ pub struct Args {
     /// Write the confusion matrix as PNG.
     #[arg(long)]
     confusion: Option<PathBuf>,
+    /// Write each scored capture's labelled and predicted count as CSV
+    /// (`capture,count,predicted`), to find the captures it gets wrong.
+    #[arg(long)]
+    predictions: Option<PathBuf>,
     /// Score only the captures the model's training run held out (listed in
     /// the `train.json` beside the model); DATA must be that run's dataset.
     #[arg(long)]
@@ -43,10 +47,7 @@ const TRADE_OFF_CONFIDENCES: [f32; 6] = [0.5, 0.6, 0.7, 0.8, 0.9, 0.95];
 /// Score an int8 blob with the core: its counts, and what the decision
 /// helper does at its defaults and, over-count cost unchanged, at each of
 /// [`TRADE_OFF_CONFIDENCES`].
-fn run_blob(
-    a: &Args,
-) -> anyhow::Result<(handcount::eval::Metrics, handcount::eval::DecisionMetrics, Vec<handcount::eval::DecisionMetrics>)>
-{
+fn run_blob(a: &Args) -> anyhow::Result<(inference::Scores, handcount::dataset::Dataset)> {
     anyhow::ensure!(!a.held_out, "--held-out needs a float model (its train.json lists the split)");
     anyhow::ensure!(
         a.prior.is_none(),
@@ -64,9 +65,7 @@ fn run_blob(
     for c in TRADE_OFF_CONFIDENCES {
         costs.push(CostModel::new(default.over_cost(), c).expect("valid by construction"));
     }
-    let (m, mut d) = inference::core_scores(&model, &set, &costs)?;
-    let at_default = d.remove(0);
-    Ok((m, at_default, d))
+    Ok((inference::core_scores(&model, &set, &costs)?, set))
 }
 
 /// Every labelled count is one the model can say (a count above its largest
@@ -88,9 +87,10 @@ fn counts_within(set: &handcount::dataset::Dataset, classes: usize, a: &Args) ->
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     if a.model.extension().is_some_and(|e| e == "hcm") {
-        let (m, d, trade_off) = run_blob(&a)?;
+        let (scores, set) = run_blob(&a)?;
+        let (d, trade_off) = scores.decisions.split_first().expect("the default cost model is always asked for");
         println!("decision helper, over-cost {}: minimum confidence -> looks again, over-counts acted on", d.over_cost);
-        for t in &trade_off {
+        for t in trade_off {
             println!(
                 "  {:.2} -> {:5.1} % {:6.2} %{}",
                 t.min_confidence,
@@ -109,7 +109,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             100.0 * d.acted_over_count_rate,
             100.0 * d.acted_under_count_rate
         );
-        return report(&a, &m, Some((&d, &trade_off)));
+        let idx: Vec<usize> = (0..set.len()).collect();
+        write_predictions(&a, &set, &idx, &scores.counts)?;
+        return report(&a, &scores.metrics, Some((d, trade_off)));
     }
     let (config, held_out) = trained_run(&a.model)?;
     if let (true, Some(sim)) = (a.held_out, &config.simulate) {
@@ -147,7 +149,25 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let pred = predict(&model, &set, &idx, &config, &device);
     let truth: Vec<u32> = idx.iter().map(|&i| set.rows[i].count.unwrap_or(0)).collect();
     let m = metrics(&truth, &pred, classes);
+    write_predictions(&a, &set, &idx, &pred)?;
     report(&a, &m, None)
+}
+
+/// `--predictions`: one row per scored capture (`captures` indexes `set`,
+/// `predicted` follows it).
+fn write_predictions(
+    a: &Args,
+    set: &handcount::dataset::Dataset,
+    captures: &[usize],
+    predicted: &[u32],
+) -> anyhow::Result<()> {
+    let Some(path) = &a.predictions else { return Ok(()) };
+    let mut csv = String::from("capture,count,predicted\n");
+    for (&i, p) in captures.iter().zip(predicted) {
+        let row = &set.rows[i];
+        csv += &format!("{},{},{p}\n", row.capture, row.count.unwrap_or(0));
+    }
+    std::fs::write(path, csv).with_context(|| format!("writing {}", path.display()))
 }
 
 fn report(

@@ -87,6 +87,13 @@ pub struct Args {
     /// epoch, so --resume still repeats the run.
     #[arg(long, default_value_t = recipe().memory)]
     memory: usize,
+    /// Weight of an auxiliary loss in stage 1 (0 = none): a 1x1 head on the
+    /// encoder's last map learns where the simulated objects are in each
+    /// view (a density map of their centres), so the encoder learns to find
+    /// objects, not only the count. Needs --simulate; the head is training
+    /// only, the saved model and its blob are the usual network.
+    #[arg(long, default_value_t = recipe().density_weight)]
+    density_weight: f32,
     /// w1 in z' = z + w1*F(z); 0 is plain SupCon.
     #[arg(long, default_value_t = recipe().fourier_weight)]
     fourier_weight: f32,
@@ -177,6 +184,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         finetune_lr: a.finetune_lr,
         init: a.init.clone(),
         memory: a.memory,
+        density_weight: a.density_weight,
         ..recipe()
     };
     // Bad options stop here, before any data is read or simulated.

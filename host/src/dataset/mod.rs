@@ -12,13 +12,23 @@ pub use write::{OutputError, SimulationReport, prepare_output, simulate_to_dir};
 pub const LABELS: &str = "labels.csv";
 /// Optional metadata written by the simulator.
 pub const METADATA: &str = "dataset.json";
-/// Extensions a view file may have, in the order they are looked for.
 /// View sides (pixels) the tools read, simulate and train at: beyond them a
 /// model cannot train (too small for its strides) or a dataset would not fit
 /// in memory. The core runs views of up to `handcount_core::forward::MAX_VIEW_SIDE`.
 pub const VIEW_SIDES: std::ops::RangeInclusive<u32> = 16..=256;
 
+/// Extensions a view file may have, in the order they are looked for.
 pub const IMAGE_EXTENSIONS: [&str; 3] = ["png", "jpg", "jpeg"];
+
+/// Where one held object appears in one view, for training targets that need
+/// more than the count (the density loss of `handcount train
+/// --density-weight`): its projected centre in the view's pixels (NaN when
+/// behind the camera) and the share of its unoccluded footprint that is visible.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ObjectMark {
+    pub centre: [f32; 2],
+    pub visible: f32,
+}
 
 /// Whether `name` is a valid capture name: letters, digits, `-`, `_`, `.`,
 /// and not `.` or `..`.

@@ -151,6 +151,9 @@ pub struct Dataset {
     pub rows: Vec<LabelRow>,
     /// Per capture, the four views in [`View::ALL`] order, each `size * size * 3` RGB8 bytes.
     pub pixels: Vec<[Vec<u8>; 4]>,
+    /// Per capture, per view, where each held object is: known for
+    /// simulated captures made in memory, `None` for a loaded folder.
+    pub objects: Option<Vec<[Vec<super::ObjectMark>; 4]>>,
     /// Capture folders in the dataset that `labels.csv` does not list.
     pub unlisted_folders: usize,
     /// Captures left out under [`LoadOptions::skip_bad`], with why.
@@ -290,6 +293,7 @@ pub fn load(dir: &Path, options: &LoadOptions) -> Result<Dataset, DatasetError> 
         size: options.size,
         rows: kept_rows,
         pixels,
+        objects: None,
         unlisted_folders,
         skipped,
         load_time: start.elapsed(),

@@ -102,22 +102,31 @@ pub fn argmax(logits: &[i32]) -> u32 {
 /// The core's counts (largest logit) on `set` and their metrics against the
 /// labels (`set` loaded with counts required).
 pub fn core_metrics(model: &Model, set: &Dataset) -> Result<super::Metrics, CoreError> {
-    Ok(core_scores(model, set, &[])?.0)
+    Ok(core_scores(model, set, &[])?.metrics)
 }
 
-/// From one run of the core over `set`: the metrics of its counts (largest
-/// logit), and, for each of `costs`, what its decision helper
+/// What one run of the core over a dataset gives: each capture's count, their
+/// metrics, and what the decision helper does for each cost model asked for.
+pub struct Scores {
+    /// Largest logit of each capture, in the dataset's order.
+    pub counts: Vec<u32>,
+    pub metrics: super::Metrics,
+    pub decisions: Vec<super::DecisionMetrics>,
+}
+
+/// From one run of the core over `set`: its counts (largest logit) and their
+/// metrics, and, for each of `costs`, what its decision helper
 /// ([`handcount_core::decide`]) does: how often the arm would look again, and
 /// the over- and under-counts among the captures it would act on.
 pub fn core_scores(
     model: &Model,
     set: &Dataset,
     costs: &[handcount_core::decide::CostModel],
-) -> Result<(super::Metrics, Vec<super::DecisionMetrics>), CoreError> {
+) -> Result<Scores, CoreError> {
     let idx: Vec<usize> = (0..set.len()).collect();
     let logits = core_run(model, set, &idx, Kernels::best())?;
     let truth: Vec<u32> = set.rows.iter().map(|r| r.count.unwrap_or(0)).collect();
-    let pred: Vec<u32> = logits.iter().map(|l| argmax(&l.values)).collect();
+    let counts: Vec<u32> = logits.iter().map(|l| argmax(&l.values)).collect();
     let decisions = costs
         .iter()
         .map(|costs| {
@@ -131,5 +140,5 @@ pub fn core_scores(
             super::decision_metrics(&truth, &decided, costs.over_cost(), costs.min_confidence())
         })
         .collect();
-    Ok((super::metrics(&truth, &pred, model.classes), decisions))
+    Ok(Scores { metrics: super::metrics(&truth, &counts, model.classes), counts, decisions })
 }

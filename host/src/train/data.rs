@@ -8,6 +8,7 @@ use handcount_core::View;
 use rand::Rng;
 use rand::seq::SliceRandom;
 
+use handcount_net::OUTPUT_STRIDE;
 /// Per-channel normalisation of 8-bit input: `(x / 255 - MEAN) / STD`
 /// (the network's input contract, `handcount-net`).
 pub use handcount_net::{MEAN, STD};
@@ -109,6 +110,7 @@ impl Views {
 
 /// Write view `v` of capture `i`, normalised and augmented, into the `side`
 /// x `side` channel-major image `out` with its top-left corner at (`ox`, `oy`).
+/// Returns the shift drawn (pixels right and down).
 #[allow(clippy::too_many_arguments)]
 fn view_into<R: Rng>(
     set: &Dataset,
@@ -121,7 +123,7 @@ fn view_into<R: Rng>(
     side: usize,
     ox: usize,
     oy: usize,
-) {
+) -> (i32, i32) {
     let s = set.size as usize;
     let (dx, dy) = if aug.max_shift > 0 {
         (rng.random_range(-aug.max_shift..=aug.max_shift), rng.random_range(-aug.max_shift..=aug.max_shift))
@@ -145,6 +147,7 @@ fn view_into<R: Rng>(
             }
         }
     }
+    (dx, dy)
 }
 
 /// Colour jitter drawn once per sample.
@@ -162,15 +165,18 @@ impl Jitter {
     }
 }
 
+/// Each view's shift inside its tile, in [`View::ALL`] order.
+pub type Shifts = [(i32, i32); 4];
+
 /// Tile the four views of capture `i` into `out` (`3 * (2S)^2`, channel-major),
-/// normalised, with augmentation drawn from `rng`.
-pub fn tile_into<R: Rng>(set: &Dataset, i: usize, aug: Augment, rng: &mut R, out: &mut [f32]) {
+/// normalised, with augmentation drawn from `rng`; returns the views' shifts.
+pub fn tile_into<R: Rng>(set: &Dataset, i: usize, aug: Augment, rng: &mut R, out: &mut [f32]) -> Shifts {
     let s = set.size as usize;
     let jitter = Jitter::draw(aug, rng);
-    for v in View::ALL {
+    View::ALL.map(|v| {
         let (tc, tr) = v.tile();
-        view_into(set, i, v, aug, &jitter, rng, out, 2 * s, tc * s, tr * s);
-    }
+        view_into(set, i, v, aug, &jitter, rng, out, 2 * s, tc * s, tr * s)
+    })
 }
 
 /// A batch of network inputs `[B, 3, side, side]` for the `samples` (capture
@@ -189,20 +195,88 @@ pub fn batch<R: Rng>(
 /// [`batch`]'s values, before they become a tensor: what the training loop's
 /// batch-assembly thread makes while the model trains on the batch before.
 pub fn batch_data<R: Rng>(set: &Dataset, views: Views, samples: &[usize], aug: Augment, rng: &mut R) -> TensorData {
+    batch_data_and_shifts(set, views, samples, aug, rng).0
+}
+
+/// [`batch_data`], and each sample's view shifts (one shift, first, for a
+/// single view).
+pub fn batch_data_and_shifts<R: Rng>(
+    set: &Dataset,
+    views: Views,
+    samples: &[usize],
+    aug: Augment,
+    rng: &mut R,
+) -> (TensorData, Vec<Shifts>) {
     let side = views.input_side(set.size as usize);
     let per = 3 * side * side;
     let mut data = vec![0.0f32; samples.len() * per];
+    let mut shifts = Vec::with_capacity(samples.len());
     for (k, &i) in samples.iter().enumerate() {
         let out = &mut data[k * per..(k + 1) * per];
-        match views {
+        shifts.push(match views {
             Views::Tiled => tile_into(set, i, aug, rng, out),
             Views::SingleMax => {
                 let jitter = Jitter::draw(aug, rng);
-                view_into(set, i / 4, View::ALL[i % 4], aug, &jitter, rng, out, side, 0, 0);
+                [view_into(set, i / 4, View::ALL[i % 4], aug, &jitter, rng, out, side, 0, 0); 4]
+            }
+        });
+    }
+    (TensorData::new(data, [samples.len(), 3, side, side]), shifts)
+}
+
+/// Mass an object adds to the density target: 1 when at least
+/// [`crate::sim::HIDDEN_FRACTION`] of it shows, less in proportion below.
+fn object_mass(visible: f32) -> f32 {
+    (visible / crate::sim::HIDDEN_FRACTION).clamp(0.0, 1.0)
+}
+
+/// The density targets of tiled `samples` (their `shifts` from
+/// [`batch_data_and_shifts`]): per sample a map of the encoder's last cells
+/// (`[B, 1, 2S / 16, 2S / 16]`, [`handcount_net::OUTPUT_STRIDE`]) in which
+/// each held object adds its mass ([`object_mass`]) spread over its view's
+/// cells by a Gaussian of half a cell around its centre (shifted as its view
+/// was). A map sums to the visible objects over the four views; a network
+/// that predicts it must find each object in each view, which a count alone
+/// does not ask. `None` when `set` has no object marks.
+pub fn density_targets(set: &Dataset, samples: &[usize], shifts: &[Shifts]) -> Option<TensorData> {
+    let objects = set.objects.as_ref()?;
+    let stride = handcount_net::OUTPUT_STRIDE as f32;
+    let s = set.size as usize;
+    let (cells, grid) = (s.div_ceil(OUTPUT_STRIDE), (2 * s).div_ceil(OUTPUT_STRIDE));
+    let sigma = stride / 2.0;
+    let mut out = vec![0.0f32; samples.len() * grid * grid];
+    let mut spread = vec![0.0f32; cells * cells];
+    for (k, (&i, shift)) in samples.iter().zip(shifts).enumerate() {
+        let map = &mut out[k * grid * grid..(k + 1) * grid * grid];
+        for v in View::ALL {
+            let (tc, tr) = v.tile();
+            let (dx, dy) = shift[v.index()];
+            for mark in &objects[i][v.index()] {
+                let mass = object_mass(mark.visible);
+                let [cx, cy] = mark.centre;
+                if mass == 0.0 || !cx.is_finite() || !cy.is_finite() {
+                    continue;
+                }
+                let (cx, cy) = (cx + dx as f32, cy + dy as f32);
+                for (c, w) in spread.iter_mut().enumerate() {
+                    let ex = ((c % cells) as f32 + 0.5) * stride - cx;
+                    let ey = ((c / cells) as f32 + 0.5) * stride - cy;
+                    *w = (-(ex * ex + ey * ey) / (2.0 * sigma * sigma)).exp();
+                }
+                let total: f32 = spread.iter().sum();
+                if total <= 0.0 || !total.is_finite() {
+                    continue;
+                }
+                for (c, w) in spread.iter().enumerate() {
+                    let (gx, gy) = (tc * cells + c % cells, tr * cells + c / cells);
+                    if gx < grid && gy < grid {
+                        map[gy * grid + gx] += mass * w / total;
+                    }
+                }
             }
         }
     }
-    TensorData::new(data, [samples.len(), 3, side, side])
+    Some(TensorData::new(out, [samples.len(), 1, grid, grid]))
 }
 
 #[cfg(test)]
@@ -241,6 +315,48 @@ mod tests {
         let plain: Vec<Vec<usize>> = batches(&order, 4, 1).collect();
         assert_eq!(plain.len(), 3);
         assert_eq!(plain.concat(), order);
+    }
+
+    #[test]
+    fn density_targets_put_each_visible_object_in_its_cell_and_follow_the_shift() {
+        use crate::dataset::{LabelRow, ObjectMark};
+        let mark = |x: f32, y: f32, visible: f32| ObjectMark { centre: [x, y], visible };
+        // A 64 px capture: one object fully visible in the back view (tile
+        // 0, 0) at cell (1, 2), one barely visible (mass 0.4) in the right
+        // view (tile 1, 1), one behind the camera in the front view.
+        let set = Dataset {
+            root: "mem".into(),
+            size: 64,
+            rows: vec![LabelRow { line: 2, capture: "c0".into(), count: Some(2), shape: None }],
+            pixels: vec![Default::default()],
+            objects: Some(vec![[
+                vec![mark(24.0, 40.0, 1.0)],
+                vec![mark(f32::NAN, f32::NAN, 1.0)],
+                vec![],
+                vec![mark(56.0, 8.0, 0.1)],
+            ]]),
+            unlisted_folders: 0,
+            skipped: Vec::new(),
+            load_time: Default::default(),
+        };
+        let still = density_targets(&set, &[0], &[[(0, 0); 4]]).expect("marks known");
+        assert_eq!(still.shape().to_vec(), vec![1, 1, 8, 8]);
+        let map: Vec<f32> = still.iter::<f32>().collect();
+        assert!((map.iter().sum::<f32>() - 1.4).abs() < 1e-5);
+        let argmax =
+            |m: &[f32], range: std::ops::Range<usize>| range.max_by(|&a, &b| m[a].total_cmp(&m[b])).expect("cells");
+        // Back view: cells 0..4 of rows 0..4; its mass peaks at (1, 2).
+        let back: Vec<usize> = (0..4).flat_map(|y| (0..4).map(move |x| y * 8 + x)).collect();
+        assert!((back.iter().map(|&c| map[c]).sum::<f32>() - 1.0).abs() < 1e-5);
+        assert_eq!(argmax(&map, 0..32), 2 * 8 + 1);
+        // The right view's object at (3, 0) of its tile: (7, 4) of the map.
+        assert!((map[4 * 8 + 7] - map[32..].iter().copied().fold(0.0, f32::max)).abs() < 1e-6);
+        // Shifting the back view 16 px right moves its peak one cell right.
+        let moved = density_targets(&set, &[0], &[[(16, 0), (0, 0), (0, 0), (0, 0)]]).expect("marks known");
+        let moved: Vec<f32> = moved.iter::<f32>().collect();
+        assert_eq!(argmax(&moved, 0..32), 2 * 8 + 2);
+        // A loaded folder has no marks.
+        assert!(density_targets(&Dataset { objects: None, ..set }, &[0], &[[(0, 0); 4]]).is_none());
     }
 
     #[test]

@@ -132,6 +132,11 @@ pub struct TrainConfig {
     /// SupCon keys ([`loss::Memory`]; 0: none).
     #[serde(default)]
     pub memory: usize,
+    /// Weight of the auxiliary density loss in stage 1 (0: none): a 1x1
+    /// head on the encoder's last map predicts where the simulated objects
+    /// are ([`data::density_targets`]), training only, never saved.
+    #[serde(default)]
+    pub density_weight: f32,
 }
 
 /// How the learning rate moves over a stage.
@@ -192,6 +197,7 @@ impl Default for TrainConfig {
             finetune_lr: finetune_lr(),
             init: None,
             memory: 0,
+            density_weight: 0.0,
         }
     }
 }
@@ -273,6 +279,18 @@ impl TrainConfig {
             self.fourier_weight
         );
         ensure!((0.0..0.9).contains(&self.test_share), "the test share {} is out of range 0..0.9", self.test_share);
+        ensure!(
+            self.density_weight.is_finite() && (0.0..=100.0).contains(&self.density_weight),
+            "--density-weight {} must be a number in 0..=100",
+            self.density_weight
+        );
+        if self.density_weight > 0.0 {
+            ensure!(
+                self.simulate.is_some() && self.views == Views::Tiled && self.objective == Objective::Supcon,
+                "--density-weight needs --simulate (only simulated captures say where each object is), tiled \
+                 views and the SupCon objective"
+            );
+        }
         if let Some(sim) = &self.simulate {
             ensure!(
                 sim.captures_per_epoch >= self.batch,
@@ -345,6 +363,9 @@ pub struct EpochLog {
     /// classifier exists.
     #[serde(default)]
     pub probe_accuracy: Option<f64>,
+    /// Stage 1 with `--density-weight`: the weighted density loss, mean per step.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub density_loss: Option<f64>,
     pub seconds: f64,
     /// Training minutes from the run's start to the end of this epoch (over
     /// resumes: the minutes of each process that trained it, added up).
@@ -758,6 +779,8 @@ struct EpochBatches<'a> {
 /// What an epoch's steps add up to.
 struct EpochSums {
     loss: f64,
+    /// The weighted density loss (stage 1 with `--density-weight`).
+    density: f64,
     steps: usize,
     /// Right predictions and predictions made (the cross-entropy stages).
     correct: usize,
@@ -787,24 +810,37 @@ fn train_epoch(
     // Stage 1's keys of earlier batches: empty at each epoch's start, so a
     // resumed run repeats this one.
     let mut memory = loss::Memory::new(config.memory);
-    let mut sums = EpochSums { loss: 0.0, steps: 0, correct: 0, seen: 0 };
+    let mut sums = EpochSums { loss: 0.0, density: 0.0, steps: 0, correct: 0, seen: 0 };
+    let density = kind == StageKind::Contrastive && config.density_weight > 0.0;
     let model = std::thread::scope(|scope| -> anyhow::Result<CountModel> {
         let mut model = model;
         let (tx, rx) = std::sync::mpsc::sync_channel(2);
         let mut batch_rng = rng;
         scope.spawn(move || {
             for chunk in chunks {
-                if tx.send(data::batch_data(set, config.views, chunk, aug, &mut batch_rng)).is_err() {
+                let (x, shifts) = data::batch_data_and_shifts(set, config.views, chunk, aug, &mut batch_rng);
+                let targets = if density { data::density_targets(set, chunk, &shifts) } else { None };
+                if tx.send((x, targets)).is_err() {
                     break;
                 }
             }
         });
-        for (k, (chunk, x)) in chunks.iter().zip(rx).enumerate() {
+        for (k, (chunk, (x, targets))) in chunks.iter().zip(rx).enumerate() {
             let x = Tensor::from_data(x, device);
             let y: Vec<u32> = chunk.iter().map(|&i| labels[i]).collect();
             let (value, right, grads) = match (kind, frozen) {
                 (StageKind::Contrastive, _) => {
-                    let (value, grads) = step::supcon(&model, x, &y, config.temperature, config.replicas, &mut memory);
+                    let targets = targets.map(|t| (Tensor::from_data(t, device), config.density_weight));
+                    let (value, aux, grads) = step::supcon_with_density(
+                        &model,
+                        x,
+                        &y,
+                        config.temperature,
+                        config.replicas,
+                        &mut memory,
+                        targets,
+                    );
+                    sums.density += aux;
                     (value, None, grads)
                 }
                 (StageKind::Classifier, Some(embedder)) => {
@@ -997,7 +1033,7 @@ pub fn train_for(
             let sums;
             (model, sums) =
                 train_epoch(model, &mut optim, &place, batches, frozen.as_ref(), config, &device, bar, out)?;
-            let EpochSums { loss: loss_sum, steps, correct, seen } = sums;
+            let EpochSums { loss: loss_sum, density: density_sum, steps, correct, seen } = sums;
             if kind == StageKind::EndToEnd {
                 recalibrate_batch_norm(&model, set, &pool, config, &device);
             }
@@ -1017,6 +1053,8 @@ pub fn train_for(
                 train_accuracy: (seen > 0).then(|| correct as f64 / seen as f64),
                 test_accuracy,
                 probe_accuracy,
+                density_loss: (kind == StageKind::Contrastive && config.density_weight > 0.0)
+                    .then(|| density_sum / steps.max(1) as f64),
                 seconds: t0.elapsed().as_secs_f64(),
                 minutes: minutes_before + start.elapsed().as_secs_f64() / 60.0,
                 inherited: false,
@@ -1062,7 +1100,10 @@ fn starting_point(
     data_identity: Option<&str>,
     device: &Device,
 ) -> anyhow::Result<Start> {
-    let model = config.net().init(device);
+    // The density head trains beside the encoder and lives in the checkpoint,
+    // not in the finished model ([`finish`] drops it).
+    let with_head = |m: CountModel| if config.density_weight > 0.0 { m.with_density_head(device) } else { m };
+    let model = with_head(config.net().init(device));
     if resume {
         let (head, weights, optim) = load_checkpoint(out)?;
         anyhow::ensure!(head.config == *config, "{}: the checkpoint was made with other options", out.display());
@@ -1079,7 +1120,10 @@ fn starting_point(
         return Ok(Start { model, history: head.history, done: (head.stage, head.epochs_done), optim: Some(optim) });
     }
     let (model, history) = match &config.init {
-        Some(init) => initial_model(init, config, device)?,
+        Some(init) => {
+            let (m, history) = initial_model(init, config, device)?;
+            (with_head(m), history)
+        }
         None => (model, Vec::new()),
     };
     Ok(Start { model, history, done: (1, 0), optim: None })
@@ -1088,7 +1132,7 @@ fn starting_point(
 /// The end of a finished run: `model.bpk`, the comparison with the `--init`
 /// model on the held-out captures, `train.json` and `curves.png`.
 fn finish(
-    model: CountModel,
+    mut model: CountModel,
     history: Vec<EpochLog>,
     config: &TrainConfig,
     out: &Path,
@@ -1097,6 +1141,7 @@ fn finish(
     device: &Device,
 ) -> anyhow::Result<TrainReport> {
     model.embedder.sync_running_stats();
+    model.density = None;
     let model_path = out.join(run_files::MODEL);
     let tmp = out.join("model.bpk.tmp");
     model::save(&model, &tmp)?;
@@ -1149,7 +1194,8 @@ pub fn epoch_line(e: &EpochLog) -> String {
         pct(e.probe_accuracy),
         e.seconds,
         e.minutes
-    ) + if e.inherited { "  (--init model's run)" } else { "" }
+    ) + &e.density_loss.map(|d| format!("  density loss {d:.4}")).unwrap_or_default()
+        + if e.inherited { "  (--init model's run)" } else { "" }
 }
 
 /// Training curves against training minutes: loss per stage, and accuracy

@@ -10,7 +10,7 @@
 //! is seen twice, counts are exactly balanced, and every epoch depends only on
 //! the options, so a resumed run sees the data the uninterrupted one saw.
 
-use crate::dataset::{Dataset, LabelRow};
+use crate::dataset::{Dataset, LabelRow, ObjectMark};
 use crate::sim::{self, CountSpec, ObjectShape, SimConfig};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -118,12 +118,21 @@ fn as_dataset(root: String, size: u32, captures: Vec<sim::Capture>) -> Dataset {
             shape: Some(c.shape.name().to_string()),
         })
         .collect();
+    let objects = captures
+        .iter()
+        .map(|c| {
+            c.objects.clone().map(|view| {
+                view.iter().map(|o| ObjectMark { centre: o.centre, visible: o.visible_fraction() }).collect()
+            })
+        })
+        .collect();
     let pixels = captures.into_iter().map(|c| c.views).collect();
     Dataset {
         root: PathBuf::from(root),
         size,
         rows,
         pixels,
+        objects: Some(objects),
         unlisted_folders: 0,
         skipped: Vec::new(),
         load_time: start.elapsed(),

@@ -58,30 +58,47 @@ fn replicas(model: &CountModel, n: usize) -> Vec<CountModel> {
 /// with any layers after `z'`; their randomness, dropout, is drawn in one
 /// order), then each shard's backward pass from its rows of `dL/dz'` (in
 /// parallel). `head` returns the loss and, for accuracy, the logits if it has
-/// any. Returns the loss, those logits and the gradients.
+/// any. With `density` (targets `[B, 1, G, G]` and a weight), each shard adds
+/// the weighted squared error of the model's density head on its rows to its
+/// backward pass ([`density_loss`]; local to each capture, so no coupling
+/// across shards). Returns the loss, the density loss, those logits and the
+/// gradients.
 fn split_at_projection(
     model: &CountModel,
     x: Tensor<4>,
     shards: usize,
+    density: Option<(Tensor<4>, f32)>,
     head: impl FnOnce(Tensor<2>) -> (Tensor<1>, Option<Tensor<2>>),
-) -> (f64, Option<Tensor<2>>, GradientsParams) {
-    let ranges = shard_ranges(x.dims()[0], shards);
+) -> (f64, f64, Option<Tensor<2>>, GradientsParams) {
+    let rows = x.dims()[0];
+    let ranges = shard_ranges(rows, shards);
     let models = replicas(model, ranges.len());
     let inputs: Vec<Tensor<4>> = ranges.iter().map(|r| x.clone().slice(r.clone())).collect();
-    let z: Vec<Tensor<2>> = models.par_iter().zip(inputs).map(|(m, x)| m.features(x)).collect();
-    let whole = Tensor::cat(z.iter().map(|z| z.clone().detach()).collect(), 0).require_grad();
+    let forward: Vec<(Tensor<2>, Option<Tensor<4>>)> = models
+        .par_iter()
+        .zip(inputs)
+        .map(|(m, x)| if density.is_some() { m.features_and_density(x) } else { (m.features(x), None) })
+        .collect();
+    let whole = Tensor::cat(forward.iter().map(|(z, _)| z.clone().detach()).collect(), 0).require_grad();
     let (l, logits) = head(whole.clone());
     let value = l.clone().into_scalar::<f32>() as f64;
     let mut head_grads = l.backward();
     let dz = whole.grad_remove(&mut head_grads).expect("z' takes part in the loss");
-    let mut grads: Vec<_> = z
+    let (mut grads, density_values): (Vec<_>, Vec<f64>) = forward
         .into_par_iter()
         .zip(ranges)
-        .map(|(z, r)| {
-            let upstream = Tensor::from_inner(dz.clone().slice(r)).detach();
-            (z * upstream).sum().backward()
+        .map(|((z, map), r)| {
+            let upstream = Tensor::from_inner(dz.clone().slice(r.clone())).detach();
+            let mut objective = (z * upstream).sum();
+            let mut aux = 0.0;
+            if let (Some(map), Some((target, weight))) = (map, &density) {
+                let part = density_loss(map, target.clone().slice(r), rows) * *weight;
+                aux = part.clone().into_scalar::<f32>() as f64;
+                objective = objective + part;
+            }
+            (objective.backward(), aux)
         })
-        .collect();
+        .unzip();
     // The layers after z' (the classifier, if any) have their gradients in
     // the head's graph, on `model`'s own parameters.
     let mut all = vec![model.clone()];
@@ -91,7 +108,14 @@ fn split_at_projection(
     for (m, g) in all.iter().zip(grads) {
         acc.accumulate(model, GradientsParams::from_grads(g, m));
     }
-    (value, logits, acc.grads())
+    (value, density_values.iter().sum(), logits, acc.grads())
+}
+
+/// The density head's squared error on one shard, summed over its cells and
+/// divided by the whole batch's `rows`: the shards' parts add up to the
+/// batch's mean per capture.
+pub fn density_loss(predicted: Tensor<4>, target: Tensor<4>, rows: usize) -> Tensor<1> {
+    (predicted - target).powi_scalar(2).sum() / rows as f32
 }
 
 /// Stage 1: SupCon (with the Fourier term) over the whole batch `x` with
@@ -106,15 +130,32 @@ pub fn supcon(
     shards: usize,
     memory: &mut loss::Memory,
 ) -> (f64, GradientsParams) {
+    let (value, _, grads) = supcon_with_density(model, x, labels, temperature, shards, memory, None);
+    (value, grads)
+}
+
+/// [`supcon`], plus with `density` (targets from
+/// [`super::data::density_targets`] and their weight) the density head's
+/// loss; the model must have that head ([`CountModel::with_density_head`]).
+/// Returns the SupCon loss, the weighted density loss and the gradients.
+pub fn supcon_with_density(
+    model: &CountModel,
+    x: Tensor<4>,
+    labels: &[u32],
+    temperature: f32,
+    shards: usize,
+    memory: &mut loss::Memory,
+    density: Option<(Tensor<4>, f32)>,
+) -> (f64, f64, GradientsParams) {
     let keys = memory.keys(&x.device());
     let mut batch_z = None;
-    let (value, _, grads) = split_at_projection(model, x, shards, |z| {
+    let (value, density_value, _, grads) = split_at_projection(model, x, shards, density, |z| {
         batch_z = Some(z.clone());
         let keys = keys.as_ref().map(|(rows, labels)| (rows.clone(), &labels[..]));
         (loss::supcon_loss_with(z, labels, keys, temperature), None)
     });
     memory.push(&batch_z.expect("the head saw z'"), labels);
-    (value, grads)
+    (value, density_value, grads)
 }
 
 fn targets(labels: &[u32], device: &Device) -> Tensor<1, Int> {
@@ -137,7 +178,7 @@ pub fn cross_entropy(
     shards: usize,
 ) -> (f64, usize, GradientsParams) {
     let device = x.device();
-    let (value, logits, grads) = split_at_projection(model, x, shards, |z| {
+    let (value, _, logits, grads) = split_at_projection(model, x, shards, None, |z| {
         let logits = model.classifier.forward(z);
         (ce.forward(logits.clone(), targets(labels, &device)), Some(logits))
     });
