@@ -93,6 +93,29 @@ fn a_jpeg_view_is_accepted_in_place_of_png() {
 }
 
 #[test]
+fn a_view_that_is_not_square_is_cut_to_its_centred_square_and_counted() {
+    let d = valid_set();
+    // 96 x 64: red and blue bands of 16 px at the sides, green between.
+    let img = image::RgbImage::from_fn(96, 64, |x, _| match x {
+        0..16 => image::Rgb([255, 0, 0]),
+        80.. => image::Rgb([0, 0, 255]),
+        _ => image::Rgb([0, 255, 0]),
+    });
+    img.save(d.path().join("c000000/back.png")).unwrap();
+    let set = load(d.path()).unwrap();
+    assert_eq!((set.cropped_views, set.resized_views), (1, 0));
+    // The bands are gone, nothing is stretched: every pixel is green.
+    assert!(set.pixels[0][0].chunks(3).all(|p| p == [0, 255, 0]));
+    // Taller than wide, and at another side: cut, then resized.
+    image::RgbImage::from_pixel(40, 50, image::Rgb([9, 9, 9])).save(d.path().join("c000001/left.png")).unwrap();
+    let set = load(d.path()).unwrap();
+    assert_eq!((set.cropped_views, set.resized_views), (2, 1));
+    assert_eq!(set.pixels[1][2].len(), 64 * 64 * 3);
+    let (_, fit) = dataset::read::fit_view(image::RgbImage::new(40, 50), 64);
+    assert_eq!(fit, dataset::read::ViewFit { from: (40, 50), cropped: true, resized: true });
+}
+
+#[test]
 fn corrupt_and_truncated_pngs_name_the_file() {
     let d = valid_set();
     let path = d.path().join("c000002/back.png");

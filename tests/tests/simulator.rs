@@ -147,3 +147,31 @@ fn each_shape_settles_its_largest_count_and_larger_ones_are_refused_up_front() {
         assert!(err.contains(&format!("1..={most}")), "{err}");
     }
 }
+
+#[test]
+fn the_shifted_style_keeps_the_grasp_changes_the_look_and_writes_jpeg() {
+    use handcount::sim::Style;
+    for shape in ObjectShape::ALL {
+        let standard =
+            SimConfig { shape, counts: CountSpec::Weights(vec![0.0, 0.0, 1.0]), n: 3, ..SimConfig::default() };
+        let shifted = SimConfig { style: Style::Shifted, ..standard.clone() };
+        for i in 0..3 {
+            let (a, b) = (simulate_capture(&standard, i).unwrap(), simulate_capture(&shifted, i).unwrap());
+            // The same grasp (the style is drawn after it), another picture.
+            assert_eq!((a.count, a.grasp.objects.clone()), (b.count, b.grasp.objects.clone()), "{shape:?}");
+            assert_ne!(a.views, b.views, "{shape:?}");
+            // Caps and ribbons are parts of their object: still two objects, both seen.
+            for view in &b.objects {
+                assert_eq!(view.len(), 2);
+            }
+            assert!(b.objects.iter().flatten().any(|o| o.visible_pixels > 0));
+        }
+    }
+    // Written as JPEG; the reader fits them like any recorded set.
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = SimConfig { style: Style::Shifted, n: 2, size: 80, ..SimConfig::default() };
+    handcount::dataset::simulate_to_dir(&cfg, dir.path(), &indicatif::ProgressBar::hidden()).unwrap();
+    assert!(dir.path().join("c000000/back.jpg").is_file() && !dir.path().join("c000000/back.png").exists());
+    let set = handcount::dataset::load(dir.path(), &handcount::dataset::LoadOptions::default()).unwrap();
+    assert_eq!((set.len(), set.resized_views, set.cropped_views), (2, 8, 0));
+}

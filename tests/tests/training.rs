@@ -26,6 +26,7 @@ fn tiny_set(dir: &std::path::Path) -> dataset::Dataset {
         size: 16,
         max_count: 3,
         counts: CountSpec::Weights(vec![1.0, 0.0, 0.0, 1.0]),
+        ..SimConfig::default()
     };
     simulate_to_dir(&cfg, dir, &ProgressBar::hidden()).unwrap();
     dataset::load(dir, &LoadOptions { size: 16, ..LoadOptions::default() }).unwrap()

@@ -11,7 +11,8 @@ use std::path::PathBuf;
 pub struct Args {
     /// Dataset folder (with labels.csv).
     dir: PathBuf,
-    /// Side of the square each view is resized to.
+    /// Side of the square each view is fitted to (a view that is not square
+    /// is cut to its centred square first; both are reported).
     #[arg(long, default_value_t = 64)]
     size: u32,
     /// Skip captures whose folder or views are missing or broken, and list them.
@@ -42,6 +43,15 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let parts: Vec<String> =
         hist.iter().map(|(c, n)| format!("{}:{n}", c.map(|c| c.to_string()).unwrap_or_else(|| "?".into()))).collect();
     println!("counts {}", parts.join(" "));
+    if set.cropped_views > 0 {
+        println!(
+            "cut {} views that were not square to their centred square (the capture format's policy)",
+            set.cropped_views
+        );
+    }
+    if set.resized_views > 0 {
+        println!("resized {} views to {}x{} (triangle filter)", set.resized_views, a.size, a.size);
+    }
     if set.unlisted_folders > 0 {
         println!("ignored {} capture folders that labels.csv does not list", set.unlisted_folders);
     }

@@ -1,5 +1,5 @@
 use anyhow::Context;
-use handcount::dataset::read::{decode_view, find_view};
+use handcount::dataset::read::{decode_view_fitted, find_view};
 use handcount::eval::inference;
 use handcount_core::View;
 use handcount_core::decide::{CostModel, Report, decide};
@@ -46,15 +46,20 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let mut arena = Box::new(Arena::new());
     for v in View::ALL {
         let path = find_view(&a.capture, v)?;
-        // The capture format's policy: views of another size are resized to
-        // the model's (triangle filter), never cropped; say so.
-        if let Ok((w, h)) = image::image_dimensions(&path)
-            && (w, h) != (model.view_side as u32, model.view_side as u32)
-        {
-            let side = model.view_side;
-            println!("note: {} is {w}x{h} px, resized to the model's {side}x{side}", path.display());
+        // The capture format's policy (`ViewFit`): say what was done to a
+        // view of another size.
+        let (rgb, fit) = decode_view_fitted(&path, model.view_side as u32)?;
+        if fit.cropped || fit.resized {
+            let ((w, h), side) = (fit.from, model.view_side);
+            let mut done = Vec::new();
+            if fit.cropped {
+                done.push(format!("cut to its centred {0}x{0}", w.min(h)));
+            }
+            if fit.resized {
+                done.push(format!("resized to the model's {side}x{side}"));
+            }
+            println!("note: {} is {w}x{h} px, {}", path.display(), done.join(", "));
         }
-        let rgb = decode_view(&path, model.view_side as u32)?;
         arena.put_view(&model, v, &rgb).map_err(|e| anyhow::anyhow!("{}: {e:?}", v.name()))?;
     }
     let logits = arena.infer(&plan).map_err(|e| anyhow::anyhow!("inference: {e:?}"))?;

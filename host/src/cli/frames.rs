@@ -15,7 +15,8 @@ pub struct Args {
     /// A capture folder: back, front, left and right views (PNG or JPEG).
     capture: PathBuf,
     /// View side in pixels (the model's; the shipped models use 64). Views of
-    /// another size are resized to it.
+    /// another size are fitted to it as everywhere else: cut to their centred
+    /// square when not square, then resized (docs/CAPTURE_FORMAT.md).
     #[arg(long, default_value_t = 64)]
     size: u32,
     /// Write here instead of standard output.

@@ -1,6 +1,6 @@
 use anyhow::{Context, bail};
 use handcount::dataset::{OutputError, simulate_to_dir};
-use handcount::sim::{CountSpec, ObjectShape, SimConfig};
+use handcount::sim::{CountSpec, ObjectShape, SimConfig, Style};
 use std::path::PathBuf;
 
 /// Simulate four-view captures of a hand holding 0..=max objects.
@@ -38,6 +38,12 @@ pub struct Args {
     /// Worker threads (default: all cores). Output does not depend on it.
     #[arg(long)]
     threads: Option<usize>,
+    /// How the world looks: `standard` (what the models train on) or
+    /// `shifted`, a look training never sees (objects like the paper's real
+    /// ones, other surfaces and light, wider cameras, blur, JPEG views),
+    /// standing in for a recorded set.
+    #[arg(long, value_enum, default_value_t = Style::Standard)]
+    style: Style,
     /// Print the occlusion statistics per count.
     #[arg(long)]
     stats: bool,
@@ -49,7 +55,15 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    let config = SimConfig { shape: a.shape, n: a.n, seed: a.seed, size: a.size, max_count: a.max, counts: a.counts };
+    let config = SimConfig {
+        shape: a.shape,
+        n: a.n,
+        seed: a.seed,
+        size: a.size,
+        max_count: a.max,
+        counts: a.counts,
+        style: a.style,
+    };
     config.check()?;
     match handcount::dataset::prepare_output(&a.out, a.force) {
         Err(e @ OutputError::Simulated(_)) => bail!("{e}; pass --force to replace it"),

@@ -154,6 +154,10 @@ pub struct Dataset {
     /// Per capture, per view, where each held object is: known for
     /// simulated captures made in memory, `None` for a loaded folder.
     pub objects: Option<Vec<[Vec<super::ObjectMark>; 4]>>,
+    /// Views that were not square, cut to their centred square ([`ViewFit`]).
+    pub cropped_views: usize,
+    /// Views of another side than `size`, resized to it.
+    pub resized_views: usize,
     /// Capture folders in the dataset that `labels.csv` does not list.
     pub unlisted_folders: usize,
     /// Captures left out under [`LoadOptions::skip_bad`], with why.
@@ -218,38 +222,83 @@ pub fn find_view(dir: &Path, view: View) -> Result<PathBuf, DatasetError> {
     }
 }
 
-/// Decode one image file to RGB8 at `size` x `size`.
+/// How a decoded view became the model's `size` x `size` input, by the
+/// capture format's policy (docs/CAPTURE_FORMAT.md): a view that is not
+/// square is cut to its centred square, then any view of another side is
+/// resized with a triangle filter. Why a crop and not a letterbox: the
+/// cameras aim at the grasp, so the hand and its objects stay whole, they
+/// keep their proportions (a stretch would make a ball an ellipse), and a
+/// camera with the training views' vertical field of view keeps their size in
+/// pixels (bars would shrink them and frame them in something the model never
+/// saw). Readers report what they did ([`Dataset::cropped_views`], the notes
+/// of `handcount count`), so nothing is cropped silently.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ViewFit {
+    /// The image's size as decoded, `(width, height)`.
+    pub from: (u32, u32),
+    /// Whether its sides were cut to the centred square.
+    pub cropped: bool,
+    /// Whether it was resized to the model's side.
+    pub resized: bool,
+}
+
+/// `img` fitted to `size` x `size` ([`ViewFit`]'s policy).
+pub fn fit_view(img: image::RgbImage, size: u32) -> (image::RgbImage, ViewFit) {
+    let (w, h) = img.dimensions();
+    let side = w.min(h);
+    let cropped = w != h;
+    let img = if cropped {
+        image::imageops::crop_imm(&img, (w - side) / 2, (h - side) / 2, side, side).to_image()
+    } else {
+        img
+    };
+    let resized = side != size;
+    let img = if resized { image::imageops::resize(&img, size, size, FilterType::Triangle) } else { img };
+    (img, ViewFit { from: (w, h), cropped, resized })
+}
+
+/// Decode one image file to RGB8 at `size` x `size` ([`ViewFit`]'s policy).
 pub fn decode_view(path: &Path, size: u32) -> Result<Vec<u8>, DatasetError> {
+    Ok(decode_view_fitted(path, size)?.0)
+}
+
+/// [`decode_view`], and how the view was fitted.
+pub fn decode_view_fitted(path: &Path, size: u32) -> Result<(Vec<u8>, ViewFit), DatasetError> {
     let bytes = std::fs::read(path).map_err(|source| DatasetError::Io { path: path.to_owned(), source })?;
-    decode_view_bytes(&bytes, path, size)
+    decode_view_bytes_fitted(&bytes, path, size)
 }
 
 /// Decode an image file's bytes (`path` names it in errors) to RGB8 at
-/// `size` x `size`.
+/// `size` x `size` ([`ViewFit`]'s policy).
 pub fn decode_view_bytes(bytes: &[u8], path: &Path, size: u32) -> Result<Vec<u8>, DatasetError> {
+    Ok(decode_view_bytes_fitted(bytes, path, size)?.0)
+}
+
+fn decode_view_bytes_fitted(bytes: &[u8], path: &Path, size: u32) -> Result<(Vec<u8>, ViewFit), DatasetError> {
     if !super::VIEW_SIDES.contains(&size) {
         return Err(DatasetError::BadViewSide { size });
     }
     let bad = |message: String| DatasetError::BadImage { path: path.to_owned(), message };
     let img = image::load_from_memory(bytes).map_err(|e| bad(e.to_string()))?.to_rgb8();
-    let img = if img.width() == size && img.height() == size {
-        img
-    } else {
-        image::imageops::resize(&img, size, size, FilterType::Triangle)
-    };
-    Ok(img.into_raw())
+    let (img, fit) = fit_view(img, size);
+    Ok((img.into_raw(), fit))
 }
 
-fn load_capture(root: &Path, labels: &Path, row: &LabelRow, size: u32) -> Result<[Vec<u8>; 4], DatasetError> {
+/// A capture's four views and how each was fitted.
+type Decoded = ([Vec<u8>; 4], [Option<ViewFit>; 4]);
+
+fn load_capture(root: &Path, labels: &Path, row: &LabelRow, size: u32) -> Result<Decoded, DatasetError> {
     let dir = root.join(&row.capture);
     if !dir.is_dir() {
         return Err(DatasetError::MissingCapture { labels: labels.to_owned(), line: row.line, path: dir });
     }
     let mut views: [Vec<u8>; 4] = Default::default();
+    let mut fits = [None; 4];
     for v in View::ALL {
-        views[v.index()] = decode_view(&find_view(&dir, v)?, size)?;
+        let (pixels, fit) = decode_view_fitted(&find_view(&dir, v)?, size)?;
+        (views[v.index()], fits[v.index()]) = (pixels, Some(fit));
     }
-    Ok(views)
+    Ok((views, fits))
 }
 
 /// Load the dataset in `dir`: check `labels.csv`, decode every listed capture.
@@ -263,17 +312,20 @@ pub fn load(dir: &Path, options: &LoadOptions) -> Result<Dataset, DatasetError> 
     if let Some(r) = rows.iter().find(|r| options.require_counts && r.count.is_none()) {
         return Err(DatasetError::MissingCount { path: labels, line: r.line, name: r.capture.clone() });
     }
-    let decoded: Vec<Result<[Vec<u8>; 4], DatasetError>> =
+    let decoded: Vec<Result<Decoded, DatasetError>> =
         rows.par_iter().map(|row| load_capture(dir, &labels, row, options.size)).collect();
 
     let mut kept_rows = Vec::with_capacity(rows.len());
     let mut pixels = Vec::with_capacity(rows.len());
     let mut skipped = Vec::new();
+    let (mut cropped_views, mut resized_views) = (0, 0);
     for (row, result) in rows.into_iter().zip(decoded) {
         match result {
-            Ok(p) => {
+            Ok((p, fits)) => {
                 kept_rows.push(row);
                 pixels.push(p);
+                cropped_views += fits.iter().flatten().filter(|f| f.cropped).count();
+                resized_views += fits.iter().flatten().filter(|f| f.resized).count();
             }
             Err(e) if options.skip_bad => skipped.push((row.capture, e.to_string())),
             Err(e) => return Err(e),
@@ -294,6 +346,8 @@ pub fn load(dir: &Path, options: &LoadOptions) -> Result<Dataset, DatasetError> 
         rows: kept_rows,
         pixels,
         objects: None,
+        cropped_views,
+        resized_views,
         unlisted_folders,
         skipped,
         load_time: start.elapsed(),

@@ -26,6 +26,15 @@ pub fn encode_png(rgb: &[u8], size: u32) -> Vec<u8> {
     out
 }
 
+/// Encode an RGB8 image as baseline JPEG at `quality` (1..=100).
+pub fn encode_jpeg(rgb: &[u8], size: u32, quality: u8) -> Vec<u8> {
+    let mut out = Vec::with_capacity(rgb.len() / 4);
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, quality)
+        .write_image(rgb, size, size, ExtendedColorType::Rgb8)
+        .expect("encoding to memory cannot fail");
+    out
+}
+
 fn write(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     std::fs::write(path, bytes).map_err(|e| std::io::Error::new(e.kind(), format!("{}: {e}", path.display())))
 }
@@ -93,11 +102,19 @@ pub fn capture_name(i: usize) -> String {
     format!("c{i:06}")
 }
 
-/// Write one capture into `dir` (created if needed).
-pub fn write_capture(dir: &Path, capture: &Capture) -> std::io::Result<()> {
+/// Write one capture of a set in `style` into `dir` (created if needed):
+/// PNG views, JPEG for [`sim::Style::Shifted`] (the stand-in for a recorded set).
+pub fn write_capture(dir: &Path, capture: &Capture, style: sim::Style) -> std::io::Result<()> {
     std::fs::create_dir_all(dir)?;
     for v in View::ALL {
-        write(&dir.join(format!("{}.png", v.name())), &encode_png(&capture.views[v.index()], capture.size))?;
+        let rgb = &capture.views[v.index()];
+        match style {
+            sim::Style::Standard => write(&dir.join(format!("{}.png", v.name())), &encode_png(rgb, capture.size))?,
+            sim::Style::Shifted => write(
+                &dir.join(format!("{}.jpg", v.name())),
+                &encode_jpeg(rgb, capture.size, sim::SHIFTED_JPEG_QUALITY),
+            )?,
+        }
     }
     let mut t = String::with_capacity(tactile::TAXELS * 7);
     for (i, x) in capture.tactile.iter().enumerate() {
@@ -174,7 +191,7 @@ pub fn simulate_to_dir(config: &SimConfig, out: &Path, progress: &ProgressBar) -
         .map(|i| {
             let capture =
                 sim::simulate_capture(config, i).map_err(|e| std::io::Error::other(format!("capture {i}: {e}")))?;
-            write_capture(&out.join(capture_name(i)), &capture)?;
+            write_capture(&out.join(capture_name(i)), &capture, config.style)?;
             progress.inc(1);
             Ok((capture.count, capture.heavily_occluded()))
         })

@@ -116,6 +116,26 @@ impl CountSpec {
     }
 }
 
+/// How the simulated world looks.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Style {
+    /// What every model trains on: random object colours and materials,
+    /// striped, checked or plain room surfaces, a warm-to-cool light.
+    #[default]
+    Standard,
+    /// A look training never sees, standing in for a recorded cell: objects
+    /// like the paper's real ones (white or orange matte balls, amber bottles
+    /// with a white cap, coloured boxes with a ribbon), ring-patterned room
+    /// surfaces, a low, green- or magenta-tinted light, wider cameras, a
+    /// slight blur and more sensor noise; views written as JPEG (quality
+    /// [`SHIFTED_JPEG_QUALITY`]).
+    Shifted,
+}
+
+/// JPEG quality of the [`Style::Shifted`] views.
+pub const SHIFTED_JPEG_QUALITY: u8 = 80;
+
 /// Options of a simulated data set; together with the seed they fix every byte.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SimConfig {
@@ -127,6 +147,8 @@ pub struct SimConfig {
     /// Largest count drawn.
     pub max_count: usize,
     pub counts: CountSpec,
+    #[serde(default)]
+    pub style: Style,
 }
 
 impl SimConfig {
@@ -152,7 +174,15 @@ impl SimConfig {
 
 impl Default for SimConfig {
     fn default() -> Self {
-        SimConfig { shape: ObjectShape::Sphere, n: 100, seed: 0, size: 64, max_count: 5, counts: CountSpec::Paper }
+        SimConfig {
+            shape: ObjectShape::Sphere,
+            n: 100,
+            seed: 0,
+            size: 64,
+            max_count: 5,
+            counts: CountSpec::Paper,
+            style: Style::Standard,
+        }
     }
 }
 
@@ -236,12 +266,19 @@ pub fn simulate_with_count<R: Rng>(
     let gravity = wrist_rot.inverse() * Vec3::NEG_Z;
 
     let grasp = scene::settle(rng, config.shape, count, gravity)?;
-    let world = build_world(&grasp, &wrist, rng);
-    let cameras = place_cameras(grasp_centre, config.size, rng);
+    let shifted = config.style == Style::Shifted;
+    let mut world = build_world(&grasp, &wrist, rng);
+    if shifted {
+        shift_style(&mut world, &grasp, rng);
+    }
+    let cameras = place_cameras(grasp_centre, config.size, shifted, rng);
     let mut views: [Vec<u8>; 4] = Default::default();
     let mut objects: [Vec<ObjectInView>; 4] = Default::default();
     for v in View::ALL {
-        let (img, obj) = world.render(&cameras[v.index()], rng);
+        let (mut img, obj) = world.render(&cameras[v.index()], rng);
+        if shifted {
+            blur(&mut img, config.size as usize);
+        }
         views[v.index()] = img;
         objects[v.index()] = obj;
     }
@@ -252,7 +289,7 @@ pub fn simulate_with_count<R: Rng>(
 /// Azimuth (radians) of each camera around the cell, in [`View::ALL`] order.
 const CAMERA_AZIMUTH: [f32; 4] = [PI, 0.0, PI / 2.0, -PI / 2.0];
 
-fn place_cameras<R: Rng>(centre: Vec3, size: u32, rng: &mut R) -> [Camera; 4] {
+fn place_cameras<R: Rng>(centre: Vec3, size: u32, shifted: bool, rng: &mut R) -> [Camera; 4] {
     CAMERA_AZIMUTH.map(|az| {
         let az = az + rng.random_range(-5.0f32..5.0).to_radians();
         let dist = rng.random_range(0.29..0.35);
@@ -262,8 +299,88 @@ fn place_cameras<R: Rng>(centre: Vec3, size: u32, rng: &mut R) -> [Camera; 4] {
             + Vec3::new(rng.random_range(-0.01..0.01), rng.random_range(-0.01..0.01), rng.random_range(-0.01..0.01));
         let roll = rng.random_range(-3.0f32..3.0).to_radians();
         let fov = rng.random_range(28.0f32..33.0).to_radians();
+        // The shifted style's cameras see more of the cell: objects come out smaller.
+        let fov = if shifted { fov * 1.15 } else { fov };
         Camera::look_at(pos, target, roll, fov, size)
     })
+}
+
+/// Give `world` the [`Style::Shifted`] look: new materials for the held
+/// objects (with a cap or ribbon as extra parts of the same object), ring
+/// patterns on the room's surfaces, and a low tinted light with more noise.
+/// Drawn after the standard world, so the standard style's stream is untouched.
+fn shift_style<R: Rng>(world: &mut World, grasp: &Grasp, rng: &mut R) {
+    let matte = |albedo: Vec3| Material { albedo, specular: 0.05, shininess: 8.0 };
+    let glossy = |albedo: Vec3| Material { albedo, specular: 0.6, shininess: 90.0 };
+    let white = Vec3::splat(linear(0.92));
+    let mut extra = Vec::new();
+    for part in world.parts.iter_mut() {
+        let Some(k) = part.object else { continue };
+        match (grasp.shape, part.solid) {
+            (ObjectShape::Sphere, _) => {
+                part.material =
+                    matte(if rng.random_bool(0.5) { white } else { Vec3::new(linear(1.0), linear(0.5), linear(0.08)) });
+            }
+            (ObjectShape::Cylinder, Solid::Cylinder { a, b, radius }) => {
+                // An amber bottle with a white cap over a quarter of its length.
+                let amber = Vec3::new(linear(0.85), linear(0.42), linear(0.06)) * rng.random_range(0.7..1.0);
+                part.material = glossy(amber);
+                let (from, end) = if rng.random_bool(0.5) { (a, b) } else { (b, a) };
+                let cap_start = from + (end - from) * 0.75;
+                let cap = Solid::Cylinder { a: cap_start, b: end + (end - cap_start) * 0.02, radius: radius * 1.08 };
+                extra.push(Part { solid: cap, material: matte(white), object: Some(k) });
+            }
+            (ObjectShape::Cube, Solid::Cuboid { center, axes, half }) => {
+                // A coloured box with a ribbon around it both ways.
+                let colours = [[0.8, 0.08, 0.1], [0.1, 0.25, 0.75], [0.1, 0.55, 0.2], [0.85, 0.65, 0.1]];
+                let [r, g, b] = colours[rng.random_range(0..colours.len())];
+                part.material = glossy(Vec3::new(linear(r), linear(g), linear(b)));
+                let ribbon =
+                    matte(if rng.random_bool(0.5) { white } else { Vec3::new(linear(0.9), linear(0.75), 0.1) });
+                let band = half.x * 0.18;
+                for thin in [0, 1] {
+                    let mut h = half * 1.03;
+                    h[thin] = band;
+                    extra.push(Part {
+                        solid: Solid::Cuboid { center, axes, half: h },
+                        material: ribbon,
+                        object: Some(k),
+                    });
+                }
+            }
+            _ => {}
+        }
+    }
+    world.parts.extend(extra);
+    let room = &mut world.room;
+    for p in std::iter::once(&mut room.table).chain(room.wall.iter_mut()) {
+        p.rings = true;
+        p.frequency = rng.random_range(6.0..20.0);
+    }
+    let el = rng.random_range(15.0f32..35.0).to_radians();
+    let az = rng.random_range(0.0..2.0 * PI);
+    let tint = if rng.random_bool(0.5) { Vec3::new(0.8, 1.0, 0.8) } else { Vec3::new(1.0, 0.8, 1.0) };
+    let light = &mut world.light;
+    light.direction = Vec3::new(az.cos() * el.cos(), az.sin() * el.cos(), el.sin());
+    light.colour = tint * rng.random_range(0.8..1.4);
+    light.noise = rng.random_range(3.0..6.0);
+}
+
+/// A [1 2 1] / 4 blur across and down an RGB8 `side` x `side` image (the
+/// shifted style's softer optics).
+fn blur(img: &mut [u8], side: usize) {
+    let src = img.to_vec();
+    let at = |x: usize, y: usize, c: usize| src[(y * side + x) * 3 + c] as u32;
+    for y in 0..side {
+        for x in 0..side {
+            let (xl, xr, yu, yd) =
+                (x.saturating_sub(1), (x + 1).min(side - 1), y.saturating_sub(1), (y + 1).min(side - 1));
+            for c in 0..3 {
+                let row = |y| at(xl, y, c) + 2 * at(x, y, c) + at(xr, y, c);
+                img[(y * side + x) * 3 + c] = ((row(yu) + 2 * row(y) + row(yd) + 8) / 16) as u8;
+            }
+        }
+    }
 }
 
 fn linear(c: f32) -> f32 {
@@ -279,7 +396,15 @@ fn random_pattern<R: Rng>(rng: &mut R, dim: f32) -> Pattern {
     let b = a * rng.random_range(0.5..0.9) + random_colour(rng) * 0.1;
     let kind = rng.random_range(0..4);
     let (sin, cos) = rng.random_range(0.0..PI).sin_cos();
-    Pattern { a, b, frequency: if kind == 0 { 0.0 } else { rng.random_range(4.0..30.0) }, checker: kind == 3, sin, cos }
+    Pattern {
+        a,
+        b,
+        frequency: if kind == 0 { 0.0 } else { rng.random_range(4.0..30.0) },
+        checker: kind == 3,
+        rings: false,
+        sin,
+        cos,
+    }
 }
 
 fn build_world<R: Rng>(grasp: &Grasp, wrist: &Pose, rng: &mut R) -> World {

@@ -107,6 +107,9 @@ pub struct Pattern {
     /// Cells per metre; 0 for a plain surface.
     pub frequency: f32,
     pub checker: bool,
+    /// Concentric rings around the surface's origin instead of stripes or
+    /// checks (the shifted style's surfaces only).
+    pub rings: bool,
     /// Sine and cosine of the pattern's angle on the surface.
     pub sin: f32,
     pub cos: f32,
@@ -116,6 +119,10 @@ impl Pattern {
     fn colour(&self, u: f32, v: f32) -> Vec3 {
         if self.frequency == 0.0 {
             return self.a;
+        }
+        if self.rings {
+            let odd = floor((u * u + v * v).sqrt() * self.frequency) & 1 == 1;
+            return if odd { self.b } else { self.a };
         }
         let (s, c) = (self.sin, self.cos);
         let (x, y) = ((u * c - v * s) * self.frequency, (u * s + v * c) * self.frequency);

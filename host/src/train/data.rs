@@ -335,6 +335,8 @@ mod tests {
                 vec![],
                 vec![mark(56.0, 8.0, 0.1)],
             ]]),
+            cropped_views: 0,
+            resized_views: 0,
             unlisted_folders: 0,
             skipped: Vec::new(),
             load_time: Default::default(),

@@ -50,7 +50,7 @@ impl SimulatedData {
     }
 
     fn sim_config(&self, seed: u64, n: usize, view_size: u32, max_count: usize, counts: CountSpec) -> SimConfig {
-        SimConfig { shape: self.shape, n, seed, size: view_size, max_count, counts }
+        SimConfig { shape: self.shape, n, seed, size: view_size, max_count, counts, style: sim::Style::Standard }
     }
 
     /// The captures of training epoch `epoch` (on the current rayon pool when
@@ -133,6 +133,8 @@ fn as_dataset(root: String, size: u32, captures: Vec<sim::Capture>) -> Dataset {
         rows,
         pixels,
         objects: Some(objects),
+        cropped_views: 0,
+        resized_views: 0,
         unlisted_folders: 0,
         skipped: Vec::new(),
         load_time: start.elapsed(),
