@@ -22,7 +22,7 @@ fn simulate(c: &mut Criterion) {
                 |dir| {
                     seed += 1;
                     let config =
-                        SimConfig { shape, n: CAPTURES, seed, size: 64, max_count: 5, counts: CountSpec::Paper };
+                        SimConfig { shape, n: CAPTURES, seed, counts: CountSpec::Paper, ..SimConfig::default() };
                     simulate_to_dir(&config, dir.path(), &ProgressBar::hidden()).expect("simulate");
                     dir
                 },

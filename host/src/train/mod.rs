@@ -1013,19 +1013,26 @@ pub fn train_for(
                 }
                 (None, None) => unreachable!("checked above"),
             };
-            // Stage 2 of SupCon reads a frozen encoder and head: re-estimate
-            // their batch-norm statistics and take their inference copy once.
-            // (A run resumed inside stage 2 has them in its checkpoint already.)
-            if kind == StageKind::Classifier && frozen.is_none() {
-                if epoch == 0 {
-                    recalibrate_batch_norm(&model, set, &pool, config, &device);
-                }
-                frozen = Some(model.embedder.valid());
-            }
             let mut rng = crate::sim::capture_rng(config.seed ^ (stage as u64) << 32, epoch);
             // Dropout draws from the device's generator: reseed it per epoch too.
             device.seed(rng.random());
             let order = data::balanced_epoch(&pool, &sample_labels, &mut rng);
+            // Batch-norm statistics are re-estimated on `order`, the balanced
+            // draw the network trains on, never on the pool as it is: the
+            // projection head's batch norm centres the pooled features over
+            // the batch, so statistics of a set of mostly empty hands (a
+            // recorded set at the paper's counts) move every capture's
+            // features and its count (a fine-tuning test: 86.7 -> 50 %
+            // held out at a learning rate of 1e-7).
+            // Stage 2 of SupCon reads a frozen encoder and head: re-estimate
+            // their statistics and take their inference copy once. (A run
+            // resumed inside stage 2 has them in its checkpoint already.)
+            if kind == StageKind::Classifier && frozen.is_none() {
+                if epoch == 0 {
+                    recalibrate_batch_norm(&model, set, &order, config, &device);
+                }
+                frozen = Some(model.embedder.valid());
+            }
             let chunks: Vec<Vec<usize>> =
                 data::batches(&order, config.batch, if kind == StageKind::Contrastive { views } else { 1 }).collect();
             let place = EpochPlace { stage: current, epoch, first_step: epoch * steps_per_epoch(kind), total_steps };
@@ -1035,11 +1042,11 @@ pub fn train_for(
                 train_epoch(model, &mut optim, &place, batches, frozen.as_ref(), config, &device, bar, out)?;
             let EpochSums { loss: loss_sum, density: density_sum, steps, correct, seen } = sums;
             if kind == StageKind::EndToEnd {
-                recalibrate_batch_norm(&model, set, &pool, config, &device);
+                recalibrate_batch_norm(&model, set, &order, config, &device);
             }
             let probe_accuracy = if kind == StageKind::Contrastive {
                 // Inference reads the running statistics, which trail the weights.
-                recalibrate_batch_norm(&model, set, &pool, config, &device);
+                recalibrate_batch_norm(&model, set, &order, config, &device);
                 centroid_probe(&model, set, &order, &sample_labels, &held_out, config, &device)
             } else {
                 None
