@@ -49,7 +49,7 @@ fn main() {
         }
         let x = Tensor::<4>::random([16, 3, 32, 32], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
         let grads = match mode.as_str() {
-            "supcon" => step::supcon(&model, x, &labels, 0.1, replicas, &mut loss::Memory::new(0)).1,
+            "supcon" => step::supcon(&model, x, &labels, 0.1, replicas, &mut loss::Memory::new(0), None).2,
             "classifier" => step::classifier(&model, &frozen, x, &labels, &ce, replicas).2,
             _ => step::cross_entropy(&model, x, &labels, &ce, replicas).2,
         };

@@ -47,7 +47,7 @@ fn main() {
                 &device,
             );
             let t = Instant::now();
-            let (_, grads) = step::supcon(&model, x, &labels, 0.1, replicas, &mut loss::Memory::new(0));
+            let (_, _, grads) = step::supcon(&model, x, &labels, 0.1, replicas, &mut loss::Memory::new(0), None);
             model = optim.step(1e-3, model, grads);
             times.push(t.elapsed().as_secs_f64());
         }

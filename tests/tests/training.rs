@@ -330,7 +330,7 @@ fn sharded_contrastive_gradients_are_those_of_the_whole_batch_loss() {
     let model = CountModel::new(4, &device);
     let x = Tensor::<4>::random([8, 3, 32, 32], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
     let labels = [0u32, 0, 1, 1, 2, 2, 3, 3];
-    let (value, grads) = step::supcon(&model, x.clone(), &labels, 0.1, 2, &mut loss::Memory::new(0));
+    let (value, _, grads) = step::supcon(&model, x.clone(), &labels, 0.1, 2, &mut loss::Memory::new(0), None);
 
     // The same function in one graph on one thread: each half through the
     // encoder on its own (batch norm per shard), then the loss over both.
@@ -351,10 +351,10 @@ fn sharded_contrastive_gradients_are_those_of_the_whole_batch_loss() {
     // With a memory: the step remembers the batch's z' and uses it as keys
     // in the next step, as the loss with those keys over the whole batch.
     let mut memory = loss::Memory::new(12);
-    step::supcon(&model, x.clone(), &labels, 0.1, 2, &mut memory);
+    step::supcon(&model, x.clone(), &labels, 0.1, 2, &mut memory, None);
     assert_eq!(memory.len(), 8);
     let (keys, key_labels) = memory.keys(&device).unwrap();
-    let (value, grads) = step::supcon(&model, x.clone(), &labels, 0.1, 2, &mut memory);
+    let (value, _, grads) = step::supcon(&model, x.clone(), &labels, 0.1, 2, &mut memory, None);
     assert_eq!(memory.len(), 12, "full: the oldest rows went");
     let halves: Vec<Tensor<2>> = step::shard_ranges(8, 2)
         .into_iter()

@@ -831,15 +831,8 @@ fn train_epoch(
             let (value, right, grads) = match (kind, frozen) {
                 (StageKind::Contrastive, _) => {
                     let targets = targets.map(|t| (Tensor::from_data(t, device), config.density_weight));
-                    let (value, aux, grads) = step::supcon_with_density(
-                        &model,
-                        x,
-                        &y,
-                        config.temperature,
-                        config.replicas,
-                        &mut memory,
-                        targets,
-                    );
+                    let (value, aux, grads) =
+                        step::supcon(&model, x, &y, config.temperature, config.replicas, &mut memory, targets);
                     sums.density += aux;
                     (value, None, grads)
                 }

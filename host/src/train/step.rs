@@ -120,25 +120,12 @@ pub fn density_loss(predicted: Tensor<4>, target: Tensor<4>, rows: usize) -> Ten
 
 /// Stage 1: SupCon (with the Fourier term) over the whole batch `x` with
 /// `labels`, gradients of the encoder and head, and the rows of `memory` as
-/// further keys; the batch's `z'` is then pushed into `memory`. Returns the
-/// loss and gradients.
+/// further keys; the batch's `z'` is then pushed into `memory`. With
+/// `density` (targets from [`super::data::density_targets`] and their
+/// weight), also the density head's loss; the model must then have that head
+/// ([`CountModel::with_density_head`]). Returns the SupCon loss, the weighted
+/// density loss (0 without) and the gradients.
 pub fn supcon(
-    model: &CountModel,
-    x: Tensor<4>,
-    labels: &[u32],
-    temperature: f32,
-    shards: usize,
-    memory: &mut loss::Memory,
-) -> (f64, GradientsParams) {
-    let (value, _, grads) = supcon_with_density(model, x, labels, temperature, shards, memory, None);
-    (value, grads)
-}
-
-/// [`supcon`], plus with `density` (targets from
-/// [`super::data::density_targets`] and their weight) the density head's
-/// loss; the model must have that head ([`CountModel::with_density_head`]).
-/// Returns the SupCon loss, the weighted density loss and the gradients.
-pub fn supcon_with_density(
     model: &CountModel,
     x: Tensor<4>,
     labels: &[u32],
