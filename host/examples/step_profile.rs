@@ -20,6 +20,7 @@ fn main() {
         held_out_captures: 0,
         held_out_seed: 6,
         held_out_counts: handcount::sim::CountSpec::Balanced,
+        randomize: Default::default(),
     };
     let t = Instant::now();
     let set = sim.epoch(0, 64, 5, false).expect("simulates");

@@ -175,3 +175,34 @@ fn the_shifted_style_keeps_the_grasp_changes_the_look_and_writes_jpeg() {
     let set = handcount::dataset::load(dir.path(), &handcount::dataset::LoadOptions::default()).unwrap();
     assert_eq!((set.len(), set.resized_views, set.cropped_views), (2, 8, 0));
 }
+
+#[test]
+fn randomisation_is_opt_in_per_kind_keeps_the_grasp_and_counts_no_clutter() {
+    use handcount::sim::Randomize;
+    assert_eq!("none".parse::<Randomize>().unwrap(), Randomize::default());
+    assert_eq!("all".parse::<Randomize>().unwrap(), Randomize::ALL);
+    let some: Randomize = "blur,jpeg,clutter".parse().unwrap();
+    assert!(some.blur && some.jpeg && some.clutter && !some.light);
+    assert_eq!(some.to_string(), "clutter,blur,jpeg");
+    assert_eq!(some.to_string().parse::<Randomize>().unwrap(), some);
+    let err = "blur,fog".parse::<Randomize>().unwrap_err();
+    assert!(err.contains("fog") && err.contains("clutter"), "{err}");
+
+    let standard = SimConfig {
+        shape: ObjectShape::Cube,
+        counts: CountSpec::Weights(vec![0.0, 1.0, 1.0]),
+        n: 4,
+        ..SimConfig::default()
+    };
+    for kinds in ["clutter", "texture", "light", "camera", "material", "blur", "noise", "jpeg", "all"] {
+        let randomized = SimConfig { randomize: kinds.parse().unwrap(), ..standard.clone() };
+        for i in 0..2 {
+            let (a, b) = (simulate_capture(&standard, i).unwrap(), simulate_capture(&randomized, i).unwrap());
+            assert_eq!((a.count, a.grasp.objects.clone()), (b.count, b.grasp.objects.clone()), "{kinds}");
+            assert_ne!(a.views, b.views, "{kinds} changes nothing");
+            // The bin's clutter is not held: the ground truth still lists the held objects only.
+            assert!(b.objects.iter().all(|v| v.len() == b.count), "{kinds}");
+            assert!(b.views.iter().all(|v| v.len() == 64 * 64 * 3));
+        }
+    }
+}

@@ -236,6 +236,7 @@ fn simulated(config: &TrainConfig) -> TrainConfig {
             held_out_captures: 12,
             held_out_seed: 32,
             held_out_counts: CountSpec::Balanced,
+            randomize: Default::default(),
         }),
         replicas: 2,
         schedule: Schedule::Cosine,

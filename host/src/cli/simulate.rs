@@ -1,6 +1,6 @@
 use anyhow::{Context, bail};
 use handcount::dataset::{OutputError, simulate_to_dir};
-use handcount::sim::{CountSpec, ObjectShape, SimConfig, Style};
+use handcount::sim::{CountSpec, ObjectShape, Randomize, SimConfig, Style};
 use std::path::PathBuf;
 
 /// Simulate four-view captures of a hand holding 0..=max objects.
@@ -44,6 +44,15 @@ pub struct Args {
     /// standing in for a recorded set.
     #[arg(long, value_enum, default_value_t = Style::Standard)]
     style: Style,
+    /// Domain randomisation, opt-in per kind: `none`, `all`, or a comma list
+    /// of clutter (other objects in the bin below, not counted), texture
+    /// (noise textures on the room), light (any colour, wider direction,
+    /// intensity and exposure), camera (wider pose and field of view),
+    /// material (matte to mirror-like), blur (on about half the views), noise
+    /// (0.5-8 levels of sensor noise), jpeg (compression at quality 40-95).
+    /// The shifted style's looks are never drawn by it.
+    #[arg(long, default_value_t = Randomize::default())]
+    randomize: Randomize,
     /// Print the occlusion statistics per count.
     #[arg(long)]
     stats: bool,
@@ -63,6 +72,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         max_count: a.max,
         counts: a.counts,
         style: a.style,
+        randomize: a.randomize,
     };
     config.check()?;
     match handcount::dataset::prepare_output(&a.out, a.force) {

@@ -1,6 +1,6 @@
 use anyhow::Context;
 use handcount::dataset::{LoadOptions, load};
-use handcount::sim::{CountSpec, ObjectShape};
+use handcount::sim::{CountSpec, ObjectShape, Randomize};
 use handcount::train::data::Views;
 use handcount::train::source::SimulatedData;
 use handcount::train::{Backend, Objective, Schedule, TrainConfig, train_for};
@@ -43,6 +43,11 @@ pub struct Args {
     /// Count distribution of the simulated held-out set.
     #[arg(long, default_value_t = sim().held_out_counts)]
     held_out_counts: CountSpec,
+    /// Domain randomisation of the simulated training captures: `none`,
+    /// `all`, or some of clutter,texture,light,camera,material,blur,noise,jpeg
+    /// (`handcount simulate --help`). The held-out set stays standard.
+    #[arg(long, default_value_t = sim().randomize)]
+    randomize: Randomize,
     /// Run folder for checkpoints, the model and its report.
     #[arg(long)]
     out: PathBuf,
@@ -159,6 +164,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         held_out_captures: a.held_out_captures,
         held_out_seed: a.held_out_seed,
         held_out_counts: a.held_out_counts.clone(),
+        randomize: a.randomize,
     });
     let config = TrainConfig {
         objective: a.objective,

@@ -7,6 +7,7 @@
 //! output is byte-identical whatever the thread count.
 
 pub mod geom;
+pub mod randomize;
 pub mod render;
 pub mod scene;
 pub mod tactile;
@@ -16,6 +17,7 @@ use handcount_core::View;
 use parry3d::math::{Mat3, Pose, Rot3 as Quat, Vec3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+pub use randomize::Randomize;
 use render::{Camera, Lighting, Material, ObjectInView, Part, Pattern, Room, World};
 pub use scene::{Grasp, ObjectShape};
 use serde::{Deserialize, Serialize};
@@ -149,6 +151,13 @@ pub struct SimConfig {
     pub counts: CountSpec,
     #[serde(default)]
     pub style: Style,
+    /// Domain randomisation, per kind ([`Randomize`]; none by default).
+    #[serde(default, skip_serializing_if = "is_none")]
+    pub randomize: Randomize,
+}
+
+fn is_none(r: &Randomize) -> bool {
+    !r.any()
 }
 
 impl SimConfig {
@@ -182,6 +191,7 @@ impl Default for SimConfig {
             max_count: 5,
             counts: CountSpec::Paper,
             style: Style::Standard,
+            randomize: Randomize::default(),
         }
     }
 }
@@ -271,7 +281,12 @@ pub fn simulate_with_count<R: Rng>(
     if shifted {
         shift_style(&mut world, &grasp, rng);
     }
-    let cameras = place_cameras(grasp_centre, config.size, shifted, rng);
+    let r = config.randomize;
+    randomize::world(&mut world, config.shape, r, rng);
+    let mut cameras = place_cameras(grasp_centre, config.size, shifted, rng);
+    if r.camera {
+        cameras = randomize::cameras(grasp_centre, config.size, rng);
+    }
     let mut views: [Vec<u8>; 4] = Default::default();
     let mut objects: [Vec<ObjectInView>; 4] = Default::default();
     for v in View::ALL {
@@ -279,6 +294,7 @@ pub fn simulate_with_count<R: Rng>(
         if shifted {
             blur(&mut img, config.size as usize);
         }
+        randomize::view(&mut img, config.size, r, rng);
         views[v.index()] = img;
         objects[v.index()] = obj;
     }
@@ -402,6 +418,7 @@ fn random_pattern<R: Rng>(rng: &mut R, dim: f32) -> Pattern {
         frequency: if kind == 0 { 0.0 } else { rng.random_range(4.0..30.0) },
         checker: kind == 3,
         rings: false,
+        noise: false,
         sin,
         cos,
     }

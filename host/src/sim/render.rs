@@ -110,6 +110,8 @@ pub struct Pattern {
     /// Concentric rings around the surface's origin instead of stripes or
     /// checks (the shifted style's surfaces only).
     pub rings: bool,
+    /// Smooth value noise between the two colours instead (`--randomize texture`).
+    pub noise: bool,
     /// Sine and cosine of the pattern's angle on the surface.
     pub sin: f32,
     pub cos: f32,
@@ -119,6 +121,10 @@ impl Pattern {
     fn colour(&self, u: f32, v: f32) -> Vec3 {
         if self.frequency == 0.0 {
             return self.a;
+        }
+        if self.noise {
+            let t = value_noise(u * self.frequency, v * self.frequency);
+            return self.a * (1.0 - t) + self.b * t;
         }
         if self.rings {
             let odd = floor((u * u + v * v).sqrt() * self.frequency) & 1 == 1;
@@ -451,6 +457,24 @@ impl World {
             _ => (room, covered),
         }
     }
+}
+
+/// Smooth noise in `[0, 1]`: a hashed value at each integer lattice point,
+/// blended with a smoothstep between them.
+fn value_noise(x: f32, y: f32) -> f32 {
+    let (ix, iy) = (floor(x), floor(y));
+    let (fx, fy) = (x - ix as f32, y - iy as f32);
+    let hash = |i: i32, j: i32| {
+        let mut h = (i as u32).wrapping_mul(0x8da6_b343) ^ (j as u32).wrapping_mul(0xd816_3841);
+        h ^= h >> 13;
+        h = h.wrapping_mul(0x2c1b_3c6d);
+        (h >> 8) as f32 / (1u32 << 24) as f32
+    };
+    let s = |t: f32| t * t * (3.0 - 2.0 * t);
+    let (sx, sy) = (s(fx), s(fy));
+    let top = hash(ix, iy) * (1.0 - sx) + hash(ix + 1, iy) * sx;
+    let bottom = hash(ix, iy + 1) * (1.0 - sx) + hash(ix + 1, iy + 1) * sx;
+    top * (1.0 - sy) + bottom * sy
 }
 
 /// `floor` without a libm call (the baseline x86-64 target has no `roundss`).

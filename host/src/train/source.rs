@@ -32,6 +32,10 @@ pub struct SimulatedData {
     pub held_out_seed: u64,
     /// Its count distribution (by default the paper's, as the targets are scored).
     pub held_out_counts: CountSpec,
+    /// Domain randomisation of the training captures (`--randomize`); the
+    /// held-out set stays in the standard look the targets are scored on.
+    #[serde(default)]
+    pub randomize: sim::Randomize,
 }
 
 impl SimulatedData {
@@ -46,18 +50,22 @@ impl SimulatedData {
             held_out_captures: 1000,
             held_out_seed: 101,
             held_out_counts: CountSpec::Paper,
+            randomize: sim::Randomize::default(),
         }
     }
 
     fn sim_config(&self, seed: u64, n: usize, view_size: u32, max_count: usize, counts: CountSpec) -> SimConfig {
-        SimConfig { shape: self.shape, n, seed, size: view_size, max_count, counts, style: sim::Style::Standard }
+        SimConfig { shape: self.shape, n, seed, size: view_size, max_count, counts, ..SimConfig::default() }
     }
 
     /// The captures of training epoch `epoch` (on the current rayon pool when
     /// `parallel`, else on this thread).
     pub fn epoch(&self, epoch: usize, view_size: u32, max_count: usize, parallel: bool) -> anyhow::Result<Dataset> {
         let n = self.captures_per_epoch;
-        let config = self.sim_config(self.seed, n, view_size, max_count, CountSpec::Balanced);
+        let config = SimConfig {
+            randomize: self.randomize,
+            ..self.sim_config(self.seed, n, view_size, max_count, CountSpec::Balanced)
+        };
         let first = epoch * n;
         let one = |i: usize| {
             let index = first + i;

@@ -1,0 +1,231 @@
+//! Domain randomisation, opt-in per kind (`--randomize`): wider ranges and
+//! more kinds of what the standard style draws, for models that must meet
+//! other cells than the simulator's. What [`super::Style::Shifted`] shows
+//! (ring patterns, its light tints, caps and ribbons) stays out of it, so
+//! that style remains a test of looks no training run has seen.
+//!
+//! Every draw here comes after the standard world's and only for the kinds
+//! asked for, so with none asked the simulator's output is byte for byte
+//! what it was.
+
+use super::render::{Camera, Material, Part, World};
+use super::{ObjectShape, geom::Solid, random_colour};
+use parry3d::math::{Mat3, Vec3};
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+use std::f32::consts::PI;
+use std::fmt;
+use std::str::FromStr;
+
+/// Which kinds of randomisation a simulated set draws.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Randomize {
+    /// Other objects in the bin under the hand, of the held kind and others
+    /// (not counted: they are not in the hand).
+    pub clutter: bool,
+    /// Smooth noise textures on the table, walls and bin.
+    pub texture: bool,
+    /// Any light colour, a wider range of direction, intensity, ambient and exposure.
+    pub light: bool,
+    /// Wider jitter of the cameras' pose and field of view.
+    pub camera: bool,
+    /// Objects, hand and bin from matte to mirror-like.
+    pub material: bool,
+    /// Out-of-focus optics: a blur on about half the views.
+    pub blur: bool,
+    /// Sensor noise from 0.5 to 8 levels.
+    pub noise: bool,
+    /// JPEG compression of each view at quality 40..=95.
+    pub jpeg: bool,
+}
+
+impl Randomize {
+    /// The kinds by name, in the order `--randomize` lists them.
+    pub const KINDS: [&str; 8] = ["clutter", "texture", "light", "camera", "material", "blur", "noise", "jpeg"];
+
+    /// Every kind.
+    pub const ALL: Randomize = Randomize {
+        clutter: true,
+        texture: true,
+        light: true,
+        camera: true,
+        material: true,
+        blur: true,
+        noise: true,
+        jpeg: true,
+    };
+
+    fn flags(&self) -> [bool; 8] {
+        [self.clutter, self.texture, self.light, self.camera, self.material, self.blur, self.noise, self.jpeg]
+    }
+
+    fn flag_mut(&mut self, kind: &str) -> Option<&mut bool> {
+        Some(match kind {
+            "clutter" => &mut self.clutter,
+            "texture" => &mut self.texture,
+            "light" => &mut self.light,
+            "camera" => &mut self.camera,
+            "material" => &mut self.material,
+            "blur" => &mut self.blur,
+            "noise" => &mut self.noise,
+            "jpeg" => &mut self.jpeg,
+            _ => return None,
+        })
+    }
+
+    /// Whether any kind is on.
+    pub fn any(&self) -> bool {
+        self.flags().iter().any(|&f| f)
+    }
+}
+
+/// `none`, `all`, or kinds separated by commas (`blur,jpeg,clutter`).
+impl FromStr for Randomize {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s.trim() {
+            "none" | "" => return Ok(Randomize::default()),
+            "all" => return Ok(Randomize::ALL),
+            _ => {}
+        }
+        let mut r = Randomize::default();
+        for kind in s.split(',').map(str::trim) {
+            *r.flag_mut(kind).ok_or_else(|| {
+                format!("unknown kind `{kind}`: use none, all, or some of {}", Randomize::KINDS.join(","))
+            })? = true;
+        }
+        Ok(r)
+    }
+}
+
+impl fmt::Display for Randomize {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let on: Vec<&str> = Randomize::KINDS.iter().zip(self.flags()).filter(|(_, on)| *on).map(|(k, _)| *k).collect();
+        match on.len() {
+            0 => f.write_str("none"),
+            8 => f.write_str("all"),
+            _ => f.write_str(&on.join(",")),
+        }
+    }
+}
+
+/// Redraw the world's materials, surfaces and light, and add clutter, as `r` asks.
+pub fn world<R: Rng>(world: &mut World, shape: ObjectShape, r: Randomize, rng: &mut R) {
+    if r.material {
+        // One new finish for the hand (palm and fingers alike), half the time
+        // a new colour too; each held object its own finish.
+        let hand = (rng.random_range(0.0..1.0), rng.random_range(4.0..150.0));
+        let hand_colour = rng.random_bool(0.5).then(|| random_colour(rng) * rng.random_range(0.1..0.9));
+        for (i, part) in world.parts.iter_mut().enumerate() {
+            let m = &mut part.material;
+            if part.object.is_some() {
+                (m.specular, m.shininess) = (rng.random_range(0.0..1.0), rng.random_range(4.0..150.0));
+            } else if i != super::render::ARM_PART {
+                (m.specular, m.shininess) = hand;
+                if let Some(c) = hand_colour {
+                    m.albedo = c;
+                }
+            }
+        }
+        world.room.bin.specular = rng.random_range(0.0..0.6);
+    }
+    if r.texture {
+        let room = &mut world.room;
+        for p in std::iter::once(&mut room.table).chain(room.wall.iter_mut()) {
+            if rng.random_bool(0.6) {
+                p.noise = true;
+                p.frequency = rng.random_range(5.0..60.0);
+            }
+        }
+    }
+    if r.light {
+        let el = rng.random_range(10.0f32..85.0).to_radians();
+        let az = rng.random_range(0.0..2.0 * PI);
+        let light = &mut world.light;
+        light.direction = Vec3::new(az.cos() * el.cos(), az.sin() * el.cos(), el.sin());
+        let tint = Vec3::new(rng.random_range(0.6..1.2), rng.random_range(0.6..1.2), rng.random_range(0.6..1.2));
+        light.colour = tint * rng.random_range(0.4..1.8);
+        light.ambient = (Vec3::splat(0.5) + random_colour(rng) * 0.5) * rng.random_range(0.05..0.5);
+        light.exposure = rng.random_range(0.5..1.8);
+    }
+    if r.noise {
+        world.light.noise = rng.random_range(0.5..8.0);
+    }
+    if r.clutter {
+        clutter(world, shape, rng);
+    }
+}
+
+/// 3 to 8 loose objects lying in the bin: half of the held kind (what a real
+/// bin holds), half spheres, bottles or boxes of other sizes and colours.
+fn clutter<R: Rng>(world: &mut World, shape: ObjectShape, rng: &mut R) {
+    let [bx, by] = world.room.bin_centre;
+    let [hx, hy] = world.room.bin_half;
+    for _ in 0..rng.random_range(3..=8) {
+        let (x, y) = (bx + rng.random_range(-hx..hx) * 0.85, by + rng.random_range(-hy..hy) * 0.85);
+        let kind = if rng.random_bool(0.5) { shape } else { ObjectShape::ALL[rng.random_range(0..3)] };
+        let scale = if kind == shape { 1.0 } else { rng.random_range(0.6..1.6) };
+        let material = Material {
+            albedo: random_colour(rng),
+            specular: rng.random_range(0.05..0.6),
+            shininess: rng.random_range(10.0..80.0),
+        };
+        let spin = rng.random_range(0.0..2.0 * PI);
+        let solid = match kind {
+            ObjectShape::Sphere => {
+                let r = 0.020 * scale;
+                Solid::Sphere { center: Vec3::new(x, y, 0.005 + r), radius: r }
+            }
+            ObjectShape::Cylinder => {
+                // Lying on its side.
+                let (r, half) = (0.0115 * scale, 0.0305 * scale);
+                let axis = Vec3::new(spin.cos(), spin.sin(), 0.0) * half;
+                let c = Vec3::new(x, y, 0.005 + r);
+                Solid::Cylinder { a: c - axis, b: c + axis, radius: r }
+            }
+            ObjectShape::Cube => {
+                let h = 0.0254 * scale;
+                Solid::Cuboid {
+                    center: Vec3::new(x, y, 0.005 + h),
+                    axes: Mat3::from_rotation_z(spin),
+                    half: Vec3::splat(h),
+                }
+            }
+        };
+        world.parts.push(Part { solid, material, object: None });
+    }
+}
+
+/// The cameras' pose and field of view redrawn over wider ranges around
+/// `centre`: azimuth +-12 degrees, 0.26-0.40 m, elevation -10..30 degrees,
+/// roll +-10 degrees, field of view 24-40 degrees.
+pub fn cameras<R: Rng>(centre: Vec3, size: u32, rng: &mut R) -> [Camera; 4] {
+    super::CAMERA_AZIMUTH.map(|az| {
+        let az = az + rng.random_range(-12.0f32..12.0).to_radians();
+        let dist = rng.random_range(0.26..0.40);
+        let elev = rng.random_range(-10.0f32..30.0).to_radians();
+        let pos = centre + Vec3::new(az.cos() * elev.cos(), az.sin() * elev.cos(), elev.sin()) * dist;
+        let target = centre
+            + Vec3::new(rng.random_range(-0.02..0.02), rng.random_range(-0.02..0.02), rng.random_range(-0.02..0.02));
+        let roll = rng.random_range(-10.0f32..10.0).to_radians();
+        let fov = rng.random_range(24.0f32..40.0).to_radians();
+        Camera::look_at(pos, target, roll, fov, size)
+    })
+}
+
+/// One rendered view through the optics and the encoder `r` asks for: a
+/// blur once or twice on about half the views, a JPEG round trip.
+pub fn view<R: Rng>(img: &mut Vec<u8>, size: u32, r: Randomize, rng: &mut R) {
+    if r.blur && rng.random_bool(0.5) {
+        for _ in 0..rng.random_range(1..=2) {
+            super::blur(img, size as usize);
+        }
+    }
+    if r.jpeg {
+        let quality = rng.random_range(40..=95u8);
+        let bytes = crate::dataset::write::encode_jpeg(img, size, quality);
+        if let Ok(decoded) = image::load_from_memory_with_format(&bytes, image::ImageFormat::Jpeg) {
+            *img = decoded.to_rgb8().into_raw();
+        }
+    }
+}
