@@ -337,8 +337,17 @@ pub const INPUT: &str = "views";
 /// Name of the graph's output (`float [1, classes]`).
 pub const OUTPUT: &str = "logits";
 
+/// Why a blob has no ONNX graph.
+#[derive(Debug, thiserror::Error)]
+pub enum OnnxError {
+    #[error("the blob does not read: {0}")]
+    Blob(#[from] super::blob::ReadError),
+    #[error("the network has no final dense layer to give the logits")]
+    NoLogits,
+}
+
 /// The ONNX model of `net` (see the module text).
-pub fn model(net: &QuantNet) -> Result<ModelProto, String> {
+pub fn model(net: &QuantNet) -> Result<ModelProto, OnnxError> {
     let mut g = Graph::default();
     let side = net.view_side;
     // Tile: [4, s, s, 3] -> [row, col, y, x, c] -> [row, y, col, x, c] -> NCHW [1, 3, 2s, 2s].
@@ -414,7 +423,7 @@ pub fn model(net: &QuantNet) -> Result<ModelProto, String> {
             }
         }
     }
-    let logits = logits.ok_or("the network has no final dense layer")?;
+    let logits = logits.ok_or(OnnxError::NoLogits)?;
     // The output under its public name.
     g.nodes.push(NodeProto {
         input: vec![logits],
@@ -444,7 +453,6 @@ pub fn model(net: &QuantNet) -> Result<ModelProto, String> {
 }
 
 /// The ONNX bytes of the blob `bytes`.
-pub fn export(bytes: &[u8]) -> Result<Vec<u8>, String> {
-    let net = super::blob::from_blob(bytes).map_err(|e| e.to_string())?;
-    Ok(model(&net)?.encode_to_vec())
+pub fn export(bytes: &[u8]) -> Result<Vec<u8>, OnnxError> {
+    Ok(model(&super::blob::from_blob(bytes)?)?.encode_to_vec())
 }
