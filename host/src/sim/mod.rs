@@ -283,9 +283,11 @@ pub fn simulate_with_count<R: Rng>(
     }
     let r = config.randomize;
     randomize::world(&mut world, config.shape, r, rng);
-    let mut cameras = place_cameras(grasp_centre, config.size, shifted, rng);
+    // The shifted style's cameras see more of the cell: objects come out smaller.
+    let fov_scale = if shifted { 1.15 } else { 1.0 };
+    let mut cameras = place_cameras(grasp_centre, config.size, &STANDARD_CAMERAS, fov_scale, rng);
     if r.camera {
-        cameras = randomize::cameras(grasp_centre, config.size, rng);
+        cameras = place_cameras(grasp_centre, config.size, &randomize::CAMERAS, 1.0, rng);
     }
     let mut views: [Vec<u8>; 4] = Default::default();
     let mut objects: [Vec<ObjectInView>; 4] = Default::default();
@@ -305,18 +307,45 @@ pub fn simulate_with_count<R: Rng>(
 /// Azimuth (radians) of each camera around the cell, in [`View::ALL`] order.
 const CAMERA_AZIMUTH: [f32; 4] = [PI, 0.0, PI / 2.0, -PI / 2.0];
 
-fn place_cameras<R: Rng>(centre: Vec3, size: u32, shifted: bool, rng: &mut R) -> [Camera; 4] {
+/// How far each camera's pose is drawn from its nominal place: half-widths
+/// in degrees and metres, and ranges.
+pub(crate) struct CameraJitter {
+    pub azimuth: f32,
+    pub distance: std::ops::Range<f32>,
+    pub elevation: std::ops::Range<f32>,
+    pub aim: f32,
+    pub roll: f32,
+    pub fov: std::ops::Range<f32>,
+}
+
+/// The standard cameras: framed on the grasp so a 40 mm sphere spans about
+/// 15 px of a 64 px view (docs/SIMULATOR.md).
+pub(crate) const STANDARD_CAMERAS: CameraJitter =
+    CameraJitter { azimuth: 5.0, distance: 0.29..0.35, elevation: -5.0..20.0, aim: 0.01, roll: 3.0, fov: 28.0..33.0 };
+
+/// The four cameras around `centre`, each drawn within `jitter`, their field
+/// of view times `fov_scale`.
+pub(crate) fn place_cameras<R: Rng>(
+    centre: Vec3,
+    size: u32,
+    jitter: &CameraJitter,
+    fov_scale: f32,
+    rng: &mut R,
+) -> [Camera; 4] {
+    let j = jitter;
     CAMERA_AZIMUTH.map(|az| {
-        let az = az + rng.random_range(-5.0f32..5.0).to_radians();
-        let dist = rng.random_range(0.29..0.35);
-        let elev = rng.random_range(-5.0f32..20.0).to_radians();
+        let az = az + rng.random_range(-j.azimuth..j.azimuth).to_radians();
+        let dist = rng.random_range(j.distance.clone());
+        let elev = rng.random_range(j.elevation.clone()).to_radians();
         let pos = centre + Vec3::new(az.cos() * elev.cos(), az.sin() * elev.cos(), elev.sin()) * dist;
         let target = centre
-            + Vec3::new(rng.random_range(-0.01..0.01), rng.random_range(-0.01..0.01), rng.random_range(-0.01..0.01));
-        let roll = rng.random_range(-3.0f32..3.0).to_radians();
-        let fov = rng.random_range(28.0f32..33.0).to_radians();
-        // The shifted style's cameras see more of the cell: objects come out smaller.
-        let fov = if shifted { fov * 1.15 } else { fov };
+            + Vec3::new(
+                rng.random_range(-j.aim..j.aim),
+                rng.random_range(-j.aim..j.aim),
+                rng.random_range(-j.aim..j.aim),
+            );
+        let roll = rng.random_range(-j.roll..j.roll).to_radians();
+        let fov = rng.random_range(j.fov.clone()).to_radians() * fov_scale;
         Camera::look_at(pos, target, roll, fov, size)
     })
 }

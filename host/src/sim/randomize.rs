@@ -8,7 +8,7 @@
 //! asked for, so with none asked the simulator's output is byte for byte
 //! what it was.
 
-use super::render::{Camera, Material, Part, World};
+use super::render::{Material, Part, World};
 use super::{ObjectShape, geom::Solid, random_colour};
 use parry3d::math::{Mat3, Vec3};
 use rand::Rng;
@@ -196,22 +196,17 @@ fn clutter<R: Rng>(world: &mut World, shape: ObjectShape, rng: &mut R) {
     }
 }
 
-/// The cameras' pose and field of view redrawn over wider ranges around
-/// `centre`: azimuth +-12 degrees, 0.26-0.40 m, elevation -10..30 degrees,
-/// roll +-10 degrees, field of view 24-40 degrees.
-pub fn cameras<R: Rng>(centre: Vec3, size: u32, rng: &mut R) -> [Camera; 4] {
-    super::CAMERA_AZIMUTH.map(|az| {
-        let az = az + rng.random_range(-12.0f32..12.0).to_radians();
-        let dist = rng.random_range(0.26..0.40);
-        let elev = rng.random_range(-10.0f32..30.0).to_radians();
-        let pos = centre + Vec3::new(az.cos() * elev.cos(), az.sin() * elev.cos(), elev.sin()) * dist;
-        let target = centre
-            + Vec3::new(rng.random_range(-0.02..0.02), rng.random_range(-0.02..0.02), rng.random_range(-0.02..0.02));
-        let roll = rng.random_range(-10.0f32..10.0).to_radians();
-        let fov = rng.random_range(24.0f32..40.0).to_radians();
-        Camera::look_at(pos, target, roll, fov, size)
-    })
-}
+/// The cameras' jitter with `camera` on: azimuth +-12 degrees, 0.26-0.40 m,
+/// elevation -10..30 degrees, +-2 cm aim, roll +-10 degrees, field of view
+/// 24-40 degrees (standard: [`super::STANDARD_CAMERAS`]).
+pub(crate) const CAMERAS: super::CameraJitter = super::CameraJitter {
+    azimuth: 12.0,
+    distance: 0.26..0.40,
+    elevation: -10.0..30.0,
+    aim: 0.02,
+    roll: 10.0,
+    fov: 24.0..40.0,
+};
 
 /// One rendered view through the optics and the encoder `r` asks for: a
 /// blur once or twice on about half the views, a JPEG round trip.
