@@ -130,8 +130,8 @@ pub enum Style {
     /// like the paper's real ones (white or orange matte balls, amber bottles
     /// with a white cap, coloured boxes with a ribbon), ring-patterned room
     /// surfaces, a low, green- or magenta-tinted light, wider cameras, a
-    /// slight blur and more sensor noise; views written as JPEG (quality
-    /// [`SHIFTED_JPEG_QUALITY`]).
+    /// slight blur and more sensor noise; views written as JPEG at quality 80
+    /// (`SHIFTED_JPEG_QUALITY`).
     Shifted,
 }
 
