@@ -129,7 +129,7 @@ fn as_dataset(root: String, size: u32, captures: Vec<sim::Capture>) -> Dataset {
     let objects = captures
         .iter()
         .map(|c| {
-            c.objects.clone().map(|view| {
+            c.objects.each_ref().map(|view| {
                 view.iter().map(|o| ObjectMark { centre: o.centre, visible: o.visible_fraction() }).collect()
             })
         })
