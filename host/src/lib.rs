@@ -3,10 +3,12 @@
 //! ```text
 //! sim (scene, render, tactile) -> dataset (capture format) -> train (Burn)
 //!     -> quantize (fold, calibrate, int8, blob, ONNX) -> the core (handcount-core)
-//! eval (metrics, confusion, the decision helper), preview and plot beside it
+//! eval (metrics, confusion, the decision helper), preview and plot beside it;
+//! baselines (the paper's other methods, float only) train and score beside train
 //! ```
 //! The CLI (`src/main.rs`, `cli/`) has one command per step.
 
+pub mod baselines;
 pub mod dataset;
 pub mod eval;
 pub mod plot;

@@ -425,3 +425,69 @@ fn a_run_started_from_a_trained_model_continues_it_and_compares_both() {
         assert!(format!("{e:#}").contains("--init"), "{e:#}");
     }
 }
+
+/// A transformer baseline small enough for seconds: 32 px views, 64 fresh
+/// simulated cubes an epoch.
+fn tiny_transformer(epochs: usize) -> handcount::baselines::BaselineConfig {
+    use handcount::baselines::{BaselineConfig, Method, WEIGHT_DECAY, loss::CountLoss};
+    BaselineConfig {
+        method: Method::Transformer,
+        loss: CountLoss::ErrorSensitive,
+        epochs,
+        batch: 16,
+        lr: 1e-3,
+        weight_decay: WEIGHT_DECAY,
+        schedule: Schedule::Cosine,
+        warmup_steps: 2,
+        seed: 3,
+        test_share: 0.1,
+        augment: true,
+        max_count: 3,
+        view_size: 32,
+        simulate: Some(SimulatedData {
+            shape: ObjectShape::Cube,
+            captures_per_epoch: 64,
+            seed: 5,
+            held_out_captures: 16,
+            held_out_seed: 6,
+            held_out_counts: CountSpec::Balanced,
+            randomize: Default::default(),
+        }),
+        replicas: 2,
+    }
+}
+
+#[test]
+fn a_transformer_run_lowers_its_loss_resumes_exactly_and_saves_a_model_that_describes_itself() {
+    use handcount::baselines::{self, train as train_baseline};
+    let _turn = one_at_a_time();
+    let bar = ProgressBar::hidden();
+    let dir = tempfile::tempdir().unwrap();
+    let whole = train_baseline(None, &tiny_transformer(3), &dir.path().join("whole"), false, &bar, None).unwrap();
+    let loss = |r: &handcount::train::TrainReport| r.history.iter().map(|e| e.loss).collect::<Vec<_>>();
+    assert_eq!(whole.history.len(), 3);
+    assert!(whole.history[2].loss < whole.history[0].loss, "the loss falls: {:?}", loss(&whole));
+    assert!(whole.history.iter().all(|e| e.test_accuracy.is_some()));
+    // Stopped after one epoch, then resumed: the same run.
+    let split = dir.path().join("split");
+    let first = train_baseline(None, &tiny_transformer(3), &split, false, &bar, Some(1)).unwrap();
+    assert!(!first.finished && !split.join("model.bpk").exists());
+    let rest = train_baseline(None, &tiny_transformer(3), &split, true, &bar, None).unwrap();
+    for (x, y) in loss(&whole).iter().zip(loss(&rest)) {
+        assert!((x - y).abs() < 1e-5 * x.abs().max(1.0), "{:?} vs {:?}", loss(&whole), loss(&rest));
+    }
+    // Other options on the same checkpoint are refused.
+    let other = handcount::baselines::BaselineConfig { lr: 5e-4, ..tiny_transformer(3) };
+    assert!(train_baseline(None, &other, &split, true, &bar, None).is_err());
+    // The file says what it is; it loads and counts; the contrastive loader refuses its run.
+    let device = Backend::Flex.device();
+    let config = baselines::saved_transformer(&whole.model_path).unwrap().expect("a transformer names its settings");
+    assert_eq!(config.to_string(), tiny_transformer(3).net().to_string());
+    let model = baselines::load(&whole.model_path, &config, &device).unwrap();
+    let held = SimulatedData { held_out_captures: 8, ..tiny_transformer(3).simulate.unwrap() }.held_out(32, 3).unwrap();
+    let counts = baselines::predict(&model, &held, &(0..held.len()).collect::<Vec<_>>(), &device);
+    assert_eq!(counts.len(), 8);
+    assert!(counts.iter().all(|&c| c <= 3));
+    let err = handcount::train::trained_run(&whole.model_path).err().expect("not a contrastive run").to_string();
+    assert!(err.contains("transformer baseline"), "{err}");
+}

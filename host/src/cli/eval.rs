@@ -11,7 +11,8 @@ use std::path::PathBuf;
 /// accuracy, RMSE, over- and under-count rates, the confusion matrix.
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// A float model (`model.bpk` from `handcount train`) or an int8 blob
+    /// A float model (`model.bpk` from `handcount train`, the contrastive
+    /// model or a baseline such as `--method transformer`) or an int8 blob
     /// (`.hcm` from `handcount export`, run by the no_std core).
     #[arg(long)]
     model: PathBuf,
@@ -113,6 +114,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         write_predictions(&a, &set, &idx, &scores.counts)?;
         return report(&a, &scores.metrics, Some((d, trade_off)));
     }
+    if let Some(net) = handcount::baselines::saved_transformer(&a.model)? {
+        return run_transformer(&a, &net);
+    }
     let (config, held_out) = trained_run(&a.model)?;
     if let (true, Some(sim)) = (a.held_out, &config.simulate) {
         anyhow::bail!(
@@ -127,6 +131,51 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let classes = config.max_count + 1;
     counts_within(&set, classes, &a)?;
     let model = load_with_prior(&a.model, &config, a.prior.as_ref(), set.shape(), &device)?;
+    let idx = scored_captures(&a, &set, held_out)?;
+    let pred = predict(&model, &set, &idx, &config, &device);
+    let truth: Vec<u32> = idx.iter().map(|&i| set.rows[i].count.unwrap_or(0)).collect();
+    let m = metrics(&truth, &pred, classes);
+    write_predictions(&a, &set, &idx, &pred)?;
+    report(&a, &m, None)
+}
+
+/// A baseline transformer (`handcount train --method transformer`), scored
+/// as a float model: the same metrics, prior correction and held-out split.
+fn run_transformer(a: &Args, net: &handcount::baselines::transformer::PatchTransformerConfig) -> anyhow::Result<()> {
+    use handcount::baselines;
+    let set =
+        load(&a.data, &LoadOptions { size: net.view_size as u32, require_counts: true, ..LoadOptions::default() })?;
+    counts_within(&set, net.classes, a)?;
+    let device = Backend::Flex.device();
+    let mut model = baselines::load(&a.model, net, &device)?;
+    let run = handcount::train::run_held_out(&a.model);
+    if let Some(prior) = &a.prior {
+        let trained_shape = run.as_ref().ok().and_then(|(_, shape)| *shape);
+        let shift =
+            handcount::train::balanced_to_prior(prior, set.shape().or(trained_shape), net.classes - 1, &a.model)?;
+        model = baselines::adjust_prior(model, &shift);
+    }
+    let held_out = match (a.held_out, run) {
+        (true, Err(e)) => return Err(e.context("--held-out reads the run's train.json")),
+        (true, Ok((_, Some(shape)))) => anyhow::bail!(
+            "{} was trained on simulated {shape:?} captures: its held-out set is simulated, not a split of a \
+             folder; score a simulated set without --held-out",
+            a.model.display()
+        ),
+        (_, Ok((held_out, _))) => held_out,
+        (false, Err(_)) => HeldOut::Names(Vec::new()),
+    };
+    let idx = scored_captures(a, &set, held_out)?;
+    let pred = baselines::predict(&model, &set, &idx, &device);
+    let truth: Vec<u32> = idx.iter().map(|&i| set.rows[i].count.unwrap_or(0)).collect();
+    let m = metrics(&truth, &pred, net.classes);
+    write_predictions(a, &set, &idx, &pred)?;
+    report(a, &m, None)
+}
+
+/// The captures of `set` to score: all of them, or with `--held-out` those
+/// the model's run held out.
+fn scored_captures(a: &Args, set: &handcount::dataset::Dataset, held_out: HeldOut) -> anyhow::Result<Vec<usize>> {
     let not_in_data = |what: String| {
         anyhow::anyhow!("held-out capture {what} is not in {} (is it the run's dataset?)", a.data.display())
     };
@@ -146,11 +195,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             .collect::<anyhow::Result<_>>()?,
     };
     anyhow::ensure!(!idx.is_empty(), "no captures to score");
-    let pred = predict(&model, &set, &idx, &config, &device);
-    let truth: Vec<u32> = idx.iter().map(|&i| set.rows[i].count.unwrap_or(0)).collect();
-    let m = metrics(&truth, &pred, classes);
-    write_predictions(&a, &set, &idx, &pred)?;
-    report(&a, &m, None)
+    Ok(idx)
 }
 
 /// `--predictions`: one row per scored capture (`captures` indexes `set`,

@@ -1,4 +1,6 @@
 use anyhow::Context;
+use handcount::baselines::loss::CountLoss;
+use handcount::baselines::{BaselineConfig, Method};
 use handcount::dataset::{LoadOptions, load};
 use handcount::sim::{CountSpec, ObjectShape, Randomize};
 use handcount::train::data::Views;
@@ -51,6 +53,22 @@ pub struct Args {
     /// Run folder for checkpoints, the model and its report.
     #[arg(long)]
     out: PathBuf,
+    /// Which counting method to train: the contrastive model (the product,
+    /// exported to int8 and run by the core) or a baseline of the paper's
+    /// comparison, float only and trained end to end in one stage:
+    /// `transformer` (12 x 12 patches, 4 blocks of width 128; --loss,
+    /// --epochs; of the flags below it reads --batch, --lr, --schedule,
+    /// --warmup-steps, --replicas, --seed, --max, --size, --no-augment).
+    #[arg(long, value_enum, default_value_t = Method::Contrastive)]
+    method: Method,
+    /// A baseline's loss (default: the paper's error-sensitive loss, as
+    /// docs/COMPARISON.md reads it).
+    #[arg(long, value_enum)]
+    loss: Option<CountLoss>,
+    /// A baseline's epochs (its one stage).
+    #[arg(long)]
+    epochs: Option<usize>,
+    /// The contrastive model's objective.
     #[arg(long, value_enum, default_value_t = recipe().objective)]
     objective: Objective,
     /// Stage-1 epochs (contrastive).
@@ -166,6 +184,34 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         held_out_counts: a.held_out_counts.clone(),
         randomize: a.randomize,
     });
+    if a.method != Method::Contrastive {
+        let config = BaselineConfig {
+            method: a.method,
+            loss: a.loss.unwrap_or(CountLoss::ErrorSensitive),
+            epochs: a.epochs.context("--method transformer needs --epochs")?,
+            batch: a.batch,
+            lr: a.lr,
+            weight_decay: handcount::baselines::WEIGHT_DECAY,
+            schedule: a.schedule,
+            warmup_steps: a.warmup_steps,
+            seed: a.seed,
+            test_share: recipe().test_share,
+            augment: !a.no_augment,
+            max_count: a.max,
+            view_size: a.size,
+            simulate,
+            replicas: a.replicas,
+        };
+        config.check()?;
+        return train_run(&a, |set, bar| {
+            handcount::baselines::train(set, &config, &a.out, a.resume, bar, a.stop_after_epochs)
+        });
+    }
+    anyhow::ensure!(
+        a.loss.is_none() && a.epochs.is_none(),
+        "--loss and --epochs are for the baselines (--method transformer); the contrastive model's epochs are \
+         --contrastive-epochs and --classifier-epochs"
+    );
     let config = TrainConfig {
         objective: a.objective,
         contrastive_epochs: a.contrastive_epochs,
@@ -195,6 +241,18 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     };
     // Bad options stop here, before any data is read or simulated.
     config.check()?;
+    train_run(&a, |set, bar| train_for(set, &config, &a.out, a.resume, bar, a.stop_after_epochs))
+}
+
+/// The run folder prepared (refused when it holds a run, unless --resume or
+/// --force), the data loaded, `train` run on it, and its epochs reported.
+fn train_run(
+    a: &Args,
+    train: impl FnOnce(
+        Option<&handcount::dataset::Dataset>,
+        &indicatif::ProgressBar,
+    ) -> anyhow::Result<handcount::train::TrainReport>,
+) -> anyhow::Result<()> {
     use handcount::train::run_files;
     let earlier = [run_files::CHECKPOINT, run_files::MODEL].into_iter().find(|f| a.out.join(f).exists());
     if let (Some(file), false, false) = (earlier, a.resume, a.force) {
@@ -222,8 +280,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         None => None,
     };
     let bar = super::progress_bar(0, "train");
-    let report = train_for(set.as_ref(), &config, &a.out, a.resume, &bar, a.stop_after_epochs)
-        .with_context(|| format!("training into {}", a.out.display()))?;
+    let report = train(set.as_ref(), &bar).with_context(|| format!("training into {}", a.out.display()))?;
     bar.finish_and_clear();
     for e in &report.history {
         println!("{}", handcount::train::epoch_line(e));

@@ -475,7 +475,7 @@ fn held_out_accuracy(model: &CountModel, held: &HeldOutSet, config: &TrainConfig
     right as f64 / held.captures.len().max(1) as f64
 }
 
-fn write_atomically(path: &Path, parts: &[&[u8]]) -> std::io::Result<()> {
+pub(crate) fn write_atomically(path: &Path, parts: &[&[u8]]) -> std::io::Result<()> {
     let tmp = path.with_extension("tmp");
     {
         let mut f = std::fs::File::create(&tmp)?;
@@ -493,16 +493,33 @@ fn save_checkpoint(dir: &Path, header: &CheckpointHeader, model: &CountModel, op
     write_checkpoint(dir, header, &weights, optim)
 }
 
-/// The checkpoint layout: magic, then header (JSON), weights (burnpack) and
-/// optimizer state, each behind its length as a little-endian u64.
 fn write_checkpoint(dir: &Path, header: &CheckpointHeader, weights: &[u8], optim: &[u8]) -> anyhow::Result<()> {
+    write_checkpoint_file(dir, header, weights, optim)
+}
+
+fn load_checkpoint(dir: &Path) -> anyhow::Result<(CheckpointHeader, Vec<u8>, Vec<u8>)> {
+    load_checkpoint_file(dir)
+}
+
+/// The checkpoint layout: magic, then header (JSON; each method has its
+/// own), weights (burnpack) and optimizer state, each behind its length as
+/// a little-endian u64.
+pub(crate) fn write_checkpoint_file<H: Serialize>(
+    dir: &Path,
+    header: &H,
+    weights: &[u8],
+    optim: &[u8],
+) -> anyhow::Result<()> {
     let head = serde_json::to_vec(header)?;
     let len = |b: &[u8]| (b.len() as u64).to_le_bytes();
     write_atomically(&dir.join(CHECKPOINT), &[MAGIC, &len(&head), &head, &len(weights), weights, &len(optim), optim])?;
     Ok(())
 }
 
-fn load_checkpoint(dir: &Path) -> anyhow::Result<(CheckpointHeader, Vec<u8>, Vec<u8>)> {
+/// [`write_checkpoint_file`]'s header, weights and optimizer state.
+pub(crate) fn load_checkpoint_file<H: serde::de::DeserializeOwned>(
+    dir: &Path,
+) -> anyhow::Result<(H, Vec<u8>, Vec<u8>)> {
     let path = dir.join(CHECKPOINT);
     let mut bytes = Vec::new();
     std::fs::File::open(&path)
@@ -563,14 +580,33 @@ fn run_report(model: &Path) -> anyhow::Result<serde_json::Value> {
 /// [`trained_run`] from `model`'s parsed `train.json`.
 fn trained_run_of(json: &serde_json::Value, model: &Path) -> anyhow::Result<(TrainConfig, HeldOut)> {
     let path = model.with_file_name(run_files::REPORT);
+    if let Some(method) = json["method"].as_str().filter(|m| *m != "contrastive") {
+        anyhow::bail!(
+            "{} is a {method} baseline (float only): `handcount eval` scores it; export, verify and the core run \
+             the contrastive model",
+            model.display()
+        );
+    }
     let config = serde_json::from_value(json["config"].clone())
         .with_context(|| format!("{}: no training options", path.display()))?;
+    Ok((config, held_out_in(json)))
+}
+
+/// The held-out captures a run's parsed `train.json` lists.
+fn held_out_in(json: &serde_json::Value) -> HeldOut {
     let report = &json["report"];
-    let held_out = match serde_json::from_value(report["test_captures"].clone()) {
+    match serde_json::from_value(report["test_captures"].clone()) {
         Ok(names) => HeldOut::Names(names),
         Err(_) => HeldOut::Indices(serde_json::from_value(report["test_indices"].clone()).unwrap_or_default()),
-    };
-    Ok((config, held_out))
+    }
+}
+
+/// The held-out captures of the run beside `model` (any method's
+/// `train.json`), and the shape its simulated captures had, if any.
+pub fn run_held_out(model: &Path) -> anyhow::Result<(HeldOut, Option<crate::sim::ObjectShape>)> {
+    let json = run_report(model)?;
+    let shape = serde_json::from_value(json["config"]["simulate"]["shape"].clone()).ok();
+    Ok((held_out_in(&json), shape))
 }
 
 /// Load a model saved by [`train`] (`model.bpk`): its settings come from the
@@ -595,15 +631,25 @@ pub fn load_model(path: &Path, device: &Device) -> anyhow::Result<CountModel> {
 /// frequencies (Bayes' rule on its softmax; the "logit adjustment" of Menon et
 /// al. 2021). Counts with no target weight keep a floor of 1e-6.
 pub fn adjust_prior(mut model: CountModel, trained: &[f64], target: &[f64]) -> CountModel {
-    let shift: Vec<f32> = trained.iter().zip(target).map(|(&p, &q)| (q.max(1e-6) / p.max(1e-6)).ln() as f32).collect();
-    if let Some(bias) = model.classifier.fc2.bias.take() {
+    model.classifier.fc2 = shift_bias(model.classifier.fc2, &prior_shift(trained, target));
+    model
+}
+
+/// `ln(target_c / trained_c)` per count ([`adjust_prior`]), a floor of 1e-6 on both.
+pub fn prior_shift(trained: &[f64], target: &[f64]) -> Vec<f32> {
+    trained.iter().zip(target).map(|(&p, &q)| (q.max(1e-6) / p.max(1e-6)).ln() as f32).collect()
+}
+
+/// `layer` with `shift` added to its output biases (a layer without biases is returned as it is).
+pub fn shift_bias(mut layer: burn::nn::Linear, shift: &[f32]) -> burn::nn::Linear {
+    if let Some(bias) = layer.bias.take() {
         let n = shift.len();
-        model.classifier.fc2.bias = Some(bias.map(|b| {
+        layer.bias = Some(bias.map(|b| {
             let device = b.device();
-            b + Tensor::<1>::from_data(TensorData::new(shift, [n]), &device)
+            b + Tensor::<1>::from_data(TensorData::new(shift.to_vec(), [n]), &device)
         }));
     }
-    model
+    layer
 }
 
 /// The model of a trained run, its classifier corrected (when `prior` is
@@ -618,19 +664,34 @@ pub fn load_with_prior(
     data_shape: Option<crate::sim::ObjectShape>,
     device: &Device,
 ) -> anyhow::Result<CountModel> {
-    use crate::sim::{CountSpec, ObjectShape};
-    let model = load_model(path, device)?;
+    let mut model = load_model(path, device)?;
     let Some(prior) = prior else { return Ok(model) };
-    let shape = match (data_shape.or(config.simulate.as_ref().map(|s| s.shape)), prior) {
+    let trained_shape = config.simulate.as_ref().map(|s| s.shape);
+    let shift = balanced_to_prior(prior, data_shape.or(trained_shape), config.max_count, path)?;
+    model.classifier.fc2 = shift_bias(model.classifier.fc2, &shift);
+    Ok(model)
+}
+
+/// [`prior_shift`] from the balanced counts every run trains on to `prior`'s,
+/// for captures of `shape` (the data's, else the run's); only `paper`
+/// depends on the shape and needs one (`model` names the model in the error).
+pub fn balanced_to_prior(
+    prior: &crate::sim::CountSpec,
+    shape: Option<crate::sim::ObjectShape>,
+    max_count: usize,
+    model: &Path,
+) -> anyhow::Result<Vec<f32>> {
+    use crate::sim::{CountSpec, ObjectShape};
+    let shape = match (shape, prior) {
         (Some(shape), _) => shape,
         (None, CountSpec::Paper) => anyhow::bail!(
             "--prior paper needs the shape: neither the data (its `shape` column) nor {}'s train.json names one",
-            path.display()
+            model.display()
         ),
         (None, _) => ObjectShape::Sphere,
     };
-    let trained = CountSpec::Balanced.probabilities(shape, config.max_count);
-    Ok(adjust_prior(model, &trained, &prior.probabilities(shape, config.max_count)))
+    let trained = CountSpec::Balanced.probabilities(shape, max_count);
+    Ok(prior_shift(&trained, &prior.probabilities(shape, max_count)))
 }
 
 /// Predicted counts for the captures `captures` of `set`, in batches; with
@@ -875,10 +936,101 @@ fn train_epoch(
 
 /// The held-out captures of a run: its dataset's test split, or the fixed
 /// simulated set of a simulated run.
-struct HeldOutSet<'a> {
-    set: std::borrow::Cow<'a, Dataset>,
-    captures: Vec<usize>,
-    labels: Vec<u32>,
+pub(crate) struct HeldOutSet<'a> {
+    pub(crate) set: std::borrow::Cow<'a, Dataset>,
+    pub(crate) captures: Vec<usize>,
+    pub(crate) labels: Vec<u32>,
+}
+
+/// Where a run's captures come from: a folder (split once; the same
+/// training samples every epoch) or the simulator (a fresh set every epoch
+/// and a fixed held-out set of its own seed). Every method trains from it.
+pub(crate) struct Captures<'a> {
+    pub(crate) held_out: HeldOutSet<'a>,
+    /// A folder run's training samples and each sample's count.
+    folder: Option<(&'a Dataset, Vec<usize>, Vec<u32>)>,
+    /// A simulated run's stream, made a set ahead on a background thread.
+    feed: Option<source::EpochFeed>,
+    views: Views,
+    max_count: usize,
+    samples_per_epoch: usize,
+}
+
+impl<'a> Captures<'a> {
+    /// From a folder (`set`, split by `split = (seed, share)`) or from
+    /// `simulate`; exactly one of the two.
+    pub(crate) fn new(
+        set: Option<&'a Dataset>,
+        simulate: Option<&source::SimulatedData>,
+        views: Views,
+        max_count: usize,
+        view_size: u32,
+        split: (u64, f64),
+        bar: &ProgressBar,
+    ) -> anyhow::Result<Self> {
+        let per = views.per_capture();
+        let (held_out, folder, feed, samples_per_epoch) = match (set, simulate) {
+            (Some(set), None) => {
+                anyhow::ensure!(
+                    set.size == view_size,
+                    "the dataset was loaded at {} px, the options say {view_size}",
+                    set.size
+                );
+                let labels = labels_of(set, max_count)?;
+                let (train_idx, test_idx) = data::split(set.len(), split.1, split.0);
+                anyhow::ensure!(!train_idx.is_empty(), "no captures to train on");
+                let samples = views.samples(&train_idx);
+                let n = samples.len();
+                let held =
+                    HeldOutSet { set: std::borrow::Cow::Borrowed(set), captures: test_idx, labels: labels.clone() };
+                (held, Some((set, samples, per_sample(&labels, per))), None, n)
+            }
+            (None, Some(sim)) => {
+                anyhow::ensure!(sim.captures_per_epoch > 0, "--captures-per-epoch must be at least 1");
+                bar.set_message("simulating the held-out set");
+                let held = sim.held_out(view_size, max_count)?;
+                let labels = labels_of(&held, max_count)?;
+                let feed = source::EpochFeed::new(sim.clone(), view_size, max_count);
+                let held =
+                    HeldOutSet { captures: (0..held.len()).collect(), set: std::borrow::Cow::Owned(held), labels };
+                (held, None, Some(feed), sim.captures_per_epoch * per)
+            }
+            (Some(_), Some(_)) => anyhow::bail!("train from a dataset folder or from the simulator, not both"),
+            (None, None) => anyhow::bail!("no training captures: give a dataset folder or simulator options"),
+        };
+        Ok(Captures { held_out, folder, feed, views, max_count, samples_per_epoch })
+    }
+
+    /// Training samples an epoch holds.
+    pub(crate) fn samples_per_epoch(&self) -> usize {
+        self.samples_per_epoch
+    }
+
+    /// A folder run's [`Dataset::fingerprint`] (a simulated run's captures
+    /// are fixed by its options).
+    pub(crate) fn identity(&self) -> Option<String> {
+        self.folder.as_ref().map(|(set, _, _)| set.fingerprint())
+    }
+
+    /// The captures of the run's `epoch`-th epoch (numbered over all its
+    /// stages): the dataset, the samples to draw from and each sample's count.
+    pub(crate) fn epoch(
+        &mut self,
+        epoch: usize,
+    ) -> anyhow::Result<(std::borrow::Cow<'a, Dataset>, Vec<usize>, Vec<u32>)> {
+        match (&self.folder, self.feed.as_mut()) {
+            (Some((set, samples, labels)), _) => {
+                Ok((std::borrow::Cow::Borrowed(*set), samples.clone(), labels.clone()))
+            }
+            (None, Some(feed)) => {
+                let fresh = feed.take(epoch)?;
+                let labels = per_sample(&labels_of(&fresh, self.max_count)?, self.views.per_capture());
+                let samples = self.views.samples(&(0..fresh.len()).collect::<Vec<_>>());
+                Ok((std::borrow::Cow::Owned(fresh), samples, labels))
+            }
+            (None, None) => unreachable!("Captures::new makes one of the two"),
+        }
+    }
 }
 
 /// Train on `set` (a dataset folder, split 9:1), or with `set = None` on
@@ -912,42 +1064,17 @@ pub fn train_for(
     std::fs::create_dir_all(out)?;
     let device = config.backend.device();
     device.seed(config.seed);
-    let per = config.views.per_capture();
-    let mut feed = None;
-    // The training captures of a folder run, fixed for every epoch.
-    let mut folder: Option<(&Dataset, Vec<usize>, Vec<u32>)> = None;
-    let held_out = match (set, &config.simulate) {
-        (Some(set), None) => {
-            anyhow::ensure!(
-                set.size == config.view_size,
-                "the dataset was loaded at {} px, the options say {}",
-                set.size,
-                config.view_size
-            );
-            let labels = labels_of(set, config.max_count)?;
-            let (train_idx, test_idx) = data::split(set.len(), config.test_share, config.seed);
-            anyhow::ensure!(!train_idx.is_empty(), "no captures to train on");
-            folder = Some((set, config.views.samples(&train_idx), per_sample(&labels, per)));
-            HeldOutSet { set: std::borrow::Cow::Borrowed(set), captures: test_idx, labels }
-        }
-        (None, Some(sim)) => {
-            anyhow::ensure!(sim.captures_per_epoch > 0, "--captures-per-epoch must be at least 1");
-            bar.set_message("simulating the held-out set");
-            let held = sim.held_out(config.view_size, config.max_count)?;
-            let labels = labels_of(&held, config.max_count)?;
-            feed = Some(source::EpochFeed::new(sim.clone(), config.view_size, config.max_count));
-            HeldOutSet { captures: (0..held.len()).collect(), set: std::borrow::Cow::Owned(held), labels }
-        }
-        (Some(_), Some(_)) => anyhow::bail!("train from a dataset folder or from the simulator, not both"),
-        (None, None) => anyhow::bail!("no training captures: give a dataset folder or simulator options"),
-    };
-    let train_len = match (&folder, &config.simulate) {
-        (Some((_, samples, _)), _) => samples.len(),
-        (None, Some(sim)) => sim.captures_per_epoch * per,
-        (None, None) => 0,
-    };
-
-    let data_identity = folder.as_ref().map(|(set, _, _)| set.fingerprint());
+    let mut captures = Captures::new(
+        set,
+        config.simulate.as_ref(),
+        config.views,
+        config.max_count,
+        config.view_size,
+        (config.seed, config.test_share),
+        bar,
+    )?;
+    let train_len = captures.samples_per_epoch();
+    let data_identity = captures.identity();
     let Start { mut model, mut history, mut done, optim: mut optim_bytes } =
         starting_point(config, out, resume, data_identity.as_deref(), &device)?;
     // Training minutes before this process started (a resumed run's curve goes on).
@@ -994,18 +1121,11 @@ pub fn train_for(
             }
             budget -= 1;
             let t0 = Instant::now();
-            let fresh;
-            let (set, pool, sample_labels) = match (&folder, feed.as_mut()) {
-                (Some((set, samples, labels)), _) => (*set, samples.clone(), std::borrow::Cow::Borrowed(labels)),
-                (None, Some(feed)) => {
-                    bar.set_message(format!("stage {stage} epoch {}/{epochs}: simulating", epoch + 1));
-                    fresh = feed.take(epoch_offset(stage) + epoch)?;
-                    let labels = per_sample(&labels_of(&fresh, config.max_count)?, per);
-                    let samples = config.views.samples(&(0..fresh.len()).collect::<Vec<_>>());
-                    (&fresh, samples, std::borrow::Cow::Owned(labels))
-                }
-                (None, None) => unreachable!("checked above"),
-            };
+            if config.simulate.is_some() {
+                bar.set_message(format!("stage {stage} epoch {}/{epochs}: simulating", epoch + 1));
+            }
+            let (set, pool, sample_labels) = captures.epoch(epoch_offset(stage) + epoch)?;
+            let set: &Dataset = &set;
             let mut rng = crate::sim::capture_rng(config.seed ^ (stage as u64) << 32, epoch);
             // Dropout draws from the device's generator: reseed it per epoch too.
             device.seed(rng.random());
@@ -1040,12 +1160,12 @@ pub fn train_for(
             let probe_accuracy = if kind == StageKind::Contrastive {
                 // Inference reads the running statistics, which trail the weights.
                 recalibrate_batch_norm(&model, set, &order, config, &device);
-                centroid_probe(&model, set, &order, &sample_labels, &held_out, config, &device)
+                centroid_probe(&model, set, &order, &sample_labels, &captures.held_out, config, &device)
             } else {
                 None
             };
-            let test_accuracy = (kind != StageKind::Contrastive && !held_out.captures.is_empty())
-                .then(|| held_out_accuracy(&model, &held_out, config, &device));
+            let test_accuracy = (kind != StageKind::Contrastive && !captures.held_out.captures.is_empty())
+                .then(|| held_out_accuracy(&model, &captures.held_out, config, &device));
             history.push(EpochLog {
                 stage,
                 epoch: epoch + 1,
@@ -1078,7 +1198,7 @@ pub fn train_for(
         done = (stage + 1, 0);
     }
 
-    finish(model, history, config, out, &held_out, start, &device)
+    finish(model, history, config, out, &captures.held_out, start, &device)
 }
 
 /// Where a run starts: fresh weights, its checkpoint (`resume`), or the

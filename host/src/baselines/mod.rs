@@ -1,0 +1,415 @@
+//! The paper's other counting methods, trained and scored beside the
+//! contrastive model for the comparison (docs/COMPARISON.md). Today: the
+//! transformer on 12 x 12 patches ([`transformer`]) with the paper's
+//! error-sensitive loss or plain cross-entropy ([`loss`]).
+//!
+//! A baseline trains end to end in one stage on the same captures as the
+//! contrastive model ([`crate::train::Captures`]: a folder split 9:1, or
+//! fresh simulated captures every epoch and a fixed held-out set), with the
+//! same balanced draw, augmentation, learning-rate schedule, replicas on both
+//! cores, per-epoch checkpoints and `--resume`, and writes the same run
+//! files (`model.bpk`, `train.json`, `curves.png`). Its `model.bpk` names its
+//! method and shape in the burnpack's metadata, so `handcount eval` scores it
+//! like any float model. Float only: the quantizer and the core run the
+//! contrastive network alone.
+
+pub mod loss;
+pub mod transformer;
+
+use crate::dataset::Dataset;
+use crate::train::data::{self, Augment, Views};
+use crate::train::source::SimulatedData;
+use crate::train::{Backend, Captures, EpochLog, HeldOutSet, Schedule, TrainReport, run_files};
+use burn::module::Module;
+use burn::optim::{AdamWConfig, GradientsAccumulator, GradientsParams};
+use burn::prelude::*;
+use indicatif::ProgressBar;
+use loss::CountLoss;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+use std::time::Instant;
+use transformer::{PatchTransformer, PatchTransformerConfig};
+
+/// Which counting method `handcount train` trains.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    /// The product: the SupCon + Fourier encoder, then a classifier.
+    #[default]
+    Contrastive,
+    /// The paper's transformer on 12 x 12-pixel patches, end to end.
+    Transformer,
+}
+
+/// Everything that fixes a baseline's training run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct BaselineConfig {
+    pub method: Method,
+    pub loss: CountLoss,
+    pub epochs: usize,
+    pub batch: usize,
+    pub lr: f64,
+    /// AdamW's decoupled weight decay.
+    pub weight_decay: f32,
+    pub schedule: Schedule,
+    pub warmup_steps: usize,
+    pub seed: u64,
+    pub test_share: f64,
+    pub augment: bool,
+    pub max_count: usize,
+    pub view_size: u32,
+    pub simulate: Option<SimulatedData>,
+    pub replicas: usize,
+}
+
+/// The weight decay baselines train with (the usual one for vision
+/// transformers trained from scratch).
+pub const WEIGHT_DECAY: f32 = 0.05;
+
+impl BaselineConfig {
+    /// The transformer this run trains.
+    pub fn net(&self) -> PatchTransformerConfig {
+        PatchTransformerConfig::new(self.max_count + 1).with_view_size(self.view_size as usize)
+    }
+
+    /// Refuse options the run cannot train with, before anything is simulated.
+    pub fn check(&self) -> anyhow::Result<()> {
+        use anyhow::ensure;
+        ensure!(self.method == Method::Transformer, "{:?} is not a baseline method", self.method);
+        let sides = crate::dataset::VIEW_SIDES;
+        ensure!(sides.contains(&self.view_size), "--size {} is out of range {sides:?}", self.view_size);
+        ensure!(self.epochs >= 1, "--epochs must be at least 1");
+        ensure!((2..=4096).contains(&self.batch), "--batch {} is out of range 2..=4096", self.batch);
+        ensure!((1..=64).contains(&self.replicas), "--replicas {} is out of range 1..=64", self.replicas);
+        ensure!(
+            self.batch >= 2 * self.replicas,
+            "--batch {} is too small for {} replicas (each needs 2 captures or more)",
+            self.batch,
+            self.replicas
+        );
+        ensure!(self.lr > 0.0 && self.lr <= 1.0, "--lr {} must be a number above 0 and at most 1", self.lr);
+        ensure!(
+            (0.0..=1.0).contains(&self.weight_decay),
+            "the weight decay {} is out of range 0..=1",
+            self.weight_decay
+        );
+        ensure!((1..=15).contains(&self.max_count), "--max {} is out of range 1..=15", self.max_count);
+        ensure!((0.0..0.9).contains(&self.test_share), "the test share {} is out of range 0..0.9", self.test_share);
+        if let Some(sim) = &self.simulate {
+            ensure!(
+                sim.captures_per_epoch >= self.batch,
+                "--captures-per-epoch {} is less than one batch (--batch {})",
+                sim.captures_per_epoch,
+                self.batch
+            );
+            ensure!(sim.held_out_captures >= 1, "--held-out-captures must be at least 1");
+            sim.shape.check_max_count(self.max_count)?;
+        }
+        Ok(())
+    }
+}
+
+/// The burnpack metadata key under which a transformer's model file keeps
+/// its [`PatchTransformerConfig`] (as JSON).
+pub const TRANSFORMER_KEY: &str = "handcount.transformer";
+
+/// The transformer settings a model file was saved with; `None` for a file
+/// that is not a transformer baseline (the contrastive model's).
+pub fn saved_transformer(path: &Path) -> anyhow::Result<Option<PatchTransformerConfig>> {
+    let reader = burn_pack::Reader::from_file(path).map_err(|e| anyhow::anyhow!("{}: {e:?}", path.display()))?;
+    let Some(text) = reader.metadata().get(TRANSFORMER_KEY) else { return Ok(None) };
+    let config = PatchTransformerConfig::load_binary(text.as_bytes())
+        .map_err(|e| anyhow::anyhow!("{}: its transformer settings do not read: {e}", path.display()))?;
+    Ok(Some(config))
+}
+
+/// A transformer saved by [`train`].
+pub fn load(path: &Path, config: &PatchTransformerConfig, device: &Device) -> anyhow::Result<PatchTransformer> {
+    let record = burn::store::ModuleRecord::load(path).map_err(|e| anyhow::anyhow!("{}: {e:?}", path.display()))?;
+    config.init(device).try_load_record(record).map_err(|e| anyhow::anyhow!("{}: {e:?}", path.display()))
+}
+
+fn save(model: &PatchTransformer, path: &Path) -> anyhow::Result<()> {
+    let bytes = model.clone().into_record().into_bytes().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let tensors =
+        burn_pack::Reader::from_bytes(bytes).and_then(|r| r.into_tensors()).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    burn_pack::Writer::new(tensors)
+        .with_metadata(TRANSFORMER_KEY, &model.config.to_string())
+        .auto_extension(false)
+        .write_to_file(path)
+        .map_err(|e| anyhow::anyhow!("{}: {e:?}", path.display()))
+}
+
+/// The transformer's head biases shifted by `ln(target_c / trained_c)`
+/// ([`crate::train::prior_shift`]): the same prior correction as the
+/// contrastive model's classifier gets.
+pub fn adjust_prior(mut model: PatchTransformer, shift: &[f32]) -> PatchTransformer {
+    model.head = crate::train::shift_bias(model.head, shift);
+    model
+}
+
+/// Predicted counts (the argmax) for the captures `captures` of `set`.
+pub fn predict(model: &PatchTransformer, set: &Dataset, captures: &[usize], device: &Device) -> Vec<u32> {
+    let model = model.valid();
+    let device = device.clone().inner();
+    let mut rng = crate::sim::capture_rng(0, 0);
+    let mut out = Vec::with_capacity(captures.len());
+    for chunk in captures.chunks(64) {
+        let x = data::batch(set, Views::Tiled, chunk, Augment::NONE, &mut rng, &device);
+        out.extend(model.forward(x).argmax(1).into_data().iter::<i64>().map(|p| p as u32));
+    }
+    out
+}
+
+fn held_out_accuracy(model: &PatchTransformer, held: &HeldOutSet, device: &Device) -> f64 {
+    let pred = predict(model, &held.set, &held.captures, device);
+    let right = pred.iter().zip(&held.captures).filter(|(p, i)| **p == held.labels[**i]).count();
+    right as f64 / held.captures.len().max(1) as f64
+}
+
+/// One step's loss, right predictions and gradients over `shards` parts of
+/// the batch, each on its own thread and model copy. Every loss here is a
+/// mean of per-capture terms, so each shard's loss weighted by its share of
+/// the rows sums to the whole batch's, and so do the gradients.
+pub fn step(
+    model: &PatchTransformer,
+    x: Tensor<4>,
+    labels: &[u32],
+    loss: CountLoss,
+    shards: usize,
+) -> (f64, usize, GradientsParams) {
+    let rows = labels.len();
+    let ranges = crate::train::step::shard_ranges(rows, shards);
+    let models = crate::train::step::replicas(model, ranges.len());
+    let parts: Vec<(Tensor<4>, std::ops::Range<usize>)> =
+        ranges.iter().map(|r| (x.clone().slice(r.clone()), r.clone())).collect();
+    let results: Vec<(f64, usize, _)> = models
+        .par_iter()
+        .zip(parts)
+        .map(|(m, (x, r))| {
+            let logits = m.forward(x);
+            let y = &labels[r.clone()];
+            let right =
+                logits.clone().argmax(1).into_data().iter::<i64>().zip(y).filter(|(p, t)| *p as u32 == **t).count();
+            let l = loss.forward(logits, y) * (r.len() as f32 / rows as f32);
+            (l.clone().into_scalar::<f32>() as f64, right, l.backward())
+        })
+        .collect();
+    let mut acc = GradientsAccumulator::<PatchTransformer>::new();
+    let (mut value, mut right) = (0.0, 0);
+    for (m, (v, r, g)) in models.iter().zip(results) {
+        value += v;
+        right += r;
+        acc.accumulate(model, GradientsParams::from_grads(g, m));
+    }
+    (value, right, acc.grads())
+}
+
+/// What a baseline's checkpoint says of its run.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+struct CheckpointHeader {
+    config: BaselineConfig,
+    epochs_done: usize,
+    history: Vec<EpochLog>,
+    /// A folder run's captures ([`Dataset::fingerprint`]).
+    data: Option<String>,
+}
+
+/// Train `config`'s baseline on `set` (a folder) or on fresh simulated
+/// captures (`config.simulate`, `set = None`) into `out`; with `resume`,
+/// from `out`'s checkpoint; with `stop_after`, at most that many epochs in
+/// this call (the report is then unfinished).
+pub fn train(
+    set: Option<&Dataset>,
+    config: &BaselineConfig,
+    out: &Path,
+    resume: bool,
+    bar: &ProgressBar,
+    stop_after: Option<usize>,
+) -> anyhow::Result<TrainReport> {
+    config.check()?;
+    let start = Instant::now();
+    std::fs::create_dir_all(out)?;
+    let device = Backend::Flex.device();
+    device.seed(config.seed);
+    let split = (config.seed, config.test_share);
+    let mut captures =
+        Captures::new(set, config.simulate.as_ref(), Views::Tiled, config.max_count, config.view_size, split, bar)?;
+    let identity = captures.identity();
+    let steps_per_epoch = captures.samples_per_epoch().div_ceil(config.batch);
+    let total_steps = config.epochs * steps_per_epoch;
+    let mut optim = AdamWConfig::new().with_weight_decay(config.weight_decay).init();
+    let mut model = config.net().init(&device);
+    let (mut history, done) = if resume {
+        let (head, weights, optim_bytes) = crate::train::load_checkpoint_file::<CheckpointHeader>(out)?;
+        anyhow::ensure!(head.config == *config, "{}: the checkpoint was made with other options", out.display());
+        anyhow::ensure!(
+            head.data == identity,
+            "{}: the checkpoint was trained on other captures than --data holds now",
+            out.display()
+        );
+        let record = burn::store::ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(weights))
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        model = model.try_load_record(record).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        optim = optim
+            .from_bytes(burn::tensor::Bytes::from_bytes_vec(optim_bytes))
+            .map_err(|e| anyhow::anyhow!("optimizer state: {e:?}"))?;
+        (head.history, head.epochs_done)
+    } else {
+        (Vec::new(), 0)
+    };
+    let minutes_before = history.last().map_or(0.0, |e: &EpochLog| e.minutes);
+    bar.set_length(total_steps as u64);
+    bar.inc((done * steps_per_epoch) as u64);
+    let aug = if config.augment { Augment::DEFAULT } else { Augment::NONE };
+    let mut budget = stop_after.unwrap_or(usize::MAX);
+    for epoch in done..config.epochs {
+        if budget == 0 {
+            return Ok(TrainReport {
+                history,
+                test_indices: Vec::new(),
+                test_captures: Vec::new(),
+                model_path: out.join(run_files::CHECKPOINT),
+                seconds: start.elapsed().as_secs_f64(),
+                finished: false,
+                init_comparison: None,
+            });
+        }
+        budget -= 1;
+        let t0 = Instant::now();
+        if config.simulate.is_some() {
+            bar.set_message(format!("epoch {}/{}: simulating", epoch + 1, config.epochs));
+        }
+        let (set, pool, labels) = captures.epoch(epoch)?;
+        let set: &Dataset = &set;
+        let mut rng = crate::sim::capture_rng(config.seed ^ 0xba5e_1111, epoch);
+        device.seed(rand::Rng::random(&mut rng));
+        let order = data::balanced_epoch(&pool, &labels, &mut rng);
+        let chunks: Vec<Vec<usize>> = data::batches(&order, config.batch, 1).collect();
+        let (mut loss_sum, mut right, mut seen) = (0.0, 0, 0);
+        model = std::thread::scope(|scope| -> anyhow::Result<PatchTransformer> {
+            let mut model = model;
+            // Batches are assembled on a thread of their own, in order and
+            // from the epoch's generator, while the model trains on the last.
+            let (tx, rx) = std::sync::mpsc::sync_channel(2);
+            let mut batch_rng = rng;
+            let chunks = &chunks;
+            scope.spawn(move || {
+                for chunk in chunks {
+                    if tx.send(data::batch_data(set, Views::Tiled, chunk, aug, &mut batch_rng)).is_err() {
+                        break;
+                    }
+                }
+            });
+            for (k, (chunk, x)) in chunks.iter().zip(rx).enumerate() {
+                let y: Vec<u32> = chunk.iter().map(|&i| labels[i]).collect();
+                let (value, r, grads) = step(&model, Tensor::from_data(x, &device), &y, config.loss, config.replicas);
+                anyhow::ensure!(
+                    value.is_finite(),
+                    "epoch {} step {}: the loss is {value}: training diverged (try a smaller --lr); the last good \
+                     checkpoint, if any, is kept in {}",
+                    epoch + 1,
+                    k + 1,
+                    out.display()
+                );
+                let lr = config.schedule.lr(config.lr, epoch * steps_per_epoch + k, total_steps, config.warmup_steps);
+                model = optim.step(lr, model, grads);
+                loss_sum += value;
+                right += r;
+                seen += y.len();
+                bar.set_message(format!("epoch {}/{} loss {:.3}", epoch + 1, config.epochs, loss_sum / (k + 1) as f64));
+                bar.inc(1);
+            }
+            Ok(model)
+        })?;
+        let held_out = &captures.held_out;
+        history.push(EpochLog {
+            stage: 2,
+            epoch: epoch + 1,
+            loss: loss_sum / chunks.len().max(1) as f64,
+            train_accuracy: (seen > 0).then(|| right as f64 / seen as f64),
+            test_accuracy: (!held_out.captures.is_empty()).then(|| held_out_accuracy(&model, held_out, &device)),
+            probe_accuracy: None,
+            density_loss: None,
+            seconds: t0.elapsed().as_secs_f64(),
+            minutes: minutes_before + start.elapsed().as_secs_f64() / 60.0,
+            inherited: false,
+        });
+        let line = crate::train::epoch_line(history.last().expect("pushed above"));
+        if bar.is_hidden() {
+            eprintln!("{line}");
+        } else {
+            bar.println(line);
+        }
+        let weights = model.clone().into_record().into_bytes().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let optim_state = optim.into_bytes().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let header = CheckpointHeader {
+            config: config.clone(),
+            epochs_done: epoch + 1,
+            history: history.clone(),
+            data: identity.clone(),
+        };
+        crate::train::write_checkpoint_file(out, &header, &weights, &optim_state)?;
+    }
+    finish(&model, history, config, out, &captures.held_out, start)
+}
+
+/// `model.bpk`, `train.json` (with `method`, the options, the report, MACs
+/// and parameters) and `curves.png` of a finished run.
+fn finish(
+    model: &PatchTransformer,
+    history: Vec<EpochLog>,
+    config: &BaselineConfig,
+    out: &Path,
+    held_out: &HeldOutSet,
+    start: Instant,
+) -> anyhow::Result<TrainReport> {
+    let model_path = out.join(run_files::MODEL);
+    let tmp = out.join("model.bpk.tmp");
+    save(model, &tmp)?;
+    std::fs::rename(&tmp, &model_path)?;
+    let (test_indices, test_captures) = match &config.simulate {
+        None => (
+            held_out.captures.clone(),
+            held_out.captures.iter().map(|&i| held_out.set.rows[i].capture.clone()).collect(),
+        ),
+        Some(_) => (Vec::new(), Vec::new()),
+    };
+    let report = TrainReport {
+        history,
+        test_indices,
+        test_captures,
+        model_path,
+        seconds: start.elapsed().as_secs_f64(),
+        finished: true,
+        init_comparison: None,
+    };
+    let json = serde_json::json!({
+        "method": config.method,
+        "config": config,
+        "net": model.config,
+        "report": report,
+        "macs_per_input": config.net().macs(),
+        "parameters": model.num_params(),
+    });
+    crate::train::write_atomically(&out.join(run_files::REPORT), &[serde_json::to_string_pretty(&json)?.as_bytes()])?;
+    crate::train::curves(&report.history).save(out.join(run_files::CURVES))?;
+    Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    #[test]
+    fn the_shards_add_up_to_the_whole_batchs_loss() {
+        let device = Backend::Flex.device();
+        let model = PatchTransformerConfig::new(4).with_view_size(32).with_layers(1).init(&device);
+        let x = Tensor::<4>::random([6, 3, 64, 64], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
+        let labels = [0, 1, 2, 3, 1, 2];
+        let (one, r1, _) = step(&model, x.clone(), &labels, CountLoss::ErrorSensitive, 1);
+        let (two, r2, _) = step(&model, x, &labels, CountLoss::ErrorSensitive, 2);
+        assert!((one - two).abs() < 1e-5, "{one} against {two}");
+        assert_eq!(r1, r2);
+    }
+}
