@@ -481,13 +481,43 @@ fn a_transformer_run_lowers_its_loss_resumes_exactly_and_saves_a_model_that_desc
     assert!(train_baseline(None, &other, &split, true, &bar, None).is_err());
     // The file says what it is; it loads and counts; the contrastive loader refuses its run.
     let device = Backend::Flex.device();
-    let config = baselines::saved_transformer(&whole.model_path).unwrap().expect("a transformer names its settings");
-    assert_eq!(config.to_string(), tiny_transformer(3).net().to_string());
-    let model = baselines::load(&whole.model_path, &config, &device).unwrap();
+    let model = baselines::SavedBaseline::load(&whole.model_path, &device).unwrap().expect("a baseline's file");
+    let baselines::SavedBaseline::Transformer(t) = &model else { panic!("not the transformer: {model:?}") };
+    assert_eq!(t.config.to_string(), tiny_transformer(3).transformer().to_string());
     let held = SimulatedData { held_out_captures: 8, ..tiny_transformer(3).simulate.unwrap() }.held_out(32, 3).unwrap();
-    let counts = baselines::predict(&model, &held, &(0..held.len()).collect::<Vec<_>>(), &device);
+    let counts = model.predict(&held, &(0..held.len()).collect::<Vec<_>>(), None, &device);
     assert_eq!(counts.len(), 8);
     assert!(counts.iter().all(|&c| c <= 3));
     let err = handcount::train::trained_run(&whole.model_path).err().expect("not a contrastive run").to_string();
     assert!(err.contains("transformer baseline"), "{err}");
+}
+
+#[test]
+fn a_density_map_baseline_learns_its_maps_measures_views_per_object_and_counts() {
+    use handcount::baselines::{self, BaselineConfig, Method, density::Combine};
+    let _turn = one_at_a_time();
+    let bar = ProgressBar::hidden();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = BaselineConfig { method: Method::Density, lr: 3e-3, ..tiny_transformer(4) };
+    let run = baselines::train(None, &cfg, dir.path(), false, &bar, None).unwrap();
+    let loss: Vec<f64> = run.history.iter().map(|e| e.loss).collect();
+    assert!(loss[3] < loss[0], "the map loss falls: {loss:?}");
+    let device = Backend::Flex.device();
+    let model = baselines::SavedBaseline::load(&run.model_path, &device).unwrap().expect("a baseline's file");
+    let baselines::SavedBaseline::Density(net) = &model else { panic!("not the density map: {model:?}") };
+    // Objects show in more than one of the four views on average.
+    let v = net.config.views_per_object;
+    assert!(v > 1.0 && v <= 4.0, "views per object {v}");
+    let held = cfg.simulate.clone().unwrap().held_out(32, 3).unwrap();
+    let all: Vec<usize> = (0..held.len()).collect();
+    for rule in [Combine::MaxOverViews, Combine::MassOverViews] {
+        let counts = model.predict(&held, &all, Some(rule), &device);
+        assert!(counts.len() == held.len() && counts.iter().all(|&c| c <= 3));
+    }
+    // No prior to correct; no object places in a folder.
+    assert!(model.adjust_prior(&[0.0; 4]).is_err());
+    let folder = BaselineConfig { simulate: None, ..cfg };
+    let data = tempfile::tempdir().unwrap();
+    let err = baselines::train(Some(&tiny_set(data.path())), &folder, dir.path(), false, &bar, None).unwrap_err();
+    assert!(err.to_string().contains("needs --simulate"), "{err}");
 }

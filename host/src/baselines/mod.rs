@@ -1,7 +1,8 @@
 //! The paper's other counting methods, trained and scored beside the
-//! contrastive model for the comparison (docs/COMPARISON.md). Today: the
+//! contrastive model for the comparison (docs/COMPARISON.md): the
 //! transformer on 12 x 12 patches ([`transformer`]) with the paper's
-//! error-sensitive loss or plain cross-entropy ([`loss`]).
+//! error-sensitive loss or plain cross-entropy ([`loss`]), and the
+//! CSRNet-style density map ([`density`]). Each is a [`BaselineNet`].
 //!
 //! A baseline trains end to end in one stage on the same captures as the
 //! contrastive model ([`crate::train::Captures`]: a folder split 9:1, or
@@ -13,6 +14,7 @@
 //! like any float model. Float only: the quantizer and the core run the
 //! contrastive network alone.
 
+pub mod density;
 pub mod loss;
 pub mod transformer;
 
@@ -23,6 +25,7 @@ use crate::train::{Backend, Captures, EpochLog, HeldOutSet, Schedule, TrainRepor
 use burn::module::Module;
 use burn::optim::{AdamWConfig, GradientsAccumulator, GradientsParams};
 use burn::prelude::*;
+use density::{Combine, DensityNet, DensityNetConfig};
 use indicatif::ProgressBar;
 use loss::CountLoss;
 use rayon::prelude::*;
@@ -40,6 +43,8 @@ pub enum Method {
     Contrastive,
     /// The paper's transformer on 12 x 12-pixel patches, end to end.
     Transformer,
+    /// A CSRNet-style density map of the objects; needs simulated captures.
+    Density,
 }
 
 /// Everything that fixes a baseline's training run.
@@ -68,15 +73,24 @@ pub struct BaselineConfig {
 pub const WEIGHT_DECAY: f32 = 0.05;
 
 impl BaselineConfig {
-    /// The transformer this run trains.
-    pub fn net(&self) -> PatchTransformerConfig {
+    /// The transformer a `--method transformer` run trains.
+    pub fn transformer(&self) -> PatchTransformerConfig {
         PatchTransformerConfig::new(self.max_count + 1).with_view_size(self.view_size as usize)
+    }
+
+    /// The density network a `--method density` run trains.
+    pub fn density(&self) -> DensityNetConfig {
+        DensityNetConfig::new(self.max_count).with_view_size(self.view_size as usize)
     }
 
     /// Refuse options the run cannot train with, before anything is simulated.
     pub fn check(&self) -> anyhow::Result<()> {
         use anyhow::ensure;
-        ensure!(self.method == Method::Transformer, "{:?} is not a baseline method", self.method);
+        ensure!(self.method != Method::Contrastive, "the contrastive model is not a baseline");
+        ensure!(
+            self.method != Method::Density || self.simulate.is_some(),
+            "--method density needs --simulate: only simulated captures say where each object is"
+        );
         let sides = crate::dataset::VIEW_SIDES;
         ensure!(sides.contains(&self.view_size), "--size {} is out of range {sides:?}", self.view_size);
         ensure!(self.epochs >= 1, "--epochs must be at least 1");
@@ -110,59 +124,195 @@ impl BaselineConfig {
     }
 }
 
-/// The burnpack metadata key under which a transformer's model file keeps
-/// its [`PatchTransformerConfig`] (as JSON).
-pub const TRANSFORMER_KEY: &str = "handcount.transformer";
-
-/// The transformer settings a model file was saved with; `None` for a file
-/// that is not a transformer baseline (the contrastive model's).
-pub fn saved_transformer(path: &Path) -> anyhow::Result<Option<PatchTransformerConfig>> {
-    let reader = burn_pack::Reader::from_file(path).map_err(|e| anyhow::anyhow!("{}: {e:?}", path.display()))?;
-    let Some(text) = reader.metadata().get(TRANSFORMER_KEY) else { return Ok(None) };
-    let config = PatchTransformerConfig::load_binary(text.as_bytes())
-        .map_err(|e| anyhow::anyhow!("{}: its transformer settings do not read: {e}", path.display()))?;
-    Ok(Some(config))
+/// What the trainer needs of a baseline's network.
+pub trait BaselineNet: Module + Clone + std::fmt::Debug + Send + Sync + Sized {
+    /// The burnpack metadata key under which its file keeps its settings.
+    const KEY: &'static str;
+    /// Stride of the density targets its batches need (`None`: counts only).
+    const DENSITY_STRIDE: Option<usize> = None;
+    /// A fresh network for `config`'s run.
+    fn build(config: &BaselineConfig, device: &Device) -> Self;
+    /// Its settings as JSON (saved under [`Self::KEY`]).
+    fn settings(&self) -> String;
+    /// The batch's loss (a mean of per-capture terms) and its predicted counts.
+    fn loss(&self, x: Tensor<4>, labels: &[u32], targets: Option<Tensor<4>>, loss: CountLoss) -> (Tensor<1>, Vec<u32>);
+    /// Predicted counts of tiled inputs.
+    fn counts(&self, x: Tensor<4>) -> Vec<u32>;
+    fn macs(&self) -> u64;
+    /// Settle what the finished run measures on its held-out captures.
+    fn finish(&mut self, _held_out: &HeldOutSet) {}
 }
 
-/// A transformer saved by [`train`].
-pub fn load(path: &Path, config: &PatchTransformerConfig, device: &Device) -> anyhow::Result<PatchTransformer> {
-    let record = burn::store::ModuleRecord::load(path).map_err(|e| anyhow::anyhow!("{}: {e:?}", path.display()))?;
-    config.init(device).try_load_record(record).map_err(|e| anyhow::anyhow!("{}: {e:?}", path.display()))
+fn argmax(logits: &Tensor<2>) -> Vec<u32> {
+    logits.clone().argmax(1).into_data().iter::<i64>().map(|p| p as u32).collect()
 }
 
-fn save(model: &PatchTransformer, path: &Path) -> anyhow::Result<()> {
+impl BaselineNet for PatchTransformer {
+    const KEY: &'static str = "handcount.transformer";
+    fn build(config: &BaselineConfig, device: &Device) -> Self {
+        config.transformer().init(device)
+    }
+    fn settings(&self) -> String {
+        self.config.to_string()
+    }
+    fn loss(&self, x: Tensor<4>, labels: &[u32], _: Option<Tensor<4>>, loss: CountLoss) -> (Tensor<1>, Vec<u32>) {
+        let logits = self.forward(x);
+        let predicted = argmax(&logits);
+        (loss.forward(logits, labels), predicted)
+    }
+    fn counts(&self, x: Tensor<4>) -> Vec<u32> {
+        argmax(&self.forward(x))
+    }
+    fn macs(&self) -> u64 {
+        self.config.macs()
+    }
+}
+
+/// How a density network's counts are combined when it trains and when
+/// the trainer scores its held-out captures.
+const TRAINING_COMBINE: Combine = Combine::MaxOverViews;
+
+impl BaselineNet for DensityNet {
+    const KEY: &'static str = "handcount.density";
+    const DENSITY_STRIDE: Option<usize> = Some(density::STRIDE);
+    fn build(config: &BaselineConfig, device: &Device) -> Self {
+        config.density().init(device)
+    }
+    fn settings(&self) -> String {
+        self.config.to_string()
+    }
+    fn loss(&self, x: Tensor<4>, _: &[u32], targets: Option<Tensor<4>>, _: CountLoss) -> (Tensor<1>, Vec<u32>) {
+        let map = self.forward(x);
+        let predicted = self.counts_of(map.clone().detach(), TRAINING_COMBINE);
+        let target = targets.expect("density batches carry their targets (DENSITY_STRIDE)");
+        (density::map_loss(map, target), predicted)
+    }
+    fn counts(&self, x: Tensor<4>) -> Vec<u32> {
+        self.counts_of(self.forward(x), TRAINING_COMBINE)
+    }
+    fn macs(&self) -> u64 {
+        self.config.macs()
+    }
+    /// The mean target mass per held object over the held-out captures:
+    /// how many views an object shows in ([`Combine::MassOverViews`]).
+    fn finish(&mut self, held: &HeldOutSet) {
+        let shifts = vec![[(0, 0); 4]; held.captures.len()];
+        let Some(targets) = data::density_targets_at(&held.set, &held.captures, &shifts, density::STRIDE) else {
+            return;
+        };
+        let mass: f32 = targets.iter::<f32>().sum();
+        let objects: u32 = held.captures.iter().map(|&i| held.labels[i]).sum();
+        if objects > 0 && mass > 0.0 {
+            self.config.views_per_object = mass / objects as f32;
+        }
+    }
+}
+
+/// A baseline's model file, read back: which network, with its weights.
+#[derive(Debug)]
+pub enum SavedBaseline {
+    Transformer(Box<PatchTransformer>),
+    Density(Box<DensityNet>),
+}
+
+impl SavedBaseline {
+    /// The baseline in `path`, or `None` for a file that is not one (the
+    /// contrastive model's).
+    pub fn load(path: &Path, device: &Device) -> anyhow::Result<Option<SavedBaseline>> {
+        let reader = burn_pack::Reader::from_file(path).map_err(|e| anyhow::anyhow!("{}: {e:?}", path.display()))?;
+        let meta = reader.metadata();
+        let bad = |e: String| anyhow::anyhow!("{}: its baseline settings do not read: {e}", path.display());
+        let record = || burn::store::ModuleRecord::load(path).map_err(|e| anyhow::anyhow!("{}: {e:?}", path.display()));
+        let loaded = |e| anyhow::anyhow!("{}: {e:?}", path.display());
+        if let Some(text) = meta.get(PatchTransformer::KEY) {
+            let config = PatchTransformerConfig::load_binary(text.as_bytes()).map_err(|e| bad(e.to_string()))?;
+            return Ok(Some(SavedBaseline::Transformer(Box::new(
+                config.init(device).try_load_record(record()?).map_err(loaded)?,
+            ))));
+        }
+        if let Some(text) = meta.get(DensityNet::KEY) {
+            let config = DensityNetConfig::load_binary(text.as_bytes()).map_err(|e| bad(e.to_string()))?;
+            return Ok(Some(SavedBaseline::Density(Box::new(
+                config.init(device).try_load_record(record()?).map_err(loaded)?,
+            ))));
+        }
+        Ok(None)
+    }
+
+    /// Side of each view it reads.
+    pub fn view_size(&self) -> usize {
+        match self {
+            SavedBaseline::Transformer(m) => m.config.view_size,
+            SavedBaseline::Density(m) => m.config.view_size,
+        }
+    }
+
+    /// Counts it can say: 0..classes.
+    pub fn classes(&self) -> usize {
+        match self {
+            SavedBaseline::Transformer(m) => m.config.classes,
+            SavedBaseline::Density(m) => m.config.max_count + 1,
+        }
+    }
+
+    /// The transformer's head biases shifted by `shift`
+    /// ([`crate::train::prior_shift`]): the contrastive classifier's prior
+    /// correction. A density map has no class prior to correct.
+    pub fn adjust_prior(self, shift: &[f32]) -> anyhow::Result<SavedBaseline> {
+        match self {
+            SavedBaseline::Transformer(mut m) => {
+                m.head = crate::train::shift_bias(m.head, shift);
+                Ok(SavedBaseline::Transformer(m))
+            }
+            SavedBaseline::Density(_) => {
+                anyhow::bail!("--prior: a density map regresses a count, it has no class prior to correct")
+            }
+        }
+    }
+
+    /// Predicted counts for the captures `captures` of `set`; a density map's
+    /// views combined by `combine` (default: over views' maximum).
+    pub fn predict(&self, set: &Dataset, captures: &[usize], combine: Option<Combine>, device: &Device) -> Vec<u32> {
+        let device = device.clone().inner();
+        let mut rng = crate::sim::capture_rng(0, 0);
+        let mut out = Vec::with_capacity(captures.len());
+        for chunk in captures.chunks(64) {
+            let x = data::batch(set, Views::Tiled, chunk, Augment::NONE, &mut rng, &device);
+            out.extend(match self {
+                SavedBaseline::Transformer(m) => m.valid().counts(x),
+                SavedBaseline::Density(m) => {
+                    m.valid().counts_of(m.valid().forward(x), combine.unwrap_or(TRAINING_COMBINE))
+                }
+            });
+        }
+        out
+    }
+}
+
+fn save<M: BaselineNet>(model: &M, path: &Path) -> anyhow::Result<()> {
     let bytes = model.clone().into_record().into_bytes().map_err(|e| anyhow::anyhow!("{e:?}"))?;
     let tensors =
         burn_pack::Reader::from_bytes(bytes).and_then(|r| r.into_tensors()).map_err(|e| anyhow::anyhow!("{e:?}"))?;
     burn_pack::Writer::new(tensors)
-        .with_metadata(TRANSFORMER_KEY, &model.config.to_string())
+        .with_metadata(M::KEY, &model.settings())
         .auto_extension(false)
         .write_to_file(path)
         .map_err(|e| anyhow::anyhow!("{}: {e:?}", path.display()))
 }
 
-/// The transformer's head biases shifted by `ln(target_c / trained_c)`
-/// ([`crate::train::prior_shift`]): the same prior correction as the
-/// contrastive model's classifier gets.
-pub fn adjust_prior(mut model: PatchTransformer, shift: &[f32]) -> PatchTransformer {
-    model.head = crate::train::shift_bias(model.head, shift);
-    model
-}
-
-/// Predicted counts (the argmax) for the captures `captures` of `set`.
-pub fn predict(model: &PatchTransformer, set: &Dataset, captures: &[usize], device: &Device) -> Vec<u32> {
+/// Predicted counts (inference mode) for the captures `captures` of `set`.
+fn predict<M: BaselineNet>(model: &M, set: &Dataset, captures: &[usize], device: &Device) -> Vec<u32> {
     let model = model.valid();
     let device = device.clone().inner();
     let mut rng = crate::sim::capture_rng(0, 0);
     let mut out = Vec::with_capacity(captures.len());
     for chunk in captures.chunks(64) {
-        let x = data::batch(set, Views::Tiled, chunk, Augment::NONE, &mut rng, &device);
-        out.extend(model.forward(x).argmax(1).into_data().iter::<i64>().map(|p| p as u32));
+        out.extend(model.counts(data::batch(set, Views::Tiled, chunk, Augment::NONE, &mut rng, &device)));
     }
     out
 }
 
-fn held_out_accuracy(model: &PatchTransformer, held: &HeldOutSet, device: &Device) -> f64 {
+fn held_out_accuracy<M: BaselineNet>(model: &M, held: &HeldOutSet, device: &Device) -> f64 {
     let pred = predict(model, &held.set, &held.captures, device);
     let right = pred.iter().zip(&held.captures).filter(|(p, i)| **p == held.labels[**i]).count();
     right as f64 / held.captures.len().max(1) as f64
@@ -172,31 +322,33 @@ fn held_out_accuracy(model: &PatchTransformer, held: &HeldOutSet, device: &Devic
 /// the batch, each on its own thread and model copy. Every loss here is a
 /// mean of per-capture terms, so each shard's loss weighted by its share of
 /// the rows sums to the whole batch's, and so do the gradients.
-pub fn step(
-    model: &PatchTransformer,
+pub fn step<M: BaselineNet>(
+    model: &M,
     x: Tensor<4>,
     labels: &[u32],
+    targets: Option<Tensor<4>>,
     loss: CountLoss,
     shards: usize,
 ) -> (f64, usize, GradientsParams) {
     let rows = labels.len();
     let ranges = crate::train::step::shard_ranges(rows, shards);
     let models = crate::train::step::replicas(model, ranges.len());
-    let parts: Vec<(Tensor<4>, std::ops::Range<usize>)> =
-        ranges.iter().map(|r| (x.clone().slice(r.clone()), r.clone())).collect();
+    let parts: Vec<_> = ranges
+        .iter()
+        .map(|r| (x.clone().slice(r.clone()), targets.clone().map(|t| t.slice(r.clone())), r.clone()))
+        .collect();
     let results: Vec<(f64, usize, _)> = models
         .par_iter()
         .zip(parts)
-        .map(|(m, (x, r))| {
-            let logits = m.forward(x);
+        .map(|(m, (x, t, r))| {
             let y = &labels[r.clone()];
-            let right =
-                logits.clone().argmax(1).into_data().iter::<i64>().zip(y).filter(|(p, t)| *p as u32 == **t).count();
-            let l = loss.forward(logits, y) * (r.len() as f32 / rows as f32);
+            let (l, predicted) = m.loss(x, y, t, loss);
+            let right = predicted.iter().zip(y).filter(|(p, t)| p == t).count();
+            let l = l * (r.len() as f32 / rows as f32);
             (l.clone().into_scalar::<f32>() as f64, right, l.backward())
         })
         .collect();
-    let mut acc = GradientsAccumulator::<PatchTransformer>::new();
+    let mut acc = GradientsAccumulator::<M>::new();
     let (mut value, mut right) = (0.0, 0);
     for (m, (v, r, g)) in models.iter().zip(results) {
         value += v;
@@ -229,6 +381,21 @@ pub fn train(
     stop_after: Option<usize>,
 ) -> anyhow::Result<TrainReport> {
     config.check()?;
+    match config.method {
+        Method::Transformer => train_net::<PatchTransformer>(set, config, out, resume, bar, stop_after),
+        Method::Density => train_net::<DensityNet>(set, config, out, resume, bar, stop_after),
+        Method::Contrastive => anyhow::bail!("the contrastive model trains with handcount::train"),
+    }
+}
+
+fn train_net<M: BaselineNet>(
+    set: Option<&Dataset>,
+    config: &BaselineConfig,
+    out: &Path,
+    resume: bool,
+    bar: &ProgressBar,
+    stop_after: Option<usize>,
+) -> anyhow::Result<TrainReport> {
     let start = Instant::now();
     std::fs::create_dir_all(out)?;
     let device = Backend::Flex.device();
@@ -240,7 +407,7 @@ pub fn train(
     let steps_per_epoch = captures.samples_per_epoch().div_ceil(config.batch);
     let total_steps = config.epochs * steps_per_epoch;
     let mut optim = AdamWConfig::new().with_weight_decay(config.weight_decay).init();
-    let mut model = config.net().init(&device);
+    let mut model = M::build(config, &device);
     let (mut history, done) = if resume {
         let (head, weights, optim_bytes) = crate::train::load_checkpoint_file::<CheckpointHeader>(out)?;
         anyhow::ensure!(head.config == *config, "{}: the checkpoint was made with other options", out.display());
@@ -288,7 +455,7 @@ pub fn train(
         let order = data::balanced_epoch(&pool, &labels, &mut rng);
         let chunks: Vec<Vec<usize>> = data::batches(&order, config.batch, 1).collect();
         let (mut loss_sum, mut right, mut seen) = (0.0, 0, 0);
-        model = std::thread::scope(|scope| -> anyhow::Result<PatchTransformer> {
+        model = std::thread::scope(|scope| -> anyhow::Result<M> {
             let mut model = model;
             // Batches are assembled on a thread of their own, in order and
             // from the epoch's generator, while the model trains on the last.
@@ -297,14 +464,22 @@ pub fn train(
             let chunks = &chunks;
             scope.spawn(move || {
                 for chunk in chunks {
-                    if tx.send(data::batch_data(set, Views::Tiled, chunk, aug, &mut batch_rng)).is_err() {
+                    let (x, shifts) = data::batch_data_and_shifts(set, Views::Tiled, chunk, aug, &mut batch_rng);
+                    let targets = M::DENSITY_STRIDE.and_then(|s| data::density_targets_at(set, chunk, &shifts, s));
+                    if tx.send((x, targets)).is_err() {
                         break;
                     }
                 }
             });
-            for (k, (chunk, x)) in chunks.iter().zip(rx).enumerate() {
+            for (k, (chunk, (x, targets))) in chunks.iter().zip(rx).enumerate() {
                 let y: Vec<u32> = chunk.iter().map(|&i| labels[i]).collect();
-                let (value, r, grads) = step(&model, Tensor::from_data(x, &device), &y, config.loss, config.replicas);
+                let x = Tensor::from_data(x, &device);
+                anyhow::ensure!(
+                    M::DENSITY_STRIDE.is_none() || targets.is_some(),
+                    "these captures have no object places to make density targets from"
+                );
+                let targets = targets.map(|t| Tensor::from_data(t, &device));
+                let (value, r, grads) = step(&model, x, &y, targets, config.loss, config.replicas);
                 anyhow::ensure!(
                     value.is_finite(),
                     "epoch {} step {}: the loss is {value}: training diverged (try a smaller --lr); the last good \
@@ -352,13 +527,14 @@ pub fn train(
         };
         crate::train::write_checkpoint_file(out, &header, &weights, &optim_state)?;
     }
+    model.finish(&captures.held_out);
     finish(&model, history, config, out, &captures.held_out, start)
 }
 
 /// `model.bpk`, `train.json` (with `method`, the options, the report, MACs
 /// and parameters) and `curves.png` of a finished run.
-fn finish(
-    model: &PatchTransformer,
+fn finish<M: BaselineNet>(
+    model: &M,
     history: Vec<EpochLog>,
     config: &BaselineConfig,
     out: &Path,
@@ -388,9 +564,9 @@ fn finish(
     let json = serde_json::json!({
         "method": config.method,
         "config": config,
-        "net": model.config,
+        "net": serde_json::from_str::<serde_json::Value>(&model.settings())?,
         "report": report,
-        "macs_per_input": config.net().macs(),
+        "macs_per_input": model.macs(),
         "parameters": model.num_params(),
     });
     crate::train::write_atomically(&out.join(run_files::REPORT), &[serde_json::to_string_pretty(&json)?.as_bytes()])?;
@@ -407,9 +583,14 @@ mod tests {
         let model = PatchTransformerConfig::new(4).with_view_size(32).with_layers(1).init(&device);
         let x = Tensor::<4>::random([6, 3, 64, 64], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
         let labels = [0, 1, 2, 3, 1, 2];
-        let (one, r1, _) = step(&model, x.clone(), &labels, CountLoss::ErrorSensitive, 1);
-        let (two, r2, _) = step(&model, x, &labels, CountLoss::ErrorSensitive, 2);
+        let (one, r1, _) = step(&model, x.clone(), &labels, None, CountLoss::ErrorSensitive, 1);
+        let (two, r2, _) = step(&model, x.clone(), &labels, None, CountLoss::ErrorSensitive, 2);
         assert!((one - two).abs() < 1e-5, "{one} against {two}");
         assert_eq!(r1, r2);
+        let density = DensityNetConfig::new(3).with_view_size(32).init(&device);
+        let targets = Tensor::<4>::random([6, 1, 8, 8], burn::tensor::Distribution::Uniform(0.0, 0.2), &device);
+        let (one, _, _) = step(&density, x.clone(), &labels, Some(targets.clone()), CountLoss::CrossEntropy, 1);
+        let (two, _, _) = step(&density, x, &labels, Some(targets), CountLoss::CrossEntropy, 3);
+        assert!((one - two).abs() < 1e-5 * one.abs().max(1.0), "{one} against {two}");
     }
 }

@@ -39,6 +39,10 @@ pub struct Args {
     /// shifting the classifier's output biases (`train::adjust_prior`).
     #[arg(long)]
     prior: Option<CountSpec>,
+    /// Density-map baselines (`train --method density`): how the four
+    /// views' counts make one (default: the largest view's).
+    #[arg(long, value_enum)]
+    combine: Option<handcount::baselines::density::Combine>,
 }
 
 /// Minimum confidences of the trade-off table `eval` prints for a blob (the
@@ -114,9 +118,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         write_predictions(&a, &set, &idx, &scores.counts)?;
         return report(&a, &scores.metrics, Some((d, trade_off)));
     }
-    if let Some(net) = handcount::baselines::saved_transformer(&a.model)? {
-        return run_transformer(&a, &net);
+    let device = Backend::Flex.device();
+    if let Some(model) = handcount::baselines::SavedBaseline::load(&a.model, &device)? {
+        return run_baseline(&a, model, &device);
     }
+    anyhow::ensure!(a.combine.is_none(), "--combine is for density-map baselines (--method density)");
     let (config, held_out) = trained_run(&a.model)?;
     if let (true, Some(sim)) = (a.held_out, &config.simulate) {
         anyhow::bail!(
@@ -127,7 +133,6 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         );
     }
     let set = load(&a.data, &LoadOptions { size: config.view_size, require_counts: true, ..LoadOptions::default() })?;
-    let device = Backend::Flex.device();
     let classes = config.max_count + 1;
     counts_within(&set, classes, &a)?;
     let model = load_with_prior(&a.model, &config, a.prior.as_ref(), set.shape(), &device)?;
@@ -139,21 +144,29 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     report(&a, &m, None)
 }
 
-/// A baseline transformer (`handcount train --method transformer`), scored
-/// as a float model: the same metrics, prior correction and held-out split.
-fn run_transformer(a: &Args, net: &handcount::baselines::transformer::PatchTransformerConfig) -> anyhow::Result<()> {
-    use handcount::baselines;
+/// A baseline of the paper's comparison (`handcount train --method ...`),
+/// scored as a float model: the same metrics, prior correction (where it
+/// has a class prior) and held-out split.
+fn run_baseline(
+    a: &Args,
+    model: handcount::baselines::SavedBaseline,
+    device: &burn::prelude::Device,
+) -> anyhow::Result<()> {
+    use handcount::baselines::SavedBaseline;
+    anyhow::ensure!(
+        a.combine.is_none() || matches!(model, SavedBaseline::Density(_)),
+        "--combine is for density-map baselines (--method density)"
+    );
     let set =
-        load(&a.data, &LoadOptions { size: net.view_size as u32, require_counts: true, ..LoadOptions::default() })?;
-    counts_within(&set, net.classes, a)?;
-    let device = Backend::Flex.device();
-    let mut model = baselines::load(&a.model, net, &device)?;
+        load(&a.data, &LoadOptions { size: model.view_size() as u32, require_counts: true, ..LoadOptions::default() })?;
+    let classes = model.classes();
+    counts_within(&set, classes, a)?;
     let run = handcount::train::run_held_out(&a.model);
+    let mut model = model;
     if let Some(prior) = &a.prior {
         let trained_shape = run.as_ref().ok().and_then(|(_, shape)| *shape);
-        let shift =
-            handcount::train::balanced_to_prior(prior, set.shape().or(trained_shape), net.classes - 1, &a.model)?;
-        model = baselines::adjust_prior(model, &shift);
+        let shift = handcount::train::balanced_to_prior(prior, set.shape().or(trained_shape), classes - 1, &a.model)?;
+        model = model.adjust_prior(&shift)?;
     }
     let held_out = match (a.held_out, run) {
         (true, Err(e)) => return Err(e.context("--held-out reads the run's train.json")),
@@ -166,9 +179,9 @@ fn run_transformer(a: &Args, net: &handcount::baselines::transformer::PatchTrans
         (false, Err(_)) => HeldOut::Names(Vec::new()),
     };
     let idx = scored_captures(a, &set, held_out)?;
-    let pred = baselines::predict(&model, &set, &idx, &device);
+    let pred = model.predict(&set, &idx, a.combine, device);
     let truth: Vec<u32> = idx.iter().map(|&i| set.rows[i].count.unwrap_or(0)).collect();
-    let m = metrics(&truth, &pred, net.classes);
+    let m = metrics(&truth, &pred, classes);
     write_predictions(a, &set, &idx, &pred)?;
     report(a, &m, None)
 }

@@ -55,14 +55,16 @@ pub struct Args {
     out: PathBuf,
     /// Which counting method to train: the contrastive model (the product,
     /// exported to int8 and run by the core) or a baseline of the paper's
-    /// comparison, float only and trained end to end in one stage:
-    /// `transformer` (12 x 12 patches, 4 blocks of width 128; --loss,
-    /// --epochs; of the flags below it reads --batch, --lr, --schedule,
-    /// --warmup-steps, --replicas, --seed, --max, --size, --no-augment).
+    /// comparison, float only and trained end to end in one stage for
+    /// --epochs: `transformer` (12 x 12 patches, 4 blocks of width 128,
+    /// --loss) or `density` (a CSRNet-style density map of the objects,
+    /// squared error; needs --simulate). Of the flags below the baselines
+    /// read --batch, --lr, --schedule, --warmup-steps, --replicas, --seed,
+    /// --max, --size and --no-augment (docs/COMPARISON.md).
     #[arg(long, value_enum, default_value_t = Method::Contrastive)]
     method: Method,
-    /// A baseline's loss (default: the paper's error-sensitive loss, as
-    /// docs/COMPARISON.md reads it).
+    /// The transformer's loss (default: the paper's error-sensitive loss,
+    /// as docs/COMPARISON.md reads it).
     #[arg(long, value_enum)]
     loss: Option<CountLoss>,
     /// A baseline's epochs (its one stage).
@@ -188,7 +190,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let config = BaselineConfig {
             method: a.method,
             loss: a.loss.unwrap_or(CountLoss::ErrorSensitive),
-            epochs: a.epochs.context("--method transformer needs --epochs")?,
+            epochs: a.epochs.with_context(|| format!("--method {:?} needs --epochs", a.method).to_lowercase())?,
             batch: a.batch,
             lr: a.lr,
             weight_decay: handcount::baselines::WEIGHT_DECAY,
@@ -202,6 +204,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             simulate,
             replicas: a.replicas,
         };
+        anyhow::ensure!(
+            a.loss.is_none() || a.method == Method::Transformer,
+            "--loss is for --method transformer (the density map regresses its targets by squared error)"
+        );
         config.check()?;
         return train_run(&a, |set, bar| {
             handcount::baselines::train(set, &config, &a.out, a.resume, bar, a.stop_after_epochs)

@@ -239,10 +239,16 @@ fn object_mass(visible: f32) -> f32 {
 /// that predicts it must find each object in each view, which a count alone
 /// does not ask. `None` when `set` has no object marks.
 pub fn density_targets(set: &Dataset, samples: &[usize], shifts: &[Shifts]) -> Option<TensorData> {
+    density_targets_at(set, samples, shifts, OUTPUT_STRIDE)
+}
+
+/// [`density_targets`] on a map of one cell per `stride` x `stride` input
+/// pixels (`[B, 1, 2S / stride, 2S / stride]`), a Gaussian of half a cell.
+pub fn density_targets_at(set: &Dataset, samples: &[usize], shifts: &[Shifts], stride: usize) -> Option<TensorData> {
     let objects = set.objects.as_ref()?;
-    let stride = handcount_net::OUTPUT_STRIDE as f32;
     let s = set.size as usize;
-    let (cells, grid) = (s.div_ceil(OUTPUT_STRIDE), (2 * s).div_ceil(OUTPUT_STRIDE));
+    let (cells, grid) = (s.div_ceil(stride), (2 * s).div_ceil(stride));
+    let stride = stride as f32;
     let sigma = stride / 2.0;
     let mut out = vec![0.0f32; samples.len() * grid * grid];
     let mut spread = vec![0.0f32; cells * cells];

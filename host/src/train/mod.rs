@@ -936,7 +936,7 @@ fn train_epoch(
 
 /// The held-out captures of a run: its dataset's test split, or the fixed
 /// simulated set of a simulated run.
-pub(crate) struct HeldOutSet<'a> {
+pub struct HeldOutSet<'a> {
     pub(crate) set: std::borrow::Cow<'a, Dataset>,
     pub(crate) captures: Vec<usize>,
     pub(crate) labels: Vec<u32>,
