@@ -433,6 +433,9 @@ fn tiny_transformer(epochs: usize) -> handcount::baselines::BaselineConfig {
     BaselineConfig {
         method: Method::Transformer,
         loss: CountLoss::ErrorSensitive,
+        objective: Objective::CrossEntropy,
+        temperature: 0.1,
+        fourier_weight: 0.5,
         epochs,
         batch: 16,
         lr: 1e-3,
@@ -485,7 +488,7 @@ fn a_transformer_run_lowers_its_loss_resumes_exactly_and_saves_a_model_that_desc
     let baselines::SavedBaseline::Transformer(t) = &model else { panic!("not the transformer: {model:?}") };
     assert_eq!(t.config.to_string(), tiny_transformer(3).transformer().to_string());
     let held = SimulatedData { held_out_captures: 8, ..tiny_transformer(3).simulate.unwrap() }.held_out(32, 3).unwrap();
-    let counts = model.predict(&held, &(0..held.len()).collect::<Vec<_>>(), None, &device);
+    let counts = model.predict(&held, &(0..held.len()).collect::<Vec<_>>(), None, &device).unwrap();
     assert_eq!(counts.len(), 8);
     assert!(counts.iter().all(|&c| c <= 3));
     let err = handcount::train::trained_run(&whole.model_path).err().expect("not a contrastive run").to_string();
@@ -511,7 +514,7 @@ fn a_density_map_baseline_learns_its_maps_measures_views_per_object_and_counts()
     let held = cfg.simulate.clone().unwrap().held_out(32, 3).unwrap();
     let all: Vec<usize> = (0..held.len()).collect();
     for rule in [Combine::MaxOverViews, Combine::MassOverViews] {
-        let counts = model.predict(&held, &all, Some(rule), &device);
+        let counts = model.predict(&held, &all, Some(rule), &device).unwrap();
         assert!(counts.len() == held.len() && counts.iter().all(|&c| c <= 3));
     }
     // No prior to correct; no object places in a folder.
@@ -520,4 +523,43 @@ fn a_density_map_baseline_learns_its_maps_measures_views_per_object_and_counts()
     let data = tempfile::tempdir().unwrap();
     let err = baselines::train(Some(&tiny_set(data.path())), &folder, dir.path(), false, &bar, None).unwrap_err();
     assert!(err.to_string().contains("needs --simulate"), "{err}");
+}
+
+#[test]
+fn a_tactile_baseline_trains_on_the_readings_alone_with_either_recipe() {
+    use handcount::baselines::{self, BaselineConfig, Method};
+    let _turn = one_at_a_time();
+    let bar = ProgressBar::hidden();
+    for objective in [Objective::CrossEntropy, Objective::Supcon] {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = BaselineConfig { method: Method::Tactile, objective, lr: 3e-3, ..tiny_transformer(4) };
+        let run = baselines::train(None, &cfg, dir.path(), false, &bar, None).unwrap();
+        let loss: Vec<f64> = run.history.iter().map(|e| e.loss).collect();
+        assert!(loss[3] < loss[0], "{objective:?}: the loss falls: {loss:?}");
+        let device = Backend::Flex.device();
+        let model = baselines::SavedBaseline::load(&run.model_path, &device).unwrap().expect("a baseline's file");
+        let baselines::SavedBaseline::Tactile(net) = &model else { panic!("not the tactile MLP: {model:?}") };
+        assert_eq!(net.config.contrastive, objective == Objective::Supcon);
+        let held = cfg.simulate.clone().unwrap().held_out(32, 3).unwrap();
+        let counts = model.predict(&held, &[0, 1, 2], None, &device).unwrap();
+        assert!(counts.iter().all(|&c| c <= 3));
+    }
+    // A folder's captures read their tactile.csv; without it the run is refused.
+    let data = tempfile::tempdir().unwrap();
+    let set = tiny_set(data.path());
+    assert!(set.tactile.as_ref().is_some_and(|t| t.len() == set.len() && t[0].len() == 96));
+    let folder = BaselineConfig {
+        method: Method::Tactile,
+        simulate: None,
+        view_size: 16,
+        epochs: 1,
+        batch: 8,
+        ..tiny_transformer(1)
+    };
+    let dir = tempfile::tempdir().unwrap();
+    baselines::train(Some(&set), &folder, dir.path(), false, &bar, None).unwrap();
+    let bare = handcount::dataset::Dataset { tactile: None, ..set };
+    let dir = tempfile::tempdir().unwrap();
+    let err = baselines::train(Some(&bare), &folder, dir.path(), false, &bar, None).unwrap_err();
+    assert!(format!("{err:#}").contains("tactile"), "{err:#}");
 }

@@ -1,8 +1,9 @@
 //! The paper's other counting methods, trained and scored beside the
 //! contrastive model for the comparison (docs/COMPARISON.md): the
 //! transformer on 12 x 12 patches ([`transformer`]) with the paper's
-//! error-sensitive loss or plain cross-entropy ([`loss`]), and the
-//! CSRNet-style density map ([`density`]). Each is a [`BaselineNet`].
+//! error-sensitive loss or plain cross-entropy ([`loss`]), the CSRNet-style
+//! density map ([`density`]) and the tactile readings alone ([`tactile`]).
+//! Each is a [`BaselineNet`].
 //!
 //! A baseline trains end to end in one stage on the same captures as the
 //! contrastive model ([`crate::train::Captures`]: a folder split 9:1, or
@@ -16,6 +17,7 @@
 
 pub mod density;
 pub mod loss;
+pub mod tactile;
 pub mod transformer;
 
 use crate::dataset::Dataset;
@@ -32,6 +34,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 use std::time::Instant;
+use tactile::{TactileNet, TactileNetConfig};
 use transformer::{PatchTransformer, PatchTransformerConfig};
 
 /// Which counting method `handcount train` trains.
@@ -45,13 +48,23 @@ pub enum Method {
     Transformer,
     /// A CSRNet-style density map of the objects; needs simulated captures.
     Density,
+    /// The 96 tactile readings alone, through an MLP (`--objective`: the
+    /// contrastive recipe or cross-entropy).
+    Tactile,
 }
 
 /// Everything that fixes a baseline's training run.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct BaselineConfig {
     pub method: Method,
+    /// The transformer's loss.
     pub loss: CountLoss,
+    /// The tactile MLP's recipe: SupCon + Fourier, or cross-entropy.
+    pub objective: crate::train::Objective,
+    /// SupCon's temperature and the Fourier weight `w1` (the tactile MLP's
+    /// contrastive recipe).
+    pub temperature: f32,
+    pub fourier_weight: f32,
     pub epochs: usize,
     pub batch: usize,
     pub lr: f64,
@@ -81,6 +94,15 @@ impl BaselineConfig {
     /// The density network a `--method density` run trains.
     pub fn density(&self) -> DensityNetConfig {
         DensityNetConfig::new(self.max_count).with_view_size(self.view_size as usize)
+    }
+
+    /// The MLP a `--method tactile` run trains.
+    pub fn tactile(&self) -> TactileNetConfig {
+        TactileNetConfig::new(self.max_count + 1)
+            .with_taxels(crate::sim::tactile::TAXELS)
+            .with_contrastive(self.objective == crate::train::Objective::Supcon)
+            .with_fourier_weight(self.fourier_weight)
+            .with_temperature(self.temperature)
     }
 
     /// Refuse options the run cannot train with, before anything is simulated.
@@ -124,20 +146,102 @@ impl BaselineConfig {
     }
 }
 
+/// What a baseline's network reads of a capture.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Needs {
+    /// The tiled views.
+    pub images: bool,
+    /// The tactile readings.
+    pub tactile: bool,
+    /// Density targets at this stride (simulated captures only).
+    pub density_stride: Option<usize>,
+}
+
+/// A batch as a baseline reads it (what its [`Needs`] ask for).
+#[derive(Clone, Debug)]
+pub struct Inputs {
+    /// Tiled views `[B, 3, 2S, 2S]`.
+    pub images: Option<Tensor<4>>,
+    /// Tactile readings `[B, taxels]`.
+    pub tactile: Option<Tensor<2>>,
+    /// Density targets `[B, 1, G, G]`.
+    pub targets: Option<Tensor<4>>,
+}
+
+/// [`Inputs`]' values, made on the batch thread.
+struct InputsData {
+    images: Option<TensorData>,
+    tactile: Option<TensorData>,
+    targets: Option<TensorData>,
+}
+
+impl InputsData {
+    /// The `samples` of `set` as `needs` asks, augmented by `aug`.
+    fn new<R: rand::Rng>(set: &Dataset, samples: &[usize], needs: Needs, aug: Augment, rng: &mut R) -> Self {
+        let (images, targets) = if needs.images {
+            let (x, shifts) = data::batch_data_and_shifts(set, Views::Tiled, samples, aug, rng);
+            (Some(x), needs.density_stride.and_then(|s| data::density_targets_at(set, samples, &shifts, s)))
+        } else {
+            (None, None)
+        };
+        let tactile = if needs.tactile { tactile::batch_data(set, samples) } else { None };
+        InputsData { images, tactile, targets }
+    }
+
+    /// Whether every input `needs` asks for is there.
+    fn complete(&self, needs: Needs) -> bool {
+        (!needs.images || self.images.is_some())
+            && (!needs.tactile || self.tactile.is_some())
+            && (needs.density_stride.is_none() || self.targets.is_some())
+    }
+
+    fn tensors(self, device: &Device) -> Inputs {
+        Inputs {
+            images: self.images.map(|d| Tensor::from_data(d, device)),
+            tactile: self.tactile.map(|d| Tensor::from_data(d, device)),
+            targets: self.targets.map(|d| Tensor::from_data(d, device)),
+        }
+    }
+}
+
+impl Inputs {
+    /// Rows `r` of every input.
+    fn slice(&self, r: std::ops::Range<usize>) -> Inputs {
+        Inputs {
+            images: self.images.clone().map(|t| t.slice(r.clone())),
+            tactile: self.tactile.clone().map(|t| t.slice(r.clone())),
+            targets: self.targets.clone().map(|t| t.slice(r)),
+        }
+    }
+
+    fn images(&self) -> Tensor<4> {
+        self.images.clone().expect("the network's Needs ask for the views")
+    }
+
+    fn tactile(&self) -> Tensor<2> {
+        self.tactile.clone().expect("the network's Needs ask for the tactile readings")
+    }
+}
+
 /// What the trainer needs of a baseline's network.
 pub trait BaselineNet: Module + Clone + std::fmt::Debug + Send + Sync + Sized {
     /// The burnpack metadata key under which its file keeps its settings.
     const KEY: &'static str;
-    /// Stride of the density targets its batches need (`None`: counts only).
-    const DENSITY_STRIDE: Option<usize> = None;
+    /// What it reads.
+    const NEEDS: Needs = Needs { images: true, tactile: false, density_stride: None };
     /// A fresh network for `config`'s run.
     fn build(config: &BaselineConfig, device: &Device) -> Self;
     /// Its settings as JSON (saved under [`Self::KEY`]).
     fn settings(&self) -> String;
-    /// The batch's loss (a mean of per-capture terms) and its predicted counts.
-    fn loss(&self, x: Tensor<4>, labels: &[u32], targets: Option<Tensor<4>>, loss: CountLoss) -> (Tensor<1>, Vec<u32>);
-    /// Predicted counts of tiled inputs.
-    fn counts(&self, x: Tensor<4>) -> Vec<u32>;
+    /// The batch's loss and its predicted counts.
+    fn loss(&self, inputs: &Inputs, labels: &[u32], loss: CountLoss) -> (Tensor<1>, Vec<u32>);
+    /// Whether the loss couples the batch's rows (SupCon): then a step runs
+    /// on one shard, since the shards' losses would not add up to it.
+    fn coupled(&self) -> bool {
+        false
+    }
+    /// Predicted counts.
+    fn counts(&self, inputs: &Inputs) -> Vec<u32>;
     fn macs(&self) -> u64;
     /// Settle what the finished run measures on its held-out captures.
     fn finish(&mut self, _held_out: &HeldOutSet) {}
@@ -155,13 +259,13 @@ impl BaselineNet for PatchTransformer {
     fn settings(&self) -> String {
         self.config.to_string()
     }
-    fn loss(&self, x: Tensor<4>, labels: &[u32], _: Option<Tensor<4>>, loss: CountLoss) -> (Tensor<1>, Vec<u32>) {
-        let logits = self.forward(x);
+    fn loss(&self, inputs: &Inputs, labels: &[u32], loss: CountLoss) -> (Tensor<1>, Vec<u32>) {
+        let logits = self.forward(inputs.images());
         let predicted = argmax(&logits);
         (loss.forward(logits, labels), predicted)
     }
-    fn counts(&self, x: Tensor<4>) -> Vec<u32> {
-        argmax(&self.forward(x))
+    fn counts(&self, inputs: &Inputs) -> Vec<u32> {
+        argmax(&self.forward(inputs.images()))
     }
     fn macs(&self) -> u64 {
         self.config.macs()
@@ -174,21 +278,21 @@ const TRAINING_COMBINE: Combine = Combine::MaxOverViews;
 
 impl BaselineNet for DensityNet {
     const KEY: &'static str = "handcount.density";
-    const DENSITY_STRIDE: Option<usize> = Some(density::STRIDE);
+    const NEEDS: Needs = Needs { images: true, tactile: false, density_stride: Some(density::STRIDE) };
     fn build(config: &BaselineConfig, device: &Device) -> Self {
         config.density().init(device)
     }
     fn settings(&self) -> String {
         self.config.to_string()
     }
-    fn loss(&self, x: Tensor<4>, _: &[u32], targets: Option<Tensor<4>>, _: CountLoss) -> (Tensor<1>, Vec<u32>) {
-        let map = self.forward(x);
+    fn loss(&self, inputs: &Inputs, _: &[u32], _: CountLoss) -> (Tensor<1>, Vec<u32>) {
+        let map = self.forward(inputs.images());
         let predicted = self.counts_of(map.clone().detach(), TRAINING_COMBINE);
-        let target = targets.expect("density batches carry their targets (DENSITY_STRIDE)");
+        let target = inputs.targets.clone().expect("density batches carry their targets (NEEDS)");
         (density::map_loss(map, target), predicted)
     }
-    fn counts(&self, x: Tensor<4>) -> Vec<u32> {
-        self.counts_of(self.forward(x), TRAINING_COMBINE)
+    fn counts(&self, inputs: &Inputs) -> Vec<u32> {
+        self.counts_of(self.forward(inputs.images()), TRAINING_COMBINE)
     }
     fn macs(&self) -> u64 {
         self.config.macs()
@@ -208,11 +312,36 @@ impl BaselineNet for DensityNet {
     }
 }
 
+impl BaselineNet for TactileNet {
+    const KEY: &'static str = "handcount.tactile";
+    const NEEDS: Needs = Needs { images: false, tactile: true, density_stride: None };
+    fn build(config: &BaselineConfig, device: &Device) -> Self {
+        config.tactile().init(device)
+    }
+    fn settings(&self) -> String {
+        self.config.to_string()
+    }
+    fn loss(&self, inputs: &Inputs, labels: &[u32], _: CountLoss) -> (Tensor<1>, Vec<u32>) {
+        let (loss, logits) = TactileNet::loss(self, inputs.tactile(), labels);
+        (loss, argmax(&logits))
+    }
+    fn coupled(&self) -> bool {
+        self.config.contrastive
+    }
+    fn counts(&self, inputs: &Inputs) -> Vec<u32> {
+        argmax(&self.forward(inputs.tactile()))
+    }
+    fn macs(&self) -> u64 {
+        self.config.macs()
+    }
+}
+
 /// A baseline's model file, read back: which network, with its weights.
 #[derive(Debug)]
 pub enum SavedBaseline {
     Transformer(Box<PatchTransformer>),
     Density(Box<DensityNet>),
+    Tactile(Box<TactileNet>),
 }
 
 impl SavedBaseline {
@@ -236,6 +365,12 @@ impl SavedBaseline {
                 config.init(device).try_load_record(record()?).map_err(loaded)?,
             ))));
         }
+        if let Some(text) = meta.get(TactileNet::KEY) {
+            let config = TactileNetConfig::load_binary(text.as_bytes()).map_err(|e| bad(e.to_string()))?;
+            return Ok(Some(SavedBaseline::Tactile(Box::new(
+                config.init(device).try_load_record(record()?).map_err(loaded)?,
+            ))));
+        }
         Ok(None)
     }
 
@@ -244,6 +379,8 @@ impl SavedBaseline {
         match self {
             SavedBaseline::Transformer(m) => m.config.view_size,
             SavedBaseline::Density(m) => m.config.view_size,
+            // It reads no views; captures load at the training size.
+            SavedBaseline::Tactile(_) => crate::train::TrainConfig::default().view_size as usize,
         }
     }
 
@@ -252,6 +389,7 @@ impl SavedBaseline {
         match self {
             SavedBaseline::Transformer(m) => m.config.classes,
             SavedBaseline::Density(m) => m.config.max_count + 1,
+            SavedBaseline::Tactile(m) => m.config.classes,
         }
     }
 
@@ -264,6 +402,10 @@ impl SavedBaseline {
                 m.head = crate::train::shift_bias(m.head, shift);
                 Ok(SavedBaseline::Transformer(m))
             }
+            SavedBaseline::Tactile(mut m) => {
+                m.head = crate::train::shift_bias(m.head, shift);
+                Ok(SavedBaseline::Tactile(m))
+            }
             SavedBaseline::Density(_) => {
                 anyhow::bail!("--prior: a density map regresses a count, it has no class prior to correct")
             }
@@ -271,22 +413,53 @@ impl SavedBaseline {
     }
 
     /// Predicted counts for the captures `captures` of `set`; a density map's
-    /// views combined by `combine` (default: over views' maximum).
-    pub fn predict(&self, set: &Dataset, captures: &[usize], combine: Option<Combine>, device: &Device) -> Vec<u32> {
-        let device = device.clone().inner();
-        let mut rng = crate::sim::capture_rng(0, 0);
-        let mut out = Vec::with_capacity(captures.len());
-        for chunk in captures.chunks(64) {
-            let x = data::batch(set, Views::Tiled, chunk, Augment::NONE, &mut rng, &device);
-            out.extend(match self {
-                SavedBaseline::Transformer(m) => m.valid().counts(x),
-                SavedBaseline::Density(m) => {
-                    m.valid().counts_of(m.valid().forward(x), combine.unwrap_or(TRAINING_COMBINE))
-                }
-            });
+    /// views combined by `combine` (default: the views' maximum).
+    pub fn predict(
+        &self,
+        set: &Dataset,
+        captures: &[usize],
+        combine: Option<Combine>,
+        device: &Device,
+    ) -> anyhow::Result<Vec<u32>> {
+        match self {
+            SavedBaseline::Transformer(m) => predict(&**m, set, captures, device),
+            SavedBaseline::Tactile(m) => predict(&**m, set, captures, device),
+            SavedBaseline::Density(m) => {
+                let rule = combine.unwrap_or(TRAINING_COMBINE);
+                let model = m.valid();
+                let mut out = Vec::with_capacity(captures.len());
+                for_batches(set, captures, DensityNet::NEEDS, device, |inputs| {
+                    out.extend(model.counts_of(model.forward(inputs.images()), rule))
+                })?;
+                Ok(out)
+            }
         }
-        out
     }
+}
+
+/// `f` on the inputs of `captures` of `set` in batches of 64, unaugmented,
+/// on the inference device. Refused when the set lacks what `needs` asks.
+fn for_batches(
+    set: &Dataset,
+    captures: &[usize],
+    needs: Needs,
+    device: &Device,
+    mut f: impl FnMut(Inputs),
+) -> anyhow::Result<()> {
+    let device = device.clone().inner();
+    let mut rng = crate::sim::capture_rng(0, 0);
+    // Density targets are for training only.
+    let needs = Needs { density_stride: None, ..needs };
+    for chunk in captures.chunks(64) {
+        let data = InputsData::new(set, chunk, needs, Augment::NONE, &mut rng);
+        anyhow::ensure!(
+            data.complete(needs),
+            "{} has no tactile readings (a tactile.csv in every capture) for this model",
+            set.root.display()
+        );
+        f(data.tensors(&device));
+    }
+    Ok(())
 }
 
 fn save<M: BaselineNet>(model: &M, path: &Path) -> anyhow::Result<()> {
@@ -301,21 +474,17 @@ fn save<M: BaselineNet>(model: &M, path: &Path) -> anyhow::Result<()> {
 }
 
 /// Predicted counts (inference mode) for the captures `captures` of `set`.
-fn predict<M: BaselineNet>(model: &M, set: &Dataset, captures: &[usize], device: &Device) -> Vec<u32> {
+fn predict<M: BaselineNet>(model: &M, set: &Dataset, captures: &[usize], device: &Device) -> anyhow::Result<Vec<u32>> {
     let model = model.valid();
-    let device = device.clone().inner();
-    let mut rng = crate::sim::capture_rng(0, 0);
     let mut out = Vec::with_capacity(captures.len());
-    for chunk in captures.chunks(64) {
-        out.extend(model.counts(data::batch(set, Views::Tiled, chunk, Augment::NONE, &mut rng, &device)));
-    }
-    out
+    for_batches(set, captures, M::NEEDS, device, |inputs| out.extend(model.counts(&inputs)))?;
+    Ok(out)
 }
 
-fn held_out_accuracy<M: BaselineNet>(model: &M, held: &HeldOutSet, device: &Device) -> f64 {
-    let pred = predict(model, &held.set, &held.captures, device);
+fn held_out_accuracy<M: BaselineNet>(model: &M, held: &HeldOutSet, device: &Device) -> anyhow::Result<f64> {
+    let pred = predict(model, &held.set, &held.captures, device)?;
     let right = pred.iter().zip(&held.captures).filter(|(p, i)| **p == held.labels[**i]).count();
-    right as f64 / held.captures.len().max(1) as f64
+    Ok(right as f64 / held.captures.len().max(1) as f64)
 }
 
 /// One step's loss, right predictions and gradients over `shards` parts of
@@ -324,25 +493,21 @@ fn held_out_accuracy<M: BaselineNet>(model: &M, held: &HeldOutSet, device: &Devi
 /// the rows sums to the whole batch's, and so do the gradients.
 pub fn step<M: BaselineNet>(
     model: &M,
-    x: Tensor<4>,
+    inputs: &Inputs,
     labels: &[u32],
-    targets: Option<Tensor<4>>,
     loss: CountLoss,
     shards: usize,
 ) -> (f64, usize, GradientsParams) {
     let rows = labels.len();
-    let ranges = crate::train::step::shard_ranges(rows, shards);
+    let ranges = crate::train::step::shard_ranges(rows, if model.coupled() { 1 } else { shards });
     let models = crate::train::step::replicas(model, ranges.len());
-    let parts: Vec<_> = ranges
-        .iter()
-        .map(|r| (x.clone().slice(r.clone()), targets.clone().map(|t| t.slice(r.clone())), r.clone()))
-        .collect();
+    let parts: Vec<_> = ranges.iter().map(|r| (inputs.slice(r.clone()), r.clone())).collect();
     let results: Vec<(f64, usize, _)> = models
         .par_iter()
         .zip(parts)
-        .map(|(m, (x, t, r))| {
+        .map(|(m, (inputs, r))| {
             let y = &labels[r.clone()];
-            let (l, predicted) = m.loss(x, y, t, loss);
+            let (l, predicted) = m.loss(&inputs, y, loss);
             let right = predicted.iter().zip(y).filter(|(p, t)| p == t).count();
             let l = l * (r.len() as f32 / rows as f32);
             (l.clone().into_scalar::<f32>() as f64, right, l.backward())
@@ -384,6 +549,7 @@ pub fn train(
     match config.method {
         Method::Transformer => train_net::<PatchTransformer>(set, config, out, resume, bar, stop_after),
         Method::Density => train_net::<DensityNet>(set, config, out, resume, bar, stop_after),
+        Method::Tactile => train_net::<TactileNet>(set, config, out, resume, bar, stop_after),
         Method::Contrastive => anyhow::bail!("the contrastive model trains with handcount::train"),
     }
 }
@@ -464,22 +630,20 @@ fn train_net<M: BaselineNet>(
             let chunks = &chunks;
             scope.spawn(move || {
                 for chunk in chunks {
-                    let (x, shifts) = data::batch_data_and_shifts(set, Views::Tiled, chunk, aug, &mut batch_rng);
-                    let targets = M::DENSITY_STRIDE.and_then(|s| data::density_targets_at(set, chunk, &shifts, s));
-                    if tx.send((x, targets)).is_err() {
+                    if tx.send(InputsData::new(set, chunk, M::NEEDS, aug, &mut batch_rng)).is_err() {
                         break;
                     }
                 }
             });
-            for (k, (chunk, (x, targets))) in chunks.iter().zip(rx).enumerate() {
+            for (k, (chunk, inputs)) in chunks.iter().zip(rx).enumerate() {
                 let y: Vec<u32> = chunk.iter().map(|&i| labels[i]).collect();
-                let x = Tensor::from_data(x, &device);
                 anyhow::ensure!(
-                    M::DENSITY_STRIDE.is_none() || targets.is_some(),
-                    "these captures have no object places to make density targets from"
+                    inputs.complete(M::NEEDS),
+                    "these captures lack what {:?} reads (object places come from the simulator only; tactile \
+                     readings from it or from a tactile.csv in every capture)",
+                    config.method
                 );
-                let targets = targets.map(|t| Tensor::from_data(t, &device));
-                let (value, r, grads) = step(&model, x, &y, targets, config.loss, config.replicas);
+                let (value, r, grads) = step(&model, &inputs.tensors(&device), &y, config.loss, config.replicas);
                 anyhow::ensure!(
                     value.is_finite(),
                     "epoch {} step {}: the loss is {value}: training diverged (try a smaller --lr); the last good \
@@ -504,7 +668,11 @@ fn train_net<M: BaselineNet>(
             epoch: epoch + 1,
             loss: loss_sum / chunks.len().max(1) as f64,
             train_accuracy: (seen > 0).then(|| right as f64 / seen as f64),
-            test_accuracy: (!held_out.captures.is_empty()).then(|| held_out_accuracy(&model, held_out, &device)),
+            test_accuracy: if held_out.captures.is_empty() {
+                None
+            } else {
+                Some(held_out_accuracy(&model, held_out, &device)?)
+            },
             probe_accuracy: None,
             density_loss: None,
             seconds: t0.elapsed().as_secs_f64(),
@@ -583,14 +751,15 @@ mod tests {
         let model = PatchTransformerConfig::new(4).with_view_size(32).with_layers(1).init(&device);
         let x = Tensor::<4>::random([6, 3, 64, 64], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
         let labels = [0, 1, 2, 3, 1, 2];
-        let (one, r1, _) = step(&model, x.clone(), &labels, None, CountLoss::ErrorSensitive, 1);
-        let (two, r2, _) = step(&model, x.clone(), &labels, None, CountLoss::ErrorSensitive, 2);
+        let inputs = |x: &Tensor<4>, targets| Inputs { images: Some(x.clone()), tactile: None, targets };
+        let (one, r1, _) = step(&model, &inputs(&x, None), &labels, CountLoss::ErrorSensitive, 1);
+        let (two, r2, _) = step(&model, &inputs(&x, None), &labels, CountLoss::ErrorSensitive, 2);
         assert!((one - two).abs() < 1e-5, "{one} against {two}");
         assert_eq!(r1, r2);
         let density = DensityNetConfig::new(3).with_view_size(32).init(&device);
         let targets = Tensor::<4>::random([6, 1, 8, 8], burn::tensor::Distribution::Uniform(0.0, 0.2), &device);
-        let (one, _, _) = step(&density, x.clone(), &labels, Some(targets.clone()), CountLoss::CrossEntropy, 1);
-        let (two, _, _) = step(&density, x, &labels, Some(targets), CountLoss::CrossEntropy, 3);
+        let (one, _, _) = step(&density, &inputs(&x, Some(targets.clone())), &labels, CountLoss::CrossEntropy, 1);
+        let (two, _, _) = step(&density, &inputs(&x, Some(targets)), &labels, CountLoss::CrossEntropy, 3);
         assert!((one - two).abs() < 1e-5 * one.abs().max(1.0), "{one} against {two}");
     }
 }

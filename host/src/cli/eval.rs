@@ -179,7 +179,7 @@ fn run_baseline(
         (false, Err(_)) => HeldOut::Names(Vec::new()),
     };
     let idx = scored_captures(a, &set, held_out)?;
-    let pred = model.predict(&set, &idx, a.combine, device);
+    let pred = model.predict(&set, &idx, a.combine, device)?;
     let truth: Vec<u32> = idx.iter().map(|&i| set.rows[i].count.unwrap_or(0)).collect();
     let m = metrics(&truth, &pred, classes);
     write_predictions(a, &set, &idx, &pred)?;

@@ -57,8 +57,10 @@ pub struct Args {
     /// exported to int8 and run by the core) or a baseline of the paper's
     /// comparison, float only and trained end to end in one stage for
     /// --epochs: `transformer` (12 x 12 patches, 4 blocks of width 128,
-    /// --loss) or `density` (a CSRNet-style density map of the objects,
-    /// squared error; needs --simulate). Of the flags below the baselines
+    /// --loss), `density` (a CSRNet-style density map of the objects,
+    /// squared error; needs --simulate) or `tactile` (the 96 taxel readings
+    /// alone through an MLP; --objective supcon, with --temperature and
+    /// --fourier-weight, or cross-entropy). Of the flags below the baselines
     /// read --batch, --lr, --schedule, --warmup-steps, --replicas, --seed,
     /// --max, --size and --no-augment (docs/COMPARISON.md).
     #[arg(long, value_enum, default_value_t = Method::Contrastive)]
@@ -70,7 +72,7 @@ pub struct Args {
     /// A baseline's epochs (its one stage).
     #[arg(long)]
     epochs: Option<usize>,
-    /// The contrastive model's objective.
+    /// The contrastive model's objective (and the tactile MLP's recipe).
     #[arg(long, value_enum, default_value_t = recipe().objective)]
     objective: Objective,
     /// Stage-1 epochs (contrastive).
@@ -190,6 +192,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let config = BaselineConfig {
             method: a.method,
             loss: a.loss.unwrap_or(CountLoss::ErrorSensitive),
+            // Only the tactile MLP has two recipes; the others train with their loss.
+            objective: if a.method == Method::Tactile { a.objective } else { Objective::CrossEntropy },
+            temperature: a.temperature,
+            fourier_weight: a.fourier_weight,
             epochs: a.epochs.with_context(|| format!("--method {:?} needs --epochs", a.method).to_lowercase())?,
             batch: a.batch,
             lr: a.lr,

@@ -34,6 +34,11 @@ pub enum DatasetError {
     MissingView { dir: PathBuf, view: &'static str },
     #[error("{path}: cannot decode image: {message}")]
     BadImage { path: PathBuf, message: String },
+    #[error(
+        "{path}: {message} (tactile.csv holds one line of {} comma-separated readings)",
+        crate::sim::tactile::TAXELS
+    )]
+    BadTactile { path: PathBuf, message: String },
     #[error("view side {size} px is out of range {:?} (--size)", super::VIEW_SIDES)]
     BadViewSide { size: u32 },
     #[error("{path}: header names the `{column}` column twice")]
@@ -154,6 +159,10 @@ pub struct Dataset {
     /// Per capture, per view, where each held object is: known for
     /// simulated captures made in memory, `None` for a loaded folder.
     pub objects: Option<Vec<[Vec<super::ObjectMark>; 4]>>,
+    /// Per capture, its tactile readings ([`crate::sim::tactile::TAXELS`]):
+    /// from the simulator, or a folder's `tactile.csv` when every capture
+    /// has one; `None` otherwise.
+    pub tactile: Option<Vec<Vec<f32>>>,
     /// Views that were not square, cut to their centred square ([`ViewFit`]).
     pub cropped_views: usize,
     /// Views of another side than `size`, resized to it.
@@ -284,8 +293,30 @@ fn decode_view_bytes_fitted(bytes: &[u8], path: &Path, size: u32) -> Result<(Vec
     Ok((img.into_raw(), fit))
 }
 
-/// A capture's four views and how each was fitted.
-type Decoded = ([Vec<u8>; 4], [Option<ViewFit>; 4]);
+/// A capture's four views, how each was fitted, and its tactile readings if it has them.
+type Decoded = ([Vec<u8>; 4], [Option<ViewFit>; 4], Option<Vec<f32>>);
+
+/// The readings of a capture's `tactile.csv`, `None` when it has none.
+pub fn read_tactile(dir: &Path) -> Result<Option<Vec<f32>>, DatasetError> {
+    let path = dir.join("tactile.csv");
+    let text = match std::fs::read_to_string(&path) {
+        Ok(text) => text,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(source) => return Err(DatasetError::Io { path, source }),
+    };
+    let bad = |message: String| DatasetError::BadTactile { path: path.clone(), message };
+    let values = text
+        .trim()
+        .split(',')
+        .map(|v| {
+            v.trim().parse::<f32>().ok().filter(|x| x.is_finite()).ok_or_else(|| bad(format!("`{v}` is not a number")))
+        })
+        .collect::<Result<Vec<f32>, _>>()?;
+    if values.len() != crate::sim::tactile::TAXELS {
+        return Err(bad(format!("{} readings", values.len())));
+    }
+    Ok(Some(values))
+}
 
 fn load_capture(root: &Path, labels: &Path, row: &LabelRow, size: u32) -> Result<Decoded, DatasetError> {
     let dir = root.join(&row.capture);
@@ -298,7 +329,7 @@ fn load_capture(root: &Path, labels: &Path, row: &LabelRow, size: u32) -> Result
         let (pixels, fit) = decode_view_fitted(&find_view(&dir, v)?, size)?;
         (views[v.index()], fits[v.index()]) = (pixels, Some(fit));
     }
-    Ok((views, fits))
+    Ok((views, fits, read_tactile(&dir)?))
 }
 
 /// Load the dataset in `dir`: check `labels.csv`, decode every listed capture.
@@ -317,13 +348,15 @@ pub fn load(dir: &Path, options: &LoadOptions) -> Result<Dataset, DatasetError> 
 
     let mut kept_rows = Vec::with_capacity(rows.len());
     let mut pixels = Vec::with_capacity(rows.len());
+    let mut tactile = Vec::with_capacity(rows.len());
     let mut skipped = Vec::new();
     let (mut cropped_views, mut resized_views) = (0, 0);
     for (row, result) in rows.into_iter().zip(decoded) {
         match result {
-            Ok((p, fits)) => {
+            Ok((p, fits, t)) => {
                 kept_rows.push(row);
                 pixels.push(p);
+                tactile.push(t);
                 cropped_views += fits.iter().flatten().filter(|f| f.cropped).count();
                 resized_views += fits.iter().flatten().filter(|f| f.resized).count();
             }
@@ -346,6 +379,7 @@ pub fn load(dir: &Path, options: &LoadOptions) -> Result<Dataset, DatasetError> 
         rows: kept_rows,
         pixels,
         objects: None,
+        tactile: tactile.into_iter().collect::<Option<Vec<_>>>().filter(|t| !t.is_empty()),
         cropped_views,
         resized_views,
         unlisted_folders,

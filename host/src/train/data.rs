@@ -341,6 +341,7 @@ mod tests {
                 vec![],
                 vec![mark(56.0, 8.0, 0.1)],
             ]]),
+            tactile: None,
             cropped_views: 0,
             resized_views: 0,
             unlisted_folders: 0,

@@ -134,6 +134,7 @@ fn as_dataset(root: String, size: u32, captures: Vec<sim::Capture>) -> Dataset {
             })
         })
         .collect();
+    let tactile = captures.iter().map(|c| c.tactile.clone()).collect();
     let pixels = captures.into_iter().map(|c| c.views).collect();
     Dataset {
         root: PathBuf::from(root),
@@ -141,6 +142,7 @@ fn as_dataset(root: String, size: u32, captures: Vec<sim::Capture>) -> Dataset {
         rows,
         pixels,
         objects: Some(objects),
+        tactile: Some(tactile),
         cropped_views: 0,
         resized_views: 0,
         unlisted_folders: 0,
