@@ -49,9 +49,31 @@ fn a_written_dataset_loads_back_pixel_for_pixel() {
             assert!(set.pixels[i][v.index()] == c.views[v.index()], "capture {i} view {}", v.name());
         }
     }
-    // Another input size is a resize, never a crop.
+    // The simulator's ground truth comes back too: tactile readings and
+    // object marks (objects.csv, written to 4 and 2 decimals).
+    let (tactile, objects) = (set.tactile.as_ref().unwrap(), set.objects.as_ref().unwrap());
+    for i in 0..set.len() {
+        let c = simulate_capture(&cfg, i).unwrap();
+        assert!(tactile[i].iter().zip(&c.tactile).all(|(a, b)| (a - b).abs() <= 5e-4));
+        for v in View::ALL {
+            let (read, truth) = (&objects[i][v.index()], &c.objects[v.index()]);
+            assert_eq!(read.len(), truth.len());
+            for (m, o) in read.iter().zip(truth) {
+                assert!((m.visible - o.visible_fraction()).abs() <= 5e-5);
+                if o.centre[0].is_finite() {
+                    assert!((m.centre[0] - o.centre[0]).abs() <= 5e-3 && (m.centre[1] - o.centre[1]).abs() <= 5e-3);
+                }
+                assert_eq!(m.bbox, o.bbox.map(|b| b.map(|v| v as f32)));
+            }
+        }
+    }
+    // Another input size is a resize, never a crop; the marks scale with it.
     let small = dataset::load(dir.path(), &LoadOptions { size: 32, ..LoadOptions::default() }).unwrap();
     assert_eq!(small.pixels[0][0].len(), 32 * 32 * 3);
+    let (big, half) = (&objects[0][0], &small.objects.as_ref().unwrap()[0][0]);
+    for (a, b) in big.iter().zip(half) {
+        assert_eq!(b.bbox, a.bbox.map(|q| q.map(|v| v / 2.0)));
+    }
     let meta: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.path().join("dataset.json")).unwrap()).unwrap();
     assert_eq!(meta["seed"], 11);

@@ -22,12 +22,15 @@ pub const IMAGE_EXTENSIONS: [&str; 3] = ["png", "jpg", "jpeg"];
 
 /// Where one held object appears in one view, for training targets that need
 /// more than the count (the density loss of `handcount train
-/// --density-weight`): its projected centre in the view's pixels (NaN when
-/// behind the camera) and the share of its unoccluded footprint that is visible.
+/// --density-weight`, the density and detector baselines): its projected
+/// centre in the view's pixels (NaN when behind the camera), the share of its
+/// unoccluded footprint that is visible, and the box of its visible pixels
+/// (`[x0, y0, x1, y1]`, inclusive; `None` when none shows).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ObjectMark {
     pub centre: [f32; 2],
     pub visible: f32,
+    pub bbox: Option<[f32; 4]>,
 }
 
 /// Whether `name` is a valid capture name: letters, digits, `-`, `_`, `.`,

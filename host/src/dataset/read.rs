@@ -39,6 +39,8 @@ pub enum DatasetError {
         crate::sim::tactile::TAXELS
     )]
     BadTactile { path: PathBuf, message: String },
+    #[error("{path}: line {line}: {message}")]
+    BadObjects { path: PathBuf, line: usize, message: String },
     #[error("view side {size} px is out of range {:?} (--size)", super::VIEW_SIDES)]
     BadViewSide { size: u32 },
     #[error("{path}: header names the `{column}` column twice")]
@@ -157,7 +159,8 @@ pub struct Dataset {
     /// Per capture, the four views in [`View::ALL`] order, each `size * size * 3` RGB8 bytes.
     pub pixels: Vec<[Vec<u8>; 4]>,
     /// Per capture, per view, where each held object is: known for
-    /// simulated captures made in memory, `None` for a loaded folder.
+    /// simulated captures (made in memory, or a folder's `objects.csv` in
+    /// every capture), `None` otherwise.
     pub objects: Option<Vec<[Vec<super::ObjectMark>; 4]>>,
     /// Per capture, its tactile readings ([`crate::sim::tactile::TAXELS`]):
     /// from the simulator, or a folder's `tactile.csv` when every capture
@@ -293,8 +296,76 @@ fn decode_view_bytes_fitted(bytes: &[u8], path: &Path, size: u32) -> Result<(Vec
     Ok((img.into_raw(), fit))
 }
 
-/// A capture's four views, how each was fitted, and its tactile readings if it has them.
-type Decoded = ([Vec<u8>; 4], [Option<ViewFit>; 4], Option<Vec<f32>>);
+/// A capture's four views, how each was fitted, its tactile readings and
+/// its objects' marks if it has them.
+type Decoded = ([Vec<u8>; 4], [Option<ViewFit>; 4], Option<Vec<f32>>, Option<[Vec<super::ObjectMark>; 4]>);
+
+/// The object marks of a capture's `objects.csv` (the simulator's ground
+/// truth, docs/CAPTURE_FORMAT.md), each view's moved as its view was fitted
+/// (`fits`: cut to its centred square, then scaled to `size`); `None` when
+/// the capture has none.
+pub fn read_objects(
+    dir: &Path,
+    fits: &[Option<ViewFit>; 4],
+    size: u32,
+) -> Result<Option<[Vec<super::ObjectMark>; 4]>, DatasetError> {
+    let path = dir.join("objects.csv");
+    let text = match std::fs::read_to_string(&path) {
+        Ok(text) => text,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(source) => return Err(DatasetError::Io { path, source }),
+    };
+    let bad = |line: usize, message: String| DatasetError::BadObjects { path: path.clone(), line, message };
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap_or("").split(',').map(str::trim).collect();
+    let column =
+        |name: &str| header.iter().position(|h| *h == name).ok_or_else(|| bad(1, format!("no `{name}` column")));
+    let [view, object, visible, cx, cy, x0, y0, x1, y1] =
+        ["view", "object", "visible_fraction", "centre_x", "centre_y", "x0", "y0", "x1", "y1"].map(column);
+    let (view, object, visible, cx, cy) = (view?, object?, visible?, cx?, cy?);
+    let corners = [x0?, y0?, x1?, y1?];
+    let mut marks: [Vec<(usize, super::ObjectMark)>; 4] = Default::default();
+    for (k, line) in lines.enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+        let n = k + 2;
+        let cells: Vec<&str> = line.split(',').map(str::trim).collect();
+        let cell = |i: usize| cells.get(i).copied().unwrap_or("");
+        let number = |i: usize| cell(i).parse::<f32>().map_err(|_| bad(n, format!("`{}` is not a number", cell(i))));
+        let v = View::ALL
+            .into_iter()
+            .find(|v| v.name() == cell(view))
+            .ok_or_else(|| bad(n, format!("`{}` is not a view", cell(view))))?;
+        let index =
+            cell(object).parse::<usize>().map_err(|_| bad(n, format!("`{}` is not an object index", cell(object))))?;
+        let bbox = if corners.iter().all(|&i| cell(i).is_empty()) {
+            None
+        } else {
+            let mut b = [0.0f32; 4];
+            for (slot, &i) in b.iter_mut().zip(&corners) {
+                *slot = number(i)?;
+            }
+            Some(b)
+        };
+        // Where the view was cut and how much it was scaled.
+        let (ox, oy, scale) = match fits[v.index()] {
+            Some(ViewFit { from: (w, h), .. }) => {
+                let side = w.min(h);
+                (((w - side) / 2) as f32, ((h - side) / 2) as f32, size as f32 / side as f32)
+            }
+            None => (0.0, 0.0, 1.0),
+        };
+        let at = |x: f32, y: f32| [(x - ox) * scale, (y - oy) * scale];
+        let [px, py] = at(number(cx)?, number(cy)?);
+        let bbox = bbox.map(|[a, b, c, d]| {
+            let ([a, b], [c, d]) = (at(a, b), at(c, d));
+            [a, b, c, d]
+        });
+        marks[v.index()].push((index, super::ObjectMark { centre: [px, py], visible: number(visible)?, bbox }));
+    }
+    Ok(Some(marks.map(|mut view| {
+        view.sort_by_key(|(k, _)| *k);
+        view.into_iter().map(|(_, m)| m).collect()
+    })))
+}
 
 /// The readings of a capture's `tactile.csv`, `None` when it has none.
 pub fn read_tactile(dir: &Path) -> Result<Option<Vec<f32>>, DatasetError> {
@@ -329,7 +400,8 @@ fn load_capture(root: &Path, labels: &Path, row: &LabelRow, size: u32) -> Result
         let (pixels, fit) = decode_view_fitted(&find_view(&dir, v)?, size)?;
         (views[v.index()], fits[v.index()]) = (pixels, Some(fit));
     }
-    Ok((views, fits, read_tactile(&dir)?))
+    let objects = read_objects(&dir, &fits, size)?;
+    Ok((views, fits, read_tactile(&dir)?, objects))
 }
 
 /// Load the dataset in `dir`: check `labels.csv`, decode every listed capture.
@@ -349,14 +421,16 @@ pub fn load(dir: &Path, options: &LoadOptions) -> Result<Dataset, DatasetError> 
     let mut kept_rows = Vec::with_capacity(rows.len());
     let mut pixels = Vec::with_capacity(rows.len());
     let mut tactile = Vec::with_capacity(rows.len());
+    let mut objects = Vec::with_capacity(rows.len());
     let mut skipped = Vec::new();
     let (mut cropped_views, mut resized_views) = (0, 0);
     for (row, result) in rows.into_iter().zip(decoded) {
         match result {
-            Ok((p, fits, t)) => {
+            Ok((p, fits, t, o)) => {
                 kept_rows.push(row);
                 pixels.push(p);
                 tactile.push(t);
+                objects.push(o);
                 cropped_views += fits.iter().flatten().filter(|f| f.cropped).count();
                 resized_views += fits.iter().flatten().filter(|f| f.resized).count();
             }
@@ -378,7 +452,7 @@ pub fn load(dir: &Path, options: &LoadOptions) -> Result<Dataset, DatasetError> 
         size: options.size,
         rows: kept_rows,
         pixels,
-        objects: None,
+        objects: objects.into_iter().collect::<Option<Vec<_>>>().filter(|o| !o.is_empty()),
         tactile: tactile.into_iter().collect::<Option<Vec<_>>>().filter(|t| !t.is_empty()),
         cropped_views,
         resized_views,

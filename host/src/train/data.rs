@@ -326,7 +326,7 @@ mod tests {
     #[test]
     fn density_targets_put_each_visible_object_in_its_cell_and_follow_the_shift() {
         use crate::dataset::{LabelRow, ObjectMark};
-        let mark = |x: f32, y: f32, visible: f32| ObjectMark { centre: [x, y], visible };
+        let mark = |x: f32, y: f32, visible: f32| ObjectMark { centre: [x, y], visible, bbox: None };
         // A 64 px capture: one object fully visible in the back view (tile
         // 0, 0) at cell (1, 2), one barely visible (mass 0.4) in the right
         // view (tile 1, 1), one behind the camera in the front view.

@@ -130,7 +130,13 @@ fn as_dataset(root: String, size: u32, captures: Vec<sim::Capture>) -> Dataset {
         .iter()
         .map(|c| {
             c.objects.each_ref().map(|view| {
-                view.iter().map(|o| ObjectMark { centre: o.centre, visible: o.visible_fraction() }).collect()
+                view.iter()
+                    .map(|o| ObjectMark {
+                        centre: o.centre,
+                        visible: o.visible_fraction(),
+                        bbox: o.bbox.map(|b| b.map(|v| v as f32)),
+                    })
+                    .collect()
             })
         })
         .collect();
