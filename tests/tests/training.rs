@@ -563,3 +563,29 @@ fn a_tactile_baseline_trains_on_the_readings_alone_with_either_recipe() {
     let err = baselines::train(Some(&bare), &folder, dir.path(), false, &bar, None).unwrap_err();
     assert!(format!("{err:#}").contains("tactile"), "{err:#}");
 }
+
+#[test]
+fn a_detector_baseline_learns_its_boxes_and_scores_their_average_precision() {
+    use handcount::baselines::{self, BaselineConfig, Method, density::Combine};
+    let _turn = one_at_a_time();
+    let bar = ProgressBar::hidden();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = BaselineConfig { method: Method::Detector, lr: 3e-3, ..tiny_transformer(4) };
+    let run = baselines::train(None, &cfg, dir.path(), false, &bar, None).unwrap();
+    let loss: Vec<f64> = run.history.iter().map(|e| e.loss).collect();
+    assert!(loss[3] < loss[0], "the detection loss falls: {loss:?}");
+    let device = Backend::Flex.device();
+    let model = baselines::SavedBaseline::load(&run.model_path, &device).unwrap().expect("a baseline's file");
+    let baselines::SavedBaseline::Detector(net) = &model else { panic!("not the detector: {model:?}") };
+    let v = net.config.views_per_object;
+    assert!(v > 1.0 && v <= 4.0, "views per object {v}");
+    let held = cfg.simulate.clone().unwrap().held_out(32, 3).unwrap();
+    let all: Vec<usize> = (0..held.len()).collect();
+    for rule in [Combine::MaxOverViews, Combine::MassOverViews] {
+        let counts = model.predict(&held, &all, Some(rule), &device).unwrap();
+        assert!(counts.len() == held.len() && counts.iter().all(|&c| c <= 3));
+    }
+    let ap = model.box_ap(&held, &all, &device).unwrap().expect("simulated captures have boxes");
+    assert!((0.0..=1.0).contains(&ap), "{ap}");
+    assert!(model.adjust_prior(&[0.0; 4]).is_err());
+}

@@ -57,31 +57,72 @@ pub struct DensityNetConfig {
     pub views_per_object: f32,
 }
 
-impl DensityNetConfig {
-    pub fn init(&self, device: &Device) -> DensityNet {
-        let conv = |c_in: usize, c_out: usize, dilation: usize| {
-            Conv2dConfig::new([c_in, c_out], [3, 3])
-                .with_dilation([dilation, dilation])
-                .with_padding(PaddingConfig2d::Explicit(dilation, dilation, dilation, dilation))
-                .init(device)
-        };
-        let mut front = Vec::new();
+/// CSRNet's front end, narrowed: three stages of two 3x3 convolutions
+/// (ReLU) and a 2x2 max pooling, so one output cell per 8 x 8 input pixels.
+/// The detector baseline stands on it too.
+#[derive(Module, Debug)]
+pub struct VggFront {
+    pub convs: Vec<Conv2d>,
+    pool: MaxPool2d,
+    relu: Relu,
+}
+
+/// A 3x3 convolution that keeps the side, at `dilation`.
+pub fn conv3(c_in: usize, c_out: usize, dilation: usize, device: &Device) -> Conv2d {
+    Conv2dConfig::new([c_in, c_out], [3, 3])
+        .with_dilation([dilation, dilation])
+        .with_padding(PaddingConfig2d::Explicit(dilation, dilation, dilation, dilation))
+        .init(device)
+}
+
+impl VggFront {
+    pub fn new(widths: [usize; 3], device: &Device) -> Self {
+        let mut convs = Vec::new();
         let mut c = 3;
-        for &w in &self.front {
-            front.push(conv(c, w, 1));
-            front.push(conv(w, w, 1));
+        for w in widths {
+            convs.push(conv3(c, w, 1, device));
+            convs.push(conv3(w, w, 1, device));
             c = w;
         }
+        VggFront { convs, pool: MaxPool2dConfig::new([2, 2]).with_strides([2, 2]).init(), relu: Relu::new() }
+    }
+
+    /// `[B, 3, H, W]` -> `[B, widths[2], H / 8, W / 8]`.
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let mut x = x;
+        for (k, conv) in self.convs.iter().enumerate() {
+            x = self.relu.forward(conv.forward(x));
+            if k % 2 == 1 {
+                x = self.pool.forward(x);
+            }
+        }
+        x
+    }
+
+    /// Multiply-accumulates at input side `side`.
+    pub fn macs(widths: [usize; 3], side: usize) -> u64 {
+        let (mut side, mut c, mut total) = (side, 3usize, 0u64);
+        for w in widths {
+            total += (side * side * 9 * (c * w + w * w)) as u64;
+            side /= 2;
+            c = w;
+        }
+        total
+    }
+}
+
+impl DensityNetConfig {
+    pub fn init(&self, device: &Device) -> DensityNet {
         let mut back = Vec::new();
+        let mut c = self.front[2];
         for &w in &self.back {
-            back.push(conv(c, w, 2));
+            back.push(conv3(c, w, 2, device));
             c = w;
         }
         DensityNet {
-            front,
+            front: VggFront::new(self.front, device),
             back,
             out: Conv2dConfig::new([c, 1], [1, 1]).init(device),
-            pool: MaxPool2dConfig::new([2, 2]).with_strides([2, 2]).init(),
             relu: Relu::new(),
             config: self.clone(),
         }
@@ -89,13 +130,8 @@ impl DensityNetConfig {
 
     /// Multiply-accumulates of one forward pass of a tiled input.
     pub fn macs(&self) -> u64 {
-        let mut side = 2 * self.view_size;
-        let (mut total, mut c) = (0u64, 3usize);
-        for &w in &self.front {
-            total += (side * side * 9 * (c * w + w * w)) as u64;
-            side /= 2;
-            c = w;
-        }
+        let side = 2 * self.view_size / STRIDE;
+        let (mut total, mut c) = (VggFront::macs(self.front, 2 * self.view_size), self.front[2]);
         for &w in &self.back {
             total += (side * side * 9 * c * w) as u64;
             c = w;
@@ -106,10 +142,9 @@ impl DensityNetConfig {
 
 #[derive(Module, Debug)]
 pub struct DensityNet {
-    pub front: Vec<Conv2d>,
+    pub front: VggFront,
     pub back: Vec<Conv2d>,
     pub out: Conv2d,
-    pool: MaxPool2d,
     relu: Relu,
     #[module(skip)]
     pub config: DensityNetConfig,
@@ -118,13 +153,7 @@ pub struct DensityNet {
 impl DensityNet {
     /// The density map `[B, 1, 2S / 8, 2S / 8]` of tiled inputs `[B, 3, 2S, 2S]`.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let mut x = x;
-        for (k, conv) in self.front.iter().enumerate() {
-            x = self.relu.forward(conv.forward(x));
-            if k % 2 == 1 {
-                x = self.pool.forward(x);
-            }
-        }
+        let mut x = self.front.forward(x);
         for conv in &self.back {
             x = self.relu.forward(conv.forward(x));
         }
@@ -161,7 +190,7 @@ pub fn view_sums(map: Tensor<4>) -> Vec<[f32; 4]> {
         .collect()
 }
 
-/// One capture's count from its four views' sums.
+/// One capture's count from its four views' counts (or sums).
 pub fn combine(views: &[f32; 4], rule: Combine, views_per_object: f32, max_count: usize) -> u32 {
     let count = match rule {
         Combine::MaxOverViews => views.iter().map(|s| s.round()).fold(0.0f32, f32::max),

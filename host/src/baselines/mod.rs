@@ -2,7 +2,8 @@
 //! contrastive model for the comparison (docs/COMPARISON.md): the
 //! transformer on 12 x 12 patches ([`transformer`]) with the paper's
 //! error-sensitive loss or plain cross-entropy ([`loss`]), the CSRNet-style
-//! density map ([`density`]) and the tactile readings alone ([`tactile`]).
+//! density map ([`density`]), the YOLO-style grid detector ([`detector`])
+//! and the tactile readings alone ([`tactile`]).
 //! Each is a [`BaselineNet`].
 //!
 //! A baseline trains end to end in one stage on the same captures as the
@@ -16,6 +17,7 @@
 //! contrastive network alone.
 
 pub mod density;
+pub mod detector;
 pub mod loss;
 pub mod tactile;
 pub mod transformer;
@@ -28,6 +30,7 @@ use burn::module::Module;
 use burn::optim::{AdamWConfig, GradientsAccumulator, GradientsParams};
 use burn::prelude::*;
 use density::{Combine, DensityNet, DensityNetConfig};
+use detector::{Detector, DetectorConfig};
 use indicatif::ProgressBar;
 use loss::CountLoss;
 use rayon::prelude::*;
@@ -48,6 +51,8 @@ pub enum Method {
     Transformer,
     /// A CSRNet-style density map of the objects; needs simulated captures.
     Density,
+    /// A YOLO-style grid detector of the objects' boxes; needs simulated captures.
+    Detector,
     /// The 96 tactile readings alone, through an MLP (`--objective`: the
     /// contrastive recipe or cross-entropy).
     Tactile,
@@ -96,6 +101,11 @@ impl BaselineConfig {
         DensityNetConfig::new(self.max_count).with_view_size(self.view_size as usize)
     }
 
+    /// The detector a `--method detector` run trains.
+    pub fn detector(&self) -> DetectorConfig {
+        DetectorConfig::new(self.max_count).with_view_size(self.view_size as usize)
+    }
+
     /// The MLP a `--method tactile` run trains.
     pub fn tactile(&self) -> TactileNetConfig {
         TactileNetConfig::new(self.max_count + 1)
@@ -110,8 +120,9 @@ impl BaselineConfig {
         use anyhow::ensure;
         ensure!(self.method != Method::Contrastive, "the contrastive model is not a baseline");
         ensure!(
-            self.method != Method::Density || self.simulate.is_some(),
-            "--method density needs --simulate: only simulated captures say where each object is"
+            !matches!(self.method, Method::Density | Method::Detector) || self.simulate.is_some(),
+            "--method {} needs --simulate: only simulated captures say where each object is",
+            if self.method == Method::Density { "density" } else { "detector" }
         );
         let sides = crate::dataset::VIEW_SIDES;
         ensure!(sides.contains(&self.view_size), "--size {} is out of range {sides:?}", self.view_size);
@@ -153,8 +164,18 @@ pub struct Needs {
     pub images: bool,
     /// The tactile readings.
     pub tactile: bool,
-    /// Density targets at this stride (simulated captures only).
-    pub density_stride: Option<usize>,
+    /// Training targets made from the objects' marks.
+    pub targets: Option<Targets>,
+}
+
+/// Training targets made from the objects' marks (simulated captures, or a
+/// folder's `objects.csv`), moved with each view's augmentation shift.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Targets {
+    /// A density map at this stride ([`data::density_targets_at`]).
+    Density { stride: usize },
+    /// The detector's grid of boxes ([`detector::grid_targets`]).
+    Boxes,
 }
 
 /// A batch as a baseline reads it (what its [`Needs`] ask for).
@@ -180,7 +201,12 @@ impl InputsData {
     fn new<R: rand::Rng>(set: &Dataset, samples: &[usize], needs: Needs, aug: Augment, rng: &mut R) -> Self {
         let (images, targets) = if needs.images {
             let (x, shifts) = data::batch_data_and_shifts(set, Views::Tiled, samples, aug, rng);
-            (Some(x), needs.density_stride.and_then(|s| data::density_targets_at(set, samples, &shifts, s)))
+            let targets = match needs.targets {
+                Some(Targets::Density { stride }) => data::density_targets_at(set, samples, &shifts, stride),
+                Some(Targets::Boxes) => detector::grid_targets(set, samples, &shifts),
+                None => None,
+            };
+            (Some(x), targets)
         } else {
             (None, None)
         };
@@ -192,7 +218,7 @@ impl InputsData {
     fn complete(&self, needs: Needs) -> bool {
         (!needs.images || self.images.is_some())
             && (!needs.tactile || self.tactile.is_some())
-            && (needs.density_stride.is_none() || self.targets.is_some())
+            && (needs.targets.is_none() || self.targets.is_some())
     }
 
     fn tensors(self, device: &Device) -> Inputs {
@@ -228,7 +254,7 @@ pub trait BaselineNet: Module + Clone + std::fmt::Debug + Send + Sync + Sized {
     /// The burnpack metadata key under which its file keeps its settings.
     const KEY: &'static str;
     /// What it reads.
-    const NEEDS: Needs = Needs { images: true, tactile: false, density_stride: None };
+    const NEEDS: Needs = Needs { images: true, tactile: false, targets: None };
     /// A fresh network for `config`'s run.
     fn build(config: &BaselineConfig, device: &Device) -> Self;
     /// Its settings as JSON (saved under [`Self::KEY`]).
@@ -278,7 +304,8 @@ const TRAINING_COMBINE: Combine = Combine::MaxOverViews;
 
 impl BaselineNet for DensityNet {
     const KEY: &'static str = "handcount.density";
-    const NEEDS: Needs = Needs { images: true, tactile: false, density_stride: Some(density::STRIDE) };
+    const NEEDS: Needs =
+        Needs { images: true, tactile: false, targets: Some(Targets::Density { stride: density::STRIDE }) };
     fn build(config: &BaselineConfig, device: &Device) -> Self {
         config.density().init(device)
     }
@@ -312,9 +339,45 @@ impl BaselineNet for DensityNet {
     }
 }
 
+/// How a detector's views are combined while it trains.
+const DETECTOR_COMBINE: Combine = Combine::MaxOverViews;
+
+impl BaselineNet for Detector {
+    const KEY: &'static str = "handcount.detector";
+    const NEEDS: Needs = Needs { images: true, tactile: false, targets: Some(Targets::Boxes) };
+    fn build(config: &BaselineConfig, device: &Device) -> Self {
+        config.detector().init(device)
+    }
+    fn settings(&self) -> String {
+        self.config.to_string()
+    }
+    fn loss(&self, inputs: &Inputs, _: &[u32], _: CountLoss) -> (Tensor<1>, Vec<u32>) {
+        let grid = self.forward(inputs.images());
+        let predicted = self.counts_of(&self.detect(grid.clone().detach()), DETECTOR_COMBINE);
+        let target = inputs.targets.clone().expect("detector batches carry their boxes (NEEDS)");
+        (detector::detection_loss(grid, target), predicted)
+    }
+    fn counts(&self, inputs: &Inputs) -> Vec<u32> {
+        self.counts_of(&self.detect(self.forward(inputs.images())), DETECTOR_COMBINE)
+    }
+    fn macs(&self) -> u64 {
+        self.config.macs()
+    }
+    /// The mean number of views in which a held object is seen (a box of
+    /// an object at least a quarter visible), over the held-out captures.
+    fn finish(&mut self, held: &HeldOutSet) {
+        let Some(truth) = detector::ground_truth(&held.set, &held.captures) else { return };
+        let boxes: usize = truth.iter().map(|views| views.iter().map(Vec::len).sum::<usize>()).sum();
+        let objects: u32 = held.captures.iter().map(|&i| held.labels[i]).sum();
+        if objects > 0 && boxes > 0 {
+            self.config.views_per_object = boxes as f32 / objects as f32;
+        }
+    }
+}
+
 impl BaselineNet for TactileNet {
     const KEY: &'static str = "handcount.tactile";
-    const NEEDS: Needs = Needs { images: false, tactile: true, density_stride: None };
+    const NEEDS: Needs = Needs { images: false, tactile: true, targets: None };
     fn build(config: &BaselineConfig, device: &Device) -> Self {
         config.tactile().init(device)
     }
@@ -341,6 +404,7 @@ impl BaselineNet for TactileNet {
 pub enum SavedBaseline {
     Transformer(Box<PatchTransformer>),
     Density(Box<DensityNet>),
+    Detector(Box<Detector>),
     Tactile(Box<TactileNet>),
 }
 
@@ -365,6 +429,12 @@ impl SavedBaseline {
                 config.init(device).try_load_record(record()?).map_err(loaded)?,
             ))));
         }
+        if let Some(text) = meta.get(Detector::KEY) {
+            let config = DetectorConfig::load_binary(text.as_bytes()).map_err(|e| bad(e.to_string()))?;
+            return Ok(Some(SavedBaseline::Detector(Box::new(
+                config.init(device).try_load_record(record()?).map_err(loaded)?,
+            ))));
+        }
         if let Some(text) = meta.get(TactileNet::KEY) {
             let config = TactileNetConfig::load_binary(text.as_bytes()).map_err(|e| bad(e.to_string()))?;
             return Ok(Some(SavedBaseline::Tactile(Box::new(
@@ -379,6 +449,7 @@ impl SavedBaseline {
         match self {
             SavedBaseline::Transformer(m) => m.config.view_size,
             SavedBaseline::Density(m) => m.config.view_size,
+            SavedBaseline::Detector(m) => m.config.view_size,
             // It reads no views; captures load at the training size.
             SavedBaseline::Tactile(_) => crate::train::TrainConfig::default().view_size as usize,
         }
@@ -389,6 +460,7 @@ impl SavedBaseline {
         match self {
             SavedBaseline::Transformer(m) => m.config.classes,
             SavedBaseline::Density(m) => m.config.max_count + 1,
+            SavedBaseline::Detector(m) => m.config.max_count + 1,
             SavedBaseline::Tactile(m) => m.config.classes,
         }
     }
@@ -406,8 +478,8 @@ impl SavedBaseline {
                 m.head = crate::train::shift_bias(m.head, shift);
                 Ok(SavedBaseline::Tactile(m))
             }
-            SavedBaseline::Density(_) => {
-                anyhow::bail!("--prior: a density map regresses a count, it has no class prior to correct")
+            SavedBaseline::Density(_) | SavedBaseline::Detector(_) => {
+                anyhow::bail!("--prior: a density map or a detector has no class prior to correct")
             }
         }
     }
@@ -433,7 +505,39 @@ impl SavedBaseline {
                 })?;
                 Ok(out)
             }
+            SavedBaseline::Detector(m) => {
+                let rule = combine.unwrap_or(DETECTOR_COMBINE);
+                let model = m.valid();
+                let mut out = Vec::with_capacity(captures.len());
+                for_batches(set, captures, Detector::NEEDS, device, |inputs| {
+                    out.extend(model.counts_of(&model.detect(model.forward(inputs.images())), rule))
+                })?;
+                Ok(out)
+            }
         }
+    }
+
+    /// A detector's average precision at IoU 0.5 on `captures` of `set`
+    /// against the boxes of the objects seen in each view; `None` for the
+    /// other baselines, or when the set has no object marks (`objects.csv`).
+    pub fn box_ap(&self, set: &Dataset, captures: &[usize], device: &Device) -> anyhow::Result<Option<f64>> {
+        let SavedBaseline::Detector(m) = self else { return Ok(None) };
+        let Some(truth) = detector::ground_truth(set, captures) else { return Ok(None) };
+        let model = m.valid();
+        let mut found = Vec::with_capacity(captures.len());
+        for_batches(set, captures, Detector::NEEDS, device, |inputs| {
+            found.extend(model.detect(model.forward(inputs.images())))
+        })?;
+        let mut scored = Vec::new();
+        let mut truths = 0;
+        for (detections, views) in found.iter().zip(&truth) {
+            for v in handcount_core::View::ALL {
+                let here: Vec<_> = detections.iter().filter(|d| d.view == v).copied().collect();
+                scored.extend(detector::match_detections(&here, &views[v.index()]));
+                truths += views[v.index()].len();
+            }
+        }
+        Ok(Some(detector::average_precision(&mut scored, truths)))
     }
 }
 
@@ -448,8 +552,8 @@ fn for_batches(
 ) -> anyhow::Result<()> {
     let device = device.clone().inner();
     let mut rng = crate::sim::capture_rng(0, 0);
-    // Density targets are for training only.
-    let needs = Needs { density_stride: None, ..needs };
+    // Targets are for training only.
+    let needs = Needs { targets: None, ..needs };
     for chunk in captures.chunks(64) {
         let data = InputsData::new(set, chunk, needs, Augment::NONE, &mut rng);
         anyhow::ensure!(
@@ -549,6 +653,7 @@ pub fn train(
     match config.method {
         Method::Transformer => train_net::<PatchTransformer>(set, config, out, resume, bar, stop_after),
         Method::Density => train_net::<DensityNet>(set, config, out, resume, bar, stop_after),
+        Method::Detector => train_net::<Detector>(set, config, out, resume, bar, stop_after),
         Method::Tactile => train_net::<TactileNet>(set, config, out, resume, bar, stop_after),
         Method::Contrastive => anyhow::bail!("the contrastive model trains with handcount::train"),
     }

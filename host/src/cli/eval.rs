@@ -39,8 +39,9 @@ pub struct Args {
     /// shifting the classifier's output biases (`train::adjust_prior`).
     #[arg(long)]
     prior: Option<CountSpec>,
-    /// Density-map baselines (`train --method density`): how the four
-    /// views' counts make one (default: the largest view's).
+    /// Density-map and detector baselines (`train --method density`,
+    /// `detector`): how the four views' counts make one (default: the
+    /// largest view's).
     #[arg(long, value_enum)]
     combine: Option<handcount::baselines::density::Combine>,
 }
@@ -122,7 +123,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     if let Some(model) = handcount::baselines::SavedBaseline::load(&a.model, &device)? {
         return run_baseline(&a, model, &device);
     }
-    anyhow::ensure!(a.combine.is_none(), "--combine is for density-map baselines (--method density)");
+    anyhow::ensure!(a.combine.is_none(), "--combine is for the density-map and detector baselines");
     let (config, held_out) = trained_run(&a.model)?;
     if let (true, Some(sim)) = (a.held_out, &config.simulate) {
         anyhow::bail!(
@@ -154,8 +155,8 @@ fn run_baseline(
 ) -> anyhow::Result<()> {
     use handcount::baselines::SavedBaseline;
     anyhow::ensure!(
-        a.combine.is_none() || matches!(model, SavedBaseline::Density(_)),
-        "--combine is for density-map baselines (--method density)"
+        a.combine.is_none() || matches!(model, SavedBaseline::Density(_) | SavedBaseline::Detector(_)),
+        "--combine is for the density-map and detector baselines"
     );
     let set =
         load(&a.data, &LoadOptions { size: model.view_size() as u32, require_counts: true, ..LoadOptions::default() })?;
@@ -183,7 +184,20 @@ fn run_baseline(
     let truth: Vec<u32> = idx.iter().map(|&i| set.rows[i].count.unwrap_or(0)).collect();
     let m = metrics(&truth, &pred, classes);
     write_predictions(a, &set, &idx, &pred)?;
-    report(a, &m, None)
+    let ap = model.box_ap(&set, &idx, device)?;
+    if matches!(model, SavedBaseline::Detector(_)) {
+        match ap {
+            Some(ap) => println!("box average precision at IoU 0.5: {:.3} (objects at least a quarter visible)", ap),
+            None => println!("box average precision: not measured ({} has no objects.csv)", a.data.display()),
+        }
+    }
+    report(a, &m, None)?;
+    if let (Some(ap), Some(path)) = (ap, &a.report) {
+        let mut json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path)?)?;
+        json["box_ap50"] = serde_json::json!(ap);
+        std::fs::write(path, serde_json::to_string_pretty(&json)?)?;
+    }
+    Ok(())
 }
 
 /// The captures of `set` to score: all of them, or with `--held-out` those

@@ -58,7 +58,8 @@ pub struct Args {
     /// comparison, float only and trained end to end in one stage for
     /// --epochs: `transformer` (12 x 12 patches, 4 blocks of width 128,
     /// --loss), `density` (a CSRNet-style density map of the objects,
-    /// squared error; needs --simulate) or `tactile` (the 96 taxel readings
+    /// squared error; needs --simulate), `detector` (a YOLO-style grid
+    /// detector of the objects' boxes; needs --simulate) or `tactile` (the 96 taxel readings
     /// alone through an MLP; --objective supcon, with --temperature and
     /// --fourier-weight, or cross-entropy). Of the flags below the baselines
     /// read --batch, --lr, --schedule, --warmup-steps, --replicas, --seed,
