@@ -1295,7 +1295,12 @@ fn finish(
         init_comparison,
     };
     let side = config.views.input_side(config.view_size as usize);
-    let json = serde_json::json!({ "config": config, "report": report, "macs_per_input": config.net().macs(side) });
+    let json = serde_json::json!({
+        "config": config,
+        "report": report,
+        "macs_per_input": config.net().macs(side),
+        "parameters": model.num_params(),
+    });
     write_atomically(&out.join(run_files::REPORT), &[serde_json::to_string_pretty(&json)?.as_bytes()])?;
     curves(&report.history).save(out.join(run_files::CURVES))?;
     Ok(report)
