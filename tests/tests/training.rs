@@ -173,6 +173,8 @@ fn a_run_killed_after_any_epoch_and_resumed_is_the_uninterrupted_run_bit_for_bit
 #[test]
 fn the_model_fits_the_edge_budget() {
     use burn::module::Module;
+    // Counting the parameters initialises them from Burn's process-wide generator.
+    let _turn = one_at_a_time();
     use handcount::train::model::{self, CountModel};
     let m = CountModel::new(6, &Backend::Flex.device());
     assert!(m.num_params() <= 300_000, "{} parameters", m.num_params());
@@ -185,6 +187,7 @@ fn the_model_fits_the_edge_budget() {
 #[test]
 fn every_shipped_model_file_describes_itself() {
     use burn::prelude::*;
+    let _turn = one_at_a_time();
     use handcount::train::{model, trained_run};
     let models = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models");
     let alone = tempfile::tempdir().unwrap();
