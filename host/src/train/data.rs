@@ -376,4 +376,37 @@ mod tests {
         assert_eq!(split(100, 0.1, 4), (train, test.clone()));
         assert_ne!(split(100, 0.1, 5).1, test);
     }
+
+    #[test]
+    fn on_simulated_captures_each_views_density_sums_to_the_objects_it_shows() {
+        use crate::sim::ObjectShape;
+        let sim = crate::train::source::SimulatedData {
+            captures_per_epoch: 12,
+            ..crate::train::source::SimulatedData::new(ObjectShape::Cylinder)
+        };
+        let set = sim.epoch(0, 32, 5, false).unwrap();
+        let samples: Vec<usize> = (0..set.len()).collect();
+        let objects = set.objects.as_ref().unwrap();
+        for stride in [8, OUTPUT_STRIDE] {
+            let t = density_targets_at(&set, &samples, &vec![[(0, 0); 4]; set.len()], stride).unwrap();
+            let cells: Vec<f32> = t.iter::<f32>().collect();
+            let g = 64 / stride;
+            for (k, marks) in objects.iter().enumerate() {
+                let map = &cells[k * g * g..(k + 1) * g * g];
+                for v in View::ALL {
+                    let (tc, tr) = v.tile();
+                    let half = g / 2;
+                    let sum: f32 = (0..half * half).map(|c| map[(tr * half + c / half) * g + tc * half + c % half]).sum();
+                    let marks = &marks[v.index()];
+                    let mass: f32 = marks.iter().filter(|m| m.centre[0].is_finite()).map(|m| object_mass(m.visible)).sum();
+                    assert!((sum - mass).abs() < 1e-4, "capture {k} {}: {sum} against {mass}", v.name());
+                    // Every object seen (at least a quarter visible) adds exactly one.
+                    let seen = marks.iter().filter(|m| m.visible >= crate::sim::HIDDEN_FRACTION).count() as f32;
+                    assert!(sum + 1e-4 >= seen && sum <= marks.len() as f32 + 1e-4);
+                }
+                let count = set.rows[k].count.unwrap() as usize;
+                assert_eq!(marks.iter().map(Vec::len).max(), Some(count), "every view marks every held object");
+            }
+        }
+    }
 }
