@@ -27,6 +27,7 @@ METHODS = [
     ("detector", "YOLO-style detector"),
     ("tactile-supcon", "tactile alone, contrastive"),
     ("tactile-ce", "tactile alone, cross-entropy"),
+    ("tactile-images", "tactile beside the images, cross-entropy"),
 ]
 SCORES = {"prior": "", "max": ", max over views", "mass": ", all views / views per object"}
 

@@ -19,7 +19,7 @@
 # last for SupCon, the last for its classifier); single views see each view
 # as its own sample, so the same captures cost them four times the steps.
 # Classifiers (contrastive, cross-entropy, single views, transformer,
-# tactile) are scored with `--prior paper`, the correction every shipped model
+# tactile, tactile beside the images) are scored with `--prior paper`, the correction every shipped model
 # gets; the density map and the detector regress counts and have no prior.
 set -euo pipefail
 work=${1:-/tmp/hc}; shift || true
@@ -28,7 +28,7 @@ epochs=${EPOCHS:-4} captures=${CAPTURES:-10000}
 seeds=${SEEDS:-1}
 read -ra extra <<< "${EXTRA:-}"
 test_n=${TEST_CAPTURES:-2000} doc=${DOC:-docs/COMPARISON.md}
-methods=${METHODS:-contrastive cross-entropy single-max transformer-es transformer-ce density detector tactile-supcon tactile-ce}
+methods=${METHODS:-contrastive cross-entropy single-max transformer-es transformer-ce density detector tactile-supcon tactile-ce tactile-images}
 bin=${HANDCOUNT:-target/release/handcount}
 [[ -x "$bin" ]] || cargo build --release --locked -p handcount
 first=$(( epochs > 1 ? epochs - 1 : 1 ))
@@ -43,6 +43,7 @@ options_for() {  # the `train` options of each method
     detector) echo --method detector --epochs "$epochs" ;;
     tactile-supcon) echo --method tactile --objective supcon --epochs "$epochs" ;;
     tactile-ce) echo --method tactile --objective cross-entropy --epochs "$epochs" ;;
+    tactile-images) echo --method tactile-images --epochs "$epochs" ;;
     *) echo "unknown method $1" >&2; exit 2 ;;
   esac
 }

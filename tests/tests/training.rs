@@ -592,3 +592,26 @@ fn a_detector_baseline_learns_its_boxes_and_scores_their_average_precision() {
     assert!((0.0..=1.0).contains(&ap), "{ap}");
     assert!(model.adjust_prior(&[0.0; 4]).is_err());
 }
+
+#[test]
+fn tactile_beside_the_images_trains_resumes_exactly_and_counts() {
+    use handcount::baselines::{self, BaselineConfig, Method, loss::CountLoss};
+    let _turn = one_at_a_time();
+    let bar = ProgressBar::hidden();
+    let cfg = BaselineConfig { method: Method::TactileImages, loss: CountLoss::CrossEntropy, ..tiny_transformer(2) };
+    let dir = tempfile::tempdir().unwrap();
+    let whole = baselines::train(None, &cfg, &dir.path().join("whole"), false, &bar, None).unwrap();
+    let split = dir.path().join("split");
+    baselines::train(None, &cfg, &split, false, &bar, Some(1)).unwrap();
+    let rest = baselines::train(None, &cfg, &split, true, &bar, None).unwrap();
+    for (x, y) in whole.history.iter().zip(&rest.history) {
+        assert!((x.loss - y.loss).abs() < 1e-5 * x.loss.abs().max(1.0), "{x:?} vs {y:?}");
+        assert_eq!(x.test_accuracy, y.test_accuracy);
+    }
+    let device = Backend::Flex.device();
+    let model = baselines::SavedBaseline::load(&whole.model_path, &device).unwrap().expect("a baseline's file");
+    assert!(matches!(model, baselines::SavedBaseline::TactileImages(_)), "{model:?}");
+    let held = cfg.simulate.clone().unwrap().held_out(32, 3).unwrap();
+    let counts = model.predict(&held, &[0, 1, 2, 3], None, &device).unwrap();
+    assert!(counts.iter().all(|&c| c <= 3));
+}

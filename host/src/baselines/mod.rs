@@ -37,7 +37,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 use std::time::Instant;
-use tactile::{TactileNet, TactileNetConfig};
+use tactile::{FusedNet, FusedNetConfig, TactileNet, TactileNetConfig};
 use transformer::{PatchTransformer, PatchTransformerConfig};
 
 /// Which counting method `handcount train` trains.
@@ -56,6 +56,9 @@ pub enum Method {
     /// The 96 tactile readings alone, through an MLP (`--objective`: the
     /// contrastive recipe or cross-entropy).
     Tactile,
+    /// The tiled views and the tactile readings, fused after their
+    /// encoders, cross-entropy end to end.
+    TactileImages,
 }
 
 /// Everything that fixes a baseline's training run.
@@ -104,6 +107,15 @@ impl BaselineConfig {
     /// The detector a `--method detector` run trains.
     pub fn detector(&self) -> DetectorConfig {
         DetectorConfig::new(self.max_count).with_view_size(self.view_size as usize)
+    }
+
+    /// The fused network a `--method tactile-images` run trains.
+    pub fn fused(&self) -> FusedNetConfig {
+        let net =
+            crate::train::TrainConfig { max_count: self.max_count, view_size: self.view_size, ..Default::default() }
+                .net()
+                .with_fourier_weight(self.fourier_weight);
+        FusedNetConfig::new(net).with_taxels(crate::sim::tactile::TAXELS)
     }
 
     /// The MLP a `--method tactile` run trains.
@@ -269,6 +281,9 @@ pub trait BaselineNet: Module + Clone + std::fmt::Debug + Send + Sync + Sized {
     /// Predicted counts.
     fn counts(&self, inputs: &Inputs) -> Vec<u32>;
     fn macs(&self) -> u64;
+    /// After each epoch's steps, on the epoch's captures and balanced order
+    /// (batch-norm statistics re-estimated for the weights as they are).
+    fn after_epoch(&self, _set: &Dataset, _order: &[usize], _config: &BaselineConfig, _device: &Device) {}
     /// Settle what the finished run measures on its held-out captures.
     fn finish(&mut self, _held_out: &HeldOutSet) {}
 }
@@ -399,6 +414,42 @@ impl BaselineNet for TactileNet {
     }
 }
 
+impl BaselineNet for FusedNet {
+    const KEY: &'static str = "handcount.tactile-images";
+    const NEEDS: Needs = Needs { images: true, tactile: true, targets: None };
+    fn build(config: &BaselineConfig, device: &Device) -> Self {
+        config.fused().init(device)
+    }
+    fn settings(&self) -> String {
+        self.config.to_string()
+    }
+    fn loss(&self, inputs: &Inputs, labels: &[u32], loss: CountLoss) -> (Tensor<1>, Vec<u32>) {
+        let logits = self.forward(inputs.images(), inputs.tactile());
+        let predicted = argmax(&logits);
+        (loss.forward(logits, labels), predicted)
+    }
+    fn counts(&self, inputs: &Inputs) -> Vec<u32> {
+        argmax(&self.forward(inputs.images(), inputs.tactile()))
+    }
+    fn macs(&self) -> u64 {
+        self.config.macs()
+    }
+    /// The image encoder's batch-norm statistics, re-estimated on the
+    /// epoch's balanced draw: the running averages trail weights that are
+    /// still moving (as the contrastive model's do, `train`).
+    fn after_epoch(&self, set: &Dataset, order: &[usize], config: &BaselineConfig, device: &Device) {
+        let aug = if config.augment { Augment::DEFAULT } else { Augment::NONE };
+        crate::train::recalibrate_embedder(
+            &self.embedder,
+            set,
+            order,
+            Views::Tiled,
+            (config.batch, aug, config.seed),
+            device,
+        );
+    }
+}
+
 /// A baseline's model file, read back: which network, with its weights.
 #[derive(Debug)]
 pub enum SavedBaseline {
@@ -406,6 +457,7 @@ pub enum SavedBaseline {
     Density(Box<DensityNet>),
     Detector(Box<Detector>),
     Tactile(Box<TactileNet>),
+    TactileImages(Box<FusedNet>),
 }
 
 impl SavedBaseline {
@@ -435,6 +487,12 @@ impl SavedBaseline {
                 config.init(device).try_load_record(record()?).map_err(loaded)?,
             ))));
         }
+        if let Some(text) = meta.get(FusedNet::KEY) {
+            let config = FusedNetConfig::load_binary(text.as_bytes()).map_err(|e| bad(e.to_string()))?;
+            return Ok(Some(SavedBaseline::TactileImages(Box::new(
+                config.init(device).try_load_record(record()?).map_err(loaded)?,
+            ))));
+        }
         if let Some(text) = meta.get(TactileNet::KEY) {
             let config = TactileNetConfig::load_binary(text.as_bytes()).map_err(|e| bad(e.to_string()))?;
             return Ok(Some(SavedBaseline::Tactile(Box::new(
@@ -450,6 +508,7 @@ impl SavedBaseline {
             SavedBaseline::Transformer(m) => m.config.view_size,
             SavedBaseline::Density(m) => m.config.view_size,
             SavedBaseline::Detector(m) => m.config.view_size,
+            SavedBaseline::TactileImages(m) => m.config.net.view_size,
             // It reads no views; captures load at the training size.
             SavedBaseline::Tactile(_) => crate::train::TrainConfig::default().view_size as usize,
         }
@@ -462,6 +521,7 @@ impl SavedBaseline {
             SavedBaseline::Density(m) => m.config.max_count + 1,
             SavedBaseline::Detector(m) => m.config.max_count + 1,
             SavedBaseline::Tactile(m) => m.config.classes,
+            SavedBaseline::TactileImages(m) => m.config.net.classes,
         }
     }
 
@@ -477,6 +537,10 @@ impl SavedBaseline {
             SavedBaseline::Tactile(mut m) => {
                 m.head = crate::train::shift_bias(m.head, shift);
                 Ok(SavedBaseline::Tactile(m))
+            }
+            SavedBaseline::TactileImages(mut m) => {
+                m.fc2 = crate::train::shift_bias(m.fc2, shift);
+                Ok(SavedBaseline::TactileImages(m))
             }
             SavedBaseline::Density(_) | SavedBaseline::Detector(_) => {
                 anyhow::bail!("--prior: a density map or a detector has no class prior to correct")
@@ -496,6 +560,7 @@ impl SavedBaseline {
         match self {
             SavedBaseline::Transformer(m) => predict(&**m, set, captures, device),
             SavedBaseline::Tactile(m) => predict(&**m, set, captures, device),
+            SavedBaseline::TactileImages(m) => predict(&**m, set, captures, device),
             SavedBaseline::Density(m) => {
                 let rule = combine.unwrap_or(TRAINING_COMBINE);
                 let model = m.valid();
@@ -655,6 +720,7 @@ pub fn train(
         Method::Density => train_net::<DensityNet>(set, config, out, resume, bar, stop_after),
         Method::Detector => train_net::<Detector>(set, config, out, resume, bar, stop_after),
         Method::Tactile => train_net::<TactileNet>(set, config, out, resume, bar, stop_after),
+        Method::TactileImages => train_net::<FusedNet>(set, config, out, resume, bar, stop_after),
         Method::Contrastive => anyhow::bail!("the contrastive model trains with handcount::train"),
     }
 }
@@ -767,6 +833,7 @@ fn train_net<M: BaselineNet>(
             }
             Ok(model)
         })?;
+        model.after_epoch(set, &order, config, &device);
         let held_out = &captures.held_out;
         history.push(EpochLog {
             stage: 2,

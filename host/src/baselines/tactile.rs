@@ -12,11 +12,18 @@
 //! Readings are noisy and 2 N of wrist force is not enough to weigh the
 //! objects, so little is expected: the paper's contrastive tactile model
 //! counted spheres right 64 % of the time.
+//!
+//! **Tactile beside the images** ([`FusedNet`]): the image model's embedder
+//! (the CNN encoder and projection head, `z'` with the Fourier term) and the
+//! tactile MLP side by side, their 128 + 128 features concatenated after the
+//! encoders, then a dense classifier; cross-entropy end to end, so it
+//! compares with the same CNN trained with cross-entropy alone.
 
 use burn::config::Config;
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig, Relu};
 use burn::prelude::*;
+use handcount_net::{Embedder, NetConfig};
 
 #[derive(Config, Debug)]
 pub struct TactileNetConfig {
@@ -105,6 +112,65 @@ impl TactileNet {
     }
 }
 
+#[derive(Config, Debug)]
+pub struct FusedNetConfig {
+    /// The image side: the contrastive model's network (its embedder is used).
+    pub net: NetConfig,
+    #[config(default = 96)]
+    pub taxels: usize,
+    /// Width of the tactile MLP.
+    #[config(default = 128)]
+    pub hidden: usize,
+}
+
+impl FusedNetConfig {
+    pub fn init(&self, device: &Device) -> FusedNet {
+        let features = handcount_net::PROJECTION + self.hidden;
+        FusedNet {
+            embedder: Embedder::new(&self.net, device),
+            tactile1: LinearConfig::new(self.taxels, self.hidden).init(device),
+            tactile2: LinearConfig::new(self.hidden, self.hidden).init(device),
+            fc1: LinearConfig::new(features, self.net.hidden).init(device),
+            fc2: LinearConfig::new(self.net.hidden, self.net.classes).init(device),
+            relu: Relu::new(),
+            config: self.clone(),
+        }
+    }
+
+    /// Multiply-accumulates of one forward pass (image side at the tiled
+    /// input of its view size).
+    pub fn macs(&self) -> u64 {
+        let n = &self.net;
+        let image = n.macs(2 * n.view_size) - (handcount_net::PROJECTION * n.hidden + n.hidden * n.classes) as u64;
+        let tactile = self.taxels * self.hidden + self.hidden * self.hidden;
+        let head = (handcount_net::PROJECTION + self.hidden) * n.hidden + n.hidden * n.classes;
+        image + (tactile + head) as u64
+    }
+}
+
+/// The images' embedder and the tactile MLP, fused after the encoders.
+#[derive(Module, Debug)]
+pub struct FusedNet {
+    pub embedder: Embedder,
+    pub tactile1: Linear,
+    pub tactile2: Linear,
+    pub fc1: Linear,
+    pub fc2: Linear,
+    relu: Relu,
+    #[module(skip)]
+    pub config: FusedNetConfig,
+}
+
+impl FusedNet {
+    /// Logits over counts of tiled views `[B, 3, 2S, 2S]` and readings `[B, taxels]`.
+    pub fn forward(&self, x: Tensor<4>, t: Tensor<2>) -> Tensor<2> {
+        let z = handcount_net::fourier_features(self.embedder.project(x), self.config.net.fourier_weight);
+        let h = self.relu.forward(self.tactile2.forward(self.relu.forward(self.tactile1.forward(t))));
+        let joint = Tensor::cat(vec![z, h], 1);
+        self.fc2.forward(self.relu.forward(self.fc1.forward(joint)))
+    }
+}
+
 /// The readings of `samples` of `set` as `[B, taxels]`, or `None` when the
 /// set has none.
 pub fn batch_data(set: &crate::dataset::Dataset, samples: &[usize]) -> Option<TensorData> {
@@ -143,5 +209,18 @@ mod tests {
         let b: Vec<f32> = net.fc1.weight.grad(&both).unwrap().into_data().iter::<f32>().collect();
         assert!(a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-6));
         assert_eq!(TactileNetConfig::new(6).macs(), (96 * 128 + 128 * 128 + 128 * 6) as u64);
+    }
+
+    #[test]
+    fn the_fused_net_reads_views_and_readings_and_both_reach_the_logits() {
+        let device = Device::flex().autodiff();
+        let net = FusedNetConfig::new(NetConfig::new(4).with_view_size(16)).init(&device);
+        let x = Tensor::<4>::random([4, 3, 32, 32], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
+        let t = Tensor::<2>::random([4, 96], burn::tensor::Distribution::Uniform(0.0, 1.0), &device);
+        let logits = net.forward(x, t);
+        assert_eq!(logits.dims(), [4, 4]);
+        let grads = super::super::loss::cross_entropy(logits, &[0, 1, 2, 3]).backward();
+        assert!(net.tactile1.weight.grad(&grads).is_some());
+        assert!(net.embedder.head1.weight.grad(&grads).is_some());
     }
 }

@@ -61,7 +61,9 @@ pub struct Args {
     /// squared error; needs --simulate), `detector` (a YOLO-style grid
     /// detector of the objects' boxes; needs --simulate) or `tactile` (the 96 taxel readings
     /// alone through an MLP; --objective supcon, with --temperature and
-    /// --fourier-weight, or cross-entropy). Of the flags below the baselines
+    /// --fourier-weight, or cross-entropy) or `tactile-images` (the image
+    /// model's embedder and the tactile MLP fused after their encoders,
+    /// cross-entropy end to end). Of the flags below the baselines
     /// read --batch, --lr, --schedule, --warmup-steps, --replicas, --seed,
     /// --max, --size and --no-augment (docs/COMPARISON.md).
     #[arg(long, value_enum, default_value_t = Method::Contrastive)]
@@ -192,7 +194,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     if a.method != Method::Contrastive {
         let config = BaselineConfig {
             method: a.method,
-            loss: a.loss.unwrap_or(CountLoss::ErrorSensitive),
+            loss: a.loss.unwrap_or(if a.method == Method::Transformer {
+                CountLoss::ErrorSensitive
+            } else {
+                CountLoss::CrossEntropy
+            }),
             // Only the tactile MLP has two recipes; the others train with their loss.
             objective: if a.method == Method::Tactile { a.objective } else { Objective::CrossEntropy },
             temperature: a.temperature,
@@ -212,8 +218,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             replicas: a.replicas,
         };
         anyhow::ensure!(
-            a.loss.is_none() || a.method == Method::Transformer,
-            "--loss is for --method transformer (the density map regresses its targets by squared error)"
+            a.loss.is_none() || matches!(a.method, Method::Transformer | Method::TactileImages),
+            "--loss is for --method transformer and tactile-images (the others have a loss of their own)"
         );
         config.check()?;
         return train_run(&a, |set, bar| {

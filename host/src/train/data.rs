@@ -396,9 +396,11 @@ mod tests {
                 for v in View::ALL {
                     let (tc, tr) = v.tile();
                     let half = g / 2;
-                    let sum: f32 = (0..half * half).map(|c| map[(tr * half + c / half) * g + tc * half + c % half]).sum();
+                    let sum: f32 =
+                        (0..half * half).map(|c| map[(tr * half + c / half) * g + tc * half + c % half]).sum();
                     let marks = &marks[v.index()];
-                    let mass: f32 = marks.iter().filter(|m| m.centre[0].is_finite()).map(|m| object_mass(m.visible)).sum();
+                    let mass: f32 =
+                        marks.iter().filter(|m| m.centre[0].is_finite()).map(|m| object_mass(m.visible)).sum();
                     assert!((sum - mass).abs() < 1e-4, "capture {k} {}: {sum} against {mass}", v.name());
                     // Every object seen (at least a quarter visible) adds exactly one.
                     let seen = marks.iter().filter(|m| m.visible >= crate::sim::HIDDEN_FRACTION).count() as f32;

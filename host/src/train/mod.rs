@@ -779,21 +779,36 @@ const RECALIBRATION_BATCHES: usize = 30;
 /// (42 against 58 of 64 captures in one run); the frozen encoder of stage 2,
 /// the stage-1 probe and the saved model read them.
 fn recalibrate_batch_norm(model: &CountModel, set: &Dataset, samples: &[usize], config: &TrainConfig, device: &Device) {
-    let mut rng = crate::sim::capture_rng(config.seed ^ 0xba7c, 0);
     let aug = if config.augment { Augment::DEFAULT } else { Augment::NONE };
+    recalibrate_embedder(&model.embedder, set, samples, config.views, (config.batch, aug, config.seed), device);
+}
+
+/// [`recalibrate_batch_norm`] for any embedder: [`RECALIBRATION_BATCHES`]
+/// batches of `samples` (`how`: batch size, augmentation, seed), drawn in
+/// a shuffled order of their own.
+pub(crate) fn recalibrate_embedder(
+    embedder: &model::Embedder,
+    set: &Dataset,
+    samples: &[usize],
+    views: Views,
+    how: (usize, Augment, u64),
+    device: &Device,
+) {
+    let (batch, aug, seed) = how;
+    let mut rng = crate::sim::capture_rng(seed ^ 0xba7c, 0);
     let mut order = samples.to_vec();
     order.shuffle(&mut rng);
     // Fold in updates still pending on other threads (the replicas' shards
     // run on rayon's workers), so that none of them lands afterwards.
-    let _ = model.embedder.valid();
-    for (k, chunk) in order.chunks(config.batch).take(RECALIBRATION_BATCHES).enumerate() {
-        let x = data::batch(set, config.views, chunk, aug, &mut rng, device);
+    let _ = embedder.valid();
+    for (k, chunk) in order.chunks(batch).take(RECALIBRATION_BATCHES).enumerate() {
+        let x = data::batch(set, views, chunk, aug, &mut rng, device);
         // Momentum 1/(k+1): the statistics become the plain mean over these
         // batches, with nothing left of the values before (which depend on
         // how the replicas' updates interleaved), so a resumed run matches.
-        let _ = model.embedder.with_bn_momentum(1.0 / (k + 1) as f64).project(x);
+        let _ = embedder.with_bn_momentum(1.0 / (k + 1) as f64).project(x);
     }
-    model.embedder.sync_running_stats();
+    embedder.sync_running_stats();
 }
 
 fn labels_of(set: &Dataset, max_count: usize) -> anyhow::Result<Vec<u32>> {
