@@ -136,35 +136,23 @@ impl BaselineConfig {
             "--method {} needs --simulate: only simulated captures say where each object is",
             if self.method == Method::Density { "density" } else { "detector" }
         );
-        let sides = crate::dataset::VIEW_SIDES;
-        ensure!(sides.contains(&self.view_size), "--size {} is out of range {sides:?}", self.view_size);
+        crate::train::RunChecks {
+            view_size: self.view_size,
+            batch: self.batch,
+            replicas: self.replicas,
+            lr: self.lr,
+            test_share: self.test_share,
+            max_count: self.max_count,
+            simulate: self.simulate.as_ref(),
+        }
+        .check()?;
         ensure!(self.epochs >= 1, "--epochs must be at least 1");
-        ensure!((2..=4096).contains(&self.batch), "--batch {} is out of range 2..=4096", self.batch);
-        ensure!((1..=64).contains(&self.replicas), "--replicas {} is out of range 1..=64", self.replicas);
-        ensure!(
-            self.batch >= 2 * self.replicas,
-            "--batch {} is too small for {} replicas (each needs 2 captures or more)",
-            self.batch,
-            self.replicas
-        );
-        ensure!(self.lr > 0.0 && self.lr <= 1.0, "--lr {} must be a number above 0 and at most 1", self.lr);
         ensure!(
             (0.0..=1.0).contains(&self.weight_decay),
             "the weight decay {} is out of range 0..=1",
             self.weight_decay
         );
         ensure!((1..=15).contains(&self.max_count), "--max {} is out of range 1..=15", self.max_count);
-        ensure!((0.0..0.9).contains(&self.test_share), "the test share {} is out of range 0..0.9", self.test_share);
-        if let Some(sim) = &self.simulate {
-            ensure!(
-                sim.captures_per_epoch >= self.batch,
-                "--captures-per-epoch {} is less than one batch (--batch {})",
-                sim.captures_per_epoch,
-                self.batch
-            );
-            ensure!(sim.held_out_captures >= 1, "--held-out-captures must be at least 1");
-            sim.shape.check_max_count(self.max_count)?;
-        }
         Ok(())
     }
 }
@@ -267,10 +255,13 @@ pub trait BaselineNet: Module + Clone + std::fmt::Debug + Send + Sync + Sized {
     const KEY: &'static str;
     /// What it reads.
     const NEEDS: Needs = Needs { images: true, tactile: false, targets: None };
+    /// What fixes its shape; saved as JSON under [`Self::KEY`].
+    type Settings: burn::config::Config;
     /// A fresh network for `config`'s run.
     fn build(config: &BaselineConfig, device: &Device) -> Self;
-    /// Its settings as JSON (saved under [`Self::KEY`]).
-    fn settings(&self) -> String;
+    fn settings(&self) -> &Self::Settings;
+    /// A fresh network of these settings (weights then loaded into it).
+    fn from_settings(settings: &Self::Settings, device: &Device) -> Self;
     /// The batch's loss and its predicted counts.
     fn loss(&self, inputs: &Inputs, labels: &[u32], loss: CountLoss) -> (Tensor<1>, Vec<u32>);
     /// Whether the loss couples the batch's rows (SupCon): then a step runs
@@ -293,12 +284,16 @@ fn argmax(logits: &Tensor<2>) -> Vec<u32> {
 }
 
 impl BaselineNet for PatchTransformer {
+    type Settings = PatchTransformerConfig;
     const KEY: &'static str = "handcount.transformer";
     fn build(config: &BaselineConfig, device: &Device) -> Self {
         config.transformer().init(device)
     }
-    fn settings(&self) -> String {
-        self.config.to_string()
+    fn settings(&self) -> &PatchTransformerConfig {
+        &self.config
+    }
+    fn from_settings(settings: &PatchTransformerConfig, device: &Device) -> Self {
+        settings.init(device)
     }
     fn loss(&self, inputs: &Inputs, labels: &[u32], loss: CountLoss) -> (Tensor<1>, Vec<u32>) {
         let logits = self.forward(inputs.images());
@@ -318,14 +313,18 @@ impl BaselineNet for PatchTransformer {
 const TRAINING_COMBINE: Combine = Combine::MaxOverViews;
 
 impl BaselineNet for DensityNet {
+    type Settings = DensityNetConfig;
     const KEY: &'static str = "handcount.density";
     const NEEDS: Needs =
         Needs { images: true, tactile: false, targets: Some(Targets::Density { stride: density::STRIDE }) };
     fn build(config: &BaselineConfig, device: &Device) -> Self {
         config.density().init(device)
     }
-    fn settings(&self) -> String {
-        self.config.to_string()
+    fn settings(&self) -> &DensityNetConfig {
+        &self.config
+    }
+    fn from_settings(settings: &DensityNetConfig, device: &Device) -> Self {
+        settings.init(device)
     }
     fn loss(&self, inputs: &Inputs, _: &[u32], _: CountLoss) -> (Tensor<1>, Vec<u32>) {
         let map = self.forward(inputs.images());
@@ -358,13 +357,17 @@ impl BaselineNet for DensityNet {
 const DETECTOR_COMBINE: Combine = Combine::MaxOverViews;
 
 impl BaselineNet for Detector {
+    type Settings = DetectorConfig;
     const KEY: &'static str = "handcount.detector";
     const NEEDS: Needs = Needs { images: true, tactile: false, targets: Some(Targets::Boxes) };
     fn build(config: &BaselineConfig, device: &Device) -> Self {
         config.detector().init(device)
     }
-    fn settings(&self) -> String {
-        self.config.to_string()
+    fn settings(&self) -> &DetectorConfig {
+        &self.config
+    }
+    fn from_settings(settings: &DetectorConfig, device: &Device) -> Self {
+        settings.init(device)
     }
     fn loss(&self, inputs: &Inputs, _: &[u32], _: CountLoss) -> (Tensor<1>, Vec<u32>) {
         let grid = self.forward(inputs.images());
@@ -391,13 +394,17 @@ impl BaselineNet for Detector {
 }
 
 impl BaselineNet for TactileNet {
+    type Settings = TactileNetConfig;
     const KEY: &'static str = "handcount.tactile";
     const NEEDS: Needs = Needs { images: false, tactile: true, targets: None };
     fn build(config: &BaselineConfig, device: &Device) -> Self {
         config.tactile().init(device)
     }
-    fn settings(&self) -> String {
-        self.config.to_string()
+    fn settings(&self) -> &TactileNetConfig {
+        &self.config
+    }
+    fn from_settings(settings: &TactileNetConfig, device: &Device) -> Self {
+        settings.init(device)
     }
     fn loss(&self, inputs: &Inputs, labels: &[u32], _: CountLoss) -> (Tensor<1>, Vec<u32>) {
         let (loss, logits) = TactileNet::loss(self, inputs.tactile(), labels);
@@ -415,13 +422,17 @@ impl BaselineNet for TactileNet {
 }
 
 impl BaselineNet for FusedNet {
+    type Settings = FusedNetConfig;
     const KEY: &'static str = "handcount.tactile-images";
     const NEEDS: Needs = Needs { images: true, tactile: true, targets: None };
     fn build(config: &BaselineConfig, device: &Device) -> Self {
         config.fused().init(device)
     }
-    fn settings(&self) -> String {
-        self.config.to_string()
+    fn settings(&self) -> &FusedNetConfig {
+        &self.config
+    }
+    fn from_settings(settings: &FusedNetConfig, device: &Device) -> Self {
+        settings.init(device)
     }
     fn loss(&self, inputs: &Inputs, labels: &[u32], loss: CountLoss) -> (Tensor<1>, Vec<u32>) {
         let logits = self.forward(inputs.images(), inputs.tactile());
@@ -466,40 +477,19 @@ impl SavedBaseline {
     pub fn load(path: &Path, device: &Device) -> anyhow::Result<Option<SavedBaseline>> {
         let reader = burn_pack::Reader::from_file(path).map_err(|e| anyhow::anyhow!("{}: {e:?}", path.display()))?;
         let meta = reader.metadata();
-        let bad = |e: String| anyhow::anyhow!("{}: its baseline settings do not read: {e}", path.display());
-        let record = || burn::store::ModuleRecord::load(path).map_err(|e| anyhow::anyhow!("{}: {e:?}", path.display()));
-        let loaded = |e| anyhow::anyhow!("{}: {e:?}", path.display());
-        if let Some(text) = meta.get(PatchTransformer::KEY) {
-            let config = PatchTransformerConfig::load_binary(text.as_bytes()).map_err(|e| bad(e.to_string()))?;
-            return Ok(Some(SavedBaseline::Transformer(Box::new(
-                config.init(device).try_load_record(record()?).map_err(loaded)?,
-            ))));
+        if let Some(m) = read(meta, path, device)? {
+            return Ok(Some(SavedBaseline::Transformer(Box::new(m))));
         }
-        if let Some(text) = meta.get(DensityNet::KEY) {
-            let config = DensityNetConfig::load_binary(text.as_bytes()).map_err(|e| bad(e.to_string()))?;
-            return Ok(Some(SavedBaseline::Density(Box::new(
-                config.init(device).try_load_record(record()?).map_err(loaded)?,
-            ))));
+        if let Some(m) = read(meta, path, device)? {
+            return Ok(Some(SavedBaseline::Density(Box::new(m))));
         }
-        if let Some(text) = meta.get(Detector::KEY) {
-            let config = DetectorConfig::load_binary(text.as_bytes()).map_err(|e| bad(e.to_string()))?;
-            return Ok(Some(SavedBaseline::Detector(Box::new(
-                config.init(device).try_load_record(record()?).map_err(loaded)?,
-            ))));
+        if let Some(m) = read(meta, path, device)? {
+            return Ok(Some(SavedBaseline::Detector(Box::new(m))));
         }
-        if let Some(text) = meta.get(FusedNet::KEY) {
-            let config = FusedNetConfig::load_binary(text.as_bytes()).map_err(|e| bad(e.to_string()))?;
-            return Ok(Some(SavedBaseline::TactileImages(Box::new(
-                config.init(device).try_load_record(record()?).map_err(loaded)?,
-            ))));
+        if let Some(m) = read(meta, path, device)? {
+            return Ok(Some(SavedBaseline::TactileImages(Box::new(m))));
         }
-        if let Some(text) = meta.get(TactileNet::KEY) {
-            let config = TactileNetConfig::load_binary(text.as_bytes()).map_err(|e| bad(e.to_string()))?;
-            return Ok(Some(SavedBaseline::Tactile(Box::new(
-                config.init(device).try_load_record(record()?).map_err(loaded)?,
-            ))));
-        }
-        Ok(None)
+        Ok(read(meta, path, device)?.map(|m| SavedBaseline::Tactile(Box::new(m))))
     }
 
     /// Side of each view it reads.
@@ -631,12 +621,27 @@ fn for_batches(
     Ok(())
 }
 
+/// The `M` saved in `path` (whose burnpack metadata is `meta`), or `None`
+/// when the file is not an `M`.
+fn read<M: BaselineNet>(
+    meta: &std::collections::BTreeMap<String, String>,
+    path: &Path,
+    device: &Device,
+) -> anyhow::Result<Option<M>> {
+    let Some(text) = meta.get(M::KEY) else { return Ok(None) };
+    let settings: M::Settings = serde_json::from_str(text)
+        .map_err(|e| anyhow::anyhow!("{}: its {} settings do not read: {e}", path.display(), M::KEY))?;
+    let record = burn::store::ModuleRecord::load(path).map_err(|e| anyhow::anyhow!("{}: {e:?}", path.display()))?;
+    let model = M::from_settings(&settings, device).try_load_record(record);
+    Ok(Some(model.map_err(|e| anyhow::anyhow!("{}: {e:?}", path.display()))?))
+}
+
 fn save<M: BaselineNet>(model: &M, path: &Path) -> anyhow::Result<()> {
     let bytes = model.clone().into_record().into_bytes().map_err(|e| anyhow::anyhow!("{e:?}"))?;
     let tensors =
         burn_pack::Reader::from_bytes(bytes).and_then(|r| r.into_tensors()).map_err(|e| anyhow::anyhow!("{e:?}"))?;
     burn_pack::Writer::new(tensors)
-        .with_metadata(M::KEY, &model.settings())
+        .with_metadata(M::KEY, &serde_json::to_string(model.settings())?)
         .auto_extension(false)
         .write_to_file(path)
         .map_err(|e| anyhow::anyhow!("{}: {e:?}", path.display()))
@@ -904,7 +909,7 @@ fn finish<M: BaselineNet>(
     let json = serde_json::json!({
         "method": config.method,
         "config": config,
-        "net": serde_json::from_str::<serde_json::Value>(&model.settings())?,
+        "net": model.settings(),
         "report": report,
         "macs_per_input": model.macs(),
         "parameters": model.num_params(),

@@ -236,9 +236,16 @@ impl TrainConfig {
     /// inside Burn, allocate without bound, or train to NaN.
     pub fn check(&self) -> anyhow::Result<()> {
         use anyhow::ensure;
-        let sides = crate::dataset::VIEW_SIDES;
-        ensure!(sides.contains(&self.view_size), "--size {} is out of range {sides:?}", self.view_size);
-        ensure!((2..=4096).contains(&self.batch), "--batch {} is out of range 2..=4096", self.batch);
+        let common = RunChecks {
+            view_size: self.view_size,
+            batch: self.batch,
+            replicas: self.replicas,
+            lr: self.lr,
+            test_share: self.test_share,
+            max_count: self.max_count,
+            simulate: self.simulate.as_ref(),
+        };
+        common.check()?;
         ensure!(
             (1..=self.batch).contains(&self.contrastive_views),
             "--contrastive-views {} is out of range 1..=--batch ({})",
@@ -250,13 +257,6 @@ impl TrainConfig {
             "--backend ndarray needs handcount built with it: cargo build --release -p handcount --features ndarray"
         );
         ensure!(self.memory <= 65536, "--memory {} is out of range 0..=65536", self.memory);
-        ensure!((1..=64).contains(&self.replicas), "--replicas {} is out of range 1..=64", self.replicas);
-        ensure!(
-            self.batch >= 2 * self.replicas,
-            "--batch {} is too small for {} replicas (each needs 2 captures or more)",
-            self.batch,
-            self.replicas
-        );
         ensure!(
             self.widths.iter().all(|w| (1..=handcount_core::kernels::MAX_CHANNELS).contains(w)),
             "--widths {:?}: each must be in 1..={} (the core's largest layer)",
@@ -265,9 +265,8 @@ impl TrainConfig {
         );
         let classes = handcount_core::forward::MAX_CLASSES;
         ensure!((1..classes).contains(&self.max_count), "--max {} is out of range 1..={}", self.max_count, classes - 1);
-        for (flag, v) in [("--lr", self.lr), ("--finetune-lr", self.finetune_lr)] {
-            ensure!(v > 0.0 && v <= 1.0, "{flag} {v} must be a number above 0 and at most 1");
-        }
+        let v = self.finetune_lr;
+        ensure!(v > 0.0 && v <= 1.0, "--finetune-lr {v} must be a number above 0 and at most 1");
         ensure!(
             self.temperature >= 0.01 && self.temperature <= 10.0,
             "--temperature {} must be a number in 0.01..=10 (SupCon divides by it)",
@@ -278,7 +277,6 @@ impl TrainConfig {
             "--fourier-weight {} must be a number in -10..=10",
             self.fourier_weight
         );
-        ensure!((0.0..0.9).contains(&self.test_share), "the test share {} is out of range 0..0.9", self.test_share);
         ensure!(
             self.density_weight.is_finite() && (0.0..=100.0).contains(&self.density_weight),
             "--density-weight {} must be a number in 0..=100",
@@ -291,7 +289,38 @@ impl TrainConfig {
                  views and the SupCon objective"
             );
         }
-        if let Some(sim) = &self.simulate {
+        Ok(())
+    }
+}
+
+/// The options every trainer has (the contrastive model's and the
+/// baselines'), checked in one place and named as `handcount train`'s flags.
+pub(crate) struct RunChecks<'a> {
+    pub(crate) view_size: u32,
+    pub(crate) batch: usize,
+    pub(crate) replicas: usize,
+    pub(crate) lr: f64,
+    pub(crate) test_share: f64,
+    pub(crate) max_count: usize,
+    pub(crate) simulate: Option<&'a source::SimulatedData>,
+}
+
+impl RunChecks<'_> {
+    pub(crate) fn check(&self) -> anyhow::Result<()> {
+        use anyhow::ensure;
+        let sides = crate::dataset::VIEW_SIDES;
+        ensure!(sides.contains(&self.view_size), "--size {} is out of range {sides:?}", self.view_size);
+        ensure!((2..=4096).contains(&self.batch), "--batch {} is out of range 2..=4096", self.batch);
+        ensure!((1..=64).contains(&self.replicas), "--replicas {} is out of range 1..=64", self.replicas);
+        ensure!(
+            self.batch >= 2 * self.replicas,
+            "--batch {} is too small for {} replicas (each needs 2 captures or more)",
+            self.batch,
+            self.replicas
+        );
+        ensure!(self.lr > 0.0 && self.lr <= 1.0, "--lr {} must be a number above 0 and at most 1", self.lr);
+        ensure!((0.0..0.9).contains(&self.test_share), "the test share {} is out of range 0..0.9", self.test_share);
+        if let Some(sim) = self.simulate {
             ensure!(
                 sim.captures_per_epoch >= self.batch,
                 "--captures-per-epoch {} is less than one batch (--batch {})",
