@@ -54,18 +54,13 @@ pub struct Args {
     #[arg(long)]
     out: PathBuf,
     /// Which counting method to train: the contrastive model (the product,
-    /// exported to int8 and run by the core) or a baseline of the paper's
-    /// comparison, float only and trained end to end in one stage for
-    /// --epochs: `transformer` (12 x 12 patches, 4 blocks of width 128,
-    /// --loss), `density` (a CSRNet-style density map of the objects,
-    /// squared error; needs --simulate), `detector` (a YOLO-style grid
-    /// detector of the objects' boxes; needs --simulate) or `tactile` (the 96 taxel readings
-    /// alone through an MLP; --objective supcon, with --temperature and
-    /// --fourier-weight, or cross-entropy) or `tactile-images` (the image
-    /// model's embedder and the tactile MLP fused after their encoders,
-    /// cross-entropy end to end). Of the flags below the baselines
-    /// read --batch, --lr, --schedule, --warmup-steps, --replicas, --seed,
-    /// --max, --size and --no-augment (docs/COMPARISON.md).
+    /// exported to int8 and run by the core) or one of the paper's baselines
+    /// (float only, trained end to end for --epochs; docs/COMPARISON.md).
+    /// Of the flags below the baselines read --batch, --lr, --schedule,
+    /// --warmup-steps, --replicas, --seed, --max, --size and --no-augment;
+    /// the transformer and tactile-images also --loss, the tactile MLP
+    /// --objective (supcon, with --temperature and --fourier-weight, or
+    /// cross-entropy). density and detector need --simulate.
     #[arg(long, value_enum, default_value_t = Method::Contrastive)]
     method: Method,
     /// The transformer's loss (default: the paper's error-sensitive loss,
