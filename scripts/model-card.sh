@@ -23,6 +23,7 @@ jq -n --arg shape "$shape" --arg commit "$commit" \
                    under_count_rate: e.under_count_rate, per_count_accuracy: e.per_count_accuracy };
   {
     model: ($shape + " float checkpoint (Burn burnpack), SupCon + Fourier"
+            + (if ($t[0].config.density_weight // 0) > 0 then " with the density loss" else "" end)
             + (if $t[0].config.finetune_epochs > 0 then ", fine-tuned end to end" else "" end)),
     file: "model.bpk",
     source_commit: $commit,
@@ -53,7 +54,7 @@ cat <<MD
 head, Fourier term, dense classifier; $(jq -r .training.macs_per_capture "$out/card.json") multiply-accumulates per
 capture), trained with \`handcount train --simulate $shape\` at commit \`$commit\`
 in $(jq -r ".training.minutes * 10 | round / 10" "$out/card.json") minutes on the 2-core dev machine (both cores,
-$(jq -r .training.config.replicas "$out/card.json") replicas): SupCon with the Fourier term ($(jq -r .training.config.contrastive_epochs "$out/card.json") epochs), the classifier on the
+$(jq -r .training.config.replicas "$out/card.json") replicas): SupCon with the Fourier term ($(jq -r .training.config.contrastive_epochs "$out/card.json") epochs$(jq -r 'if (.training.config.density_weight // 0) > 0 then ", with the density loss at weight \(.training.config.density_weight): a training-only head on the encoder'"'"'s last map learns where each simulated object is" else "" end' "$out/card.json")), the classifier on the
 frozen encoder ($(jq -r .training.config.classifier_epochs "$out/card.json"))$(jq -r 'if .training.config.finetune_epochs > 0 then ", then everything end to end (\(.training.config.finetune_epochs))" else " (no end-to-end stage)" end' "$out/card.json"), $(jq -r .training.config.schedule "$out/card.json") learning
 rate. Full options in \`train.json\` and \`card.json\`.
 $(jq -r 'if .init == null then "" else "\nContinued from a trained model (`--init`): \(.init)'"${INIT_NOTE:+ ($INIT_NOTE)}"', whose own run is the\nfirst part of the curve below (marked *inherited*); the minutes count both runs.\nOn this run'"'"'s held-out set: \(.init_comparison.before * 1000 | round / 10) % at the start, \(.init_comparison.after * 1000 | round / 10) % after.\n" end' "$out/card.json")
