@@ -142,15 +142,7 @@ fn train_net<M: BaselineNet>(
     let mut budget = stop_after.unwrap_or(usize::MAX);
     for epoch in done..config.epochs {
         if budget == 0 {
-            return Ok(TrainReport {
-                history,
-                test_indices: Vec::new(),
-                test_captures: Vec::new(),
-                model_path: out.join(run_files::CHECKPOINT),
-                seconds: start.elapsed().as_secs_f64(),
-                finished: false,
-                init_comparison: None,
-            });
+            return Ok(TrainReport::unfinished(history, out, start));
         }
         budget -= 1;
         let t0 = Instant::now();

@@ -450,6 +450,22 @@ pub struct TrainReport {
     pub init_comparison: Option<InitComparison>,
 }
 
+impl TrainReport {
+    /// A run stopped after the epochs asked for (`--stop-after-epochs`):
+    /// its curve so far and its checkpoint in `out`, no model yet.
+    pub fn unfinished(history: Vec<EpochLog>, out: &Path, start: Instant) -> TrainReport {
+        TrainReport {
+            history,
+            test_indices: Vec::new(),
+            test_captures: Vec::new(),
+            model_path: out.join(CHECKPOINT),
+            seconds: start.elapsed().as_secs_f64(),
+            finished: false,
+            init_comparison: None,
+        }
+    }
+}
+
 /// How a run that started from a trained model compares with that model.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct InitComparison {
@@ -1153,15 +1169,7 @@ pub fn train_for(
         let mut frozen = None;
         for epoch in first..epochs {
             if budget == 0 {
-                return Ok(TrainReport {
-                    history,
-                    test_indices: Vec::new(),
-                    test_captures: Vec::new(),
-                    model_path: out.join(CHECKPOINT),
-                    seconds: start.elapsed().as_secs_f64(),
-                    finished: false,
-                    init_comparison: None,
-                });
+                return Ok(TrainReport::unfinished(history, out, start));
             }
             budget -= 1;
             let t0 = Instant::now();
