@@ -598,7 +598,7 @@ fn tactile_beside_the_images_trains_resumes_exactly_and_counts() {
     use handcount::baselines::{self, BaselineConfig, Method, loss::CountLoss};
     let _turn = one_at_a_time();
     let bar = ProgressBar::hidden();
-    let cfg = BaselineConfig { method: Method::TactileImages, loss: CountLoss::CrossEntropy, ..tiny_transformer(2) };
+    let cfg = BaselineConfig { method: Method::TactileImages, loss: CountLoss::CrossEntropy, ..tiny_transformer(3) };
     let dir = tempfile::tempdir().unwrap();
     let whole = baselines::train(None, &cfg, &dir.path().join("whole"), false, &bar, None).unwrap();
     let split = dir.path().join("split");
@@ -608,6 +608,8 @@ fn tactile_beside_the_images_trains_resumes_exactly_and_counts() {
         assert!((x.loss - y.loss).abs() < 1e-5 * x.loss.abs().max(1.0), "{x:?} vs {y:?}");
         assert_eq!(x.test_accuracy, y.test_accuracy);
     }
+    let loss: Vec<f64> = whole.history.iter().map(|e| e.loss).collect();
+    assert!(loss[2] < loss[0], "the loss falls: {loss:?}");
     let device = Backend::Flex.device();
     let model = baselines::SavedBaseline::load(&whole.model_path, &device).unwrap().expect("a baseline's file");
     assert!(matches!(model, baselines::SavedBaseline::TactileImages(_)), "{model:?}");

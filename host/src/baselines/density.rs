@@ -246,4 +246,14 @@ mod tests {
         assert_eq!(combine(&sums[0], Combine::MassOverViews, 1.0, 3), 3, "clamped to the largest count");
         assert_eq!(combine(&[-0.4, 0.0, 0.2, 0.0], Combine::MaxOverViews, 1.0, 5), 0);
     }
+
+    #[test]
+    fn the_map_loss_is_the_squared_error_summed_over_cells_mean_per_capture() {
+        let device = Device::flex();
+        let map = |v: Vec<f32>| Tensor::<4>::from_data(TensorData::new(v, [2, 1, 2, 2]), &device);
+        let predicted = map(vec![1.0, 0.0, 0.0, 0.0, 0.5, 0.5, 0.0, 0.0]);
+        let target = map(vec![0.0, 0.0, 0.0, 0.0, 0.5, 0.5, 1.0, 1.0]);
+        // Capture 0: 1; capture 1: 2; mean 1.5.
+        assert!((map_loss(predicted, target).into_scalar::<f32>() - 1.5).abs() < 1e-6);
+    }
 }

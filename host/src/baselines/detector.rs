@@ -399,4 +399,38 @@ mod tests {
         let detector = config.init(&Device::flex());
         assert_eq!(detector.counts_of(&[found], Combine::MaxOverViews), vec![1]);
     }
+
+    #[test]
+    fn the_detection_loss_is_near_zero_for_a_perfect_grid_and_counts_each_part() {
+        let device = Device::flex();
+        let (g, plane) = (4, 16);
+        // One box in cell 5: centre (0.25, 0.75) in the cell, sizes ln 2 and 0.
+        let mut target = vec![0.0f32; CHANNELS * plane];
+        target[5] = 1.0;
+        target[plane + 5] = 0.25;
+        target[2 * plane + 5] = 0.75;
+        target[3 * plane + 5] = 2f32.ln();
+        let logit = |p: f32| (p / (1.0 - p)).ln();
+        let mut perfect = vec![-30.0f32; CHANNELS * plane];
+        perfect[5] = 30.0;
+        perfect[plane + 5] = logit(0.25);
+        perfect[2 * plane + 5] = logit(0.75);
+        perfect[3 * plane + 5] = 2f32.ln();
+        perfect[4 * plane + 5] = 0.0;
+        let t = |v: Vec<f32>| Tensor::<4>::from_data(TensorData::new(v, [1, CHANNELS, g, g]), &device);
+        let value = |grid: Vec<f32>| detection_loss(t(grid), t(target.clone())).into_scalar::<f32>();
+        assert!(value(perfect.clone()) < 1e-4, "{}", value(perfect.clone()));
+        // The size off by 1 in the box's cell: the squared error, weight 1.
+        let mut wide = perfect.clone();
+        wide[4 * plane + 5] = 1.0;
+        assert!((value(wide) - 1.0).abs() < 1e-3);
+        // A confident box in an empty cell: its cross-entropy (30) at the empty cells' weight 0.5.
+        let mut ghost = perfect.clone();
+        ghost[0] = 30.0;
+        assert!((value(ghost) - 15.0).abs() < 1e-2);
+        // Sizes of empty cells are free.
+        let mut free = perfect;
+        free[3 * plane] = 5.0;
+        assert!(value(free) < 1e-4);
+    }
 }
