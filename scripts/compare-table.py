@@ -58,20 +58,23 @@ def main():
         f"test: {' / '.join(f'{n:,}' for n in tested)} fresh `--counts paper` captures per shape (seed 12). "
         "Accuracy % (RMSE); * one training seed.",
         "",
-        "| method | " + " | ".join(SHAPES) + " | over / under-count % (" + ", ".join(SHAPES) + ") | minutes | parameters | MACs per input |",
-        "| --- | " + " | ".join("---" for _ in SHAPES) + " | --- | --- | --- | --- |",
+        "| method | " + " | ".join(SHAPES) + " | over / under-count % (" + ", ".join(SHAPES) + ") | box AP@0.5 (" + ", ".join(SHAPES) + ") | minutes | parameters | MACs per input |",
+        "| --- | " + " | ".join("---" for _ in SHAPES) + " | --- | --- | --- | --- | --- |",
     ]
     for method, label in METHODS:
         names = sorted({p.stem[len("eval-"):] for s in SHAPES for r in runs(root, s, method) for p in r.glob("eval-*.json")})
         for name in names:
-            cells, rates, minutes, params, macs = [], [], [], None, None
+            cells, rates, aps, minutes, params, macs = [], [], [], [], None, None
             for shape in SHAPES:
                 folders = [r for r in runs(root, shape, method) if (r / f"eval-{name}.json").exists()]
                 evals = [json.loads((r / f"eval-{name}.json").read_text()) for r in folders]
                 if not evals:
                     cells.append("-")
                     rates.append("-")
+                    aps.append("-")
                     continue
+                ap = [e["box_ap50"] for e in evals if "box_ap50" in e]
+                aps.append(f"{sum(ap) / len(ap):.3f}" if ap else "-")
                 star = "*" if len(evals) == 1 else ""
                 cells.append(f"{cell(evals, 'accuracy')} ({cell(evals, 'rmse', 1.0, 3)}){star}")
                 rates.append(f"{cell(evals, 'over_count_rate')} / {cell(evals, 'under_count_rate')}")
@@ -85,7 +88,8 @@ def main():
             mins = f"{min(minutes):.0f}-{max(minutes):.0f}" if minutes else "-"
             p = f"{params:,}" if params else "-"
             m = (f"{macs / 1e6:.1f} M" if macs >= 1e6 else f"{macs / 1e3:.0f} k") if macs else "-"
-            lines.append(f"| {label}{SCORES.get(name, ', ' + name)} | " + " | ".join(cells) + f" | {'; '.join(rates)} | {mins} | {p} | {m} |")
+            box = "; ".join(aps) if any(a != "-" for a in aps) else "-"
+            lines.append(f"| {label}{SCORES.get(name, ', ' + name)} | " + " | ".join(cells) + f" | {'; '.join(rates)} | {box} | {mins} | {p} | {m} |")
     lines.append("")
     lines.append("Confusion matrices: `confusion-NAME.png` in each run folder under the runs directory.")
     table = "\n".join(lines)
