@@ -85,7 +85,8 @@ def main():
                     macs = t.get("macs_per_input", macs)
             if all(c == "-" for c in cells):
                 continue
-            mins = f"{min(minutes):.0f}-{max(minutes):.0f}" if minutes else "-"
+            span = f"{min(minutes):.0f}-{max(minutes):.0f}" if minutes else "-"
+            mins = f"{minutes[0]:.0f}" if minutes and round(min(minutes)) == round(max(minutes)) else span
             p = f"{params:,}" if params else "-"
             m = (f"{macs / 1e6:.1f} M" if macs >= 1e6 else f"{macs / 1e3:.0f} k") if macs else "-"
             box = "; ".join(aps) if any(a != "-" for a in aps) else "-"

@@ -77,4 +77,4 @@ for shape in $shapes; do
   done
 done
 python3 "$(dirname "$0")/compare-table.py" "$work/compare/e$epochs-c$captures" "$doc" \
-  "$epochs epochs of $captures fresh captures"
+  "$epochs epochs of $(printf "%'d" "$captures") fresh captures"
