@@ -249,13 +249,7 @@ fn finish<M: BaselineNet>(
     let tmp = out.join("model.bpk.tmp");
     save(model, &tmp)?;
     std::fs::rename(&tmp, &model_path)?;
-    let (test_indices, test_captures) = match &config.simulate {
-        None => (
-            held_out.captures.clone(),
-            held_out.captures.iter().map(|&i| held_out.set.rows[i].capture.clone()).collect(),
-        ),
-        Some(_) => (Vec::new(), Vec::new()),
-    };
+    let (test_indices, test_captures) = held_out.listing(config.simulate.is_none());
     let report = TrainReport {
         history,
         test_indices,

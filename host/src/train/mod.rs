@@ -1002,6 +1002,17 @@ pub struct HeldOutSet<'a> {
     pub(crate) labels: Vec<u32>,
 }
 
+impl HeldOutSet<'_> {
+    /// What a run's report lists of its held-out captures: a folder run's
+    /// split, by index and by name; nothing for a simulated run's own set.
+    pub(crate) fn listing(&self, folder_run: bool) -> (Vec<usize>, Vec<String>) {
+        if !folder_run {
+            return (Vec::new(), Vec::new());
+        }
+        (self.captures.clone(), self.captures.iter().map(|&i| self.set.rows[i].capture.clone()).collect())
+    }
+}
+
 /// Where a run's captures come from: a folder (split once; the same
 /// training samples every epoch) or the simulator (a fresh set every epoch
 /// and a fixed held-out set of its own seed). Every method trains from it.
@@ -1319,13 +1330,7 @@ fn finish(
     model::save(&model, &tmp)?;
     std::fs::rename(&tmp, &model_path)?;
     // A folder run names its held-out split; a simulated run's is its own set.
-    let (test_indices, test_captures) = match &config.simulate {
-        None => (
-            held_out.captures.clone(),
-            held_out.captures.iter().map(|&i| held_out.set.rows[i].capture.clone()).collect(),
-        ),
-        Some(_) => (Vec::new(), Vec::new()),
-    };
+    let (test_indices, test_captures) = held_out.listing(config.simulate.is_none());
     // Both models on the same held-out captures: what the run bought, or lost.
     let init_comparison = match &config.init {
         Some(init) if !held_out.captures.is_empty() => {
