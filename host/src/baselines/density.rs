@@ -24,13 +24,15 @@ use burn::prelude::*;
 /// Input pixels per map cell along each side.
 pub const STRIDE: usize = 8;
 
-/// How the four views' counts make the capture's count.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+/// How the four views' counts make the capture's count (the density map's
+/// and the detector's; the default while they train and in `eval`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
 pub enum Combine {
     /// The largest of the four views' rounded sums: an object hidden in
     /// some views counts if one view shows every object (under-counts when
     /// none does).
+    #[default]
     MaxOverViews,
     /// The whole map's sum divided by the mean number of views an object
     /// shows in (measured on the run's held-out captures), rounded: every

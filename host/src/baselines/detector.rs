@@ -366,12 +366,7 @@ mod tests {
             rows: vec![crate::dataset::LabelRow { line: 2, capture: "c".into(), count: Some(1), shape: None }],
             pixels: vec![Default::default()],
             objects: Some(vec![[vec![hidden], vec![], vec![mark], vec![]]]),
-            tactile: None,
-            cropped_views: 0,
-            resized_views: 0,
-            unlisted_folders: 0,
-            skipped: Vec::new(),
-            load_time: Default::default(),
+            ..Dataset::default()
         };
         let t = grid_targets(&set, &[0], &[[(0, 0), (0, 0), (2, -1), (0, 0)]]).unwrap();
         let cells: Vec<f32> = t.iter::<f32>().collect();

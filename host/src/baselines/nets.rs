@@ -34,8 +34,10 @@ pub trait BaselineNet: Module + Clone + std::fmt::Debug + Send + Sync + Sized {
     fn coupled(&self) -> bool {
         false
     }
-    /// Predicted counts.
-    fn counts(&self, inputs: &Inputs) -> Vec<u32>;
+    /// Predicted counts; `combine` is how the density map and the detector
+    /// make one count of four views' (the others read the tiled input whole
+    /// and ignore it).
+    fn counts(&self, inputs: &Inputs, combine: Combine) -> Vec<u32>;
     fn macs(&self) -> u64;
     /// After each epoch's steps, on the epoch's captures and balanced order
     /// (batch-norm statistics re-estimated for the weights as they are).
@@ -65,17 +67,13 @@ impl BaselineNet for PatchTransformer {
         let predicted = argmax(&logits);
         (loss.forward(logits, labels), predicted)
     }
-    fn counts(&self, inputs: &Inputs) -> Vec<u32> {
+    fn counts(&self, inputs: &Inputs, _: Combine) -> Vec<u32> {
         argmax(&self.forward(inputs.images()))
     }
     fn macs(&self) -> u64 {
         self.config.macs()
     }
 }
-
-/// How a density network's counts are combined when it trains and when
-/// the trainer scores its held-out captures.
-pub(crate) const TRAINING_COMBINE: Combine = Combine::MaxOverViews;
 
 impl BaselineNet for DensityNet {
     type Settings = DensityNetConfig;
@@ -93,12 +91,12 @@ impl BaselineNet for DensityNet {
     }
     fn loss(&self, inputs: &Inputs, _: &[u32], _: CountLoss) -> (Tensor<1>, Vec<u32>) {
         let map = self.forward(inputs.images());
-        let predicted = self.counts_of(map.clone().detach(), TRAINING_COMBINE);
+        let predicted = self.counts_of(map.clone().detach(), Combine::default());
         let target = inputs.targets.clone().expect("density batches carry their targets (NEEDS)");
         (density::map_loss(map, target), predicted)
     }
-    fn counts(&self, inputs: &Inputs) -> Vec<u32> {
-        self.counts_of(self.forward(inputs.images()), TRAINING_COMBINE)
+    fn counts(&self, inputs: &Inputs, combine: Combine) -> Vec<u32> {
+        self.counts_of(self.forward(inputs.images()), combine)
     }
     fn macs(&self) -> u64 {
         self.config.macs()
@@ -118,9 +116,6 @@ impl BaselineNet for DensityNet {
     }
 }
 
-/// How a detector's views are combined while it trains.
-pub(crate) const DETECTOR_COMBINE: Combine = Combine::MaxOverViews;
-
 impl BaselineNet for Detector {
     type Settings = DetectorConfig;
     const KEY: &'static str = "handcount.detector";
@@ -136,12 +131,12 @@ impl BaselineNet for Detector {
     }
     fn loss(&self, inputs: &Inputs, _: &[u32], _: CountLoss) -> (Tensor<1>, Vec<u32>) {
         let grid = self.forward(inputs.images());
-        let predicted = self.counts_of(&self.detect(grid.clone().detach()), DETECTOR_COMBINE);
+        let predicted = self.counts_of(&self.detect(grid.clone().detach()), Combine::default());
         let target = inputs.targets.clone().expect("detector batches carry their boxes (NEEDS)");
         (detector::detection_loss(grid, target), predicted)
     }
-    fn counts(&self, inputs: &Inputs) -> Vec<u32> {
-        self.counts_of(&self.detect(self.forward(inputs.images())), DETECTOR_COMBINE)
+    fn counts(&self, inputs: &Inputs, combine: Combine) -> Vec<u32> {
+        self.counts_of(&self.detect(self.forward(inputs.images())), combine)
     }
     fn macs(&self) -> u64 {
         self.config.macs()
@@ -178,7 +173,7 @@ impl BaselineNet for TactileNet {
     fn coupled(&self) -> bool {
         self.config.contrastive
     }
-    fn counts(&self, inputs: &Inputs) -> Vec<u32> {
+    fn counts(&self, inputs: &Inputs, _: Combine) -> Vec<u32> {
         argmax(&self.forward(inputs.tactile()))
     }
     fn macs(&self) -> u64 {
@@ -204,7 +199,7 @@ impl BaselineNet for FusedNet {
         let predicted = argmax(&logits);
         (loss.forward(logits, labels), predicted)
     }
-    fn counts(&self, inputs: &Inputs) -> Vec<u32> {
+    fn counts(&self, inputs: &Inputs, _: Combine) -> Vec<u32> {
         argmax(&self.forward(inputs.images(), inputs.tactile()))
     }
     fn macs(&self) -> u64 {

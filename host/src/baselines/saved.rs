@@ -5,7 +5,7 @@ use super::density::Combine;
 use super::density::DensityNet;
 use super::detector::{self, Detector};
 use super::inputs::for_batches;
-use super::nets::{BaselineNet, DETECTOR_COMBINE, TRAINING_COMBINE};
+use super::nets::BaselineNet;
 use super::tactile::{FusedNet, TactileNet};
 use super::transformer::PatchTransformer;
 use crate::dataset::Dataset;
@@ -99,28 +99,13 @@ impl SavedBaseline {
         combine: Option<Combine>,
         device: &Device,
     ) -> anyhow::Result<Vec<u32>> {
+        let combine = combine.unwrap_or_default();
         match self {
-            SavedBaseline::Transformer(m) => predict(&**m, set, captures, device),
-            SavedBaseline::Tactile(m) => predict(&**m, set, captures, device),
-            SavedBaseline::TactileImages(m) => predict(&**m, set, captures, device),
-            SavedBaseline::Density(m) => {
-                let rule = combine.unwrap_or(TRAINING_COMBINE);
-                let model = m.valid();
-                let mut out = Vec::with_capacity(captures.len());
-                for_batches(set, captures, DensityNet::NEEDS, device, |inputs| {
-                    out.extend(model.counts_of(model.forward(inputs.images()), rule))
-                })?;
-                Ok(out)
-            }
-            SavedBaseline::Detector(m) => {
-                let rule = combine.unwrap_or(DETECTOR_COMBINE);
-                let model = m.valid();
-                let mut out = Vec::with_capacity(captures.len());
-                for_batches(set, captures, Detector::NEEDS, device, |inputs| {
-                    out.extend(model.counts_of(&model.detect(model.forward(inputs.images())), rule))
-                })?;
-                Ok(out)
-            }
+            SavedBaseline::Transformer(m) => predict(&**m, set, captures, combine, device),
+            SavedBaseline::Tactile(m) => predict(&**m, set, captures, combine, device),
+            SavedBaseline::TactileImages(m) => predict(&**m, set, captures, combine, device),
+            SavedBaseline::Density(m) => predict(&**m, set, captures, combine, device),
+            SavedBaseline::Detector(m) => predict(&**m, set, captures, combine, device),
         }
     }
 
@@ -174,15 +159,17 @@ pub(crate) fn save<M: BaselineNet>(model: &M, path: &Path) -> anyhow::Result<()>
         .map_err(|e| anyhow::anyhow!("{}: {e:?}", path.display()))
 }
 
-/// Predicted counts (inference mode) for the captures `captures` of `set`.
+/// Predicted counts (inference mode) for the captures `captures` of `set`,
+/// four views made one by `combine` where the network counts per view.
 pub(crate) fn predict<M: BaselineNet>(
     model: &M,
     set: &Dataset,
     captures: &[usize],
+    combine: Combine,
     device: &Device,
 ) -> anyhow::Result<Vec<u32>> {
     let model = model.valid();
     let mut out = Vec::with_capacity(captures.len());
-    for_batches(set, captures, M::NEEDS, device, |inputs| out.extend(model.counts(&inputs)))?;
+    for_batches(set, captures, M::NEEDS, device, |inputs| out.extend(model.counts(&inputs, combine)))?;
     Ok(out)
 }

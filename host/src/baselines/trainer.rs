@@ -23,7 +23,7 @@ use std::path::Path;
 use std::time::Instant;
 
 fn held_out_accuracy<M: BaselineNet>(model: &M, held: &HeldOutSet, device: &Device) -> anyhow::Result<f64> {
-    let pred = predict(model, &held.set, &held.captures, device)?;
+    let pred = predict(model, &held.set, &held.captures, Default::default(), device)?;
     let right = pred.iter().zip(&held.captures).filter(|(p, i)| **p == held.labels[**i]).count();
     Ok(right as f64 / held.captures.len().max(1) as f64)
 }

@@ -139,10 +139,21 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let model = load_with_prior(&a.model, &config, a.prior.as_ref(), set.shape(), &device)?;
     let idx = scored_captures(&a, &set, held_out)?;
     let pred = predict(&model, &set, &idx, &config, &device);
-    let truth: Vec<u32> = idx.iter().map(|&i| set.rows[i].count.unwrap_or(0)).collect();
-    let m = metrics(&truth, &pred, classes);
-    write_predictions(&a, &set, &idx, &pred)?;
-    report(&a, &m, None)
+    report(&a, &score(&a, &set, &idx, &pred, classes)?, None)
+}
+
+/// The metrics of `predicted` counts for the captures `captures` of `set`,
+/// each capture's count and prediction written out when asked (`--predictions`).
+fn score(
+    a: &Args,
+    set: &handcount::dataset::Dataset,
+    captures: &[usize],
+    predicted: &[u32],
+    classes: usize,
+) -> anyhow::Result<handcount::eval::Metrics> {
+    let truth: Vec<u32> = captures.iter().map(|&i| set.rows[i].count.unwrap_or(0)).collect();
+    write_predictions(a, set, captures, predicted)?;
+    Ok(metrics(&truth, predicted, classes))
 }
 
 /// A baseline of the paper's comparison (`handcount train --method ...`),
@@ -181,9 +192,7 @@ fn run_baseline(
     };
     let idx = scored_captures(a, &set, held_out)?;
     let pred = model.predict(&set, &idx, a.combine, device)?;
-    let truth: Vec<u32> = idx.iter().map(|&i| set.rows[i].count.unwrap_or(0)).collect();
-    let m = metrics(&truth, &pred, classes);
-    write_predictions(a, &set, &idx, &pred)?;
+    let m = score(a, &set, &idx, &pred, classes)?;
     let ap = model.box_ap(&set, &idx, device)?;
     if matches!(model, SavedBaseline::Detector(_)) {
         match ap {

@@ -150,8 +150,8 @@ impl Default for LoadOptions {
     }
 }
 
-/// A dataset held in memory.
-#[derive(Clone, Debug)]
+/// A dataset held in memory (`Default`: empty, for sets built in memory).
+#[derive(Clone, Debug, Default)]
 pub struct Dataset {
     pub root: PathBuf,
     pub size: u32,

@@ -341,12 +341,7 @@ mod tests {
                 vec![],
                 vec![mark(56.0, 8.0, 0.1)],
             ]]),
-            tactile: None,
-            cropped_views: 0,
-            resized_views: 0,
-            unlisted_folders: 0,
-            skipped: Vec::new(),
-            load_time: Default::default(),
+            ..Dataset::default()
         };
         let still = density_targets(&set, &[0], &[[(0, 0); 4]]).expect("marks known");
         assert_eq!(still.shape().to_vec(), vec![1, 1, 8, 8]);

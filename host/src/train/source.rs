@@ -149,11 +149,8 @@ fn as_dataset(root: String, size: u32, captures: Vec<sim::Capture>) -> Dataset {
         pixels,
         objects: Some(objects),
         tactile: Some(tactile),
-        cropped_views: 0,
-        resized_views: 0,
-        unlisted_folders: 0,
-        skipped: Vec::new(),
         load_time: start.elapsed(),
+        ..Dataset::default()
     }
 }
 
