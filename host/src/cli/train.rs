@@ -223,8 +223,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     }
     anyhow::ensure!(
         a.loss.is_none() && a.epochs.is_none(),
-        "--loss and --epochs are for the baselines (--method transformer); the contrastive model's epochs are \
-         --contrastive-epochs and --classifier-epochs"
+        "--loss and --epochs are for the baselines (--method transformer, density, detector, tactile, \
+         tactile-images); the contrastive model's epochs are --contrastive-epochs and --classifier-epochs"
     );
     let config = TrainConfig {
         objective: a.objective,
