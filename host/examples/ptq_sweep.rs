@@ -39,7 +39,7 @@ fn main() -> anyhow::Result<()> {
         let set = load(Path::new(f), &options)?;
         let float = (0..set.len())
             .into_par_iter()
-            .map(|i| net.trace(&tiled_input(&set.pixels[i], set.size as usize)).logits)
+            .map(|i| net.trace(&tiled_input(&set.pixels[i], set.size as usize)).logits().to_vec())
             .collect();
         sets.push((f.rsplit('/').next().unwrap_or(f).to_string(), set, float));
     }

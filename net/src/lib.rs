@@ -107,7 +107,7 @@ impl NetConfig {
             |out_side: usize, c_in: usize, c_out: usize, k: usize| (out_side * out_side * c_out * c_in * k * k) as u64;
         let mut s = side.div_ceil(2);
         let mut total = conv(s, 3, w[0], 3);
-        for i in 0..3 {
+        for i in 0..w.len() - 1 {
             let (ci, co) = (w[i], w[i + 1]);
             s = s.div_ceil(2);
             total += conv(s, ci, co, 3) + conv(s, co, co, 3) + conv(s, ci, co, 1);

@@ -7,7 +7,10 @@ use handcount::dataset::{self, LoadOptions, simulate_to_dir};
 use handcount::eval::inference;
 use handcount::quantize::{self, blob, budget, float::FloatNet, int8::Calibration, net::QuantNet, reference};
 use handcount::sim::{CountSpec, ObjectShape, SimConfig};
-use handcount::train::{Backend, model::CountModel};
+use handcount::train::{
+    Backend,
+    model::{CountModel, NetConfig},
+};
 use handcount_core::View;
 use handcount_core::forward::{Arena, Kernels};
 use indicatif::ProgressBar;
@@ -69,6 +72,16 @@ fn shipped_blobs_reproduce_their_golden_logits_in_the_core_and_the_reference() {
 /// A random network (batch norm statistics moved off their defaults), folded,
 /// calibrated on a few simulated captures and quantized.
 fn random_blob(view: u32, seed: u64, dir: &std::path::Path) -> (FloatNet, QuantNet, Vec<u8>, dataset::Dataset) {
+    random_blob_of(&NetConfig::new(6), view, seed, dir)
+}
+
+/// [`random_blob`] of a network of shape `config`.
+fn random_blob_of(
+    config: &NetConfig,
+    view: u32,
+    seed: u64,
+    dir: &std::path::Path,
+) -> (FloatNet, QuantNet, Vec<u8>, dataset::Dataset) {
     let device = Backend::Flex.device();
     // The device's random generator is one for the whole process: tests on
     // other threads drawing from it between the seed and the last draw
@@ -78,7 +91,7 @@ fn random_blob(view: u32, seed: u64, dir: &std::path::Path) -> (FloatNet, QuantN
     static SEEDED: std::sync::Mutex<()> = std::sync::Mutex::new(());
     let guard = SEEDED.lock().unwrap_or_else(|e| e.into_inner());
     device.seed(seed);
-    let model = CountModel::new(6, &device);
+    let model: CountModel = config.init(&device);
     for _ in 0..2 {
         let x = Tensor::<4>::random(
             [4, 3, 2 * view as usize, 2 * view as usize],
@@ -109,9 +122,13 @@ fn random_blob(view: u32, seed: u64, dir: &std::path::Path) -> (FloatNet, QuantN
 
 #[test]
 fn random_networks_run_bit_exact_in_the_core() {
-    for (view, seed) in [(16, 1), (24, 2), (32, 3)] {
+    // The last one of other widths and classes: the host's layer list, its
+    // wiring and the blob follow the network's config, nothing else to change.
+    let other = NetConfig::new(5).with_widths([8, 16, 24, 40]).with_hidden(24);
+    for (view, seed, config) in [(16, 1, NetConfig::new(6)), (24, 2, NetConfig::new(6)), (32, 3, other)] {
         let dir = tempfile::tempdir().unwrap();
-        let (_, q, bytes, set) = random_blob(view, seed, dir.path());
+        let (_, q, bytes, set) = random_blob_of(&config, view, seed, dir.path());
+        assert_eq!((q.classes, q.layers[0].c_out), (config.classes, config.widths[0]));
         let model = inference::parse(&bytes).unwrap();
         assert_eq!(blob::from_blob(&bytes).unwrap(), q, "the blob round-trips through the host reader");
         let idx: Vec<usize> = (0..set.len()).collect();
@@ -139,7 +156,7 @@ fn the_int8_network_follows_the_float_network() {
     let scale = q.layers.last().unwrap().scale_out;
     for i in 0..set.len() {
         let float = handcount::quantize::float::tiled_input(&set.pixels[i], 32);
-        let want = net.trace(&float).logits;
+        let want = net.trace(&float).logits().to_vec();
         let got: Vec<f32> = reference::forward(&q, &set.pixels[i]).iter().map(|&l| l as f32 * scale).collect();
         let err = want.iter().zip(&got).map(|(a, b)| (a - b).powi(2)).sum::<f32>().sqrt();
         let norm = want.iter().map(|a| a * a).sum::<f32>().sqrt();
@@ -179,7 +196,7 @@ fn the_error_budget_emulates_the_integer_pipeline() {
     let scale = q.layers.last().unwrap().scale_out as f64;
     let mut mse = 0.0;
     for views in &set.pixels {
-        let want = net.trace(&handcount::quantize::float::tiled_input(views, 16)).logits;
+        let want = net.trace(&handcount::quantize::float::tiled_input(views, 16)).logits().to_vec();
         for (a, b) in want.iter().zip(reference::forward(&q, views)) {
             mse += (*a as f64 - b as f64 * scale).powi(2);
         }
@@ -254,7 +271,8 @@ fn the_layer_analysis_of_a_shipped_model_finds_int8_close_to_float() {
     let set = dataset::load(&root().join("tests/golden/sphere"), &LoadOptions::default()).unwrap();
     let idx: Vec<usize> = (0..set.len()).collect();
     let report = handcount::eval::layers::layer_errors(&float, &net, &set, &idx);
-    assert_eq!(report.hybrid.len(), handcount::eval::layers::CUTS.len());
+    let cuts: Vec<&str> = report.hybrid.iter().map(|(c, _)| c.as_str()).collect();
+    assert_eq!(cuts, ["stem", "block1.out", "block2.out", "block3.out", "pool", "head1", "z'", "fc1", "logits"]);
     for (cut, share) in &report.hybrid {
         assert!(*share >= 5.0 / 6.0, "int8 to {cut}: {share}");
     }

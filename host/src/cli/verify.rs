@@ -112,7 +112,7 @@ fn layer_errors(
     let float = handcount::quantize::float::FloatNet::fold(fmodel);
     let report = handcount::eval::layers::layer_errors(&float, net, set, idx);
     for (cut, share) in &report.hybrid {
-        println!("int8 to {cut}, float after: count = float count on {:.2} %", 100.0 * share);
+        println!("int8 up to {:<13} float after: count = float count on {:.2} %", format!("{cut},"), 100.0 * share);
     }
     println!("{:<14} {:>12}", "layer", "rel. RMS err");
     for (layer, err) in &report.relative_rms {

@@ -12,25 +12,24 @@
 //! as `q / a_c`.
 
 use crate::dataset::Dataset;
-use crate::quantize::float::{FloatNet, Map, Trace, TraceOrder, tiled_input};
+use crate::quantize::float::{Activation, FloatNet, Trace, tiled_input};
 use crate::quantize::net::QuantNet;
 use rayon::prelude::*;
 
 /// The figures of [`layer_errors`].
 pub struct LayerReport {
-    /// For each cut ([`CUTS`]): the share of captures whose count, int8 up to
-    /// the cut and float after it, is the float network's count.
-    pub hybrid: Vec<(&'static str, f64)>,
-    /// For each traced layer: the relative RMS error `||q / a - f|| / ||f||`,
+    /// For each tensor where int8 can hand over to float
+    /// ([`crate::quantize::graph::Graph::handovers`]: the stem, each block's
+    /// output, the pool, the dense layers' outputs, `z'`, and the logits
+    /// themselves), by name: the share of captures whose count, int8 up to
+    /// it and float after it, is the float network's count.
+    pub hybrid: Vec<(String, f64)>,
+    /// For each traced tensor: the relative RMS error `||q / a - f|| / ||f||`,
     /// pooled over the captures.
     pub relative_rms: Vec<(String, f64)>,
 }
 
-/// Cuts of [`LayerReport::hybrid`], in order: the stem, each block's output,
-/// the pool, `z'`, and the int8 logits themselves.
-pub const CUTS: [&str; 7] = ["the stem", "block 1", "block 2", "block 3", "the pool", "z'", "the logits"];
-
-/// One capture's float trace and int8 trace (dequantized, in [`TraceOrder`]).
+/// One capture's float trace and int8 trace (dequantized, in graph order).
 struct Pair {
     float: Trace,
     int8: Vec<Vec<f32>>,
@@ -40,7 +39,7 @@ struct Pair {
 /// [`LayerReport`] of `net` (the int8 network) against `float` on the
 /// captures `idx` of `set`.
 pub fn layer_errors(float: &FloatNet, net: &QuantNet, set: &Dataset, idx: &[usize]) -> LayerReport {
-    let order = TraceOrder { blocks: float.blocks.len() };
+    let graph = float.graph(set.size as usize);
     let pairs: Vec<Pair> = idx
         .par_iter()
         .map(|&i| {
@@ -49,19 +48,16 @@ pub fn layer_errors(float: &FloatNet, net: &QuantNet, set: &Dataset, idx: &[usiz
         })
         .collect();
     let Some(first) = pairs.first() else { return LayerReport { hybrid: vec![], relative_rms: vec![] } };
-    let names: Vec<String> = first.float.layers().into_iter().map(|(name, _)| name).collect();
-    // Each capture's float tensors, in the trace order.
-    let float_layers: Vec<Vec<&[f32]>> =
-        pairs.iter().map(|p| p.float.layers().into_iter().map(|(_, t)| t).collect()).collect();
-    let layers = names.len().min(first.int8.len());
+    let names = graph.names();
+    let layers = names.len().min(first.int8.len()).min(first.float.tensors.len());
     // Channels of each traced tensor (a map's last dimension, a vector's length).
-    let channels: Vec<usize> = net.traced_layers().iter().map(|&(_, c)| c).collect();
+    let channels: Vec<usize> = graph.tensors.iter().map(|t| t.channels).collect();
     let scales: Vec<Vec<f64>> = (0..layers)
         .map(|l| {
             let c = channels[l];
             let (mut qf, mut ff) = (vec![0.0f64; c], vec![0.0f64; c]);
-            for (p, f) in pairs.iter().zip(&float_layers) {
-                for (j, (q, f)) in p.int8[l].iter().zip(f[l]).enumerate() {
+            for p in &pairs {
+                for (j, (q, f)) in p.int8[l].iter().zip(&p.float.tensors[l]).enumerate() {
                     qf[j % c] += (*q as f64) * (*f as f64);
                     ff[j % c] += (*f as f64) * (*f as f64);
                 }
@@ -74,42 +70,33 @@ pub fn layer_errors(float: &FloatNet, net: &QuantNet, set: &Dataset, idx: &[usiz
         q.iter().enumerate().map(|(j, q)| (*q as f64 / scales[l][j % c]) as f32).collect()
     };
     let argmax = |v: &[f32]| (0..v.len()).fold(0, |b, i| if v[i] > v[b] { i } else { b });
+    let (handovers, logits) = (graph.handovers(), graph.logits());
     let agreement: Vec<Vec<bool>> = pairs
         .par_iter()
         .map(|p| {
-            let want = argmax(&p.float.logits);
-            let mut agree = vec![];
-            // Cut after the stem (block 0's input) or after block b - 1.
-            for b in 0..=float.blocks.len() {
-                let l = if b == 0 { TraceOrder::STEM } else { order.block_out(b - 1) };
-                let mut h = p.float.clone();
-                let y =
-                    Map { side: side_of(float, set.size as usize, b), c: channels[l], data: unscaled(l, &p.int8[l]) };
-                float.blocks_from(b, y, &mut h);
-                agree.push(argmax(&h.logits) == want);
-            }
-            let mut a = p.float.clone();
-            float.head(unscaled(order.pool(), &p.int8[order.pool()]), &mut a);
-            let mut z = p.float.clone();
-            float.classify(unscaled(order.z_prime(), &p.int8[order.z_prime()]), &mut z);
-            agree.extend([
-                argmax(&a.logits) == want,
-                argmax(&z.logits) == want,
-                super::inference::argmax(&p.int8_logits) as usize == want,
-            ]);
-            agree
+            let want = argmax(p.float.logits());
+            handovers
+                .iter()
+                .map(|&t| {
+                    if t == logits {
+                        return super::inference::argmax(&p.int8_logits) as usize == want;
+                    }
+                    let x = Activation::of(&graph, t, unscaled(t, &p.int8[t]));
+                    argmax(float.run_from(graph.tensors[t].layer + 1, x).logits()) == want
+                })
+                .collect()
         })
         .collect();
-    let hybrid = CUTS
+    let hybrid = handovers
         .iter()
         .enumerate()
-        .map(|(k, &cut)| (cut, agreement.iter().filter(|h| h[k]).count() as f64 / agreement.len() as f64))
+        .map(|(k, &t)| (names[t].clone(), agreement.iter().filter(|h| h[k]).count() as f64 / agreement.len() as f64))
         .collect();
     let relative_rms = (0..layers)
         .map(|l| {
             let (mut err, mut norm) = (0.0f64, 0.0f64);
-            for (p, f) in pairs.iter().zip(&float_layers) {
-                for (q, f) in unscaled(l, &p.int8[l]).iter().zip(f[l]) {
+            for p in &pairs {
+                for (q, f) in unscaled(l, &p.int8[l]).iter().zip(&p.float.tensors[l]) {
                     err += ((q - f) as f64).powi(2);
                     norm += (*f as f64).powi(2);
                 }
@@ -118,13 +105,4 @@ pub fn layer_errors(float: &FloatNet, net: &QuantNet, set: &Dataset, idx: &[usiz
         })
         .collect();
     LayerReport { hybrid, relative_rms }
-}
-
-/// Side of block `b`'s input map (`b = 0`: the stem's output) at `view_side`.
-fn side_of(float: &FloatNet, view_side: usize, b: usize) -> usize {
-    let mut side = float.stem.out_side(2 * view_side);
-    for block in &float.blocks[..b] {
-        side = block.conv2.out_side(block.conv1.out_side(side));
-    }
-    side
 }

@@ -14,9 +14,10 @@
 //! rounded the emulation follows the integer pipeline (tested).
 
 use super::QuantizeError;
-use super::float::{FloatConv, FloatDense, FloatNet, TraceOrder};
+use super::float::{FloatLayer, FloatNet};
+use super::graph::{Graph, Source};
 use super::int8::{INPUT_SCALE, input_offset, quantize_weights};
-use super::net::QuantNet;
+use super::net::{Kind, QuantNet};
 use crate::dataset::Dataset;
 use crate::train::data::{self, Augment, Views};
 use crate::train::loss::{fourier_features, l2_normalize};
@@ -25,33 +26,28 @@ use burn::tensor::activation::relu;
 use burn::tensor::module::conv2d;
 use burn::tensor::ops::ConvOptions;
 
-struct Conv {
-    /// `[c_out, c_in, k, k]`.
-    weight: Tensor<4>,
-    bias: Tensor<1>,
-    stride: usize,
+/// One folded layer as Burn tensors.
+enum Layer {
+    /// A convolution or shortcut: weight `[c_out, c_in, k, k]`.
+    Conv {
+        weight: Tensor<4>,
+        bias: Tensor<1>,
+        stride: usize,
+        relu: bool,
+    },
+    Pool,
+    /// Weight `[c_out, c_in]`.
+    Dense {
+        weight: Tensor<2>,
+        bias: Tensor<1>,
+        relu: bool,
+    },
 }
 
-struct Dense {
-    /// `[c_out, c_in]`.
-    weight: Tensor<2>,
-    bias: Tensor<1>,
-}
-
-struct Block {
-    conv1: Conv,
-    conv2: Conv,
-    shortcut: Conv,
-}
-
-/// The folded network as Burn tensors.
+/// The folded network as Burn tensors, with its wiring.
 struct Net {
-    stem: Conv,
-    blocks: Vec<Block>,
-    head1: Dense,
-    head2: Dense,
-    fc1: Dense,
-    fc2: Dense,
+    layers: Vec<Layer>,
+    graph: Graph,
     fourier_weight: f32,
 }
 
@@ -59,41 +55,47 @@ fn tensor<const D: usize>(v: Vec<f32>, shape: [usize; D], device: &Device) -> Te
     Tensor::from_data(TensorData::new(v, shape), device)
 }
 
-impl Conv {
-    fn new(c: &FloatConv, device: &Device) -> Conv {
-        let (k, ci, co) = (c.k, c.c_in, c.c_out);
-        let mut w = vec![0.0; c.weights.len()];
-        for o in 0..co {
-            for y in 0..k {
-                for x in 0..k {
-                    for i in 0..ci {
-                        w[((o * ci + i) * k + y) * k + x] = c.weights[((o * k + y) * k + x) * ci + i];
+impl Layer {
+    fn new(l: &FloatLayer, device: &Device) -> Layer {
+        let (k, ci, co) = (l.k, l.c_in, l.c_out);
+        match l.kind {
+            Kind::Conv | Kind::Shortcut => {
+                let mut w = vec![0.0; l.weights.len()];
+                for o in 0..co {
+                    for y in 0..k {
+                        for x in 0..k {
+                            for i in 0..ci {
+                                w[((o * ci + i) * k + y) * k + x] = l.weights[((o * k + y) * k + x) * ci + i];
+                            }
+                        }
                     }
                 }
+                Layer::Conv {
+                    weight: tensor(w, [co, ci, k, k], device),
+                    bias: tensor(l.bias.clone(), [co], device),
+                    stride: l.stride,
+                    relu: l.relu,
+                }
             }
+            Kind::GlobalAveragePool => Layer::Pool,
+            Kind::Dense => Layer::Dense {
+                weight: tensor(l.weights.clone(), [co, ci], device),
+                bias: tensor(l.bias.clone(), [co], device),
+                relu: l.relu,
+            },
         }
-        Conv { weight: tensor(w, [co, ci, k, k], device), bias: tensor(c.bias.clone(), [co], device), stride: c.stride }
-    }
-
-    fn forward(&self, x: Tensor<4>, rounded: bool) -> Tensor<4> {
-        let w = if rounded { round_weights(self.weight.clone()) } else { self.weight.clone() };
-        let k = w.dims()[2];
-        conv2d(x, w, Some(self.bias.clone()), ConvOptions::new([self.stride; 2], [k / 2; 2], [1, 1], 1))
     }
 }
 
-impl Dense {
-    fn new(d: &FloatDense, device: &Device) -> Dense {
-        Dense {
-            weight: tensor(d.weights.clone(), [d.c_out, d.c_in], device),
-            bias: tensor(d.bias.clone(), [d.c_out], device),
-        }
-    }
+fn conv(x: Tensor<4>, weight: &Tensor<4>, bias: &Tensor<1>, stride: usize, rounded: bool) -> Tensor<4> {
+    let w = if rounded { round_weights(weight.clone()) } else { weight.clone() };
+    let k = w.dims()[2];
+    conv2d(x, w, Some(bias.clone()), ConvOptions::new([stride; 2], [k / 2; 2], [1, 1], 1))
+}
 
-    fn forward(&self, x: Tensor<2>, rounded: bool) -> Tensor<2> {
-        let w = if rounded { round_weights(self.weight.clone()) } else { self.weight.clone() };
-        x.matmul(w.transpose()) + self.bias.clone().unsqueeze_dim(0)
-    }
+fn dense(x: Tensor<2>, weight: &Tensor<2>, bias: &Tensor<1>, rounded: bool) -> Tensor<2> {
+    let w = if rounded { round_weights(weight.clone()) } else { weight.clone() };
+    x.matmul(w.transpose()) + bias.clone().unsqueeze_dim(0)
 }
 
 /// Weights rounded to their output channel's int8 grid (dimension 0 is the
@@ -122,9 +124,7 @@ struct Rounded<'a> {
     weights: bool,
 }
 
-/// Rounds the activation tensors in [`Trace`] order as they come.
-///
-/// [`Trace`]: super::float::Trace
+/// Rounds the activation tensors in [`Graph`] order as they come.
 struct Rounding<'a> {
     rounded: Rounded<'a>,
     next: usize,
@@ -142,43 +142,64 @@ impl Rounding<'_> {
     }
 }
 
+/// A batch between two layers: maps `[B, C, H, W]` or vectors `[B, C]`.
+enum Batch {
+    Maps(Tensor<4>),
+    Vectors(Tensor<2>),
+}
+
 impl Net {
     fn new(net: &FloatNet, device: &Device) -> Net {
         Net {
-            stem: Conv::new(&net.stem, device),
-            blocks: net
-                .blocks
-                .iter()
-                .map(|b| Block {
-                    conv1: Conv::new(&b.conv1, device),
-                    conv2: Conv::new(&b.conv2, device),
-                    shortcut: Conv::new(&b.shortcut, device),
-                })
-                .collect(),
-            head1: Dense::new(&net.head1, device),
-            head2: Dense::new(&net.head2, device),
-            fc1: Dense::new(&net.fc1, device),
-            fc2: Dense::new(&net.fc2, device),
+            layers: net.layers.iter().map(|l| Layer::new(l, device)).collect(),
+            graph: net.graph(1),
             fourier_weight: net.fourier_weight,
         }
     }
 
     /// Logits of a batch of tiled inputs `[B, 3, H, W]` with the parts
-    /// `rounded` says rounded.
+    /// `rounded` says rounded, the layers run as [`Graph`] wires them.
     fn forward(&self, x: Tensor<4>, rounded: Rounded) -> Tensor<2> {
         let q = rounded.weights;
         let mut r = Rounding { rounded, next: 0 };
-        let mut y = r.next(relu(self.stem.forward(x, q)), -128);
-        for b in &self.blocks {
-            let a = r.next(relu(b.conv1.forward(y.clone(), q)), -128);
-            y = r.next(relu(b.conv2.forward(a, q) + b.shortcut.forward(y, q)), -128);
+        let mut pending: Option<(usize, Tensor<4>)> = None;
+        let mut x = Batch::Maps(x);
+        let last = self.layers.len().saturating_sub(1);
+        for (i, (layer, step)) in self.layers.iter().zip(&self.graph.steps).enumerate() {
+            x = match (layer, x) {
+                (Layer::Conv { weight, bias, stride, .. }, Batch::Maps(y)) if step.added_by.is_some() => {
+                    pending = Some((i, conv(y.clone(), weight, bias, *stride, q)));
+                    Batch::Maps(y)
+                }
+                (Layer::Conv { weight, bias, stride, relu: act }, Batch::Maps(y)) => {
+                    let mut out = conv(y, weight, bias, *stride, q);
+                    if let Some((_, sc)) = pending.take_if(|(j, _)| step.adds == Some(*j)) {
+                        out = out + sc;
+                    }
+                    Batch::Maps(r.next(if *act { relu(out) } else { out }, -128))
+                }
+                (Layer::Pool, Batch::Maps(y)) => {
+                    Batch::Vectors(r.next(y.mean_dim(2).mean_dim(3).flatten::<2>(1, 3), -128))
+                }
+                (Layer::Dense { weight, bias, relu: act }, Batch::Vectors(v)) => {
+                    let out = dense(v, weight, bias, q);
+                    if i == last {
+                        return out;
+                    }
+                    let mut out = r.next(if *act { relu(out) } else { out }, -128);
+                    if self.graph.layers[i].projection {
+                        out = r.next(fourier_features(l2_normalize(out), self.fourier_weight), -127);
+                    }
+                    Batch::Vectors(out)
+                }
+                // Not a network (the blob parser refuses such a list too).
+                (_, x) => x,
+            };
         }
-        let pooled = r.next(y.mean_dim(2).mean_dim(3).flatten::<2>(1, 3), -128);
-        let h = r.next(relu(self.head1.forward(pooled, q)), -128);
-        let projection = r.next(self.head2.forward(h, q), -128);
-        let z = r.next(fourier_features(l2_normalize(projection), self.fourier_weight), -127);
-        let h = r.next(relu(self.fc1.forward(z, q)), -128);
-        self.fc2.forward(h, q)
+        match x {
+            Batch::Vectors(v) => v,
+            Batch::Maps(m) => m.flatten::<2>(1, 3),
+        }
     }
 }
 
@@ -186,43 +207,34 @@ impl Net {
 /// float, the stem's without the input's half-step offset that quantization
 /// folds in (the biases [`error_budget`] rounds the weights with).
 pub fn with_int8_biases(net: &FloatNet, q: &QuantNet) -> Result<FloatNet, QuantizeError> {
-    let mut out = net.clone();
-    let b = net.blocks.len();
-    let mut convs: Vec<&mut FloatConv> = vec![&mut out.stem];
-    for blk in &mut out.blocks {
-        convs.extend([&mut blk.shortcut, &mut blk.conv1, &mut blk.conv2]);
-    }
-    if q.layers.len() != 3 * b + 6 {
+    if q.layers.len() != net.layers.len() || q.layers.iter().zip(&net.layers).any(|(a, b)| a.kind != b.kind) {
         return Err(QuantizeError::Mismatch("the int8 network has other layers than the float one".into()));
     }
-    let (grid, o) = (q.grid(), TraceOrder { blocks: b });
-    // Scale of each weighted layer's input, in the int8 layer order.
-    let mut s_in = vec![INPUT_SCALE];
-    for i in 0..b {
-        let block_in = grid[o.block_in(i)].0;
-        s_in.extend([block_in, block_in, grid[o.block_inner(i)].0]);
-    }
-    let float_bias = |w: &[f32], s_in: f32, bias: &[i32]| -> Vec<f32> {
-        let (steps, _) = quantize_weights(w, bias.len());
-        bias.iter().zip(steps).map(|(&b, s_w)| (b as f64 * s_in as f64 * s_w as f64) as f32).collect()
-    };
-    for (k, c) in convs.into_iter().enumerate() {
-        c.bias = float_bias(&c.weights, s_in[k], &q.layers[k].bias);
-    }
-    let offset = input_offset(&out.stem);
-    out.stem.bias.iter_mut().zip(offset).for_each(|(b, o)| *b -= o);
-    // Pool, then head1, head2, fc1, fc2 reading pooled, head1, z', fc1.
-    let d = 3 * b + 2;
-    let dense_in = [o.pool(), o.head1(), o.z_prime(), o.fc1()].map(|t| grid[t].0);
-    for (k, l) in [&mut out.head1, &mut out.head2, &mut out.fc1, &mut out.fc2].into_iter().enumerate() {
-        l.bias = float_bias(&l.weights, dense_in[k], &q.layers[d + k].bias);
+    let (graph, grid) = (q.graph(), q.grid());
+    let mut out = net.clone();
+    for (i, (l, step)) in out.layers.iter_mut().zip(&graph.steps).enumerate() {
+        if l.kind == Kind::GlobalAveragePool {
+            continue;
+        }
+        // The scale of the layer's input: the accumulator's is it times the weights' step.
+        let s_in = match step.reads {
+            Source::Input => INPUT_SCALE,
+            Source::Tensor(t) => grid[t].0,
+        };
+        let (steps, _) = quantize_weights(&l.weights, l.c_out);
+        l.bias =
+            q.layers[i].bias.iter().zip(steps).map(|(&b, s_w)| (b as f64 * s_in as f64 * s_w as f64) as f32).collect();
+        if step.reads == Source::Input {
+            let offset = input_offset(l);
+            l.bias.iter_mut().zip(offset).for_each(|(b, o)| *b -= o);
+        }
     }
     Ok(out)
 }
 
 /// What rounding each part costs: the mean square logit error against float
 /// of `net` on `captures` of `set`, named by case ("weights", "only T",
-/// "all but T", "all"; T as [`super::float::Trace::layers`] names tensors) with only the
+/// "all but T", "all"; T as [`Graph`] names tensors) with only the
 /// weights rounded, only each activation tensor in turn (on `grid`, the order of [`QuantNet::grid`]),
 /// everything but each activation tensor in turn, and everything. Where
 /// weights are rounded, the biases are `corrected`'s ([`with_int8_biases`]
@@ -236,7 +248,8 @@ pub fn error_budget(
     set: &Dataset,
     captures: &[usize],
 ) -> Result<Vec<(String, f64)>, QuantizeError> {
-    let tensors = TraceOrder { blocks: net.blocks.len() }.logits();
+    let graph = net.graph(set.size as usize);
+    let tensors = graph.logits();
     if grid.len() != tensors {
         return Err(QuantizeError::Mismatch(format!("a grid of {} tensors for a network with {tensors}", grid.len())));
     }
@@ -245,7 +258,7 @@ pub fn error_budget(
     let corrected = Net::new(corrected, &device);
     let none = Rounded { grid, only: None, except: None, weights: false };
     let mut cases: Vec<(String, Rounded)> = vec![("weights".into(), Rounded { grid: &[], weights: true, ..none })];
-    let names = TraceOrder { blocks: net.blocks.len() }.names();
+    let names = graph.names();
     for (k, name) in names.iter().enumerate().take(grid.len()) {
         cases.push((format!("only {name}"), Rounded { only: Some(k), ..none }));
     }
@@ -264,6 +277,6 @@ pub fn error_budget(
             *s += (got - want.clone()).powf_scalar(2.0).sum().into_scalar::<f32>() as f64;
         }
     }
-    let n = (captures.len() * net.fc2.c_out).max(1) as f64;
+    let n = (captures.len() * net.classes()).max(1) as f64;
     Ok(cases.into_iter().zip(sums).map(|((name, _), s)| (name, s / n)).collect())
 }

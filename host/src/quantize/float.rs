@@ -2,13 +2,22 @@
 //! plain f32 arrays in the int8 layouts, and a plain f32 forward pass over it
 //! (calibration reads its activations; a test checks it against Burn).
 
-use crate::train::model::{ConvBn, CountModel, PROJECTION};
+use super::graph::{Graph, LayerShape};
+use super::net::Kind;
+use crate::train::model::{ConvBn, CountModel};
 use burn::nn::{BatchNorm, Linear};
 use burn::prelude::*;
 
-/// A convolution with batch norm folded in: weights `[c_out][k][k][c_in]`.
+/// One layer of the folded network, in the blob's execution order (the
+/// same list [`super::net::QuantNet`] holds quantized): weights
+/// `[c_out][k][k][c_in]` for a convolution or shortcut, `[c_out][c_in]` for
+/// a dense layer, none for the pool.
 #[derive(Clone, Debug)]
-pub struct FloatConv {
+pub struct FloatLayer {
+    pub kind: Kind,
+    pub relu: bool,
+    /// The Fourier stage follows this layer.
+    pub projection: bool,
     pub k: usize,
     pub stride: usize,
     pub c_in: usize,
@@ -17,46 +26,40 @@ pub struct FloatConv {
     pub bias: Vec<f32>,
 }
 
-/// A dense layer (batch norm folded in where one follows): weights `[c_out][c_in]`.
-#[derive(Clone, Debug)]
-pub struct FloatDense {
-    pub c_in: usize,
-    pub c_out: usize,
-    pub weights: Vec<f32>,
-    pub bias: Vec<f32>,
-}
-
-/// One residual down block.
-#[derive(Clone, Debug)]
-pub struct FloatBlock {
-    pub shortcut: FloatConv,
-    pub conv1: FloatConv,
-    pub conv2: FloatConv,
-}
-
-/// The folded network.
+/// The folded network: its layers in blob order and the Fourier weight.
 #[derive(Clone, Debug)]
 pub struct FloatNet {
-    pub stem: FloatConv,
-    pub blocks: Vec<FloatBlock>,
-    /// Linear 64 -> 128 with the head's batch norm folded in (ReLU after).
-    pub head1: FloatDense,
-    /// Linear 128 -> 128: the projection before normalisation.
-    pub head2: FloatDense,
-    pub fc1: FloatDense,
-    pub fc2: FloatDense,
+    pub layers: Vec<FloatLayer>,
     pub fourier_weight: f32,
+}
+
+impl FloatLayer {
+    fn shape(&self) -> LayerShape {
+        LayerShape { kind: self.kind, projection: self.projection, k: self.k, stride: self.stride, c_out: self.c_out }
+    }
 }
 
 impl FloatNet {
     /// Every weight and bias is a finite number (a run that diverged to NaN
     /// has saved weights that would quantize to a blob of zeros).
     pub fn is_finite(&self) -> bool {
-        let convs = [&self.stem].into_iter().chain(self.blocks.iter().flat_map(|b| [&b.shortcut, &b.conv1, &b.conv2]));
-        let dense = [&self.head1, &self.head2, &self.fc1, &self.fc2];
-        convs.flat_map(|c| c.weights.iter().chain(&c.bias)).all(|v| v.is_finite())
-            && dense.iter().flat_map(|d| d.weights.iter().chain(&d.bias)).all(|v| v.is_finite())
+        self.layers.iter().flat_map(|l| l.weights.iter().chain(&l.bias)).all(|v| v.is_finite())
             && self.fourier_weight.is_finite()
+    }
+
+    /// The data flow on views of side `view_side` (tiled: twice that).
+    pub fn graph(&self, view_side: usize) -> Graph {
+        Graph::new(self.layers.iter().map(FloatLayer::shape).collect(), 2 * view_side)
+    }
+
+    /// The classes the logits count (0..classes objects).
+    pub fn classes(&self) -> usize {
+        self.layers.last().map_or(0, |l| l.c_out)
+    }
+
+    /// The channels of the network input (3: RGB).
+    pub fn input_channels(&self) -> usize {
+        self.layers.first().map_or(3, |l| l.c_in)
     }
 }
 
@@ -77,7 +80,7 @@ fn bn_affine(bn: &BatchNorm) -> (Vec<f32>, Vec<f32>) {
     (scale, shift)
 }
 
-fn fold_conv(c: &ConvBn) -> FloatConv {
+fn fold_conv(c: &ConvBn, kind: Kind, relu: bool) -> FloatLayer {
     let w = c.conv.weight.val();
     let [c_out, c_in, k, _] = w.dims();
     let w = values(w);
@@ -94,10 +97,10 @@ fn fold_conv(c: &ConvBn) -> FloatConv {
     }
     let conv_bias = c.conv.bias.as_ref().map(|b| values(b.val())).unwrap_or_else(|| vec![0.0; c_out]);
     let bias = (0..c_out).map(|co| conv_bias[co] * scale[co] + shift[co]).collect();
-    FloatConv { k, stride: c.conv.stride[0], c_in, c_out, weights, bias }
+    FloatLayer { kind, relu, projection: false, k, stride: c.conv.stride[0], c_in, c_out, weights, bias }
 }
 
-fn fold_dense(l: &Linear, bn: Option<&BatchNorm>) -> FloatDense {
+fn fold_dense(l: &Linear, bn: Option<&BatchNorm>, relu: bool, projection: bool) -> FloatLayer {
     let w = l.weight.val();
     let [c_in, c_out] = w.dims();
     let w = values(w);
@@ -109,31 +112,44 @@ fn fold_dense(l: &Linear, bn: Option<&BatchNorm>) -> FloatDense {
             weights[o * c_in + i] = w[i * c_out + o] * scale[o];
         }
     }
-    FloatDense { c_in, c_out, weights, bias: (0..c_out).map(|o| b[o] * scale[o] + shift[o]).collect() }
+    let bias = (0..c_out).map(|o| b[o] * scale[o] + shift[o]).collect();
+    FloatLayer { kind: Kind::Dense, relu, projection, k: 1, stride: 1, c_in, c_out, weights, bias }
 }
 
 impl FloatNet {
-    /// Fold a trained model (its batch-norm running statistics) into plain layers.
+    /// Fold a trained model (its batch-norm running statistics) into plain
+    /// layers in blob order: the stem; per residual block its shortcut,
+    /// first and second convolution; the pool; the head's dense layer (its
+    /// batch norm folded in) and the projection; the classifier's two.
     pub fn fold(model: &CountModel) -> FloatNet {
         let e = &model.embedder;
-        FloatNet {
-            stem: fold_conv(&e.encoder.stem),
-            blocks: e
-                .encoder
-                .blocks
-                .iter()
-                .map(|b| FloatBlock {
-                    shortcut: fold_conv(&b.shortcut),
-                    conv1: fold_conv(&b.conv1),
-                    conv2: fold_conv(&b.conv2),
-                })
-                .collect(),
-            head1: fold_dense(&e.head1, Some(&e.head_bn)),
-            head2: fold_dense(&e.head2, None),
-            fc1: fold_dense(&model.classifier.fc1, None),
-            fc2: fold_dense(&model.classifier.fc2, None),
-            fourier_weight: model.fourier_weight(),
+        let mut layers = vec![fold_conv(&e.encoder.stem, Kind::Conv, true)];
+        for b in &e.encoder.blocks {
+            layers.extend([
+                fold_conv(&b.shortcut, Kind::Shortcut, false),
+                fold_conv(&b.conv1, Kind::Conv, true),
+                fold_conv(&b.conv2, Kind::Conv, true),
+            ]);
         }
+        let channels = layers.last().map_or(0, |l| l.c_out);
+        layers.push(FloatLayer {
+            kind: Kind::GlobalAveragePool,
+            relu: false,
+            projection: false,
+            k: 1,
+            stride: 1,
+            c_in: channels,
+            c_out: channels,
+            weights: vec![],
+            bias: vec![],
+        });
+        layers.extend([
+            fold_dense(&e.head1, Some(&e.head_bn), true, false),
+            fold_dense(&e.head2, None, false, true),
+            fold_dense(&model.classifier.fc1, None, true, false),
+            fold_dense(&model.classifier.fc2, None, false, false),
+        ]);
+        FloatNet { layers, fourier_weight: model.fourier_weight() }
     }
 }
 
@@ -164,39 +180,40 @@ impl FloatNet {
     /// largest magnitude, `R` the tensor's, capped at 16) gives the narrow
     /// channels more of the 256 steps. `alpha` = 1 equalizes the ranges
     /// fully; less trades that against the reading layer's per-channel weight
-    /// resolution. `maxima`: per tensor of a [`Trace`] (in
-    /// [`Trace::layers`] order), each channel's largest magnitude. Scaled:
-    /// the stem's output, each block's inner and output tensors, and the two
-    /// hidden dense layers (not the projection, which is normalised).
+    /// resolution. `maxima`: per tensor of the [`Graph`], each channel's
+    /// largest magnitude. Scaled: every tensor a weighted layer writes
+    /// through a ReLU (a block's output by its second convolution and its
+    /// shortcut together); the pool, a mean, passes the factors on to its
+    /// reader. Tensors in order, so each weight is divided by its input's
+    /// factor before it is multiplied by its output's, as written.
     pub fn equalize(&mut self, maxima: &[Vec<f32>], alpha: f32) {
         let factors = |r: &[f32]| -> Vec<f32> {
             let top = r.iter().fold(0.0f32, |m, v| m.max(*v));
             r.iter().map(|&v| if v > 0.0 { (top / v).powf(alpha).min(16.0) } else { 1.0 }).collect()
         };
-        let (b, o) = (self.blocks.len(), TraceOrder { blocks: self.blocks.len() });
-        let a = factors(&maxima[TraceOrder::STEM]);
-        scale_outputs(&mut self.stem.weights, &mut self.stem.bias, &a);
-        let mut input_factors = a;
-        for i in 0..b {
-            let block = &mut self.blocks[i];
-            scale_inputs(&mut block.conv1.weights, &input_factors);
-            scale_inputs(&mut block.shortcut.weights, &input_factors);
-            let inner = factors(&maxima[o.block_inner(i)]);
-            scale_outputs(&mut block.conv1.weights, &mut block.conv1.bias, &inner);
-            scale_inputs(&mut block.conv2.weights, &inner);
-            let out = factors(&maxima[o.block_out(i)]);
-            scale_outputs(&mut block.conv2.weights, &mut block.conv2.bias, &out);
-            scale_outputs(&mut block.shortcut.weights, &mut block.shortcut.bias, &out);
-            input_factors = out;
+        // The view side only sets the maps' sides, which equalization ignores.
+        let graph = self.graph(1);
+        for (t, info) in graph.tensors.iter().enumerate() {
+            let writer = &self.layers[info.layer];
+            if info.z_prime || !writer.relu || !matches!(writer.kind, Kind::Conv | Kind::Dense) {
+                continue;
+            }
+            let a = factors(&maxima[t]);
+            let writers = [Some(info.layer), graph.steps[info.layer].adds];
+            for w in writers.into_iter().flatten() {
+                let l = &mut self.layers[w];
+                scale_outputs(&mut l.weights, &mut l.bias, &a);
+            }
+            let mut readers: Vec<usize> = graph.readers(t).collect();
+            while let Some(r) = readers.pop() {
+                match graph.steps[r].writes {
+                    Some(pooled) if self.layers[r].kind == Kind::GlobalAveragePool => {
+                        readers.extend(graph.readers(pooled))
+                    }
+                    _ => scale_inputs(&mut self.layers[r].weights, &a),
+                }
+            }
         }
-        // The pool is a mean: the last block's factors reach head1 as they are.
-        scale_inputs(&mut self.head1.weights, &input_factors);
-        let h = factors(&maxima[o.head1()]);
-        scale_outputs(&mut self.head1.weights, &mut self.head1.bias, &h);
-        scale_inputs(&mut self.head2.weights, &h);
-        let f = factors(&maxima[o.fc1()]);
-        scale_outputs(&mut self.fc1.weights, &mut self.fc1.bias, &f);
-        scale_inputs(&mut self.fc2.weights, &f);
     }
 }
 
@@ -208,13 +225,10 @@ pub struct Map {
     pub data: Vec<f32>,
 }
 
-impl FloatConv {
-    pub fn out_side(&self, side: usize) -> usize {
-        handcount_core::kernels::out_side(side, self.k, self.stride)
-    }
-
-    pub fn forward(&self, x: &Map) -> Map {
-        let (k, pad, s) = (self.k, self.k / 2, self.out_side(x.side));
+impl FloatLayer {
+    /// A convolution (or shortcut) with zero padding `k / 2`, no activation.
+    pub fn conv(&self, x: &Map) -> Map {
+        let (k, pad, s) = (self.k, self.k / 2, handcount_core::kernels::out_side(x.side, self.k, self.stride));
         let mut out = vec![0.0f32; s * s * self.c_out];
         for oy in 0..s {
             for ox in 0..s {
@@ -241,10 +255,9 @@ impl FloatConv {
         }
         Map { side: s, c: self.c_out, data: out }
     }
-}
 
-impl FloatDense {
-    pub fn forward(&self, x: &[f32]) -> Vec<f32> {
+    /// A dense layer, no activation.
+    pub fn dense(&self, x: &[f32]) -> Vec<f32> {
         (0..self.c_out)
             .map(|o| {
                 self.bias[o]
@@ -283,88 +296,42 @@ pub fn fourier_term_f64(z: &[f32]) -> Vec<f32> {
         .collect()
 }
 
-/// Every intermediate tensor of one forward pass, in execution order (what
-/// calibration takes ranges of).
+/// Every tensor one forward pass writes, in the order of the network's
+/// [`Graph`] (what calibration takes ranges of); the logits last.
 #[derive(Clone, Debug, Default)]
 pub struct Trace {
-    pub stem: Vec<f32>,
-    /// Per block: conv1's output (after ReLU) and the block's output.
-    pub blocks: Vec<(Vec<f32>, Vec<f32>)>,
-    pub pooled: Vec<f32>,
-    pub head1: Vec<f32>,
-    /// The projection before normalisation.
-    pub projection: Vec<f32>,
-    /// `z'`, the classifier input.
-    pub z_prime: Vec<f32>,
-    pub fc1: Vec<f32>,
-    pub logits: Vec<f32>,
+    pub tensors: Vec<Vec<f32>>,
 }
 
 impl Trace {
-    /// Every layer's output with its name, in the order of
-    /// [`super::reference::trace`].
-    pub fn layers(&self) -> Vec<(String, &[f32])> {
-        let mut v: Vec<(String, &[f32])> = vec![("stem".into(), &self.stem)];
-        for (i, (a, out)) in self.blocks.iter().enumerate() {
-            v.push((format!("block{}.conv1", i + 1), a));
-            v.push((format!("block{}.out", i + 1), out));
+    pub fn logits(&self) -> &[f32] {
+        self.tensors.last().map_or(&[], Vec::as_slice)
+    }
+}
+
+/// What flows between two layers: a map, or a vector after the pool.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Activation {
+    Map(Map),
+    Vector(Vec<f32>),
+}
+
+impl Activation {
+    /// Tensor `t` of `graph` holding `data`.
+    pub fn of(graph: &Graph, t: usize, data: Vec<f32>) -> Activation {
+        let info = &graph.tensors[t];
+        if graph.is_map(t) {
+            Activation::Map(Map { side: info.side, c: info.channels, data })
+        } else {
+            Activation::Vector(data)
         }
-        v.push(("pool".into(), &self.pooled));
-        v.push(("head1".into(), &self.head1));
-        v.push(("projection".into(), &self.projection));
-        v.push(("z'".into(), &self.z_prime));
-        v.push(("fc1".into(), &self.fc1));
-        v.push(("logits".into(), &self.logits));
-        v
     }
-}
 
-/// Where each tensor sits in the order of [`Trace::layers`] (and of
-/// [`super::net::QuantNet::grid`], which stops before the logits) for a
-/// network of `blocks` residual blocks: the one place that order is spelled
-/// out as indices.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct TraceOrder {
-    pub blocks: usize,
-}
-
-impl TraceOrder {
-    pub const STEM: usize = 0;
-    /// Block `i`'s conv1 output.
-    pub fn block_inner(self, i: usize) -> usize {
-        1 + 2 * i
-    }
-    /// Block `i`'s output.
-    pub fn block_out(self, i: usize) -> usize {
-        2 + 2 * i
-    }
-    /// Block `i`'s input: the stem's output or the block before's.
-    pub fn block_in(self, i: usize) -> usize {
-        if i == 0 { Self::STEM } else { self.block_out(i - 1) }
-    }
-    pub fn pool(self) -> usize {
-        1 + 2 * self.blocks
-    }
-    pub fn head1(self) -> usize {
-        2 + 2 * self.blocks
-    }
-    pub fn projection(self) -> usize {
-        3 + 2 * self.blocks
-    }
-    pub fn z_prime(self) -> usize {
-        4 + 2 * self.blocks
-    }
-    pub fn fc1(self) -> usize {
-        5 + 2 * self.blocks
-    }
-    /// The last; also the number of tensors before it.
-    pub fn logits(self) -> usize {
-        6 + 2 * self.blocks
-    }
-    /// Every tensor's name, as [`Trace::layers`] gives them.
-    pub fn names(self) -> Vec<String> {
-        let t = Trace { blocks: vec![(vec![], vec![]); self.blocks], ..Trace::default() };
-        t.layers().into_iter().map(|(n, _)| n).collect()
+    fn values(&self) -> &[f32] {
+        match self {
+            Activation::Map(m) => &m.data,
+            Activation::Vector(v) => v,
+        }
     }
 }
 
@@ -390,78 +357,70 @@ pub fn tiled_input(views: &[Vec<u8>; 4], view_side: usize) -> Map {
 }
 
 impl FloatNet {
-    /// The channel count of each tensor of a [`Trace`], in the order of
-    /// [`Trace::layers`].
-    pub fn traced_channels(&self) -> Vec<usize> {
-        let mut c = vec![self.stem.c_out];
-        for b in &self.blocks {
-            c.extend([b.conv1.c_out, b.conv2.c_out]);
-        }
-        c.extend([self.head1.c_in, self.head1.c_out, self.head2.c_out, self.fc1.c_in, self.fc1.c_out, self.fc2.c_out]);
-        c
-    }
-
-    /// Forward pass of one tiled input, keeping every intermediate.
+    /// Forward pass of one tiled input, keeping every tensor.
     pub fn trace(&self, x: &Map) -> Trace {
+        self.run_from(0, Activation::Map(x.clone()))
+    }
+
+    /// The layers from `first` on, fed `x` (what layer `first` reads): the
+    /// tensors they write, e.g. to see what one tensor's int8 version
+    /// costs when everything after it is float ([`Graph::handovers`] says
+    /// from which tensors this is possible: a shortcut pending from before
+    /// `first` is not replayed).
+    pub fn run_from(&self, first: usize, mut x: Activation) -> Trace {
+        // The wiring does not depend on the input's side.
+        let graph_steps = self.graph(1).steps;
         let mut t = Trace::default();
-        let mut y = self.stem.forward(x);
-        relu(&mut y.data);
-        t.stem = y.data.clone();
-        self.blocks_from(0, y, &mut t);
+        let mut pending: Option<(usize, Map)> = None;
+        for (i, l) in self.layers.iter().enumerate().skip(first) {
+            let step = graph_steps[i];
+            x = match (l.kind, &x) {
+                (Kind::Shortcut, Activation::Map(m)) => {
+                    pending = Some((i, l.conv(m)));
+                    continue;
+                }
+                (Kind::Conv, Activation::Map(m)) => {
+                    let mut out = l.conv(m);
+                    if let Some((_, sc)) = pending.take_if(|(j, _)| step.adds == Some(*j)) {
+                        out.data.iter_mut().zip(&sc.data).for_each(|(o, s)| *o += s);
+                    }
+                    if l.relu {
+                        relu(&mut out.data);
+                    }
+                    Activation::Map(out)
+                }
+                (Kind::GlobalAveragePool, Activation::Map(m)) => {
+                    let positions = (m.side * m.side) as f32;
+                    let mut pooled = vec![0.0f32; m.c];
+                    for px in m.data.chunks_exact(m.c) {
+                        pooled.iter_mut().zip(px).for_each(|(p, v)| *p += v);
+                    }
+                    pooled.iter_mut().for_each(|p| *p /= positions);
+                    Activation::Vector(pooled)
+                }
+                (Kind::Dense, Activation::Vector(v)) => {
+                    let mut h = l.dense(v);
+                    if l.relu {
+                        relu(&mut h);
+                    }
+                    Activation::Vector(h)
+                }
+                // A map where a vector belongs or the reverse: the layer
+                // list is not a network (the blob parser refuses it too).
+                _ => break,
+            };
+            t.tensors.push(x.values().to_vec());
+            if l.projection {
+                let mut z = x.values().to_vec();
+                normalize(&mut z);
+                let f = fourier_term_f64(&z);
+                let mut u: Vec<f32> = z.iter().zip(&f).map(|(z, f)| z + self.fourier_weight * f).collect();
+                normalize(&mut u);
+                t.tensors.push(u.clone());
+                x = Activation::Vector(u);
+            }
+        }
         t
-    }
-
-    /// The rest of [`FloatNet::trace`] from the input `y` of block `first`
-    /// (the stem's output for 0) on, e.g. to see what one layer's int8
-    /// output costs when everything after it is float.
-    pub fn blocks_from(&self, first: usize, mut y: Map, t: &mut Trace) {
-        t.blocks.truncate(first);
-        for b in &self.blocks[first.min(self.blocks.len())..] {
-            let mut a = b.conv1.forward(&y);
-            relu(&mut a.data);
-            let mut out = b.conv2.forward(&a);
-            let sc = b.shortcut.forward(&y);
-            for (o, s) in out.data.iter_mut().zip(&sc.data) {
-                *o += s;
-            }
-            relu(&mut out.data);
-            t.blocks.push((a.data, out.data.clone()));
-            y = out;
-        }
-        let positions = (y.side * y.side) as f32;
-        let mut pooled = vec![0.0f32; y.c];
-        for px in y.data.chunks_exact(y.c) {
-            for (p, v) in pooled.iter_mut().zip(px) {
-                *p += v;
-            }
-        }
-        pooled.iter_mut().for_each(|p| *p /= positions);
-        self.head(pooled, t);
-    }
-
-    /// The vector part of [`FloatNet::trace`], from the pooled features on.
-    pub fn head(&self, pooled: Vec<f32>, t: &mut Trace) {
-        t.pooled = pooled;
-        let mut h = self.head1.forward(&t.pooled);
-        relu(&mut h);
-        t.head1 = h;
-        t.projection = self.head2.forward(&t.head1);
-        let mut z = t.projection.clone();
-        normalize(&mut z);
-        let f = fourier_term_f64(&z);
-        let mut u: Vec<f32> = z.iter().zip(&f).map(|(z, f)| z + self.fourier_weight * f).collect();
-        normalize(&mut u);
-        debug_assert_eq!(u.len(), PROJECTION);
-        self.classify(u, t);
-    }
-
-    /// The classifier part of [`FloatNet::trace`], from z' on.
-    pub fn classify(&self, z_prime: Vec<f32>, t: &mut Trace) {
-        t.z_prime = z_prime;
-        let mut h = self.fc1.forward(&t.z_prime);
-        relu(&mut h);
-        t.fc1 = h;
-        t.logits = self.fc2.forward(&t.fc1);
     }
 }
 
@@ -495,7 +454,7 @@ mod tests {
         let x = Tensor::<4>::from_data(TensorData::new(chw, [1, 3, 32, 32]), &inner);
         let burn_logits = values(model.valid().forward(x));
         let net = FloatNet::fold(&model);
-        let ours = net.trace(&input).logits;
+        let ours = net.trace(&input).logits().to_vec();
         assert_eq!(ours.len(), 6);
         for (a, b) in ours.iter().zip(&burn_logits) {
             assert!((a - b).abs() < 1e-3 * (1.0 + b.abs()), "{ours:?} vs {burn_logits:?}");
@@ -512,39 +471,46 @@ mod tests {
         let input = tiled_input(&views, 16);
         let before = net.trace(&input);
         // Uneven made-up channel ranges, so every factor differs from 1.
-        let maxima: Vec<Vec<f32>> =
-            net.traced_channels().iter().map(|&c| (0..c).map(|i| 0.5 + (i * 7 % 13) as f32).collect()).collect();
+        let maxima: Vec<Vec<f32>> = net
+            .graph(16)
+            .tensors
+            .iter()
+            .map(|t| (0..t.channels).map(|i| 0.5 + (i * 7 % 13) as f32).collect())
+            .collect();
         let mut eq = net.clone();
         eq.equalize(&maxima, 1.0);
-        assert_ne!(eq.stem.weights, net.stem.weights);
+        assert_ne!(eq.layers[0].weights, net.layers[0].weights);
         let after = eq.trace(&input);
-        for (a, b) in after.logits.iter().zip(&before.logits) {
-            assert!((a - b).abs() < 1e-4 * (1.0 + b.abs()), "{:?} vs {:?}", after.logits, before.logits);
+        for (a, b) in after.logits().iter().zip(before.logits()) {
+            assert!((a - b).abs() < 1e-4 * (1.0 + b.abs()), "{:?} vs {:?}", after.logits(), before.logits());
         }
         // Inside, the stem's channel c is scaled by (12.5 / maxima[0][c]).min(16).
-        let c = 1;
+        let (c, stem) = (1, net.layers[0].c_out);
         let a = (12.5f32 / maxima[0][c]).min(16.0);
-        for (x, y) in
-            after.stem.iter().skip(c).step_by(net.stem.c_out).zip(before.stem.iter().skip(c).step_by(net.stem.c_out))
+        for (x, y) in after.tensors[0].iter().skip(c).step_by(stem).zip(before.tensors[0].iter().skip(c).step_by(stem))
         {
             assert!((x - a * y).abs() < 1e-3 * (1.0 + x.abs()));
         }
     }
 
     #[test]
-    fn the_trace_order_names_the_tensors_trace_layers_lists() {
-        let o = TraceOrder { blocks: 3 };
-        let names = o.names();
-        assert_eq!(names.len(), o.logits() + 1);
-        let at = |i: usize| names[i].as_str();
-        assert_eq!(at(TraceOrder::STEM), "stem");
-        assert_eq!(
-            (at(o.block_inner(1)), at(o.block_out(1)), at(o.block_in(2))),
-            ("block2.conv1", "block2.out", "block2.out")
-        );
-        assert_eq!(at(o.block_in(0)), "stem");
-        let tail = [o.pool(), o.head1(), o.projection(), o.z_prime(), o.fc1(), o.logits()].map(at);
-        assert_eq!(tail, ["pool", "head1", "projection", "z'", "fc1", "logits"]);
+    fn the_trace_holds_the_tensors_the_graph_lists() {
+        let device = Backend::Flex.device();
+        device.seed(7);
+        let net = FloatNet::fold(&CountModel::new(6, &device));
+        let views: [Vec<u8>; 4] = std::array::from_fn(|v| vec![(40 * v) as u8; 16 * 16 * 3]);
+        let trace = net.trace(&tiled_input(&views, 16));
+        let graph = net.graph(16);
+        assert_eq!(trace.tensors.len(), graph.tensors.len());
+        for (t, info) in trace.tensors.iter().zip(&graph.tensors) {
+            assert_eq!(t.len(), info.channels * info.side * info.side, "{}", info.name);
+        }
+        // From a handover on, the float pass computes what the whole pass did.
+        for h in graph.handovers().into_iter().filter(|&h| h < graph.logits()) {
+            let x = Activation::of(&graph, h, trace.tensors[h].clone());
+            let rest = net.run_from(graph.tensors[h].layer + 1, x);
+            assert_eq!(rest.logits(), trace.logits(), "handover at {}", graph.tensors[h].name);
+        }
     }
 
     #[test]

@@ -6,7 +6,8 @@
 //! by layer in the blob's execution order.
 
 use super::QuantizeError;
-use super::float::{FloatConv, FloatDense, FloatNet, Map, Trace, TraceOrder, tiled_input};
+use super::float::{FloatLayer, FloatNet, Map, Trace, tiled_input};
+use super::graph::{Graph, LayerShape, Source};
 use super::net::{Kind, QuantLayer, QuantNet};
 
 /// The input quantization fixed by the contract: `q = v - 128` for an 8-bit
@@ -130,69 +131,15 @@ impl Range {
     }
 }
 
-/// Ranges of every tensor, in [`Trace`] order.
-#[derive(Clone, Debug)]
-struct Ranges {
-    stem: Range,
-    blocks: Vec<(Range, Range)>,
-    pooled: Range,
-    head1: Range,
-    projection: Range,
-    z_prime: Range,
-    fc1: Range,
-    logits: Range,
-}
-
-impl Ranges {
-    fn of(t: &Trace) -> Ranges {
-        Ranges {
-            stem: Range::of(&t.stem),
-            blocks: t.blocks.iter().map(|(a, b)| (Range::of(a), Range::of(b))).collect(),
-            pooled: Range::of(&t.pooled),
-            head1: Range::of(&t.head1),
-            projection: Range::of(&t.projection),
-            z_prime: Range::of(&t.z_prime),
-            fc1: Range::of(&t.fc1),
-            logits: Range::of(&t.logits),
-        }
-    }
-    /// Per field, the `q` quantile of the per-capture lows (from below) and highs.
-    fn quantile(all: &[Ranges], q: f64) -> Ranges {
-        let pick = |f: &dyn Fn(&Ranges) -> Range| -> Range {
-            let mut lo: Vec<f32> = all.iter().map(|r| f(r).lo).collect();
-            let mut hi: Vec<f32> = all.iter().map(|r| f(r).hi).collect();
-            lo.sort_by(|a, b| b.total_cmp(a));
-            hi.sort_by(|a, b| a.total_cmp(b));
-            let k = ((q.clamp(0.0, 1.0) * (all.len() - 1) as f64).round() as usize).min(all.len() - 1);
-            Range { lo: lo[k], hi: hi[k] }
-        };
-        let blocks = (0..all[0].blocks.len())
-            .map(|b| (pick(&|r: &Ranges| r.blocks[b].0), pick(&|r: &Ranges| r.blocks[b].1)))
-            .collect();
-        Ranges {
-            stem: pick(&|r| r.stem),
-            blocks,
-            pooled: pick(&|r| r.pooled),
-            head1: pick(&|r| r.head1),
-            projection: pick(&|r| r.projection),
-            z_prime: pick(&|r| r.z_prime),
-            fc1: pick(&|r| r.fc1),
-            logits: pick(&|r| r.logits),
-        }
-    }
-}
-
-/// Mean of every channel of every tensor over the calibration captures, in
-/// [`Trace`] order (for bias correction).
-#[derive(Clone, Debug, Default)]
-struct Means {
-    input: Vec<f64>,
-    stem: Vec<f64>,
-    blocks: Vec<(Vec<f64>, Vec<f64>)>,
-    pooled: Vec<f64>,
-    head1: Vec<f64>,
-    z_prime: Vec<f64>,
-    fc1: Vec<f64>,
+/// The `q` quantile of the per-capture lows (from below) and highs of one
+/// tensor.
+fn quantile(all: &[Range], q: f64) -> Range {
+    let mut lo: Vec<f32> = all.iter().map(|r| r.lo).collect();
+    let mut hi: Vec<f32> = all.iter().map(|r| r.hi).collect();
+    lo.sort_by(|a, b| b.total_cmp(a));
+    hi.sort_by(|a, b| a.total_cmp(b));
+    let k = ((q.clamp(0.0, 1.0) * (all.len() - 1) as f64).round() as usize).min(all.len() - 1);
+    Range { lo: lo[k], hi: hi[k] }
 }
 
 /// Per-channel sums of a channels-innermost tensor and its pixel count.
@@ -227,15 +174,16 @@ struct ChannelStats {
 }
 
 /// Per-channel largest magnitudes of every tensor of the float traces, in
-/// the order of [`Trace::layers`].
-fn channel_maxima(net: &FloatNet, traces: &[Trace]) -> Vec<Vec<f32>> {
-    net.traced_channels()
-        .into_iter()
+/// [`Graph`] order.
+fn channel_maxima(graph: &Graph, traces: &[Trace]) -> Vec<Vec<f32>> {
+    graph
+        .tensors
+        .iter()
         .enumerate()
-        .map(|(j, c)| {
-            let mut m = vec![0.0f32; c];
+        .map(|(j, info)| {
+            let mut m = vec![0.0f32; info.channels];
             for t in traces {
-                for px in t.layers()[j].1.chunks_exact(c) {
+                for px in t.tensors[j].chunks_exact(info.channels) {
                     m.iter_mut().zip(px).for_each(|(m, v)| *m = m.max(v.abs()));
                 }
             }
@@ -244,30 +192,14 @@ fn channel_maxima(net: &FloatNet, traces: &[Trace]) -> Vec<Vec<f32>> {
         .collect()
 }
 
-/// Per-channel means of every tensor of the float traces, in the order of
-/// [`Trace::layers`].
-fn traced_means(net: &FloatNet, traces: &[Trace]) -> Vec<Vec<f64>> {
-    net.traced_channels()
-        .into_iter()
+/// Per-channel means of every tensor of the float traces, in [`Graph`] order.
+fn traced_means(graph: &Graph, traces: &[Trace]) -> Vec<Vec<f64>> {
+    graph
+        .tensors
+        .iter()
         .enumerate()
-        .map(|(j, c)| channel_means(traces.iter().map(|t| t.layers()[j].1), c))
+        .map(|(j, info)| channel_means(traces.iter().map(|t| t.tensors[j].as_slice()), info.channels))
         .collect()
-}
-
-impl Means {
-    /// From the input maps and the [`traced_means`].
-    fn of(net: &FloatNet, inputs: &[Map], traced: &[Vec<f64>]) -> Means {
-        let (b, o) = (net.blocks.len(), TraceOrder { blocks: net.blocks.len() });
-        Means {
-            input: channel_means(inputs.iter().map(|m| m.data.as_slice()), net.stem.c_in),
-            stem: traced[TraceOrder::STEM].clone(),
-            blocks: (0..b).map(|i| (traced[o.block_inner(i)].clone(), traced[o.block_out(i)].clone())).collect(),
-            pooled: traced[o.pool()].clone(),
-            head1: traced[o.head1()].clone(),
-            z_prime: traced[o.z_prime()].clone(),
-            fc1: traced[o.fc1()].clone(),
-        }
-    }
 }
 
 /// Bias correction (Nagel et al. 2019, "Data-free quantization"): rounding
@@ -294,7 +226,7 @@ fn corrected_bias(w: &[f32], b: &[f32], scales: &[f32], q: &[i8], x_mean: &[f64]
 /// What the int8 input's half-step offset (`q = v - 128` against training's
 /// `v - 127.5`) moves each of the stem's output channels by: the part of
 /// the int8 stem's bias that is not the float one.
-pub(super) fn input_offset(stem: &FloatConv) -> Vec<f32> {
+pub(super) fn input_offset(stem: &FloatLayer) -> Vec<f32> {
     let taps = stem.k * stem.k * stem.c_in;
     (0..stem.c_out).map(|co| 0.5 * INPUT_SCALE * stem.weights[co * taps..(co + 1) * taps].iter().sum::<f32>()).collect()
 }
@@ -356,24 +288,16 @@ fn weighted(
     Ok((layer, acc))
 }
 
-fn conv_layer(
-    c: &FloatConv,
+/// [`weighted`] for a folded layer.
+fn weighted_layer(
+    l: &FloatLayer,
     input: (f32, i32),
     output: (f32, i32),
-    relu: bool,
     x_mean: &[f64],
 ) -> Result<(QuantLayer, Vec<f32>), QuantizeError> {
-    weighted(Kind::Conv, (c.k, c.stride, c.c_in, c.c_out), (&c.weights, &c.bias), input, output, relu, x_mean)
-}
-
-fn dense_layer(
-    d: &FloatDense,
-    input: (f32, i32),
-    output: (f32, i32),
-    relu: bool,
-    x_mean: &[f64],
-) -> Result<QuantLayer, QuantizeError> {
-    Ok(weighted(Kind::Dense, (1, 1, d.c_in, d.c_out), (&d.weights, &d.bias), input, output, relu, x_mean)?.0)
+    let (layer, acc) =
+        weighted(l.kind, (l.k, l.stride, l.c_in, l.c_out), (&l.weights, &l.bias), input, output, l.relu, x_mean)?;
+    Ok((QuantLayer { projection: l.projection, ..layer }, acc))
 }
 
 impl QuantNet {
@@ -398,112 +322,123 @@ impl QuantNet {
         } else {
             net
         };
+        let graph = net.graph(view_side);
         let inputs: Vec<Map> = calibration.par_iter().map(|views| tiled_input(views, view_side)).collect();
         let traces: Vec<Trace> = inputs.par_iter().map(|x| net.trace(x)).collect();
-        let per_capture: Vec<Ranges> = traces.iter().map(Ranges::of).collect();
-        let mut ranges = Ranges::quantile(&per_capture, options.quantile);
-        let float_means = traced_means(net, &traces);
+        let logits = graph.logits();
+        let mut ranges: Vec<Range> = (0..graph.tensors.len())
+            .map(|t| quantile(&traces.iter().map(|tr| Range::of(&tr.tensors[t])).collect::<Vec<_>>(), options.quantile))
+            .collect();
+        let float_means = traced_means(&graph, &traces);
         if options.least_squares {
-            let r = &mut ranges;
-            r.stem = r.stem.least_squares(&mut traces.iter().flat_map(|t| t.stem.iter().copied()));
-            for b in 0..r.blocks.len() {
-                r.blocks[b].0 =
-                    r.blocks[b].0.least_squares(&mut traces.iter().flat_map(|t| t.blocks[b].0.iter().copied()));
-                r.blocks[b].1 =
-                    r.blocks[b].1.least_squares(&mut traces.iter().flat_map(|t| t.blocks[b].1.iter().copied()));
+            // Not z' (a unit vector, symmetric) nor the logits (i32).
+            for (t, r) in ranges.iter_mut().enumerate() {
+                if !graph.tensors[t].z_prime && t != logits {
+                    *r = r.least_squares(&mut traces.iter().flat_map(|tr| tr.tensors[t].iter().copied()));
+                }
             }
-            r.pooled = r.pooled.least_squares(&mut traces.iter().flat_map(|t| t.pooled.iter().copied()));
-            r.head1 = r.head1.least_squares(&mut traces.iter().flat_map(|t| t.head1.iter().copied()));
-            r.projection = r.projection.least_squares(&mut traces.iter().flat_map(|t| t.projection.iter().copied()));
-            r.fc1 = r.fc1.least_squares(&mut traces.iter().flat_map(|t| t.fc1.iter().copied()));
         }
-        let mut means = Means::of(net, &inputs, &float_means);
+        // The int8 input is the normalised one less the half step.
+        let offset = 0.5 * INPUT_SCALE;
+        let mut input_means = channel_means(inputs.iter().map(|m| m.data.as_slice()), net.input_channels());
+        input_means.iter_mut().for_each(|m| *m -= offset as f64);
         drop((inputs, traces));
 
-        // The stem with the input's half-step offset folded into its bias.
-        let mut stem = net.stem.clone();
-        let offset = 0.5 * INPUT_SCALE;
-        let input_offsets = input_offset(&stem);
-        stem.bias.iter_mut().zip(input_offsets).for_each(|(b, o)| *b += o);
-        let input = (INPUT_SCALE, 0);
-        let mut layers = Vec::new();
-        let stem_out = ranges.stem.params();
-        // The int8 input is the normalised one less the half step.
-        means.input.iter_mut().for_each(|m| *m -= offset as f64);
-        layers.push(conv_layer(&stem, input, stem_out, true, &means.input)?.0);
-        let mut block_in = stem_out;
-        let mut block_in_mean = &means.stem;
-        for ((b, r), m) in net.blocks.iter().zip(&ranges.blocks).zip(&means.blocks) {
-            let (mid, out) = (r.0.params(), r.1.params());
-            let (conv1, _) = conv_layer(&b.conv1, block_in, mid, true, block_in_mean)?;
-            let (conv2, acc2) = conv_layer(&b.conv2, mid, out, true, &m.0)?;
-            // The shortcut's accumulator, rescaled to conv2's accumulator scale.
-            let c = &b.shortcut;
-            let (ws, weights) = quantize_weights(&c.weights, c.c_out);
-            let acc_sc: Vec<f32> = ws.iter().map(|w| block_in.0 * w).collect();
-            let sc_bias = corrected_bias(&c.weights, &c.bias, &ws, &weights, block_in_mean);
-            let shortcut = QuantLayer {
-                kind: Kind::Shortcut,
-                relu: false,
-                projection: false,
-                k: c.k,
-                stride: c.stride,
-                c_in: c.c_in,
-                c_out: c.c_out,
-                zp_in: block_in.1,
-                zp_out: 0,
-                scale_out: out.0,
-                weights,
-                bias: quantize_bias(&sc_bias, &acc_sc),
-                requant: multipliers(acc_sc.iter().zip(&acc2).map(|(s, m)| *s as f64 / *m as f64))?,
+        // Each tensor's (scale, zero point): z' is a unit vector (symmetric,
+        // zero point 0, scale from its largest component); the logits are
+        // i32 at a scale that maps the largest calibration logit to 2^20.
+        let params: Vec<(f32, i32)> = (0..graph.tensors.len())
+            .map(|t| {
+                let r = ranges[t];
+                if graph.tensors[t].z_prime {
+                    ((r.lo.abs().max(r.hi) / 127.0).clamp(1e-6, 1.0), 0)
+                } else if t == logits {
+                    (r.lo.abs().max(r.hi).max(1e-3) / LOGIT_RANGE, 0)
+                } else {
+                    r.params()
+                }
+            })
+            .collect();
+        let input_of = |i: usize| match graph.steps[i].reads {
+            Source::Input => ((INPUT_SCALE, 0), &input_means),
+            Source::Tensor(t) => (params[t], &float_means[t]),
+        };
+        let written = |i: usize| graph.steps[i].writes.map(|t| params[t]);
+        let mut layers = Vec::with_capacity(net.layers.len());
+        for (i, l) in net.layers.iter().enumerate() {
+            let (input, x_mean) = input_of(i);
+            let mismatch = || QuantizeError::Mismatch(format!("layer {i} ({:?}) is not wired as a network", l.kind));
+            let layer = match l.kind {
+                Kind::Conv | Kind::Dense => {
+                    let output = written(i).ok_or_else(mismatch)?;
+                    if graph.steps[i].reads == Source::Input {
+                        // The stem, with the input's half-step offset folded into its bias.
+                        let mut stem = l.clone();
+                        stem.bias.iter_mut().zip(input_offset(l)).for_each(|(b, o)| *b += o);
+                        weighted_layer(&stem, input, output, x_mean)?.0
+                    } else {
+                        weighted_layer(l, input, output, x_mean)?.0
+                    }
+                }
+                Kind::Shortcut => {
+                    // The shortcut's accumulator, rescaled to the accumulator
+                    // scale of the convolution that adds it.
+                    let adder = graph.steps[i].added_by.ok_or_else(mismatch)?;
+                    let ((adder_in, _), _) = input_of(adder);
+                    let out = written(adder).ok_or_else(mismatch)?;
+                    let (adder_scales, _) = quantize_weights(&net.layers[adder].weights, net.layers[adder].c_out);
+                    let acc_adder: Vec<f32> = adder_scales.iter().map(|w| adder_in * w).collect();
+                    let (ws, weights) = quantize_weights(&l.weights, l.c_out);
+                    let acc_sc: Vec<f32> = ws.iter().map(|w| input.0 * w).collect();
+                    let sc_bias = corrected_bias(&l.weights, &l.bias, &ws, &weights, x_mean);
+                    QuantLayer {
+                        kind: Kind::Shortcut,
+                        relu: false,
+                        projection: false,
+                        k: l.k,
+                        stride: l.stride,
+                        c_in: l.c_in,
+                        c_out: l.c_out,
+                        zp_in: input.1,
+                        zp_out: 0,
+                        scale_out: out.0,
+                        weights,
+                        bias: quantize_bias(&sc_bias, &acc_sc),
+                        requant: multipliers(acc_sc.iter().zip(&acc_adder).map(|(s, m)| *s as f64 / *m as f64))?,
+                    }
+                }
+                Kind::GlobalAveragePool => {
+                    // M = s_in / (s_out * positions).
+                    let pooled = written(i).ok_or_else(mismatch)?;
+                    let side = graph.input_side(i, 2 * view_side);
+                    let m = input.0 as f64 / (pooled.0 as f64 * (side * side) as f64);
+                    QuantLayer {
+                        kind: Kind::GlobalAveragePool,
+                        relu: false,
+                        projection: false,
+                        k: 1,
+                        stride: 1,
+                        c_in: l.c_in,
+                        c_out: l.c_out,
+                        zp_in: input.1,
+                        zp_out: pooled.1,
+                        scale_out: pooled.0,
+                        weights: vec![],
+                        bias: vec![],
+                        requant: vec![quantize_multiplier(m)?; l.c_out],
+                    }
+                }
             };
-            layers.extend([shortcut, conv1, conv2]);
-            block_in = out;
-            block_in_mean = &m.1;
+            layers.push(layer);
         }
-        // Pool: M = s_in / (s_out * positions).
-        let mut side = 2 * view_side;
-        side = net.stem.out_side(side);
-        for b in &net.blocks {
-            side = b.conv2.out_side(b.conv1.out_side(side));
-        }
-        let pooled = ranges.pooled.params();
-        let channels = net.head1.c_in;
-        let m = block_in.0 as f64 / (pooled.0 as f64 * (side * side) as f64);
-        layers.push(QuantLayer {
-            kind: Kind::GlobalAveragePool,
-            relu: false,
-            projection: false,
-            k: 1,
-            stride: 1,
-            c_in: channels,
-            c_out: channels,
-            zp_in: block_in.1,
-            zp_out: pooled.1,
-            scale_out: pooled.0,
-            weights: vec![],
-            bias: vec![],
-            requant: vec![quantize_multiplier(m)?; channels],
-        });
-        let head1 = ranges.head1.params();
-        layers.push(dense_layer(&net.head1, pooled, head1, true, &means.pooled)?);
-        let projection = ranges.projection.params();
-        let mut head2 = dense_layer(&net.head2, head1, projection, false, &means.head1)?;
-        head2.projection = true;
-        layers.push(head2);
-        // z' is a unit vector: symmetric, zero point 0, scale from its largest component.
-        let z_prime = ((ranges.z_prime.lo.abs().max(ranges.z_prime.hi) / 127.0).clamp(1e-6, 1.0), 0);
-        let fc1 = ranges.fc1.params();
-        layers.push(dense_layer(&net.fc1, z_prime, fc1, true, &means.z_prime)?);
-        let logit_max = ranges.logits.lo.abs().max(ranges.logits.hi).max(1e-3);
-        layers.push(dense_layer(&net.fc2, fc1, (logit_max / LOGIT_RANGE, 0), false, &means.fc1)?);
+        let z_prime = graph.tensors.iter().position(|t| t.z_prime).map_or(1.0, |t| params[t].0);
         let mut q = QuantNet {
             view_side,
-            classes: net.fc2.c_out,
+            classes: net.classes(),
             fourier_weight: net.fourier_weight,
             input_scale: INPUT_SCALE,
             input_zero_point: 0,
-            classifier_input_scale: z_prime.0,
+            classifier_input_scale: z_prime,
             layers,
         };
         let offsets = q.correct_biases(calibration, &float_means, options.bias_passes)?;
@@ -517,45 +452,35 @@ impl QuantNet {
         let traces: Vec<Trace> =
             calibration.par_iter().map(|views| net.trace(&tiled_input(views, view_side))).collect();
         let mut e = net.clone();
-        e.equalize(&channel_maxima(net, &traces), alpha);
+        e.equalize(&channel_maxima(&net.graph(view_side), &traces), alpha);
         e
     }
 
-    /// The `(scale, zero point)` of every activation tensor the int8 network
-    /// writes, in the order of [`Trace::layers`] without the logits (z' is
-    /// symmetric: zero point 0, range -127..=127).
-    pub fn grid(&self) -> Vec<(f32, i32)> {
-        let mut g = vec![];
-        for l in &self.layers {
-            if l.kind != Kind::Shortcut {
-                g.push((l.scale_out, l.zp_out));
-            }
-            if l.projection {
-                g.push((self.classifier_input_scale, 0));
-            }
-        }
-        g.pop();
-        g
+    /// The data flow of the int8 network ([`Graph`]).
+    pub fn graph(&self) -> Graph {
+        let shapes = self
+            .layers
+            .iter()
+            .map(|l| LayerShape { kind: l.kind, projection: l.projection, k: l.k, stride: l.stride, c_out: l.c_out })
+            .collect();
+        Graph::new(shapes, 2 * self.view_side)
     }
 
-    /// For each tensor of [`super::reference::trace`] (the order of
-    /// [`Trace::layers`]): the index of the layer whose bias sets it (none
-    /// for the pool and z') and its channel count.
-    pub(crate) fn traced_layers(&self) -> Vec<(Option<usize>, usize)> {
-        let mut t = vec![];
-        for (i, l) in self.layers.iter().enumerate() {
-            match l.kind {
-                Kind::Shortcut => {}
-                Kind::GlobalAveragePool => t.push((None, l.c_out)),
-                Kind::Conv | Kind::Dense => {
-                    t.push((Some(i), l.c_out));
-                    if l.projection {
-                        t.push((None, l.c_out));
-                    }
-                }
-            }
-        }
-        t
+    /// The `(scale, zero point)` of every activation tensor the int8 network
+    /// writes, in [`Graph`] order without the logits (z' is symmetric: zero
+    /// point 0, range -127..=127).
+    pub fn grid(&self) -> Vec<(f32, i32)> {
+        let graph = self.graph();
+        let mut g: Vec<(f32, i32)> = graph
+            .tensors
+            .iter()
+            .map(|t| {
+                let l = &self.layers[t.layer];
+                if t.z_prime { (self.classifier_input_scale, 0) } else { (l.scale_out, l.zp_out) }
+            })
+            .collect();
+        g.pop();
+        g
     }
 
     /// Empirical bias correction (Nagel et al. 2019, section 4.2, run through
@@ -577,7 +502,11 @@ impl QuantNet {
         float_means: &[Vec<f64>],
         sweeps: usize,
     ) -> Result<Vec<f64>, QuantizeError> {
-        let traced = self.traced_layers();
+        // Per tensor of the graph: the layer whose bias sets it (none for
+        // the pool and z') and its channels.
+        let graph = self.graph();
+        let traced: Vec<(Option<usize>, usize)> =
+            graph.tensors.iter().map(|t| (t.has_bias(&graph.layers).then_some(t.layer), t.channels)).collect();
         if traced.len() != float_means.len() || traced.iter().zip(float_means).any(|((_, c), m)| *c != m.len()) {
             return Err(QuantizeError::Mismatch("the float trace and the int8 network have different tensors".into()));
         }

@@ -1,5 +1,6 @@
 //! From a trained float model to the int8 blob the core runs: batch norm
-//! folded ([`float`]), calibration and quantization ([`int8`]), the blob
+//! folded ([`float`]) into the same flat layer list the blob holds, its
+//! wiring read once ([`graph`]), calibration and quantization ([`int8`]), the blob
 //! writer ([`blob`]) and the slow reference forward pass the core is checked
 //! against ([`reference`]); [`budget`] emulates the int8 rounding part by
 //! part to show what each part costs.
@@ -7,6 +8,7 @@
 pub mod blob;
 pub mod budget;
 pub mod float;
+pub mod graph;
 pub mod int8;
 pub mod net;
 pub mod onnx;

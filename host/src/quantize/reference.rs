@@ -125,7 +125,7 @@ pub fn forward(net: &QuantNet, views: &[Vec<u8>; 4]) -> Vec<i32> {
 /// The logits and every layer's output in real units (`(q - zp) * scale`): each
 /// convolution (a block's second one after its shortcut), the pool, each dense
 /// layer, the classifier input z' and the logits, in the order of
-/// [`super::float::Trace::layers`].
+/// [`super::graph::Graph`].
 pub fn trace(net: &QuantNet, views: &[Vec<u8>; 4]) -> (Vec<i32>, Vec<Vec<f32>>) {
     let mut t = vec![];
     let logits = run(net, views, Some(&mut t));
