@@ -1216,38 +1216,11 @@ pub fn train_for(
             let sums;
             (model, sums) =
                 train_epoch(model, &mut optim, &place, batches, frozen.as_ref(), config, &device, bar, out)?;
-            let EpochSums { loss: loss_sum, density: density_sum, steps, correct, seen } = sums;
-            if kind == StageKind::EndToEnd {
-                recalibrate_batch_norm(&model, set, &order, config, &device);
-            }
-            let probe_accuracy = if kind == StageKind::Contrastive {
-                // Inference reads the running statistics, which trail the weights.
-                recalibrate_batch_norm(&model, set, &order, config, &device);
-                centroid_probe(&model, set, &order, &sample_labels, &captures.held_out, config, &device)
-            } else {
-                None
-            };
-            let test_accuracy = (kind != StageKind::Contrastive && !captures.held_out.captures.is_empty())
-                .then(|| held_out_accuracy(&model, &captures.held_out, config, &device));
-            history.push(EpochLog {
-                stage,
-                epoch: epoch + 1,
-                loss: loss_sum / steps.max(1) as f64,
-                train_accuracy: (seen > 0).then(|| correct as f64 / seen as f64),
-                test_accuracy,
-                probe_accuracy,
-                density_loss: (kind == StageKind::Contrastive && config.density_weight > 0.0)
-                    .then(|| density_sum / steps.max(1) as f64),
-                seconds: t0.elapsed().as_secs_f64(),
-                minutes: minutes_before + start.elapsed().as_secs_f64() / 60.0,
-                inherited: false,
-            });
-            let line = epoch_line(history.last().expect("pushed above"));
-            if bar.is_hidden() {
-                eprintln!("{line}");
-            } else {
-                bar.println(line);
-            }
+            let (probe_accuracy, test_accuracy) =
+                evaluate_epoch(&model, kind, set, &order, &sample_labels, &captures.held_out, config, &device);
+            let minutes = minutes_before + start.elapsed().as_secs_f64() / 60.0;
+            history.push(EpochLog::of(&current, epoch, &sums, (probe_accuracy, test_accuracy), config, t0, minutes));
+            print_line(bar, &epoch_line(history.last().expect("pushed above")));
             let optim_state = optim.into_bytes().map_err(|e| anyhow::anyhow!("{e:?}"))?;
             let header = CheckpointHeader {
                 config: config.clone(),
@@ -1262,6 +1235,73 @@ pub fn train_for(
     }
 
     finish(model, history, config, out, &captures.held_out, start, &device)
+}
+
+/// After an epoch of stage kind `kind` on `order` of `set`: the batch-norm
+/// statistics the next use reads, and the epoch's figures: the centroid
+/// probe (the contrastive stage, on the pool) and the held-out accuracy
+/// (the stages that train a classifier).
+#[allow(clippy::too_many_arguments)]
+fn evaluate_epoch(
+    model: &CountModel,
+    kind: StageKind,
+    set: &Dataset,
+    order: &[usize],
+    labels: &[u32],
+    held_out: &HeldOutSet,
+    config: &TrainConfig,
+    device: &Device,
+) -> (Option<f64>, Option<f64>) {
+    if kind == StageKind::EndToEnd {
+        recalibrate_batch_norm(model, set, order, config, device);
+    }
+    let probe = if kind == StageKind::Contrastive {
+        // Inference reads the running statistics, which trail the weights.
+        recalibrate_batch_norm(model, set, order, config, device);
+        centroid_probe(model, set, order, labels, held_out, config, device)
+    } else {
+        None
+    };
+    let test = (kind != StageKind::Contrastive && !held_out.captures.is_empty())
+        .then(|| held_out_accuracy(model, held_out, config, device));
+    (probe, test)
+}
+
+impl EpochLog {
+    /// The log line of epoch `epoch` (0-based) of `stage`.
+    fn of(
+        stage: &Stage,
+        epoch: usize,
+        sums: &EpochSums,
+        (probe_accuracy, test_accuracy): (Option<f64>, Option<f64>),
+        config: &TrainConfig,
+        started: Instant,
+        minutes: f64,
+    ) -> EpochLog {
+        let steps = sums.steps.max(1) as f64;
+        EpochLog {
+            stage: stage.number,
+            epoch: epoch + 1,
+            loss: sums.loss / steps,
+            train_accuracy: (sums.seen > 0).then(|| sums.correct as f64 / sums.seen as f64),
+            test_accuracy,
+            probe_accuracy,
+            density_loss: (stage.kind == StageKind::Contrastive && config.density_weight > 0.0)
+                .then(|| sums.density / steps),
+            seconds: started.elapsed().as_secs_f64(),
+            minutes,
+            inherited: false,
+        }
+    }
+}
+
+/// A line above the progress bar (or on stderr where the bar is hidden).
+fn print_line(bar: &ProgressBar, line: &str) {
+    if bar.is_hidden() {
+        eprintln!("{line}");
+    } else {
+        bar.println(line);
+    }
 }
 
 /// Where a run starts: fresh weights, its checkpoint (`resume`), or the
