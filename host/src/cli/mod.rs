@@ -76,3 +76,35 @@ pub fn progress_bar(len: u64, what: &str) -> indicatif::ProgressBar {
     bar.set_message(what.to_string());
     bar
 }
+
+/// An error and its causes on one line, `outer: cause: ...`, leaving out a
+/// cause its outer message already ends with (many errors, ours and the
+/// crates', print their source in their own text too; `{e:#}` said
+/// "cannot read: No such file or directory (os error 2): No such file or
+/// directory (os error 2)").
+pub fn error_text(e: &anyhow::Error) -> String {
+    let mut text = e.to_string();
+    for cause in e.chain().skip(1) {
+        let c = cause.to_string();
+        if !text.ends_with(&c) {
+            text.push_str(": ");
+            text.push_str(&c);
+        }
+    }
+    text
+}
+
+#[cfg(test)]
+mod tests {
+    use super::error_text;
+
+    #[test]
+    fn an_error_prints_each_cause_once() {
+        let io = std::io::Error::new(std::io::ErrorKind::NotFound, "no such file");
+        let e = handcount::dataset::DatasetError::Io { path: "x/labels.csv".into(), source: io };
+        let e = anyhow::Error::new(e).context("loading the calibration set");
+        assert_eq!(error_text(&e), "loading the calibration set: x/labels.csv: cannot read: no such file");
+        let plain = anyhow::anyhow!("inner").context("outer");
+        assert_eq!(error_text(&plain), "outer: inner");
+    }
+}
