@@ -152,6 +152,7 @@ impl Net {
     fn new(net: &FloatNet, device: &Device) -> Net {
         Net {
             layers: net.layers.iter().map(|l| Layer::new(l, device)).collect(),
+            // The wiring only: the batch's own sides flow through Burn.
             graph: net.graph(1),
             fourier_weight: net.fourier_weight,
         }

@@ -1,6 +1,7 @@
-//! The trained network with batch norm folded into the layers before it, as
-//! plain f32 arrays in the int8 layouts, and a plain f32 forward pass over it
-//! (calibration reads its activations; a test checks it against Burn).
+//! The trained network with batch norm folded into the layers before it: one
+//! flat list of layers in the blob's order, plain f32 arrays in the int8
+//! layouts, wired as [`Graph`] reads the list; and a plain f32 forward pass
+//! over it (calibration reads its tensors; a test checks it against Burn).
 
 use super::graph::{Graph, LayerShape};
 use super::net::Kind;
