@@ -254,7 +254,7 @@ fn the_fourier_stage_agrees_with_the_reference() {
 }
 
 /// `verify --layers`' analysis on a shipped model: the int8 network's count
-/// agrees with the float one's at every cut on the golden captures (where the
+/// agrees with the float one's at every hand-over on the golden captures (where the
 /// blob and the float model agree), and no layer drifts far once the blob's
 /// range equalization is undone.
 #[test]
@@ -270,11 +270,11 @@ fn the_layer_analysis_of_a_shipped_model_finds_int8_close_to_float() {
     let float = FloatNet::fold(&float.unwrap());
     let set = dataset::load(&root().join("tests/golden/sphere"), &LoadOptions::default()).unwrap();
     let idx: Vec<usize> = (0..set.len()).collect();
-    let report = handcount::eval::layers::layer_errors(&float, &net, &set, &idx);
-    let cuts: Vec<&str> = report.hybrid.iter().map(|(c, _)| c.as_str()).collect();
-    assert_eq!(cuts, ["stem", "block1.out", "block2.out", "block3.out", "pool", "head1", "z'", "fc1", "logits"]);
-    for (cut, share) in &report.hybrid {
-        assert!(*share >= 5.0 / 6.0, "int8 to {cut}: {share}");
+    let report = handcount::eval::layers::layer_errors(&float, &net, &set, &idx).unwrap();
+    let handovers: Vec<&str> = report.hybrid.iter().map(|(c, _)| c.as_str()).collect();
+    assert_eq!(handovers, ["stem", "block1.out", "block2.out", "block3.out", "pool", "head1", "z'", "fc1", "logits"]);
+    for (tensor, share) in &report.hybrid {
+        assert!(*share >= 5.0 / 6.0, "int8 to {tensor}: {share}");
     }
     assert!(!report.relative_rms.is_empty());
     for (layer, err) in &report.relative_rms {

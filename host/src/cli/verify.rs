@@ -83,7 +83,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let fmodel = load_with_prior(float, &config, a.prior.as_ref(), set.shape(), &device)?;
         let fpred = predict(&fmodel, &set, &idx, &config, &device);
         if a.layers {
-            layer_errors(&fmodel, &net, &set, &idx);
+            layer_errors(&fmodel, &net, &set, &idx)?;
         }
         let agree = core.iter().zip(&fpred).filter(|(l, p)| inference::argmax(l) == **p).count();
         println!(
@@ -108,14 +108,15 @@ fn layer_errors(
     net: &handcount::quantize::net::QuantNet,
     set: &handcount::dataset::Dataset,
     idx: &[usize],
-) {
+) -> anyhow::Result<()> {
     let float = handcount::quantize::float::FloatNet::fold(fmodel);
-    let report = handcount::eval::layers::layer_errors(&float, net, set, idx);
-    for (cut, share) in &report.hybrid {
-        println!("int8 up to {:<13} float after: count = float count on {:.2} %", format!("{cut},"), 100.0 * share);
+    let report = handcount::eval::layers::layer_errors(&float, net, set, idx)?;
+    for (tensor, share) in &report.hybrid {
+        println!("int8 up to {:<13} float after: count = float count on {:.2} %", format!("{tensor},"), 100.0 * share);
     }
     println!("{:<14} {:>12}", "layer", "rel. RMS err");
     for (layer, err) in &report.relative_rms {
         println!("{layer:<14} {:>11.2} %", 100.0 * err);
     }
+    Ok(())
 }

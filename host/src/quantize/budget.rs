@@ -152,8 +152,8 @@ impl Net {
     fn new(net: &FloatNet, device: &Device) -> Net {
         Net {
             layers: net.layers.iter().map(|l| Layer::new(l, device)).collect(),
-            // The wiring only: the batch's own sides flow through Burn.
-            graph: net.graph(1),
+            // The batch's own sides flow through Burn.
+            graph: net.wiring(),
             fourier_weight: net.fourier_weight,
         }
     }
@@ -168,7 +168,9 @@ impl Net {
         let last = self.layers.len().saturating_sub(1);
         for (i, (layer, step)) in self.layers.iter().zip(&self.graph.steps).enumerate() {
             x = match (layer, x) {
-                (Layer::Conv { weight, bias, stride, .. }, Batch::Maps(y)) if step.added_by.is_some() => {
+                (Layer::Conv { weight, bias, stride, .. }, Batch::Maps(y))
+                    if self.graph.layers[i].kind == Kind::Shortcut =>
+                {
                     pending = Some((i, conv(y.clone(), weight, bias, *stride, q)));
                     Batch::Maps(y)
                 }
@@ -193,7 +195,7 @@ impl Net {
                     }
                     Batch::Vectors(out)
                 }
-                // Not a network (the blob parser refuses such a list too).
+                // Not a network: `error_budget` refuses it first.
                 (_, x) => x,
             };
         }
@@ -250,7 +252,8 @@ pub fn error_budget(
     captures: &[usize],
 ) -> Result<Vec<(String, f64)>, QuantizeError> {
     let graph = net.graph(set.size as usize);
-    let tensors = graph.logits();
+    graph.check().map_err(QuantizeError::Mismatch)?;
+    let tensors = graph.activations();
     if grid.len() != tensors {
         return Err(QuantizeError::Mismatch(format!("a grid of {} tensors for a network with {tensors}", grid.len())));
     }

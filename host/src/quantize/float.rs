@@ -53,6 +53,12 @@ impl FloatNet {
         Graph::new(self.layers.iter().map(FloatLayer::shape).collect(), 2 * view_side)
     }
 
+    /// The data flow alone, for passes that read no map sides (those of a
+    /// 2-pixel input).
+    pub fn wiring(&self) -> Graph {
+        self.graph(1)
+    }
+
     /// The classes the logits count (0..classes objects).
     pub fn classes(&self) -> usize {
         self.layers.last().map_or(0, |l| l.c_out)
@@ -192,11 +198,12 @@ impl FloatNet {
             let top = r.iter().fold(0.0f32, |m, v| m.max(*v));
             r.iter().map(|&v| if v > 0.0 { (top / v).powf(alpha).min(16.0) } else { 1.0 }).collect()
         };
-        // The view side only sets the maps' sides, which equalization ignores.
-        let graph = self.graph(1);
+        let graph = self.wiring();
         for (t, info) in graph.tensors.iter().enumerate() {
             let writer = &self.layers[info.layer];
-            if info.z_prime || !writer.relu || !matches!(writer.kind, Kind::Conv | Kind::Dense) {
+            // Not through a normalisation (the projection), nor where no ReLU
+            // or no weights write the tensor.
+            if info.z_prime || writer.projection || !writer.relu || !matches!(writer.kind, Kind::Conv | Kind::Dense) {
                 continue;
             }
             let a = factors(&maxima[t]);
@@ -365,12 +372,13 @@ impl FloatNet {
 
     /// The layers from `first` on, fed `x` (what layer `first` reads): the
     /// tensors they write, e.g. to see what one tensor's int8 version
-    /// costs when everything after it is float ([`Graph::handovers`] says
-    /// from which tensors this is possible: a shortcut pending from before
-    /// `first` is not replayed).
+    /// costs when everything after it is float. Start only at a
+    /// [`Graph::handovers`] tensor's next layer: a shortcut pending from
+    /// before `first` is not replayed. On a list [`Graph::check`] refuses
+    /// the trace stops where the list stops making sense (a map where a
+    /// vector belongs), so its last tensor is then not the logits.
     pub fn run_from(&self, first: usize, mut x: Activation) -> Trace {
-        // The wiring does not depend on the input's side.
-        let graph_steps = self.graph(1).steps;
+        let graph_steps = self.wiring().steps;
         let mut t = Trace::default();
         let mut pending: Option<(usize, Map)> = None;
         for (i, l) in self.layers.iter().enumerate().skip(first) {
@@ -383,6 +391,7 @@ impl FloatNet {
                 (Kind::Conv, Activation::Map(m)) => {
                     let mut out = l.conv(m);
                     if let Some((_, sc)) = pending.take_if(|(j, _)| step.adds == Some(*j)) {
+                        // Same length: the shortcut has the adder's stride and width (checked).
                         out.data.iter_mut().zip(&sc.data).for_each(|(o, s)| *o += s);
                     }
                     if l.relu {
@@ -406,8 +415,8 @@ impl FloatNet {
                     }
                     Activation::Vector(h)
                 }
-                // A map where a vector belongs or the reverse: the layer
-                // list is not a network (the blob parser refuses it too).
+                // A map where a vector belongs or the reverse: not a
+                // network ([`Graph::check`]).
                 _ => break,
             };
             t.tensors.push(x.values().to_vec());

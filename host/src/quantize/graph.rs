@@ -65,14 +65,6 @@ pub struct TensorInfo {
     pub z_prime: bool,
 }
 
-impl TensorInfo {
-    /// A layer's bias sets this tensor (not the pool's, nor `z'`), so bias
-    /// correction can move it.
-    pub fn has_bias(&self, layers: &[LayerShape]) -> bool {
-        !self.z_prime && matches!(layers[self.layer].kind, Kind::Conv | Kind::Dense)
-    }
-}
-
 /// The data flow of a layer list: a [`Step`] per layer, a [`TensorInfo`] per
 /// tensor in the order the forward pass writes them (the order of
 /// [`super::reference::trace`] and of [`super::float::Trace`]).
@@ -84,9 +76,10 @@ pub struct Graph {
 }
 
 impl Graph {
-    /// The graph of `layers` on a tiled input of side `input_side`. Layers
-    /// the blob parser would refuse (a shortcut with no convolution two on)
-    /// are wired as far as they go; the writers check shapes themselves.
+    /// The graph of `layers` on a tiled input of side `input_side`. A list
+    /// that is not a network of the blob's kind (a shortcut with no
+    /// convolution two on, no projection, a map after the pool) is wired as
+    /// far as it goes; [`Graph::check`] says what is wrong with it.
     pub fn new(layers: Vec<LayerShape>, input_side: usize) -> Graph {
         let (mut steps, mut tensors) = (Vec::with_capacity(layers.len()), Vec::<TensorInfo>::new());
         let (mut current, mut side) = (Source::Input, input_side);
@@ -105,15 +98,9 @@ impl Graph {
                 "logits".to_string()
             } else {
                 match l.kind {
-                    Kind::Conv if blocks == 0 => {
-                        if i == 0 {
-                            "stem".into()
-                        } else {
-                            format!("conv{}", i + 1)
-                        }
-                    }
+                    Kind::Conv if i == 0 => "stem".into(),
                     Kind::Conv if adds.is_some() => format!("block{blocks}.out"),
-                    Kind::Conv if i >= 1 && layers[i - 1].kind == Kind::Shortcut => format!("block{blocks}.conv1"),
+                    Kind::Conv if layers[i - 1].kind == Kind::Shortcut => format!("block{blocks}.conv1"),
                     Kind::Conv => format!("conv{}", i + 1),
                     Kind::GlobalAveragePool => "pool".into(),
                     Kind::Dense if l.projection => "projection".into(),
@@ -141,6 +128,46 @@ impl Graph {
             current = Source::Tensor(tensors.len() - 1);
         }
         Graph { layers, steps, tensors }
+    }
+
+    /// What is wrong with the layer list as a network the blob can hold
+    /// (the rules in the module text), if anything: every pass over it
+    /// relies on these.
+    pub fn check(&self) -> Result<(), String> {
+        let (n, l) = (self.layers.len(), &self.layers);
+        if n == 0 || l[n - 1].kind != Kind::Dense {
+            return Err("the last layer (the logits) is not a dense layer".into());
+        }
+        let mut vectors = false;
+        for (i, (layer, step)) in l.iter().zip(&self.steps).enumerate() {
+            let map = matches!(layer.kind, Kind::Conv | Kind::Shortcut);
+            if map && vectors || layer.kind == Kind::Dense && !vectors {
+                return Err(format!(
+                    "layer {i} ({:?}) reads a {} ",
+                    layer.kind,
+                    if vectors { "vector" } else { "map" }
+                ));
+            }
+            vectors |= layer.kind == Kind::GlobalAveragePool;
+            if layer.kind == Kind::Shortcut {
+                let adder = step.added_by.map(|a| &l[a]);
+                if adder.is_none_or(|a| a.c_out != layer.c_out || l[i + 1].kind != Kind::Conv) {
+                    return Err(format!("the shortcut at layer {i} has no convolution of its width two layers on"));
+                }
+            }
+        }
+        let projections = self.tensors.iter().filter(|t| t.z_prime).count();
+        if projections != 1 || l[n - 1].projection {
+            return Err(format!("{projections} projection layers before the classifier; the blob holds one"));
+        }
+        Ok(())
+    }
+
+    /// A layer's bias sets tensor `t` (not the pool's, nor `z'`), so bias
+    /// correction can move it.
+    pub fn has_bias(&self, t: usize) -> bool {
+        let info = &self.tensors[t];
+        !info.z_prime && matches!(self.layers[info.layer].kind, Kind::Conv | Kind::Dense)
     }
 
     /// The layers that read tensor `t`.
@@ -196,8 +223,14 @@ impl Graph {
         self.tensors.iter().map(|t| t.name.clone()).collect()
     }
 
-    /// The logits' index: the last tensor; also how many come before it.
+    /// The logits' index: the last tensor.
     pub fn logits(&self) -> usize {
+        self.tensors.len().saturating_sub(1)
+    }
+
+    /// How many int8 activation tensors the network writes: all but the
+    /// logits (i32).
+    pub fn activations(&self) -> usize {
         self.tensors.len().saturating_sub(1)
     }
 }
@@ -206,7 +239,7 @@ impl Graph {
 mod tests {
     use super::*;
 
-    pub(crate) fn shipped_shape(blocks: usize) -> Vec<LayerShape> {
+    fn shipped_shape(blocks: usize) -> Vec<LayerShape> {
         let conv = |stride| LayerShape { kind: Kind::Conv, projection: false, k: 3, stride, c_out: 8 };
         let mut l = vec![conv(2)];
         for _ in 0..blocks {
@@ -260,7 +293,27 @@ mod tests {
             ["stem", "block1.out", "block2.out", "block3.out", "pool", "head1", "z'", "fc1", "logits"]
         );
         assert_eq!(g.logits(), 12);
-        let biased: Vec<bool> = g.tensors.iter().map(|t| t.has_bias(&g.layers)).collect();
+        let biased: Vec<bool> = (0..g.tensors.len()).map(|t| g.has_bias(t)).collect();
         assert_eq!(biased.iter().filter(|b| !**b).count(), 2, "the pool and z' have no bias of their own");
+        assert_eq!(g.check(), Ok(()));
+    }
+
+    #[test]
+    fn other_block_counts_wire_alike_and_broken_lists_are_named() {
+        for blocks in [0, 1, 5] {
+            let g = Graph::new(shipped_shape(blocks), 64);
+            assert_eq!(g.check(), Ok(()), "{blocks} blocks");
+            assert_eq!(g.tensors.len(), 1 + 2 * blocks + 6);
+            assert_eq!(g.handovers().len(), 1 + blocks + 5);
+        }
+        let mut no_projection = shipped_shape(2);
+        no_projection.iter_mut().for_each(|l| l.projection = false);
+        assert!(Graph::new(no_projection, 64).check().unwrap_err().contains("projection"));
+        let mut orphan = shipped_shape(1);
+        orphan.remove(3); // the block's second convolution
+        assert!(Graph::new(orphan, 64).check().unwrap_err().contains("shortcut"));
+        let mut late_map = shipped_shape(1);
+        late_map.swap(4, 3); // the pool before the block's last convolution
+        assert!(Graph::new(late_map, 64).check().is_err());
     }
 }

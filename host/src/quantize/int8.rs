@@ -323,6 +323,7 @@ impl QuantNet {
             net
         };
         let graph = net.graph(view_side);
+        graph.check().map_err(QuantizeError::Mismatch)?;
         let inputs: Vec<Map> = calibration.par_iter().map(|views| tiled_input(views, view_side)).collect();
         let traces: Vec<Trace> = inputs.par_iter().map(|x| net.trace(x)).collect();
         let logits = graph.logits();
@@ -431,6 +432,7 @@ impl QuantNet {
             };
             layers.push(layer);
         }
+        // One z' (checked above).
         let z_prime = graph.tensors.iter().position(|t| t.z_prime).map_or(1.0, |t| params[t].0);
         let mut q = QuantNet {
             view_side,
@@ -506,7 +508,7 @@ impl QuantNet {
         // the pool and z') and its channels.
         let graph = self.graph();
         let traced: Vec<(Option<usize>, usize)> =
-            graph.tensors.iter().map(|t| (t.has_bias(&graph.layers).then_some(t.layer), t.channels)).collect();
+            graph.tensors.iter().enumerate().map(|(i, t)| (graph.has_bias(i).then_some(t.layer), t.channels)).collect();
         if traced.len() != float_means.len() || traced.iter().zip(float_means).any(|((_, c), m)| *c != m.len()) {
             return Err(QuantizeError::Mismatch("the float trace and the int8 network have different tensors".into()));
         }
