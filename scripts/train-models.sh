@@ -19,26 +19,26 @@ cargo build --release -p handcount
 mkdir -p "$work"
 # Stage-1, stage-2 and stage-3 epochs of 20,000 captures (about 70-90 minutes
 # a shape on the 2-core dev machine when nothing else runs). The sphere run
-# had two end-to-end epochs (stage 3); they did not help (held-out 92.2 % after
-# stage 2, 91.7 / 91.8 % after), so the later runs stop after stage 2.
-# The cylinder model trains with the density loss from the start (docs/
-# TRAINING.md, "The density loss": 94.25 % against the continued model's
-# 91.15 %, in 89.9 minutes and no continuation).
+# keeps two end-to-end epochs (stage 3; held-out 95.9 % after stage 2, 95.8 /
+# 96.0 % after: about no change, as in its first run); the later runs stop
+# after stage 2. The sphere and cylinder models train with the density loss
+# from the start (docs/TRAINING.md, "The density loss": sphere int8 97.65 %
+# against the continued model's 96.10 %, in 102 minutes; cylinder 94.25 %
+# against 91.15 %, in 89.9; no continuation for either).
 epochs_for() {
   case $1 in
-    sphere) echo --contrastive-epochs 12 --classifier-epochs 2 --finetune-epochs 2 ;;
+    sphere) echo --contrastive-epochs 12 --classifier-epochs 2 --finetune-epochs 2 --density-weight 1 ;;
     cylinder) echo --contrastive-epochs 12 --classifier-epochs 2 --finetune-epochs 0 --density-weight 1 ;;
     *) echo --contrastive-epochs 12 --classifier-epochs 2 --finetune-epochs 0 ;;
   esac
 }
 # The continuation, per shape (empty: none): 8 more stage-1 epochs at a
 # lower learning rate took the cube model's held-out accuracy from 96.2 to
-# 97.0 % and, at batch 64, the sphere model's from 91.8 to 93.8 %
-# (docs/TRAINING.md). The cylinder's continuation (6 + 2 epochs, batch 64, lr
-# 4e-4: 89.45 -> 90.85 %) is no longer needed since its run has the density loss.
+# 97.0 % (docs/TRAINING.md). The sphere's (8 + 2 epochs, batch 64, lr 4e-4:
+# 91.8 -> 93.8 %) and the cylinder's (6 + 2, 89.45 -> 90.85 %) are no longer
+# needed since their runs have the density loss.
 continue_for() {
   case $1 in
-    sphere) echo --sim-seed 200 --contrastive-epochs 8 --classifier-epochs 2 --finetune-epochs 0 --batch 64 --lr 4e-4 ;;
     cube) echo --sim-seed 200 --contrastive-epochs 8 --classifier-epochs 2 --finetune-epochs 0 --lr 3e-4 ;;
     *) echo ;;
   esac
