@@ -34,11 +34,13 @@ epochs_for() {
 }
 # The continuation, per shape (empty: none): 8 more stage-1 epochs at a
 # lower learning rate took the cube model's held-out accuracy from 96.2 to
-# 97.0 % (docs/TRAINING.md). The sphere's (8 + 2 epochs, batch 64, lr 4e-4:
-# 91.8 -> 93.8 %) and the cylinder's (6 + 2, 89.45 -> 90.85 %) are no longer
-# needed since their runs have the density loss.
+# 97.0 % (docs/TRAINING.md), and the density-loss cylinder's, with the loss
+# kept on (6 + 2 + 2 epochs, batch 64, lr 4e-4), from 92.8 to 93.6 % (int8
+# 94.25 -> 95.15 % on the paper set). The sphere's old one (8 + 2 epochs:
+# 91.8 -> 93.8 %) is no longer needed since its run has the density loss.
 continue_for() {
   case $1 in
+    cylinder) echo --sim-seed 300 --contrastive-epochs 6 --classifier-epochs 2 --finetune-epochs 2 --density-weight 1 --batch 64 --lr 4e-4 ;;
     cube) echo --sim-seed 200 --contrastive-epochs 8 --classifier-epochs 2 --finetune-epochs 0 --lr 3e-4 ;;
     *) echo ;;
   esac
