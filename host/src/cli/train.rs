@@ -221,11 +221,19 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             handcount::baselines::train(set, &config, &a.out, a.resume, bar, a.stop_after_epochs)
         });
     }
-    anyhow::ensure!(
-        a.loss.is_none() && a.epochs.is_none(),
-        "--loss and --epochs are for the baselines (--method transformer, density, detector, tactile, \
-         tactile-images); the contrastive model's epochs are --contrastive-epochs and --classifier-epochs"
-    );
+    if a.loss.is_some() || a.epochs.is_some() {
+        use clap::ValueEnum;
+        let baselines: Vec<String> = Method::value_variants()
+            .iter()
+            .filter(|m| **m != Method::Contrastive)
+            .filter_map(|m| m.to_possible_value().map(|v| v.get_name().to_owned()))
+            .collect();
+        anyhow::bail!(
+            "--loss and --epochs are for the baselines (--method {}); the contrastive model's epochs are \
+             --contrastive-epochs and --classifier-epochs",
+            baselines.join(", ")
+        );
+    }
     let config = TrainConfig {
         objective: a.objective,
         contrastive_epochs: a.contrastive_epochs,

@@ -366,33 +366,31 @@ impl QuantNet {
         };
         let written = |i: usize| graph.steps[i].writes.map(|t| params[t]);
         let mut layers = Vec::with_capacity(net.layers.len());
+        // Each layer's accumulator scales (none for the pool): a shortcut's
+        // multipliers rescale its accumulator to its adder's, set below.
+        let mut acc_scales: Vec<Vec<f32>> = Vec::with_capacity(net.layers.len());
         for (i, l) in net.layers.iter().enumerate() {
             let (input, x_mean) = input_of(i);
             let mismatch = || QuantizeError::Mismatch(format!("layer {i} ({:?}) is not wired as a network", l.kind));
-            let layer = match l.kind {
+            let (layer, acc) = match l.kind {
                 Kind::Conv | Kind::Dense => {
                     let output = written(i).ok_or_else(mismatch)?;
                     if graph.steps[i].reads == Source::Input {
                         // The stem, with the input's half-step offset folded into its bias.
                         let mut stem = l.clone();
                         stem.bias.iter_mut().zip(input_offset(l)).for_each(|(b, o)| *b += o);
-                        weighted_layer(&stem, input, output, x_mean)?.0
+                        weighted_layer(&stem, input, output, x_mean)?
                     } else {
-                        weighted_layer(l, input, output, x_mean)?.0
+                        weighted_layer(l, input, output, x_mean)?
                     }
                 }
                 Kind::Shortcut => {
-                    // The shortcut's accumulator, rescaled to the accumulator
-                    // scale of the convolution that adds it.
                     let adder = graph.steps[i].added_by.ok_or_else(mismatch)?;
-                    let ((adder_in, _), _) = input_of(adder);
                     let out = written(adder).ok_or_else(mismatch)?;
-                    let (adder_scales, _) = quantize_weights(&net.layers[adder].weights, net.layers[adder].c_out);
-                    let acc_adder: Vec<f32> = adder_scales.iter().map(|w| adder_in * w).collect();
                     let (ws, weights) = quantize_weights(&l.weights, l.c_out);
                     let acc_sc: Vec<f32> = ws.iter().map(|w| input.0 * w).collect();
                     let sc_bias = corrected_bias(&l.weights, &l.bias, &ws, &weights, x_mean);
-                    QuantLayer {
+                    let layer = QuantLayer {
                         kind: Kind::Shortcut,
                         relu: false,
                         projection: false,
@@ -405,15 +403,16 @@ impl QuantNet {
                         scale_out: out.0,
                         weights,
                         bias: quantize_bias(&sc_bias, &acc_sc),
-                        requant: multipliers(acc_sc.iter().zip(&acc_adder).map(|(s, m)| *s as f64 / *m as f64))?,
-                    }
+                        requant: vec![],
+                    };
+                    (layer, acc_sc)
                 }
                 Kind::GlobalAveragePool => {
                     // M = s_in / (s_out * positions).
                     let pooled = written(i).ok_or_else(mismatch)?;
                     let side = graph.input_side(i, 2 * view_side);
                     let m = input.0 as f64 / (pooled.0 as f64 * (side * side) as f64);
-                    QuantLayer {
+                    let layer = QuantLayer {
                         kind: Kind::GlobalAveragePool,
                         relu: false,
                         projection: false,
@@ -427,10 +426,20 @@ impl QuantNet {
                         weights: vec![],
                         bias: vec![],
                         requant: vec![quantize_multiplier(m)?; l.c_out],
-                    }
+                    };
+                    (layer, vec![])
                 }
             };
             layers.push(layer);
+            acc_scales.push(acc);
+        }
+        // A shortcut's accumulator, rescaled to the accumulator scale of the
+        // convolution that adds it (the blob's wiring: two layers on).
+        for (i, step) in graph.steps.iter().enumerate() {
+            if let (Kind::Shortcut, Some(adder)) = (layers[i].kind, step.added_by) {
+                let (sc, main) = (&acc_scales[i], &acc_scales[adder]);
+                layers[i].requant = multipliers(sc.iter().zip(main).map(|(s, m)| *s as f64 / *m as f64))?;
+            }
         }
         // One z' (checked above).
         let z_prime = graph.tensors.iter().position(|t| t.z_prime).map_or(1.0, |t| params[t].0);
