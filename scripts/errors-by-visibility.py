@@ -3,10 +3,12 @@
 with the simulator's per-capture objects.csv and prints, per count, how often
 the count is right, under and over, split by the number of views (of 4) in
 which the least visible object of the capture shows at least 25 % of itself
-(the simulator's HIDDEN_FRACTION).
+(the simulator's HIDDEN_FRACTION), or with `--by mean`, by the mean number of
+views an object of the capture shows in (rounded to a half): does the model
+count objects, or objects seen in a view?
 
     handcount eval --model M --data SET --predictions P.csv
-    scripts/errors-by-visibility.py SET P.csv
+    scripts/errors-by-visibility.py SET P.csv [--by least|mean]
 """
 import collections
 import csv
@@ -16,33 +18,40 @@ SEEN = 0.25  # share of an object's footprint that counts as seen in a view
 
 
 def views_seen(capture_dir, count):
-    """Views in which the least visible object of the capture is seen."""
+    """Views in which each object of the capture is seen."""
     seen = collections.Counter()
     with open(f"{capture_dir}/objects.csv") as f:
         for row in csv.DictReader(f):
             if float(row["visible_fraction"]) >= SEEN:
                 seen[int(row["object"])] += 1
-    return min(seen[k] for k in range(count))
+    return [seen[k] for k in range(count)]
 
 
-def main(root, predictions):
+def main(root, predictions, by):
     table = collections.defaultdict(lambda: [0, 0, 0, 0])  # n, right, under, over
     with open(predictions) as f:
         for row in csv.DictReader(f):
             count, predicted = int(row["count"]), int(row["predicted"])
             if count == 0:
                 continue
-            cell = table[(count, views_seen(f"{root}/{row['capture']}", count))]
+            seen = views_seen(f"{root}/{row['capture']}", count)
+            key = min(seen) if by == "least" else round(2 * sum(seen) / count) / 2
+            cell = table[(count, key)]
             cell[0] += 1
             cell[1] += predicted == count
             cell[2] += predicted < count
             cell[3] += predicted > count
-    print("count  least visible object seen in N views  captures  right %  under %  over %")
+    what = "least visible object seen in N views" if by == "least" else "views per object (mean, to 0.5)"
+    print(f"count  {what:38}  captures  right %  under %  over %")
     for (count, views), (n, right, under, over) in sorted(table.items()):
         print(f"{count:5}  {views:38}  {n:8}  {100 * right / n:7.0f}  {100 * under / n:7.0f}  {100 * over / n:6.0f}")
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 3:
+    args = sys.argv[1:]
+    by = "least"
+    if len(args) == 4 and args[2] == "--by" and args[3] in ("least", "mean"):
+        by, args = args[3], args[:2]
+    if len(args) != 2:
         sys.exit(__doc__)
-    main(sys.argv[1], sys.argv[2])
+    main(args[0], args[1], by)

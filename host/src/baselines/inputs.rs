@@ -52,7 +52,9 @@ impl InputsData {
         let (images, targets) = if needs.images {
             let (x, shifts) = data::batch_data_and_shifts(set, Views::Tiled, samples, aug, rng);
             let targets = match needs.targets {
-                Some(Targets::Density { stride }) => data::density_targets_at(set, samples, &shifts, stride),
+                Some(Targets::Density { stride }) => {
+                    data::density_targets_at(set, samples, &shifts, stride, data::DensityMass::View)
+                }
                 Some(Targets::Boxes) => detector::grid_targets(set, samples, &shifts),
                 None => None,
             };

@@ -105,7 +105,9 @@ impl BaselineNet for DensityNet {
     /// how many views an object shows in ([`Combine::MassOverViews`]).
     fn finish(&mut self, held: &HeldOutSet) {
         let shifts = vec![[(0, 0); 4]; held.captures.len()];
-        let Some(targets) = data::density_targets_at(&held.set, &held.captures, &shifts, density::STRIDE) else {
+        let Some(targets) =
+            data::density_targets_at(&held.set, &held.captures, &shifts, density::STRIDE, data::DensityMass::View)
+        else {
             return;
         };
         let mass: f32 = targets.iter::<f32>().sum();

@@ -3,7 +3,7 @@ use handcount::baselines::loss::CountLoss;
 use handcount::baselines::{BaselineConfig, Method};
 use handcount::dataset::{LoadOptions, load};
 use handcount::sim::{CountSpec, ObjectShape, Randomize};
-use handcount::train::data::Views;
+use handcount::train::data::{DensityMass, Views};
 use handcount::train::source::SimulatedData;
 use handcount::train::{Backend, Objective, Schedule, TrainConfig, train_for};
 use std::path::PathBuf;
@@ -119,6 +119,12 @@ pub struct Args {
     /// only, the saved model and its blob are the usual network.
     #[arg(long, default_value_t = recipe().density_weight)]
     density_weight: f32,
+    /// What the density target sums to: `view` gives each object its mass
+    /// in every view it shows in (an object seen in three views counts
+    /// three times; the shipped models), `object` shares it among those
+    /// views, so the map sums to the count.
+    #[arg(long, value_enum, default_value_t = recipe().density_mass)]
+    density_mass: DensityMass,
     /// w1 in z' = z + w1*F(z); 0 is plain SupCon.
     #[arg(long, default_value_t = recipe().fourier_weight)]
     fourier_weight: f32,
@@ -259,6 +265,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         init: a.init.clone(),
         memory: a.memory,
         density_weight: a.density_weight,
+        density_mass: a.density_mass,
         ..recipe()
     };
     // Bad options stop here, before any data is read or simulated.

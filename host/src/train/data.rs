@@ -2,7 +2,7 @@
 //! split by capture, the balanced sampler that oversamples rare counts, the
 //! 2x2 tiling and the augmentations that keep tiles in place.
 
-use crate::dataset::Dataset;
+use crate::dataset::{Dataset, ObjectMark};
 use burn::prelude::*;
 use handcount_core::View;
 use rand::Rng;
@@ -224,10 +224,25 @@ pub fn batch_data_and_shifts<R: Rng>(
     (TensorData::new(data, [samples.len(), 3, side, side]), shifts)
 }
 
-/// Mass an object adds to the density target: 1 when at least
+/// Mass an object adds to the density target in one view: 1 when at least
 /// [`crate::sim::HIDDEN_FRACTION`] of it shows, less in proportion below.
 fn object_mass(visible: f32) -> f32 {
     (visible / crate::sim::HIDDEN_FRACTION).clamp(0.0, 1.0)
+}
+
+/// What a density target's map sums to.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum DensityMass {
+    /// Each object its full mass in every view it shows in: the map sums
+    /// to the objects seen, view by view (an object in three views counts
+    /// three times).
+    #[default]
+    View,
+    /// Each object's mass shared among the views it shows in, in
+    /// proportion to its per-view mass: the map sums to the count, so the
+    /// encoder is asked to tell one object seen three times from three.
+    Object,
 }
 
 /// The density targets of tiled `samples` (their `shifts` from
@@ -238,13 +253,21 @@ fn object_mass(visible: f32) -> f32 {
 /// was). A map sums to the visible objects over the four views; a network
 /// that predicts it must find each object in each view, which a count alone
 /// does not ask. `None` when `set` has no object marks.
-pub fn density_targets(set: &Dataset, samples: &[usize], shifts: &[Shifts]) -> Option<TensorData> {
-    density_targets_at(set, samples, shifts, OUTPUT_STRIDE)
+/// With [`DensityMass::Object`] each object's masses are shared among its
+/// views instead, so the map sums to the count.
+pub fn density_targets(set: &Dataset, samples: &[usize], shifts: &[Shifts], mass: DensityMass) -> Option<TensorData> {
+    density_targets_at(set, samples, shifts, OUTPUT_STRIDE, mass)
 }
 
 /// [`density_targets`] on a map of one cell per `stride` x `stride` input
 /// pixels (`[B, 1, 2S / stride, 2S / stride]`), a Gaussian of half a cell.
-pub fn density_targets_at(set: &Dataset, samples: &[usize], shifts: &[Shifts], stride: usize) -> Option<TensorData> {
+pub fn density_targets_at(
+    set: &Dataset,
+    samples: &[usize],
+    shifts: &[Shifts],
+    stride: usize,
+    mass_rule: DensityMass,
+) -> Option<TensorData> {
     let objects = set.objects.as_ref()?;
     let s = set.size as usize;
     let (cells, grid) = (s.div_ceil(stride), (2 * s).div_ceil(stride));
@@ -254,11 +277,21 @@ pub fn density_targets_at(set: &Dataset, samples: &[usize], shifts: &[Shifts], s
     let mut spread = vec![0.0f32; cells * cells];
     for (k, (&i, shift)) in samples.iter().zip(shifts).enumerate() {
         let map = &mut out[k * grid * grid..(k + 1) * grid * grid];
+        let marks = &objects[i];
+        // Per object (the same index in every view's list), its mass over
+        // the four views, for DensityMass::Object.
+        let shown = |m: &ObjectMark| m.centre.iter().all(|c| c.is_finite());
+        let total = |j: usize| -> f32 {
+            marks.iter().filter_map(|view| view.get(j)).filter(|m| shown(m)).map(|m| object_mass(m.visible)).sum()
+        };
         for v in View::ALL {
             let (tc, tr) = v.tile();
             let (dx, dy) = shift[v.index()];
-            for mark in &objects[i][v.index()] {
-                let mass = object_mass(mark.visible);
+            for (j, mark) in marks[v.index()].iter().enumerate() {
+                let mass = match mass_rule {
+                    DensityMass::View => object_mass(mark.visible),
+                    DensityMass::Object => object_mass(mark.visible) / total(j).max(f32::MIN_POSITIVE),
+                };
                 let [cx, cy] = mark.centre;
                 if mass == 0.0 || !cx.is_finite() || !cy.is_finite() {
                     continue;
@@ -343,7 +376,7 @@ mod tests {
             ]]),
             ..Dataset::default()
         };
-        let still = density_targets(&set, &[0], &[[(0, 0); 4]]).expect("marks known");
+        let still = density_targets(&set, &[0], &[[(0, 0); 4]], DensityMass::View).expect("marks known");
         assert_eq!(still.shape().to_vec(), vec![1, 1, 8, 8]);
         let map: Vec<f32> = still.iter::<f32>().collect();
         assert!((map.iter().sum::<f32>() - 1.4).abs() < 1e-5);
@@ -356,11 +389,12 @@ mod tests {
         // The right view's object at (3, 0) of its tile: (7, 4) of the map.
         assert!((map[4 * 8 + 7] - map[32..].iter().copied().fold(0.0, f32::max)).abs() < 1e-6);
         // Shifting the back view 16 px right moves its peak one cell right.
-        let moved = density_targets(&set, &[0], &[[(16, 0), (0, 0), (0, 0), (0, 0)]]).expect("marks known");
+        let moved =
+            density_targets(&set, &[0], &[[(16, 0), (0, 0), (0, 0), (0, 0)]], DensityMass::View).expect("marks known");
         let moved: Vec<f32> = moved.iter::<f32>().collect();
         assert_eq!(argmax(&moved, 0..32), 2 * 8 + 2);
         // A loaded folder has no marks.
-        assert!(density_targets(&Dataset { objects: None, ..set }, &[0], &[[(0, 0); 4]]).is_none());
+        assert!(density_targets(&Dataset { objects: None, ..set }, &[0], &[[(0, 0); 4]], DensityMass::View).is_none());
     }
 
     #[test]
@@ -383,7 +417,8 @@ mod tests {
         let samples: Vec<usize> = (0..set.len()).collect();
         let objects = set.objects.as_ref().unwrap();
         for stride in [8, OUTPUT_STRIDE] {
-            let t = density_targets_at(&set, &samples, &vec![[(0, 0); 4]; set.len()], stride).unwrap();
+            let t =
+                density_targets_at(&set, &samples, &vec![[(0, 0); 4]; set.len()], stride, DensityMass::View).unwrap();
             let cells: Vec<f32> = t.iter::<f32>().collect();
             let g = 64 / stride;
             for (k, marks) in objects.iter().enumerate() {
@@ -405,5 +440,19 @@ mod tests {
                 assert_eq!(marks.iter().map(Vec::len).max(), Some(count), "every view marks every held object");
             }
         }
+        // Shared among its views, each object seen anywhere adds one to the
+        // whole map: it sums to the count (less any object seen nowhere).
+        let t = density_targets(&set, &samples, &vec![[(0, 0); 4]; set.len()], DensityMass::Object).unwrap();
+        let cells: Vec<f32> = t.iter::<f32>().collect();
+        let g = 2 * 32 / OUTPUT_STRIDE;
+        for (k, marks) in objects.iter().enumerate() {
+            let sum: f32 = cells[k * g * g..(k + 1) * g * g].iter().sum();
+            let count = set.rows[k].count.unwrap() as usize;
+            let seen = (0..count)
+                .filter(|&j| marks.iter().any(|view| view[j].centre[0].is_finite() && view[j].visible > 0.0))
+                .count() as f32;
+            assert!((sum - seen).abs() < 1e-3, "capture {k}: {sum} against {seen} of {count}");
+        }
+        assert!(objects.iter().any(|m| m[0].len() >= 2), "some capture holds several objects");
     }
 }

@@ -137,6 +137,10 @@ pub struct TrainConfig {
     /// are ([`data::density_targets`]), training only, never saved.
     #[serde(default)]
     pub density_weight: f32,
+    /// What the density target sums to: the objects seen view by view
+    /// (the shipped models), or the count ([`data::DensityMass`]).
+    #[serde(default)]
+    pub density_mass: data::DensityMass,
 }
 
 /// How the learning rate moves over a stage.
@@ -198,6 +202,7 @@ impl Default for TrainConfig {
             init: None,
             memory: 0,
             density_weight: 0.0,
+            density_mass: data::DensityMass::View,
         }
     }
 }
@@ -940,7 +945,8 @@ fn train_epoch(
         scope.spawn(move || {
             for chunk in chunks {
                 let (x, shifts) = data::batch_data_and_shifts(set, config.views, chunk, aug, &mut batch_rng);
-                let targets = if density { data::density_targets(set, chunk, &shifts) } else { None };
+                let targets =
+                    if density { data::density_targets(set, chunk, &shifts, config.density_mass) } else { None };
                 if tx.send((x, targets)).is_err() {
                     break;
                 }
