@@ -21,27 +21,24 @@ mkdir -p "$work"
 # a shape on the 2-core dev machine when nothing else runs). The sphere run
 # keeps two end-to-end epochs (stage 3; held-out 95.9 % after stage 2, 95.8 /
 # 96.0 % after: about no change, as in its first run); the later runs stop
-# after stage 2. The sphere and cylinder models train with the density loss
-# from the start (docs/TRAINING.md, "The density loss": sphere int8 97.65 %
-# against the continued model's 96.10 %, in 102 minutes; cylinder 94.25 %
-# against 91.15 %, in 89.9; no continuation for either).
+# after stage 2. All three models train with the density loss from the
+# start (docs/TRAINING.md, "The density loss": sphere int8 97.65 % against
+# the continued model's 96.10 %, in 102 minutes; cylinder 94.25 % against
+# 91.15 %, in 89.9; cube 98.60 % against 97.70 %, in 89.1).
 epochs_for() {
   case $1 in
     sphere) echo --contrastive-epochs 12 --classifier-epochs 2 --finetune-epochs 2 --density-weight 1 ;;
-    cylinder) echo --contrastive-epochs 12 --classifier-epochs 2 --finetune-epochs 0 --density-weight 1 ;;
-    *) echo --contrastive-epochs 12 --classifier-epochs 2 --finetune-epochs 0 ;;
+    *) echo --contrastive-epochs 12 --classifier-epochs 2 --finetune-epochs 0 --density-weight 1 ;;
   esac
 }
-# The continuation, per shape (empty: none): 8 more stage-1 epochs at a
-# lower learning rate took the cube model's held-out accuracy from 96.2 to
-# 97.0 % (docs/TRAINING.md), and the density-loss cylinder's, with the loss
-# kept on (6 + 2 + 2 epochs, batch 64, lr 4e-4), from 92.8 to 93.6 % (int8
-# 94.25 -> 95.15 % on the paper set). The sphere's old one (8 + 2 epochs:
-# 91.8 -> 93.8 %) is no longer needed since its run has the density loss.
+# The continuation, per shape (empty: none): the density-loss cylinder's,
+# with the loss kept on (6 + 2 + 2 epochs, batch 64, lr 4e-4), took its
+# held-out accuracy from 92.8 to 93.6 % (int8 94.25 -> 95.15 % on the paper
+# set). The sphere's and cube's old ones (8 + 2 epochs at a lower learning
+# rate, before the density loss) are no longer needed.
 continue_for() {
   case $1 in
     cylinder) echo --sim-seed 300 --contrastive-epochs 6 --classifier-epochs 2 --finetune-epochs 2 --density-weight 1 --batch 64 --lr 4e-4 ;;
-    cube) echo --sim-seed 200 --contrastive-epochs 8 --classifier-epochs 2 --finetune-epochs 0 --lr 3e-4 ;;
     *) echo ;;
   esac
 }

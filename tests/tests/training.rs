@@ -3,6 +3,7 @@
 
 use handcount::dataset::{self, LoadOptions, simulate_to_dir};
 use handcount::sim::{CountSpec, ObjectShape, SimConfig};
+use handcount::train::data::DensityMass;
 use handcount::train::source::SimulatedData;
 use handcount::train::{
     Backend, Objective, Schedule, TrainConfig, load_model, load_with_prior, predict, train, train_for,
@@ -322,6 +323,11 @@ fn a_density_run_trains_its_head_resumes_exactly_and_saves_the_plain_network() {
     let folder = TrainConfig { density_weight: 1.0, ..config() };
     let err = train(Some(&set), &folder, part.path(), false, &ProgressBar::hidden()).unwrap_err();
     assert!(err.to_string().contains("--density-weight needs --simulate"), "{err}");
+    // A target rule without the loss it shapes is refused, not ignored.
+    let no_loss = simulated(&TrainConfig { density_mass: DensityMass::Object, ..config() });
+    let fresh = tempfile::tempdir().unwrap();
+    let err = train(None, &no_loss, fresh.path(), false, &ProgressBar::hidden()).unwrap_err();
+    assert!(err.to_string().contains("needs --density-weight"), "{err}");
 }
 
 #[test]

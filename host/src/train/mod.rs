@@ -287,6 +287,10 @@ impl TrainConfig {
             "--density-weight {} must be a number in 0..=100",
             self.density_weight
         );
+        ensure!(
+            self.density_weight > 0.0 || self.density_mass == data::DensityMass::View,
+            "--density-mass object changes the density loss's target: it needs --density-weight above 0"
+        );
         if self.density_weight > 0.0 {
             ensure!(
                 self.simulate.is_some() && self.views == Views::Tiled && self.objective == Objective::Supcon,
