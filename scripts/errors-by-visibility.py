@@ -10,9 +10,9 @@ count objects, or objects seen in a view?
     handcount eval --model M --data SET --predictions P.csv
     scripts/errors-by-visibility.py SET P.csv [--by least|mean]
 """
+import argparse
 import collections
 import csv
-import sys
 
 SEEN = 0.25  # share of an object's footprint that counts as seen in a view
 
@@ -48,10 +48,10 @@ def main(root, predictions, by):
 
 
 if __name__ == "__main__":
-    args = sys.argv[1:]
-    by = "least"
-    if len(args) == 4 and args[2] == "--by" and args[3] in ("least", "mean"):
-        by, args = args[3], args[:2]
-    if len(args) != 2:
-        sys.exit(__doc__)
-    main(args[0], args[1], by)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("set", help="the simulated set's folder (with each capture's objects.csv)")
+    parser.add_argument("predictions", help="the CSV of `handcount eval --predictions`")
+    parser.add_argument("--by", choices=("least", "mean"), default="least",
+                        help="split by the least visible object's views (default) or the mean views per object")
+    args = parser.parse_args()
+    main(args.set, args.predictions, args.by)

@@ -278,24 +278,25 @@ pub fn density_targets_at(
     for (k, (&i, shift)) in samples.iter().zip(shifts).enumerate() {
         let map = &mut out[k * grid * grid..(k + 1) * grid * grid];
         let marks = &objects[i];
-        // Per object (the same index in every view's list), its mass over
-        // the four views, for DensityMass::Object.
-        let shown = |m: &ObjectMark| m.centre.iter().all(|c| c.is_finite());
-        let total = |j: usize| -> f32 {
-            marks.iter().filter_map(|view| view.get(j)).filter(|m| shown(m)).map(|m| object_mass(m.visible)).sum()
-        };
+        // A mark's mass in its view: none behind the camera.
+        let in_view =
+            |m: &ObjectMark| if m.centre.iter().all(|c| c.is_finite()) { object_mass(m.visible) } else { 0.0 };
+        // An object's mass over the four views (the same index in every
+        // view's list), for DensityMass::Object.
+        let total = |j: usize| -> f32 { marks.iter().filter_map(|view| view.get(j)).map(in_view).sum() };
         for v in View::ALL {
             let (tc, tr) = v.tile();
             let (dx, dy) = shift[v.index()];
             for (j, mark) in marks[v.index()].iter().enumerate() {
-                let mass = match mass_rule {
-                    DensityMass::View => object_mass(mark.visible),
-                    DensityMass::Object => object_mass(mark.visible) / total(j).max(f32::MIN_POSITIVE),
-                };
-                let [cx, cy] = mark.centre;
-                if mass == 0.0 || !cx.is_finite() || !cy.is_finite() {
+                let mass = in_view(mark);
+                if mass == 0.0 {
                     continue;
                 }
+                let mass = match mass_rule {
+                    DensityMass::View => mass,
+                    DensityMass::Object => mass / total(j), // >= mass > 0
+                };
+                let [cx, cy] = mark.centre;
                 let (cx, cy) = (cx + dx as f32, cy + dy as f32);
                 for (c, w) in spread.iter_mut().enumerate() {
                     let ex = ((c % cells) as f32 + 0.5) * stride - cx;
