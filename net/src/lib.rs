@@ -80,12 +80,55 @@ pub struct NetConfig {
     /// Dropout before the classifier's last layer (training only).
     #[config(default = 0.2)]
     pub dropout: f64,
+    /// Side of the grid of average pools over the encoder's last map. 1: one
+    /// average over the whole tiled image (the paper's), so every view's
+    /// evidence is summed before the head sees it; 2: one average per view
+    /// (the 2x2 tiles), concatenated channel-major (`c * 4 + tile`), so the
+    /// head can weigh one view against another. `None` (what model files
+    /// written before this setting read as): 1. Read it by [`Self::grid`].
+    #[config(default = "None")]
+    pub pool_grid: Option<usize>,
+    /// 0: the last map is average-pooled (above). More: a 1x1 convolution
+    /// (batch norm, ReLU) narrows the last map to this many channels and
+    /// the whole map is flattened instead of pooled, so the head sees where
+    /// in which view each thing is. The cameras are fixed to the hand, so an
+    /// object's place in one view fixes where it can be in another, and a
+    /// dense layer over all cells can learn that correspondence. `None`
+    /// (older model files): 0. Read it by [`Self::spatial`].
+    #[config(default = "None")]
+    pub spatial_channels: Option<usize>,
 }
 
 impl NetConfig {
     /// Length of the encoder's feature vector (the last stage's channels).
     pub fn features(&self) -> usize {
         self.widths[3]
+    }
+
+    /// Length of the pooled vector the projection head reads:
+    /// [`Self::features`] per cell of the [`Self::pool_grid`].
+    pub fn pooled_features(&self) -> usize {
+        if self.spatial() > 0 {
+            let side = self.map_side();
+            return self.spatial() * side * side;
+        }
+        self.features() * self.grid() * self.grid()
+    }
+
+    /// The side of the pool grid ([`Self::pool_grid`]).
+    pub fn grid(&self) -> usize {
+        self.pool_grid.unwrap_or(1)
+    }
+
+    /// Channels of the spatial head's narrowing, 0 for none ([`Self::spatial_channels`]).
+    pub fn spatial(&self) -> usize {
+        self.spatial_channels.unwrap_or(0)
+    }
+
+    /// Side of the encoder's last map for this view size (the stem and each
+    /// stage halve it, rounding up).
+    pub fn map_side(&self) -> usize {
+        (0..4).fold(2 * self.view_size, |s, _| s.div_ceil(2))
     }
 
     /// A freshly initialised model of this shape.
@@ -112,7 +155,10 @@ impl NetConfig {
             s = s.div_ceil(2);
             total += conv(s, ci, co, 3) + conv(s, co, co, 3) + conv(s, ci, co, 1);
         }
-        total += (self.features() * PROJECTION + PROJECTION * PROJECTION) as u64;
+        if self.spatial() > 0 {
+            total += conv(s, self.features(), self.spatial(), 1);
+        }
+        total += (self.pooled_features() * PROJECTION + PROJECTION * PROJECTION) as u64;
         total + (PROJECTION * self.hidden + self.hidden * self.classes) as u64
     }
 }
@@ -198,11 +244,14 @@ impl DownBlock {
     }
 }
 
-/// The CNN encoder: stem (stride 2) and three down blocks, global average pool.
+/// The CNN encoder: stem (stride 2) and three down blocks, average pools
+/// over a [`NetConfig::grid`] of its last map, or the spatial head's narrowing.
 #[derive(Module, Debug)]
 pub struct Encoder {
     pub stem: ConvBn,
     pub blocks: Vec<DownBlock>,
+    /// The 1x1 narrowing before the flatten ([`NetConfig::spatial_channels`]).
+    pub spatial: Option<ConvBn>,
     pool: AdaptiveAvgPool2d,
     relu: Relu,
 }
@@ -214,7 +263,8 @@ impl Encoder {
         Encoder {
             stem: ConvBn::new(3, w[0], 3, 2, device),
             blocks,
-            pool: AdaptiveAvgPool2dConfig::new([1, 1]).init(),
+            spatial: (config.spatial() > 0).then(|| ConvBn::new(config.features(), config.spatial(), 1, 1, device)),
+            pool: AdaptiveAvgPool2dConfig::new([config.grid(), config.grid()]).init(),
             relu: Relu::new(),
         }
     }
@@ -229,6 +279,9 @@ impl Encoder {
             b.conv2.sync();
             b.shortcut.sync();
         }
+        if let Some(s) = &self.spatial {
+            s.sync();
+        }
     }
 
     /// The id of the stem convolution's weights (tests compare gradients by it).
@@ -236,7 +289,7 @@ impl Encoder {
         self.stem.conv.weight.id
     }
 
-    /// `[B, 3, H, W]` -> `[B, features]`.
+    /// `[B, 3, H, W]` -> `[B, pooled features]`.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<2> {
         self.pool(self.last_map(x))
     }
@@ -251,9 +304,13 @@ impl Encoder {
         y
     }
 
-    /// The global average pool of a [`Self::last_map`]: `[B, features]`.
+    /// The average pools of a [`Self::last_map`]: `[B, pooled features]`
+    /// ([`NetConfig::pooled_features`]).
     pub fn pool(&self, map: Tensor<4>) -> Tensor<2> {
-        self.pool.forward(map).flatten(1, 3)
+        match &self.spatial {
+            Some(narrow) => self.relu.forward(narrow.forward(map)).flatten(1, 3),
+            None => self.pool.forward(map).flatten(1, 3),
+        }
     }
 }
 
@@ -274,7 +331,7 @@ impl Embedder {
     pub fn new(config: &NetConfig, device: &Device) -> Self {
         Embedder {
             encoder: Encoder::new(config, device),
-            head1: LinearConfig::new(config.features(), PROJECTION).init(device),
+            head1: LinearConfig::new(config.pooled_features(), PROJECTION).init(device),
             head_bn: BatchNormConfig::new(PROJECTION).init(device),
             head2: LinearConfig::new(PROJECTION, PROJECTION).init(device),
             relu: Relu::new(),
@@ -299,11 +356,14 @@ impl Embedder {
                 c.bn.momentum = momentum;
             }
         }
+        if let Some(c) = &mut e.encoder.spatial {
+            c.bn.momentum = momentum;
+        }
         e.head_bn.momentum = momentum;
         e
     }
 
-    /// The projection head on pooled features: `[B, features]` -> `[B, PROJECTION]`.
+    /// The projection head on pooled features: `[B, pooled features]` -> `[B, PROJECTION]`.
     pub fn head(&self, h: Tensor<2>) -> Tensor<2> {
         self.head2.forward(self.relu.forward(self.head_bn.forward(self.head1.forward(h))))
     }

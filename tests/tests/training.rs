@@ -6,7 +6,7 @@ use handcount::sim::{CountSpec, ObjectShape, SimConfig};
 use handcount::train::data::DensityMass;
 use handcount::train::source::SimulatedData;
 use handcount::train::{
-    Backend, Objective, Schedule, TrainConfig, load_model, load_with_prior, predict, train, train_for,
+    Backend, Objective, Pooling, Schedule, TrainConfig, load_model, load_with_prior, predict, train, train_for,
 };
 use indicatif::ProgressBar;
 
@@ -392,6 +392,27 @@ fn shards_cover_the_batch_and_the_cosine_schedule_warms_up_and_decays() {
 }
 
 #[test]
+fn a_spatial_head_run_trains_and_export_says_the_core_lacks_it() {
+    let _turn = one_at_a_time();
+    let data = tempfile::tempdir().unwrap();
+    let set = tiny_set(data.path());
+    let cfg = TrainConfig { contrastive_epochs: 1, classifier_epochs: 1, pooling: Pooling::Spatial, ..config() };
+    let dir = tempfile::tempdir().unwrap();
+    let run = train(Some(&set), &cfg, dir.path(), false, &ProgressBar::hidden()).unwrap();
+    assert!(run.history.iter().all(|e| e.loss.is_finite()));
+    let device = Backend::Flex.device();
+    let model = load_model(&run.model_path, &device).unwrap();
+    assert_eq!(model.config.spatial(), Pooling::SPATIAL_CHANNELS);
+    let err = handcount::quantize::Trained::load(&run.model_path).err().expect("refused");
+    assert!(err.to_string().contains("--pooling"), "{err}");
+    // Single views have no tiles to read apart.
+    let single = TrainConfig { views: handcount::train::data::Views::SingleMax, ..cfg };
+    let err =
+        train(Some(&set), &single, tempfile::tempdir().unwrap().path(), false, &ProgressBar::hidden()).unwrap_err();
+    assert!(err.to_string().contains("needs --views tiled"), "{err}");
+}
+
+#[test]
 fn a_run_started_from_a_trained_model_continues_it_and_compares_both() {
     let _turn = one_at_a_time();
     let data = tempfile::tempdir().unwrap();
@@ -428,6 +449,7 @@ fn a_run_started_from_a_trained_model_continues_it_and_compares_both() {
     for other in [
         TrainConfig { views: handcount::train::data::Views::SingleMax, ..more.clone() },
         TrainConfig { fourier_weight: 0.25, ..more.clone() },
+        TrainConfig { pooling: Pooling::Spatial, ..more.clone() },
     ] {
         let dir = tempfile::tempdir().unwrap();
         let e = train(Some(&set), &other, dir.path(), false, &ProgressBar::hidden()).unwrap_err();

@@ -5,7 +5,7 @@ use handcount::dataset::{LoadOptions, load};
 use handcount::sim::{CountSpec, ObjectShape, Randomize};
 use handcount::train::data::{DensityMass, Views};
 use handcount::train::source::SimulatedData;
-use handcount::train::{Backend, Objective, Schedule, TrainConfig, train_for};
+use handcount::train::{Backend, Objective, Pooling, Schedule, TrainConfig, train_for};
 use std::path::PathBuf;
 
 /// Train a counting model (Burn, CPU), on a capture dataset or on fresh
@@ -149,6 +149,14 @@ pub struct Args {
     /// flash (int8 weights) and time, little RAM (docs/TRAINING.md).
     #[arg(long, value_delimiter = ',', default_values_t = recipe().widths)]
     widths: Vec<usize>,
+    /// How the encoder's last map is pooled for the head: global (one
+    /// average over the tiled image, the paper's) or per-view (one per view,
+    /// concatenated, so the head can tell the views apart) or spatial (no
+    /// pool: every cell of a narrowed last map, so the head sees where each
+    /// thing is in each view). Float only for
+    /// now: `handcount export` needs global.
+    #[arg(long, value_enum, default_value_t = recipe().pooling)]
+    pooling: Pooling,
     /// Turn off augmentation (colour jitter, noise, per-view shifts).
     #[arg(long)]
     no_augment: bool,
@@ -266,6 +274,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         memory: a.memory,
         density_weight: a.density_weight,
         density_mass: a.density_mass,
+        pooling: a.pooling,
         ..recipe()
     };
     // Bad options stop here, before any data is read or simulated.

@@ -62,7 +62,15 @@ impl Trained {
         use crate::train::{Backend, HeldOut, load_with_prior, trained_run};
         let (config, held_out) = trained_run(model)?;
         let device = Backend::Flex.device();
-        let net = float::FloatNet::fold(&load_with_prior(model, &config, prior, data_shape, &device)?);
+        let trained = load_with_prior(model, &config, prior, data_shape, &device)?;
+        anyhow::ensure!(
+            trained.config.grid() == 1 && trained.config.spatial() == 0,
+            "{} was trained with --pooling per-view or spatial: the int8 blob and the core have only the \
+             global pool so far; evaluate it in float (`handcount eval --model {}`)",
+            model.display(),
+            model.display()
+        );
+        let net = float::FloatNet::fold(&trained);
         anyhow::ensure!(
             net.is_finite(),
             "{} holds weights that are not finite numbers (its training diverged): retrain it, e.g. with a smaller --lr",

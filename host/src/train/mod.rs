@@ -141,6 +141,52 @@ pub struct TrainConfig {
     /// (the shipped models), or the count ([`data::DensityMass`]).
     #[serde(default)]
     pub density_mass: data::DensityMass,
+    /// How the encoder's last map is pooled for the projection head.
+    #[serde(default)]
+    pub pooling: Pooling,
+}
+
+/// How the encoder's last map becomes the vector the projection head reads
+/// ([`model::NetConfig::pool_grid`], [`model::NetConfig::spatial_channels`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Pooling {
+    /// One average over the whole tiled image (the paper's): the views'
+    /// evidence is summed before the head sees it.
+    #[default]
+    Global,
+    /// One average per view, concatenated: the head sees each view apart and
+    /// can learn how they overlap (4x the head's first layer).
+    PerView,
+    /// No pool: a 1x1 convolution narrows the last map and the head reads
+    /// every cell of every view, so it can learn where an object seen in
+    /// one view must show in another (the cameras are fixed to the hand).
+    Spatial,
+}
+
+impl Pooling {
+    /// Channels the [`Pooling::Spatial`] narrowing keeps (8 x 8 cells x 8 =
+    /// 512 values for the head at 64 px views).
+    pub const SPATIAL_CHANNELS: usize = 8;
+
+    /// `net` with this pooling.
+    pub fn apply(self, net: model::NetConfig) -> model::NetConfig {
+        match self {
+            // The paper's network writes neither setting, so its model files
+            // read the same as those written before the settings existed.
+            Pooling::Global => net.with_pool_grid(None).with_spatial_channels(None),
+            Pooling::PerView => net.with_pool_grid(Some(2)).with_spatial_channels(None),
+            Pooling::Spatial => net.with_pool_grid(None).with_spatial_channels(Some(Self::SPATIAL_CHANNELS)),
+        }
+    }
+
+    /// The pooling `net` was built with (None: not one of these).
+    pub fn of(net: &model::NetConfig) -> Option<Pooling> {
+        [Pooling::Global, Pooling::PerView, Pooling::Spatial].into_iter().find(|p| {
+            let c = p.apply(net.clone());
+            (c.grid(), c.spatial()) == (net.grid(), net.spatial())
+        })
+    }
 }
 
 /// How the learning rate moves over a stage.
@@ -203,6 +249,7 @@ impl Default for TrainConfig {
             memory: 0,
             density_weight: 0.0,
             density_mass: data::DensityMass::View,
+            pooling: Pooling::Global,
         }
     }
 }
@@ -224,16 +271,18 @@ impl TrainConfig {
             view_size: net.view_size as u32,
             widths: net.widths,
             fourier_weight: net.fourier_weight,
+            pooling: Pooling::of(net).unwrap_or_default(),
             ..TrainConfig::default()
         }
     }
 
     /// The network this run trains: what its `model.bpk` says of itself.
     pub fn net(&self) -> model::NetConfig {
-        model::NetConfig::new(self.max_count + 1)
+        let net = model::NetConfig::new(self.max_count + 1)
             .with_view_size(self.view_size as usize)
             .with_widths(self.widths)
-            .with_fourier_weight(self.fourier_weight)
+            .with_fourier_weight(self.fourier_weight);
+        self.pooling.apply(net)
     }
 
     /// Refuse options a run cannot train with (named as `handcount train`'s
@@ -290,6 +339,11 @@ impl TrainConfig {
         ensure!(
             self.density_weight > 0.0 || self.density_mass == data::DensityMass::View,
             "--density-mass object changes the density loss's target: it needs --density-weight above 0"
+        );
+        ensure!(
+            self.pooling == Pooling::Global || self.views == Views::Tiled,
+            "--pooling {:?} reads the tiles of the tiled image: it needs --views tiled",
+            self.pooling
         );
         if self.density_weight > 0.0 {
             ensure!(
@@ -512,6 +566,9 @@ fn initial_model(path: &Path, config: &TrainConfig, device: &Device) -> anyhow::
     }
     if has.widths != wants.widths {
         return Err(differs("--widths", format!("{:?}", has.widths), format!("{:?}", wants.widths)));
+    }
+    if Pooling::of(has) != Pooling::of(&wants) {
+        return Err(differs("--pooling", format!("{:?}", Pooling::of(has)), format!("{:?}", config.pooling)));
     }
     if has.fourier_weight != wants.fourier_weight {
         return Err(differs("--fourier-weight", has.fourier_weight.to_string(), config.fourier_weight.to_string()));

@@ -77,4 +77,33 @@ mod tests {
             assert!(diff < 1e-5, "largest difference {diff}");
         }
     }
+
+    #[test]
+    fn each_pooling_gives_the_head_what_it_says() {
+        let device = Device::flex();
+        // Per view: output c * 4 + tile is the mean of that tile of channel c.
+        let config = NetConfig::new(3).with_widths([4, 4, 4, 2]).with_pool_grid(Some(2));
+        let encoder = Encoder::new(&config, &device);
+        let mut values = vec![0.0f32; 2 * 8 * 8];
+        for (i, v) in values.iter_mut().enumerate() {
+            let (c, y, x) = (i / 64, (i % 64) / 8, i % 8);
+            *v = (10 * c + 2 * (y / 4) + x / 4) as f32;
+        }
+        let map = Tensor::<4>::from_data(TensorData::new(values, [1, 2, 8, 8]), &device);
+        let pooled: Vec<f32> = encoder.pool(map).into_data().try_to_vec().unwrap();
+        assert_eq!(pooled, [0.0, 1.0, 2.0, 3.0, 10.0, 11.0, 12.0, 13.0]);
+        assert_eq!(config.pooled_features(), 8);
+        // Spatial: every cell of the narrowed map, for a model that runs.
+        let config = NetConfig::new(3).with_widths([4, 4, 4, 6]).with_spatial_channels(Some(2)).with_view_size(32);
+        assert_eq!((config.map_side(), config.pooled_features()), (4, 2 * 4 * 4));
+        let model = config.init(&device);
+        let x = Tensor::<4>::random([2, 3, 64, 64], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
+        assert_eq!(model.embedder.encoder.forward(x.clone()).dims(), [2, 32]);
+        assert_eq!(model.valid().forward(x).dims(), [2, 3]);
+        // A model file written before these settings reads as the global pool.
+        let old =
+            r#"{"classes":6,"view_size":64,"widths":[16,24,48,64],"hidden":64,"fourier_weight":0.5,"dropout":0.2}"#;
+        let read = NetConfig::load_binary(old.as_bytes()).unwrap();
+        assert_eq!((read.grid(), read.spatial(), read.pooled_features()), (1, 0, 64));
+    }
 }
