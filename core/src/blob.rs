@@ -22,28 +22,33 @@
 //! layer table, 32 bytes per layer, in execution order
 //!    0  1  kind: 1 conv, 2 shortcut conv (reads the same input as the next
 //!          conv; its accumulator adds into the conv after that, the block's
-//!          second), 3 global average pool, 4 dense
+//!          second), 3 global average pool, 4 dense, 5 flatten (the map as
+//!          one vector, cells in row-major order, channels innermost: output
+//!          channels = side * side * input channels; same scale and zero
+//!          point, no sections)
 //!    1  1  flags: bit 0 ReLU; bit 1 projection (a dense layer of 128
 //!          outputs after which the f32 Fourier stage runs; exactly one)
-//!    2  1  kernel side (1 or 3; 1 for pool and dense)
-//!    3  1  stride (1 or 2; 1 for pool and dense)
+//!    2  1  kernel side (1 or 3; 1 for pool, flatten and dense)
+//!    3  1  stride (1 or 2; 1 for pool, flatten and dense)
 //!    4  2  input channels
 //!    6  2  output channels
 //!    8  1  i8 input zero point
 //!    9  1  i8 output zero point
 //!   10  2  reserved, zero
 //!   12  4  f32 output scale
-//!   16  4  offset of the weights: i8, [c_out][k][k][c_in] (none for pool)
-//!   20  4  offset of the biases: i32 per output channel (none for pool)
+//!   16  4  offset of the weights: i8, [c_out][k][k][c_in] (none for pool
+//!          and flatten: zero)
+//!   20  4  offset of the biases: i32 per output channel (none for pool and
+//!          flatten: zero)
 //!   24  4  offset of the requantization: per output channel i32 m, u8 n,
 //!          3 zero bytes (for a shortcut conv: its accumulator to the next
-//!          conv's accumulator scale)
+//!          conv's accumulator scale; none for flatten: zero)
 //!   28  4  reserved, zero
 //! data sections (each starts 4-aligned)
 //! CRC-32 (IEEE 802.3, as zlib) of every byte before it, 4 bytes
 //! ```
 
-use crate::kernels::MAX_CHANNELS;
+use crate::kernels::{MAX_CHANNELS, MAX_VECTOR};
 use crate::quant::Requant;
 
 pub const MAGIC: [u8; 4] = *b"HCM1";
@@ -160,6 +165,8 @@ pub enum LayerKind {
     Shortcut,
     GlobalAveragePool,
     Dense,
+    /// The map read as one vector (the spatial head): no arithmetic.
+    Flatten,
 }
 
 impl LayerKind {
@@ -170,7 +177,13 @@ impl LayerKind {
             LayerKind::Shortcut => 2,
             LayerKind::GlobalAveragePool => 3,
             LayerKind::Dense => 4,
+            LayerKind::Flatten => 5,
         }
+    }
+
+    /// Whether its record points at weights and biases (not a pool's or a flatten's).
+    pub const fn has_weights(self) -> bool {
+        matches!(self, LayerKind::Conv | LayerKind::Shortcut | LayerKind::Dense)
     }
 
     pub const fn from_code(code: u8) -> Option<LayerKind> {
@@ -179,6 +192,7 @@ impl LayerKind {
             2 => Some(LayerKind::Shortcut),
             3 => Some(LayerKind::GlobalAveragePool),
             4 => Some(LayerKind::Dense),
+            5 => Some(LayerKind::Flatten),
             _ => None,
         }
     }
@@ -277,11 +291,13 @@ impl LayerRecord {
         r[f::ZP_IN] = self.zp_in as u8;
         r[f::ZP_OUT] = self.zp_out as u8;
         r[f::SCALE_OUT].copy_from_slice(&self.scale_out.to_le_bytes());
-        if self.kind != LayerKind::GlobalAveragePool {
+        if self.kind.has_weights() {
             r[f::WEIGHTS].copy_from_slice(&self.weights.to_le_bytes());
             r[f::BIAS].copy_from_slice(&self.bias.to_le_bytes());
         }
-        r[f::REQUANT].copy_from_slice(&self.requant.to_le_bytes());
+        if self.kind != LayerKind::Flatten {
+            r[f::REQUANT].copy_from_slice(&self.requant.to_le_bytes());
+        }
         r
     }
 }
@@ -360,6 +376,9 @@ impl Layer<'_> {
     /// multipliers valid, padding zero, biases under 2^30 (keeps the
     /// accumulator inside i32, see the contract).
     fn values_valid(&self) -> bool {
+        if self.kind == LayerKind::Flatten {
+            return true; // no sections
+        }
         !self.weights.contains(&0x80)
             && (0..self.c_out).all(|c| {
                 self.requant(c).is_valid()
@@ -487,6 +506,11 @@ impl<'a> Model<'a> {
             if l.c_in != channels || l.zp_in != zero_point || flat != (l.kind == LayerKind::Dense) {
                 return Err(unsupported);
             }
+            // Only a flatten's and a dense layer's vectors may be longer than
+            // a map's channels.
+            if l.c_out > MAX_CHANNELS && l.kind != LayerKind::Flatten {
+                return Err(unsupported);
+            }
             match l.kind {
                 LayerKind::Conv => {
                     side = crate::kernels::out_side(side, l.k, l.stride);
@@ -511,6 +535,14 @@ impl<'a> Model<'a> {
                     flat = true;
                     channels = l.c_out;
                     zero_point = l.zp_out;
+                }
+                LayerKind::Flatten => {
+                    // Every cell's channels, as they are.
+                    if l.c_out != side * side * l.c_in || l.zp_out != l.zp_in {
+                        return Err(unsupported);
+                    }
+                    flat = true;
+                    channels = l.c_out;
                 }
                 LayerKind::Dense => {
                     channels = l.c_out;
@@ -545,7 +577,12 @@ impl<'a> Model<'a> {
         let kind = rec.kind;
         let (k, stride) = (rec.k as usize, rec.stride as usize);
         let (c_in, c_out) = (rec.c_in as usize, rec.c_out as usize);
-        if c_in == 0 || c_out == 0 || c_in > MAX_CHANNELS || c_out > MAX_CHANNELS {
+        // A dense layer may read a flattened map, a flatten write one;
+        // [`Model::parse`] holds every other layer to MAX_CHANNELS.
+        if c_in == 0 || c_out == 0 || c_in > MAX_VECTOR || c_out > MAX_VECTOR {
+            return None;
+        }
+        if kind != LayerKind::Dense && c_in > MAX_CHANNELS {
             return None;
         }
         let spatial = matches!(kind, LayerKind::Conv | LayerKind::Shortcut);
@@ -564,12 +601,19 @@ impl<'a> Model<'a> {
         if !finite_positive(rec.scale_out) {
             return None;
         }
-        let (weights, bias) = if kind == LayerKind::GlobalAveragePool {
-            (&b[..0], &b[..0])
-        } else {
+        let (weights, bias) = if kind.has_weights() {
             (section(b, rec.weights, c_out * k * k * c_in)?, section(b, rec.bias, 4 * c_out)?)
+        } else {
+            (&b[..0], &b[..0])
         };
-        let requant = section(b, rec.requant, REQUANT_LEN * c_out)?;
+        let requant = if kind == LayerKind::Flatten {
+            if rec.weights != 0 || rec.bias != 0 || rec.requant != 0 || rec.relu {
+                return None;
+            }
+            &b[..0]
+        } else {
+            section(b, rec.requant, REQUANT_LEN * c_out)?
+        };
         Some(Layer {
             kind,
             relu: rec.relu,
@@ -636,7 +680,7 @@ pub(crate) mod test_blob {
                 requant: 0,
             };
             let (c_in, c_out, k) = (c_in as usize, c_out as usize, k as usize);
-            if kind != LayerKind::GlobalAveragePool {
+            if kind.has_weights() {
                 record.weights = at as u32;
                 for w in 0..c_out * k * k * c_in {
                     b[at + w] = (w % 7) as u8;
@@ -645,10 +689,12 @@ pub(crate) mod test_blob {
                 record.bias = at as u32;
                 at += 4 * c_out;
             }
-            record.requant = at as u32;
-            for _ in 0..c_out {
-                b[at..at + REQUANT_LEN].copy_from_slice(&emit_requant(Requant { m: 1 << 30, n: 40 }));
-                at += REQUANT_LEN;
+            if kind != LayerKind::Flatten {
+                record.requant = at as u32;
+                for _ in 0..c_out {
+                    b[at..at + REQUANT_LEN].copy_from_slice(&emit_requant(Requant { m: 1 << 30, n: 40 }));
+                    at += REQUANT_LEN;
+                }
             }
             b[HEADER_LEN + i * LAYER_LEN..][..LAYER_LEN].copy_from_slice(&record.emit());
         }
@@ -663,6 +709,20 @@ pub(crate) mod test_blob {
         (1, 1, 3, 1, 6, 6),   // conv2 (+ shortcut)
         (3, 0, 1, 1, 6, 6),   // pool
         (4, 2, 1, 1, 6, 128), // projection
+        (4, 0, 1, 1, 128, 3), // logits
+    ];
+
+    /// [`NET`] with the spatial head: a 1x1 narrowing and the flatten (16 px
+    /// views: an 8 x 8 last map of 2 channels, 128 values).
+    pub const SPATIAL: [(u8, u8, u8, u8, u16, u16); 9] = [
+        (1, 1, 3, 2, 3, 4),   // stem, ReLU
+        (2, 0, 1, 2, 4, 6),   // shortcut
+        (1, 1, 3, 2, 4, 6),   // conv1
+        (1, 1, 3, 1, 6, 6),   // conv2 (+ shortcut)
+        (1, 1, 1, 1, 6, 2),   // the narrowing, ReLU
+        (5, 0, 1, 1, 2, 128), // flatten
+        (4, 1, 1, 1, 128, 8), // head, ReLU
+        (4, 2, 1, 1, 8, 128), // projection
         (4, 0, 1, 1, 128, 3), // logits
     ];
 }
@@ -692,6 +752,31 @@ mod tests {
         assert_eq!(l.requant(5), Requant { m: 1 << 30, n: 40 });
         assert!(m.layer(5).unwrap().projection && m.layer(7).is_none());
         assert_eq!(m.bytes().len(), total(&b));
+    }
+
+    #[test]
+    fn a_flatten_has_no_sections_and_must_hold_the_whole_map() {
+        use super::test_blob::SPATIAL;
+        let b = emit(&SPATIAL, 16, 3);
+        let m = Model::parse(&b[..total(&b)], 64, 8).expect("parses");
+        let f = m.layer(5).unwrap();
+        assert_eq!((f.kind, f.c_in, f.c_out, f.weights.len()), (LayerKind::Flatten, 2, 128, 0));
+        assert_eq!(m.layer(6).unwrap().c_in, 128);
+        // Fewer values than the map's cells times channels, or a section: refused.
+        let mut short = SPATIAL;
+        short[5].5 = 64;
+        short[6].4 = 64;
+        let c = emit(&short, 16, 3);
+        assert_eq!(Model::parse(&c[..total(&c)], 64, 8).unwrap_err(), BlobError::Unsupported(5));
+        let mut c = b;
+        let requant = HEADER_LEN + 5 * LAYER_LEN + field::layer::REQUANT.start;
+        c[requant] = 64;
+        recrc(&mut c);
+        assert_eq!(Model::parse(&c[..total(&c)], 64, 8).unwrap_err(), BlobError::BadLayer(5));
+        // A flatten after the pool (a vector) is not a map to flatten.
+        let late = [NET[0], NET[1], NET[2], NET[3], NET[4], (5, 0, 1, 1, 6, 6), NET[5], NET[6]];
+        let c = emit(&late, 16, 3);
+        assert!(Model::parse(&c[..total(&c)], 64, 8).is_err());
     }
 
     #[test]

@@ -30,7 +30,7 @@ use crate::fourier;
 use crate::kernels::packed;
 #[cfg(target_arch = "x86_64")]
 use crate::kernels::packed::{PackedConv, PackedShortcut};
-use crate::kernels::{self, Conv, KernelError, MAX_CHANNELS, Shortcut, Tensor};
+use crate::kernels::{self, Conv, KernelError, MAX_CHANNELS, MAX_VECTOR, Shortcut, Tensor};
 use crate::quant::Requant;
 
 /// Largest view side the arena is sized for.
@@ -328,6 +328,7 @@ const NO_OPERAND: Operand<'static> =
 enum Op {
     Conv,
     Pool,
+    Flatten,
     Dense,
 }
 
@@ -443,13 +444,14 @@ impl<'a> Plan<'a> {
         for i in 0..model.layers {
             let tag = i as u8;
             let l = model.layer(i).ok_or(PlanError::Unsupported(tag))?;
-            // The layer's per-channel values, decoded once.
-            if channels_at + l.c_out > PLAN_CHANNELS {
+            // The layer's per-channel values, decoded once (a flatten has none).
+            let per_channel = if l.kind == LayerKind::Flatten { 0 } else { l.c_out };
+            if channels_at + per_channel > PLAN_CHANNELS {
                 return Err(PlanError::TooManyChannels(tag));
             }
             let at = channels_at;
-            channels_at += l.c_out;
-            for ch in 0..l.c_out {
+            channels_at += per_channel;
+            for ch in 0..per_channel {
                 self.bias[at + ch] = l.bias(ch);
                 self.requant[at + ch] = l.requant(ch);
             }
@@ -520,6 +522,13 @@ impl<'a> Plan<'a> {
                     step.op = Op::Pool;
                     (c, zp) = (l.c_out, l.zp_out);
                 }
+                LayerKind::Flatten => {
+                    if pending.is_some() || l.c_out != side * side * c || l.c_out > MAX_VECTOR {
+                        return Err(PlanError::Unsupported(tag));
+                    }
+                    step.op = Op::Flatten;
+                    (c, zp) = (l.c_out, l.zp_out);
+                }
                 LayerKind::Dense => {
                     let last = i + 1 == model.layers;
                     if l.c_in != c || (l.projection && l.c_out != fourier::N) || (last && l.c_out > MAX_CLASSES) {
@@ -528,7 +537,7 @@ impl<'a> Plan<'a> {
                     (c, zp) = (l.c_out, if l.projection { 0 } else { l.zp_out });
                 }
             }
-            if l.c_out > MAX_CHANNELS {
+            if l.c_out > MAX_CHANNELS && l.kind != LayerKind::Flatten {
                 return Err(PlanError::Unsupported(tag));
             }
             self.steps[self.len] = step;
@@ -562,6 +571,7 @@ impl<'a> Plan<'a> {
                 (if s.shortcut.is_some() { "conv + shortcut" } else { "conv" }, conv(&s.main, s.out_side) + sc)
             }
             Op::Pool => ("global average pool", (s.main.side * s.main.side * s.main.c_in) as u64),
+            Op::Flatten => ("flatten", 0),
             Op::Dense => ("dense", (s.main.c_in * s.main.c_out) as u64),
         };
         let in_side = if s.op == Op::Dense { 1 } else { s.main.side };
@@ -656,7 +666,7 @@ impl Arena {
             packed::to_u8_form(input);
         }
         after_step(usize::MAX);
-        let mut vector = [0i8; MAX_CHANNELS];
+        let mut vector = [0i8; MAX_VECTOR];
         let mut vector_zp = 0i32;
         let mut logits = Logits { values: heapless::Vec::new(), scale: 1.0 };
         for (i, step) in plan.steps[..plan.len.min(MAX_LAYERS)].iter().enumerate() {
@@ -703,6 +713,17 @@ impl Arena {
                     }
                     let x = Tensor { data: t, h: m.side, w: m.side, c: m.c_in, zero_point: m.zp_in };
                     kernels::global_average_pool(&x, requant, step.zp_out, &mut vector).map_err(kernel_error)?;
+                    vector_zp = step.zp_out;
+                }
+                Op::Flatten => {
+                    // The map's bytes are the vector (cells row-major, channels innermost).
+                    let t =
+                        self.bytes.get_mut(m.input.at..m.input.at + m.input.len).ok_or(InferenceError::NotPlanned)?;
+                    let v = vector.get_mut(..t.len()).ok_or(kernel_error(KernelError::BadShape))?;
+                    v.copy_from_slice(t);
+                    if packed {
+                        packed::to_u8_form(v);
+                    }
                     vector_zp = step.zp_out;
                 }
                 Op::Dense => {
@@ -838,7 +859,13 @@ mod tests {
 
     #[test]
     fn every_kernel_set_gives_the_same_logits_and_an_inference_uses_up_the_views() {
-        let blob = emit(&NET, 16, 3);
+        for net in [&NET[..], &crate::blob::test_blob::SPATIAL[..]] {
+            same_logits_on_every_kernel_set(net);
+        }
+    }
+
+    fn same_logits_on_every_kernel_set(net: &[(u8, u8, u8, u8, u16, u16)]) {
+        let blob = emit(net, 16, 3);
         let model = model(&blob);
         let mut packed = [0u8; 8192];
         let n = pack_weights(&model, &mut packed).unwrap();

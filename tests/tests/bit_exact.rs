@@ -2,19 +2,17 @@
 //! on the golden vectors committed under `tests/golden/` for every shipped
 //! blob in `models/`, and on freshly quantized random networks.
 
-use burn::prelude::*;
-use handcount::dataset::{self, LoadOptions, simulate_to_dir};
+use handcount::dataset::{self, LoadOptions};
 use handcount::eval::inference;
-use handcount::quantize::{self, blob, budget, float::FloatNet, int8::Calibration, net::QuantNet, reference};
-use handcount::sim::{CountSpec, ObjectShape, SimConfig};
-use handcount::train::{
-    Backend,
-    model::{CountModel, NetConfig},
-};
+use handcount::quantize::{self, blob, budget, float::FloatNet, int8::Calibration, reference};
+use handcount::sim::{CountSpec, ObjectShape};
+use handcount::train::{Backend, model::NetConfig};
 use handcount_core::View;
 use handcount_core::forward::{Arena, Kernels};
-use indicatif::ProgressBar;
 use std::path::PathBuf;
+
+mod common;
+use common::{random_blob, random_blob_of};
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
@@ -69,63 +67,21 @@ fn shipped_blobs_reproduce_their_golden_logits_in_the_core_and_the_reference() {
     assert!(checked >= 12, "golden vectors for at least two shipped models ({checked} captures)");
 }
 
-/// A random network (batch norm statistics moved off their defaults), folded,
-/// calibrated on a few simulated captures and quantized.
-fn random_blob(view: u32, seed: u64, dir: &std::path::Path) -> (FloatNet, QuantNet, Vec<u8>, dataset::Dataset) {
-    random_blob_of(&NetConfig::new(6), view, seed, dir)
-}
-
-/// [`random_blob`] of a network of shape `config`.
-fn random_blob_of(
-    config: &NetConfig,
-    view: u32,
-    seed: u64,
-    dir: &std::path::Path,
-) -> (FloatNet, QuantNet, Vec<u8>, dataset::Dataset) {
-    let device = Backend::Flex.device();
-    // The device's random generator is one for the whole process: tests on
-    // other threads drawing from it between the seed and the last draw
-    // would make the network depend on timing (an empirical-bias test failed
-    // so once, its classifier drawn after the lock). One seeded build at a
-    // time.
-    static SEEDED: std::sync::Mutex<()> = std::sync::Mutex::new(());
-    let guard = SEEDED.lock().unwrap_or_else(|e| e.into_inner());
-    device.seed(seed);
-    let model: CountModel = config.init(&device);
-    for _ in 0..2 {
-        let x = Tensor::<4>::random(
-            [4, 3, 2 * view as usize, 2 * view as usize],
-            burn::tensor::Distribution::Normal(0.0, 1.0),
-            &device,
-        );
-        let _ = model.embedder.project(x);
-    }
-    model.embedder.sync_running_stats();
-    // Burn initialises parameters lazily, at first use: fold (which reads
-    // every one, the classifier's too) before another test may draw.
-    let net = FloatNet::fold(&model);
-    drop(guard);
-    let cfg = SimConfig {
-        shape: ObjectShape::Cube,
-        n: 24,
-        seed,
-        size: view,
-        counts: CountSpec::Balanced,
-        ..SimConfig::default()
-    };
-    simulate_to_dir(&cfg, dir, &ProgressBar::hidden()).unwrap();
-    let set = dataset::load(dir, &LoadOptions { size: view, ..LoadOptions::default() }).unwrap();
-    let options = Calibration { captures: 8, bias_passes: 1, ..Calibration::default() };
-    let e = quantize::export(&net, &set, &options, &[]).unwrap();
-    (net, e.net, e.bytes, set)
-}
-
 #[test]
 fn random_networks_run_bit_exact_in_the_core() {
     // The last one of other widths and classes: the host's layer list, its
     // wiring and the blob follow the network's config, nothing else to change.
     let other = NetConfig::new(5).with_widths([8, 16, 24, 40]).with_hidden(24);
-    for (view, seed, config) in [(16, 1, NetConfig::new(6)), (24, 2, NetConfig::new(6)), (32, 3, other)] {
+    // The spatial head (1x1 narrowing, flatten): 3 x 3 cells at 24 px, 4 x 4
+    // at 32 (its head's width follows the view size, so the config says it).
+    let spatial = |view| NetConfig::new(6).with_spatial_channels(Some(8)).with_view_size(view);
+    for (view, seed, config) in [
+        (16, 1, NetConfig::new(6)),
+        (24, 2, NetConfig::new(6)),
+        (32, 3, other),
+        (24, 4, spatial(24)),
+        (32, 5, spatial(32)),
+    ] {
         let dir = tempfile::tempdir().unwrap();
         let (_, q, bytes, set) = random_blob_of(&config, view, seed, dir.path());
         assert_eq!((q.classes, q.layers[0].c_out), (config.classes, config.widths[0]));

@@ -8,6 +8,48 @@ use handcount::quantize;
 use std::path::PathBuf;
 use tract_onnx::prelude::*;
 
+mod common;
+
+/// The exported graph of `bytes`, loaded and optimized by tract.
+fn runnable(bytes: &[u8]) -> std::sync::Arc<TypedRunnableModel> {
+    let onnx = quantize::onnx::export(bytes).unwrap();
+    tract_onnx::onnx()
+        .model_for_read(&mut &onnx[..])
+        .expect("tract reads the graph")
+        .into_optimized()
+        .expect("and optimizes it")
+        .into_runnable()
+        .expect("and can run it")
+}
+
+/// ONNX's logits for one capture's four views.
+fn onnx_logits(runnable: &std::sync::Arc<TypedRunnableModel>, views: &[Vec<u8>; 4], side: usize) -> Vec<f32> {
+    let views: Vec<u8> = views.iter().flatten().copied().collect();
+    let input = tract_ndarray::Array4::from_shape_vec((4, side, side, 3), views).unwrap();
+    let out = runnable.run(tvec!(Tensor::from(input).into())).expect("runs");
+    out[0].to_plain_array_view::<f32>().unwrap().iter().copied().collect()
+}
+
+#[test]
+fn the_spatial_head_exports_its_flatten_in_the_blobs_order() {
+    // A random network with the spatial head (3 x 3 cells of 8 channels at 24 px).
+    let dir = tempfile::tempdir().unwrap();
+    let config = handcount::train::model::NetConfig::new(6).with_spatial_channels(Some(8)).with_view_size(24);
+    let (_, net, bytes, set) = common::random_blob_of(&config, 24, 7, dir.path());
+    assert!(net.layers.iter().any(|l| l.kind == quantize::net::Kind::Flatten));
+    let runnable = runnable(&bytes);
+    let scale = net.layers.last().unwrap().scale_out;
+    let idx: Vec<usize> = (0..set.len()).collect();
+    for (i, reference) in idx.iter().zip(quantize::reference_logits(&net, &set, &idx)) {
+        let logits = onnx_logits(&runnable, &set.pixels[*i], 24);
+        let real: Vec<f32> = reference.iter().map(|&l| l as f32 * scale).collect();
+        let range = real.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let worst = logits.iter().zip(&real).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        // A flatten in the wrong order would scramble the head's inputs: far off, not 2 % off.
+        assert!(worst <= 0.02 * range.max(1e-3), "capture {i}: ONNX {logits:?}, reference {real:?}");
+    }
+}
+
 #[test]
 fn the_exported_graph_counts_the_golden_captures_like_the_core() {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
@@ -16,24 +58,14 @@ fn the_exported_graph_counts_the_golden_captures_like_the_core() {
         let model = inference::parse(&bytes).unwrap();
         let net = quantize::blob::from_blob(&bytes).unwrap();
         let scale = net.layers.last().unwrap().scale_out;
-        let onnx = quantize::onnx::export(&bytes).unwrap();
-        let runnable = tract_onnx::onnx()
-            .model_for_read(&mut &onnx[..])
-            .expect("tract reads the graph")
-            .into_optimized()
-            .expect("and optimizes it")
-            .into_runnable()
-            .expect("and can run it");
+        let runnable = runnable(&bytes);
         let set = dataset::load(&root.join("tests/golden").join(shape), &LoadOptions::default()).unwrap();
         let idx: Vec<usize> = (0..set.len()).collect();
         let core = inference::core_logits(&model, &set, &idx).unwrap();
         let side = model.view_side;
         let mut worst_share = 0f32;
         for (i, core) in idx.iter().zip(&core) {
-            let views: Vec<u8> = set.pixels[*i].iter().flatten().copied().collect();
-            let input = tract_ndarray::Array4::from_shape_vec((4, side, side, 3), views).unwrap();
-            let out = runnable.run(tvec!(Tensor::from(input).into())).expect("runs");
-            let logits: Vec<f32> = out[0].to_plain_array_view::<f32>().unwrap().iter().copied().collect();
+            let logits = onnx_logits(&runnable, &set.pixels[*i], side);
             assert_eq!(logits.len(), model.classes);
             let core_real: Vec<f32> = core.iter().map(|&l| l as f32 * scale).collect();
             let range = core_real.iter().fold(0f32, |m, v| m.max(v.abs()));

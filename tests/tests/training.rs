@@ -392,19 +392,28 @@ fn shards_cover_the_batch_and_the_cosine_schedule_warms_up_and_decays() {
 }
 
 #[test]
-fn a_spatial_head_run_trains_and_export_says_the_core_lacks_it() {
+fn a_per_view_or_spatial_run_trains_and_export_takes_only_the_spatial_one() {
     let _turn = one_at_a_time();
     let data = tempfile::tempdir().unwrap();
     let set = tiny_set(data.path());
-    let cfg = TrainConfig { contrastive_epochs: 1, classifier_epochs: 1, pooling: Pooling::Spatial, ..config() };
-    let dir = tempfile::tempdir().unwrap();
-    let run = train(Some(&set), &cfg, dir.path(), false, &ProgressBar::hidden()).unwrap();
-    assert!(run.history.iter().all(|e| e.loss.is_finite()));
     let device = Backend::Flex.device();
-    let model = load_model(&run.model_path, &device).unwrap();
-    assert_eq!(model.config.spatial(), Pooling::SPATIAL_CHANNELS);
-    let err = handcount::quantize::Trained::load(&run.model_path).err().expect("refused");
-    assert!(err.to_string().contains("--pooling"), "{err}");
+    let mut cfg = TrainConfig { contrastive_epochs: 1, classifier_epochs: 1, ..config() };
+    for pooling in [Pooling::Spatial, Pooling::PerView] {
+        cfg.pooling = pooling;
+        let dir = tempfile::tempdir().unwrap();
+        let run = train(Some(&set), &cfg, dir.path(), false, &ProgressBar::hidden()).unwrap();
+        assert!(run.history.iter().all(|e| e.loss.is_finite()));
+        let model = load_model(&run.model_path, &device).unwrap();
+        assert_eq!(Pooling::of(&model.config), Some(pooling));
+        let loaded = handcount::quantize::Trained::load(&run.model_path);
+        match pooling {
+            Pooling::PerView => {
+                let err = loaded.err().expect("refused");
+                assert!(err.to_string().contains("--pooling per-view"), "{err}");
+            }
+            _ => assert!(loaded.is_ok(), "the spatial head exports"),
+        }
+    }
     // Single views have no tiles to read apart.
     let single = TrainConfig { views: handcount::train::data::Views::SingleMax, ..cfg };
     let err =

@@ -30,6 +30,10 @@ pub const fn out_side(s: usize, k: usize, stride: usize) -> usize {
 /// Widest layer the kernels hold accumulators for (channels).
 pub const MAX_CHANNELS: usize = 128;
 
+/// Longest vector a dense layer reads: a flattened last map (8 x 8 cells of
+/// 8 channels for the spatial head at 64 px views).
+pub const MAX_VECTOR: usize = 512;
+
 /// What a kernel refuses to run.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
@@ -348,13 +352,13 @@ pub fn dense_accumulate(
     if !(-128..=127).contains(&zp_in) {
         return Err(KernelError::BadZeroPoint);
     }
-    if c_in == 0 || c_in > MAX_CHANNELS || c_out == 0 {
+    if c_in == 0 || c_in > MAX_VECTOR || c_out == 0 {
         return Err(KernelError::BadShape);
     }
     if weights.len() < c_in * c_out || bias.len() < c_out {
         return Err(KernelError::BufferTooSmall);
     }
-    let mut centred = [0i16; MAX_CHANNELS];
+    let mut centred = [0i16; MAX_VECTOR];
     for (d, &s) in centred.iter_mut().zip(x) {
         *d = s as i16 - zp_in as i16;
     }

@@ -53,6 +53,12 @@
 //! `acc[c] = sum over all positions of (x - zp_in)` in i32, requantized with
 //! `M = s_in / (s_out * positions)`.
 //!
+//! # Flatten
+//! The spatial head's map read as one vector, with no arithmetic: element
+//! `(y * side + x) * c + ch` is the map's value at row `y`, column `x`,
+//! channel `ch` (the layout above), at the map's scale and zero point. The
+//! dense layer after it reads all `side * side * c` values.
+//!
 //! # The projection, the Fourier term and the classifier input (f32)
 //! The projection head's last dense layer gives int8 `q` (128 values, scale
 //! `s`, zero point `zp`). Then, in f32, with every operation in this order and

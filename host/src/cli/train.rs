@@ -153,8 +153,8 @@ pub struct Args {
     /// average over the tiled image, the paper's) or per-view (one per view,
     /// concatenated, so the head can tell the views apart) or spatial (no
     /// pool: every cell of a narrowed last map, so the head sees where each
-    /// thing is in each view). Float only for
-    /// now: `handcount export` needs global.
+    /// thing is in each view). `handcount export` takes global and spatial;
+    /// per-view is float only.
     #[arg(long, value_enum, default_value_t = recipe().pooling)]
     pooling: Pooling,
     /// Turn off augmentation (colour jitter, noise, per-view shifts).

@@ -54,7 +54,7 @@ pub fn to_blob(net: &QuantNet) -> Result<Vec<u8>, QuantizeError> {
             bias: 0,
             requant: 0,
         };
-        if l.kind != Kind::GlobalAveragePool {
+        if l.kind.has_weights() {
             align4(&mut b);
             record.weights = offset(&b)?;
             b.extend(l.weights.iter().map(|&w| w as u8));
@@ -64,10 +64,12 @@ pub fn to_blob(net: &QuantNet) -> Result<Vec<u8>, QuantizeError> {
                 b.extend_from_slice(&v.to_le_bytes());
             }
         }
-        align4(&mut b);
-        record.requant = offset(&b)?;
-        for &(m, n) in &l.requant {
-            b.extend_from_slice(&layout::emit_requant(Requant { m, n }));
+        if l.kind != Kind::Flatten {
+            align4(&mut b);
+            record.requant = offset(&b)?;
+            for &(m, n) in &l.requant {
+                b.extend_from_slice(&layout::emit_requant(Requant { m, n }));
+            }
         }
         b[HEADER_LEN + i * LAYER_LEN..][..LAYER_LEN].copy_from_slice(&record.emit());
     }
@@ -179,6 +181,7 @@ pub fn from_blob(b: &[u8]) -> Result<QuantNet, ReadError> {
             2 => Kind::Shortcut,
             3 => Kind::GlobalAveragePool,
             4 => Kind::Dense,
+            5 => Kind::Flatten,
             kind => return Err(ReadError::BadKind { layer: i, kind }),
         };
         let field = |lo: usize| u32::from_le_bytes([rec[lo], rec[lo + 1], rec[lo + 2], rec[lo + 3]]);
@@ -195,7 +198,8 @@ pub fn from_blob(b: &[u8]) -> Result<QuantNet, ReadError> {
                 body,
             })
         };
-        let (weights, bias) = if kind == Kind::GlobalAveragePool {
+        // A pool has no weights or biases, a flatten not even multipliers.
+        let (weights, bias) = if matches!(kind, Kind::GlobalAveragePool | Kind::Flatten) {
             (vec![], vec![])
         } else {
             let w = section(16, "weights", c_out * k * k * c_in)?.iter().map(|&v| v as i8).collect();
@@ -205,7 +209,8 @@ pub fn from_blob(b: &[u8]) -> Result<QuantNet, ReadError> {
                 .collect();
             (w, bias)
         };
-        let requant = section(24, "requantization", REQUANT_LEN * c_out)?
+        let multipliers = if kind == Kind::Flatten { 0 } else { c_out };
+        let requant = section(24, "requantization", REQUANT_LEN * multipliers)?
             .chunks_exact(REQUANT_LEN)
             .map(|c| (i32::from_le_bytes([c[0], c[1], c[2], c[3]]), c[4]))
             .collect();

@@ -36,6 +36,8 @@ enum Layer {
         relu: bool,
     },
     Pool,
+    /// The map as a vector, cells row-major and channels innermost (the blob's order).
+    Flatten,
     /// Weight `[c_out, c_in]`.
     Dense {
         weight: Tensor<2>,
@@ -78,6 +80,7 @@ impl Layer {
                 }
             }
             Kind::GlobalAveragePool => Layer::Pool,
+            Kind::Flatten => Layer::Flatten,
             Kind::Dense => Layer::Dense {
                 weight: tensor(l.weights.clone(), [co, ci], device),
                 bias: tensor(l.bias.clone(), [co], device),
@@ -184,6 +187,9 @@ impl Net {
                 (Layer::Pool, Batch::Maps(y)) => {
                     Batch::Vectors(r.next(y.mean_dim(2).mean_dim(3).flatten::<2>(1, 3), -128))
                 }
+                (Layer::Flatten, Batch::Maps(y)) => {
+                    Batch::Vectors(r.next(y.permute([0, 2, 3, 1]).flatten::<2>(1, 3), -128))
+                }
                 (Layer::Dense { weight, bias, relu: act }, Batch::Vectors(v)) => {
                     let out = dense(v, weight, bias, q);
                     if i == last {
@@ -216,7 +222,7 @@ pub fn with_int8_biases(net: &FloatNet, q: &QuantNet) -> Result<FloatNet, Quanti
     let (graph, grid) = (q.graph(), q.grid());
     let mut out = net.clone();
     for (i, (l, step)) in out.layers.iter_mut().zip(&graph.steps).enumerate() {
-        if l.kind == Kind::GlobalAveragePool {
+        if !l.kind.has_weights() {
             continue;
         }
         // The scale of the layer's input: the accumulator's is it times the weights' step.

@@ -12,7 +12,7 @@ use burn::prelude::*;
 /// One layer of the folded network, in the blob's execution order (the
 /// same list [`super::net::QuantNet`] holds quantized): weights
 /// `[c_out][k][k][c_in]` for a convolution or shortcut, `[c_out][c_in]` for
-/// a dense layer, none for the pool.
+/// a dense layer, none for the pool and the flatten.
 #[derive(Clone, Debug)]
 pub struct FloatLayer {
     pub kind: Kind,
@@ -126,7 +126,8 @@ fn fold_dense(l: &Linear, bn: Option<&BatchNorm>, relu: bool, projection: bool) 
 impl FloatNet {
     /// Fold a trained model (its batch-norm running statistics) into plain
     /// layers in blob order: the stem; per residual block its shortcut,
-    /// first and second convolution; the pool; the head's dense layer (its
+    /// first and second convolution; the pool (or, for the spatial head, its
+    /// 1x1 narrowing and the flatten); the head's dense layer (its
     /// batch norm folded in) and the projection; the classifier's two.
     pub fn fold(model: &CountModel) -> FloatNet {
         let e = &model.embedder;
@@ -138,20 +139,50 @@ impl FloatNet {
                 fold_conv(&b.conv2, Kind::Conv, true),
             ]);
         }
-        let channels = layers.last().map_or(0, |l| l.c_out);
-        layers.push(FloatLayer {
-            kind: Kind::GlobalAveragePool,
-            relu: false,
-            projection: false,
-            k: 1,
-            stride: 1,
-            c_in: channels,
-            c_out: channels,
-            weights: vec![],
-            bias: vec![],
-        });
+        let mut head1 = fold_dense(&e.head1, Some(&e.head_bn), true, false);
+        if let Some(narrow) = &e.encoder.spatial {
+            // The spatial head: the 1x1 narrowing, then the whole map as one
+            // vector. Burn flattens channel-major (`c * cells + cell`), the
+            // blob reads cells with channels innermost (`cell * c + ch`).
+            let conv = fold_conv(narrow, Kind::Conv, true);
+            let (c, cells) = (conv.c_out, model.config.map_side().pow(2));
+            let mut w = vec![0.0f32; head1.weights.len()];
+            for o in 0..head1.c_out {
+                for ch in 0..c {
+                    for cell in 0..cells {
+                        w[o * head1.c_in + cell * c + ch] = head1.weights[o * head1.c_in + ch * cells + cell];
+                    }
+                }
+            }
+            head1.weights = w;
+            layers.push(conv);
+            layers.push(FloatLayer {
+                kind: Kind::Flatten,
+                relu: false,
+                projection: false,
+                k: 1,
+                stride: 1,
+                c_in: c,
+                c_out: c * cells,
+                weights: vec![],
+                bias: vec![],
+            });
+        } else {
+            let channels = layers.last().map_or(0, |l| l.c_out);
+            layers.push(FloatLayer {
+                kind: Kind::GlobalAveragePool,
+                relu: false,
+                projection: false,
+                k: 1,
+                stride: 1,
+                c_in: channels,
+                c_out: channels,
+                weights: vec![],
+                bias: vec![],
+            });
+        }
         layers.extend([
-            fold_dense(&e.head1, Some(&e.head_bn), true, false),
+            head1,
             fold_dense(&e.head2, None, false, true),
             fold_dense(&model.classifier.fc1, None, true, false),
             fold_dense(&model.classifier.fc2, None, false, false),
@@ -215,7 +246,9 @@ impl FloatNet {
             let mut readers: Vec<usize> = graph.readers(t).collect();
             while let Some(r) = readers.pop() {
                 match graph.steps[r].writes {
-                    Some(pooled) if self.layers[r].kind == Kind::GlobalAveragePool => {
+                    // The pool (a mean) and the flatten (the map as it is, channels
+                    // innermost, which is what `scale_inputs` walks) pass them on.
+                    Some(pooled) if matches!(self.layers[r].kind, Kind::GlobalAveragePool | Kind::Flatten) => {
                         readers.extend(graph.readers(pooled))
                     }
                     _ => scale_inputs(&mut self.layers[r].weights, &a),
@@ -408,6 +441,7 @@ impl FloatNet {
                     pooled.iter_mut().for_each(|p| *p /= positions);
                     Activation::Vector(pooled)
                 }
+                (Kind::Flatten, Activation::Map(m)) => Activation::Vector(m.data.clone()),
                 (Kind::Dense, Activation::Vector(v)) => {
                     let mut h = l.dense(v);
                     if l.relu {

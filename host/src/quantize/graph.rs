@@ -103,6 +103,7 @@ impl Graph {
                     Kind::Conv if layers[i - 1].kind == Kind::Shortcut => format!("block{blocks}.conv1"),
                     Kind::Conv => format!("conv{}", i + 1),
                     Kind::GlobalAveragePool => "pool".into(),
+                    Kind::Flatten => "flatten".into(),
                     Kind::Dense if l.projection => "projection".into(),
                     Kind::Dense if after_projection => {
                         fcs += 1;
@@ -148,7 +149,10 @@ impl Graph {
                     if vectors { "vector" } else { "map" }
                 ));
             }
-            vectors |= layer.kind == Kind::GlobalAveragePool;
+            if matches!(layer.kind, Kind::GlobalAveragePool | Kind::Flatten) && vectors {
+                return Err(format!("layer {i} ({:?}) reads a vector", layer.kind));
+            }
+            vectors |= matches!(layer.kind, Kind::GlobalAveragePool | Kind::Flatten);
             if layer.kind == Kind::Shortcut {
                 let adder = step.added_by.map(|a| &l[a]);
                 if adder.is_none_or(|a| a.c_out != layer.c_out || l[i + 1].kind != Kind::Conv) {

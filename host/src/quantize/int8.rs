@@ -348,7 +348,7 @@ impl QuantNet {
         // Each tensor's (scale, zero point): z' is a unit vector (symmetric,
         // zero point 0, scale from its largest component); the logits are
         // i32 at a scale that maps the largest calibration logit to 2^20.
-        let params: Vec<(f32, i32)> = (0..graph.tensors.len())
+        let mut params: Vec<(f32, i32)> = (0..graph.tensors.len())
             .map(|t| {
                 let r = ranges[t];
                 if graph.tensors[t].z_prime {
@@ -360,6 +360,12 @@ impl QuantNet {
                 }
             })
             .collect();
+        // A flatten moves no value: its vector keeps the map's (scale, zero point).
+        for (i, step) in graph.steps.iter().enumerate() {
+            if let (Kind::Flatten, Source::Tensor(t), Some(w)) = (net.layers[i].kind, step.reads, step.writes) {
+                params[w] = params[t];
+            }
+        }
         let input_of = |i: usize| match graph.steps[i].reads {
             Source::Input => ((INPUT_SCALE, 0), &input_means),
             Source::Tensor(t) => (params[t], &float_means[t]),
@@ -406,6 +412,24 @@ impl QuantNet {
                         requant: vec![],
                     };
                     (layer, acc_sc)
+                }
+                Kind::Flatten => {
+                    let layer = QuantLayer {
+                        kind: Kind::Flatten,
+                        relu: false,
+                        projection: false,
+                        k: 1,
+                        stride: 1,
+                        c_in: l.c_in,
+                        c_out: l.c_out,
+                        zp_in: input.1,
+                        zp_out: input.1,
+                        scale_out: input.0,
+                        weights: vec![],
+                        bias: vec![],
+                        requant: vec![],
+                    };
+                    (layer, vec![])
                 }
                 Kind::GlobalAveragePool => {
                     // M = s_in / (s_out * positions).

@@ -64,9 +64,9 @@ impl Trained {
         let device = Backend::Flex.device();
         let trained = load_with_prior(model, &config, prior, data_shape, &device)?;
         anyhow::ensure!(
-            trained.config.grid() == 1 && trained.config.spatial() == 0,
-            "{} was trained with --pooling per-view or spatial: the int8 blob and the core have only the \
-             global pool so far; evaluate it in float (`handcount eval --model {}`)",
+            trained.config.grid() == 1,
+            "{} was trained with --pooling per-view: the int8 blob and the core have the global pool and \
+             the spatial head, not one pool per view; evaluate it in float (`handcount eval --model {}`)",
             model.display(),
             model.display()
         );

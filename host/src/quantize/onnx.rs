@@ -4,8 +4,9 @@
 //! A QDQ graph (opset 13): activations are `uint8` in the core's u8 form
 //! (`u = q + 128`, zero point `zp + 128`), weights `int8` symmetric per
 //! output channel, biases `int32` at `s_in * s_w[c]`, each through
-//! `DequantizeLinear`, around float `Conv`, `GlobalAveragePool` and `Gemm`,
-//! each output through `QuantizeLinear`: the pattern ONNX Runtime fuses
+//! `DequantizeLinear`, around float `Conv`, `GlobalAveragePool` and `Gemm`
+//! (the spatial head's flatten: a `Transpose` to channels innermost and a
+//! `Reshape`), each output through `QuantizeLinear`: the pattern ONNX Runtime fuses
 //! into QLinearConv / QGemm. The per-channel weight scales are the ones the
 //! blob implies, `s_w[c] = M[c] * s_out / s_in` (a shortcut's from its
 //! multiplier to the main accumulator's scale). The input is the four raw
@@ -395,6 +396,12 @@ pub fn model(net: &QuantNet) -> Result<ModelProto, OnnxError> {
                 let shape = g.i64s(&[1, l.c_out as i64]);
                 x = g.op("Reshape", &[&p, &shape], &[]);
                 s_in = l.scale_out;
+            }
+            Kind::Flatten => {
+                // NCHW -> NHWC, then one row: cells row-major, channels innermost, as the blob.
+                let t = g.op("Transpose", &[&x], &[("perm", Attr::Ints(vec![0, 2, 3, 1]))]);
+                let shape = g.i64s(&[1, l.c_out as i64]);
+                x = g.op("Reshape", &[&t, &shape], &[]);
             }
             Kind::Dense => {
                 let s_w = weight_scales(l, s_in);

@@ -171,6 +171,16 @@ fn run(net: &QuantNet, views: &[Vec<u8>; 4], mut trace: Option<&mut Vec<Vec<f32>
                 vector_zp = l.zp_out;
                 record(&vector, l.zp_out, l.scale_out);
             }
+            Kind::Flatten => {
+                // Element (y * side + x) * c + ch: row y, column x, channel ch.
+                let at = |y: usize, xx: usize, ch: usize| x.q[(y * x.side + xx) * x.c + ch];
+                vector = (0..x.side)
+                    .flat_map(|y| (0..x.side).flat_map(move |xx| (0..x.c).map(move |ch| (y, xx, ch))))
+                    .map(|(y, xx, ch)| at(y, xx, ch))
+                    .collect();
+                vector_zp = x.zp;
+                record(&vector, x.zp, l.scale_out);
+            }
             Kind::Dense => {
                 let acc = dense_acc(&vector, vector_zp, l);
                 if i + 1 == net.layers.len() {

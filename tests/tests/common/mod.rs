@@ -1,0 +1,64 @@
+//! Helpers that more than one test file needs (each file under tests/ is a
+//! crate of its own, so they share this module by `mod common;`).
+#![allow(dead_code)] // each file uses some of them
+
+use burn::prelude::*;
+use handcount::dataset::{self, LoadOptions, simulate_to_dir};
+use handcount::quantize::{self, float::FloatNet, int8::Calibration, net::QuantNet};
+use handcount::sim::{CountSpec, ObjectShape, SimConfig};
+use handcount::train::{
+    Backend,
+    model::{CountModel, NetConfig},
+};
+use indicatif::ProgressBar;
+
+/// A random network (batch norm statistics moved off their defaults), folded,
+/// calibrated on a few simulated captures and quantized.
+pub fn random_blob(view: u32, seed: u64, dir: &std::path::Path) -> (FloatNet, QuantNet, Vec<u8>, dataset::Dataset) {
+    random_blob_of(&NetConfig::new(6), view, seed, dir)
+}
+
+/// [`random_blob`] of a network of shape `config`.
+pub fn random_blob_of(
+    config: &NetConfig,
+    view: u32,
+    seed: u64,
+    dir: &std::path::Path,
+) -> (FloatNet, QuantNet, Vec<u8>, dataset::Dataset) {
+    let device = Backend::Flex.device();
+    // The device's random generator is one for the whole process: tests on
+    // other threads drawing from it between the seed and the last draw
+    // would make the network depend on timing (an empirical-bias test failed
+    // so once, its classifier drawn after the lock). One seeded build at a
+    // time.
+    static SEEDED: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let guard = SEEDED.lock().unwrap_or_else(|e| e.into_inner());
+    device.seed(seed);
+    let model: CountModel = config.init(&device);
+    for _ in 0..2 {
+        let x = Tensor::<4>::random(
+            [4, 3, 2 * view as usize, 2 * view as usize],
+            burn::tensor::Distribution::Normal(0.0, 1.0),
+            &device,
+        );
+        let _ = model.embedder.project(x);
+    }
+    model.embedder.sync_running_stats();
+    // Burn initialises parameters lazily, at first use: fold (which reads
+    // every one, the classifier's too) before another test may draw.
+    let net = FloatNet::fold(&model);
+    drop(guard);
+    let cfg = SimConfig {
+        shape: ObjectShape::Cube,
+        n: 24,
+        seed,
+        size: view,
+        counts: CountSpec::Balanced,
+        ..SimConfig::default()
+    };
+    simulate_to_dir(&cfg, dir, &ProgressBar::hidden()).unwrap();
+    let set = dataset::load(dir, &LoadOptions { size: view, ..LoadOptions::default() }).unwrap();
+    let options = Calibration { captures: 8, bias_passes: 1, ..Calibration::default() };
+    let e = quantize::export(&net, &set, &options, &[]).unwrap();
+    (net, e.net, e.bytes, set)
+}
