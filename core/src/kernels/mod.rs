@@ -358,12 +358,19 @@ pub fn dense_accumulate(
     if weights.len() < c_in * c_out || bias.len() < c_out {
         return Err(KernelError::BufferTooSmall);
     }
-    let mut centred = [0i16; MAX_VECTOR];
-    for (d, &s) in centred.iter_mut().zip(x) {
-        *d = s as i16 - zp_in as i16;
-    }
-    for (co, a) in acc.iter_mut().enumerate() {
-        *a = bias[co].saturating_add(dot(&centred[..c_in], &weights[co * c_in..][..c_in]));
+    acc.copy_from_slice(&bias[..c_out]);
+    // A flattened map is read MAX_CHANNELS values at a time, so the centred
+    // copy stays small on the stack; the sums are exact, so the split
+    // changes nothing (the contract bounds them well inside i32).
+    let mut centred = [0i16; MAX_CHANNELS];
+    for (k, chunk) in x.chunks(MAX_CHANNELS).enumerate() {
+        let at = k * MAX_CHANNELS;
+        for (d, &s) in centred.iter_mut().zip(chunk) {
+            *d = s as i16 - zp_in as i16;
+        }
+        for (co, a) in acc.iter_mut().enumerate() {
+            *a = a.saturating_add(dot(&centred[..chunk.len()], &weights[co * c_in + at..][..chunk.len()]));
+        }
     }
     Ok(())
 }
