@@ -493,10 +493,12 @@ impl<'a> Model<'a> {
             model.view(i).filter(Layer::values_valid).ok_or(BlobError::BadLayer(i as u8))?;
         }
         // The chain: channels, sides and zero points must follow from layer to
-        // layer; after the pool only dense layers, flat vectors.
+        // layer; after the pool or the flatten only dense layers, flat vectors.
         let mut side = 2 * view_side;
         let mut channels = 3;
         let mut zero_point = model.input_zero_point;
+        // The scale of the last convolution's output (what a flatten keeps).
+        let mut map_scale: Option<f32> = None;
         let mut flat = false;
         for i in 0..layers {
             let l = model.view(i).ok_or(BlobError::BadLayer(i as u8))?;
@@ -520,6 +522,7 @@ impl<'a> Model<'a> {
                     }
                     channels = l.c_out;
                     zero_point = l.zp_out;
+                    map_scale = Some(l.scale_out);
                 }
                 LayerKind::Shortcut => {
                     // Then the block: conv1 on the same input, conv2 on conv1's
@@ -537,8 +540,12 @@ impl<'a> Model<'a> {
                     zero_point = l.zp_out;
                 }
                 LayerKind::Flatten => {
-                    // Every cell's channels, as they are.
-                    if l.c_out != side * side * l.c_in || l.zp_out != l.zp_in {
+                    // Every cell of a convolution's map, as they are (not the
+                    // network input: the spatial head flattens its narrowing).
+                    if l.c_out != side * side * l.c_in
+                        || l.zp_out != l.zp_in
+                        || map_scale.is_none_or(|s| s.to_bits() != l.scale_out.to_bits())
+                    {
                         return Err(unsupported);
                     }
                     flat = true;
@@ -773,6 +780,10 @@ mod tests {
         c[requant] = 64;
         recrc(&mut c);
         assert_eq!(Model::parse(&c[..total(&c)], 64, 8).unwrap_err(), BlobError::BadLayer(5));
+        // The network input is not a map to flatten (2 px views: 4 x 4 x 3 = 48 values).
+        let first = [(5, 0, 1, 1, 3, 48), (4, 1, 1, 1, 48, 8), (4, 2, 1, 1, 8, 128), (4, 0, 1, 1, 128, 3)];
+        let c = emit(&first, 2, 3);
+        assert_eq!(Model::parse(&c[..total(&c)], 64, 8).unwrap_err(), BlobError::Unsupported(0));
         // A flatten after the pool (a vector) is not a map to flatten.
         let late = [NET[0], NET[1], NET[2], NET[3], NET[4], (5, 0, 1, 1, 6, 6), NET[5], NET[6]];
         let c = emit(&late, 16, 3);

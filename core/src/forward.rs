@@ -10,14 +10,16 @@
 //!    firmware image) and checked against the blob by its header.
 //! 2. [`Arena::infer`], per capture: the four RGB8 views, tiled 2x2 into the
 //!    arena's input region (`q = v - 128`) as they arrive, then the planned
-//!    steps in order; nothing is copied, decoded or repacked.
+//!    steps in order; nothing is decoded or repacked, and only the
+//!    spatial head's flatten copies (its map into the vector).
 //!
 //! Each convolution writes into one of three slots of the arena that holds
 //! nothing still needed (the input region is split into two of them once the
 //! stem has read it), a shortcut is fused into the block's second
-//! convolution, and pool and dense layers work on small vectors on the
-//! stack. After the layer flagged as the projection comes the f32 Fourier
-//! stage ([`crate::fourier`]); the last layer gives i32 logits.
+//! convolution, and pool, flatten and dense layers work on small vectors on
+//! the stack (at most `MAX_VECTOR` bytes). After the layer flagged as the
+//! projection comes the f32 Fourier stage ([`crate::fourier`]); the last
+//! layer gives i32 logits.
 //!
 //! Bounded collections: the logits are a `heapless::Vec` of at most
 //! [`MAX_CLASSES`] (a longer last layer is an error, not a cut). The plan's
@@ -523,7 +525,7 @@ impl<'a> Plan<'a> {
                     (c, zp) = (l.c_out, l.zp_out);
                 }
                 LayerKind::Flatten => {
-                    if pending.is_some() || l.c_out != side * side * c || l.c_out > MAX_VECTOR {
+                    if pending.is_some() || cur == INPUT || l.c_out != side * side * c || l.c_out > MAX_VECTOR {
                         return Err(PlanError::Unsupported(tag));
                     }
                     step.op = Op::Flatten;
@@ -716,9 +718,9 @@ impl Arena {
                     vector_zp = step.zp_out;
                 }
                 Op::Flatten => {
-                    // The map's bytes are the vector (cells row-major, channels innermost).
-                    let t =
-                        self.bytes.get_mut(m.input.at..m.input.at + m.input.len).ok_or(InferenceError::NotPlanned)?;
+                    // The map's bytes are the vector (cells row-major, channels
+                    // innermost): `c_out` of them, which the plan checked fit.
+                    let t = self.bytes.get_mut(m.input.at..m.input.at + m.c_out).ok_or(InferenceError::NotPlanned)?;
                     let v = vector.get_mut(..t.len()).ok_or(kernel_error(KernelError::BadShape))?;
                     v.copy_from_slice(t);
                     if packed {

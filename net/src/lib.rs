@@ -304,7 +304,8 @@ impl Encoder {
         y
     }
 
-    /// The average pools of a [`Self::last_map`]: `[B, pooled features]`
+    /// What the head reads of a [`Self::last_map`]: its average pools, or
+    /// the spatial head's narrowed map flattened; `[B, pooled features]`
     /// ([`NetConfig::pooled_features`]).
     pub fn pool(&self, map: Tensor<4>) -> Tensor<2> {
         match &self.spatial {

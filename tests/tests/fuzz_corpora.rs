@@ -59,7 +59,13 @@ fn the_seeds_go_past_the_parsers() {
     handcount_tests::fuzz::fix_up_stream(&mut mutated);
     assert!(count(&mutated).expect("a fixed-up stream counts").lines().any(|l| l.starts_with(COUNT)));
 
-    let blob = inputs("blob_forward").into_iter().find(|(n, _)| n.ends_with("sphere-16px")).expect("seed").1;
-    let len = u32::from_le_bytes(blob[1..5].try_into().unwrap()) as usize;
-    assert!(handcount_core::blob::Model::parse(&blob[5..5 + len], 64, 16).is_ok());
+    // Both blob seeds parse: the shipped network's and one with the spatial
+    // head (a tiny trained one at 16 px), so mutations reach the flatten too.
+    for seed in ["sphere-16px", "spatial-16px"] {
+        let blob = inputs("blob_forward").into_iter().find(|(n, _)| n.ends_with(seed)).expect("seed").1;
+        let len = u32::from_le_bytes(blob[1..5].try_into().unwrap()) as usize;
+        let model = handcount_core::blob::Model::parse(&blob[5..5 + len], 64, 16).expect("the seed parses");
+        let kinds: Vec<_> = (0..model.layers).filter_map(|i| model.layer(i)).map(|l| l.kind).collect();
+        assert_eq!(kinds.contains(&handcount_core::blob::LayerKind::Flatten), seed == "spatial-16px");
+    }
 }

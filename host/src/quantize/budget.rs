@@ -134,6 +134,11 @@ struct Rounding<'a> {
 }
 
 impl Rounding<'_> {
+    /// Step past a tensor that is never rounded on its own.
+    fn pass(&mut self) {
+        self.next += 1;
+    }
+
     fn next<const D: usize>(&mut self, x: Tensor<D>, lo: i32) -> Tensor<D> {
         let (k, r) = (self.next, self.rounded);
         self.next += 1;
@@ -187,8 +192,10 @@ impl Net {
                 (Layer::Pool, Batch::Maps(y)) => {
                     Batch::Vectors(r.next(y.mean_dim(2).mean_dim(3).flatten::<2>(1, 3), -128))
                 }
+                // The map's values on the map's grid: nothing of its own to round.
                 (Layer::Flatten, Batch::Maps(y)) => {
-                    Batch::Vectors(r.next(y.permute([0, 2, 3, 1]).flatten::<2>(1, 3), -128))
+                    r.pass();
+                    Batch::Vectors(y.permute([0, 2, 3, 1]).flatten::<2>(1, 3))
                 }
                 (Layer::Dense { weight, bias, relu: act }, Batch::Vectors(v)) => {
                     let out = dense(v, weight, bias, q);

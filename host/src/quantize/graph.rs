@@ -53,7 +53,8 @@ pub struct Step {
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct TensorInfo {
     /// `stem`, `block2.conv1`, `block2.out`, `pool`, `head1`, `projection`,
-    /// `z'`, `fc1`, `logits` for the shipped network.
+    /// `z'`, `fc1`, `logits` for the shipped network (with the spatial
+    /// head, `conv14` and `flatten` where `pool` is).
     pub name: String,
     pub channels: usize,
     /// Side of the map; 1 for a vector.
@@ -151,6 +152,16 @@ impl Graph {
             }
             if matches!(layer.kind, Kind::GlobalAveragePool | Kind::Flatten) && vectors {
                 return Err(format!("layer {i} ({:?}) reads a vector", layer.kind));
+            }
+            if layer.kind == Kind::Flatten {
+                // The whole map it reads: a convolution's, every cell's channels.
+                let map = match step.reads {
+                    Source::Tensor(t) if self.is_map(t) => Some(&self.tensors[t]),
+                    _ => None,
+                };
+                if map.is_none_or(|m| m.channels * m.side * m.side != layer.c_out) {
+                    return Err(format!("the flatten at layer {i} does not hold exactly the map before it"));
+                }
             }
             vectors |= matches!(layer.kind, Kind::GlobalAveragePool | Kind::Flatten);
             if layer.kind == Kind::Shortcut {

@@ -567,8 +567,9 @@ fn initial_model(path: &Path, config: &TrainConfig, device: &Device) -> anyhow::
     if has.widths != wants.widths {
         return Err(differs("--widths", format!("{:?}", has.widths), format!("{:?}", wants.widths)));
     }
-    if Pooling::of(has) != Pooling::of(&wants) {
-        return Err(differs("--pooling", format!("{:?}", Pooling::of(has)), format!("{:?}", config.pooling)));
+    if Pooling::of(has) != Some(config.pooling) {
+        let was = Pooling::of(has).map_or("another head".into(), |p| format!("{p:?}"));
+        return Err(differs("--pooling", was, format!("{:?}", config.pooling)));
     }
     if has.fourier_weight != wants.fourier_weight {
         return Err(differs("--fourier-weight", has.fourier_weight.to_string(), config.fourier_weight.to_string()));
