@@ -413,31 +413,19 @@ impl QuantNet {
                     };
                     (layer, acc_sc)
                 }
-                Kind::Flatten => {
-                    let layer = QuantLayer {
-                        kind: Kind::Flatten,
-                        relu: false,
-                        projection: false,
-                        k: 1,
-                        stride: 1,
-                        c_in: l.c_in,
-                        c_out: l.c_out,
-                        zp_in: input.1,
-                        zp_out: input.1,
-                        scale_out: input.0,
-                        weights: vec![],
-                        bias: vec![],
-                        requant: vec![],
+                // Layers without weights: the flatten keeps its map's grid;
+                // the pool's M = s_in / (s_out * positions).
+                Kind::Flatten | Kind::GlobalAveragePool => {
+                    let (out, requant) = if l.kind == Kind::Flatten {
+                        (input, vec![])
+                    } else {
+                        let pooled = written(i).ok_or_else(mismatch)?;
+                        let side = graph.input_side(i, 2 * view_side);
+                        let m = input.0 as f64 / (pooled.0 as f64 * (side * side) as f64);
+                        (pooled, vec![quantize_multiplier(m)?; l.c_out])
                     };
-                    (layer, vec![])
-                }
-                Kind::GlobalAveragePool => {
-                    // M = s_in / (s_out * positions).
-                    let pooled = written(i).ok_or_else(mismatch)?;
-                    let side = graph.input_side(i, 2 * view_side);
-                    let m = input.0 as f64 / (pooled.0 as f64 * (side * side) as f64);
                     let layer = QuantLayer {
-                        kind: Kind::GlobalAveragePool,
+                        kind: l.kind,
                         relu: false,
                         projection: false,
                         k: 1,
@@ -445,11 +433,11 @@ impl QuantNet {
                         c_in: l.c_in,
                         c_out: l.c_out,
                         zp_in: input.1,
-                        zp_out: pooled.1,
-                        scale_out: pooled.0,
+                        zp_out: out.1,
+                        scale_out: out.0,
                         weights: vec![],
                         bias: vec![],
-                        requant: vec![quantize_multiplier(m)?; l.c_out],
+                        requant,
                     };
                     (layer, vec![])
                 }
