@@ -105,8 +105,9 @@ impl NetConfig {
         self.widths[3]
     }
 
-    /// Length of the pooled vector the projection head reads:
-    /// [`Self::features`] per cell of the [`Self::pool_grid`].
+    /// Length of the vector the projection head reads: [`Self::features`]
+    /// per cell of the [`Self::pool_grid`], or with the spatial head its
+    /// narrowed channels per cell of the last map.
     pub fn pooled_features(&self) -> usize {
         if self.spatial() > 0 {
             let side = self.map_side();

@@ -199,7 +199,7 @@ pub fn from_blob(b: &[u8]) -> Result<QuantNet, ReadError> {
             })
         };
         // A pool has no weights or biases, a flatten not even multipliers.
-        let (weights, bias) = if matches!(kind, Kind::GlobalAveragePool | Kind::Flatten) {
+        let (weights, bias) = if !kind.has_weights() {
             (vec![], vec![])
         } else {
             let w = section(16, "weights", c_out * k * k * c_in)?.iter().map(|&v| v as i8).collect();

@@ -123,6 +123,11 @@ fn fold_dense(l: &Linear, bn: Option<&BatchNorm>, relu: bool, projection: bool) 
     FloatLayer { kind: Kind::Dense, relu, projection, k: 1, stride: 1, c_in, c_out, weights, bias }
 }
 
+/// A layer with no weights (the pool, the flatten).
+fn weightless(kind: Kind, c_in: usize, c_out: usize) -> FloatLayer {
+    FloatLayer { kind, relu: false, projection: false, k: 1, stride: 1, c_in, c_out, weights: vec![], bias: vec![] }
+}
+
 impl FloatNet {
     /// Fold a trained model (its batch-norm running statistics) into plain
     /// layers in blob order: the stem; per residual block its shortcut,
@@ -156,30 +161,10 @@ impl FloatNet {
             }
             head1.weights = w;
             layers.push(conv);
-            layers.push(FloatLayer {
-                kind: Kind::Flatten,
-                relu: false,
-                projection: false,
-                k: 1,
-                stride: 1,
-                c_in: c,
-                c_out: c * cells,
-                weights: vec![],
-                bias: vec![],
-            });
+            layers.push(weightless(Kind::Flatten, c, c * cells));
         } else {
             let channels = layers.last().map_or(0, |l| l.c_out);
-            layers.push(FloatLayer {
-                kind: Kind::GlobalAveragePool,
-                relu: false,
-                projection: false,
-                k: 1,
-                stride: 1,
-                c_in: channels,
-                c_out: channels,
-                weights: vec![],
-                bias: vec![],
-            });
+            layers.push(weightless(Kind::GlobalAveragePool, channels, channels));
         }
         layers.extend([
             head1,

@@ -150,7 +150,8 @@ impl Graph {
                     if vectors { "vector" } else { "map" }
                 ));
             }
-            if matches!(layer.kind, Kind::GlobalAveragePool | Kind::Flatten) && vectors {
+            let to_vector = matches!(layer.kind, Kind::GlobalAveragePool | Kind::Flatten);
+            if to_vector && vectors {
                 return Err(format!("layer {i} ({:?}) reads a vector", layer.kind));
             }
             if layer.kind == Kind::Flatten {
@@ -163,7 +164,7 @@ impl Graph {
                     return Err(format!("the flatten at layer {i} does not hold exactly the map before it"));
                 }
             }
-            vectors |= matches!(layer.kind, Kind::GlobalAveragePool | Kind::Flatten);
+            vectors |= to_vector;
             if layer.kind == Kind::Shortcut {
                 let adder = step.added_by.map(|a| &l[a]);
                 if adder.is_none_or(|a| a.c_out != layer.c_out || l[i + 1].kind != Kind::Conv) {
