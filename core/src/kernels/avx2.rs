@@ -11,9 +11,18 @@
 //! 0+1 and 2+3 of every group), added across lanes only once at the end.
 //! Up to [`PIXELS`] pixels share each widened weight group.
 //!
+//! The stem (3 input channels: every pixel read through a gathered patch)
+//! has its own loop (`conv_stem`): the patches of a run of pixels are
+//! gathered and widened to i16 ahead of their use and the block's weights
+//! widened once, so the taps are one broadcast from memory, and no load
+//! waits on the small stores that built its patch.
+//!
 //! The requantization is the contract's in i64: `vpmuldq` on the even and the
 //! odd i32 lanes, the arithmetic shift built from the logical one
-//! (`x >> n = ((x + 2^63) >>> n) - 2^(63 - n)`), clamps by compare and blend.
+//! (`x >> n = ((x + 2^63) >>> n) - 2^(63 - n)`), clamps by compare and blend;
+//! where every shift is at least 32 and there is no shortcut (the shipped
+//! models' plain convolutions: 36..41), only the products' high halves are
+//! needed and the rest is i32 work on 8 lanes (`output8`).
 //!
 //! Used only when [`available`] says the CPU and OS support AVX2 (chosen at
 //! run time by `cpuid`); the same tests run against it as against the others.
@@ -77,9 +86,16 @@ pub fn conv2d(
     if !available() {
         return Err(KernelError::Unsupported);
     }
+    let taps = packed::groups(conv.k * conv.k * conv.c_in) * 4;
     // SAFETY: the CPU has AVX2 (just checked) and `packed::check` validated
-    // every shape, length and zero point the kernel relies on.
-    unsafe { conv_u8(x, conv, shortcut, zp_out, relu, out, (oh, ow)) };
+    // every shape, length and zero point the kernels rely on.
+    unsafe {
+        if shortcut.is_none() && !conv.c_in.is_multiple_of(4) && taps <= STEM_TAPS {
+            conv_stem(x, conv, zp_out, relu, out, (oh, ow));
+        } else {
+            conv_u8(x, conv, shortcut, zp_out, relu, out, (oh, ow));
+        }
+    }
     Ok(())
 }
 
@@ -89,23 +105,30 @@ type Acc = [__m256i; 4];
 
 /// Requantization constants of 8 channels, split into the even and the odd
 /// channels (each in the low half of a 64-bit lane): `m`, `2^(n-1)`, `n`
-/// and `2^(63-n)`.
+/// and `2^(63-n)`; and, when every channel shifts by `n >= 32` (`high`),
+/// `n - 32` as 8 i32 in channel order (see [`output8`]).
 #[derive(Clone, Copy)]
 struct Quant8 {
     m: [__m256i; 2],
     round: [__m256i; 2],
     n: [__m256i; 2],
     offset: [__m256i; 2],
+    high: bool,
+    shift_high: __m256i,
 }
 
 #[target_feature(enable = "avx2")]
 fn quant8(rq: &[Requant], co0: usize, c_out: usize) -> Quant8 {
     let mut v = [[0i64; 4]; 8]; // m, round, n, offset for even, then odd
-    for lane in 0..8 {
+    let mut shift_high = [0i32; 8];
+    let mut high = true;
+    for (lane, shift) in shift_high.iter_mut().enumerate() {
         let (m, n) = match rq.get(co0 + lane).filter(|_| co0 + lane < c_out) {
             Some(r) => (r.m as i64, r.n.clamp(1, 62) as i64), // as `Requant::rescale` does
-            None => (0, 1),
+            None => (0, 32),
         };
+        high &= n >= 32;
+        *shift = (n - 32).max(0) as i32;
         let (parity, i) = (lane % 2, lane / 2);
         v[parity][i] = m;
         v[2 + parity][i] = 1 << (n - 1);
@@ -119,6 +142,9 @@ fn quant8(rq: &[Requant], co0: usize, c_out: usize) -> Quant8 {
         round: [load(&v[2]), load(&v[3])],
         n: [load(&v[4]), load(&v[5])],
         offset: [load(&v[6]), load(&v[7])],
+        high,
+        // SAFETY: reads 32 bytes from a 32-byte array.
+        shift_high: unsafe { _mm256_loadu_si256(shift_high.as_ptr().cast()) },
     }
 }
 
@@ -149,8 +175,24 @@ fn clamp(v: __m256i, lo: i64, hi: i64) -> __m256i {
 /// `clamp(zp_out + rescale(acc + rescale_sc(acc_sc)), lo, 127)`, the
 /// shortcut's term and the sum saturated to i32 as `i32::saturating_add`
 /// does; as 8 i32 lanes in channel order.
+///
+/// Without a shortcut and with every shift `n >= 32` (`q.high`, the usual
+/// case: the multipliers are normalised to 2^30..2^31 and the scale ratios
+/// are below 2^-1), the i64 products are only needed for their high
+/// halves: `(p + 2^(n-1)) >> n = ((p + 2^(n-1)) >> 32) >> (n - 32)`, both
+/// floors, and the first is the high half exactly, an i32. So both
+/// parities' high halves are blended into one register and shifted,
+/// clamped and offset as i32, 8 lanes at a time.
 #[target_feature(enable = "avx2")]
 fn output8(acc: __m256i, sc: Option<(__m256i, &Quant8)>, q: &Quant8, zp_out: i32, lo: i32) -> __m256i {
+    if sc.is_none() && q.high {
+        let even = _mm256_add_epi64(_mm256_mul_epi32(acc, q.m[0]), q.round[0]);
+        let odd = _mm256_add_epi64(_mm256_mul_epi32(_mm256_srli_epi64::<32>(acc), q.m[1]), q.round[1]);
+        let high = _mm256_blend_epi32::<0b1010_1010>(_mm256_srli_epi64::<32>(even), odd);
+        let v = _mm256_srav_epi32(high, q.shift_high);
+        let v = _mm256_min_epi32(_mm256_max_epi32(v, _mm256_set1_epi32(lo - zp_out)), _mm256_set1_epi32(127 - zp_out));
+        return _mm256_add_epi32(v, _mm256_set1_epi32(zp_out + 128));
+    }
     let (i32_lo, i32_hi) = (i32::MIN as i64, i32::MAX as i64);
     let mut half = [acc; 2];
     for (parity, h) in half.iter_mut().enumerate() {
@@ -241,7 +283,7 @@ fn accumulate_pixels(
     g: &Geometry,
     row: (usize, &[usize]),
     (packed, lanes): (&[u8], usize),
-    patches: &mut [u8; PIXELS * MAX_TAPS],
+    patches: &mut [u8],
 ) -> [Acc; PIXELS] {
     let (mut bases, mut offsets) = ([0usize; PIXELS], [0usize; 9]);
     accumulate(&g.source(input, row, patches, &mut bases, &mut offsets), packed, lanes)
@@ -269,6 +311,140 @@ fn pack_bytes(lo: __m256i, hi: __m256i) -> [u8; LANES] {
     out
 }
 
+/// Bytes of patches gathered a row ahead for a convolution read only
+/// through patches (its input channels not a multiple of 4: the stem's 3).
+/// Written well before they are read, so that the 4-byte tap loads never
+/// wait on the 9-byte copies that made them (a load straddling two recent
+/// stores cannot be forwarded and stalls until they retire).
+const ROW_PATCHES: usize = 4096;
+const _: () = assert!(ROW_PATCHES >= PIXELS * MAX_TAPS);
+
+/// The output bytes of one pixel's channel block from its pair sums (and
+/// its shortcut's), written at `dst`.
+#[target_feature(enable = "avx2")]
+fn store_pixel(
+    acc: &Acc,
+    init: &[__m256i; 2],
+    q: &[Quant8; 2],
+    sc: Option<(&Acc, &[__m256i; 2], &[Quant8; 2])>,
+    (zp_out, lo): (i32, i32),
+    dst: &mut [i8],
+) {
+    let sums = reduce(acc, init);
+    let sc_sums = sc.map(|(a, init, sq)| (reduce(a, init), sq));
+    let mut halves = [_mm256_setzero_si256(); 2];
+    for (h, v) in halves.iter_mut().enumerate() {
+        let sc_h = sc_sums.as_ref().map(|(s, sq)| (s[h], &sq[h]));
+        *v = output8(sums[h], sc_h, &q[h], zp_out, lo);
+    }
+    let b = pack_bytes(halves[0], halves[1]);
+    for (d, &v) in dst.iter_mut().zip(&b) {
+        *d = v as i8;
+    }
+}
+
+/// Taps of a convolution small enough for [`conv_stem`] (the stem's 27,
+/// in whole groups: 28).
+const STEM_TAPS: usize = 32;
+/// Pixels [`conv_stem`] widens at once.
+const STEM_PIXELS: usize = 64;
+/// i16 slots of one widened patch: [`STEM_TAPS`] and room for the last
+/// kernel row's 16-value store (the stem's third row starts at tap 18).
+const STEM_STRIDE: usize = 40;
+
+/// The patch of output pixel (`oy`, `ox`) as i16 (u8 form widened) in
+/// `dst` ([`STEM_STRIDE`] values), padding taps holding `zp + 128`; taps
+/// past the patch hold whatever is there (they meet zero weights).
+#[target_feature(enable = "avx2")]
+fn gather16(bytes: &[u8], g: &Geometry, zp: i32, (oy, ox): (usize, usize), dst: &mut [i16; STEM_STRIDE]) {
+    let pad = (zp + 128) as i16;
+    let (k, c) = (g.k, g.c_in);
+    let ix0 = (ox * g.stride) as isize - g.pad as isize;
+    for ky in 0..k {
+        let iy = (oy * g.stride + ky) as isize - g.pad as isize;
+        let at = ky * k * c;
+        if iy >= 0 && (iy as usize) < g.h && ix0 >= 0 && ix0 as usize + k <= g.w {
+            let from = (iy as usize * g.w + ix0 as usize) * c;
+            if k * c <= 16 && from + 16 <= bytes.len() && at + 16 <= STEM_STRIDE {
+                // The row's k * c bytes and the next few, widened in one go;
+                // the next row's store overwrites the extra values (rows go
+                // in order) and past the last row they meet zero weights.
+                // SAFETY: reads bytes[from..from + 16] and writes
+                // dst[at..at + 16], both in bounds (checked just above).
+                unsafe {
+                    let v = _mm256_cvtepu8_epi16(_mm_loadu_si128(bytes.as_ptr().add(from).cast()));
+                    _mm256_storeu_si256(dst.as_mut_ptr().add(at).cast(), v);
+                }
+            } else {
+                for (d, &b) in dst[at..][..k * c].iter_mut().zip(&bytes[from..][..k * c]) {
+                    *d = b as i16;
+                }
+            }
+            continue;
+        }
+        let row = &mut dst[at..][..k * c];
+        for kx in 0..k {
+            let ix = ix0 + kx as isize;
+            let d = &mut row[kx * c..][..c];
+            if iy < 0 || ix < 0 || iy as usize >= g.h || ix as usize >= g.w {
+                d.fill(pad);
+            } else {
+                for (d, &b) in d.iter_mut().zip(&bytes[(iy as usize * g.w + ix as usize) * c..][..c]) {
+                    *d = b as i16;
+                }
+            }
+        }
+    }
+}
+
+/// A convolution of a few input channels (not a multiple of 4) and at
+/// most [`STEM_TAPS`] taps, without a shortcut: the stem. Every pixel's
+/// patch is gathered, so [`STEM_PIXELS`] of them are gathered ahead and
+/// widened to i16 once, and each block's weights widened once: the inner
+/// loop is then one broadcast from memory and the multiply-adds.
+#[target_feature(enable = "avx2")]
+fn conv_stem(x: &Tensor, conv: &PackedConv, zp_out: i32, relu: bool, out: &mut [i8], (oh, ow): (usize, usize)) {
+    let lo = if relu { zp_out } else { -128 };
+    let g = Geometry::of(x, conv);
+    let groups = g.taps / 4;
+    let bytes = as_u8(x.data);
+    let mut patches = [[0i16; STEM_STRIDE]; STEM_PIXELS];
+    let c_out = conv.c_out;
+    for co0 in (0..c_out).step_by(LANES) {
+        let lanes = LANES.min(c_out - co0);
+        let block = &conv.weights[(co0 / LANES) * g.block_len()..][..g.block_len()];
+        let mut w16 = [_mm256_setzero_si256(); STEM_TAPS];
+        for (w, quarter) in w16.iter_mut().zip(block.chunks_exact(16)) {
+            // SAFETY: reads the 16 bytes of `quarter`.
+            *w = unsafe { _mm256_cvtepi8_epi16(_mm_loadu_si128(quarter.as_ptr().cast())) };
+        }
+        let init = load_init(&conv.init[co0..c_out]);
+        let q = [quant8(conv.requant, co0, c_out), quant8(conv.requant, co0 + 8, c_out)];
+        for oy in 0..oh {
+            for x0 in (0..ow).step_by(STEM_PIXELS) {
+                let n = STEM_PIXELS.min(ow - x0);
+                for (j, patch) in patches.iter_mut().take(n).enumerate() {
+                    gather16(bytes, &g, x.zero_point, (oy, x0 + j), patch);
+                }
+                for (j, patch) in patches.iter().take(n).enumerate() {
+                    let mut acc: Acc = [_mm256_setzero_si256(); 4];
+                    for gi in 0..groups {
+                        // SAFETY: gi < groups <= STEM_TAPS / 4: the 8 bytes of
+                        // taps 4gi..4gi + 4 of the patch.
+                        let a =
+                            unsafe { _mm256_set1_epi64x(patch.as_ptr().add(4 * gi).cast::<i64>().read_unaligned()) };
+                        for (qi, acc) in acc.iter_mut().enumerate().take(if lanes <= 8 { 2 } else { 4 }) {
+                            *acc = _mm256_add_epi32(*acc, _mm256_madd_epi16(a, w16[4 * gi + qi]));
+                        }
+                    }
+                    let dst = (oy * ow + x0 + j) * c_out + co0;
+                    store_pixel(&acc, &init, &q, None, (zp_out, lo), &mut out[dst..][..lanes]);
+                }
+            }
+        }
+    }
+}
+
 #[target_feature(enable = "avx2")]
 fn conv_u8(
     x: &Tensor,
@@ -283,7 +459,10 @@ fn conv_u8(
     let g = Geometry::of(x, conv);
     let bytes = as_u8(x.data);
     let sc = shortcut.map(|s| (s, Geometry::of(&s.input, &s.conv), as_u8(s.input.data)));
-    let mut patches = [0u8; PIXELS * MAX_TAPS];
+    // Every pixel through a patch and no shortcut: gather rows ahead.
+    let row_ahead = !g.c_in.is_multiple_of(4) && shortcut.is_none();
+    let chunk = (ROW_PATCHES / g.taps / PIXELS * PIXELS).max(PIXELS);
+    let mut patches = [0u8; ROW_PATCHES];
     let c_out = conv.c_out;
     for co0 in (0..c_out).step_by(LANES) {
         let lanes = LANES.min(c_out - co0);
@@ -296,7 +475,27 @@ fn conv_u8(
             let sq = [quant8(s.to_main, co0, c_out), quant8(s.to_main, co0 + 8, c_out)];
             (s, sg, sb, w, load_init(&s.conv.init[co0..c_out]), sq)
         });
+        let dst = |oy: usize, px: usize| (oy * ow + px) * c_out + co0;
         for oy in 0..oh {
+            if row_ahead {
+                for x0 in (0..ow).step_by(chunk) {
+                    let n = chunk.min(ow - x0);
+                    for j in 0..n {
+                        packed::gather(bytes, &g, x.zero_point, oy, x0 + j, &mut patches[j * g.taps..][..g.taps]);
+                    }
+                    for j in (0..n).step_by(PIXELS) {
+                        let m = PIXELS.min(n - j);
+                        let bases: [usize; PIXELS] = core::array::from_fn(|i| (j + i) * g.taps);
+                        let src =
+                            Source { bytes: &patches, bases: &bases[..m], offsets: &[0], groups_per_tap: g.taps / 4 };
+                        let acc = accumulate(&src, weights, lanes);
+                        for (i, a) in acc.iter().enumerate().take(m) {
+                            store_pixel(a, &init, &q, None, (zp_out, lo), &mut out[dst(oy, x0 + j + i)..][..lanes]);
+                        }
+                    }
+                }
+                continue;
+            }
             for (xs, n) in g.runs::<PIXELS>(oy, ow) {
                 let xs = &xs[..n];
                 let acc = accumulate_pixels((bytes, x.zero_point), &g, (oy, xs), (weights, lanes), &mut patches);
@@ -306,18 +505,8 @@ fn conv_u8(
                     acc_sc = Some((a, init, sq));
                 }
                 for (j, &px) in xs.iter().enumerate() {
-                    let sums = reduce(&acc[j], &init);
-                    let sc_sums = acc_sc.as_ref().map(|(a, init, sq)| (reduce(&a[j], init), *sq));
-                    let mut halves = [_mm256_setzero_si256(); 2];
-                    for (h, v) in halves.iter_mut().enumerate() {
-                        let sc_h = sc_sums.as_ref().map(|(s, sq)| (s[h], &sq[h]));
-                        *v = output8(sums[h], sc_h, &q[h], zp_out, lo);
-                    }
-                    let b = pack_bytes(halves[0], halves[1]);
-                    let dst = &mut out[(oy * ow + px) * c_out + co0..][..lanes];
-                    for (d, &v) in dst.iter_mut().zip(&b[..lanes]) {
-                        *d = v as i8;
-                    }
+                    let sc_j = acc_sc.as_ref().map(|(a, init, sq)| (&a[j], *init, *sq));
+                    store_pixel(&acc[j], &init, &q, sc_j, (zp_out, lo), &mut out[dst(oy, px)..][..lanes]);
                 }
             }
         }
@@ -333,7 +522,7 @@ mod tests {
         if !available() {
             return; // nothing to compare on this CPU
         }
-        assert_eq!(super::super::testing::random_convolutions_agree(conv2d), 240);
+        assert_eq!(super::super::testing::random_convolutions_agree(conv2d), 243);
     }
 
     #[test]

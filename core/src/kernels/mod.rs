@@ -276,7 +276,7 @@ pub(crate) fn check_fit(
 /// Run `conv` over `x` into `out` (`out_side^2 * c_out`), with an optional
 /// fused shortcut, requantized to `zp_out` and clamped (ReLU fused when `relu`).
 /// The portable kernel: plain Rust, any target. Output pixels go in blocks of
-/// [`BLOCK`] along a row: their patches are gathered (zero point removed, as
+/// `BLOCK` along a row: their patches are gathered (zero point removed, as
 /// i16) and each weight row is read once for the block, four i32 sums the
 /// compiler vectorises into i16 multiply-adds.
 ///
@@ -398,14 +398,20 @@ pub(crate) mod testing {
         fn i8s<const N: usize>(&mut self) -> [i8; N] {
             core::array::from_fn(|_| self.next() as i8)
         }
-        fn requant(&mut self) -> Requant {
+        /// `high`: every shift at least 32 (the SIMD kernels' i32 output path).
+        fn requant(&mut self, high: bool) -> Requant {
+            let low_n = if high { 32 } else { 1 };
             match self.next() % 8 {
-                0 => Requant::ZERO,
-                1 => Requant { m: i32::MAX, n: 1 + (self.next() % 8) as u8 }, // saturates
+                0 => Requant { m: 0, n: low_n },
+                1 => Requant { m: i32::MAX, n: low_n + (self.next() % 8) as u8 }, // saturates
+                _ if high => Requant { m: (1 << 30) + (self.next() >> 2) as i32, n: 32 + (self.next() % 24) as u8 },
                 _ => Requant { m: (1 << 30) + (self.next() >> 2) as i32, n: 8 + (self.next() % 16) as u8 },
             }
         }
     }
+
+    /// Room for every tensor of the cases below (the widest: 3 x 301 x 16).
+    const BYTES: usize = 3 * 301 * 16;
 
     /// One random convolution (with or without a shortcut) through both
     /// kernels; returns whether they agree.
@@ -413,15 +419,15 @@ pub(crate) mod testing {
     fn both_agree(
         simd: PackedKernel,
         r: &mut Rand,
-        side: usize,
+        (h, w_side): (usize, usize),
         c_in: usize,
         c_out: usize,
         k: usize,
         stride: usize,
         fused: bool,
     ) -> bool {
-        let x_data: [i8; 16 * 16 * 24] = r.i8s();
-        let sc_data: [i8; 16 * 16 * 24] = r.i8s();
+        let x_data: [i8; BYTES] = r.i8s();
+        let sc_data: [i8; BYTES] = r.i8s();
         let mut w: [u8; 9 * 24 * 40] = core::array::from_fn(|_| r.next() as u8);
         for b in &mut w {
             if *b == 0x80 {
@@ -430,19 +436,19 @@ pub(crate) mod testing {
         }
         let bias: [i32; 40] = core::array::from_fn(|_| (r.next() as i32) >> 12);
         let bias_sc: [i32; 40] = core::array::from_fn(|_| (r.next() as i32) >> 12);
-        let rq: [Requant; 40] = core::array::from_fn(|_| r.requant());
-        let to_main: [Requant; 40] = core::array::from_fn(|_| r.requant());
+        let high = r.next().is_multiple_of(2);
+        let rq: [Requant; 40] = core::array::from_fn(|_| r.requant(high));
+        let to_main: [Requant; 40] = core::array::from_fn(|_| r.requant(false));
         let zp = |r: &mut Rand| (r.next() % 256) as i32 - 128;
-        let x = Tensor { data: &x_data[..side * side * c_in], h: side, w: side, c: c_in, zero_point: zp(r) };
+        let x = Tensor { data: &x_data[..h * w_side * c_in], h, w: w_side, c: c_in, zero_point: zp(r) };
         let conv = Conv { k, stride, c_out, weights: &w, bias: &bias, requant: &rq };
-        let (sc_side, sc_c) = (side, 16);
-        let sc_input =
-            Tensor { data: &sc_data[..sc_side * sc_side * sc_c], h: sc_side, w: sc_side, c: sc_c, zero_point: zp(r) };
+        let sc_c = 16;
+        let sc_input = Tensor { data: &sc_data[..h * w_side * sc_c], h, w: w_side, c: sc_c, zero_point: zp(r) };
         let sc_conv = Conv { k: 1, stride, c_out, weights: &w, bias: &bias_sc, requant: &rq };
         let shortcut = Shortcut { input: sc_input, conv: sc_conv, to_main: &to_main };
         let (zp_out, relu) = (zp(r), r.next().is_multiple_of(2));
-        let n = conv.out_side(side) * conv.out_side(side) * c_out;
-        let mut want = [0i8; 16 * 16 * 40];
+        let n = conv.out_side(h) * conv.out_side(w_side) * c_out;
+        let mut want = [0i8; BYTES];
         conv2d(&x, &conv, fused.then_some(&shortcut), zp_out, relu, &mut want[..n]).unwrap();
 
         let mut pw = [0u8; packed::packed_len(3, 24, 48)];
@@ -459,14 +465,14 @@ pub(crate) mod testing {
         to_u8_form(&mut xu);
         let mut su = sc_data;
         to_u8_form(&mut su);
-        let xu_t = Tensor { data: &xu[..side * side * c_in], ..x };
+        let xu_t = Tensor { data: &xu[..h * w_side * c_in], ..x };
         let pconv = PackedConv { k, stride, c_in, c_out, weights: &pw, init: &init, requant: &rq };
         let psc = PackedShortcut {
-            input: Tensor { data: &su[..sc_side * sc_side * sc_c], ..sc_input },
+            input: Tensor { data: &su[..h * w_side * sc_c], ..sc_input },
             conv: PackedConv { k: 1, stride, c_in: sc_c, c_out, weights: &pw_sc, init: &init_sc, requant: &rq },
             to_main: &to_main,
         };
-        let mut got = [0i8; 16 * 16 * 40];
+        let mut got = [0i8; BYTES];
         simd(&xu_t, &pconv, fused.then_some(&psc), zp_out, relu, &mut got[..n]).unwrap();
         to_u8_form(&mut got[..n]);
         got[..n] == want[..n]
@@ -482,13 +488,19 @@ pub(crate) mod testing {
                 for &side in &[1, 2, 5, 8, 16] {
                     for fused in [false, true] {
                         assert!(
-                            both_agree(simd, &mut r, side, c_in, c_out, k, stride, fused),
+                            both_agree(simd, &mut r, (side, side), c_in, c_out, k, stride, fused),
                             "c_in {c_in} c_out {c_out} k {k} stride {stride} side {side} shortcut {fused}"
                         );
                         cases += 1;
                     }
                 }
             }
+        }
+        // Rows wider than the patches a kernel gathers ahead at once (the
+        // AVX2 kernel's 4 KiB: 146 stem pixels), ending in an odd pixel.
+        for (c_in, k, stride) in [(3, 3, 1), (1, 3, 1), (3, 3, 2)] {
+            assert!(both_agree(simd, &mut r, (3, 301), c_in, 16, k, stride, false), "wide row, c_in {c_in}");
+            cases += 1;
         }
         cases
     }
