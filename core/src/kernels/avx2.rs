@@ -311,14 +311,6 @@ fn pack_bytes(lo: __m256i, hi: __m256i) -> [u8; LANES] {
     out
 }
 
-/// Bytes of patches gathered a row ahead for a convolution read only
-/// through patches (its input channels not a multiple of 4: the stem's 3).
-/// Written well before they are read, so that the 4-byte tap loads never
-/// wait on the 9-byte copies that made them (a load straddling two recent
-/// stores cannot be forwarded and stalls until they retire).
-const ROW_PATCHES: usize = 4096;
-const _: () = assert!(ROW_PATCHES >= PIXELS * MAX_TAPS);
-
 /// The output bytes of one pixel's channel block from its pair sums (and
 /// its shortcut's), written at `dst`.
 #[target_feature(enable = "avx2")]
@@ -445,6 +437,109 @@ fn conv_stem(x: &Tensor, conv: &PackedConv, zp_out: i32, relu: bool, out: &mut [
     }
 }
 
+/// i16 values of the input rows one output row of [`conv_u8`] reads,
+/// widened once: `k` rows of `w + 2 * pad` pixels (padding columns
+/// included) of `c_in` values. 6.25 KiB, sized to the inference's stack
+/// budget (16 KiB): every layer of the shipped network at 64-pixel views
+/// (the widest, the first block's 3 x 66 x 16 = 3,168); a wider layer
+/// takes the per-pixel path.
+const ROWS16: usize = 3200;
+
+/// The `k` input rows of output row `oy`, widened to i16 (u8 form) with
+/// their padding columns, into `rows` (`[ky][w + 2 pad][c_in]`); rows and
+/// columns outside the input hold `zp + 128`, the real value 0.
+#[target_feature(enable = "avx2")]
+fn widen_rows(bytes: &[u8], g: &Geometry, zp: i32, oy: usize, rows: &mut [i16; ROWS16]) {
+    let pad = (zp + 128) as i16;
+    let (c, width) = (g.c_in, g.w + 2 * g.pad);
+    for ky in 0..g.k {
+        let row = &mut rows[ky * width * c..][..width * c];
+        let iy = (oy * g.stride + ky) as isize - g.pad as isize;
+        if iy < 0 || iy as usize >= g.h {
+            row.fill(pad);
+            continue;
+        }
+        let (left, rest) = row.split_at_mut(g.pad * c);
+        let (inside, right) = rest.split_at_mut(g.w * c);
+        left.fill(pad);
+        right.fill(pad);
+        let src = &bytes[iy as usize * g.w * c..][..g.w * c];
+        let mut chunks = inside.chunks_exact_mut(16);
+        let mut from = src.chunks_exact(16);
+        for (d, s) in (&mut chunks).zip(&mut from) {
+            // SAFETY: 16 bytes read from `s`, 16 i16 written to `d`.
+            unsafe {
+                let v = _mm256_cvtepu8_epi16(_mm_loadu_si128(s.as_ptr().cast()));
+                _mm256_storeu_si256(d.as_mut_ptr().cast(), v);
+            }
+        }
+        for (d, &b) in chunks.into_remainder().iter_mut().zip(from.remainder()) {
+            *d = b as i16;
+        }
+    }
+}
+
+/// The pair sums of the pixels `xs` (at most [`PIXELS`]) of the current
+/// output row from the widened rows: each 4-tap group one broadcast of
+/// 8 bytes from memory.
+#[target_feature(enable = "avx2")]
+fn accumulate_rows(rows: &[i16; ROWS16], g: &Geometry, xs: &[usize], (packed, lanes): (&[u8], usize)) -> [Acc; PIXELS] {
+    let zero = [_mm256_setzero_si256(); 4];
+    let bases: [usize; PIXELS] = core::array::from_fn(|j| xs.get(j).map_or(0, |&ox| ox * g.stride * g.c_in));
+    match (xs.len(), lanes <= 8) {
+        (1, false) => [accumulate_rows_n::<1, 4>(rows, g, [bases[0]], packed)[0], zero],
+        (1, true) => [accumulate_rows_n::<1, 2>(rows, g, [bases[0]], packed)[0], zero],
+        (2, false) => accumulate_rows_n::<2, 4>(rows, g, bases, packed),
+        (2, true) => accumulate_rows_n::<2, 2>(rows, g, bases, packed),
+        _ => [zero; PIXELS],
+    }
+}
+
+/// `P` pixels, the first `Q` of the four 4-channel quarters.
+#[target_feature(enable = "avx2")]
+fn accumulate_rows_n<const P: usize, const Q: usize>(
+    rows: &[i16; ROWS16],
+    g: &Geometry,
+    bases: [usize; P],
+    packed: &[u8],
+) -> [Acc; P] {
+    let mut acc = [[_mm256_setzero_si256(); 4]; P];
+    let (k, c, width) = (g.k, g.c_in, g.w + 2 * g.pad);
+    let groups = c / 4;
+    // Every read below is inside `rows` and `packed`: checked here once.
+    let last = ((k - 1) * width + k - 1) * c + c; // one past the last tap's values
+    if bases.iter().any(|&b| b + last > ROWS16) || k * k * groups * GROUP > packed.len() {
+        return acc;
+    }
+    let x = rows.as_ptr();
+    let mut wp = packed.as_ptr();
+    for ky in 0..k {
+        for kx in 0..k {
+            let off = (ky * width + kx) * c;
+            for gi in 0..groups {
+                let mut w = [_mm256_setzero_si256(); 4];
+                for (q, w) in w.iter_mut().enumerate().take(Q) {
+                    // SAFETY: `wp` advances one 64-byte group per step,
+                    // k * k * groups steps in all, within `packed` (checked
+                    // above); quarter q is bytes 16q..16q + 16 of the group.
+                    *w = unsafe { _mm256_cvtepi8_epi16(_mm_loadu_si128(wp.add(16 * q).cast())) };
+                }
+                wp = wp.wrapping_add(GROUP);
+                for j in 0..P {
+                    // SAFETY: bases[j] + off + 4 gi + 4 <= bases[j] + last <=
+                    // ROWS16 (checked above).
+                    let a = unsafe { x.add(bases[j] + off + 4 * gi).cast::<i64>().read_unaligned() };
+                    let a = _mm256_set1_epi64x(a);
+                    for q in 0..Q {
+                        acc[j][q] = _mm256_add_epi32(acc[j][q], _mm256_madd_epi16(a, w[q]));
+                    }
+                }
+            }
+        }
+    }
+    acc
+}
+
 #[target_feature(enable = "avx2")]
 fn conv_u8(
     x: &Tensor,
@@ -459,10 +554,10 @@ fn conv_u8(
     let g = Geometry::of(x, conv);
     let bytes = as_u8(x.data);
     let sc = shortcut.map(|s| (s, Geometry::of(&s.input, &s.conv), as_u8(s.input.data)));
-    // Every pixel through a patch and no shortcut: gather rows ahead.
-    let row_ahead = !g.c_in.is_multiple_of(4) && shortcut.is_none();
-    let chunk = (ROW_PATCHES / g.taps / PIXELS * PIXELS).max(PIXELS);
-    let mut patches = [0u8; ROW_PATCHES];
+    let mut patches = [0u8; PIXELS * MAX_TAPS];
+    let width = g.w + 2 * g.pad; // a widened row, padding columns included
+    let widened = g.c_in.is_multiple_of(4) && g.k * width * g.c_in <= ROWS16;
+    let mut rows = [0i16; ROWS16];
     let c_out = conv.c_out;
     for co0 in (0..c_out).step_by(LANES) {
         let lanes = LANES.min(c_out - co0);
@@ -477,28 +572,16 @@ fn conv_u8(
         });
         let dst = |oy: usize, px: usize| (oy * ow + px) * c_out + co0;
         for oy in 0..oh {
-            if row_ahead {
-                for x0 in (0..ow).step_by(chunk) {
-                    let n = chunk.min(ow - x0);
-                    for j in 0..n {
-                        packed::gather(bytes, &g, x.zero_point, oy, x0 + j, &mut patches[j * g.taps..][..g.taps]);
-                    }
-                    for j in (0..n).step_by(PIXELS) {
-                        let m = PIXELS.min(n - j);
-                        let bases: [usize; PIXELS] = core::array::from_fn(|i| (j + i) * g.taps);
-                        let src =
-                            Source { bytes: &patches, bases: &bases[..m], offsets: &[0], groups_per_tap: g.taps / 4 };
-                        let acc = accumulate(&src, weights, lanes);
-                        for (i, a) in acc.iter().enumerate().take(m) {
-                            store_pixel(a, &init, &q, None, (zp_out, lo), &mut out[dst(oy, x0 + j + i)..][..lanes]);
-                        }
-                    }
-                }
-                continue;
+            if widened {
+                widen_rows(bytes, &g, x.zero_point, oy, &mut rows);
             }
             for (xs, n) in g.runs::<PIXELS>(oy, ow) {
                 let xs = &xs[..n];
-                let acc = accumulate_pixels((bytes, x.zero_point), &g, (oy, xs), (weights, lanes), &mut patches);
+                let acc = if widened {
+                    accumulate_rows(&rows, &g, xs, (weights, lanes))
+                } else {
+                    accumulate_pixels((bytes, x.zero_point), &g, (oy, xs), (weights, lanes), &mut patches)
+                };
                 let mut acc_sc = None;
                 if let Some((s, sg, sb, w, init, sq)) = &sc_block {
                     let a = accumulate_pixels((sb, s.input.zero_point), sg, (oy, xs), (w, lanes), &mut patches);
@@ -522,7 +605,7 @@ mod tests {
         if !available() {
             return; // nothing to compare on this CPU
         }
-        assert_eq!(super::super::testing::random_convolutions_agree(conv2d), 243);
+        assert_eq!(super::super::testing::random_convolutions_agree(conv2d), 245);
     }
 
     #[test]

@@ -289,7 +289,7 @@ mod tests {
             // Nothing to compare on this CPU; the portable kernel is tested elsewhere.
             return;
         }
-        assert_eq!(super::super::testing::random_convolutions_agree(conv2d), 243);
+        assert_eq!(super::super::testing::random_convolutions_agree(conv2d), 245);
     }
 
     #[test]

@@ -496,9 +496,10 @@ pub(crate) mod testing {
                 }
             }
         }
-        // Rows wider than the patches a kernel gathers ahead at once (the
-        // AVX2 kernel's 4 KiB: 146 stem pixels), ending in an odd pixel.
-        for (c_in, k, stride) in [(3, 3, 1), (1, 3, 1), (3, 3, 2)] {
+        // Rows wider than what a kernel widens ahead at once (the AVX2
+        // kernel's 64 stem pixels, its 3,200 values of input rows), ending
+        // in an odd pixel.
+        for (c_in, k, stride) in [(3, 3, 1), (1, 3, 1), (3, 3, 2), (16, 3, 1), (16, 3, 2)] {
             assert!(both_agree(simd, &mut r, (3, 301), c_in, 16, k, stride, false), "wide row, c_in {c_in}");
             cases += 1;
         }
