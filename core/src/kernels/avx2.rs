@@ -300,19 +300,16 @@ fn load_init(v: &[i32]) -> [__m256i; 2] {
 
 /// The 16 output bytes of one pixel's channel block, in order.
 #[target_feature(enable = "avx2")]
-fn pack_bytes(lo: __m256i, hi: __m256i) -> [u8; LANES] {
+fn pack_bytes(lo: __m256i, hi: __m256i) -> __m128i {
     // i32 -> i16: [lo0-3 hi0-3 | lo4-7 hi4-7], reordered to [lo | hi].
     let w = _mm256_permute4x64_epi64::<0b11_01_10_00>(_mm256_packs_epi32(lo, hi));
     // i16 -> u8 (all in 0..=255): both 128-bit halves' 8 bytes, side by side.
-    let b = _mm256_permute4x64_epi64::<0b11_01_10_00>(_mm256_packus_epi16(w, w));
-    let mut out = [0u8; LANES];
-    // SAFETY: writes 16 bytes into a 16-byte array.
-    unsafe { _mm_storeu_si128(out.as_mut_ptr().cast(), _mm256_castsi256_si128(b)) };
-    out
+    _mm256_castsi256_si128(_mm256_permute4x64_epi64::<0b11_01_10_00>(_mm256_packus_epi16(w, w)))
 }
 
 /// The output bytes of one pixel's channel block from its pair sums (and
-/// its shortcut's), written at `dst`.
+/// its shortcut's), written at `dst` (its `lanes` bytes: a whole block is
+/// one store; a block of at most 8 skips the second half).
 #[target_feature(enable = "avx2")]
 fn store_pixel(
     acc: &Acc,
@@ -325,12 +322,21 @@ fn store_pixel(
     let sums = reduce(acc, init);
     let sc_sums = sc.map(|(a, init, sq)| (reduce(a, init), sq));
     let mut halves = [_mm256_setzero_si256(); 2];
-    for (h, v) in halves.iter_mut().enumerate() {
+    let used = if dst.len() <= 8 { 1 } else { 2 };
+    for (h, v) in halves.iter_mut().enumerate().take(used) {
         let sc_h = sc_sums.as_ref().map(|(s, sq)| (s[h], &sq[h]));
         *v = output8(sums[h], sc_h, &q[h], zp_out, lo);
     }
     let b = pack_bytes(halves[0], halves[1]);
-    for (d, &v) in dst.iter_mut().zip(&b) {
+    if dst.len() == LANES {
+        // SAFETY: writes the 16 bytes of `dst`.
+        unsafe { _mm_storeu_si128(dst.as_mut_ptr().cast(), b) };
+        return;
+    }
+    let mut bytes = [0u8; LANES];
+    // SAFETY: writes 16 bytes into a 16-byte array.
+    unsafe { _mm_storeu_si128(bytes.as_mut_ptr().cast(), b) };
+    for (d, &v) in dst.iter_mut().zip(&bytes) {
         *d = v as i8;
     }
 }
@@ -575,7 +581,20 @@ fn conv_u8(
             if widened {
                 widen_rows(bytes, &g, x.zero_point, oy, &mut rows);
             }
-            for (xs, n) in g.runs::<PIXELS>(oy, ow) {
+            // Widened rows hold the padding too: the border pixels need no
+            // runs of their own.
+            let mut runs = g.runs::<PIXELS>(oy, ow);
+            let mut x0 = 0;
+            let mut next_run = || {
+                if !widened {
+                    return runs.next();
+                }
+                let n = PIXELS.min(ow.saturating_sub(x0));
+                let xs: [usize; PIXELS] = core::array::from_fn(|j| x0 + j);
+                x0 += n;
+                (n > 0).then_some((xs, n))
+            };
+            while let Some((xs, n)) = next_run() {
                 let xs = &xs[..n];
                 let acc = if widened {
                     accumulate_rows(&rows, &g, xs, (weights, lanes))
