@@ -14,7 +14,7 @@ model=${1:-models/sphere.hcm}; runs=${2:-1000}
 bin=${HANDCOUNT:-target/release/handcount}
 venv=${ORT_VENV:-${TMPDIR:-/tmp}/handcount-ort-venv}
 [[ -x $bin ]] || cargo build -q --release -p handcount
-[[ -x $venv/bin/python ]] || { python3 -m venv "$venv" && "$venv/bin/pip" install -q numpy pillow onnxruntime; }
+[[ -x $venv/bin/python ]] || { python3 -m venv "$venv" && "$venv/bin/pip" install -q numpy pillow onnx onnxruntime; }
 out=$(mktemp -d)
 shape=$(basename "$model" .hcm)
 $bin export-onnx --model "$model" --out "$out/$shape.onnx" >/dev/null
