@@ -240,6 +240,32 @@ fn accumulate(src: &Source, packed: &[u8], lanes: usize) -> [Acc; PIXELS] {
     }
 }
 
+/// The first `Q` 4-channel quarters of the 64-byte weight group at `wp`
+/// (quarter q is its bytes 16q..16q + 16), widened to i16.
+///
+/// # Safety
+/// `wp..wp + 16 * Q` must be readable.
+#[inline]
+#[target_feature(enable = "avx2")]
+unsafe fn widen_group<const Q: usize>(wp: *const u8) -> [__m256i; 4] {
+    let mut w = [_mm256_setzero_si256(); 4];
+    for (q, w) in w.iter_mut().enumerate().take(Q) {
+        // SAFETY: inside what the caller vouches for.
+        *w = unsafe { _mm256_cvtepi8_epi16(_mm_loadu_si128(wp.add(16 * q).cast())) };
+    }
+    w
+}
+
+/// One pixel's 4 taps `a` (i16, repeated in every 64-bit lane) times the
+/// group's widened weights, added to its pair sums, quarters `0..Q`.
+#[inline]
+#[target_feature(enable = "avx2")]
+fn multiply_add<const Q: usize>(acc: &mut Acc, a: __m256i, w: &[__m256i; 4]) {
+    for q in 0..Q {
+        acc[q] = _mm256_add_epi32(acc[q], _mm256_madd_epi16(a, w[q]));
+    }
+}
+
 /// `P` pixels, the first `Q` of the four 4-channel quarters.
 #[target_feature(enable = "avx2")]
 fn accumulate_n<const P: usize, const Q: usize>(src: &Source, packed: &[u8]) -> [Acc; P] {
@@ -254,22 +280,15 @@ fn accumulate_n<const P: usize, const Q: usize>(src: &Source, packed: &[u8]) -> 
     let mut wp = packed.as_ptr();
     for &off in src.offsets {
         for gi in 0..g {
-            let mut w = [_mm256_setzero_si256(); 4];
-            for (q, w) in w.iter_mut().enumerate().take(Q) {
-                // SAFETY: `wp` advances one 64-byte group per step,
-                // offsets.len() * g steps in all, within `packed` (checked
-                // above); quarter q is bytes 16q..16q + 16 of the group.
-                *w = unsafe { _mm256_cvtepi8_epi16(_mm_loadu_si128(wp.add(16 * q).cast())) };
-            }
+            // SAFETY: `wp` advances one 64-byte group per step,
+            // offsets.len() * g steps in all, within `packed` (checked above).
+            let w = unsafe { widen_group::<Q>(wp) };
             wp = wp.wrapping_add(GROUP);
-            for j in 0..P {
+            for (j, acc) in acc.iter_mut().enumerate() {
                 // SAFETY: bases[j] + off + 4 * gi + 4 <= bases[j] + last <=
                 // bytes.len() (offsets ascend; checked above).
                 let a = unsafe { x.add(bases[j] + off + 4 * gi).cast::<i32>().read_unaligned() };
-                let a = _mm256_broadcastq_epi64(_mm_cvtepu8_epi16(_mm_cvtsi32_si128(a)));
-                for q in 0..Q {
-                    acc[j][q] = _mm256_add_epi32(acc[j][q], _mm256_madd_epi16(a, w[q]));
-                }
+                multiply_add::<Q>(acc, _mm256_broadcastq_epi64(_mm_cvtepu8_epi16(_mm_cvtsi32_si128(a))), &w);
             }
         }
     }
@@ -523,22 +542,15 @@ fn accumulate_rows_n<const P: usize, const Q: usize>(
         for kx in 0..k {
             let off = (ky * width + kx) * c;
             for gi in 0..groups {
-                let mut w = [_mm256_setzero_si256(); 4];
-                for (q, w) in w.iter_mut().enumerate().take(Q) {
-                    // SAFETY: `wp` advances one 64-byte group per step,
-                    // k * k * groups steps in all, within `packed` (checked
-                    // above); quarter q is bytes 16q..16q + 16 of the group.
-                    *w = unsafe { _mm256_cvtepi8_epi16(_mm_loadu_si128(wp.add(16 * q).cast())) };
-                }
+                // SAFETY: `wp` advances one 64-byte group per step, k * k *
+                // groups steps in all, within `packed` (checked above).
+                let w = unsafe { widen_group::<Q>(wp) };
                 wp = wp.wrapping_add(GROUP);
-                for j in 0..P {
+                for (j, acc) in acc.iter_mut().enumerate() {
                     // SAFETY: bases[j] + off + 4 gi + 4 <= bases[j] + last <=
                     // ROWS16 (checked above).
                     let a = unsafe { x.add(bases[j] + off + 4 * gi).cast::<i64>().read_unaligned() };
-                    let a = _mm256_set1_epi64x(a);
-                    for q in 0..Q {
-                        acc[j][q] = _mm256_add_epi32(acc[j][q], _mm256_madd_epi16(a, w[q]));
-                    }
+                    multiply_add::<Q>(acc, _mm256_set1_epi64x(a), &w);
                 }
             }
         }
