@@ -39,9 +39,14 @@
 
 use burn::config::Config;
 use burn::module::Module;
+use burn::module::Param;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::pool::{AdaptiveAvgPool2d, AdaptiveAvgPool2dConfig};
-use burn::nn::{BatchNorm, BatchNormConfig, Dropout, DropoutConfig, Linear, LinearConfig, PaddingConfig2d, Relu};
+use burn::nn::transformer::{TransformerEncoder, TransformerEncoderConfig, TransformerEncoderInput};
+use burn::nn::{
+    BatchNorm, BatchNormConfig, Dropout, DropoutConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig,
+    PaddingConfig2d, Relu,
+};
 use burn::prelude::*;
 
 extern crate alloc;
@@ -97,7 +102,18 @@ pub struct NetConfig {
     /// (older model files): 0. Read it by [`Self::spatial`].
     #[config(default = "None")]
     pub spatial_channels: Option<usize>,
+    /// 0: none. More: this many transformer encoder blocks (pre-norm,
+    /// [`ATTENTION_HEADS`] heads, learned position embeddings) over the
+    /// cells of the last map before its average, so that every cell, which
+    /// sees one view, attends to the cells of the other views where the same
+    /// object would show. Float only (the core has no attention). `None`
+    /// (older model files): 0. Read it by [`Self::attention`].
+    #[config(default = "None")]
+    pub attention_layers: Option<usize>,
 }
+
+/// Heads of the attention across the last map's cells ([`NetConfig::attention_layers`]).
+pub const ATTENTION_HEADS: usize = 4;
 
 impl NetConfig {
     /// Length of the encoder's feature vector (the last stage's channels).
@@ -119,6 +135,11 @@ impl NetConfig {
     /// The side of the pool grid ([`Self::pool_grid`]).
     pub fn grid(&self) -> usize {
         self.pool_grid.unwrap_or(1)
+    }
+
+    /// Transformer blocks across the last map's cells, 0 for none ([`Self::attention_layers`]).
+    pub fn attention(&self) -> usize {
+        self.attention_layers.unwrap_or(0)
     }
 
     /// Channels of the spatial head's narrowing, 0 for none ([`Self::spatial_channels`]).
@@ -159,6 +180,10 @@ impl NetConfig {
         if self.spatial() > 0 {
             total += conv(s, self.features(), self.spatial(), 1);
         }
+        let (t, d) = ((s * s) as u64, self.features() as u64);
+        // Per block: the four attention projections, the two attention
+        // products, the MLP (2d wide).
+        total += self.attention() as u64 * (4 * t * d * d + 2 * t * t * d + 2 * t * d * 2 * d);
         total += (self.pooled_features() * PROJECTION + PROJECTION * PROJECTION) as u64;
         total + (PROJECTION * self.hidden + self.hidden * self.classes) as u64
     }
@@ -253,6 +278,8 @@ pub struct Encoder {
     pub blocks: Vec<DownBlock>,
     /// The 1x1 narrowing before the flatten ([`NetConfig::spatial_channels`]).
     pub spatial: Option<ConvBn>,
+    /// Attention across the last map's cells before the pool ([`NetConfig::attention_layers`]).
+    pub attention: Option<CellAttention>,
     pool: AdaptiveAvgPool2d,
     relu: Relu,
 }
@@ -265,6 +292,7 @@ impl Encoder {
             stem: ConvBn::new(3, w[0], 3, 2, device),
             blocks,
             spatial: (config.spatial() > 0).then(|| ConvBn::new(config.features(), config.spatial(), 1, 1, device)),
+            attention: (config.attention() > 0).then(|| CellAttention::new(config, device)),
             pool: AdaptiveAvgPool2dConfig::new([config.grid(), config.grid()]).init(),
             relu: Relu::new(),
         }
@@ -309,10 +337,45 @@ impl Encoder {
     /// the spatial head's narrowed map flattened; `[B, pooled features]`
     /// ([`NetConfig::pooled_features`]).
     pub fn pool(&self, map: Tensor<4>) -> Tensor<2> {
+        if let Some(a) = &self.attention {
+            return a.forward(map);
+        }
         match &self.spatial {
             Some(narrow) => self.relu.forward(narrow.forward(map)).flatten(1, 3),
             None => self.pool.forward(map).flatten(1, 3),
         }
+    }
+}
+
+/// Transformer blocks over the cells of the encoder's last map, then their
+/// mean ([`NetConfig::attention_layers`]).
+#[derive(Module, Debug)]
+pub struct CellAttention {
+    pub position: Param<Tensor<3>>,
+    pub blocks: TransformerEncoder,
+    pub norm: LayerNorm,
+}
+
+impl CellAttention {
+    pub fn new(config: &NetConfig, device: &Device) -> Self {
+        let (cells, d) = (config.map_side() * config.map_side(), config.features());
+        let position = Tensor::random([1, cells, d], burn::tensor::Distribution::Normal(0.0, 0.02), device);
+        CellAttention {
+            position: Param::from_tensor(position),
+            blocks: TransformerEncoderConfig::new(d, 2 * d, ATTENTION_HEADS, config.attention())
+                .with_dropout(0.0)
+                .with_norm_first(true)
+                .init(device),
+            norm: LayerNormConfig::new(d).init(device),
+        }
+    }
+
+    /// `[B, C, H, W]` -> `[B, C]`: the cells as tokens, attended, averaged.
+    pub fn forward(&self, map: Tensor<4>) -> Tensor<2> {
+        let [b, c, h, w] = map.dims();
+        let tokens = map.reshape([b, c, h * w]).swap_dims(1, 2) + self.position.val();
+        let y = self.norm.forward(self.blocks.forward(TransformerEncoderInput::new(tokens)));
+        y.mean_dim(1).reshape([b, c])
     }
 }
 

@@ -392,13 +392,13 @@ fn shards_cover_the_batch_and_the_cosine_schedule_warms_up_and_decays() {
 }
 
 #[test]
-fn a_per_view_or_spatial_run_trains_and_export_takes_only_the_spatial_one() {
+fn a_per_view_spatial_or_attention_run_trains_and_export_takes_only_the_spatial_one() {
     let _turn = one_at_a_time();
     let data = tempfile::tempdir().unwrap();
     let set = tiny_set(data.path());
     let device = Backend::Flex.device();
     let mut cfg = TrainConfig { contrastive_epochs: 1, classifier_epochs: 1, ..config() };
-    for pooling in [Pooling::Spatial, Pooling::PerView] {
+    for pooling in [Pooling::Spatial, Pooling::PerView, Pooling::Attention] {
         cfg.pooling = pooling;
         let dir = tempfile::tempdir().unwrap();
         let run = train(Some(&set), &cfg, dir.path(), false, &ProgressBar::hidden()).unwrap();
@@ -407,9 +407,10 @@ fn a_per_view_or_spatial_run_trains_and_export_takes_only_the_spatial_one() {
         assert_eq!(Pooling::of(&model.config), Some(pooling));
         let loaded = handcount::quantize::Trained::load(&run.model_path);
         match pooling {
-            Pooling::PerView => {
+            Pooling::PerView | Pooling::Attention => {
                 let err = loaded.err().expect("refused");
-                assert!(err.to_string().contains("--pooling per-view"), "{err}");
+                let flag = if pooling == Pooling::PerView { "--pooling per-view" } else { "--pooling attention" };
+                assert!(err.to_string().contains(flag), "{err}");
             }
             _ => assert!(loaded.is_ok(), "the spatial head exports"),
         }

@@ -153,8 +153,9 @@ pub struct Args {
     /// average over the tiled image, the paper's) or per-view (one per view,
     /// concatenated, so the head can tell the views apart) or spatial (no
     /// pool: every cell of a narrowed last map, so the head sees where each
-    /// thing is in each view). `handcount export` takes global and spatial;
-    /// per-view is float only.
+    /// thing is in each view) or attention (a transformer block across the
+    /// cells before the average). `handcount export` takes global and
+    /// spatial; per-view and attention are float only (docs/TRAINING.md).
     #[arg(long, value_enum, default_value_t = recipe().pooling)]
     pooling: Pooling,
     /// Turn off augmentation (colour jitter, noise, per-view shifts).

@@ -70,6 +70,13 @@ impl Trained {
             model.display(),
             model.display()
         );
+        anyhow::ensure!(
+            trained.config.attention() == 0,
+            "{} was trained with --pooling attention: the core has no attention layers; evaluate it in float \
+             (`handcount eval --model {}`)",
+            model.display(),
+            model.display()
+        );
         let net = float::FloatNet::fold(&trained);
         anyhow::ensure!(
             net.is_finite(),

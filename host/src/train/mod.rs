@@ -162,6 +162,9 @@ pub enum Pooling {
     /// every cell of every view, so it can learn where an object seen in
     /// one view must show in another (the cameras are fixed to the hand).
     Spatial,
+    /// A transformer block across the last map's cells, then the average:
+    /// each cell attends to the other views' cells. Float only.
+    Attention,
 }
 
 impl Pooling {
@@ -174,17 +177,20 @@ impl Pooling {
         match self {
             // The paper's network writes neither setting, so its model files
             // read the same as those written before the settings existed.
-            Pooling::Global => net.with_pool_grid(None).with_spatial_channels(None),
-            Pooling::PerView => net.with_pool_grid(Some(2)).with_spatial_channels(None),
-            Pooling::Spatial => net.with_pool_grid(None).with_spatial_channels(Some(Self::SPATIAL_CHANNELS)),
+            Pooling::Global => net.with_pool_grid(None).with_spatial_channels(None).with_attention_layers(None),
+            Pooling::PerView => net.with_pool_grid(Some(2)).with_spatial_channels(None).with_attention_layers(None),
+            Pooling::Spatial => {
+                net.with_pool_grid(None).with_spatial_channels(Some(Self::SPATIAL_CHANNELS)).with_attention_layers(None)
+            }
+            Pooling::Attention => net.with_pool_grid(None).with_spatial_channels(None).with_attention_layers(Some(1)),
         }
     }
 
     /// The pooling `net` was built with (None: not one of these).
     pub fn of(net: &model::NetConfig) -> Option<Pooling> {
-        [Pooling::Global, Pooling::PerView, Pooling::Spatial].into_iter().find(|p| {
+        [Pooling::Global, Pooling::PerView, Pooling::Spatial, Pooling::Attention].into_iter().find(|p| {
             let c = p.apply(net.clone());
-            (c.grid(), c.spatial()) == (net.grid(), net.spatial())
+            (c.grid(), c.spatial(), c.attention()) == (net.grid(), net.spatial(), net.attention())
         })
     }
 }

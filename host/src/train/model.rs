@@ -99,11 +99,20 @@ mod tests {
         let model = config.init(&device);
         let x = Tensor::<4>::random([2, 3, 64, 64], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
         assert_eq!(model.embedder.encoder.forward(x.clone()).dims(), [2, 32]);
-        assert_eq!(model.valid().forward(x).dims(), [2, 3]);
+        assert_eq!(model.valid().forward(x.clone()).dims(), [2, 3]);
         // A model file written before these settings reads as the global pool.
         let old =
             r#"{"classes":6,"view_size":64,"widths":[16,24,48,64],"hidden":64,"fourier_weight":0.5,"dropout":0.2}"#;
         let read = NetConfig::load_binary(old.as_bytes()).unwrap();
-        assert_eq!((read.grid(), read.spatial(), read.pooled_features()), (1, 0, 64));
+        assert_eq!((read.grid(), read.spatial(), read.attention(), read.pooled_features()), (1, 0, 0, 64));
+        // Attention: the cells attended and averaged, one value per channel.
+        let config =
+            crate::train::Pooling::Attention.apply(NetConfig::new(3).with_widths([4, 4, 4, 8]).with_view_size(32));
+        assert_eq!(crate::train::Pooling::of(&config), Some(crate::train::Pooling::Attention));
+        assert_eq!((config.attention(), config.pooled_features()), (1, 8));
+        let model = config.init(&device);
+        assert_eq!(model.embedder.encoder.attention.as_ref().unwrap().position.val().dims(), [1, 16, 8]);
+        assert_eq!(model.embedder.encoder.forward(x.clone()).dims(), [2, 8]);
+        assert_eq!(model.valid().forward(x).dims(), [2, 3]);
     }
 }
