@@ -122,8 +122,18 @@ impl Conv<'_> {
     #[inline(always)]
     fn gather(&self, x: &Tensor, oy: usize, ox: usize, patch: &mut [i16]) {
         let (k, c_in, pad) = (self.k, x.c, self.k / 2);
+        let ix0 = (ox * self.stride) as isize - pad as isize;
         for ky in 0..k {
             let iy = (oy * self.stride + ky) as isize - pad as isize;
+            if iy >= 0 && (iy as usize) < x.h && ix0 >= 0 && ix0 as usize + k <= x.w {
+                // The kernel row lies inside the input: one contiguous run
+                // of k * c_in values (the stem's 9), one loop.
+                let src = &x.data[(iy as usize * x.w + ix0 as usize) * c_in..][..k * c_in];
+                for (d, &s) in patch[ky * k * c_in..][..k * c_in].iter_mut().zip(src) {
+                    *d = s as i16 - x.zero_point as i16;
+                }
+                continue;
+            }
             for kx in 0..k {
                 let ix = (ox * self.stride + kx) as isize - pad as isize;
                 let dst = &mut patch[(ky * k + kx) * c_in..][..c_in];
