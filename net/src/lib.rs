@@ -142,6 +142,11 @@ impl NetConfig {
         self.attention_layers.unwrap_or(0)
     }
 
+    /// Width of the attention blocks' MLP: twice the features.
+    pub fn attention_hidden(&self) -> usize {
+        2 * self.features()
+    }
+
     /// Channels of the spatial head's narrowing, 0 for none ([`Self::spatial_channels`]).
     pub fn spatial(&self) -> usize {
         self.spatial_channels.unwrap_or(0)
@@ -180,10 +185,10 @@ impl NetConfig {
         if self.spatial() > 0 {
             total += conv(s, self.features(), self.spatial(), 1);
         }
-        let (t, d) = ((s * s) as u64, self.features() as u64);
+        let (t, d, f) = ((s * s) as u64, self.features() as u64, self.attention_hidden() as u64);
         // Per block: the four attention projections, the two attention
-        // products, the MLP (2d wide).
-        total += self.attention() as u64 * (4 * t * d * d + 2 * t * t * d + 2 * t * d * 2 * d);
+        // products, the MLP.
+        total += self.attention() as u64 * (4 * t * d * d + 2 * t * t * d + 2 * t * d * f);
         total += (self.pooled_features() * PROJECTION + PROJECTION * PROJECTION) as u64;
         total + (PROJECTION * self.hidden + self.hidden * self.classes) as u64
     }
@@ -362,7 +367,7 @@ impl CellAttention {
         let position = Tensor::random([1, cells, d], burn::tensor::Distribution::Normal(0.0, 0.02), device);
         CellAttention {
             position: Param::from_tensor(position),
-            blocks: TransformerEncoderConfig::new(d, 2 * d, ATTENTION_HEADS, config.attention())
+            blocks: TransformerEncoderConfig::new(d, config.attention_hidden(), ATTENTION_HEADS, config.attention())
                 .with_dropout(0.0)
                 .with_norm_first(true)
                 .init(device),

@@ -430,10 +430,10 @@ fn conv_stem(x: &Tensor, conv: &PackedConv, zp_out: i32, relu: bool, out: &mut [
     for co0 in (0..c_out).step_by(LANES) {
         let lanes = LANES.min(c_out - co0);
         let block = &conv.weights[(co0 / LANES) * g.block_len()..][..g.block_len()];
-        let mut w16 = [_mm256_setzero_si256(); STEM_TAPS];
-        for (w, quarter) in w16.iter_mut().zip(block.chunks_exact(16)) {
-            // SAFETY: reads the 16 bytes of `quarter`.
-            *w = unsafe { _mm256_cvtepi8_epi16(_mm_loadu_si128(quarter.as_ptr().cast())) };
+        let mut w16 = [[_mm256_setzero_si256(); 4]; STEM_TAPS / 4];
+        for (w, group) in w16.iter_mut().zip(block.chunks_exact(GROUP)) {
+            // SAFETY: reads the 64 bytes of `group`.
+            *w = unsafe { widen_group::<4>(group.as_ptr()) };
         }
         let init = load_init(&conv.init[co0..c_out]);
         let q = [quant8(conv.requant, co0, c_out), quant8(conv.requant, co0 + 8, c_out)];
@@ -445,13 +445,15 @@ fn conv_stem(x: &Tensor, conv: &PackedConv, zp_out: i32, relu: bool, out: &mut [
                 }
                 for (j, patch) in patches.iter().take(n).enumerate() {
                     let mut acc: Acc = [_mm256_setzero_si256(); 4];
-                    for gi in 0..groups {
+                    for (gi, w) in w16.iter().enumerate().take(groups) {
                         // SAFETY: gi < groups <= STEM_TAPS / 4: the 8 bytes of
                         // taps 4gi..4gi + 4 of the patch.
                         let a =
                             unsafe { _mm256_set1_epi64x(patch.as_ptr().add(4 * gi).cast::<i64>().read_unaligned()) };
-                        for (qi, acc) in acc.iter_mut().enumerate().take(if lanes <= 8 { 2 } else { 4 }) {
-                            *acc = _mm256_add_epi32(*acc, _mm256_madd_epi16(a, w16[4 * gi + qi]));
+                        if lanes <= 8 {
+                            multiply_add::<2>(&mut acc, a, w);
+                        } else {
+                            multiply_add::<4>(&mut acc, a, w);
                         }
                     }
                     let dst = (oy * ow + x0 + j) * c_out + co0;

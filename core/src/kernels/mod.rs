@@ -135,7 +135,7 @@ impl Conv<'_> {
                 continue;
             }
             for kx in 0..k {
-                let ix = (ox * self.stride + kx) as isize - pad as isize;
+                let ix = ix0 + kx as isize;
                 let dst = &mut patch[(ky * k + kx) * c_in..][..c_in];
                 if iy < 0 || ix < 0 || iy as usize >= x.h || ix as usize >= x.w {
                     dst.fill(0); // padding holds the real value 0
