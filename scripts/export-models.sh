@@ -53,6 +53,7 @@ for shape in $shapes; do
   pct() { jq -r "$1 * 10000 | round / 100" "models/$shape/int8.json"; }
   card="models/$shape/README.md"
   sed -i '/^## Int8 blob/,$d' "$card"
+  printf '%s\n' "$(cat "$card")" > "$card.tmp" && mv "$card.tmp" "$card"  # no trailing blank lines to pile up
   cat >> "$card" <<MD
 
 ## Int8 blob

@@ -69,9 +69,18 @@ impl CostModel {
     }
 }
 
+/// Over-count cost 3 and minimum confidence 0.55: chosen on 2,000 simulated
+/// `--counts paper` captures per shape of a selection seed (13) as the
+/// highest confidence at which every shipped blob looks again on at most
+/// 4.5 % (the guide's 5 % less one standard error; the cylinder's is the
+/// binding one) while over-counting at most 0.5 % of what it acts on; 0.8
+/// looked again on 10-12 % of cylinder grasps. On a look no model trained on
+/// (the shifted style) the over-counts acted on double at 0.55 (cylinders
+/// 0.9 -> 1.8 %): a cell whose captures differ from the simulator's, and is
+/// not fine-tuned, should ask for more (README, "Measured on this machine").
 impl Default for CostModel {
     fn default() -> Self {
-        CostModel { over_cost: 3.0, min_confidence: 0.8 }
+        CostModel { over_cost: 3.0, min_confidence: 0.55 }
     }
 }
 
@@ -113,7 +122,7 @@ impl defmt::Format for Decision {
 ///
 /// ```text
 /// count 1 (most probable 2, p = 0.450)
-/// decision: look again (p = 0.450 < 0.800) before dropping
+/// decision: look again (p = 0.450 < 0.550) before dropping
 /// ```
 ///
 /// or, when the decision is confident, `decision: act on 1`. `count` is the
@@ -240,7 +249,7 @@ mod tests {
         let d = decide(&logits(&[-1000, 0, 20], 0.01), &costs);
         assert_eq!(
             Report { decision: &d, costs: &costs }.to_string(),
-            "count 1 (most probable 2, p = 0.450)\ndecision: look again (p = 0.450 < 0.800) before dropping"
+            "count 1 (most probable 2, p = 0.450)\ndecision: look again (p = 0.450 < 0.550) before dropping"
         );
         let d = decide(&logits(&[0, 0, 1000], 0.01), &costs);
         assert_eq!(

@@ -48,7 +48,7 @@ pub struct Args {
 
 /// Minimum confidences of the trade-off table `eval` prints for a blob (the
 /// helper's default among them).
-const TRADE_OFF_CONFIDENCES: [f32; 6] = [0.5, 0.6, 0.7, 0.8, 0.9, 0.95];
+const TRADE_OFF_CONFIDENCES: [f32; 10] = [0.4, 0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8, 0.9, 0.95];
 
 /// Score an int8 blob with the core: its counts, and what the decision
 /// helper does at its defaults and, over-count cost unchanged, at each of
