@@ -2,7 +2,7 @@
 //! its tensors as slices with their shapes and returns [`KernelError`] instead
 //! of indexing out of bounds, so a malformed model can never panic the core.
 
-use crate::quant::{Requant, requantize};
+use crate::quant::{Requant, requantize, rescale_exact};
 
 pub mod packed;
 
@@ -191,8 +191,7 @@ impl Conv<'_> {
     }
 }
 
-/// One channel's [`Requant`] with its shift clamped once, as
-/// [`Requant::rescale`] clamps it. The portable convolution copies a layer's
+/// One channel's [`Requant`] with its shift clamped once ([`Requant::shift`]). The portable convolution copies a layer's
 /// into a local array before its loops: read through the `Conv` reference,
 /// every output byte stored made the compiler reload the slice and check it
 /// again (the store might have changed it, as far as it could tell), which
@@ -207,13 +206,13 @@ impl Scale {
     const ZERO: Self = Self { m: 0, n: 1 };
 
     fn new(rq: Requant) -> Self {
-        Self { m: rq.m, n: rq.n.clamp(1, 62) as u32 }
+        Self { m: rq.m, n: rq.shift() }
     }
 
-    /// `round(acc * M)`, exact in i64 (|acc * m| < 2^62).
+    /// [`rescale_exact`]: `round(acc * M)`, exact in i64.
     #[inline(always)]
     fn rescale_wide(self, acc: i32) -> i64 {
-        (acc as i64 * self.m as i64 + (1i64 << (self.n - 1))) >> self.n
+        rescale_exact(acc, self.m, self.n)
     }
 
     /// [`Requant::rescale`]: the same, clamped to i32.

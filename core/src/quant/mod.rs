@@ -89,4 +89,4 @@
 //! Probabilities are a softmax in f32 (`libm::expf`) of `scale * (l - max l)`.
 mod requant;
 
-pub use requant::{Requant, requantize};
+pub use requant::{Requant, requantize, rescale_exact};

@@ -23,10 +23,21 @@ impl Requant {
     /// (which the blob parser rejects) are clamped rather than allowed to panic.
     #[inline(always)]
     pub fn rescale(self, a: i32) -> i32 {
-        let n = self.n.clamp(1, 62) as u32;
-        let wide = (a as i64 * self.m as i64 + (1i64 << (n - 1))) >> n;
-        wide.clamp(i32::MIN as i64, i32::MAX as i64) as i32
+        rescale_exact(a, self.m, self.shift()).clamp(i32::MIN as i64, i32::MAX as i64) as i32
     }
+
+    /// The shift [`Requant::rescale`] uses: `n` clamped to `1..=62`.
+    #[inline(always)]
+    pub fn shift(self) -> u32 {
+        self.n.clamp(1, 62) as u32
+    }
+}
+
+/// `(a * m + 2^(n-1)) >> n` in i64, before any saturation: exact, since
+/// `|a * m| <= 2^62` and `n` is in `1..=62` ([`Requant::shift`]).
+#[inline(always)]
+pub fn rescale_exact(a: i32, m: i32, n: u32) -> i64 {
+    (a as i64 * m as i64 + (1i64 << (n - 1))) >> n
 }
 
 /// The int8 output of an accumulator: `clamp(zp_out + rescale(acc), lo, hi)`.
