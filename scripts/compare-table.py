@@ -58,13 +58,13 @@ def main():
         f"test: {' / '.join(f'{n:,}' for n in tested)} fresh `--counts paper` captures per shape (seed 12). "
         "Accuracy % (RMSE); * one training seed.",
         "",
-        "| method | " + " | ".join(SHAPES) + " | over / under-count % (" + ", ".join(SHAPES) + ") | box AP@0.5 (" + ", ".join(SHAPES) + ") | minutes | parameters | MACs per input |",
+        "| method | " + " | ".join(SHAPES) + " | over / under-count % (" + ", ".join(SHAPES) + ") | box AP@0.5 (" + ", ".join(SHAPES) + ") | minutes (" + ", ".join(SHAPES) + ") | parameters | MACs per input |",
         "| --- | " + " | ".join("---" for _ in SHAPES) + " | --- | --- | --- | --- | --- |",
     ]
     for method, label in METHODS:
         names = sorted({p.stem[len("eval-"):] for s in SHAPES for r in runs(root, s, method) for p in r.glob("eval-*.json")})
         for name in names:
-            cells, rates, aps, minutes, params, macs = [], [], [], [], None, None
+            cells, rates, aps, minutes, params, macs = [], [], [], [], None, None  # minutes: per shape
             for shape in SHAPES:
                 folders = [r for r in runs(root, shape, method) if (r / f"eval-{name}.json").exists()]
                 evals = [json.loads((r / f"eval-{name}.json").read_text()) for r in folders]
@@ -72,21 +72,24 @@ def main():
                     cells.append("-")
                     rates.append("-")
                     aps.append("-")
+                    minutes.append("-")
                     continue
                 ap = [e["box_ap50"] for e in evals if "box_ap50" in e]
                 aps.append(f"{sum(ap) / len(ap):.3f}" if ap else "-")
                 star = "*" if len(evals) == 1 else ""
                 cells.append(f"{cell(evals, 'accuracy')} ({cell(evals, 'rmse', 1.0, 3)}){star}")
                 rates.append(f"{cell(evals, 'over_count_rate')} / {cell(evals, 'under_count_rate')}")
+                shape_minutes = []
                 for r in folders:
                     t = json.loads((r / "train.json").read_text())
-                    minutes.append(sum(e["seconds"] for e in t["report"]["history"] if not e.get("inherited")) / 60)
+                    shape_minutes.append(sum(e["seconds"] for e in t["report"]["history"] if not e.get("inherited")) / 60)
                     params = t.get("parameters", params)
                     macs = t.get("macs_per_input", macs)
+                lo, hi = round(min(shape_minutes)), round(max(shape_minutes))
+                minutes.append(f"{lo}" if lo == hi else f"{lo}-{hi}")
             if all(c == "-" for c in cells):
                 continue
-            span = f"{min(minutes):.0f}-{max(minutes):.0f}" if minutes else "-"
-            mins = f"{minutes[0]:.0f}" if minutes and round(min(minutes)) == round(max(minutes)) else span
+            mins = " / ".join(minutes)
             p = f"{params:,}" if params else "-"
             m = (f"{macs / 1e6:.1f} M" if macs >= 1e6 else f"{macs / 1e3:.0f} k") if macs else "-"
             box = "; ".join(aps) if any(a != "-" for a in aps) else "-"
