@@ -15,6 +15,7 @@
 # and the int8/float agreement compares it with the float model corrected the
 # same way.
 set -euo pipefail
+source "$(dirname "$0")/card-section.sh"
 prior=${PRIOR:-paper}
 work=${1:-/tmp/handcount-export}
 shift || true
@@ -51,13 +52,7 @@ for shape in $shapes; do
     }' > "models/$shape/int8.json"
   jq -c '{shape: "'"$shape"'", agreement: .fresh_test.int8_float_agreement, int8: .fresh_test.int8.accuracy, float: .fresh_test.float_same_prior.accuracy}' "models/$shape/int8.json"
   pct() { jq -r "$1 * 10000 | round / 100" "models/$shape/int8.json"; }
-  card="models/$shape/README.md"
-  sed -i '/^## Int8 blob/,$d' "$card"
-  printf '%s\n' "$(cat "$card")" > "$card.tmp" && mv "$card.tmp" "$card"  # no trailing blank lines to pile up
-  cat >> "$card" <<MD
-
-## Int8 blob
-
+  replace_section "models/$shape/README.md" "## Int8 blob" <<MD
 \`../$shape.hcm\` ($(jq -r .bytes "models/$shape/int8.json") bytes), exported from this checkpoint by \`scripts/export-models.sh\` with its classifier corrected for the \`$prior\` count prior (\`export --prior\`); its card is \`int8.json\` (calibration set, method, figures). On the fresh 2,000-capture set: the core equals the host reference on $(jq -r '"\(.fresh_test.core_equals_reference) / \(.fresh_test.captures)"' "models/$shape/int8.json") captures, int8 count = float count on $(pct .fresh_test.int8_float_agreement) %, int8 accuracy $(pct .fresh_test.int8.accuracy) %, over-count $(pct .fresh_test.int8.over_count_rate) % (\`confusion-int8-fresh.png\`). With the decision helper at its defaults (over-count cost $(jq -r .fresh_test.decision_helper.over_cost "models/$shape/int8.json"), minimum confidence $(jq -r '.fresh_test.decision_helper.min_confidence * 100 | round / 100' "models/$shape/int8.json")) the arm looks again on $(pct .fresh_test.decision_helper.look_again_rate) % of the captures and acts on the rest, over-counting $(pct .fresh_test.decision_helper.acted_over_count_rate) % of all captures.
 MD
 done
