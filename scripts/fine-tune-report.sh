@@ -16,13 +16,17 @@
 # and scored int8 through the core on the shifted test set and on the normal
 # fresh set (seed 12, 2,000 captures, the one the card's other figures use).
 # Runs are kept under WORK_DIR/runs and reused when the script runs again.
+# MODELS=DIR reads DIR/<shape>.hcm and DIR/<shape>/model.bpk and writes the
+# card there instead of models/ (a candidate model before it ships).
 set -euo pipefail
 source "$(dirname "$0")/card-section.sh"
 work=${1:-/tmp/hc}; shift || true
 shapes=${*:-sphere cylinder cube}
 bin=${HANDCOUNT:-target/release/handcount}
+models=${MODELS:-models}
 recipe=(--contrastive-epochs 5 --classifier-epochs 5 --lr 3e-4 --warmup-steps 10)
-mkdir -p "$work/runs"
+runs_dir=$work/runs; [[ $models == models ]] || runs_dir=$work/runs/$(basename "$models")
+mkdir -p "$runs_dir"
 shifted() { # shifted SHAPE SEED N DIR
   [[ -d "$4" ]] || $bin simulate --shape "$1" --style shifted --size 96 --counts paper --seed "$2" --n "$3" --out "$4" > /dev/null
 }
@@ -30,15 +34,15 @@ for shape in $shapes; do
   test="$work/$shape-shifted-test" fresh="$work/$shape-fresh"
   shifted "$shape" 41 1000 "$test"
   [[ -d "$fresh" ]] || $bin simulate --shape "$shape" --n 2000 --seed 12 --counts paper --out "$fresh" > /dev/null
-  $bin eval --model "models/$shape.hcm" --data "$test" --report "$work/runs/$shape-zero-shot-shifted.json" > /dev/null
-  $bin eval --model "models/$shape.hcm" --data "$fresh" --report "$work/runs/$shape-zero-shot-normal.json" > /dev/null
+  $bin eval --model "$models/$shape.hcm" --data "$test" --report "$runs_dir/$shape-zero-shot-shifted.json" > /dev/null
+  $bin eval --model "$models/$shape.hcm" --data "$fresh" --report "$runs_dir/$shape-zero-shot-normal.json" > /dev/null
   runs=()
   for n in 100 300; do
-    set_dir="$work/$shape-shifted-$n" run="$work/runs/$shape-fine-tuned-$n"
+    set_dir="$work/$shape-shifted-$n" run="$runs_dir/$shape-fine-tuned-$n"
     shifted "$shape" 40 "$n" "$set_dir"
     if [[ ! -f "$run/timing.json" ]]; then
       t0=$(date +%s.%N)
-      $bin train --data "$set_dir" --init "models/$shape/model.bpk" "${recipe[@]}" --out "$run" --force
+      $bin train --data "$set_dir" --init "$models/$shape/model.bpk" "${recipe[@]}" --out "$run" --force
       t1=$(date +%s.%N)
       $bin export --model "$run/model.bpk" --calibration "$set_dir" --prior paper --out "$run/$shape.hcm"
       t2=$(date +%s.%N)
@@ -50,7 +54,7 @@ for shape in $shapes; do
     runs+=("$run")
   done
   jq -n --arg shape "$shape" --arg commit "$(git rev-parse --short HEAD)" --arg recipe "${recipe[*]}" \
-    --slurpfile zs "$work/runs/$shape-zero-shot-shifted.json" --slurpfile zn "$work/runs/$shape-zero-shot-normal.json" \
+    --slurpfile zs "$runs_dir/$shape-zero-shot-shifted.json" --slurpfile zn "$runs_dir/$shape-zero-shot-normal.json" \
     --slurpfile ds "$test/dataset.json" \
     --slurpfile t1 "${runs[0]}/train.json" --slurpfile s1 "${runs[0]}/eval-shifted.json" --slurpfile n1 "${runs[0]}/eval-normal.json" --slurpfile m1 "${runs[0]}/timing.json" \
     --slurpfile t3 "${runs[1]}/train.json" --slurpfile s3 "${runs[1]}/eval-shifted.json" --slurpfile n3 "${runs[1]}/eval-normal.json" --slurpfile m3 "${runs[1]}/timing.json" '
@@ -67,13 +71,13 @@ for shape in $shapes; do
       zero_shot: { shifted: scores($zs[0]), normal: scores($zn[0]) },
       fine_tuned: [ tuned(100; $t1[0]; $s1[0]; $n1[0]; $m1[0]), tuned(300; $t3[0]; $s3[0]; $n3[0]; $m3[0]) ],
       targets: { shifted_zero_shot_accuracy: 0.90, fine_tuned_300_accuracy: 0.97, fine_tuned_300_rmse: 0.2,
-                 normal_points_lost_at_most: 1.0, fine_tuning_minutes_at_most: 10 } }' > "models/$shape/shifted.json"
-  j="models/$shape/shifted.json"
+                 normal_points_lost_at_most: 1.0, fine_tuning_minutes_at_most: 10 } }' > "$models/$shape/shifted.json"
+  j="$models/$shape/shifted.json"
   row() { # row LABEL JQ-PATH
     jq -r --arg l "$1" "$2 as \$r | .zero_shot.normal.accuracy as \$z0 |
       \"| \(\$l) | \(\$r.shifted.accuracy * 10000 | round / 100) % | \(\$r.shifted.rmse * 1000 | round / 1000) | \(\$r.shifted.over_count_rate * 10000 | round / 100) / \(\$r.shifted.under_count_rate * 10000 | round / 100) % | \(\$r.normal.accuracy * 10000 | round / 100) % (\((\$r.normal.accuracy - \$z0) * 10000 | round / 100)) | \(\$r.shifted.look_again_rate * 10000 | round / 100) / \(\$r.shifted.acted_over_count_rate * 10000 | round / 100) % | \(if \$r.train_seconds then \"\((\$r.train_seconds + \$r.export_seconds) / 6 | round / 10) min\" else \"\" end) |\"" "$j"
   }
-  replace_section "models/$shape/README.md" "## A look it never saw, and fine-tuning" <<MD
+  replace_section "$models/$shape/README.md" "## A look it never saw, and fine-tuning" <<MD
 The int8 blob through the core on a look no training run saw (objects like
 the paper's real ones, other surfaces and light, wider cameras, blur, JPEG
 views at 96 px; \`handcount simulate --style shifted\`, 1,000 captures of
