@@ -177,6 +177,43 @@ fn the_shifted_style_keeps_the_grasp_changes_the_look_and_writes_jpeg() {
 }
 
 #[test]
+fn the_shifted_style_shows_its_parts_one_at_a_time_on_the_same_grasps() {
+    use handcount::sim::{ShiftedParts, Style};
+    assert_eq!("all".parse::<ShiftedParts>().unwrap(), ShiftedParts::default());
+    let some: ShiftedParts = "light,objects".parse().unwrap();
+    assert!(some.objects && some.light && !some.camera && !some.jpeg);
+    assert_eq!(some.to_string(), "objects,light");
+    assert!("objects,fog".parse::<ShiftedParts>().unwrap_err().contains("surfaces"));
+    // Only a shifted set has parts to pick.
+    let standard = SimConfig { shifted_parts: some, ..SimConfig::default() };
+    assert!(standard.check().unwrap_err().to_string().contains("--style shifted"));
+
+    let full = SimConfig {
+        shape: ObjectShape::Sphere,
+        style: Style::Shifted,
+        counts: CountSpec::Weights(vec![0.0, 0.0, 1.0]),
+        n: 2,
+        ..SimConfig::default()
+    };
+    assert!(full.jpeg_views());
+    let mut looks = vec![];
+    for parts in ["none", "objects", "surfaces", "light", "camera", "blur", "all"] {
+        let cfg = SimConfig { shifted_parts: parts.parse().unwrap(), ..full.clone() };
+        cfg.check().unwrap();
+        let c = simulate_capture(&cfg, 1).unwrap();
+        assert_eq!((c.count, &c.grasp.objects), (2, &simulate_capture(&full, 1).unwrap().grasp.objects), "{parts}");
+        looks.push(c.views);
+    }
+    // Each part changes the picture on its own; all of them is the full look.
+    for (i, a) in looks.iter().enumerate() {
+        assert!(looks[i + 1..].iter().all(|b| a != b), "part {i} changes nothing");
+    }
+    assert_eq!(looks.last(), Some(&simulate_capture(&full, 1).unwrap().views));
+    // Without `jpeg` the views are written as PNG.
+    assert!(!SimConfig { shifted_parts: "objects,light".parse().unwrap(), ..full }.jpeg_views());
+}
+
+#[test]
 fn randomisation_is_opt_in_per_kind_keeps_the_grasp_and_counts_no_clutter() {
     use handcount::sim::Randomize;
     assert_eq!("none".parse::<Randomize>().unwrap(), Randomize::default());

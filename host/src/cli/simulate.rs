@@ -1,6 +1,6 @@
 use anyhow::{Context, bail};
 use handcount::dataset::{OutputError, simulate_to_dir};
-use handcount::sim::{CountSpec, ObjectShape, Randomize, SimConfig, Style};
+use handcount::sim::{CountSpec, ObjectShape, Randomize, ShiftedParts, SimConfig, Style};
 use std::path::PathBuf;
 
 /// Simulate four-view captures of a hand holding 0..=max objects.
@@ -53,6 +53,14 @@ pub struct Args {
     /// The shifted style's looks are never drawn by it.
     #[arg(long, default_value_t = Randomize::default())]
     randomize: Randomize,
+    /// With `--style shifted`: which of its parts to show, `all` (the
+    /// default) or a comma list of objects (the paper-like objects),
+    /// surfaces (ring patterns), light (low tinted light, more noise), camera
+    /// (15 % wider fields of view), blur, jpeg (PNG views without it). The
+    /// random draws stay those of the full look, so sets differing only here
+    /// hold the same grasps: a model scored on each finds which part costs it.
+    #[arg(long, default_value_t = ShiftedParts::ALL)]
+    shifted_parts: ShiftedParts,
     /// Print the occlusion statistics per count.
     #[arg(long)]
     stats: bool,
@@ -73,6 +81,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         counts: a.counts,
         style: a.style,
         randomize: a.randomize,
+        shifted_parts: a.shifted_parts,
     };
     config.check()?;
     match handcount::dataset::prepare_output(&a.out, a.force) {

@@ -102,18 +102,17 @@ pub fn capture_name(i: usize) -> String {
     format!("c{i:06}")
 }
 
-/// Write one capture of a set in `style` into `dir` (created if needed):
-/// PNG views, JPEG for [`sim::Style::Shifted`] (the stand-in for a recorded set).
-pub fn write_capture(dir: &Path, capture: &Capture, style: sim::Style) -> std::io::Result<()> {
+/// Write one capture into `dir` (created if needed): PNG views, or JPEG
+/// where `jpeg` (the shifted style's, [`sim::SimConfig::jpeg_views`]: the
+/// stand-in for a recorded set).
+pub fn write_capture(dir: &Path, capture: &Capture, jpeg: bool) -> std::io::Result<()> {
     std::fs::create_dir_all(dir)?;
     for v in View::ALL {
         let rgb = &capture.views[v.index()];
-        match style {
-            sim::Style::Standard => write(&dir.join(format!("{}.png", v.name())), &encode_png(rgb, capture.size))?,
-            sim::Style::Shifted => write(
-                &dir.join(format!("{}.jpg", v.name())),
-                &encode_jpeg(rgb, capture.size, sim::SHIFTED_JPEG_QUALITY),
-            )?,
+        if jpeg {
+            write(&dir.join(format!("{}.jpg", v.name())), &encode_jpeg(rgb, capture.size, sim::SHIFTED_JPEG_QUALITY))?;
+        } else {
+            write(&dir.join(format!("{}.png", v.name())), &encode_png(rgb, capture.size))?;
         }
     }
     let mut t = String::with_capacity(tactile::TAXELS * 7);
@@ -191,7 +190,7 @@ pub fn simulate_to_dir(config: &SimConfig, out: &Path, progress: &ProgressBar) -
         .map(|i| {
             let capture =
                 sim::simulate_capture(config, i).map_err(|e| std::io::Error::other(format!("capture {i}: {e}")))?;
-            write_capture(&out.join(capture_name(i)), &capture, config.style)?;
+            write_capture(&out.join(capture_name(i)), &capture, config.jpeg_views())?;
             progress.inc(1);
             Ok((capture.count, capture.heavily_occluded()))
         })

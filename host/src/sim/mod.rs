@@ -138,6 +138,62 @@ pub enum Style {
 /// JPEG quality of the [`Style::Shifted`] views.
 pub const SHIFTED_JPEG_QUALITY: u8 = 80;
 
+/// Which parts of the [`Style::Shifted`] look a shifted set shows (all of
+/// them unless asked), to find which part costs a model its accuracy. Every
+/// random draw of the full look is still made, so sets that differ only
+/// here hold the same grasps, hands and objects.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ShiftedParts {
+    /// The objects' look (balls, bottles with a cap, boxes with a ribbon).
+    pub objects: bool,
+    /// Ring patterns on the table and walls.
+    pub surfaces: bool,
+    /// The low, tinted light and its stronger sensor noise.
+    pub light: bool,
+    /// 15 % wider fields of view.
+    pub camera: bool,
+    /// The [1 2 1] blur of every view.
+    pub blur: bool,
+    /// Views written as JPEG (PNG otherwise).
+    pub jpeg: bool,
+}
+
+impl ShiftedParts {
+    /// The parts by name, in the order `--shifted-parts` lists them.
+    pub const KINDS: [&str; 6] = ["objects", "surfaces", "light", "camera", "blur", "jpeg"];
+    pub const ALL: ShiftedParts =
+        ShiftedParts { objects: true, surfaces: true, light: true, camera: true, blur: true, jpeg: true };
+
+    fn flags(&self) -> [bool; 6] {
+        [self.objects, self.surfaces, self.light, self.camera, self.blur, self.jpeg]
+    }
+
+    fn is_all(&self) -> bool {
+        *self == ShiftedParts::ALL
+    }
+}
+
+impl Default for ShiftedParts {
+    fn default() -> Self {
+        ShiftedParts::ALL
+    }
+}
+
+/// `all`, `none`, or parts separated by commas (`objects,light`).
+impl std::str::FromStr for ShiftedParts {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        let [objects, surfaces, light, camera, blur, jpeg] = randomize::parse_kinds(s, ShiftedParts::KINDS)?;
+        Ok(ShiftedParts { objects, surfaces, light, camera, blur, jpeg })
+    }
+}
+
+impl std::fmt::Display for ShiftedParts {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&randomize::show_kinds(self.flags(), ShiftedParts::KINDS))
+    }
+}
+
 /// Options of a simulated data set; together with the seed they fix every byte.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SimConfig {
@@ -154,6 +210,9 @@ pub struct SimConfig {
     /// Domain randomisation, per kind ([`Randomize`]; none by default).
     #[serde(default, skip_serializing_if = "is_none")]
     pub randomize: Randomize,
+    /// The parts of the shifted style shown ([`ShiftedParts`]; all by default).
+    #[serde(default, skip_serializing_if = "ShiftedParts::is_all")]
+    pub shifted_parts: ShiftedParts,
 }
 
 fn is_none(r: &Randomize) -> bool {
@@ -161,6 +220,11 @@ fn is_none(r: &Randomize) -> bool {
 }
 
 impl SimConfig {
+    /// Whether the set's views are written as JPEG (the shifted style's).
+    pub fn jpeg_views(&self) -> bool {
+        self.style == Style::Shifted && self.shifted_parts.jpeg
+    }
+
     /// Options the simulator can honour: a view side in
     /// [`crate::dataset::VIEW_SIDES`], `max_count` within what the hand holds
     /// ([`ObjectShape::max_count`]), no more count weights than counts.
@@ -168,6 +232,10 @@ impl SimConfig {
         let sides = crate::dataset::VIEW_SIDES;
         anyhow::ensure!(sides.contains(&self.size), "--size {} is out of range {sides:?}", self.size);
         self.shape.check_max_count(self.max_count)?;
+        anyhow::ensure!(
+            self.shifted_parts.is_all() || self.style == Style::Shifted,
+            "--shifted-parts picks parts of --style shifted; this set is --style standard"
+        );
         if let CountSpec::Weights(w) = &self.counts {
             anyhow::ensure!(
                 w.len() <= self.max_count + 1,
@@ -192,6 +260,7 @@ impl Default for SimConfig {
             counts: CountSpec::Paper,
             style: Style::Standard,
             randomize: Randomize::default(),
+            shifted_parts: ShiftedParts::ALL,
         }
     }
 }
@@ -277,14 +346,27 @@ pub fn simulate_with_count<R: Rng>(
 
     let grasp = scene::settle(rng, config.shape, count, gravity)?;
     let shifted = config.style == Style::Shifted;
+    let parts = config.shifted_parts;
     let mut world = build_world(&grasp, &wrist, rng);
     if shifted {
+        let standard = (!parts.objects || !parts.surfaces || !parts.light).then(|| world.clone());
         shift_style(&mut world, &grasp, rng);
+        if let Some(standard) = standard {
+            if !parts.objects {
+                world.parts = standard.parts;
+            }
+            if !parts.surfaces {
+                world.room = standard.room;
+            }
+            if !parts.light {
+                world.light = standard.light;
+            }
+        }
     }
     let r = config.randomize;
     randomize::world(&mut world, config.shape, r, rng);
     // The shifted style's cameras see more of the cell: objects come out smaller.
-    let fov_scale = if shifted { 1.15 } else { 1.0 };
+    let fov_scale = if shifted && parts.camera { 1.15 } else { 1.0 };
     let mut cameras = place_cameras(grasp_centre, config.size, &STANDARD_CAMERAS, fov_scale, rng);
     if r.camera {
         cameras = place_cameras(grasp_centre, config.size, &randomize::CAMERAS, 1.0, rng);
@@ -293,7 +375,7 @@ pub fn simulate_with_count<R: Rng>(
     let mut objects: [Vec<ObjectInView>; 4] = Default::default();
     for v in View::ALL {
         let (mut img, obj) = world.render(&cameras[v.index()], rng);
-        if shifted {
+        if shifted && parts.blur {
             blur(&mut img, config.size as usize);
         }
         randomize::view(&mut img, config.size, r, rng);

@@ -59,20 +59,6 @@ impl Randomize {
         [self.clutter, self.texture, self.light, self.camera, self.material, self.blur, self.noise, self.jpeg]
     }
 
-    fn flag_mut(&mut self, kind: &str) -> Option<&mut bool> {
-        Some(match kind {
-            "clutter" => &mut self.clutter,
-            "texture" => &mut self.texture,
-            "light" => &mut self.light,
-            "camera" => &mut self.camera,
-            "material" => &mut self.material,
-            "blur" => &mut self.blur,
-            "noise" => &mut self.noise,
-            "jpeg" => &mut self.jpeg,
-            _ => return None,
-        })
-    }
-
     /// Whether any kind is on.
     pub fn any(&self) -> bool {
         self.flags().iter().any(|&f| f)
@@ -83,29 +69,43 @@ impl Randomize {
 impl FromStr for Randomize {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        match s.trim() {
-            "none" | "" => return Ok(Randomize::default()),
-            "all" => return Ok(Randomize::ALL),
-            _ => {}
-        }
-        let mut r = Randomize::default();
-        for kind in s.split(',').map(str::trim) {
-            *r.flag_mut(kind).ok_or_else(|| {
-                format!("unknown kind `{kind}`: use none, all, or some of {}", Randomize::KINDS.join(","))
-            })? = true;
-        }
-        Ok(r)
+        let [clutter, texture, light, camera, material, blur, noise, jpeg] = parse_kinds(s, Randomize::KINDS)?;
+        Ok(Randomize { clutter, texture, light, camera, material, blur, noise, jpeg })
     }
 }
 
 impl fmt::Display for Randomize {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        let on: Vec<&str> = Randomize::KINDS.iter().zip(self.flags()).filter(|(_, on)| *on).map(|(k, _)| *k).collect();
-        match on.len() {
-            0 => f.write_str("none"),
-            8 => f.write_str("all"),
-            _ => f.write_str(&on.join(",")),
-        }
+        f.write_str(&show_kinds(self.flags(), Randomize::KINDS))
+    }
+}
+
+/// Parse `none`, `all`, or some of `kinds` separated by commas into one flag
+/// per kind (the form of `--randomize` and `--shifted-parts`).
+pub(crate) fn parse_kinds<const N: usize>(s: &str, kinds: [&str; N]) -> Result<[bool; N], String> {
+    match s.trim() {
+        "none" | "" => return Ok([false; N]),
+        "all" => return Ok([true; N]),
+        _ => {}
+    }
+    let mut flags = [false; N];
+    for kind in s.split(',').map(str::trim) {
+        let i = kinds
+            .iter()
+            .position(|k| *k == kind)
+            .ok_or_else(|| format!("unknown kind `{kind}`: use none, all, or some of {}", kinds.join(",")))?;
+        flags[i] = true;
+    }
+    Ok(flags)
+}
+
+/// The inverse of [`parse_kinds`]: `none`, `all`, or the kinds that are on.
+pub(crate) fn show_kinds<const N: usize>(flags: [bool; N], kinds: [&str; N]) -> String {
+    let on: Vec<&str> = kinds.iter().zip(flags).filter(|(_, on)| *on).map(|(k, _)| *k).collect();
+    match on.len() {
+        0 => "none".into(),
+        n if n == N => "all".into(),
+        _ => on.join(","),
     }
 }
 
