@@ -15,7 +15,8 @@
 # the folder's 9:1 split), exported with `--calibration SET --prior paper`,
 # and scored int8 through the core on the shifted test set and on the normal
 # fresh set (seed 12, 2,000 captures, the one the card's other figures use).
-# Runs are kept under WORK_DIR/runs and reused when the script runs again.
+# Runs are kept under WORK_DIR/runs and reused when the script runs again
+# (remove them after the models change).
 # MODELS=DIR reads DIR/<shape>.hcm and DIR/<shape>/model.bpk and writes the
 # card there instead of models/ (a candidate model before it ships).
 set -euo pipefail
