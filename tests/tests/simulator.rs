@@ -196,19 +196,20 @@ fn the_shifted_style_shows_its_parts_one_at_a_time_on_the_same_grasps() {
         ..SimConfig::default()
     };
     assert!(full.jpeg_views());
+    let whole = simulate_capture(&full, 1).unwrap();
     let mut looks = vec![];
     for parts in ["none", "objects", "surfaces", "light", "camera", "blur", "all"] {
         let cfg = SimConfig { shifted_parts: parts.parse().unwrap(), ..full.clone() };
         cfg.check().unwrap();
         let c = simulate_capture(&cfg, 1).unwrap();
-        assert_eq!((c.count, &c.grasp.objects), (2, &simulate_capture(&full, 1).unwrap().grasp.objects), "{parts}");
+        assert_eq!((c.count, &c.grasp.objects), (2, &whole.grasp.objects), "{parts}");
         looks.push(c.views);
     }
     // Each part changes the picture on its own; all of them is the full look.
     for (i, a) in looks.iter().enumerate() {
         assert!(looks[i + 1..].iter().all(|b| a != b), "part {i} changes nothing");
     }
-    assert_eq!(looks.last(), Some(&simulate_capture(&full, 1).unwrap().views));
+    assert_eq!(looks.last(), Some(&whole.views));
     // Without `jpeg` the views are written as PNG.
     assert!(!SimConfig { shifted_parts: "objects,light".parse().unwrap(), ..full }.jpeg_views());
 }
