@@ -3,6 +3,7 @@
 //! of indexing out of bounds, so a malformed model can never panic the core.
 
 use crate::quant::{Requant, requantize, rescale_exact};
+use wide::{i8x16, i16x8, i16x16, i32x4, i32x8};
 
 pub mod packed;
 
@@ -253,6 +254,36 @@ impl OutputStage {
     fn apply(self, acc: i32, scale: Scale) -> i8 {
         (scale.rescale_wide(acc) + self.zp_out).clamp(self.lo, 127) as i8
     }
+
+    /// [`Self::apply`] on four channels, the last clamp in vector lanes. A
+    /// ReLU clamps about half of a layer's outputs, which a compare and
+    /// branch per byte (what the compiler makes of the scalar clamp)
+    /// mispredicts; the vector clamp has no branch. Same bytes: the first
+    /// clamp (to i16's range, almost never reached) cannot change the second.
+    #[inline(always)]
+    fn apply4(self, acc: [i32; 4], scales: [Scale; 4]) -> [i8; 4] {
+        let v = core::array::from_fn(|j| {
+            (scales[j].rescale_wide(acc[j]) + self.zp_out).clamp(i16::MIN as i64, i16::MAX as i64) as i32
+        });
+        let v = i32x4::new(v).max(i32x4::splat(self.lo as i32)).min(i32x4::splat(127));
+        v.to_array().map(|v| v as i8)
+    }
+
+    /// `dst[j] = apply(acc[j], scales[j])` over a pixel's channels, four at
+    /// a time.
+    #[inline(always)]
+    fn apply_all(self, dst: &mut [i8], acc: &[i32], scales: &[Scale]) {
+        let mut d4 = dst.chunks_exact_mut(4);
+        let mut a4 = acc.chunks_exact(4);
+        let mut s4 = scales.chunks_exact(4);
+        for ((d, a), s) in (&mut d4).zip(&mut a4).zip(&mut s4) {
+            let (Ok(a), Ok(s)) = (<[i32; 4]>::try_from(a), <[Scale; 4]>::try_from(s)) else { continue };
+            d.copy_from_slice(&self.apply4(a, s));
+        }
+        for ((d, &a), &s) in d4.into_remainder().iter_mut().zip(a4.remainder()).zip(s4.remainder()) {
+            *d = self.apply(a, s);
+        }
+    }
 }
 
 /// Output pixels the portable convolution computes together (along a row).
@@ -274,24 +305,42 @@ fn dot(a: &[i16], w: &[u8]) -> i32 {
 }
 
 /// Four dot products of `w` (bytes read as i8) with `a[0..4]` in one pass
-/// over `w`: each weight is loaded and widened once for four pixels, and the
-/// compiler turns each sum into multiply-adds of i16 pairs (`pmaddwd` on
-/// x86).
+/// over `w`: each group of 8 weights is loaded and widened once for four
+/// pixels and multiplied with each pixel's 8 taps by [`wide`]'s `i16x8::dot`,
+/// the pairwise multiply-add of the target's base vector set (SSE2's
+/// `pmaddwd` on x86-64, NEON on AArch64, simd128 on wasm; plain Rust on a
+/// target without one, such as a Cortex-M). Exact: every product is at most
+/// 255 * 128 in size, so a pair's sum fits i32 by far.
 #[inline(always)]
 fn dot4(a: [&[i16]; BLOCK], w: &[u8]) -> [i32; BLOCK] {
     let n = w.len();
     let [a0, a1, a2, a3] = a.map(|a| &a[..n.min(a.len())]);
     let n = a0.len().min(a1.len()).min(a2.len()).min(a3.len());
-    let (mut s0, mut s1, mut s2, mut s3) = (0i32, 0i32, 0i32, 0i32);
-    for i in 0..n {
-        let w = w[i] as i8 as i32;
-        s0 = s0.wrapping_add(a0[i] as i32 * w);
-        s1 = s1.wrapping_add(a1[i] as i32 * w);
-        s2 = s2.wrapping_add(a2[i] as i32 * w);
-        s3 = s3.wrapping_add(a3[i] as i32 * w);
+    let whole = n - n % LANES;
+    let mut s = [i32x8::ZERO; BLOCK];
+    let (wh, ah) = (&w[..whole], [&a0[..whole], &a1[..whole], &a2[..whole], &a3[..whole]]);
+    let mut i = 0;
+    while i + LANES <= whole {
+        let wv = <[u8; LANES]>::try_from(&wh[i..i + LANES]).unwrap_or([0; LANES]);
+        let wv = i16x16::from_i8x16(i8x16::new(wv.map(|b| b as i8)));
+        for (s, a) in s.iter_mut().zip(ah) {
+            let av = i16x16::new(<[i16; LANES]>::try_from(&a[i..i + LANES]).unwrap_or([0; LANES]));
+            *s += av.dot(wv);
+        }
+        i += LANES;
     }
-    [s0, s1, s2, s3]
+    let mut out = s.map(|s| s.reduce_add());
+    for i in whole..n {
+        let w = w[i] as i8 as i32;
+        for (o, a) in out.iter_mut().zip([a0, a1, a2, a3]) {
+            *o = o.wrapping_add(a[i] as i32 * w);
+        }
+    }
+    out
 }
+
+/// Taps [`dot4`] takes at a time: one 16-byte load of weights.
+const LANES: usize = 16;
 
 /// A fused shortcut: a convolution of another tensor whose accumulator is
 /// rescaled to the main convolution's accumulator scale and added.
@@ -357,15 +406,9 @@ pub(crate) fn check_fit(
 
 /// Run `conv` over `x` into `out` (`out_side^2 * c_out`), with an optional
 /// fused shortcut, requantized to `zp_out` and clamped (ReLU fused when `relu`).
-/// The portable kernel: plain Rust, any target. Output pixels go in blocks of
-/// `BLOCK` along a row: their patches are gathered (zero point removed, as
-/// i16) and each weight row is read once for the block, four i32 sums the
-/// compiler vectorises into i16 multiply-adds.
-///
-/// Never inlined: its ~13 KiB of patches and accumulators then sit on the
-/// stack only while it runs, not in the frame of a caller that runs the
-/// SIMD kernels instead.
-#[inline(never)]
+/// The portable kernels: plain Rust with [`wide`]'s vectors, any target. A
+/// convolution with few taps and no shortcut (the 3-channel stem) goes to
+/// [`conv_narrow`], every other to [`conv_blocked`].
 pub fn conv2d(
     x: &Tensor,
     conv: &Conv,
@@ -374,7 +417,109 @@ pub fn conv2d(
     relu: bool,
     out: &mut [i8],
 ) -> Result<(), KernelError> {
-    let (oh, ow) = check_conv(x, conv, shortcut, zp_out, out)?;
+    let sides = check_conv(x, conv, shortcut, zp_out, out)?;
+    let taps = conv.k * conv.k * x.c;
+    if shortcut.is_none() && taps <= NARROW_TAPS && conv.c_out.is_multiple_of(4) && conv.c_out <= NARROW_CHANNELS {
+        conv_narrow(x, conv, zp_out, relu, out, sides);
+    } else {
+        conv_blocked(x, conv, shortcut, zp_out, relu, out, sides);
+    }
+    Ok(())
+}
+
+/// Most taps of a convolution [`conv_narrow`] takes (the stem's 27, padded
+/// to pairs).
+const NARROW_TAPS: usize = 32;
+
+/// Most output channels [`conv_narrow`] takes.
+const NARROW_CHANNELS: usize = 32;
+
+/// Output pixels whose patches [`conv_narrow`] gathers before it reads any.
+const NARROW_PIXELS: usize = 32;
+
+/// A convolution with at most [`NARROW_TAPS`] taps (the 3-channel stem: 27)
+/// vectorised over output channels rather than taps: for each pair of taps,
+/// the pixel's two values broadcast and multiplied with the two weights of 4
+/// channels at once (`i16x8::dot`), so a pixel's channels come out of the
+/// lanes with no horizontal sum; per tap, a dot product over taps had only 27
+/// taps per requantization to share its sums over. The weights are laid out
+/// so once per call (1 KiB on the stack), and the patches of
+/// [`NARROW_PIXELS`] pixels are gathered before the first is read: a vector
+/// load right behind the small stores that wrote it cannot be forwarded and
+/// waits for them.
+///
+/// Never inlined, as [`conv_blocked`].
+#[inline(never)]
+fn conv_narrow(x: &Tensor, conv: &Conv, zp_out: i32, relu: bool, out: &mut [i8], (oh, ow): (usize, usize)) {
+    const PAIRS: usize = NARROW_TAPS / 2;
+    const GROUPS: usize = NARROW_CHANNELS / 4;
+    let (taps, c_out) = (conv.k * conv.k * x.c, conv.c_out);
+    let (pairs, groups) = (taps.div_ceil(2), c_out / 4);
+    // `w[p][g]`: lanes `2j, 2j + 1` hold taps `2p, 2p + 1` of channel `4g + j`.
+    let mut w = [[i16x8::ZERO; GROUPS]; PAIRS];
+    for (p, row) in w.iter_mut().enumerate().take(pairs) {
+        for (g, v) in row.iter_mut().enumerate().take(groups) {
+            let mut lanes = [0i16; 8];
+            for (l, lane) in lanes.iter_mut().enumerate() {
+                let (co, t) = (4 * g + l / 2, 2 * p + l % 2);
+                if t < taps {
+                    *lane = conv.weights[co * taps + t] as i8 as i16;
+                }
+            }
+            *v = i16x8::new(lanes);
+        }
+    }
+    let stage = OutputStage::new(zp_out, if relu { zp_out } else { -128 });
+    let out_scales = scales(conv.requant, c_out);
+    let mut bias = [0i32; NARROW_CHANNELS];
+    bias[..c_out].copy_from_slice(&conv.bias[..c_out]);
+    let mut patches = [[0i16; NARROW_TAPS]; NARROW_PIXELS];
+    for oy in 0..oh {
+        for ox0 in (0..ow).step_by(NARROW_PIXELS) {
+            let n = (ow - ox0).min(NARROW_PIXELS);
+            for (i, patch) in patches[..n].iter_mut().enumerate() {
+                conv.gather(x, oy, ox0 + i, patch); // the tail past `taps` stays 0
+            }
+            for (i, patch) in patches[..n].iter().enumerate() {
+                let mut acc = [i32x4::ZERO; GROUPS];
+                for (pair, wp) in patch.chunks_exact(2).zip(&w).take(pairs) {
+                    let (a, b) = (pair[0], pair[1]);
+                    let v = i16x8::new([a, b, a, b, a, b, a, b]);
+                    for (acc, &wv) in acc.iter_mut().zip(wp).take(groups) {
+                        *acc += v.dot(wv);
+                    }
+                }
+                let mut sums = [0i32; NARROW_CHANNELS];
+                for ((s4, acc), b4) in sums.chunks_exact_mut(4).zip(&acc).zip(bias.chunks_exact(4)).take(groups) {
+                    for ((s, a), &b) in s4.iter_mut().zip(acc.to_array()).zip(b4) {
+                        *s = b.wrapping_add(a);
+                    }
+                }
+                let dst = &mut out[(oy * ow + ox0 + i) * c_out..][..c_out];
+                stage.apply_all(dst, &sums[..c_out], &out_scales[..c_out]);
+            }
+        }
+    }
+}
+
+/// The portable convolution for every other layer. Output pixels go in
+/// blocks of `BLOCK` along a row: their patches are gathered (zero point
+/// removed, as i16) and each weight row is read once for the block, four
+/// dot products of 16 taps a step ([`dot4`]).
+///
+/// Never inlined: its ~13 KiB of patches and accumulators then sit on the
+/// stack only while it runs, not in the frame of a caller that runs the
+/// SIMD kernels or [`conv_narrow`] instead.
+#[inline(never)]
+fn conv_blocked(
+    x: &Tensor,
+    conv: &Conv,
+    shortcut: Option<&Shortcut>,
+    zp_out: i32,
+    relu: bool,
+    out: &mut [i8],
+    (oh, ow): (usize, usize),
+) {
     let lo = if relu { zp_out } else { -128 };
     let stage = OutputStage::new(zp_out, lo);
     let out_scales = scales(conv.requant, conv.c_out);
@@ -401,13 +546,10 @@ pub fn conv2d(
             conv.accumulate_block(x, oy, (ox0, ow), &mut patches, &mut acc);
             for (p, a) in acc.iter().enumerate().take(ow - ox0) {
                 let dst = &mut out[(oy * ow + ox0 + p) * c_out..][..c_out];
-                for ((d, &a), &scale) in dst.iter_mut().zip(&a[..c_out]).zip(&out_scales[..c_out]) {
-                    *d = stage.apply(a, scale);
-                }
+                stage.apply_all(dst, &a[..c_out], &out_scales[..c_out]);
             }
         }
     }
-    Ok(())
 }
 
 /// Global average pool of `x` into `out[..c]`, requantized with `requant[c]`
@@ -616,7 +758,9 @@ pub(crate) mod testing {
 
 #[cfg(test)]
 mod tests {
+    extern crate std;
     use super::*;
+    use std::{vec, vec::Vec};
 
     const ONE: Requant = Requant { m: 1 << 30, n: 30 }; // M = 1
 
@@ -654,6 +798,110 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn the_four_channel_output_stage_gives_the_same_bytes() {
+        let accs = [i32::MIN, -1 << 24, -70_000, -129, -1, 0, 1, 127, 70_000, 1 << 24, i32::MAX];
+        let rqs = [Requant::ZERO, Requant { m: i32::MAX, n: 1 }, Requant { m: 1_500_000_000, n: 38 }];
+        for zp in [-128, -5, 0, 127] {
+            for lo in [-128, zp] {
+                let stage = OutputStage::new(zp, lo);
+                for &rq in &rqs {
+                    let scales: [Scale; 4] = [Scale::new(rq); 4];
+                    for a in accs.windows(4) {
+                        let a: [i32; 4] = a.try_into().unwrap();
+                        assert_eq!(stage.apply4(a, scales), a.map(|a| stage.apply(a, Scale::new(rq))));
+                    }
+                }
+            }
+        }
+    }
+
+    /// The contract written out, one output byte at a time.
+    fn naive(x: &Tensor, conv: &Conv, shortcut: Option<&Shortcut>, zp_out: i32, relu: bool) -> Vec<i8> {
+        fn sums(x: &Tensor, conv: &Conv, oy: usize, ox: usize, co: usize) -> i32 {
+            let (k, pad) = (conv.k as isize, (conv.k / 2) as isize);
+            let mut s = 0i32;
+            for ky in 0..k {
+                for kx in 0..k {
+                    let (iy, ix) = ((oy * conv.stride) as isize + ky - pad, (ox * conv.stride) as isize + kx - pad);
+                    if iy < 0 || ix < 0 || iy as usize >= x.h || ix as usize >= x.w {
+                        continue;
+                    }
+                    for ci in 0..x.c {
+                        let v = x.data[(iy as usize * x.w + ix as usize) * x.c + ci] as i32 - x.zero_point;
+                        let w = conv.weights[((co * conv.k + ky as usize) * conv.k + kx as usize) * x.c + ci] as i8;
+                        s += v * w as i32;
+                    }
+                }
+            }
+            conv.bias[co].wrapping_add(s)
+        }
+        let (oh, ow) = (conv.out_side(x.h), conv.out_side(x.w));
+        let mut out = Vec::new();
+        for oy in 0..oh {
+            for ox in 0..ow {
+                for co in 0..conv.c_out {
+                    let mut acc = sums(x, conv, oy, ox, co);
+                    if let Some(s) = shortcut {
+                        acc = acc.saturating_add(s.to_main[co].rescale(sums(&s.input, &s.conv, oy, ox, co)));
+                    }
+                    out.push(requantize(acc, conv.requant[co], zp_out, if relu { zp_out } else { -128 }, 127));
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn both_portable_convolutions_give_the_contract_bytes_on_every_shape() {
+        // A small generator (the core has no dev-dependencies).
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        let bytes = |n: usize, next: &mut dyn FnMut() -> u64| (0..n).map(|_| next() as u8).collect::<Vec<u8>>();
+        let mut runs = [0usize; 2];
+        for c_in in [1, 3, 4, 5] {
+            for c_out in [1, 3, 4, 8, 12, 20, 32, 36] {
+                for (k, stride) in [(1, 1), (1, 2), (3, 1), (3, 2)] {
+                    let side = 5 + (next() % 5) as usize;
+                    let data: Vec<i8> = bytes(side * side * c_in, &mut next).into_iter().map(|b| b as i8).collect();
+                    let x = Tensor { data: &data, h: side, w: side, c: c_in, zero_point: (next() % 256) as i32 - 128 };
+                    let weights = bytes(k * k * c_in * c_out, &mut next);
+                    let bias: Vec<i32> = (0..c_out).map(|_| (next() % 20_001) as i32 - 10_000).collect();
+                    let requant: Vec<Requant> =
+                        (0..c_out).map(|_| Requant { m: (1 << 30) + (next() % (1 << 29)) as i32, n: 36 }).collect();
+                    let conv = Conv { k, stride, c_out, weights: &weights, bias: &bias, requant: &requant };
+                    let (sc_w, sc_b) = (bytes(c_in * c_out, &mut next), vec![7i32; c_out]);
+                    let to_main: Vec<Requant> = (0..c_out).map(|_| Requant { m: 1 << 29, n: 30 }).collect();
+                    let shortcut = Shortcut {
+                        input: x,
+                        conv: Conv { k: 1, stride, c_out, weights: &sc_w, bias: &sc_b, requant: &to_main },
+                        to_main: &to_main,
+                    };
+                    for sc in [None, Some(&shortcut)] {
+                        for relu in [false, true] {
+                            let zp_out = (next() % 256) as i32 - 128;
+                            let want = naive(&x, &conv, sc, zp_out, relu);
+                            let mut got = vec![0i8; want.len()];
+                            conv2d(&x, &conv, sc, zp_out, relu, &mut got).unwrap();
+                            assert_eq!(got, want, "c_in {c_in} c_out {c_out} k {k} stride {stride} {sc:?} relu {relu}");
+                            let narrow = sc.is_none()
+                                && k * k * c_in <= NARROW_TAPS
+                                && c_out % 4 == 0
+                                && c_out <= NARROW_CHANNELS;
+                            runs[narrow as usize] += 1;
+                        }
+                    }
+                }
+            }
+        }
+        assert!(runs.iter().all(|&n| n > 20), "both kernels ran: {runs:?}");
     }
 
     #[test]
