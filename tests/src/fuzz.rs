@@ -104,7 +104,7 @@ pub fn blob_forward(data: &[u8]) {
 /// side 16, 32, 64 or 17), the CSV text's length (u16 little-endian), the
 /// text, then the image file's bytes (PNG or JPEG).
 pub fn capture_reader(data: &[u8]) {
-    use handcount::dataset::{decode_view_bytes, parse_labels, valid_capture_name};
+    use handcount::dataset::{Zoom, decode_view_bytes, parse_labels, valid_capture_name};
     let Some((&flags, rest)) = data.split_first() else { return };
     let Some((len, rest)) = rest.split_first_chunk::<2>() else { return };
     let len = (u16::from_le_bytes(*len) as usize).min(rest.len());
@@ -115,7 +115,8 @@ pub fn capture_reader(data: &[u8]) {
         }
     }
     let size = [16, 32, 64, 17][(flags as usize >> 1) & 3];
-    if let Ok(rgb) = decode_view_bytes(image, Path::new("back.png"), size) {
+    let zoom = Zoom::new([1.0, 1.15, 2.5, 4.0][(flags as usize >> 3) & 3]).expect("in range");
+    if let Ok(rgb) = decode_view_bytes(image, Path::new("back.png"), size, zoom) {
         assert_eq!(rgb.len(), (size * size * 3) as usize);
     }
 }

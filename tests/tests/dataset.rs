@@ -1,6 +1,6 @@
 //! The capture format: determinism, the round trip, and every kind of bad input.
 
-use handcount::dataset::{self, DatasetError, LoadOptions, simulate_to_dir};
+use handcount::dataset::{self, DatasetError, LoadOptions, Zoom, simulate_to_dir};
 use handcount::sim::{CountSpec, ObjectShape, SimConfig, simulate_capture};
 use handcount_core::View;
 use handcount_tests::tree_bytes;
@@ -133,8 +133,66 @@ fn a_view_that_is_not_square_is_cut_to_its_centred_square_and_counted() {
     let set = load(d.path()).unwrap();
     assert_eq!((set.cropped_views, set.resized_views), (2, 1));
     assert_eq!(set.pixels[1][2].len(), 64 * 64 * 3);
-    let (_, fit) = dataset::read::fit_view(image::RgbImage::new(40, 50), 64);
-    assert_eq!(fit, dataset::read::ViewFit { from: (40, 50), cropped: true, resized: true });
+    let (_, fit) = dataset::read::fit_view(image::RgbImage::new(40, 50), 64, Zoom::NONE);
+    assert_eq!(fit, dataset::read::ViewFit { from: (40, 50), window: (0, 5, 40), cropped: true, resized: true });
+}
+
+/// `dataset.json` with `extra` merged in.
+fn set_metadata(dir: &Path, extra: serde_json::Value) {
+    let path = dir.join("dataset.json");
+    let mut meta: serde_json::Value = serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+    for (k, v) in extra.as_object().unwrap() {
+        meta[k] = v.clone();
+    }
+    std::fs::write(path, serde_json::to_vec(&meta).unwrap()).unwrap();
+}
+
+#[test]
+fn a_dataset_zoom_cuts_every_view_to_its_centre_and_moves_the_object_marks_with_it() {
+    let d = valid_set();
+    let plain = load(d.path()).unwrap();
+    assert_eq!((plain.zoom, plain.cropped_views), (Zoom::NONE, 0));
+    set_metadata(d.path(), serde_json::json!({ "view_zoom": 2.0 }));
+    let zoomed = load(d.path()).unwrap();
+    assert_eq!(zoomed.zoom, Zoom::new(2.0).unwrap());
+    assert_eq!((zoomed.cropped_views, zoomed.resized_views), (12, 12), "every view of the 3 captures");
+    // Each view is its centred 32 x 32, resized to 64: what the reader's
+    // function makes of the written PNG.
+    for (i, row) in zoomed.rows.iter().enumerate() {
+        for v in View::ALL {
+            let img = image::open(d.path().join(&row.capture).join(format!("{}.png", v.name()))).unwrap().to_rgb8();
+            let (want, fit) = dataset::read::fit_view(img, 64, Zoom::new(2.0).unwrap());
+            assert_eq!(fit.window, (16, 16, 32));
+            assert!(zoomed.pixels[i][v.index()] == want.into_raw());
+        }
+    }
+    // A mark at (x, y) moves to ((x - 16) * 2, (y - 16) * 2).
+    let (before, after) = (plain.objects.as_ref().unwrap(), zoomed.objects.as_ref().unwrap());
+    for (a, b) in before.iter().flatten().flatten().zip(after.iter().flatten().flatten()) {
+        if a.centre[0].is_finite() {
+            assert!((b.centre[0] - (a.centre[0] - 16.0) * 2.0).abs() < 1e-3);
+            assert!((b.centre[1] - (a.centre[1] - 16.0) * 2.0).abs() < 1e-3);
+        }
+        assert_eq!(b.bbox, a.bbox.map(|q| q.map(|v| (v - 16.0) * 2.0)));
+    }
+    // A zoom changes the pixels, so a training run's checkpoint tells them apart.
+    assert_ne!(plain.fingerprint(), zoomed.fingerprint());
+}
+
+#[test]
+fn a_zoom_that_is_not_a_number_from_1_to_4_names_dataset_json() {
+    for bad in [serde_json::json!(0.5), serde_json::json!(4.5), serde_json::json!("1.15"), serde_json::json!(null)] {
+        let d = valid_set();
+        set_metadata(d.path(), serde_json::json!({ "view_zoom": bad.clone() }));
+        let e = load(d.path()).unwrap_err();
+        assert!(matches!(&e, DatasetError::BadMetadata { path, .. } if path.ends_with("dataset.json")), "{bad}: {e}");
+        assert!(e.to_string().contains("view_zoom"), "{e}");
+    }
+    let d = valid_set();
+    std::fs::write(d.path().join("dataset.json"), b"{ not json").unwrap();
+    assert!(matches!(load(d.path()).unwrap_err(), DatasetError::BadMetadata { .. }));
+    assert!("0.9".parse::<Zoom>().is_err() && "x".parse::<Zoom>().is_err());
+    assert_eq!("1.15".parse::<Zoom>().unwrap().factor(), 1.15);
 }
 
 #[test]
@@ -232,7 +290,7 @@ fn contact_sheet_shows_every_capture_asked_for() {
     // The first tile holds the first capture's back view, resized.
     let set = dataset::read_labels(d.path()).unwrap();
     let first = set.iter().enumerate().min_by_key(|(i, r)| (r.count, *i)).unwrap().1;
-    let expect = dataset::read::decode_view(&d.path().join(&first.capture).join("back.png"), 32).unwrap();
+    let expect = dataset::read::decode_view(&d.path().join(&first.capture).join("back.png"), 32, Zoom::NONE).unwrap();
     let px = sheet.get_pixel(4 + 16, 4 + 16).0;
     let k = (16 * 32 + 16) * 3;
     assert_eq!(px, [expect[k], expect[k + 1], expect[k + 2]]);

@@ -1,4 +1,5 @@
 use anyhow::{Context, bail};
+use handcount::dataset::Zoom;
 use handcount::dataset::read::{decode_view, find_view};
 use handcount::eval::inference;
 use handcount_core::View;
@@ -136,7 +137,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         Some(dir) => {
             let mut v: [Vec<u8>; 4] = Default::default();
             for view in View::ALL {
-                v[view.index()] = decode_view(&find_view(dir, view)?, model.view_side as u32)?;
+                // The pixels do not change the time: no zoom.
+                v[view.index()] = decode_view(&find_view(dir, view)?, model.view_side as u32, Zoom::NONE)?;
             }
             v
         }

@@ -1,4 +1,5 @@
-use handcount::dataset::{LoadOptions, load};
+use handcount::dataset::read::ZOOM_KEY;
+use handcount::dataset::{LoadOptions, Zoom, load};
 use std::path::PathBuf;
 
 /// Load a capture dataset the way training does, and report on it.
@@ -43,9 +44,15 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let parts: Vec<String> =
         hist.iter().map(|(c, n)| format!("{}:{n}", c.map(|c| c.to_string()).unwrap_or_else(|| "?".into()))).collect();
     println!("counts {}", parts.join(" "));
+    if set.zoom != Zoom::NONE {
+        println!(
+            "zoom {} (dataset.json `{ZOOM_KEY}`): every view cut to the centred 1/{} of its square",
+            set.zoom, set.zoom
+        );
+    }
     if set.cropped_views > 0 {
         println!(
-            "cut {} views that were not square to their centred square (the capture format's policy)",
+            "cut {} views to a smaller centred square (not square, or zoomed: the capture format's policy)",
             set.cropped_views
         );
     }

@@ -25,6 +25,8 @@ pub struct Args {
     /// "uncertain" (above 0, at most 1; 1 always looks again).
     #[arg(long, default_value_t = CostModel::default().min_confidence(), value_parser = min_confidence)]
     min_confidence: f32,
+    #[command(flatten)]
+    zoom: super::ZoomArg,
 }
 
 fn over_cost(s: &str) -> Result<f32, String> {
@@ -48,12 +50,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let path = find_view(&a.capture, v)?;
         // The capture format's policy (`ViewFit`): say what was done to a
         // view of another size.
-        let (rgb, fit) = decode_view_fitted(&path, model.view_side as u32)?;
+        let (rgb, fit) = decode_view_fitted(&path, model.view_side as u32, a.zoom.zoom)?;
         if fit.cropped || fit.resized {
             let ((w, h), side) = (fit.from, model.view_side);
             let mut done = Vec::new();
             if fit.cropped {
-                done.push(format!("cut to its centred {0}x{0}", w.min(h)));
+                done.push(format!("cut to its centred {0}x{0}", fit.window.2));
             }
             if fit.resized {
                 done.push(format!("resized to the model's {side}x{side}"));

@@ -19,6 +19,8 @@ pub struct Args {
     /// square when not square, then resized (docs/CAPTURE_FORMAT.md).
     #[arg(long, default_value_t = 64)]
     size: u32,
+    #[command(flatten)]
+    zoom: super::ZoomArg,
     /// Write here instead of standard output.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -32,7 +34,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let mut bytes = header.emit().to_vec();
     let mut crc = FramesCrc::default();
     for v in header.order {
-        let frame = decode_view(&find_view(&a.capture, v)?, a.size)?;
+        let frame = decode_view(&find_view(&a.capture, v)?, a.size, a.zoom.zoom)?;
         crc.update(&frame);
         bytes.extend(frame);
     }

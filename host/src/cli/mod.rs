@@ -15,6 +15,18 @@ mod verify;
 
 use clap::{Parser, Subcommand};
 
+/// `--zoom`, for the commands that read one capture folder (a dataset names
+/// its zoom in its `dataset.json`: `"view_zoom"`).
+#[derive(clap::Args, Debug, Clone, Copy)]
+pub struct ZoomArg {
+    /// Keep the centred 1/ZOOM of each view's square before resizing (1 to
+    /// 4): for cameras that see wider than the simulator's, whose objects
+    /// come out smaller than any the model trained on and are under-counted
+    /// (1.15 undoes 15 % wider; docs/CAPTURE_FORMAT.md, "Images").
+    #[arg(long, default_value_t = handcount::dataset::Zoom::NONE)]
+    pub zoom: handcount::dataset::Zoom,
+}
+
 /// Count the objects a robot hand is holding, from four camera views.
 ///
 /// The data path: `simulate` makes four-view grasp captures in the capture

@@ -5,7 +5,9 @@
 pub mod read;
 pub mod write;
 
-pub use read::{Dataset, DatasetError, LabelRow, LoadOptions, decode_view_bytes, load, parse_labels, read_labels};
+pub use read::{
+    Dataset, DatasetError, LabelRow, LoadOptions, Zoom, decode_view_bytes, load, parse_labels, read_labels,
+};
 pub use write::{OutputError, SimulationReport, prepare_output, simulate_to_dir};
 
 /// The labels file every dataset has.

@@ -49,6 +49,8 @@ pub enum DatasetError {
     AmbiguousView { dir: PathBuf, view: &'static str, first: String, second: String },
     #[error("{path}: the `{view}` view is not a file")]
     ViewNotAFile { path: PathBuf, view: &'static str },
+    #[error("{path}: {message}")]
+    BadMetadata { path: PathBuf, message: String },
 }
 
 /// One line of `labels.csv`.
@@ -166,7 +168,9 @@ pub struct Dataset {
     /// from the simulator, or a folder's `tactile.csv` when every capture
     /// has one; `None` otherwise.
     pub tactile: Option<Vec<Vec<f32>>>,
-    /// Views that were not square, cut to their centred square ([`ViewFit`]).
+    /// The zoom its `dataset.json` names ([`Zoom`]), applied to every view.
+    pub zoom: Zoom,
+    /// Views cut to a smaller square: not square, or zoomed ([`ViewFit`]).
     pub cropped_views: usize,
     /// Views of another side than `size`, resized to it.
     pub resized_views: usize,
@@ -248,51 +252,144 @@ pub fn find_view(dir: &Path, view: View) -> Result<PathBuf, DatasetError> {
 pub struct ViewFit {
     /// The image's size as decoded, `(width, height)`.
     pub from: (u32, u32),
-    /// Whether its sides were cut to the centred square.
+    /// The square kept, `(x0, y0, side)` in the decoded image's pixels.
+    pub window: (u32, u32, u32),
+    /// Whether it was cut: not square, or zoomed ([`Zoom`]).
     pub cropped: bool,
     /// Whether it was resized to the model's side.
     pub resized: bool,
 }
 
-/// `img` fitted to `size` x `size` ([`ViewFit`]'s policy).
-pub fn fit_view(img: image::RgbImage, size: u32) -> (image::RgbImage, ViewFit) {
+impl ViewFit {
+    /// Where a point of the decoded image lands in the fitted view of side
+    /// `size` (the object marks of `objects.csv` move with their view).
+    pub fn map(&self, size: u32, [x, y]: [f32; 2]) -> [f32; 2] {
+        let (x0, y0, side) = self.window;
+        let scale = size as f32 / side as f32;
+        [(x - x0 as f32) * scale, (y - y0 as f32) * scale]
+    }
+}
+
+/// How much of each view's centred square a reader keeps before it resizes:
+/// `1 / zoom` of its side, so a zoom of 1.15 undoes cameras that see 15 %
+/// wider than the simulator's (the models count partly by an object's size
+/// in pixels; docs/TRAINING.md, "Which part of the look costs the points").
+/// One factor per recorded set: `"view_zoom"` in its `dataset.json`
+/// ([`ZOOM_KEY`]), or `--zoom` for the commands that read one capture
+/// folder. 1 (the default) keeps the whole square.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Zoom(f32);
+
+/// The key of [`Zoom`] in a dataset's `dataset.json`.
+pub const ZOOM_KEY: &str = "view_zoom";
+
+impl Zoom {
+    /// No zoom: the whole centred square.
+    pub const NONE: Zoom = Zoom(1.0);
+    /// The largest zoom a reader takes (a quarter of the side).
+    pub const MAX: f32 = 4.0;
+
+    /// A zoom of `factor`, refused outside `1..=MAX` (a zoom below 1 would
+    /// need pixels the camera did not record).
+    pub fn new(factor: f32) -> Result<Zoom, String> {
+        if factor.is_finite() && (1.0..=Self::MAX).contains(&factor) {
+            Ok(Zoom(factor))
+        } else {
+            Err(format!("a view zoom must be a number from 1 to {} (got {factor})", Self::MAX))
+        }
+    }
+
+    pub fn factor(self) -> f32 {
+        self.0
+    }
+
+    /// The side kept of a square of side `side`: at least one pixel.
+    fn keep(self, side: u32) -> u32 {
+        ((side as f32 / self.0).round() as u32).clamp(1, side)
+    }
+
+    /// The zoom a dataset's `dataset.json` names (`"view_zoom"`), or
+    /// [`Zoom::NONE`] when it has no such file or key.
+    pub fn of_dataset(dir: &Path) -> Result<Zoom, DatasetError> {
+        let path = dir.join(super::METADATA);
+        let text = match std::fs::read_to_string(&path) {
+            Ok(text) => text,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Zoom::NONE),
+            Err(source) => return Err(DatasetError::Io { path, source }),
+        };
+        let bad = |message: String| DatasetError::BadMetadata { path: path.clone(), message };
+        let value: serde_json::Value = serde_json::from_str(&text).map_err(|e| bad(format!("not JSON: {e}")))?;
+        match value.get(ZOOM_KEY) {
+            None => Ok(Zoom::NONE),
+            Some(v) => {
+                let factor = v.as_f64().ok_or_else(|| bad(format!("`{ZOOM_KEY}` is not a number: {v}")))?;
+                Zoom::new(factor as f32).map_err(|e| bad(format!("`{ZOOM_KEY}`: {e}")))
+            }
+        }
+    }
+}
+
+impl Default for Zoom {
+    fn default() -> Self {
+        Zoom::NONE
+    }
+}
+
+impl std::fmt::Display for Zoom {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}", self.0)
+    }
+}
+
+impl std::str::FromStr for Zoom {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Zoom, String> {
+        Zoom::new(s.trim().parse::<f32>().map_err(|_| format!("`{s}` is not a number"))?)
+    }
+}
+
+/// `img` fitted to `size` x `size` ([`ViewFit`]'s policy): its centred
+/// square, of which `zoom` keeps the centred `1 / zoom`, resized.
+pub fn fit_view(img: image::RgbImage, size: u32, zoom: Zoom) -> (image::RgbImage, ViewFit) {
     let (w, h) = img.dimensions();
-    let side = w.min(h);
-    let cropped = w != h;
-    let img = if cropped {
-        image::imageops::crop_imm(&img, (w - side) / 2, (h - side) / 2, side, side).to_image()
-    } else {
-        img
-    };
+    let side = zoom.keep(w.min(h));
+    let window = ((w - side) / 2, (h - side) / 2, side);
+    let cropped = side != w || side != h;
+    let img = if cropped { image::imageops::crop_imm(&img, window.0, window.1, side, side).to_image() } else { img };
     let resized = side != size;
     let img = if resized { image::imageops::resize(&img, size, size, FilterType::Triangle) } else { img };
-    (img, ViewFit { from: (w, h), cropped, resized })
+    (img, ViewFit { from: (w, h), window, cropped, resized })
 }
 
 /// Decode one image file to RGB8 at `size` x `size` ([`ViewFit`]'s policy).
-pub fn decode_view(path: &Path, size: u32) -> Result<Vec<u8>, DatasetError> {
-    Ok(decode_view_fitted(path, size)?.0)
+pub fn decode_view(path: &Path, size: u32, zoom: Zoom) -> Result<Vec<u8>, DatasetError> {
+    Ok(decode_view_fitted(path, size, zoom)?.0)
 }
 
 /// [`decode_view`], and how the view was fitted.
-pub fn decode_view_fitted(path: &Path, size: u32) -> Result<(Vec<u8>, ViewFit), DatasetError> {
+pub fn decode_view_fitted(path: &Path, size: u32, zoom: Zoom) -> Result<(Vec<u8>, ViewFit), DatasetError> {
     let bytes = std::fs::read(path).map_err(|source| DatasetError::Io { path: path.to_owned(), source })?;
-    decode_view_bytes_fitted(&bytes, path, size)
+    decode_view_bytes_fitted(&bytes, path, size, zoom)
 }
 
 /// Decode an image file's bytes (`path` names it in errors) to RGB8 at
 /// `size` x `size` ([`ViewFit`]'s policy).
-pub fn decode_view_bytes(bytes: &[u8], path: &Path, size: u32) -> Result<Vec<u8>, DatasetError> {
-    Ok(decode_view_bytes_fitted(bytes, path, size)?.0)
+pub fn decode_view_bytes(bytes: &[u8], path: &Path, size: u32, zoom: Zoom) -> Result<Vec<u8>, DatasetError> {
+    Ok(decode_view_bytes_fitted(bytes, path, size, zoom)?.0)
 }
 
-fn decode_view_bytes_fitted(bytes: &[u8], path: &Path, size: u32) -> Result<(Vec<u8>, ViewFit), DatasetError> {
+fn decode_view_bytes_fitted(
+    bytes: &[u8],
+    path: &Path,
+    size: u32,
+    zoom: Zoom,
+) -> Result<(Vec<u8>, ViewFit), DatasetError> {
     if !super::VIEW_SIDES.contains(&size) {
         return Err(DatasetError::BadViewSide { size });
     }
     let bad = |message: String| DatasetError::BadImage { path: path.to_owned(), message };
     let img = image::load_from_memory(bytes).map_err(|e| bad(e.to_string()))?.to_rgb8();
-    let (img, fit) = fit_view(img, size);
+    let (img, fit) = fit_view(img, size, zoom);
     Ok((img.into_raw(), fit))
 }
 
@@ -302,7 +399,7 @@ type Decoded = ([Vec<u8>; 4], [Option<ViewFit>; 4], Option<Vec<f32>>, Option<[Ve
 
 /// The object marks of a capture's `objects.csv` (the simulator's ground
 /// truth, docs/CAPTURE_FORMAT.md), each view's moved as its view was fitted
-/// (`fits`: cut to its centred square, then scaled to `size`); `None` when
+/// (`fits`: cut to its centred square, zoomed, then scaled to `size`); `None` when
 /// the capture has none.
 pub fn read_objects(
     dir: &Path,
@@ -346,14 +443,7 @@ pub fn read_objects(
             Some(b)
         };
         // Where the view was cut and how much it was scaled.
-        let (ox, oy, scale) = match fits[v.index()] {
-            Some(ViewFit { from: (w, h), .. }) => {
-                let side = w.min(h);
-                (((w - side) / 2) as f32, ((h - side) / 2) as f32, size as f32 / side as f32)
-            }
-            None => (0.0, 0.0, 1.0),
-        };
-        let at = |x: f32, y: f32| [(x - ox) * scale, (y - oy) * scale];
+        let at = |x: f32, y: f32| fits[v.index()].map_or([x, y], |fit| fit.map(size, [x, y]));
         let [px, py] = at(number(cx)?, number(cy)?);
         let bbox = bbox.map(|[a, b, c, d]| {
             let ([a, b], [c, d]) = (at(a, b), at(c, d));
@@ -389,7 +479,7 @@ pub fn read_tactile(dir: &Path) -> Result<Option<Vec<f32>>, DatasetError> {
     Ok(Some(values))
 }
 
-fn load_capture(root: &Path, labels: &Path, row: &LabelRow, size: u32) -> Result<Decoded, DatasetError> {
+fn load_capture(root: &Path, labels: &Path, row: &LabelRow, size: u32, zoom: Zoom) -> Result<Decoded, DatasetError> {
     let dir = root.join(&row.capture);
     if !dir.is_dir() {
         return Err(DatasetError::MissingCapture { labels: labels.to_owned(), line: row.line, path: dir });
@@ -397,7 +487,7 @@ fn load_capture(root: &Path, labels: &Path, row: &LabelRow, size: u32) -> Result
     let mut views: [Vec<u8>; 4] = Default::default();
     let mut fits = [None; 4];
     for v in View::ALL {
-        let (pixels, fit) = decode_view_fitted(&find_view(&dir, v)?, size)?;
+        let (pixels, fit) = decode_view_fitted(&find_view(&dir, v)?, size, zoom)?;
         (views[v.index()], fits[v.index()]) = (pixels, Some(fit));
     }
     let objects = read_objects(&dir, &fits, size)?;
@@ -415,8 +505,9 @@ pub fn load(dir: &Path, options: &LoadOptions) -> Result<Dataset, DatasetError> 
     if let Some(r) = rows.iter().find(|r| options.require_counts && r.count.is_none()) {
         return Err(DatasetError::MissingCount { path: labels, line: r.line, name: r.capture.clone() });
     }
+    let zoom = Zoom::of_dataset(dir)?;
     let decoded: Vec<Result<Decoded, DatasetError>> =
-        rows.par_iter().map(|row| load_capture(dir, &labels, row, options.size)).collect();
+        rows.par_iter().map(|row| load_capture(dir, &labels, row, options.size, zoom)).collect();
 
     let mut kept_rows = Vec::with_capacity(rows.len());
     let mut pixels = Vec::with_capacity(rows.len());
@@ -454,6 +545,7 @@ pub fn load(dir: &Path, options: &LoadOptions) -> Result<Dataset, DatasetError> 
         pixels,
         objects: objects.into_iter().collect::<Option<Vec<_>>>().filter(|o| !o.is_empty()),
         tactile: tactile.into_iter().collect::<Option<Vec<_>>>().filter(|t| !t.is_empty()),
+        zoom,
         cropped_views,
         resized_views,
         unlisted_folders,
