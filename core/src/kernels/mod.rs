@@ -418,13 +418,17 @@ pub fn conv2d(
     out: &mut [i8],
 ) -> Result<(), KernelError> {
     let sides = check_conv(x, conv, shortcut, zp_out, out)?;
-    let taps = conv.k * conv.k * x.c;
-    if shortcut.is_none() && taps <= NARROW_TAPS && conv.c_out.is_multiple_of(4) && conv.c_out <= NARROW_CHANNELS {
+    if is_narrow(conv, x.c, shortcut.is_some()) {
         conv_narrow(x, conv, zp_out, relu, out, sides);
     } else {
         conv_blocked(x, conv, shortcut, zp_out, relu, out, sides);
     }
     Ok(())
+}
+
+/// Whether [`conv2d`] runs `conv` over `c_in` channels with [`conv_narrow`].
+fn is_narrow(conv: &Conv, c_in: usize, shortcut: bool) -> bool {
+    !shortcut && conv.k * conv.k * c_in <= NARROW_TAPS && conv.c_out.is_multiple_of(4) && conv.c_out <= NARROW_CHANNELS
 }
 
 /// Most taps of a convolution [`conv_narrow`] takes (the stem's 27, padded
@@ -891,11 +895,7 @@ mod tests {
                             let mut got = vec![0i8; want.len()];
                             conv2d(&x, &conv, sc, zp_out, relu, &mut got).unwrap();
                             assert_eq!(got, want, "c_in {c_in} c_out {c_out} k {k} stride {stride} {sc:?} relu {relu}");
-                            let narrow = sc.is_none()
-                                && k * k * c_in <= NARROW_TAPS
-                                && c_out % 4 == 0
-                                && c_out <= NARROW_CHANNELS;
-                            runs[narrow as usize] += 1;
+                            runs[is_narrow(&conv, c_in, sc.is_some()) as usize] += 1;
                         }
                     }
                 }
