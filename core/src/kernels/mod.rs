@@ -277,6 +277,7 @@ impl OutputStage {
         let mut a4 = acc.chunks_exact(4);
         let mut s4 = scales.chunks_exact(4);
         for ((d, a), s) in (&mut d4).zip(&mut a4).zip(&mut s4) {
+            // Chunks of exactly 4: the conversions cannot fail.
             let (Ok(a), Ok(s)) = (<[i32; 4]>::try_from(a), <[Scale; 4]>::try_from(s)) else { continue };
             d.copy_from_slice(&self.apply4(a, s));
         }
@@ -305,9 +306,9 @@ fn dot(a: &[i16], w: &[u8]) -> i32 {
 }
 
 /// Four dot products of `w` (bytes read as i8) with `a[0..4]` in one pass
-/// over `w`: each group of 8 weights is loaded and widened once for four
-/// pixels and multiplied with each pixel's 8 taps by [`wide`]'s `i16x8::dot`,
-/// the pairwise multiply-add of the target's base vector set (SSE2's
+/// over `w`: each step of [`LANES`] weights is loaded and widened once for
+/// four pixels and multiplied with each pixel's taps by [`wide`]'s
+/// `i16x16::dot`, the pairwise multiply-add of the target's base vector set (SSE2's
 /// `pmaddwd` on x86-64, NEON on AArch64, simd128 on wasm; plain Rust on a
 /// target without one, such as a Cortex-M). Exact: every product is at most
 /// 255 * 128 in size, so a pair's sum fits i32 by far.
@@ -445,9 +446,9 @@ const NARROW_PIXELS: usize = 32;
 /// vectorised over output channels rather than taps: for each pair of taps,
 /// the pixel's two values broadcast and multiplied with the two weights of 4
 /// channels at once (`i16x8::dot`), so a pixel's channels come out of the
-/// lanes with no horizontal sum; per tap, a dot product over taps had only 27
-/// taps per requantization to share its sums over. The weights are laid out
-/// so once per call (1 KiB on the stack), and the patches of
+/// lanes with no horizontal sum (a dot product over the taps, as
+/// [`conv_blocked`] takes, ends in one for every 27 taps). The weights are
+/// laid out so once per call (2 KiB on the stack), and the patches of
 /// [`NARROW_PIXELS`] pixels are gathered before the first is read: a vector
 /// load right behind the small stores that wrote it cannot be forwarded and
 /// waits for them.
