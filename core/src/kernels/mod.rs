@@ -409,7 +409,7 @@ pub(crate) fn check_fit(
 /// fused shortcut, requantized to `zp_out` and clamped (ReLU fused when `relu`).
 /// The portable kernels: plain Rust with [`wide`]'s vectors, any target. A
 /// convolution with few taps and no shortcut (the 3-channel stem) goes to
-/// [`conv_narrow`], every other to [`conv_blocked`].
+/// `conv_narrow`, every other to `conv_blocked`.
 pub fn conv2d(
     x: &Tensor,
     conv: &Conv,
