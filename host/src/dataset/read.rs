@@ -240,8 +240,9 @@ pub fn find_view(dir: &Path, view: View) -> Result<PathBuf, DatasetError> {
 
 /// How a decoded view became the model's `size` x `size` input, by the
 /// capture format's policy (docs/CAPTURE_FORMAT.md): a view that is not
-/// square is cut to its centred square, then any view of another side is
-/// resized with a triangle filter. Why a crop and not a letterbox: the
+/// square is cut to its centred square (of which a set's [`Zoom`] keeps the
+/// centred `1 / zoom`), then any view of another side is resized with a
+/// triangle filter. Why a crop and not a letterbox: the
 /// cameras aim at the grasp, so the hand and its objects stay whole, they
 /// keep their proportions (a stretch would make a ball an ellipse), and a
 /// camera with the training views' vertical field of view keeps their size in
