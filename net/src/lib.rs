@@ -50,6 +50,7 @@ use burn::nn::{
 use burn::prelude::*;
 
 extern crate alloc;
+use alloc::vec;
 use alloc::vec::Vec;
 
 /// Length of the projection (a power of two: the core FFTs it, at this length).
@@ -164,6 +165,7 @@ impl NetConfig {
             embedder: Embedder::new(self, device),
             classifier: Classifier::new(self, device),
             density: None,
+            scene: None,
             config: self.clone(),
         }
     }
@@ -443,10 +445,12 @@ impl Embedder {
         self.project_with_map(x).0
     }
 
-    /// [`Self::project`], and the encoder's last map it was pooled from.
-    pub fn project_with_map(&self, x: Tensor<4>) -> (Tensor<2>, Tensor<4>) {
+    /// [`Self::project`], the encoder's last map and what the head read of
+    /// it ([`Encoder::pool`]).
+    pub fn project_with_map(&self, x: Tensor<4>) -> (Tensor<2>, Tensor<4>, Tensor<2>) {
         let map = self.encoder.last_map(x);
-        (crate::l2_normalize(self.head(self.encoder.pool(map.clone()))), map)
+        let pooled = self.encoder.pool(map.clone());
+        (crate::l2_normalize(self.head(pooled.clone())), map, pooled)
     }
 }
 
@@ -484,6 +488,11 @@ pub struct CountModel {
     /// encoder where the objects are (the host's `--density-weight`). `None`
     /// in every saved model; inference, the quantizer and the core never read it.
     pub density: Option<Conv2d>,
+    /// Training only, like [`Self::density`] and beside it: a small dense
+    /// network from what the projection head reads ([`Encoder::pool`]) to
+    /// the objects' places in the scene ([`SceneHead`]; the host's
+    /// `--density-mass scene`).
+    pub scene: Option<SceneHead>,
     /// Not a parameter: saved as the burnpack's metadata, not as a tensor.
     #[module(skip)]
     pub config: NetConfig,
@@ -516,12 +525,62 @@ impl CountModel {
         self
     }
 
+    /// This model with a fresh scene head (see [`Self::scene`]).
+    pub fn with_scene_head(mut self, device: &Device) -> Self {
+        self.scene = Some(SceneHead::new(self.config.pooled_features(), device));
+        self
+    }
+
     /// `z'` and, when the model has a density head, its density map
-    /// `[B, 1, H / 16, W / 16]`.
+    /// `[B, 1, H / 16, W / 16]`; with a scene head too, that map's cells
+    /// and the scene's side by side, `[B, 1, 1, H W / 256 + SCENE_CELLS]`
+    /// (one squared error then covers both).
     pub fn features_and_density(&self, x: Tensor<4>) -> (Tensor<2>, Option<Tensor<4>>) {
-        let (z, map) = self.embedder.project_with_map(x);
+        let (z, map, pooled) = self.embedder.project_with_map(x);
         let density = self.density.as_ref().map(|head| head.forward(map));
+        let density = match (density, &self.scene) {
+            (Some(d), Some(scene)) => {
+                let both = Tensor::cat(vec![d.flatten(1, 3), scene.forward(pooled)], 1);
+                let [b, n] = both.dims();
+                Some(both.reshape([b, 1, 1, n]))
+            }
+            (d, _) => d,
+        };
         (crate::fourier_features(z, self.fourier_weight()), density)
+    }
+}
+
+/// Cells a side of the grid of the scene around the point the cameras aim
+/// at, that [`SceneHead`] predicts the objects' places on.
+pub const SCENE_GRID: usize = 4;
+/// Cells of the scene's grid, `SCENE_GRID^3`.
+pub const SCENE_CELLS: usize = SCENE_GRID * SCENE_GRID * SCENE_GRID;
+
+/// Training only: pooled features -> hidden layer -> one object mass per cell
+/// of the scene's grid, `[B, SCENE_CELLS]`. Each object is there once,
+/// however many views show it (the map sums to the count), so predicting it
+/// asks the encoder to tell one object seen in three views from three.
+#[derive(Module, Debug)]
+pub struct SceneHead {
+    pub fc1: Linear,
+    pub fc2: Linear,
+    relu: Relu,
+}
+
+impl SceneHead {
+    /// Hidden units of the scene head.
+    pub const HIDDEN: usize = 128;
+
+    pub fn new(pooled: usize, device: &Device) -> Self {
+        SceneHead {
+            fc1: LinearConfig::new(pooled, Self::HIDDEN).init(device),
+            fc2: LinearConfig::new(Self::HIDDEN, SCENE_CELLS).init(device),
+            relu: Relu::new(),
+        }
+    }
+
+    pub fn forward(&self, pooled: Tensor<2>) -> Tensor<2> {
+        self.fc2.forward(self.relu.forward(self.fc1.forward(pooled)))
     }
 }
 

@@ -331,6 +331,35 @@ fn a_density_run_trains_its_head_resumes_exactly_and_saves_the_plain_network() {
 }
 
 #[test]
+fn a_scene_run_trains_both_heads_resumes_exactly_and_saves_the_plain_network() {
+    let _turn = one_at_a_time();
+    let cfg = simulated(&TrainConfig {
+        contrastive_epochs: 2,
+        classifier_epochs: 1,
+        density_weight: 1.0,
+        density_mass: DensityMass::Scene,
+        pooling: Pooling::Spatial,
+        ..config()
+    });
+    let whole = tempfile::tempdir().unwrap();
+    let a = train(None, &cfg, whole.path(), false, &ProgressBar::hidden()).unwrap();
+    let density: Vec<f64> = a.history.iter().filter_map(|e| e.density_loss).collect();
+    assert_eq!(density.len(), 2);
+    assert!(density.iter().all(|d| d.is_finite() && *d > 0.0), "{density:?}");
+    let part = tempfile::tempdir().unwrap();
+    train_for(None, &cfg, part.path(), false, &ProgressBar::hidden(), Some(1)).unwrap();
+    let b = train(None, &cfg, part.path(), true, &ProgressBar::hidden()).unwrap();
+    for (x, y) in a.history.iter().zip(&b.history) {
+        assert!((x.loss - y.loss).abs() < 1e-5 * x.loss.abs().max(1.0), "{x:?} vs {y:?}");
+        assert_eq!(x.density_loss.map(|d| (d * 1e4).round()), y.density_loss.map(|d| (d * 1e4).round()));
+    }
+    let bytes = std::fs::read(&a.model_path).unwrap();
+    assert!(!bytes.windows(5).any(|w| w == b"scene"), "the scene head was saved");
+    let model = load_model(&a.model_path, &Backend::Flex.device()).unwrap();
+    assert!(model.density.is_none() && model.scene.is_none());
+}
+
+#[test]
 fn sharded_contrastive_gradients_are_those_of_the_whole_batch_loss() {
     use burn::prelude::*;
     use handcount::train::{loss, model::CountModel, step};

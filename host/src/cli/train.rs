@@ -122,7 +122,10 @@ pub struct Args {
     /// What the density target sums to: `view` gives each object its mass
     /// in every view it shows in (an object seen in three views counts
     /// three times; the shipped models), `object` shares it among those
-    /// views, so the map sums to the count.
+    /// views, so the map sums to the count; `scene` keeps the `view` map
+    /// and adds each object once on a 4x4x4 grid of the space the cameras
+    /// look at, predicted by a small dense head from what the projection
+    /// head reads, so the views must be associated (it sums to the count).
     #[arg(long, value_enum, default_value_t = recipe().density_mass)]
     density_mass: DensityMass,
     /// w1 in z' = z + w1*F(z); 0 is plain SupCon.

@@ -164,6 +164,10 @@ pub struct Dataset {
     /// simulated captures (made in memory, or a folder's `objects.csv` in
     /// every capture), `None` otherwise.
     pub objects: Option<Vec<[Vec<super::ObjectMark>; 4]>>,
+    /// Per capture, per object (in the order of [`Self::objects`]), its
+    /// place in the scene ([`crate::sim::Capture::places`]): known only for
+    /// captures simulated in memory (`objects.csv` does not say it).
+    pub places: Option<Vec<Vec<[f32; 3]>>>,
     /// Per capture, its tactile readings ([`crate::sim::tactile::TAXELS`]):
     /// from the simulator, or a folder's `tactile.csv` when every capture
     /// has one; `None` otherwise.
@@ -545,6 +549,8 @@ pub fn load(dir: &Path, options: &LoadOptions) -> Result<Dataset, DatasetError> 
         rows: kept_rows,
         pixels,
         objects: objects.into_iter().collect::<Option<Vec<_>>>().filter(|o| !o.is_empty()),
+        // objects.csv says where each object shows in each view, not where it is.
+        places: None,
         tactile: tactile.into_iter().collect::<Option<Vec<_>>>().filter(|t| !t.is_empty()),
         zoom,
         cropped_views,

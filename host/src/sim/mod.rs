@@ -280,6 +280,11 @@ pub struct Capture {
     pub tactile: Vec<f32>,
     /// The settled grasp, in the hand frame.
     pub grasp: Grasp,
+    /// Per object, its centre from the point the four cameras aim at, in
+    /// the cameras' frame (metres; x towards the front camera, y towards the
+    /// left one, z up): where it is in the scene the views show, which the
+    /// views must be associated to tell (the training's `--density-mass scene`).
+    pub places: Vec<[f32; 3]>,
 }
 
 /// An object counts as hidden in a view when less than this share of its
@@ -383,7 +388,8 @@ pub fn simulate_with_count<R: Rng>(
         objects[v.index()] = obj;
     }
     let tactile = tactile::read(&grasp, rng);
-    Ok(Capture { index, shape: config.shape, count, size: config.size, views, objects, tactile, grasp })
+    let places = grasp.objects.iter().map(|p| (wrist * p.translation - grasp_centre).to_array()).collect();
+    Ok(Capture { index, shape: config.shape, count, size: config.size, views, objects, tactile, grasp, places })
 }
 
 /// Azimuth (radians) of each camera around the cell, in [`View::ALL`] order.

@@ -243,7 +243,21 @@ pub enum DensityMass {
     /// proportion to its per-view mass: the map sums to the count, so the
     /// encoder is asked to tell one object seen three times from three.
     Object,
+    /// The `view` map, and beside it each object once at its place in the
+    /// scene: a grid of [`handcount_net::SCENE_GRID`]^3 cells around the point
+    /// the cameras aim at ([`scene_targets`]), predicted from what the
+    /// projection head reads by a head that sees every view
+    /// ([`handcount_net::SceneHead`]). The scene's cells sum to the count,
+    /// and no single view tells where an object is in depth: the views must
+    /// be associated.
+    Scene,
 }
+
+/// Half the side of the cube around the cameras' aim point that the scene
+/// target's grid covers (metres; 4 cm cells, about an object apiece): it
+/// holds nearly every held sphere and cylinder and 83 % of cubes, the rest
+/// adding their mass to its border cells (`scene_targets`' test).
+pub const SCENE_HALF_SIDE: f32 = 0.08;
 
 /// The density targets of tiled `samples` (their `shifts` from
 /// [`batch_data_and_shifts`]): per sample a map of the encoder's last cells
@@ -255,8 +269,68 @@ pub enum DensityMass {
 /// does not ask. `None` when `set` has no object marks.
 /// With [`DensityMass::Object`] each object's masses are shared among its
 /// views instead, so the map sums to the count.
+/// With [`DensityMass::Scene`], each sample's map of cells and its
+/// [`scene_targets`] side by side, `[B, 1, 1, G * G + SCENE_CELLS]`.
 pub fn density_targets(set: &Dataset, samples: &[usize], shifts: &[Shifts], mass: DensityMass) -> Option<TensorData> {
-    density_targets_at(set, samples, shifts, OUTPUT_STRIDE, mass)
+    match mass {
+        DensityMass::Scene => {
+            // [B, 1, 1, G * G + SCENE_CELLS]: as the model's two heads' outputs
+            // (`CountModel::features_and_density`).
+            let view = density_targets_at(set, samples, shifts, OUTPUT_STRIDE, DensityMass::View)?;
+            let scene = scene_targets(set, samples)?;
+            let (a, b) = (view.as_slice::<f32>().ok()?, scene.as_slice::<f32>().ok()?);
+            let (na, nb) = (a.len() / samples.len().max(1), b.len() / samples.len().max(1));
+            let both: Vec<f32> = (0..samples.len())
+                .flat_map(|k| a[k * na..(k + 1) * na].iter().chain(&b[k * nb..(k + 1) * nb]).copied())
+                .collect();
+            Some(TensorData::new(both, [samples.len(), 1, 1, na + nb]))
+        }
+        _ => density_targets_at(set, samples, shifts, OUTPUT_STRIDE, mass),
+    }
+}
+
+/// The scene targets of `samples`: per sample the [`handcount_net::SCENE_GRID`]^3
+/// cells of a cube of side `2 * SCENE_HALF_SIDE` around the cameras' aim
+/// point (cell `(x, y, z)` at `(z * G + y) * G + x`; `[B, SCENE_CELLS]`), each held object adding its largest
+/// mass over the views ([`object_mass`]: 1 when a quarter of it shows in
+/// some view) spread by a Gaussian of half a cell around its centre
+/// ([`crate::sim::Capture::places`]). Augmentation shifts move views by a few
+/// pixels, not the scene, so the target ignores them. `None` when `set` does
+/// not know the places (captures read from a folder).
+pub fn scene_targets(set: &Dataset, samples: &[usize]) -> Option<TensorData> {
+    use handcount_net::{SCENE_CELLS, SCENE_GRID as G};
+    let (places, objects) = (set.places.as_ref()?, set.objects.as_ref()?);
+    let cell = 2.0 * SCENE_HALF_SIDE / G as f32;
+    let sigma = cell / 2.0;
+    let centre = |i: usize| -SCENE_HALF_SIDE + (i as f32 + 0.5) * cell;
+    let mut out = vec![0.0f32; samples.len() * G * G * G];
+    let mut spread = vec![0.0f32; G * G * G];
+    for (k, &i) in samples.iter().enumerate() {
+        let map = &mut out[k * G * G * G..(k + 1) * G * G * G];
+        for (j, p) in places[i].iter().enumerate() {
+            let mass = objects[i]
+                .iter()
+                .filter_map(|view| view.get(j))
+                .filter(|m| m.centre.iter().all(|c| c.is_finite()))
+                .map(|m| object_mass(m.visible))
+                .fold(0.0, f32::max);
+            if mass == 0.0 {
+                continue;
+            }
+            for (c, w) in spread.iter_mut().enumerate() {
+                let (dx, dy, dz) = (centre(c % G) - p[0], centre(c / G % G) - p[1], centre(c / (G * G)) - p[2]);
+                *w = (-(dx * dx + dy * dy + dz * dz) / (2.0 * sigma * sigma)).exp();
+            }
+            let total: f32 = spread.iter().sum();
+            if total <= 0.0 || !total.is_finite() {
+                continue;
+            }
+            for (m, w) in map.iter_mut().zip(&spread) {
+                *m += mass * w / total;
+            }
+        }
+    }
+    Some(TensorData::new(out, [samples.len(), SCENE_CELLS]))
 }
 
 /// [`density_targets`] on a map of one cell per `stride` x `stride` input
@@ -293,7 +367,7 @@ pub fn density_targets_at(
                     continue;
                 }
                 let mass = match mass_rule {
-                    DensityMass::View => mass,
+                    DensityMass::View | DensityMass::Scene => mass,
                     DensityMass::Object => mass / total(j), // >= mass > 0
                 };
                 let [cx, cy] = mark.centre;
@@ -455,5 +529,63 @@ mod tests {
             assert!((sum - seen).abs() < 1e-3, "capture {k}: {sum} against {seen} of {count}");
         }
         assert!(objects.iter().any(|m| m[0].len() >= 2), "some capture holds several objects");
+    }
+
+    #[test]
+    fn scene_targets_put_each_held_object_once_at_its_place_and_sum_to_the_count() {
+        use crate::sim::ObjectShape;
+        use handcount_net::{SCENE_CELLS, SCENE_GRID as G};
+        let cell = 2.0 * SCENE_HALF_SIDE / G as f32;
+        for shape in [ObjectShape::Sphere, ObjectShape::Cylinder, ObjectShape::Cube] {
+            let sim = crate::train::source::SimulatedData {
+                captures_per_epoch: 60,
+                ..crate::train::source::SimulatedData::new(shape)
+            };
+            let set = sim.epoch(0, 32, 5, false).unwrap();
+            let samples: Vec<usize> = (0..set.len()).collect();
+            let t = scene_targets(&set, &samples).unwrap();
+            assert_eq!(t.shape().to_vec(), vec![set.len(), SCENE_CELLS]);
+            let cells: Vec<f32> = t.iter::<f32>().collect();
+            // Beside the view map in the training's targets.
+            let both = density_targets(&set, &samples, &vec![[(0, 0); 4]; set.len()], DensityMass::Scene).unwrap();
+            let view = density_targets(&set, &samples, &vec![[(0, 0); 4]; set.len()], DensityMass::View).unwrap();
+            let (both, view): (Vec<f32>, Vec<f32>) = (both.iter().collect(), view.iter().collect());
+            let n = 2 * 32 / OUTPUT_STRIDE;
+            for k in 0..set.len() {
+                let row = &both[k * (n * n + SCENE_CELLS)..(k + 1) * (n * n + SCENE_CELLS)];
+                assert_eq!(row[..n * n], view[k * n * n..(k + 1) * n * n]);
+                assert_eq!(row[n * n..], cells[k * SCENE_CELLS..(k + 1) * SCENE_CELLS]);
+            }
+            let (places, objects) = (set.places.as_ref().unwrap(), set.objects.as_ref().unwrap());
+            let (mut held, mut within) = (0, 0);
+            for (k, (places, marks)) in places.iter().zip(objects).enumerate() {
+                let count = set.rows[k].count.unwrap() as usize;
+                assert_eq!(places.len(), count);
+                let inside = |p: &[f32; 3]| p.iter().all(|c| c.abs() < SCENE_HALF_SIDE);
+                held += places.len();
+                within += places.iter().filter(|p| inside(p)).count();
+                // The map sums to the objects a quarter visible in some view
+                // (less in proportion for the rest).
+                let seen = (0..count)
+                    .filter(|&j| marks.iter().any(|v| v[j].centre[0].is_finite() && v[j].visible >= 0.25))
+                    .count() as f32;
+                let map = &cells[k * G * G * G..(k + 1) * G * G * G];
+                let sum: f32 = map.iter().sum();
+                assert!(sum + 1e-4 >= seen && sum <= count as f32 + 1e-4, "{shape:?} capture {k}: {sum}, {seen}");
+                // One object: its largest cell is the one it lies in.
+                if count == 1 && seen == 1.0 {
+                    let at = |c: f32| (((c + SCENE_HALF_SIDE) / cell) as usize).min(G - 1);
+                    let [x, y, z] = places[0].map(at);
+                    let top = (0..map.len()).max_by(|&a, &b| map[a].total_cmp(&map[b])).unwrap();
+                    assert_eq!(top, (z * G + y) * G + x, "{shape:?} capture {k}");
+                }
+            }
+            // The cube holds nearly every sphere and cylinder (99.9 and 99.5 %
+            // of 1,500 held objects each) and most cubes (83 %: they lie
+            // wider; the rest add their mass to its border cells).
+            let share = within as f32 / held as f32;
+            let least = if shape == ObjectShape::Cube { 0.75 } else { 0.97 };
+            assert!(share >= least, "{shape:?}: {within} of {held} inside");
+        }
     }
 }

@@ -138,7 +138,8 @@ pub struct TrainConfig {
     #[serde(default)]
     pub density_weight: f32,
     /// What the density target sums to: the objects seen view by view
-    /// (the shipped models), or the count ([`data::DensityMass`]).
+    /// (the shipped models), or the count, shared among the views or placed
+    /// in the scene ([`data::DensityMass`]).
     #[serde(default)]
     pub density_mass: data::DensityMass,
     /// How the encoder's last map is pooled for the projection head.
@@ -344,7 +345,8 @@ impl TrainConfig {
         );
         ensure!(
             self.density_weight > 0.0 || self.density_mass == data::DensityMass::View,
-            "--density-mass object changes the density loss's target: it needs --density-weight above 0"
+            "--density-mass {:?} changes the density loss's target: it needs --density-weight above 0",
+            self.density_mass
         );
         ensure!(
             self.pooling == Pooling::Global || self.views == Views::Tiled,
@@ -1399,7 +1401,11 @@ fn starting_point(
 ) -> anyhow::Result<Start> {
     // The density head trains beside the encoder and lives in the checkpoint,
     // not in the finished model ([`finish`] drops it).
-    let with_head = |m: CountModel| if config.density_weight > 0.0 { m.with_density_head(device) } else { m };
+    let with_head = |m: CountModel| match (config.density_weight > 0.0, config.density_mass) {
+        (false, _) => m,
+        (true, data::DensityMass::Scene) => m.with_density_head(device).with_scene_head(device),
+        (true, _) => m.with_density_head(device),
+    };
     let model = with_head(config.net().init(device));
     if resume {
         let (head, weights, optim) = load_checkpoint(out)?;
@@ -1438,7 +1444,7 @@ fn finish(
     device: &Device,
 ) -> anyhow::Result<TrainReport> {
     model.embedder.sync_running_stats();
-    model.density = None;
+    (model.density, model.scene) = (None, None);
     let model_path = out.join(run_files::MODEL);
     let tmp = out.join("model.bpk.tmp");
     model::save(&model, &tmp)?;

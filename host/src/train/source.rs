@@ -141,6 +141,7 @@ fn as_dataset(root: String, size: u32, captures: Vec<sim::Capture>) -> Dataset {
         })
         .collect();
     let tactile = captures.iter().map(|c| c.tactile.clone()).collect();
+    let places = captures.iter().map(|c| c.places.clone()).collect();
     let pixels = captures.into_iter().map(|c| c.views).collect();
     Dataset {
         root: PathBuf::from(root),
@@ -148,6 +149,7 @@ fn as_dataset(root: String, size: u32, captures: Vec<sim::Capture>) -> Dataset {
         rows,
         pixels,
         objects: Some(objects),
+        places: Some(places),
         tactile: Some(tactile),
         load_time: start.elapsed(),
         ..Dataset::default()
