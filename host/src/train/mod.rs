@@ -662,6 +662,29 @@ pub(crate) fn load_checkpoint_file<H: serde::de::DeserializeOwned>(
     Ok((serde_json::from_slice(&head)?, weights, optim))
 }
 
+/// `model` with the training-only heads `config`'s density loss trains (and
+/// the checkpoint holds).
+fn with_training_heads(model: CountModel, config: &TrainConfig, device: &Device) -> CountModel {
+    match (config.density_weight > 0.0, config.density_mass) {
+        (false, _) => model,
+        (true, data::DensityMass::Scene) => model.with_density_head(device).with_scene_head(device),
+        (true, _) => model.with_density_head(device),
+    }
+}
+
+/// The options and model of the run `dir`'s checkpoint, its training-only
+/// heads included (which `model.bpk` drops): for looking at what those heads
+/// learnt (`examples/scene_count.rs`).
+pub fn checkpoint_model(dir: &Path, device: &Device) -> anyhow::Result<(TrainConfig, CountModel)> {
+    let (head, weights, _) = load_checkpoint(dir)?;
+    let config = head.config;
+    let model = with_training_heads(config.net().init(device), &config, device);
+    let record = burn::store::ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(weights))
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let model = model.try_load_record(record).map_err(|e| anyhow::anyhow!("{}: {e:?}", dir.display()))?;
+    Ok((config, model))
+}
+
 /// Rewrite the options stored in `dir`'s checkpoint (tests use it to stand in
 /// for a run killed part-way; the checkpoint's state is left as it was).
 pub fn retag_checkpoint(dir: &Path, config: &TrainConfig) -> anyhow::Result<()> {
@@ -1401,11 +1424,7 @@ fn starting_point(
 ) -> anyhow::Result<Start> {
     // The density head trains beside the encoder and lives in the checkpoint,
     // not in the finished model ([`finish`] drops it).
-    let with_head = |m: CountModel| match (config.density_weight > 0.0, config.density_mass) {
-        (false, _) => m,
-        (true, data::DensityMass::Scene) => m.with_density_head(device).with_scene_head(device),
-        (true, _) => m.with_density_head(device),
-    };
+    let with_head = |m: CountModel| with_training_heads(m, config, device);
     let model = with_head(config.net().init(device));
     if resume {
         let (head, weights, optim) = load_checkpoint(out)?;
