@@ -292,31 +292,39 @@ fn a_simulated_run_draws_fresh_balanced_captures_every_epoch_and_resumes_exactly
     assert!(train(Some(&set), &cfg, part.path(), false, &ProgressBar::hidden()).is_err());
 }
 
-#[test]
-fn a_density_run_trains_its_head_resumes_exactly_and_saves_the_plain_network() {
-    let _turn = one_at_a_time();
-    let cfg = simulated(&TrainConfig { contrastive_epochs: 2, classifier_epochs: 1, density_weight: 1.0, ..config() });
+/// Train `cfg` (a density run) whole, and again stopped after its first
+/// epoch and resumed (the heads are in the checkpoint): each stage-1 epoch
+/// reports its density loss, the two runs are the same, and the saved model
+/// is the usual network, no training-only head in the file. Returns the
+/// resumed run's folder, for more checks.
+fn density_run_resumes_exactly_and_saves_the_plain_network(cfg: &TrainConfig) -> tempfile::TempDir {
     let whole = tempfile::tempdir().unwrap();
-    let a = train(None, &cfg, whole.path(), false, &ProgressBar::hidden()).unwrap();
+    let a = train(None, cfg, whole.path(), false, &ProgressBar::hidden()).unwrap();
     let density: Vec<f64> = a.history.iter().filter_map(|e| e.density_loss).collect();
-    assert_eq!(density.len(), 2, "each stage-1 epoch reports its density loss");
+    assert_eq!(density.len(), cfg.contrastive_epochs, "each stage-1 epoch reports its density loss");
     assert!(density.iter().all(|d| d.is_finite() && *d > 0.0), "{density:?}");
     assert!(a.history.iter().filter(|e| e.stage == 2).all(|e| e.density_loss.is_none()));
-    // Stopped after one epoch and resumed (the head is in the checkpoint): the same run.
     let part = tempfile::tempdir().unwrap();
-    train_for(None, &cfg, part.path(), false, &ProgressBar::hidden(), Some(1)).unwrap();
-    let b = train(None, &cfg, part.path(), true, &ProgressBar::hidden()).unwrap();
+    train_for(None, cfg, part.path(), false, &ProgressBar::hidden(), Some(1)).unwrap();
+    let b = train(None, cfg, part.path(), true, &ProgressBar::hidden()).unwrap();
     for (x, y) in a.history.iter().zip(&b.history) {
         assert!((x.loss - y.loss).abs() < 1e-5 * x.loss.abs().max(1.0), "{x:?} vs {y:?}");
         assert_eq!(x.density_loss.map(|d| (d * 1e4).round()), y.density_loss.map(|d| (d * 1e4).round()));
     }
-    // The saved model is the usual network: no head in the file, and it
-    // counts like a model of the plain shape.
     let bytes = std::fs::read(&a.model_path).unwrap();
-    assert!(!bytes.windows(7).any(|w| w == b"density"), "the density head was saved");
-    let device = Backend::Flex.device();
-    let model = load_model(&a.model_path, &device).unwrap();
-    assert!(model.density.is_none());
+    for head in [&b"density"[..], b"scene"] {
+        assert!(!bytes.windows(head.len()).any(|w| w == head), "a training-only head was saved");
+    }
+    let model = load_model(&a.model_path, &Backend::Flex.device()).unwrap();
+    assert!(model.density.is_none() && model.scene.is_none());
+    part
+}
+
+#[test]
+fn a_density_run_trains_its_head_resumes_exactly_and_saves_the_plain_network() {
+    let _turn = one_at_a_time();
+    let cfg = simulated(&TrainConfig { contrastive_epochs: 2, classifier_epochs: 1, density_weight: 1.0, ..config() });
+    let part = density_run_resumes_exactly_and_saves_the_plain_network(&cfg);
     // Without simulated captures there are no object marks to learn from.
     let data = tempfile::tempdir().unwrap();
     let set = tiny_set(data.path());
@@ -324,10 +332,12 @@ fn a_density_run_trains_its_head_resumes_exactly_and_saves_the_plain_network() {
     let err = train(Some(&set), &folder, part.path(), false, &ProgressBar::hidden()).unwrap_err();
     assert!(err.to_string().contains("--density-weight needs --simulate"), "{err}");
     // A target rule without the loss it shapes is refused, not ignored.
-    let no_loss = simulated(&TrainConfig { density_mass: DensityMass::Object, ..config() });
-    let fresh = tempfile::tempdir().unwrap();
-    let err = train(None, &no_loss, fresh.path(), false, &ProgressBar::hidden()).unwrap_err();
-    assert!(err.to_string().contains("needs --density-weight"), "{err}");
+    for mass in [DensityMass::Object, DensityMass::Scene] {
+        let no_loss = simulated(&TrainConfig { density_mass: mass, ..config() });
+        let fresh = tempfile::tempdir().unwrap();
+        let err = train(None, &no_loss, fresh.path(), false, &ProgressBar::hidden()).unwrap_err();
+        assert!(err.to_string().contains("needs --density-weight"), "{err}");
+    }
 }
 
 #[test]
@@ -341,22 +351,10 @@ fn a_scene_run_trains_both_heads_resumes_exactly_and_saves_the_plain_network() {
         pooling: Pooling::Spatial,
         ..config()
     });
-    let whole = tempfile::tempdir().unwrap();
-    let a = train(None, &cfg, whole.path(), false, &ProgressBar::hidden()).unwrap();
-    let density: Vec<f64> = a.history.iter().filter_map(|e| e.density_loss).collect();
-    assert_eq!(density.len(), 2);
-    assert!(density.iter().all(|d| d.is_finite() && *d > 0.0), "{density:?}");
-    let part = tempfile::tempdir().unwrap();
-    train_for(None, &cfg, part.path(), false, &ProgressBar::hidden(), Some(1)).unwrap();
-    let b = train(None, &cfg, part.path(), true, &ProgressBar::hidden()).unwrap();
-    for (x, y) in a.history.iter().zip(&b.history) {
-        assert!((x.loss - y.loss).abs() < 1e-5 * x.loss.abs().max(1.0), "{x:?} vs {y:?}");
-        assert_eq!(x.density_loss.map(|d| (d * 1e4).round()), y.density_loss.map(|d| (d * 1e4).round()));
-    }
-    let bytes = std::fs::read(&a.model_path).unwrap();
-    assert!(!bytes.windows(5).any(|w| w == b"scene"), "the scene head was saved");
-    let model = load_model(&a.model_path, &Backend::Flex.device()).unwrap();
-    assert!(model.density.is_none() && model.scene.is_none());
+    let run = density_run_resumes_exactly_and_saves_the_plain_network(&cfg);
+    // The checkpoint keeps both heads, for looking at what they learnt.
+    let (_, model) = handcount::train::checkpoint_model(run.path(), &Backend::Flex.device()).unwrap();
+    assert!(model.density.is_some() && model.scene.is_some());
 }
 
 #[test]
