@@ -1422,8 +1422,8 @@ fn starting_point(
     data_identity: Option<&str>,
     device: &Device,
 ) -> anyhow::Result<Start> {
-    // The density head trains beside the encoder and lives in the checkpoint,
-    // not in the finished model ([`finish`] drops it).
+    // The density (and scene) heads train beside the encoder and live in the
+    // checkpoint, not in the finished model ([`finish`] drops them).
     let with_head = |m: CountModel| with_training_heads(m, config, device);
     let model = with_head(config.net().init(device));
     if resume {
