@@ -244,12 +244,11 @@ pub enum DensityMass {
     /// encoder is asked to tell one object seen three times from three.
     Object,
     /// The `view` map, and beside it each object once at its place in the
-    /// scene: a grid of [`handcount_net::SCENE_GRID`]^3 cells around the point
-    /// the cameras aim at ([`scene_targets`]), predicted from what the
-    /// projection head reads by a head that sees every view
-    /// ([`handcount_net::SceneHead`]). The scene's cells sum to the count,
-    /// and no single view tells where an object is in depth: the views must
-    /// be associated.
+    /// scene: a 4 x 4 x 4 grid of 4 cm cells around the point the cameras
+    /// aim at, predicted from what the projection head reads by a head that
+    /// sees every view. The scene's cells sum to the count, and no single
+    /// view tells where an object is in depth: the views must be associated
+    /// (`scene_targets`, `handcount_net::SceneHead`).
     Scene,
 }
 
