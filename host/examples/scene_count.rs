@@ -8,6 +8,7 @@
 //! cargo run --release -p handcount --example scene_count -- RUN_DIR SET
 use burn::module::Module;
 use handcount::dataset::{LoadOptions, load};
+use handcount::eval::metrics;
 use handcount::train::data::{Augment, batch};
 use handcount::train::{Backend, checkpoint_model};
 use std::path::PathBuf;
@@ -38,22 +39,7 @@ fn main() -> anyhow::Result<()> {
     let truth: Vec<u32> = set.rows.iter().map(|r| r.count.unwrap_or(0)).collect();
     println!("{} captures of {}", truth.len(), args[1]);
     for (name, counts) in [("classifier (no prior)", &by_classifier), ("scene head, rounded sum", &by_scene)] {
-        let right = counts.iter().zip(&truth).filter(|(c, t)| c == t).count();
-        let over = counts.iter().zip(&truth).filter(|(c, t)| c > t).count();
-        let per: Vec<String> = (0..=max)
-            .map(|k| {
-                let of: Vec<_> = counts.iter().zip(&truth).filter(|(_, t)| **t == k).collect();
-                let ok = of.iter().filter(|(c, t)| c == t).count();
-                if of.is_empty() { "-".into() } else { format!("{:.1}", 100.0 * ok as f64 / of.len() as f64) }
-            })
-            .collect();
-        let n = truth.len() as f64;
-        println!(
-            "{name:26} right {:.2} %  over-count {:.2} %  per count 0..{max}: {}",
-            100.0 * right as f64 / n,
-            100.0 * over as f64 / n,
-            per.join(" / ")
-        );
+        println!("\n{name}\n{}", metrics(&truth, counts, config.max_count + 1).table());
     }
     Ok(())
 }
