@@ -230,6 +230,11 @@ fn object_mass(visible: f32) -> f32 {
     (visible / crate::sim::HIDDEN_FRACTION).clamp(0.0, 1.0)
 }
 
+/// [`object_mass`] of a mark: none when the object is behind the camera.
+fn mark_mass(m: &ObjectMark) -> f32 {
+    if m.centre.iter().all(|c| c.is_finite()) { object_mass(m.visible) } else { 0.0 }
+}
+
 /// What a density target's map sums to.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
@@ -277,12 +282,14 @@ pub fn density_targets(set: &Dataset, samples: &[usize], shifts: &[Shifts], mass
             // (`CountModel::features_and_density`).
             let view = density_targets_at(set, samples, shifts, OUTPUT_STRIDE, DensityMass::View)?;
             let scene = scene_targets(set, samples)?;
+            let cells = view.shape().iter().skip(2).product();
             let (a, b) = (view.as_slice::<f32>().ok()?, scene.as_slice::<f32>().ok()?);
-            let (na, nb) = (a.len() / samples.len().max(1), b.len() / samples.len().max(1));
-            let both: Vec<f32> = (0..samples.len())
-                .flat_map(|k| a[k * na..(k + 1) * na].iter().chain(&b[k * nb..(k + 1) * nb]).copied())
+            let both: Vec<f32> = a
+                .chunks_exact(cells)
+                .zip(b.chunks_exact(handcount_net::SCENE_CELLS))
+                .flat_map(|(a, b)| a.iter().chain(b).copied())
                 .collect();
-            Some(TensorData::new(both, [samples.len(), 1, 1, na + nb]))
+            Some(TensorData::new(both, [samples.len(), 1, 1, cells + handcount_net::SCENE_CELLS]))
         }
         _ => density_targets_at(set, samples, shifts, OUTPUT_STRIDE, mass),
     }
@@ -307,12 +314,7 @@ pub fn scene_targets(set: &Dataset, samples: &[usize]) -> Option<TensorData> {
     for (k, &i) in samples.iter().enumerate() {
         let map = &mut out[k * G * G * G..(k + 1) * G * G * G];
         for (j, p) in places[i].iter().enumerate() {
-            let mass = objects[i]
-                .iter()
-                .filter_map(|view| view.get(j))
-                .filter(|m| m.centre.iter().all(|c| c.is_finite()))
-                .map(|m| object_mass(m.visible))
-                .fold(0.0, f32::max);
+            let mass = objects[i].iter().filter_map(|view| view.get(j)).map(mark_mass).fold(0.0, f32::max);
             if mass == 0.0 {
                 continue;
             }
@@ -351,17 +353,14 @@ pub fn density_targets_at(
     for (k, (&i, shift)) in samples.iter().zip(shifts).enumerate() {
         let map = &mut out[k * grid * grid..(k + 1) * grid * grid];
         let marks = &objects[i];
-        // A mark's mass in its view: none behind the camera.
-        let in_view =
-            |m: &ObjectMark| if m.centre.iter().all(|c| c.is_finite()) { object_mass(m.visible) } else { 0.0 };
         // An object's mass over the four views (the same index in every
         // view's list), for DensityMass::Object.
-        let total = |j: usize| -> f32 { marks.iter().filter_map(|view| view.get(j)).map(in_view).sum() };
+        let total = |j: usize| -> f32 { marks.iter().filter_map(|view| view.get(j)).map(mark_mass).sum() };
         for v in View::ALL {
             let (tc, tr) = v.tile();
             let (dx, dy) = shift[v.index()];
             for (j, mark) in marks[v.index()].iter().enumerate() {
-                let mass = in_view(mark);
+                let mass = mark_mass(mark);
                 if mass == 0.0 {
                     continue;
                 }
