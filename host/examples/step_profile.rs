@@ -1,6 +1,7 @@
 //! Where one batch-32 stage-1 training step spends its time, part by part
 //! (`handcount::train::profile`), then whole steps with 1 and 2 replicas and
-//! the simulator's cost per capture:
+//! the simulator's cost per capture; each with the training convolutions
+//! (`handcount_net::train_kernels`) and with Burn's own, alternating:
 //! `cargo run --release -p handcount --example step_profile [REPS]`.
 //! Run it pinned for a one-core figure: `taskset -c 0 ... --example step_profile`.
 use burn::optim::AdamConfig;
@@ -33,8 +34,9 @@ fn main() {
     let labels: Vec<u32> = (0..32u32).map(|i| (i / 2) % 6).collect();
     let samples: Vec<usize> = (0..32).map(|i| i / 2).collect();
     let mut rng = handcount::sim::capture_rng(3, 4);
-    for (replicas, direct) in [(1, false), (1, true), (2, false), (2, true), (2, false), (2, true)] {
-        handcount::train::model::FAST_STRIDED_1X1.store(direct, std::sync::atomic::Ordering::Relaxed);
+    // Both convolution paths alternate, so the machine's drift hits both.
+    for (replicas, own) in [(1, false), (1, true), (2, false), (2, true), (2, false), (2, true)] {
+        handcount::train::model::train_kernels::OWN_KERNELS.store(own, std::sync::atomic::Ordering::Relaxed);
         let mut model = CountModel::new(6, &device);
         let mut optim = AdamConfig::new().init();
         let mut times = Vec::new();
@@ -54,7 +56,8 @@ fn main() {
         }
         times.sort_by(f64::total_cmp);
         println!(
-            "stage-1 step, batch 32, {replicas} replica(s), direct strided 1x1 {direct}: median {:.3} s (min {:.3}, max {:.3}) = {:.0} captures/s",
+            "stage-1 step, batch 32, {replicas} replica(s), {} convolutions: median {:.3} s (min {:.3}, max {:.3}) = {:.0} captures/s",
+            if own { "own" } else { "Burn's" },
             times[reps / 2],
             times[0],
             times[reps - 1],

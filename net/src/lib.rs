@@ -1,4 +1,4 @@
-#![no_std]
+#![cfg_attr(not(feature = "train-kernels"), no_std)]
 //! The counting network: a small residual CNN encoder over the 2x2-tiled
 //! views, a projection head, the Fourier term, and a dense classifier.
 //!
@@ -51,6 +51,9 @@ use burn::prelude::*;
 
 extern crate alloc;
 use alloc::vec;
+
+#[cfg(feature = "train-kernels")]
+pub mod train_kernels;
 use alloc::vec::Vec;
 
 /// Length of the projection (a power of two: the core FFTs it, at this length).
@@ -222,7 +225,21 @@ impl ConvBn {
     }
 
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        self.bn.forward(self.conv_forward(x))
+        self.norm(self.conv_forward(x))
+    }
+
+    /// The batch norm after the convolution.
+    pub fn norm(&self, y: Tensor<4>) -> Tensor<4> {
+        // Training batch norm (Burn's own rule: an autodiff device and a
+        // layer not frozen) through the training kernels.
+        #[cfg(feature = "train-kernels")]
+        if y.device().is_autodiff()
+            && self.bn.training.is_enabled()
+            && train_kernels::OWN_KERNELS.load(core::sync::atomic::Ordering::Relaxed)
+        {
+            return train_kernels::batch_norm_train(&self.bn, y);
+        }
+        self.bn.forward(y)
     }
 
     /// The convolution. A strided 1x1 convolution is computed as the 1x1
@@ -232,6 +249,12 @@ impl ConvBn {
     pub fn conv_forward(&self, x: Tensor<4>) -> Tensor<4> {
         let [k, _] = self.conv.kernel_size;
         let [s, _] = self.conv.stride;
+        #[cfg(feature = "train-kernels")]
+        if let (Some(padding), None) = (self.square_padding(), &self.conv.bias)
+            && train_kernels::OWN_KERNELS.load(core::sync::atomic::Ordering::Relaxed)
+        {
+            return train_kernels::conv2d(x, self.conv.weight.val(), s, padding);
+        }
         if k == 1 && s > 1 && FAST_STRIDED_1X1.load(core::sync::atomic::Ordering::Relaxed) {
             let x = x.slice(burn::tensor::s![.., .., ..;s as isize, ..;s as isize]);
             let options = burn::tensor::ops::ConvOptions::new([1, 1], [0, 0], [1, 1], 1);
@@ -243,6 +266,17 @@ impl ConvBn {
             );
         }
         self.conv.forward(x)
+    }
+
+    /// The padding when it is the same on every side (as [`ConvBn::new`] makes it).
+    #[cfg(feature = "train-kernels")]
+    fn square_padding(&self) -> Option<usize> {
+        let square = self.conv.kernel_size[0] == self.conv.kernel_size[1] && self.conv.stride[0] == self.conv.stride[1];
+        let plain = self.conv.dilation == [1, 1] && self.conv.groups == 1;
+        match self.conv.padding {
+            PaddingConfig2d::Explicit(t, l, b, r) if square && plain && t == l && l == b && b == r => Some(t),
+            _ => None,
+        }
     }
 
     fn sync(&self) {

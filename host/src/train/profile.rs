@@ -4,6 +4,10 @@
 //! simulator. Printed by `cargo run --release -p handcount --example
 //! step_profile`; docs/TRAINING.md keeps the table.
 //!
+//! Each convolution and batch norm is timed twice: with the training kernels
+//! the step uses (`handcount_net::train_kernels`) and, as a row outside the
+//! sum, through Burn's own operations.
+//!
 //! Each part is timed alone: a layer's backward is that of `sum(layer(x))`
 //! with `x` requiring a gradient (its input gradient and its weight gradient),
 //! so the parts add up to about a whole step without its bookkeeping.
@@ -14,6 +18,7 @@ use super::model::{ConvBn, CountModel};
 use crate::dataset::Dataset;
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::prelude::*;
+use std::sync::atomic::Ordering;
 use std::time::Instant;
 
 /// One row of the profile: median seconds of the forward and backward pass.
@@ -22,6 +27,9 @@ pub struct Part {
     pub name: String,
     pub forward: f64,
     pub backward: f64,
+    /// Another way of computing the row above it, for comparison: not part
+    /// of the step's sum.
+    pub alternative: bool,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -48,7 +56,7 @@ fn time_part<const D: usize, const E: usize>(
         let _ = y.backward();
         bw.push(t.elapsed().as_secs_f64());
     }
-    Part { name: name.to_string(), forward: median(fw), backward: median(bw) }
+    Part { name: name.to_string(), forward: median(fw), backward: median(bw), alternative: false }
 }
 
 /// The profile of one batch-`batch` stage-1 step at `view` px views (the tiled
@@ -67,13 +75,23 @@ pub fn stage1(set: &Dataset, batch: usize, view: usize, reps: usize, device: &De
         |parts: &mut Vec<Part>, name: String, c: &ConvBn, shape: [usize; 4], stride: usize, relu_after: bool| {
             let [b, _, h, _] = shape;
             let co = c.conv.weight.dims()[0];
-            parts.push(time_part(&format!("{name}: conv"), shape, reps, device, |x| c.conv_forward(x)));
             let out = [b, co, h / stride, h / stride];
             let what = if relu_after { "batch norm + relu" } else { "batch norm" };
-            parts.push(time_part(&format!("{name}: {what}"), out, reps, device, |x| {
-                let y = c.bn.forward(x);
+            let norm = |x| {
+                let y = c.norm(x);
                 if relu_after { relu.forward(y) } else { y }
-            }));
+            };
+            // Each part with the training kernels, then through Burn's own
+            // operations as a row outside the sum.
+            for (part, shape, f) in
+                [("conv", shape, &(|x| c.conv_forward(x)) as &dyn Fn(Tensor<4>) -> Tensor<4>), (what, out, &norm)]
+            {
+                parts.push(time_part(&format!("{name}: {part}"), shape, reps, device, f));
+                let own = super::model::train_kernels::OWN_KERNELS.swap(false, Ordering::Relaxed);
+                let burns = time_part(&format!("{name}: {part}, Burn's"), shape, reps, device, f);
+                super::model::train_kernels::OWN_KERNELS.store(own, Ordering::Relaxed);
+                parts.push(Part { alternative: true, ..burns });
+            }
         };
     layer(&mut parts, format!("stem 3x3/2 (3->16, {side} px)"), &enc.stem, [batch, 3, side, side], 2, true);
     side /= 2;
@@ -132,7 +150,12 @@ pub fn stage1(set: &Dataset, batch: usize, view: usize, reps: usize, device: &De
         m = optim.step(1e-3, m, grads);
         times.push(t.elapsed().as_secs_f64());
     }
-    parts.push(Part { name: "Adam step (all parameters)".into(), forward: median(times), backward: 0.0 });
+    parts.push(Part {
+        name: "Adam step (all parameters)".into(),
+        forward: median(times),
+        backward: 0.0,
+        alternative: false,
+    });
 
     // Batch assembly: tiling, normalisation and augmentation of `batch` samples.
     let mut rng = crate::sim::capture_rng(1, 2);
@@ -145,22 +168,26 @@ pub fn stage1(set: &Dataset, batch: usize, view: usize, reps: usize, device: &De
             t.elapsed().as_secs_f64()
         })
         .collect();
-    parts.push(Part { name: "batch assembly + augmentation".into(), forward: median(times), backward: 0.0 });
+    parts.push(Part {
+        name: "batch assembly + augmentation".into(),
+        forward: median(times),
+        backward: 0.0,
+        alternative: false,
+    });
     parts
 }
 
 /// The table in Markdown, with each part's share of the sum.
 pub fn table(parts: &[Part]) -> String {
-    let total: f64 = parts.iter().map(|p| p.forward + p.backward).sum();
+    let total: f64 = parts.iter().filter(|p| !p.alternative).map(|p| p.forward + p.backward).sum();
     let mut s = String::from("| part | forward ms | backward ms | share |\n| --- | --- | --- | --- |\n");
     for p in parts {
-        s += &format!(
-            "| {} | {:.1} | {:.1} | {:.1} % |\n",
-            p.name,
-            1e3 * p.forward,
-            1e3 * p.backward,
-            100.0 * (p.forward + p.backward) / total
-        );
+        let share = if p.alternative {
+            "(not in the sum)".to_string()
+        } else {
+            format!("{:.1} %", 100.0 * (p.forward + p.backward) / total)
+        };
+        s += &format!("| {} | {:.1} | {:.1} | {share} |\n", p.name, 1e3 * p.forward, 1e3 * p.backward);
     }
     s += &format!("| sum | | | {:.1} ms |\n", 1e3 * total);
     s
