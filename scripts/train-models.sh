@@ -24,7 +24,9 @@ mkdir -p "$work"
 # after stage 2. All three models train with the density loss from the
 # start (docs/TRAINING.md, "The density loss": sphere int8 97.65 % against
 # the continued model's 96.10 %, in 102 minutes; cylinder 94.25 % against
-# 91.15 %, in 89.9; cube 98.60 % against 97.70 %, in 89.1).
+# 91.15 %, in 89.9; cube 98.60 % against 97.70 %, in 89.1). With the
+# training kernels (2026-12-23) the cylinder's whole recipe, continuation
+# included, took 89.1 minutes (145.6 before).
 epochs_for() {
   case $1 in
     sphere) echo --contrastive-epochs 12 --classifier-epochs 2 --finetune-epochs 2 --density-weight 1 ;;
