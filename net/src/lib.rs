@@ -16,7 +16,9 @@
 //! std, the flex backend, ndarray as a feature, and autodiff, which the host
 //! turns on), quantization folds it into the int8 blob, and the float edge
 //! image (`firmware/float-image/`) runs it without std. It turns on no Burn
-//! backend and no std itself.
+//! backend and no std itself, except with the `train-kernels` feature (the
+//! host's): [`train_kernels`], training's convolutions and batch norms on
+//! flex with backward passes of our own, which needs std, flex and autodiff.
 //!
 //! # The input
 //! Each view's 8-bit RGB pixels become `(x / 255 - MEAN) / STD` per channel,

@@ -212,25 +212,7 @@ pub mod reference {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn values(len: usize, seed: u32, offset: f32) -> Vec<f32> {
-        let mut s = seed.wrapping_mul(2_654_435_761).wrapping_add(7);
-        (0..len)
-            .map(|_| {
-                s ^= s << 13;
-                s ^= s >> 17;
-                s ^= s << 5;
-                (s % 2001) as f32 / 500.0 - 2.0 + offset
-            })
-            .collect()
-    }
-
-    fn assert_close(fast: &[f32], slow: &[f32], what: &str) {
-        assert_eq!(fast.len(), slow.len(), "{what}: lengths");
-        for (i, (a, b)) in fast.iter().zip(slow).enumerate() {
-            assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{what}[{i}]: {a} against {b}");
-        }
-    }
+    use crate::train_kernels::test_values::{assert_close, uniform};
 
     #[test]
     fn fast_batch_norm_matches_the_reference() {
@@ -238,8 +220,8 @@ mod tests {
         for (i, s) in [(4, 3, 25), (1, 5, 7), (7, 2, 1)].into_iter().enumerate() {
             let s = NormShape { batch: s.0, channels: s.1, pixels: s.2 };
             let seed = 4 * i as u32;
-            let (x, dy) = (values(s.len(), seed, 30.0), values(s.len(), seed + 1, 0.0));
-            let (gamma, beta) = (values(s.channels, seed + 2, 0.5), values(s.channels, seed + 3, 0.0));
+            let (x, dy) = (uniform(s.len(), seed, 2.0, 30.0), uniform(s.len(), seed + 1, 2.0, 0.0));
+            let (gamma, beta) = (uniform(s.channels, seed + 2, 2.0, 0.5), uniform(s.channels, seed + 3, 2.0, 0.0));
             let fwd = forward(&s, &x, &gamma, &beta, 1e-5);
             assert_close(
                 &fwd.output,

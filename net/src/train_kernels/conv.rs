@@ -354,25 +354,7 @@ pub mod reference {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn pseudo_random(len: usize, seed: u32) -> Vec<f32> {
-        let mut s = seed.wrapping_mul(2_654_435_761).wrapping_add(1);
-        (0..len)
-            .map(|_| {
-                s ^= s << 13;
-                s ^= s >> 17;
-                s ^= s << 5;
-                (s % 2001) as f32 / 1000.0 - 1.0
-            })
-            .collect()
-    }
-
-    fn assert_close(fast: &[f32], slow: &[f32], what: &str) {
-        assert_eq!(fast.len(), slow.len(), "{what}: lengths");
-        for (i, (a, b)) in fast.iter().zip(slow).enumerate() {
-            assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{what}[{i}]: {a} against {b}");
-        }
-    }
+    use crate::train_kernels::test_values::{assert_close, uniform};
 
     /// Every shape of the network (scaled down) and the edges: odd sides,
     /// a kernel wider than the padding, stride 3, one image, 1x1 at stride 1.
@@ -393,9 +375,9 @@ mod tests {
             let g = ConvGeometry { batch, c_in, height, width, c_out, kernel, stride, padding };
             let (lx, lw, ly) = g.lengths();
             let (x, w, dy) = (
-                pseudo_random(lx, 3 * i as u32),
-                pseudo_random(lw, 3 * i as u32 + 1),
-                pseudo_random(ly, 3 * i as u32 + 2),
+                uniform(lx, 3 * i as u32, 1.0, 0.0),
+                uniform(lw, 3 * i as u32 + 1, 1.0, 0.0),
+                uniform(ly, 3 * i as u32 + 2, 1.0, 0.0),
             );
             assert_close(&forward(&g, &x, &w), &reference::forward(&g, &x, &w), &alloc::format!("{g:?} forward"));
             assert_close(
@@ -415,7 +397,7 @@ mod tests {
     fn products_do_not_depend_on_the_thread_count() {
         let g = ConvGeometry { batch: 11, c_in: 3, height: 12, width: 12, c_out: 5, kernel: 3, stride: 2, padding: 1 };
         let (lx, lw, ly) = g.lengths();
-        let (x, w, dy) = (pseudo_random(lx, 7), pseudo_random(lw, 8), pseudo_random(ly, 9));
+        let (x, w, dy) = (uniform(lx, 7, 1.0, 0.0), uniform(lw, 8, 1.0, 0.0), uniform(ly, 9, 1.0, 0.0));
         let run = || (forward(&g, &x, &w), input_grad(&g, &w, &dy), weight_grad(&g, &x, &dy));
         let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(run);
         let three = rayon::ThreadPoolBuilder::new().num_threads(3).build().unwrap().install(run);

@@ -358,6 +358,33 @@ pub fn batch_norm_train(bn: &burn::nn::BatchNorm, x: Tensor<4>) -> Tensor<4> {
     Tensor::from_dispatch(y)
 }
 
+/// Inputs and comparisons the kernels' tests share.
+#[cfg(test)]
+mod test_values {
+    use alloc::vec::Vec;
+
+    /// `len` values spread over `centre +- half_width` (xorshift from `seed`).
+    pub fn uniform(len: usize, seed: u32, half_width: f32, centre: f32) -> Vec<f32> {
+        let mut s = seed.wrapping_mul(2_654_435_761).wrapping_add(1);
+        (0..len)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 17;
+                s ^= s << 5;
+                ((s % 2001) as f32 / 1000.0 - 1.0) * half_width + centre
+            })
+            .collect()
+    }
+
+    /// The fast product against its reference, within 1e-4 relative.
+    pub fn assert_close(fast: &[f32], slow: &[f32], what: &str) {
+        assert_eq!(fast.len(), slow.len(), "{what}: lengths");
+        for (i, (a, b)) in fast.iter().zip(slow).enumerate() {
+            assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{what}[{i}]: {a} against {b}");
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
