@@ -53,10 +53,10 @@ use burn::prelude::*;
 
 extern crate alloc;
 use alloc::vec;
+use alloc::vec::Vec;
 
 #[cfg(feature = "train-kernels")]
 pub mod train_kernels;
-use alloc::vec::Vec;
 
 /// Length of the projection (a power of two: the core FFTs it, at this length).
 pub const PROJECTION: usize = 128;

@@ -56,6 +56,19 @@ impl ConvGeometry {
     fn cols_are_input(&self) -> bool {
         self.kernel == 1 && self.stride == 1 && self.padding == 0
     }
+    /// A buffer for one image's patch matrix (empty where the image is its own).
+    fn scratch(&self) -> Vec<f32> {
+        vec![0.0; if self.cols_are_input() { 0 } else { self.col_rows() * self.out_pixels() }]
+    }
+    /// One image's patch matrix: the image itself, or built in `scratch`.
+    fn patches<'a>(&self, image: &'a [f32], scratch: &'a mut [f32]) -> &'a [f32] {
+        if self.cols_are_input() {
+            image
+        } else {
+            im2col(self, image, scratch);
+            scratch
+        }
+    }
     /// Lengths of the input, the weights and the output.
     pub fn lengths(&self) -> (usize, usize, usize) {
         (
@@ -196,14 +209,9 @@ pub fn forward(g: &ConvGeometry, x: &[f32], weight: &[f32]) -> Vec<f32> {
     check_lengths(g, x.len(), weight.len(), y.len());
     let (rows, op, ip) = (g.col_rows(), g.out_pixels(), g.in_pixels());
     y.par_chunks_mut(g.c_out * op).zip(x.par_chunks(g.c_in * ip)).for_each_init(
-        || vec![0.0; if g.cols_are_input() { 0 } else { rows * op }],
-        |cols, (out, image)| {
-            let cols: &[f32] = if g.cols_are_input() {
-                image
-            } else {
-                im2col(g, image, cols);
-                cols
-            };
+        || g.scratch(),
+        |scratch, (out, image)| {
+            let cols = g.patches(image, scratch);
             // SAFETY: out is c_out x op, weight c_out x rows, cols rows x op, all row-major.
             unsafe {
                 matmul(
@@ -225,7 +233,7 @@ pub fn input_grad(g: &ConvGeometry, weight: &[f32], dy: &[f32]) -> Vec<f32> {
     check_lengths(g, dx.len(), weight.len(), dy.len());
     let (rows, op, ip) = (g.col_rows(), g.out_pixels(), g.in_pixels());
     dx.par_chunks_mut(g.c_in * ip).zip(dy.par_chunks(g.c_out * op)).for_each_init(
-        || vec![0.0; if g.cols_are_input() { 0 } else { rows * op }],
+        || g.scratch(),
         |cols, (image, grad)| {
             let direct = g.cols_are_input();
             let dst = if direct { image.as_mut_ptr() } else { cols.as_mut_ptr() };
@@ -262,14 +270,9 @@ pub fn weight_grad(g: &ConvGeometry, x: &[f32], dy: &[f32]) -> Vec<f32> {
         .zip(dy.par_chunks(WEIGHT_GRAD_CHUNK * g.c_out * op))
         .map(|(images, grads)| {
             let mut dw = vec![0.0; lw];
-            let mut cols = vec![0.0; if g.cols_are_input() { 0 } else { rows * op }];
+            let mut scratch = g.scratch();
             for (i, (image, grad)) in images.chunks(g.c_in * ip).zip(grads.chunks(g.c_out * op)).enumerate() {
-                let cols: &[f32] = if g.cols_are_input() {
-                    image
-                } else {
-                    im2col(g, image, &mut cols);
-                    &cols
-                };
+                let cols = g.patches(image, &mut scratch);
                 // SAFETY: dw is c_out x rows, dy c_out x op, cols^T op x rows
                 // read from rows x op.
                 unsafe {
