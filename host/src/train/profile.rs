@@ -47,7 +47,9 @@ fn time_part<const D: usize, const E: usize>(
 ) -> Part {
     let (mut fw, mut bw) = (Vec::new(), Vec::new());
     for _ in 0..reps {
-        let x = Tensor::<D>::random(shape, burn::tensor::Distribution::Normal(0.0, 1.0), device).require_grad();
+        let x = Tensor::<D>::random(shape, burn::tensor::Distribution::Normal(0.0, 1.0), device);
+        // Drawn before the clock starts, not inside the part's first operation.
+        let x = Tensor::<D>::from_data(x.into_data(), device).require_grad();
         let t = Instant::now();
         let y = f(x).sum();
         let _ = y.clone().into_scalar::<f32>();

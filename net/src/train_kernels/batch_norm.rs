@@ -9,9 +9,10 @@
 //! - `dbeta = sum dy`, `dgamma = sum dy x^`,
 //!   `dx = gamma / sqrt(var + eps) * (dy - dbeta / m - x^ dgamma / m)`.
 //!
-//! Sums run in `f64`, each channel's in one fixed order: channels go in
-//! parallel over reads, images in parallel over writes, so the numbers do not
-//! depend on the number of threads.
+//! Sums run in `f64`, each channel's in one fixed order (eight interleaved
+//! partial sums, [`lane_sums`]): channels go in parallel over reads, images
+//! in parallel over writes, so the numbers do not depend on the number of
+//! threads.
 
 use alloc::vec;
 use alloc::vec::Vec;
@@ -39,6 +40,40 @@ impl NormShape {
     }
 }
 
+/// Partial sums per channel: a sum of one running total waits on every
+/// add; eight keep the adder busy and vectorize.
+const LANES: usize = 8;
+
+/// The `K` sums of `f(a, b)` over pairs of rows' entries, in `f64`: entry
+/// `i` of each row goes to partial sum `i % LANES`, and the partial sums are
+/// added in order at the end (one fixed order for a given input).
+fn lane_sums<'a, const K: usize>(
+    rows: impl Iterator<Item = (&'a [f32], &'a [f32])>,
+    f: impl Fn(f32, f32) -> [f64; K],
+) -> [f64; K] {
+    // acc[k][lane]: each sum's partial sums side by side, so that the adds of
+    // a chunk's lanes are one vector operation.
+    let mut acc = [[0.0f64; LANES]; K];
+    for (a, b) in rows {
+        let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+        let (ra, rb) = (ca.remainder(), cb.remainder());
+        for (a, b) in ca.zip(cb) {
+            let terms: [[f64; K]; LANES] = core::array::from_fn(|j| f(a[j], b[j]));
+            for (k, sums) in acc.iter_mut().enumerate() {
+                for (j, s) in sums.iter_mut().enumerate() {
+                    *s += terms[j][k];
+                }
+            }
+        }
+        for (j, (&a, &b)) in ra.iter().zip(rb).enumerate() {
+            for (sums, v) in acc.iter_mut().zip(f(a, b)) {
+                sums[j] += v;
+            }
+        }
+    }
+    acc.map(|sums| sums.iter().sum())
+}
+
 /// The output of the forward pass: `y`, and the batch's mean and (biased)
 /// variance per channel.
 pub struct Normalized {
@@ -60,9 +95,11 @@ pub fn forward(s: &NormShape, x: &[f32], gamma: &[f32], beta: &[f32], epsilon: f
     let stats: Vec<(f64, f64)> = (0..s.channels)
         .into_par_iter()
         .map(|c| {
-            let mean = s.channel(x, c).flatten().map(|&v| v as f64).sum::<f64>() / s.count();
-            let var = s.channel(x, c).flatten().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / s.count();
-            (mean, var)
+            let rows = || s.channel(x, c).map(|r| (r, r));
+            let [sum] = lane_sums(rows(), |v, _| [v as f64]);
+            let mean = sum / s.count();
+            let [squares] = lane_sums(rows(), |v, _| [(v as f64 - mean).powi(2)]);
+            (mean, squares / s.count())
         })
         .collect();
     // y = a (x - mean) + beta per channel (the mean subtracted first: no
@@ -105,11 +142,9 @@ pub fn backward(
         .into_par_iter()
         .map(|c| {
             let (m, r) = (mean[c] as f64, inv_std[c]);
-            s.channel(x, c).zip(s.channel(dy, c)).fold((0.0, 0.0), |(db, dg), (x, dy)| {
-                x.iter()
-                    .zip(dy)
-                    .fold((db, dg), |(db, dg), (&x, &dy)| (db + dy as f64, dg + dy as f64 * (x as f64 - m) * r))
-            })
+            let [db, dg] =
+                lane_sums(s.channel(x, c).zip(s.channel(dy, c)), |x, dy| [dy as f64, dy as f64 * (x as f64 - m) * r]);
+            (db, dg)
         })
         .collect();
     // dx = k (dy - dbeta / m) - k x^ dgamma / m = a dy + b (x - mean) + c per channel.

@@ -13,6 +13,11 @@
 //!   back onto the pixel it was read from, the adjoint of im2col);
 //! - weight gradient: `dW = sum over images of dy · cols^T`.
 //!
+//! At strides above 1 an image is first split into its stride phases
+//! ([`split_phases`]), so that im2col copies runs of pixels where it would
+//! gather every `s`-th one, and col2im adds into the phases and interleaves
+//! them back once. Each thread keeps its buffers from call to call.
+//!
 //! Images are independent in the first two, so they run in parallel
 //! (rayon); the weight gradient sums fixed chunks of images in a fixed order,
 //! so every product is the same whatever the number of threads.
@@ -56,18 +61,21 @@ impl ConvGeometry {
     fn cols_are_input(&self) -> bool {
         self.kernel == 1 && self.stride == 1 && self.padding == 0
     }
-    /// A buffer for one image's patch matrix (empty where the image is its own).
-    fn scratch(&self) -> Vec<f32> {
-        vec![0.0; if self.cols_are_input() { 0 } else { self.col_rows() * self.out_pixels() }]
+    /// Rows and columns of one stride phase of an input plane (its pixels
+    /// `(s * r + py, s * c + px)` for one `(py, px)`): the plane's sides over
+    /// the stride, rounded up. At stride 1 the plane itself.
+    fn phase_side(&self) -> (usize, usize) {
+        (self.height.div_ceil(self.stride), self.width.div_ceil(self.stride))
     }
-    /// One image's patch matrix: the image itself, or built in `scratch`.
-    fn patches<'a>(&self, image: &'a [f32], scratch: &'a mut [f32]) -> &'a [f32] {
-        if self.cols_are_input() {
-            image
-        } else {
-            im2col(self, image, scratch);
-            scratch
-        }
+    /// Length of one image split into its stride phases; 0 at stride 1,
+    /// where the image is its own one phase.
+    fn phases_len(&self) -> usize {
+        let (ph, pw) = self.phase_side();
+        if self.stride == 1 { 0 } else { self.c_in * self.stride * self.stride * ph * pw }
+    }
+    /// Length of one image's patch matrix; 0 where the image is its own.
+    fn cols_len(&self) -> usize {
+        if self.cols_are_input() { 0 } else { self.col_rows() * self.out_pixels() }
     }
     /// Lengths of the input, the weights and the output.
     pub fn lengths(&self) -> (usize, usize, usize) {
@@ -86,71 +94,167 @@ impl ConvGeometry {
         let hi = reach.div_ceil(self.stride).min(ow);
         (lo.min(hi), hi)
     }
-}
-
-/// One image's patch matrix into `cols` (`col_rows x out_pixels`).
-fn im2col(g: &ConvGeometry, image: &[f32], cols: &mut [f32]) {
-    let (oh, ow, k, s) = (g.out_height(), g.out_width(), g.kernel, g.stride);
-    let op = oh * ow;
-    for ci in 0..g.c_in {
-        let plane = &image[ci * g.in_pixels()..][..g.in_pixels()];
-        for ky in 0..k {
-            for kx in 0..k {
-                let row = &mut cols[((ci * k + ky) * k + kx) * op..][..op];
-                let (lo, hi) = g.valid_columns(kx);
-                for oy in 0..oh {
-                    let dst = &mut row[oy * ow..][..ow];
-                    let iy = (oy * s + ky) as isize - g.padding as isize;
-                    if iy < 0 || iy >= g.height as isize {
-                        dst.fill(0.0);
-                        continue;
-                    }
-                    let src = &plane[iy as usize * g.width..][..g.width];
-                    dst[..lo].fill(0.0);
-                    dst[hi..].fill(0.0);
-                    if lo == hi {
-                        continue;
-                    }
-                    let first = lo * s + kx - g.padding;
-                    if s == 1 {
-                        dst[lo..hi].copy_from_slice(&src[first..first + (hi - lo)]);
-                    } else {
-                        for (d, x) in dst[lo..hi].iter_mut().zip(src[first..].iter().step_by(s)) {
-                            *d = *x;
-                        }
+    /// Every output row `oy` of every patch-matrix row `row` (one input
+    /// channel and tap): `visit(row, oy, lo..hi, read)`, where the entries
+    /// `lo..hi` of that output row read inside the image, in order from
+    /// `read = Some((phase, start))` on: the phase plane's entries `start..`
+    /// (the planes being the image's stride phases, or at stride 1 its
+    /// channels). `None`: the whole output row reads the padding (and so do
+    /// its entries outside `lo..hi`).
+    fn runs(&self, mut visit: impl FnMut(usize, usize, (usize, usize), Option<(usize, usize)>)) {
+        let (oh, k, s, p) = (self.out_height(), self.kernel, self.stride, self.padding);
+        let (_, pw) = self.phase_side();
+        for ci in 0..self.c_in {
+            for ky in 0..k {
+                for kx in 0..k {
+                    let row = (ci * k + ky) * k + kx;
+                    let (lo, hi) = self.valid_columns(kx);
+                    let ix = (lo * s + kx).saturating_sub(p);
+                    for oy in 0..oh {
+                        let iy = (oy * s + ky) as isize - p as isize;
+                        let read = (iy >= 0 && iy < self.height as isize && lo < hi).then(|| {
+                            let iy = iy as usize;
+                            ((ci * s + iy % s) * s + ix % s, (iy / s) * pw + ix / s)
+                        });
+                        visit(row, oy, (lo, hi), read);
                     }
                 }
             }
         }
     }
+}
+
+/// One image's channels split into their stride phases (`s * s` planes a
+/// channel, `phase_side` each, channel-major): every tap then reads one
+/// phase's pixels one after the other, so im2col copies runs instead of
+/// gathering every `s`-th pixel. The planes' entries past the image (odd
+/// sides) are left as they were: no tap reads them.
+fn split_phases(g: &ConvGeometry, image: &[f32], phases: &mut [f32]) {
+    let (s, (ph, pw)) = (g.stride, g.phase_side());
+    for (ci, plane) in image.chunks_exact(g.in_pixels()).enumerate() {
+        for (iy, src) in plane.chunks_exact(g.width).enumerate() {
+            let at = |px: usize| (((ci * s + iy % s) * s + px) * ph + iy / s) * pw;
+            if s == 2 {
+                let (even, odd) = phases[at(0)..].split_at_mut(ph * pw);
+                for ((e, o), pair) in even.iter_mut().zip(odd.iter_mut()).zip(src.chunks_exact(2)) {
+                    *e = pair[0];
+                    *o = pair[1];
+                }
+                if g.width % 2 == 1 {
+                    even[g.width / 2] = src[g.width - 1];
+                }
+            } else {
+                for (ix, v) in src.iter().enumerate() {
+                    phases[at(ix % s) + ix / s] = *v;
+                }
+            }
+        }
+    }
+}
+
+/// The inverse of [`split_phases`]: every pixel of `image` written from its phase.
+fn merge_phases(g: &ConvGeometry, phases: &[f32], image: &mut [f32]) {
+    let (s, (ph, pw)) = (g.stride, g.phase_side());
+    let width = g.width;
+    for (ci, plane) in image.chunks_exact_mut(g.in_pixels()).enumerate() {
+        for (iy, dst) in plane.chunks_exact_mut(width).enumerate() {
+            let at = |px: usize| (((ci * s + iy % s) * s + px) * ph + iy / s) * pw;
+            if s == 2 {
+                let (even, odd) = phases[at(0)..].split_at(ph * pw);
+                for ((e, o), pair) in even.iter().zip(odd).zip(dst.chunks_exact_mut(2)) {
+                    pair[0] = *e;
+                    pair[1] = *o;
+                }
+                if width % 2 == 1 {
+                    dst[width - 1] = even[width / 2];
+                }
+            } else {
+                for (ix, d) in dst.iter_mut().enumerate() {
+                    *d = phases[at(ix % s) + ix / s];
+                }
+            }
+        }
+    }
+}
+
+/// One image's patch matrix into `cols` (`col_rows x out_pixels`) from its
+/// stride phases (at stride 1 the image itself): every entry written, zero
+/// where a tap reads the padding.
+fn im2col(g: &ConvGeometry, planes: &[f32], cols: &mut [f32]) {
+    let (ow, op) = (g.out_width(), g.out_pixels());
+    let (ph, pw) = g.phase_side();
+    g.runs(|row, oy, (lo, hi), read| {
+        let dst = &mut cols[row * op + oy * ow..][..ow];
+        match read {
+            None => dst.fill(0.0),
+            Some((phase, start)) => {
+                dst[..lo].fill(0.0);
+                dst[hi..].fill(0.0);
+                dst[lo..hi].copy_from_slice(&planes[phase * ph * pw + start..][..hi - lo]);
+            }
+        }
+    });
 }
 
 /// The adjoint of [`im2col`]: every patch entry added onto its pixel of
-/// `image` (which the caller zeroed).
-fn col2im(g: &ConvGeometry, cols: &[f32], image: &mut [f32]) {
-    let (oh, ow, k, s) = (g.out_height(), g.out_width(), g.kernel, g.stride);
-    let op = oh * ow;
-    for ci in 0..g.c_in {
-        let plane = &mut image[ci * g.in_pixels()..][..g.in_pixels()];
-        for ky in 0..k {
-            for kx in 0..k {
-                let row = &cols[((ci * k + ky) * k + kx) * op..][..op];
-                let (lo, hi) = g.valid_columns(kx);
-                for oy in 0..oh {
-                    let iy = (oy * s + ky) as isize - g.padding as isize;
-                    if iy < 0 || iy >= g.height as isize || lo == hi {
-                        continue;
-                    }
-                    let src = &row[oy * ow..][lo..hi];
-                    let first = lo * s + kx - g.padding;
-                    let dst = &mut plane[iy as usize * g.width..][first..];
-                    for (d, v) in dst.iter_mut().step_by(s).zip(src) {
-                        *d += *v;
-                    }
+/// `planes` (the image's stride phases, or the image at stride 1), which the
+/// caller zeroed.
+fn col2im(g: &ConvGeometry, cols: &[f32], planes: &mut [f32]) {
+    let (ow, op) = (g.out_width(), g.out_pixels());
+    let (ph, pw) = g.phase_side();
+    g.runs(|row, oy, (lo, hi), read| {
+        let Some((phase, start)) = read else { return };
+        let src = &cols[row * op + oy * ow + lo..][..hi - lo];
+        for (d, v) in planes[phase * ph * pw + start..][..hi - lo].iter_mut().zip(src) {
+            *d += *v;
+        }
+    });
+}
+
+/// One image's patch matrix: the image itself where it is its own, else
+/// built in `cols` (through `phases` at strides above 1).
+fn patches<'a>(g: &ConvGeometry, image: &'a [f32], phases: &mut [f32], cols: &'a mut [f32]) -> &'a [f32] {
+    if g.cols_are_input() {
+        return image;
+    }
+    if g.stride == 1 {
+        im2col(g, image, cols);
+    } else {
+        split_phases(g, image, phases);
+        im2col(g, phases, cols);
+    }
+    cols
+}
+
+/// A thread's buffers for one image's stride phases and patch matrix,
+/// kept from call to call: allocating and zeroing them per image was about
+/// a tenth of a training step.
+#[derive(Default)]
+struct Scratch {
+    phases: Vec<f32>,
+    cols: Vec<f32>,
+}
+
+std::thread_local! {
+    static SCRATCH: core::cell::RefCell<Scratch> = core::cell::RefCell::new(Scratch::default());
+}
+
+/// `f` with this thread's buffers cut to `g`'s lengths (their contents
+/// whatever the last call left); fresh buffers if the thread's are in use.
+fn with_scratch<R>(g: &ConvGeometry, f: impl FnOnce(&mut [f32], &mut [f32]) -> R) -> R {
+    let (lp, lc) = (g.phases_len(), g.cols_len());
+    SCRATCH.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut scratch) => {
+            let Scratch { phases, cols } = &mut *scratch;
+            for (buffer, len) in [(&mut *phases, lp), (&mut *cols, lc)] {
+                if buffer.len() < len {
+                    buffer.resize(len, 0.0);
                 }
             }
+            f(&mut phases[..lp], &mut cols[..lc])
         }
-    }
+        Err(_) => f(&mut vec![0.0; lp], &mut vec![0.0; lc]),
+    })
 }
 
 /// `dst (m x n) = lhs (m x k) · rhs (k x n)`, or `dst += ...` with
@@ -208,10 +312,9 @@ pub fn forward(g: &ConvGeometry, x: &[f32], weight: &[f32]) -> Vec<f32> {
     let mut y = vec![0.0; g.lengths().2];
     check_lengths(g, x.len(), weight.len(), y.len());
     let (rows, op, ip) = (g.col_rows(), g.out_pixels(), g.in_pixels());
-    y.par_chunks_mut(g.c_out * op).zip(x.par_chunks(g.c_in * ip)).for_each_init(
-        || g.scratch(),
-        |scratch, (out, image)| {
-            let cols = g.patches(image, scratch);
+    y.par_chunks_mut(g.c_out * op).zip(x.par_chunks(g.c_in * ip)).for_each(|(out, image)| {
+        with_scratch(g, |phases, cols| {
+            let cols = patches(g, image, phases, cols);
             // SAFETY: out is c_out x op, weight c_out x rows, cols rows x op, all row-major.
             unsafe {
                 matmul(
@@ -222,8 +325,8 @@ pub fn forward(g: &ConvGeometry, x: &[f32], weight: &[f32]) -> Vec<f32> {
                     false,
                 )
             }
-        },
-    );
+        })
+    });
     y
 }
 
@@ -232,9 +335,8 @@ pub fn input_grad(g: &ConvGeometry, weight: &[f32], dy: &[f32]) -> Vec<f32> {
     let mut dx = vec![0.0; g.lengths().0];
     check_lengths(g, dx.len(), weight.len(), dy.len());
     let (rows, op, ip) = (g.col_rows(), g.out_pixels(), g.in_pixels());
-    dx.par_chunks_mut(g.c_in * ip).zip(dy.par_chunks(g.c_out * op)).for_each_init(
-        || g.scratch(),
-        |cols, (image, grad)| {
+    dx.par_chunks_mut(g.c_in * ip).zip(dy.par_chunks(g.c_out * op)).for_each(|(image, grad)| {
+        with_scratch(g, |phases, cols| {
             let direct = g.cols_are_input();
             let dst = if direct { image.as_mut_ptr() } else { cols.as_mut_ptr() };
             // SAFETY: dst is rows x op (the image itself when it is its own
@@ -248,11 +350,18 @@ pub fn input_grad(g: &ConvGeometry, weight: &[f32], dy: &[f32]) -> Vec<f32> {
                     false,
                 )
             }
-            if !direct {
-                col2im(g, cols, image);
+            if direct {
+                return;
             }
-        },
-    );
+            if g.stride == 1 {
+                col2im(g, cols, image); // dx starts at zero
+            } else {
+                phases.fill(0.0);
+                col2im(g, cols, phases);
+                merge_phases(g, phases, image);
+            }
+        })
+    });
     dx
 }
 
@@ -270,20 +379,21 @@ pub fn weight_grad(g: &ConvGeometry, x: &[f32], dy: &[f32]) -> Vec<f32> {
         .zip(dy.par_chunks(WEIGHT_GRAD_CHUNK * g.c_out * op))
         .map(|(images, grads)| {
             let mut dw = vec![0.0; lw];
-            let mut scratch = g.scratch();
             for (i, (image, grad)) in images.chunks(g.c_in * ip).zip(grads.chunks(g.c_out * op)).enumerate() {
-                let cols = g.patches(image, &mut scratch);
-                // SAFETY: dw is c_out x rows, dy c_out x op, cols^T op x rows
-                // read from rows x op.
-                unsafe {
-                    matmul(
-                        (g.c_out, rows, op),
-                        (dw.as_mut_ptr(), rows as isize, 1),
-                        (grad.as_ptr(), op as isize, 1),
-                        (cols.as_ptr(), 1, op as isize),
-                        i > 0,
-                    )
-                }
+                with_scratch(g, |phases, cols| {
+                    let cols = patches(g, image, phases, cols);
+                    // SAFETY: dw is c_out x rows, dy c_out x op, cols^T op x rows
+                    // read from rows x op.
+                    unsafe {
+                        matmul(
+                            (g.c_out, rows, op),
+                            (dw.as_mut_ptr(), rows as isize, 1),
+                            (grad.as_ptr(), op as isize, 1),
+                            (cols.as_ptr(), 1, op as isize),
+                            i > 0,
+                        )
+                    }
+                })
             }
             dw
         })
@@ -360,7 +470,8 @@ mod tests {
     use crate::train_kernels::test_values::{assert_close, uniform};
 
     /// Every shape of the network (scaled down) and the edges: odd sides,
-    /// a kernel wider than the padding, stride 3, one image, 1x1 at stride 1.
+    /// a kernel wider than the padding, stride 3, one image, 1x1 at stride 1;
+    /// one after the other, so each finds the buffers the last one left.
     #[test]
     fn fast_products_match_the_references() {
         let shapes = [
@@ -371,6 +482,8 @@ mod tests {
             (5, 4, 8, 8, 6, 1, 2, 0),   // a strided shortcut
             (2, 5, 7, 9, 3, 1, 1, 0),   // 1x1, stride 1: the image is its own patch matrix
             (1, 2, 9, 7, 3, 3, 3, 1),   // stride 3, odd sides
+            (2, 3, 9, 7, 4, 3, 2, 1),   // stride 2, odd sides: a phase one wider than the other
+            (2, 3, 7, 9, 2, 1, 2, 0),   // a strided shortcut, odd sides
             (3, 2, 6, 5, 2, 5, 1, 1),   // kernel wider than twice the padding
             (9, 1, 3, 3, 1, 3, 1, 1),   // more images than a weight-gradient chunk
         ];
