@@ -116,6 +116,13 @@ pub struct NetConfig {
     /// (older model files): 0. Read it by [`Self::attention`].
     #[config(default = "None")]
     pub attention_layers: Option<usize>,
+    /// Residual blocks at stride 1 after each of the three down blocks, of
+    /// that stage's width: a deeper encoder at the same maps. Each is a
+    /// [`DownBlock`] at stride 1, its 1x1 shortcut learned, the block shape
+    /// the core already runs. `None` (older model files): none. Read it by
+    /// [`Self::depth`].
+    #[config(default = "None")]
+    pub extra_blocks: Option<[usize; 3]>,
 }
 
 /// Heads of the attention across the last map's cells ([`NetConfig::attention_layers`]).
@@ -153,6 +160,11 @@ impl NetConfig {
         2 * self.features()
     }
 
+    /// Stride-1 blocks after each down block ([`Self::extra_blocks`]).
+    pub fn depth(&self) -> [usize; 3] {
+        self.extra_blocks.unwrap_or([0; 3])
+    }
+
     /// Channels of the spatial head's narrowing, 0 for none ([`Self::spatial_channels`]).
     pub fn spatial(&self) -> usize {
         self.spatial_channels.unwrap_or(0)
@@ -188,6 +200,7 @@ impl NetConfig {
             let (ci, co) = (w[i], w[i + 1]);
             s = s.div_ceil(2);
             total += conv(s, ci, co, 3) + conv(s, co, co, 3) + conv(s, ci, co, 1);
+            total += self.depth()[i] as u64 * (2 * conv(s, co, co, 3) + conv(s, co, co, 1));
         }
         if self.spatial() > 0 {
             total += conv(s, self.features(), self.spatial(), 1);
@@ -287,7 +300,9 @@ impl ConvBn {
     }
 }
 
-/// A residual block that halves the resolution: two 3x3 convs, 1x1 shortcut.
+/// A residual block: two 3x3 convs and a 1x1 shortcut, the first conv and
+/// the shortcut at the block's stride (2 halves the resolution, the encoder's
+/// three stages; 1 keeps it, [`NetConfig::extra_blocks`]).
 #[derive(Module, Debug)]
 pub struct DownBlock {
     pub conv1: ConvBn,
@@ -297,13 +312,19 @@ pub struct DownBlock {
 }
 
 impl DownBlock {
-    fn new(c_in: usize, c_out: usize, device: &Device) -> Self {
+    fn new(c_in: usize, c_out: usize, stride: usize, device: &Device) -> Self {
         DownBlock {
-            conv1: ConvBn::new(c_in, c_out, 3, 2, device),
+            conv1: ConvBn::new(c_in, c_out, 3, stride, device),
             conv2: ConvBn::new(c_out, c_out, 3, 1, device),
-            shortcut: ConvBn::new(c_in, c_out, 1, 2, device),
+            shortcut: ConvBn::new(c_in, c_out, 1, stride, device),
             relu: Relu::new(),
         }
+    }
+
+    fn sync(&self) {
+        self.conv1.sync();
+        self.conv2.sync();
+        self.shortcut.sync();
     }
 
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
@@ -319,6 +340,11 @@ impl DownBlock {
 pub struct Encoder {
     pub stem: ConvBn,
     pub blocks: Vec<DownBlock>,
+    /// The stride-1 blocks of [`NetConfig::extra_blocks`], stage after stage
+    /// (`None` where there are none, so older model files load as they were).
+    pub extra: Option<Vec<DownBlock>>,
+    /// Stride-1 blocks after each of `blocks` (how `extra` divides).
+    depth: [usize; 3],
     /// The 1x1 narrowing before the flatten ([`NetConfig::spatial_channels`]).
     pub spatial: Option<ConvBn>,
     /// Attention across the last map's cells before the pool ([`NetConfig::attention_layers`]).
@@ -330,10 +356,17 @@ pub struct Encoder {
 impl Encoder {
     pub fn new(config: &NetConfig, device: &Device) -> Self {
         let w = config.widths;
-        let blocks = (0..3).map(|i| DownBlock::new(w[i], w[i + 1], device)).collect();
+        let blocks = (0..3).map(|i| DownBlock::new(w[i], w[i + 1], 2, device)).collect();
+        let depth = config.depth();
+        let extra: Vec<DownBlock> = (0..3)
+            .flat_map(|i| (0..depth[i]).map(move |_| i))
+            .map(|i| DownBlock::new(w[i + 1], w[i + 1], 1, device))
+            .collect();
         Encoder {
             stem: ConvBn::new(3, w[0], 3, 2, device),
             blocks,
+            extra: (!extra.is_empty()).then_some(extra),
+            depth,
             spatial: (config.spatial() > 0).then(|| ConvBn::new(config.features(), config.spatial(), 1, 1, device)),
             attention: (config.attention() > 0).then(|| CellAttention::new(config, device)),
             pool: AdaptiveAvgPool2dConfig::new([config.grid(), config.grid()]).init(),
@@ -346,10 +379,8 @@ impl Encoder {
     /// this misses one step (a resumed run would then drift from the whole one).
     pub fn sync_running_stats(&self) {
         self.stem.sync();
-        for b in &self.blocks {
-            b.conv1.sync();
-            b.conv2.sync();
-            b.shortcut.sync();
+        for b in self.stages().flat_map(|(block, extra)| core::iter::once(block).chain(extra)) {
+            b.sync();
         }
         if let Some(s) = &self.spatial {
             s.sync();
@@ -370,10 +401,26 @@ impl Encoder {
     /// ([`OUTPUT_STRIDE`]), before the pool.
     pub fn last_map(&self, x: Tensor<4>) -> Tensor<4> {
         let mut y = self.relu.forward(self.stem.forward(x));
-        for b in &self.blocks {
-            y = b.forward(y);
+        for (block, extra) in self.stages() {
+            y = block.forward(y);
+            for b in extra {
+                y = b.forward(y);
+            }
         }
         y
+    }
+
+    /// Each down block with the stride-1 blocks after it, in order.
+    pub fn stages(&self) -> impl Iterator<Item = (&DownBlock, &[DownBlock])> {
+        let extra = self.extra.as_deref().unwrap_or(&[]);
+        let starts = self.depth.iter().scan(0, |at, &d| {
+            *at += d;
+            Some(*at - d)
+        });
+        self.blocks
+            .iter()
+            .zip(starts.zip(self.depth))
+            .map(move |(b, (at, d))| (b, extra.get(at..at + d).unwrap_or(&[])))
     }
 
     /// What the head reads of a [`Self::last_map`]: its average pools, or

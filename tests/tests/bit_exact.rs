@@ -75,16 +75,21 @@ fn random_networks_run_bit_exact_in_the_core() {
     // The spatial head (1x1 narrowing, flatten): 3 x 3 cells at 24 px, 4 x 4
     // at 32 (its head's width follows the view size, so the config says it).
     let spatial = |view| NetConfig::new(6).with_spatial_channels(Some(8)).with_view_size(view);
+    // A deeper encoder: stride-1 blocks after the first and third down blocks.
+    let deeper = NetConfig::new(6).with_widths([8, 12, 16, 16]).with_extra_blocks(Some([1, 0, 2]));
     for (view, seed, config) in [
         (16, 1, NetConfig::new(6)),
         (24, 2, NetConfig::new(6)),
         (32, 3, other),
         (24, 4, spatial(24)),
         (32, 5, spatial(32)),
+        (24, 6, deeper),
     ] {
         let dir = tempfile::tempdir().unwrap();
         let (_, q, bytes, set) = random_blob_of(&config, view, seed, dir.path());
         assert_eq!((q.classes, q.layers[0].c_out), (config.classes, config.widths[0]));
+        let blocks = q.layers.iter().filter(|l| l.kind == handcount_core::blob::LayerKind::Shortcut).count();
+        assert_eq!(blocks, 3 + config.depth().iter().sum::<usize>());
         let model = inference::parse(&bytes).unwrap();
         assert_eq!(blob::from_blob(&bytes).unwrap(), q, "the blob round-trips through the host reader");
         let idx: Vec<usize> = (0..set.len()).collect();

@@ -487,6 +487,7 @@ fn a_run_started_from_a_trained_model_continues_it_and_compares_both() {
         TrainConfig { views: handcount::train::data::Views::SingleMax, ..more.clone() },
         TrainConfig { fourier_weight: 0.25, ..more.clone() },
         TrainConfig { pooling: Pooling::Spatial, ..more.clone() },
+        TrainConfig { depth: [1, 0, 0], ..more.clone() },
     ] {
         let dir = tempfile::tempdir().unwrap();
         let e = train(Some(&set), &other, dir.path(), false, &ProgressBar::hidden()).unwrap_err();

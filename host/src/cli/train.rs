@@ -152,6 +152,13 @@ pub struct Args {
     /// flash (int8 weights) and time, little RAM (docs/TRAINING.md).
     #[arg(long, value_delimiter = ',', default_values_t = recipe().widths)]
     widths: Vec<usize>,
+    /// Residual blocks at stride 1 after each of the three down blocks,
+    /// comma-separated (0,0,0: the paper's three-block encoder). Each costs two
+    /// 3x3 convolutions and a 1x1 at its stage's width: flash, plan channels
+    /// (`verify` refuses a blob over the core's plan) and inference time; RAM
+    /// stays. `handcount export` takes them (the core's block shape).
+    #[arg(long, value_delimiter = ',', default_values_t = recipe().depth)]
+    depth: Vec<usize>,
     /// How the encoder's last map is pooled for the head: global (one
     /// average over the tiled image, the paper's) or per-view (one per view,
     /// concatenated, so the head can tell the views apart) or spatial (no
@@ -267,6 +274,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         max_count: a.max,
         view_size: a.size,
         widths: a.widths.as_slice().try_into().context("--widths takes four numbers, as 16,24,48,64")?,
+        depth: a.depth.as_slice().try_into().context("--depth takes three numbers, as 0,0,1")?,
         views: a.views,
         simulate,
         replicas: a.replicas,

@@ -101,6 +101,10 @@ pub struct TrainConfig {
     /// ([`model::NetConfig::widths`]).
     #[serde(default = "default_widths")]
     pub widths: [usize; 4],
+    /// Stride-1 residual blocks after each of the three down blocks
+    /// ([`model::NetConfig::extra_blocks`]).
+    #[serde(default)]
+    pub depth: [usize; 3],
     /// Tiled input, or each view alone with the largest count taken.
     pub views: Views,
     /// Train on fresh simulated captures every epoch instead of a dataset folder.
@@ -245,6 +249,7 @@ impl Default for TrainConfig {
             max_count: 5,
             view_size: model::NetConfig::new(1).view_size as u32,
             widths: default_widths(),
+            depth: [0; 3],
             views: Views::Tiled,
             simulate: None,
             replicas: 2,
@@ -277,6 +282,7 @@ impl TrainConfig {
             max_count: net.classes.saturating_sub(1),
             view_size: net.view_size as u32,
             widths: net.widths,
+            depth: net.depth(),
             fourier_weight: net.fourier_weight,
             pooling: Pooling::of(net).unwrap_or_default(),
             ..TrainConfig::default()
@@ -288,6 +294,7 @@ impl TrainConfig {
         let net = model::NetConfig::new(self.max_count + 1)
             .with_view_size(self.view_size as usize)
             .with_widths(self.widths)
+            .with_extra_blocks((self.depth != [0; 3]).then_some(self.depth))
             .with_fourier_weight(self.fourier_weight);
         self.pooling.apply(net)
     }
@@ -324,6 +331,7 @@ impl TrainConfig {
             self.widths,
             handcount_core::kernels::MAX_CHANNELS
         );
+        ensure!(self.depth.iter().all(|&d| d <= 4), "--depth {:?}: at most 4 blocks a stage", self.depth);
         let classes = handcount_core::forward::MAX_CLASSES;
         ensure!((1..classes).contains(&self.max_count), "--max {} is out of range 1..={}", self.max_count, classes - 1);
         let v = self.finetune_lr;
@@ -574,6 +582,9 @@ fn initial_model(path: &Path, config: &TrainConfig, device: &Device) -> anyhow::
     }
     if has.widths != wants.widths {
         return Err(differs("--widths", format!("{:?}", has.widths), format!("{:?}", wants.widths)));
+    }
+    if has.depth() != wants.depth() {
+        return Err(differs("--depth", format!("{:?}", has.depth()), format!("{:?}", wants.depth())));
     }
     if Pooling::of(has) != Some(config.pooling) {
         let was = Pooling::of(has).map_or("another head".into(), |p| format!("{p:?}"));
