@@ -41,16 +41,10 @@ fn encoder_convolutions() -> Vec<(String, ConvGeometry)> {
     all
 }
 
-fn values(n: usize, seed: u32) -> Vec<f32> {
-    let mut s = seed.wrapping_mul(2_654_435_761).wrapping_add(1);
-    (0..n)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 17;
-            s ^= s << 5;
-            s as f32 / u32::MAX as f32 - 0.5
-        })
-        .collect()
+/// `n` values in -1..=1, a different spread for each `seed` (the products'
+/// time does not depend on them; they only must not be all zero).
+fn values(n: usize, seed: usize) -> Vec<f32> {
+    (0..n).map(|i| ((i * 7919 + seed * 104_729) % 2001) as f32 / 1000.0 - 1.0).collect()
 }
 
 fn products(c: &mut Criterion) {
