@@ -379,7 +379,7 @@ impl Encoder {
     /// this misses one step (a resumed run would then drift from the whole one).
     pub fn sync_running_stats(&self) {
         self.stem.sync();
-        for b in self.stages().flat_map(|(block, extra)| core::iter::once(block).chain(extra)) {
+        for b in self.residual_blocks() {
             b.sync();
         }
         if let Some(s) = &self.spatial {
@@ -401,26 +401,22 @@ impl Encoder {
     /// ([`OUTPUT_STRIDE`]), before the pool.
     pub fn last_map(&self, x: Tensor<4>) -> Tensor<4> {
         let mut y = self.relu.forward(self.stem.forward(x));
-        for (block, extra) in self.stages() {
-            y = block.forward(y);
-            for b in extra {
-                y = b.forward(y);
-            }
+        for b in self.residual_blocks() {
+            y = b.forward(y);
         }
         y
     }
 
-    /// Each down block with the stride-1 blocks after it, in order.
-    pub fn stages(&self) -> impl Iterator<Item = (&DownBlock, &[DownBlock])> {
+    /// Every residual block in the order the input meets them: each down
+    /// block, then the stride-1 blocks of its stage.
+    pub fn residual_blocks(&self) -> impl Iterator<Item = &DownBlock> {
         let extra = self.extra.as_deref().unwrap_or(&[]);
-        let starts = self.depth.iter().scan(0, |at, &d| {
-            *at += d;
-            Some(*at - d)
-        });
-        self.blocks
-            .iter()
-            .zip(starts.zip(self.depth))
-            .map(move |(b, (at, d))| (b, extra.get(at..at + d).unwrap_or(&[])))
+        let mut at = 0;
+        self.blocks.iter().zip(self.depth).flat_map(move |(b, d)| {
+            let stage = extra.get(at..at + d).unwrap_or(&[]);
+            at += d;
+            core::iter::once(b).chain(stage)
+        })
     }
 
     /// What the head reads of a [`Self::last_map`]: its average pools, or

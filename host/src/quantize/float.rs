@@ -131,13 +131,14 @@ fn weightless(kind: Kind, c_in: usize, c_out: usize) -> FloatLayer {
 impl FloatNet {
     /// Fold a trained model (its batch-norm running statistics) into plain
     /// layers in blob order: the stem; per residual block (each down block,
-    /// then its stride-1 blocks) its shortcut, first and second convolution; the pool (or, for the spatial head, its
-    /// 1x1 narrowing and the flatten); the head's dense layer (its
-    /// batch norm folded in) and the projection; the classifier's two.
+    /// then its stride-1 blocks) its shortcut, first and second convolution;
+    /// the pool (or, for the spatial head, its 1x1 narrowing and the
+    /// flatten); the head's dense layer (its batch norm folded in) and the
+    /// projection; the classifier's two.
     pub fn fold(model: &CountModel) -> FloatNet {
         let e = &model.embedder;
         let mut layers = vec![fold_conv(&e.encoder.stem, Kind::Conv, true)];
-        for b in e.encoder.stages().flat_map(|(block, extra)| core::iter::once(block).chain(extra)) {
+        for b in e.encoder.residual_blocks() {
             layers.extend([
                 fold_conv(&b.shortcut, Kind::Shortcut, false),
                 fold_conv(&b.conv1, Kind::Conv, true),
