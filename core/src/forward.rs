@@ -47,8 +47,9 @@ pub const WIDE_LEN: usize = MAX_VIEW_SIDE * MAX_VIEW_SIDE * 16;
 /// Bytes of the whole arena (114,688 for 64 px views).
 pub const ARENA_LEN: usize = INPUT_LEN + WIDE_LEN;
 /// Output channels of all layers together that a plan holds biases and
-/// multipliers for (the shipped network has 814).
-pub const PLAN_CHANNELS: usize = 1024;
+/// multipliers for (the default network has 814, one with a stride-1 block
+/// after every down block, `--depth 1,1,1`, 1,070).
+pub const PLAN_CHANNELS: usize = 1280;
 
 /// The working memory of one inference. Keep it in a `static` or on a stack
 /// that can hold it; nothing is allocated.
@@ -364,7 +365,7 @@ const NO_STEP: Step<'static> = Step {
 
 /// A model prepared for one kernel set: every step's slots, per-channel
 /// values and weights fixed, checked so that the inference cannot fail for
-/// size reasons. About 17 KiB; keep it in a `static` or on a roomy stack.
+/// size reasons. About 20 KiB; keep it in a `static` or on a roomy stack.
 pub struct Plan<'a> {
     kernels: Kernels,
     view_side: usize,

@@ -108,6 +108,36 @@ fn random_networks_run_bit_exact_in_the_core() {
     }
 }
 
+/// A network with more output channels in all than the plan holds is refused
+/// with the layer where it overflows, for every kernel set: never cut short.
+#[test]
+fn a_network_wider_than_the_plan_is_refused_not_cut() {
+    use handcount::eval::inference::CoreError;
+    use handcount_core::forward::{PLAN_CHANNELS, PlanError};
+    let config = NetConfig::new(6).with_widths([64, 128, 128, 128]).with_extra_blocks(Some([1, 1, 1]));
+    let dir = tempfile::tempdir().unwrap();
+    let (_, q, bytes, _) = random_blob_of(&config, 16, 7, dir.path());
+    // Per-channel values: every layer but a flatten has them.
+    let channels = |layers: &[handcount::quantize::net::QuantLayer]| -> usize {
+        layers.iter().filter(|l| l.kind != handcount_core::blob::LayerKind::Flatten).map(|l| l.c_out).sum()
+    };
+    assert!(channels(&q.layers) > PLAN_CHANNELS, "{} channels", channels(&q.layers));
+    let model = inference::parse(&bytes).unwrap();
+    let packed = inference::packed_weights(&model).unwrap();
+    for kernels in Kernels::available() {
+        match inference::plan(&model, kernels, &packed) {
+            Err(CoreError::Plan { source: PlanError::TooManyChannels(layer), .. }) => {
+                let (before, upto) = (channels(&q.layers[..layer as usize]), channels(&q.layers[..=layer as usize]));
+                assert!(
+                    before <= PLAN_CHANNELS && upto > PLAN_CHANNELS,
+                    "{kernels:?}: layer {layer}, {before} -> {upto}"
+                );
+            }
+            other => panic!("{kernels:?}: {:?}", other.map(|_| "planned")),
+        }
+    }
+}
+
 #[test]
 fn the_int8_network_follows_the_float_network() {
     // Not bit for bit, but close: the dequantized int8 logits stay within a

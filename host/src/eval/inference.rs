@@ -37,7 +37,7 @@ pub fn packed_weights(model: &Model) -> Result<Vec<u8>, CoreError> {
 
 /// `model` planned for `kernels` ([`Plan::new`]; `packed` from
 /// [`packed_weights`], unused by the portable kernels), boxed: a plan is
-/// about 17 KiB.
+/// about 20 KiB.
 pub fn plan<'a>(model: &Model<'a>, kernels: Kernels, packed: &'a [u8]) -> Result<Box<Plan<'a>>, CoreError> {
     let mut plan: Box<Plan<'a>> = Box::new(Plan::EMPTY);
     plan.prepare(model, kernels, packed).map_err(|source| CoreError::Plan { kernels: kernels.name(), source })?;
