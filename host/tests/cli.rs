@@ -113,6 +113,31 @@ fn a_model_file_alone_is_enough_to_evaluate_and_export() {
     assert!(o.status.success() && blob.is_file(), "{}", text(&o));
 }
 
+/// Fine-tuning a shipped model on recorded captures takes the network's shape
+/// from the model (the cylinder's encoder is deeper than the default): the
+/// README's command works as written; a shape given that differs is refused.
+#[test]
+fn a_run_from_a_shipped_model_takes_its_network_shape() {
+    let t = tempfile::tempdir().unwrap();
+    let (data, run) = (t.path().join("d"), t.path().join("run"));
+    let o =
+        handcount(&["simulate", "--shape", "cylinder", "--n", "20", "--seed", "3", "--out", data.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", text(&o));
+    let init = workspace("models/cylinder/model.bpk");
+    let args = ["train", "--data", data.to_str().unwrap(), "--init", &init, "--batch", "8"];
+    let epochs = ["--contrastive-epochs", "1", "--classifier-epochs", "1"];
+    let o = handcount(&[&args[..], &epochs, &["--out", run.to_str().unwrap()]].concat());
+    assert!(o.status.success(), "{}", text(&o));
+    let trained: serde_json::Value = serde_json::from_slice(&std::fs::read(run.join("train.json")).unwrap()).unwrap();
+    let shipped: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(workspace("models/cylinder/train.json")).unwrap()).unwrap();
+    assert_eq!(trained["config"]["depth"], shipped["config"]["depth"]);
+    assert_eq!(trained["config"]["widths"], shipped["config"]["widths"]);
+    let other = t.path().join("other");
+    let o = handcount(&[&args[..], &epochs, &["--depth", "0,0,2", "--out", other.to_str().unwrap()]].concat());
+    assert!(!o.status.success() && text(&o).contains("--depth"), "{}", text(&o));
+}
+
 #[test]
 fn train_then_eval_writes_a_model_curves_and_a_report() {
     let t = tempfile::tempdir().unwrap();

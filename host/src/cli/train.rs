@@ -147,18 +147,20 @@ pub struct Args {
     /// Side of each view the model reads (views are resized to it).
     #[arg(long, default_value_t = recipe().view_size)]
     size: u32,
-    /// Channels of the stem and the three residual stages, comma-separated.
-    /// The stem's width sizes the core's arena (RAM); wider later stages cost
-    /// flash (int8 weights) and time, little RAM (docs/TRAINING.md).
-    #[arg(long, value_delimiter = ',', default_values_t = recipe().widths)]
-    widths: Vec<usize>,
+    /// Channels of the stem and the three residual stages, comma-separated
+    /// [default: the --init model's, else 16,24,48,64]. The stem's width sizes
+    /// the core's arena (RAM); wider later stages cost flash (int8 weights) and
+    /// time, little RAM (docs/TRAINING.md).
+    #[arg(long, value_delimiter = ',')]
+    widths: Option<Vec<usize>>,
     /// Residual blocks at stride 1 after each of the three down blocks,
-    /// comma-separated (0,0,0: the paper's three-block encoder). Each costs two
-    /// 3x3 convolutions and a 1x1 at its stage's width: flash, plan channels
-    /// (`verify` refuses a blob over the core's plan) and inference time; RAM
-    /// stays. `handcount export` takes them (the core's block shape).
-    #[arg(long, value_delimiter = ',', default_values_t = recipe().depth)]
-    depth: Vec<usize>,
+    /// comma-separated [default: the --init model's, else 0,0,0, the paper's
+    /// three-block encoder]. Each costs two 3x3 convolutions and a 1x1 at its
+    /// stage's width: flash, plan channels (`verify` refuses a blob over the
+    /// core's plan) and inference time; RAM stays. `handcount export` takes
+    /// them (the core's block shape).
+    #[arg(long, value_delimiter = ',')]
+    depth: Option<Vec<usize>>,
     /// How the encoder's last map is pooled for the head: global (one
     /// average over the tiled image, the paper's) or per-view (one per view,
     /// concatenated, so the head can tell the views apart) or spatial (no
@@ -259,6 +261,15 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             baselines.join(", ")
         );
     }
+    // The network's shape, where not given, is the --init model's: its
+    // weights fit no other.
+    let inherited = match &a.init {
+        Some(path) => {
+            handcount::train::model::saved_config(path).with_context(|| format!("--init {}", path.display()))?
+        }
+        None => None,
+    };
+    let inherited = inherited.as_ref();
     let config = TrainConfig {
         objective: a.objective,
         contrastive_epochs: a.contrastive_epochs,
@@ -273,8 +284,14 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         backend: a.backend,
         max_count: a.max,
         view_size: a.size,
-        widths: a.widths.as_slice().try_into().context("--widths takes four numbers, as 16,24,48,64")?,
-        depth: a.depth.as_slice().try_into().context("--depth takes three numbers, as 0,0,1")?,
+        widths: match &a.widths {
+            Some(w) => w.as_slice().try_into().context("--widths takes four numbers, as 16,24,48,64")?,
+            None => inherited.map_or(recipe().widths, |n| n.widths),
+        },
+        depth: match &a.depth {
+            Some(d) => d.as_slice().try_into().context("--depth takes three numbers, as 0,0,1")?,
+            None => inherited.map_or(recipe().depth, |n| n.depth()),
+        },
         views: a.views,
         simulate,
         replicas: a.replicas,
