@@ -20,27 +20,34 @@ mkdir -p "$work"
 # Stage-1, stage-2 and stage-3 epochs of 20,000 captures (about 70-90 minutes
 # a shape on the 2-core dev machine when nothing else runs). The sphere run
 # keeps two end-to-end epochs (stage 3; held-out 95.9 % after stage 2, 95.8 /
-# 96.0 % after: about no change, as in its first run); the later runs stop
-# after stage 2. All three models train with the density loss from the
+# 96.0 % after: about no change, as in its first run); the later first runs
+# stop after stage 2 (the cylinder's continuation has one end-to-end epoch). All three models train with the density loss from the
 # start (docs/TRAINING.md, "The density loss": sphere int8 97.65 % against
 # the continued model's 96.10 %, in 102 minutes; cylinder 94.25 % against
 # 91.15 %, in 89.9; cube 98.60 % against 97.70 %, in 89.1). With the
 # training kernels (2026-12-23) the cylinder's whole recipe, continuation
-# included, took 89.1 minutes (145.6 before).
+# included, took 89.1 minutes (145.6 before). The cylinder's encoder is
+# deeper (`--depth 1,1,1`, a stride-1 residual block after each down block;
+# docs/TRAINING.md "Depth"): its first run reached in 69.1 minutes what the
+# default's whole recipe did not in 89.1 (int8 95.65 against 95.00 % on the
+# paper set, float 80.10 against 78.65 % on the balanced set).
 epochs_for() {
   case $1 in
     sphere) echo --contrastive-epochs 12 --classifier-epochs 2 --finetune-epochs 2 --density-weight 1 ;;
+    cylinder) echo --contrastive-epochs 12 --classifier-epochs 2 --finetune-epochs 0 --density-weight 1 --depth 1,1,1 ;;
     *) echo --contrastive-epochs 12 --classifier-epochs 2 --finetune-epochs 0 --density-weight 1 ;;
   esac
 }
-# The continuation, per shape (empty: none): the density-loss cylinder's,
-# with the loss kept on (6 + 2 + 2 epochs, batch 64, lr 4e-4), took its
-# held-out accuracy from 92.8 to 93.6 % (int8 94.25 -> 95.15 % on the paper
-# set). The sphere's and cube's old ones (8 + 2 epochs at a lower learning
-# rate, before the density loss) are no longer needed.
+# The continuation, per shape (empty: none): the deep cylinder's, with the
+# density loss kept on (2 + 1 + 1 epochs, batch 64, lr 4e-4; 17.9 minutes,
+# 86.9 in all), took its held-out accuracy from 94.5 to 95.4 % and the
+# balanced set from 80.10 to 81.65 % (paper set level: int8 95.60 %). The
+# default-depth cylinder's was 6 + 2 + 2 epochs; the sphere's and cube's old
+# ones (8 + 2 epochs at a lower learning rate, before the density loss) are
+# no longer needed.
 continue_for() {
   case $1 in
-    cylinder) echo --sim-seed 300 --contrastive-epochs 6 --classifier-epochs 2 --finetune-epochs 2 --density-weight 1 --batch 64 --lr 4e-4 ;;
+    cylinder) echo --sim-seed 300 --contrastive-epochs 2 --classifier-epochs 1 --finetune-epochs 1 --density-weight 1 --batch 64 --lr 4e-4 --depth 1,1,1 ;;
     *) echo ;;
   esac
 }
