@@ -21,8 +21,9 @@ mkdir -p "$work"
 # a shape on the 2-core dev machine when nothing else runs). The sphere run
 # keeps two end-to-end epochs (stage 3; held-out 95.9 % after stage 2, 95.8 /
 # 96.0 % after: about no change, as in its first run); the later first runs
-# stop after stage 2 (the cylinder's continuation has one end-to-end epoch). All three models train with the density loss from the
-# start (docs/TRAINING.md, "The density loss": sphere int8 97.65 % against
+# stop after stage 2 (the cylinder's continuation has one end-to-end
+# epoch). All three models train with the density loss from the start
+# (docs/TRAINING.md, "The density loss": sphere int8 97.65 % against
 # the continued model's 96.10 %, in 102 minutes; cylinder 94.25 % against
 # 91.15 %, in 89.9; cube 98.60 % against 97.70 %, in 89.1). With the
 # training kernels (2026-12-23) the cylinder's whole recipe, continuation
