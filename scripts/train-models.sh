@@ -31,12 +31,13 @@ mkdir -p "$work"
 # deeper (`--depth 1,1,1`, a stride-1 residual block after each down block;
 # docs/TRAINING.md "Depth"): its first run reached in 69.1 minutes what the
 # default's whole recipe did not in 89.1 (int8 95.65 against 95.00 % on the
-# paper set, float 80.10 against 78.65 % on the balanced set).
+# paper set, float 80.10 against 78.65 % on the balanced set); the cube's
+# the same way in 78.7 minutes (int8 99.15 against 98.60 %, balanced 83.40
+# against 78.75 %).
 epochs_for() {
   case $1 in
     sphere) echo --contrastive-epochs 12 --classifier-epochs 2 --finetune-epochs 2 --density-weight 1 ;;
-    cylinder) echo --contrastive-epochs 12 --classifier-epochs 2 --finetune-epochs 0 --density-weight 1 --depth 1,1,1 ;;
-    *) echo --contrastive-epochs 12 --classifier-epochs 2 --finetune-epochs 0 --density-weight 1 ;;
+    *) echo --contrastive-epochs 12 --classifier-epochs 2 --finetune-epochs 0 --density-weight 1 --depth 1,1,1 ;;
   esac
 }
 # The continuation, per shape (empty: none): the deep cylinder's, with the
