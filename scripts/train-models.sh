@@ -40,16 +40,17 @@ epochs_for() {
     *) echo --contrastive-epochs 12 --classifier-epochs 2 --finetune-epochs 0 --density-weight 1 --depth 1,1,1 ;;
   esac
 }
-# The continuation, per shape (empty: none): the deep cylinder's, with the
-# density loss kept on (2 + 1 + 1 epochs, batch 64, lr 4e-4; 17.9 minutes,
-# 86.9 in all), took its held-out accuracy from 94.5 to 95.4 % and the
-# balanced set from 80.10 to 81.65 % (paper set level: int8 95.60 %). The
+# The continuation, per shape (empty: none; `--init` gives it the first
+# run's network shape): the deep cylinder's, with the density loss kept on
+# (2 + 1 + 1 epochs, batch 64, lr 4e-4; 17.9 minutes, 86.9 in all), took
+# its held-out accuracy from 94.5 to 95.4 % and the balanced set from 80.10
+# to 81.65 % (paper set level: int8 95.60 %). The
 # default-depth cylinder's was 6 + 2 + 2 epochs; the sphere's and cube's old
 # ones (8 + 2 epochs at a lower learning rate, before the density loss) are
 # no longer needed.
 continue_for() {
   case $1 in
-    cylinder) echo --sim-seed 300 --contrastive-epochs 2 --classifier-epochs 1 --finetune-epochs 1 --density-weight 1 --batch 64 --lr 4e-4 --depth 1,1,1 ;;
+    cylinder) echo --sim-seed 300 --contrastive-epochs 2 --classifier-epochs 1 --finetune-epochs 1 --density-weight 1 --batch 64 --lr 4e-4 ;;
     *) echo ;;
   esac
 }
