@@ -1,10 +1,12 @@
 //! Link the freestanding Linux image: no C runtime, no libc, a static non-PIE
-//! executable whose entry point is our `_start`; and tell the image which
-//! model blob to embed (`HANDCOUNT_FIRMWARE_MODEL`, default the sphere model),
-//! with its weights packed for the x86 SIMD kernels by the core's packer
-//! (`forward::pack_weights`), so the image's plan reads them from flash.
-use handcount_core::blob::Model;
-use handcount_core::forward::{MAX_CLASSES, MAX_VIEW_SIDE, pack_weights, packed_len};
+//! executable whose entry point is our `_start`; and hand the image the model
+//! blob to embed (`HANDCOUNT_FIRMWARE_MODEL`, default the sphere model). For
+//! x86_64 the blob is stored packed for the SIMD kernels first, by the core
+//! (`blob::pack_blob`): the one copy of the weights in the image, which the
+//! portable kernels read too. Other targets embed the file as it is (their
+//! portable kernels read the blob's own order fastest).
+use handcount_core::blob::{Model, pack_blob, packed_blob_len};
+use handcount_core::forward::{MAX_CLASSES, MAX_VIEW_SIDE};
 use std::path::PathBuf;
 
 #[path = "build_link.rs"]
@@ -15,22 +17,20 @@ fn main() {
     let model = link::model_file("HANDCOUNT_FIRMWARE_MODEL", root.join("models/sphere.hcm"));
     let model = model.canonicalize().unwrap_or(model);
     println!("cargo:rerun-if-changed={}", model.display());
-    println!("cargo:rustc-env=HANDCOUNT_FIRMWARE_MODEL_PATH={}", model.display());
     let arch = std::env::var("CARGO_CFG_TARGET_ARCH").unwrap_or_default();
-    // A blob that does not parse packs to nothing: the image refuses it at
-    // run time (exit 2), as it would any bad blob. Other targets have no
-    // packed kernels.
+    // A blob that does not parse is embedded as it is: the image refuses it
+    // at run time (exit 2), as it would any bad blob.
     let bytes = std::fs::read(&model).unwrap_or_default();
-    let packed = match Model::parse(&bytes, MAX_VIEW_SIDE, MAX_CLASSES) {
+    let blob = match Model::parse(&bytes, MAX_VIEW_SIDE, MAX_CLASSES) {
         Ok(m) if arch == "x86_64" => {
-            let mut v = vec![0u8; packed_len(&m)];
-            pack_weights(&m, &mut v).map(|_| v).unwrap_or_default()
+            let mut v = vec![0u8; packed_blob_len(&m)];
+            pack_blob(&m, &mut v).map(|_| v).unwrap_or(bytes)
         }
-        _ => Vec::new(),
+        _ => bytes,
     };
-    let out = PathBuf::from(std::env::var("OUT_DIR").unwrap()).join("packed-weights.bin");
-    std::fs::write(&out, packed).unwrap();
-    println!("cargo:rustc-env=HANDCOUNT_FIRMWARE_PACKED_PATH={}", out.display());
+    let out = PathBuf::from(std::env::var("OUT_DIR").unwrap()).join("model.hcm");
+    std::fs::write(&out, blob).unwrap();
+    println!("cargo:rustc-env=HANDCOUNT_FIRMWARE_BLOB_PATH={}", out.display());
     let os = std::env::var("CARGO_CFG_TARGET_OS").unwrap_or_default();
     if arch == "x86_64" && os == "linux" {
         link::freestanding_linux();

@@ -27,7 +27,9 @@
 //!          channels = side * side * input channels; same scale and zero
 //!          point, no sections)
 //!    1  1  flags: bit 0 ReLU; bit 1 projection (a dense layer of 128
-//!          outputs after which the f32 Fourier stage runs; exactly one)
+//!          outputs after which the f32 Fourier stage runs; exactly one);
+//!          bit 2 packed (conv and shortcut only: the weights are stored in
+//!          the x86 SIMD kernels' layout, below)
 //!    2  1  kernel side (1 or 3; 1 for pool, flatten and dense)
 //!    3  1  stride (1 or 2; 1 for pool, flatten and dense)
 //!    4  2  input channels
@@ -37,7 +39,12 @@
 //!   10  2  reserved, zero
 //!   12  4  f32 output scale
 //!   16  4  offset of the weights: i8, [c_out][k][k][c_in] (none for pool
-//!          and flatten: zero)
+//!          and flatten: zero); packed: the same bytes in blocks of 16
+//!          output channels, each block the patch in groups of 4 taps, each
+//!          group [lane][4]: weight (co, t) of a patch of `taps = k*k*c_in`
+//!          at (co / 16) * ceil(taps / 4) * 64 + (t / 4) * 64 + (co % 16) * 4
+//!          + t % 4, ceil(c_out / 16) * ceil(taps / 4) * 64 bytes, the places
+//!          past c_out or taps zero
 //!   20  4  offset of the biases: i32 per output channel (none for pool and
 //!          flatten: zero)
 //!   24  4  offset of the requantization: per output channel i32 m, u8 n,
@@ -47,8 +54,14 @@
 //! data sections (each starts 4-aligned)
 //! CRC-32 (IEEE 802.3, as zlib) of every byte before it, 4 bytes
 //! ```
+//!
+//! The packed layout is the one the x86 SIMD kernels read
+//! ([`crate::kernels::packed`]); every kernel set runs a blob in either
+//! layout, with the same results. The host writes blobs unpacked; an x86
+//! firmware image carries its blob packed ([`pack_blob`]), so the weights
+//! sit in flash once, not twice.
 
-use crate::kernels::{MAX_CHANNELS, MAX_VECTOR};
+use crate::kernels::{MAX_CHANNELS, MAX_VECTOR, packed};
 use crate::quant::Requant;
 
 pub const MAGIC: [u8; 4] = *b"HCM1";
@@ -112,6 +125,7 @@ pub mod field {
 pub mod flag {
     pub const RELU: u8 = 1;
     pub const PROJECTION: u8 = 2;
+    pub const PACKED: u8 = 4;
 }
 
 /// Why a blob was refused.
@@ -237,6 +251,8 @@ pub struct LayerRecord {
     pub kind: LayerKind,
     pub relu: bool,
     pub projection: bool,
+    /// The weights are stored packed (see the layout).
+    pub packed: bool,
     pub k: u8,
     pub stride: u8,
     pub c_in: u16,
@@ -256,7 +272,7 @@ impl LayerRecord {
     pub fn parse(r: &[u8; LAYER_LEN]) -> Option<LayerRecord> {
         use field::layer as f;
         let flags = r[f::FLAGS];
-        if flags & !(flag::RELU | flag::PROJECTION) != 0
+        if flags & !(flag::RELU | flag::PROJECTION | flag::PACKED) != 0
             || r[f::RESERVED].iter().any(|&z| z != 0)
             || r[f::RESERVED_TAIL].iter().any(|&z| z != 0)
         {
@@ -266,6 +282,7 @@ impl LayerRecord {
             kind: LayerKind::from_code(r[f::KIND])?,
             relu: flags & flag::RELU != 0,
             projection: flags & flag::PROJECTION != 0,
+            packed: flags & flag::PACKED != 0,
             k: r[f::KERNEL],
             stride: r[f::STRIDE],
             c_in: u16_at(r, f::C_IN.start),
@@ -283,7 +300,9 @@ impl LayerRecord {
         use field::layer as f;
         let mut r = [0u8; LAYER_LEN];
         r[f::KIND] = self.kind.code();
-        r[f::FLAGS] = if self.relu { flag::RELU } else { 0 } | if self.projection { flag::PROJECTION } else { 0 };
+        r[f::FLAGS] = if self.relu { flag::RELU } else { 0 }
+            | if self.projection { flag::PROJECTION } else { 0 }
+            | if self.packed { flag::PACKED } else { 0 };
         r[f::KERNEL] = self.k;
         r[f::STRIDE] = self.stride;
         r[f::C_IN].copy_from_slice(&self.c_in.to_le_bytes());
@@ -349,8 +368,11 @@ pub struct Layer<'a> {
     pub zp_in: i32,
     pub zp_out: i32,
     pub scale_out: f32,
-    /// `c_out * k * k * c_in` bytes, to be read as i8 (empty for pool).
+    /// `c_out * k * k * c_in` bytes, to be read as i8 (empty for pool), or
+    /// when `packed` in the packed layout ([`crate::kernels::packed`]).
     pub weights: &'a [u8],
+    /// The weights are stored packed (a conv or shortcut only).
+    pub packed: bool,
     bias: &'a [u8],
     requant: &'a [u8],
 }
@@ -379,7 +401,9 @@ impl Layer<'_> {
         if self.kind == LayerKind::Flatten {
             return true; // no sections
         }
+        let taps = self.k * self.k * self.c_in;
         !self.weights.contains(&0x80)
+            && (!self.packed || packed::padding_is_zero(self.weights, taps, self.c_out))
             && (0..self.c_out).all(|c| {
                 self.requant(c).is_valid()
                     && self.requant[c * REQUANT_LEN..][field::requant::PADDING].iter().all(|&z| z == 0)
@@ -596,7 +620,7 @@ impl<'a> Model<'a> {
         if spatial && !((k == 1 || k == 3) && (stride == 1 || stride == 2)) {
             return None;
         }
-        if !spatial && (k != 1 || stride != 1) {
+        if !spatial && (k != 1 || stride != 1 || rec.packed) {
             return None;
         }
         if kind == LayerKind::GlobalAveragePool && c_in != c_out {
@@ -608,8 +632,9 @@ impl<'a> Model<'a> {
         if !finite_positive(rec.scale_out) {
             return None;
         }
+        let weights_len = if rec.packed { packed::packed_len(k, c_in, c_out) } else { c_out * k * k * c_in };
         let (weights, bias) = if kind.has_weights() {
-            (section(b, rec.weights, c_out * k * k * c_in)?, section(b, rec.bias, 4 * c_out)?)
+            (section(b, rec.weights, weights_len)?, section(b, rec.bias, 4 * c_out)?)
         } else {
             (&b[..0], &b[..0])
         };
@@ -633,6 +658,7 @@ impl<'a> Model<'a> {
             zp_out: rec.zp_out as i32,
             scale_out: rec.scale_out,
             weights,
+            packed: rec.packed,
             bias,
             requant,
         })
@@ -647,6 +673,77 @@ impl<'a> Model<'a> {
     pub fn bytes(&self) -> &'a [u8] {
         self.bytes
     }
+}
+
+/// Bytes [`pack_blob`] writes for `model`.
+pub fn packed_blob_len(model: &Model) -> usize {
+    let mut at = HEADER_LEN + model.layers * LAYER_LEN;
+    for l in (0..model.layers).filter_map(|i| model.view(i)) {
+        at += packed_sections_len(&l);
+    }
+    at + CRC_LEN
+}
+
+/// A layer's sections as [`pack_blob`] lays them out: weights (packed for a
+/// conv or shortcut), padded to 4, biases, multipliers.
+fn packed_sections_len(l: &Layer) -> usize {
+    let weights = match l.kind {
+        LayerKind::Conv | LayerKind::Shortcut => packed::packed_len(l.k, l.c_in, l.c_out),
+        _ => l.weights.len(),
+    };
+    weights.next_multiple_of(4) + l.bias.len() + l.requant.len()
+}
+
+/// Copy `bytes` to `out[*at..]`, move `*at` past them (to a multiple of 4);
+/// returns their offset.
+fn put(out: &mut [u8], bytes: &[u8], at: &mut usize) -> u32 {
+    let offset = *at as u32;
+    out[*at..*at + bytes.len()].copy_from_slice(bytes);
+    *at += bytes.len().next_multiple_of(4);
+    offset
+}
+
+/// `model` with every conv's and shortcut's weights in the packed layout,
+/// into `out[..packed_blob_len(model)]`; returns that length. Everything else
+/// is the blob's own: the same network, the same results on every kernel set,
+/// its own CRC. Made once, ahead of a firmware image's link, where the SIMD
+/// kernels would otherwise need a packed copy of the weights beside the blob.
+pub fn pack_blob(model: &Model, out: &mut [u8]) -> Result<usize, BlobError> {
+    let len = packed_blob_len(model);
+    let out = out.get_mut(..len).ok_or(BlobError::Truncated)?;
+    out.fill(0);
+    out[..HEADER_LEN].copy_from_slice(&model.bytes[..HEADER_LEN]);
+    let mut at = HEADER_LEN + model.layers * LAYER_LEN;
+    for i in 0..model.layers {
+        let bad = BlobError::BadLayer(i as u8);
+        let record = &model.bytes[HEADER_LEN + i * LAYER_LEN..][..LAYER_LEN];
+        let mut rec = LayerRecord::parse(record.try_into().map_err(|_| bad)?).ok_or(bad)?;
+        let l = model.view(i).ok_or(bad)?;
+        match l.kind {
+            LayerKind::Conv | LayerKind::Shortcut => {
+                rec.weights = at as u32;
+                let n = packed::packed_len(l.k, l.c_in, l.c_out);
+                if l.packed {
+                    out[at..at + n].copy_from_slice(l.weights);
+                } else {
+                    packed::pack(l.weights, (l.k, l.c_in, l.c_out), &mut out[at..at + n]).map_err(|_| bad)?;
+                }
+                rec.packed = true;
+                at += n.next_multiple_of(4);
+            }
+            LayerKind::Dense => rec.weights = put(out, l.weights, &mut at),
+            _ => {}
+        }
+        if l.kind.has_weights() {
+            rec.bias = put(out, l.bias, &mut at);
+        }
+        if l.kind != LayerKind::Flatten {
+            rec.requant = put(out, l.requant, &mut at);
+        }
+        out[HEADER_LEN + i * LAYER_LEN..][..LAYER_LEN].copy_from_slice(&rec.emit());
+    }
+    seal(out)?;
+    Ok(len)
 }
 
 /// Blobs for the core's own tests.
@@ -675,6 +772,7 @@ pub(crate) mod test_blob {
                 kind,
                 relu: flags & flag::RELU != 0,
                 projection: flags & flag::PROJECTION != 0,
+                packed: false,
                 k,
                 stride,
                 c_in,
@@ -842,6 +940,27 @@ mod tests {
             },
             BlobError::BadLayer(6),
         );
+        check(&|b| b[layer(5, 1)] |= flag::PACKED, BlobError::BadLayer(5)); // a dense layer stored packed
+    }
+
+    #[test]
+    fn a_blob_stored_packed_keeps_its_padding_zero() {
+        let b = emit(&NET, 16, 3);
+        let model = Model::parse(&b[..total(&b)], 64, 8).unwrap();
+        let mut p = [0u8; 8192];
+        let len = pack_blob(&model, &mut p).unwrap();
+        let packed = Model::parse(&p[..len], 64, 8).unwrap();
+        for i in 0..model.layers {
+            let (a, b) = (model.layer(i).unwrap(), packed.layer(i).unwrap());
+            assert_eq!(b.packed, matches!(a.kind, LayerKind::Conv | LayerKind::Shortcut), "layer {i}");
+            assert_eq!((a.bias(0), a.requant(0), a.c_out), (b.bias(0), b.requant(0), b.c_out), "layer {i}");
+        }
+        // The stem: 27 taps in 7 groups, so tap 27 of channel 0 is padding.
+        let w = u32_at(&p, HEADER_LEN + 16) as usize;
+        p[w + 6 * 64 + 3] = 1;
+        recrc(&mut p[..len]);
+        assert_eq!(Model::parse(&p[..len], 64, 8).unwrap_err(), BlobError::BadLayer(0));
+        assert_eq!(pack_blob(&model, &mut p[..len - 1]), Err(BlobError::Truncated));
     }
 
     #[test]
@@ -850,6 +969,7 @@ mod tests {
             kind: LayerKind::Dense,
             relu: false,
             projection: true,
+            packed: false,
             k: 1,
             stride: 1,
             c_in: 40,
@@ -864,7 +984,7 @@ mod tests {
         let bytes = rec.emit();
         assert_eq!(LayerRecord::parse(&bytes), Some(rec));
         for (at, bits) in
-            [(field::layer::FLAGS, 4u8), (field::layer::RESERVED.start, 1), (field::layer::RESERVED_TAIL.end - 1, 1)]
+            [(field::layer::FLAGS, 8u8), (field::layer::RESERVED.start, 1), (field::layer::RESERVED_TAIL.end - 1, 1)]
         {
             let mut bad = bytes;
             bad[at] |= bits;

@@ -6,8 +6,9 @@
 //!    its biases and requantization multipliers (decoded from the blob once),
 //!    and, for the x86 SIMD kernels, the weights in their layout
 //!    ([`crate::kernels::packed`]), made by [`pack_weights`] into storage the
-//!    caller provides (a `Vec` on the host, bytes packed at build time in the
-//!    firmware image) and checked against the blob by its header.
+//!    caller provides (a `Vec` on the host) and checked against the blob by
+//!    its header; a blob stored packed ([`crate::blob::pack_blob`], what the
+//!    x86 firmware image carries) needs no such copy.
 //! 2. [`Arena::infer`], per capture: the four RGB8 views, tiled 2x2 into the
 //!    arena's input region (`q = v - 128`) as they arrive, then the planned
 //!    steps in order; nothing is decoded or repacked, and only the
@@ -27,7 +28,7 @@
 //! output channels together) that the kernels read as slices.
 
 use crate::View;
-use crate::blob::{LayerKind, MAX_LAYERS, Model};
+use crate::blob::{Layer, LayerKind, MAX_LAYERS, Model};
 use crate::fourier;
 use crate::kernels::packed;
 #[cfg(target_arch = "x86_64")]
@@ -271,15 +272,23 @@ fn split(bytes: &mut [i8], out: Slot, a: Slot, b: Option<Slot>) -> Option<(&mut 
 pub const PACKED_HEADER_LEN: usize = 12;
 const PACKED_MAGIC: [u8; 4] = *b"HCPW";
 
-/// Bytes [`pack_weights`] writes for `model`: the header and every
-/// convolution's weights in the SIMD kernels' layout.
+/// Whether the SIMD kernels need layer `l`'s weights packed beside the blob:
+/// a convolution the blob does not store packed already.
+fn needs_packing(l: &Layer) -> bool {
+    matches!(l.kind, LayerKind::Conv | LayerKind::Shortcut) && !l.packed
+}
+
+/// Bytes [`pack_weights`] writes for `model`: the header and the weights of
+/// every convolution the blob does not store packed, in the SIMD kernels'
+/// layout; 0 for a blob stored packed ([`crate::blob::pack_blob`]), which
+/// needs no copy.
 pub fn packed_len(model: &Model) -> usize {
-    PACKED_HEADER_LEN
-        + (0..model.layers)
-            .filter_map(|i| model.layer(i))
-            .filter(|l| matches!(l.kind, LayerKind::Conv | LayerKind::Shortcut))
-            .map(|l| packed::packed_len(l.k, l.c_in, l.c_out))
-            .sum::<usize>()
+    let weights = (0..model.layers)
+        .filter_map(|i| model.layer(i))
+        .filter(needs_packing)
+        .map(|l| packed::packed_len(l.k, l.c_in, l.c_out))
+        .sum::<usize>();
+    if weights == 0 { 0 } else { PACKED_HEADER_LEN + weights }
 }
 
 /// Pack `model`'s convolution weights for the SIMD kernels into
@@ -290,6 +299,9 @@ pub fn pack_weights(model: &Model, out: &mut [u8]) -> Result<usize, PlanError> {
     if out.len() < need {
         return Err(PlanError::PackedTooSmall(need));
     }
+    if need == 0 {
+        return Ok(0);
+    }
     let blob = model.bytes();
     out[..4].copy_from_slice(&PACKED_MAGIC);
     out[4..8].copy_from_slice(&blob[blob.len() - 4..]);
@@ -297,7 +309,7 @@ pub fn pack_weights(model: &Model, out: &mut [u8]) -> Result<usize, PlanError> {
     let mut at = PACKED_HEADER_LEN;
     for i in 0..model.layers {
         let l = model.layer(i).ok_or(PlanError::Unsupported(i as u8))?;
-        if matches!(l.kind, LayerKind::Conv | LayerKind::Shortcut) {
+        if needs_packing(&l) {
             let len = packed::packed_len(l.k, l.c_in, l.c_out);
             packed::pack(l.weights, (l.k, l.c_in, l.c_out), &mut out[at..at + len])
                 .map_err(|e| PlanError::Kernel(i as u8, e))?;
@@ -317,6 +329,8 @@ struct Operand<'a> {
     c_in: usize,
     c_out: usize,
     weights: &'a [u8],
+    /// The weights are in the packed layout.
+    packed: bool,
     /// First of its `c_out` entries in [`Plan`]'s `bias` and `requant`.
     at: usize,
     input: Slot,
@@ -324,8 +338,18 @@ struct Operand<'a> {
     zp_in: i32,
 }
 
-const NO_OPERAND: Operand<'static> =
-    Operand { k: 1, stride: 1, c_in: 0, c_out: 0, weights: &[], at: 0, input: NO_SLOT, side: 0, zp_in: 0 };
+const NO_OPERAND: Operand<'static> = Operand {
+    k: 1,
+    stride: 1,
+    c_in: 0,
+    c_out: 0,
+    weights: &[],
+    packed: false,
+    at: 0,
+    input: NO_SLOT,
+    side: 0,
+    zp_in: 0,
+};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Op {
@@ -423,8 +447,8 @@ impl<'a> Plan<'a> {
             return Err(PlanError::KernelsUnavailable);
         }
         let mut packed_at = PACKED_HEADER_LEN;
-        if kernels.packed() {
-            let need = packed_len(model);
+        let need = packed_len(model);
+        if kernels.packed() && need > 0 {
             let blob = model.bytes();
             if packed.len() < need {
                 return Err(PlanError::PackedTooSmall(need));
@@ -459,13 +483,18 @@ impl<'a> Plan<'a> {
                 self.requant[at + ch] = l.requant(ch);
             }
             let spatial = matches!(l.kind, LayerKind::Conv | LayerKind::Shortcut);
-            let mut weights = l.weights;
+            // The weights the kernels read: the blob's, or for the SIMD
+            // kernels and a blob not stored packed, the packed copy.
+            let (mut weights, mut weights_packed) = (l.weights, l.packed);
             if spatial && kernels.packed() {
-                let len = packed::packed_len(l.k, l.c_in, l.c_out);
-                weights = packed.get(packed_at..packed_at + len).ok_or(PlanError::PackedMismatch)?;
-                packed_at += len;
+                if !l.packed {
+                    let len = packed::packed_len(l.k, l.c_in, l.c_out);
+                    weights = packed.get(packed_at..packed_at + len).ok_or(PlanError::PackedMismatch)?;
+                    packed_at += len;
+                    weights_packed = true;
+                }
                 let taps = l.k * l.k * l.c_in;
-                packed::start_values(l.weights, taps, zp, &mut self.bias[at..at + l.c_out])
+                packed::start_values(l.weights, l.packed, taps, zp, &mut self.bias[at..at + l.c_out])
                     .map_err(|e| PlanError::Kernel(tag, e))?;
             }
             let operand = Operand {
@@ -474,6 +503,7 @@ impl<'a> Plan<'a> {
                 c_in: l.c_in,
                 c_out: l.c_out,
                 weights,
+                packed: weights_packed,
                 at,
                 input: cur,
                 side,
@@ -785,10 +815,19 @@ fn run_conv(
     let (zp_out, relu) = (step.zp_out, step.relu);
     match kernels {
         Kernels::Portable => {
-            let conv = Conv { k: m.k, stride: m.stride, c_out: m.c_out, weights: m.weights, bias, requant };
+            let conv =
+                Conv { k: m.k, stride: m.stride, c_out: m.c_out, weights: m.weights, packed: m.packed, bias, requant };
             let sc = shortcut.map(|(s, input, (b, r))| Shortcut {
                 input,
-                conv: Conv { k: s.k, stride: s.stride, c_out: s.c_out, weights: s.weights, bias: b, requant: r },
+                conv: Conv {
+                    k: s.k,
+                    stride: s.stride,
+                    c_out: s.c_out,
+                    weights: s.weights,
+                    packed: s.packed,
+                    bias: b,
+                    requant: r,
+                },
                 to_main: r,
             });
             kernels::conv2d(x, &conv, sc.as_ref(), zp_out, relu, out)
@@ -882,12 +921,26 @@ mod tests {
             assert_eq!(arena.infer(plan), Err(InferenceError::MissingViews));
             logits
         };
+        // The same network stored packed: no packed copy, the same logits.
+        let mut stored_packed = [0u8; 8192];
+        let len = crate::blob::pack_blob(&model, &mut stored_packed).unwrap();
+        assert_eq!(len, crate::blob::packed_blob_len(&model));
+        let packed_model = Model::parse(&stored_packed[..len], 64, 8).unwrap();
+        assert!((0..packed_model.layers).filter_map(|i| packed_model.layer(i)).any(|l| l.packed));
+        assert_eq!(packed_len(&packed_model), 0);
+        // Packing a blob stored packed changes nothing.
+        let mut again = [0u8; 8192];
+        assert_eq!(crate::blob::pack_blob(&packed_model, &mut again), Ok(len));
+        assert_eq!(again[..len], stored_packed[..len]);
         let portable = Plan::new(&model, Kernels::Portable, &[]).unwrap();
         for kernels in Kernels::available() {
             let plan = Plan::new(&model, kernels, &packed[..n]).unwrap();
+            let from_packed_blob = Plan::new(&packed_model, kernels, &[]).unwrap();
             assert_eq!(plan.kernels(), kernels);
             for seed in [0, 77, 200] {
-                assert_eq!(run(&plan, seed).unwrap(), run(&portable, seed).unwrap(), "{kernels:?}");
+                let want = run(&portable, seed).unwrap();
+                assert_eq!(run(&plan, seed).unwrap(), want, "{kernels:?}");
+                assert_eq!(run(&from_packed_blob, seed).unwrap(), want, "{kernels:?}, blob stored packed");
             }
         }
     }

@@ -138,8 +138,8 @@ macro_rules! event {
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
 pub enum Failure {
     Blob(handcount_core::blob::BlobError),
-    /// The blob parses but the executor cannot plan it (or the packed
-    /// weights are not this blob's).
+    /// The blob parses but the executor cannot plan it (or, for the SIMD
+    /// kernels, it is not stored packed).
     Plan(handcount_core::forward::PlanError),
     ShortInput,
     Inference(handcount_core::forward::InferenceError),
@@ -169,31 +169,31 @@ impl Failure {
 }
 
 /// Parse the model `blob` and plan it for `kernels` into `plan` (once,
-/// before the first capture; `packed`: the blob's weights packed for the
-/// SIMD kernels, `&[]` for the portable ones).
+/// before the first capture). The SIMD kernels need the blob stored packed
+/// (`blob::pack_blob`, what the image's build embeds: the weights in flash
+/// once); the portable ones run either form.
 pub fn prepare<'a, C: Console>(
     c: &mut C,
     blob: &'a [u8],
-    packed: &'a [u8],
     kernels: Kernels,
     plan: &mut Plan<'a>,
 ) -> Result<Model<'a>, Failure> {
     let model = Model::parse(blob, MAX_VIEW_SIDE, MAX_CLASSES).map_err(Failure::Blob)?;
     crate::event!(c, "model {} px views, {} counts, {} layers", model.view_side, model.classes, model.layers);
-    plan.prepare(&model, kernels, packed).map_err(Failure::Plan)?;
+    plan.prepare(&model, kernels, &[]).map_err(Failure::Plan)?;
     Ok(model)
 }
 
 /// [`prepare`], then one capture ([`count`]).
 pub fn run<'a, C: Console>(
     c: &mut C,
-    (blob, packed): (&'a [u8], &'a [u8]),
+    blob: &'a [u8],
     kernels: Kernels,
     plan: &mut Plan<'a>,
     arena: &mut Arena,
     frame: &mut [u8; MAX_VIEW_SIDE * MAX_VIEW_SIDE * 3],
 ) -> Result<(), Failure> {
-    let model = prepare(c, blob, packed, kernels, plan)?;
+    let model = prepare(c, blob, kernels, plan)?;
     count(c, &model, plan, arena, frame)
 }
 

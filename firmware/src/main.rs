@@ -11,12 +11,10 @@ use handcount_core::forward::{Arena, Kernels, MAX_VIEW_SIDE, Plan};
 #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
 use handcount_firmware::{event, run, say_failure};
 
-/// The model blob, embedded at build time (build.rs picks the file).
-static MODEL: &[u8] = include_bytes!(env!("HANDCOUNT_FIRMWARE_MODEL_PATH"));
-/// Its weights packed for the x86 SIMD kernels, made at build time (empty on
-/// other targets): flash, not RAM.
-#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
-static PACKED: &[u8] = include_bytes!(env!("HANDCOUNT_FIRMWARE_PACKED_PATH"));
+/// The model blob, embedded at build time (build.rs picks the file; on
+/// x86_64 it embeds the blob stored packed for the SIMD kernels, which the
+/// portable ones read too): flash, not RAM.
+static MODEL: &[u8] = include_bytes!(env!("HANDCOUNT_FIRMWARE_BLOB_PATH"));
 
 #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
 #[path = "linux.rs"]
@@ -47,7 +45,7 @@ extern "C" fn main_linux(sp: *const usize) -> ! {
     };
     let mut out = sys::Stdio;
     event!(&mut out, "kernels {:?}", kernels);
-    match run(&mut out, (MODEL, PACKED), kernels, plan, arena, frame) {
+    match run(&mut out, MODEL, kernels, plan, arena, frame) {
         Ok(()) => sys::exit(0),
         Err(e) => {
             event!(&mut out, "failed: {:?}", e);
@@ -108,7 +106,7 @@ mod board {
             )
         };
         // Parsed and planned once; then one capture after another.
-        let model = match prepare(&mut Link, super::MODEL, &[], Kernels::Portable, plan) {
+        let model = match prepare(&mut Link, super::MODEL, Kernels::Portable, plan) {
             Ok(model) => model,
             Err(e) => loop {
                 defmt::error!("the embedded model cannot run: {}", e);

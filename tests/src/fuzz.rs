@@ -47,7 +47,8 @@ pub fn fix_up_blob(blob: &mut [u8]) {
 /// Input: one flag byte (bit 0: fix up the length and CRC), the blob's
 /// length (u32 little-endian), the blob, then bytes the four views are filled
 /// from (repeated; zeros when none). A blob that parses must infer without
-/// error or panic, the same logits from every kernel set, and a decision.
+/// error or panic, the same logits from every kernel set, and a decision;
+/// stored packed, it must parse and give the same logits again.
 pub fn blob_forward(data: &[u8]) {
     let Some((&flags, rest)) = data.split_first() else { return };
     let Some((len, rest)) = rest.split_first_chunk::<4>() else { return };
@@ -95,6 +96,18 @@ pub fn blob_forward(data: &[u8]) {
         for (kernels, other) in rest {
             assert_eq!(first, other, "portable kernels and {kernels:?} disagree");
         }
+    }
+    let stored_packed = stored_packed(&model);
+    let packed_model = Model::parse(&stored_packed, MAX_VIEW_SIDE, MAX_CLASSES).expect("a packed blob parses");
+    for (kernels, want) in results {
+        let got = Plan::new(&packed_model, kernels, &[]).map(|plan| {
+            arena.clear();
+            for v in View::ALL {
+                arena.put_view(&packed_model, v, &view).expect("the same side");
+            }
+            arena.infer(&plan).expect("a planned model runs")
+        });
+        assert_eq!(got.map_err(|_| ()), want.map_err(|_| ()), "{kernels:?}: the blob stored packed differs");
     }
 }
 
@@ -155,14 +168,19 @@ pub static FUZZ_BLOB: LazyLock<Vec<u8>> = LazyLock::new(|| {
     blob
 });
 
-/// [`FUZZ_BLOB`]'s weights packed for the SIMD kernels (as the firmware's
-/// build script packs them).
-pub static FUZZ_PACKED: LazyLock<Vec<u8>> = LazyLock::new(|| {
+/// [`FUZZ_BLOB`] stored packed for the SIMD kernels (as the x86 firmware
+/// image's build embeds it).
+pub static FUZZ_BLOB_PACKED: LazyLock<Vec<u8>> = LazyLock::new(|| {
     let model = Model::parse(&FUZZ_BLOB, MAX_VIEW_SIDE, MAX_CLASSES).expect("the fuzz blob parses");
-    let mut packed = vec![0u8; forward::packed_len(&model)];
-    forward::pack_weights(&model, &mut packed).expect("and packs");
-    packed
+    stored_packed(&model)
 });
+
+/// `model` stored packed ([`handcount_core::blob::pack_blob`]).
+fn stored_packed(model: &Model) -> Vec<u8> {
+    let mut blob = vec![0u8; handcount_core::blob::packed_blob_len(model)];
+    handcount_core::blob::pack_blob(model, &mut blob).expect("a parsed model packs");
+    blob
+}
 
 /// The view side of [`FUZZ_BLOB`].
 pub const FUZZ_SIDE: usize = 16;
@@ -200,7 +218,7 @@ pub fn firmware_stream(data: &[u8]) {
     let mut c = MemoryConsole { input: &stream, output: Vec::new() };
     let mut frame = [0u8; MAX_VIEW_SIDE * MAX_VIEW_SIDE * 3];
     let mut plan: Box<Plan> = Box::new(Plan::EMPTY);
-    let result = run(&mut c, (&FUZZ_BLOB, &FUZZ_PACKED), Kernels::best(), &mut plan, &mut arena(), &mut frame);
+    let result = run(&mut c, &FUZZ_BLOB_PACKED, Kernels::best(), &mut plan, &mut arena(), &mut frame);
     let text = String::from_utf8(c.output.clone()).expect("the image writes text");
     let counted = text.lines().any(|l| l.starts_with(COUNT));
     match result {

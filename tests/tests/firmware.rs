@@ -86,6 +86,11 @@ fn the_firmware_image_prints_the_golden_logits_for_every_shipped_model() {
         let model = root().join("models").join(format!("{shape}.hcm"));
         let golden_dir = root().join("tests/golden").join(shape);
         let image = build_image(&model);
+        // The flash budget, 512 KiB, bounds the whole file (its loaded
+        // sections are less): the image carries the weights once, stored
+        // packed, not the blob and a packed copy beside it.
+        let bytes = std::fs::metadata(&image).unwrap().len();
+        assert!(bytes < 512 * 1024, "{shape}: the image is {bytes} bytes, over the 512 KiB flash budget");
         let set = dataset::load(&golden_dir, &LoadOptions::default()).expect("golden captures load");
         let golden: serde_json::Value =
             serde_json::from_slice(&std::fs::read(golden_dir.join("logits.json")).unwrap()).unwrap();

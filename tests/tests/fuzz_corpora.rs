@@ -47,7 +47,7 @@ fn the_seeds_go_past_the_parsers() {
         let kernels = handcount_core::forward::Kernels::Portable;
         let mut plan = Box::new(handcount_core::forward::Plan::EMPTY);
         let arena = &mut handcount_tests::fuzz::arena();
-        handcount_firmware::run(&mut c, (&FUZZ_BLOB, &[]), kernels, &mut plan, arena, &mut frame)
+        handcount_firmware::run(&mut c, &FUZZ_BLOB, kernels, &mut plan, arena, &mut frame)
             .map(|()| String::from_utf8(c.output).unwrap())
     };
     let lines = count(&stream[1..]).expect("the seed stream counts");

@@ -88,14 +88,16 @@ impl Tensor<'_> {
 
 /// A convolution's parameters: square kernel `k` (odd), stride, "same"
 /// padding `k / 2`; weights `[c_out][k][k][c_in]` as stored in the blob (each
-/// byte an i8 in two's complement), one bias and one multiplier per output
-/// channel.
+/// byte an i8 in two's complement), or in the packed layout when `packed`
+/// (a blob stored packed, [`packed`]), one bias and one multiplier per
+/// output channel.
 #[derive(Clone, Copy, Debug)]
 pub struct Conv<'a> {
     pub k: usize,
     pub stride: usize,
     pub c_out: usize,
     pub weights: &'a [u8],
+    pub packed: bool,
     pub bias: &'a [i32],
     pub requant: &'a [Requant],
 }
@@ -111,7 +113,8 @@ impl Conv<'_> {
             return Err(KernelError::BadShape);
         }
         let taps = self.k * self.k * c_in;
-        if self.weights.len() < taps * self.c_out || self.bias.len() < self.c_out || self.requant.len() < self.c_out {
+        let weights = if self.packed { packed::packed_len(self.k, c_in, self.c_out) } else { taps * self.c_out };
+        if self.weights.len() < weights || self.bias.len() < self.c_out || self.requant.len() < self.c_out {
             return Err(KernelError::BufferTooSmall);
         }
         Ok(())
@@ -162,6 +165,7 @@ impl Conv<'_> {
         (ox0, ow): (usize, usize),
         patches: &mut [[i16; MAX_TAPS]; BLOCK],
         acc: &mut [[i32; MAX_CHANNELS]; BLOCK],
+        row: &mut [u8; ROW_CHUNK],
     ) {
         let taps = self.k * self.k * x.c;
         // Dot products over whole steps of DOT_STEP taps: the patch's tail
@@ -177,12 +181,28 @@ impl Conv<'_> {
         }
         let [a0, a1, a2, a3] = patches.each_ref().map(|p| &p[..padded]);
         for (co, &bias) in self.bias[..self.c_out].iter().enumerate() {
-            let start = co * taps;
-            let w = match self.weights.get(start..start + padded) {
-                Some(w) => w,
-                None => &self.weights[start..start + taps],
+            let s = if self.packed {
+                // A packed row: copied out in the blob's order ROW_CHUNK taps
+                // at a time (a small buffer on the stack), the dot products
+                // summed over the pieces (wrapping, as exact as one).
+                let mut s = [0i32; BLOCK];
+                for from in (0..padded).step_by(ROW_CHUNK) {
+                    let n = (padded - from).min(ROW_CHUNK);
+                    packed::unpack_taps(self.weights, taps, co, from, &mut row[..n]);
+                    let part = dot4([a0, a1, a2, a3].map(|a| &a[from..from + n]), &row[..n]);
+                    for (s, p) in s.iter_mut().zip(part) {
+                        *s = s.wrapping_add(p);
+                    }
+                }
+                s
+            } else {
+                let start = co * taps;
+                let w = match self.weights.get(start..start + padded) {
+                    Some(w) => w,
+                    None => &self.weights[start..start + taps],
+                };
+                dot4([a0, a1, a2, a3], w)
             };
-            let s = dot4([a0, a1, a2, a3], w);
             for (a, s) in acc.iter_mut().zip(s) {
                 // Wrapping, as the SIMD kernels' lanes do: exact whenever the
                 // true sum fits i32, which the blob's bias limit guarantees.
@@ -292,6 +312,11 @@ const BLOCK: usize = 4;
 
 /// Most taps of a kernel (3x3 over [`MAX_CHANNELS`] channels).
 const MAX_TAPS: usize = 9 * MAX_CHANNELS;
+
+/// Taps of a packed weight row the portable convolution copies out at a
+/// time: a multiple of [`DOT_STEP`], small on the stack (the inference's
+/// stack stays under 16 KiB; a whole row, [`MAX_TAPS`], put it over).
+const ROW_CHUNK: usize = 256;
 
 /// Taps a dot product's row is padded to: the compiler's vector loop in
 /// [`dot4`] takes 16 at a time on x86-64 (two 8-lane steps), so a row of a
@@ -468,7 +493,8 @@ fn conv_narrow(x: &Tensor, conv: &Conv, zp_out: i32, relu: bool, out: &mut [i8],
             for (l, lane) in lanes.iter_mut().enumerate() {
                 let (co, t) = (4 * g + l / 2, 2 * p + l % 2);
                 if t < taps {
-                    *lane = conv.weights[co * taps + t] as i8 as i16;
+                    let at = if conv.packed { packed::weight_at(taps, co, t) } else { co * taps + t };
+                    *lane = conv.weights[at] as i8 as i16;
                 }
             }
             *v = i16x8::new(lanes);
@@ -531,6 +557,9 @@ fn conv_blocked(
     let to_main = shortcut.map(|s| scales(s.to_main, conv.c_out));
     let mut patches = [[0i16; MAX_TAPS]; BLOCK];
     let mut acc = [[0i32; MAX_CHANNELS]; BLOCK];
+    // A piece of one channel's weights of a packed convolution, in the
+    // blob's order.
+    let mut row = [0u8; ROW_CHUNK];
     let c_out = conv.c_out;
     for oy in 0..oh {
         for ox0 in (0..ow).step_by(BLOCK) {
@@ -541,14 +570,14 @@ fn conv_blocked(
                 a[..c_out].fill(0);
             }
             if let (Some(s), Some(to_main)) = (shortcut, &to_main) {
-                s.conv.accumulate_block(&s.input, oy, (ox0, ow), &mut patches, &mut acc);
+                s.conv.accumulate_block(&s.input, oy, (ox0, ow), &mut patches, &mut acc, &mut row);
                 for a in &mut acc {
                     for (a, &scale) in a[..c_out].iter_mut().zip(&to_main[..c_out]) {
                         *a = scale.rescale(*a);
                     }
                 }
             }
-            conv.accumulate_block(x, oy, (ox0, ow), &mut patches, &mut acc);
+            conv.accumulate_block(x, oy, (ox0, ow), &mut patches, &mut acc, &mut row);
             for (p, a) in acc.iter().enumerate().take(ow - ox0) {
                 let dst = &mut out[(oy * ow + ox0 + p) * c_out..][..c_out];
                 stage.apply_all(dst, &a[..c_out], &out_scales[..c_out]);
@@ -678,10 +707,10 @@ pub(crate) mod testing {
         let to_main: [Requant; 40] = core::array::from_fn(|_| r.requant(false));
         let zp = |r: &mut Rand| (r.next() % 256) as i32 - 128;
         let x = Tensor { data: &x_data[..h * w_side * c_in], h, w: w_side, c: c_in, zero_point: zp(r) };
-        let conv = Conv { k, stride, c_out, weights: &w, bias: &bias, requant: &rq };
+        let conv = Conv { k, stride, c_out, weights: &w, packed: false, bias: &bias, requant: &rq };
         let sc_c = 16;
         let sc_input = Tensor { data: &sc_data[..h * w_side * sc_c], h, w: w_side, c: sc_c, zero_point: zp(r) };
-        let sc_conv = Conv { k: 1, stride, c_out, weights: &w, bias: &bias_sc, requant: &rq };
+        let sc_conv = Conv { k: 1, stride, c_out, weights: &w, packed: false, bias: &bias_sc, requant: &rq };
         let shortcut = Shortcut { input: sc_input, conv: sc_conv, to_main: &to_main };
         let (zp_out, relu) = (zp(r), r.next().is_multiple_of(2));
         let n = conv.out_side(h) * conv.out_side(w_side) * c_out;
@@ -692,12 +721,20 @@ pub(crate) mod testing {
         let mut init = [0i32; 40];
         packed::pack(&w, (k, c_in, c_out), &mut pw).unwrap();
         init[..c_out].copy_from_slice(&bias[..c_out]);
-        packed::start_values(&w, k * k * c_in, x.zero_point, &mut init[..c_out]).unwrap();
+        packed::start_values(&w, false, k * k * c_in, x.zero_point, &mut init[..c_out]).unwrap();
         let mut pw_sc = [0u8; packed::packed_len(1, 16, 48)];
         let mut init_sc = [0i32; 40];
         packed::pack(&w, (1, sc_c, c_out), &mut pw_sc).unwrap();
         init_sc[..c_out].copy_from_slice(&bias_sc[..c_out]);
-        packed::start_values(&w, sc_c, sc_input.zero_point, &mut init_sc[..c_out]).unwrap();
+        packed::start_values(&w, false, sc_c, sc_input.zero_point, &mut init_sc[..c_out]).unwrap();
+        // The portable kernel on the same weights stored packed (a packed blob).
+        let from_packed = Conv { weights: &pw, packed: true, ..conv };
+        let sc_from_packed = Shortcut { conv: Conv { weights: &pw_sc, packed: true, ..sc_conv }, ..shortcut };
+        let mut portable_packed = [0i8; BYTES];
+        conv2d(&x, &from_packed, fused.then_some(&sc_from_packed), zp_out, relu, &mut portable_packed[..n]).unwrap();
+        if portable_packed[..n] != want[..n] {
+            return false;
+        }
         let mut xu = x_data;
         to_u8_form(&mut xu);
         let mut su = sc_data;
@@ -774,7 +811,7 @@ mod tests {
         let data: [i8; 9] = [1, 2, 3, 4, 5, 6, 7, 8, 9];
         let x = Tensor { data: &data, h: 3, w: 3, c: 1, zero_point: 1 };
         let w = [0u8, 0, 0, 0, 1, 0, 0, 0, 0];
-        let conv = Conv { k: 3, stride: 1, c_out: 1, weights: &w, bias: &[0], requant: &[ONE] };
+        let conv = Conv { k: 3, stride: 1, c_out: 1, weights: &w, packed: false, bias: &[0], requant: &[ONE] };
         let mut out = [0i8; 9];
         conv2d(&x, &conv, None, 0, false, &mut out).unwrap();
         assert_eq!(out, [0, 1, 2, 3, 4, 5, 6, 7, 8]);
@@ -871,7 +908,7 @@ mod tests {
         };
         let bytes = |n: usize, next: &mut dyn FnMut() -> u64| (0..n).map(|_| next() as u8).collect::<Vec<u8>>();
         let mut runs = [0usize; 2];
-        for c_in in [1, 3, 4, 5] {
+        for c_in in [1, 3, 4, 5, 40] {
             for c_out in [1, 3, 4, 8, 12, 20, 32, 36] {
                 for (k, stride) in [(1, 1), (1, 2), (3, 1), (3, 2)] {
                     let side = 5 + (next() % 5) as usize;
@@ -881,21 +918,34 @@ mod tests {
                     let bias: Vec<i32> = (0..c_out).map(|_| (next() % 20_001) as i32 - 10_000).collect();
                     let requant: Vec<Requant> =
                         (0..c_out).map(|_| Requant { m: (1 << 30) + (next() % (1 << 29)) as i32, n: 36 }).collect();
-                    let conv = Conv { k, stride, c_out, weights: &weights, bias: &bias, requant: &requant };
+                    let conv =
+                        Conv { k, stride, c_out, weights: &weights, packed: false, bias: &bias, requant: &requant };
                     let (sc_w, sc_b) = (bytes(c_in * c_out, &mut next), vec![7i32; c_out]);
                     let to_main: Vec<Requant> = (0..c_out).map(|_| Requant { m: 1 << 29, n: 30 }).collect();
-                    let shortcut = Shortcut {
-                        input: x,
-                        conv: Conv { k: 1, stride, c_out, weights: &sc_w, bias: &sc_b, requant: &to_main },
-                        to_main: &to_main,
+                    let sc_conv =
+                        Conv { k: 1, stride, c_out, weights: &sc_w, packed: false, bias: &sc_b, requant: &to_main };
+                    let shortcut = Shortcut { input: x, conv: sc_conv, to_main: &to_main };
+                    // The same weights stored packed, as a packed blob holds them.
+                    let pack = |w: &[u8], k: usize| {
+                        let mut p = vec![0u8; packed::packed_len(k, c_in, c_out)];
+                        packed::pack(w, (k, c_in, c_out), &mut p).unwrap();
+                        p
                     };
-                    for sc in [None, Some(&shortcut)] {
+                    let (pw, psc_w) = (pack(&weights, k), pack(&sc_w, 1));
+                    let conv_p = Conv { weights: &pw, packed: true, ..conv };
+                    let shortcut_p = Shortcut { conv: Conv { weights: &psc_w, packed: true, ..sc_conv }, ..shortcut };
+                    for (sc, sc_p) in [(None, None), (Some(&shortcut), Some(&shortcut_p))] {
                         for relu in [false, true] {
                             let zp_out = (next() % 256) as i32 - 128;
                             let want = naive(&x, &conv, sc, zp_out, relu);
                             let mut got = vec![0i8; want.len()];
                             conv2d(&x, &conv, sc, zp_out, relu, &mut got).unwrap();
                             assert_eq!(got, want, "c_in {c_in} c_out {c_out} k {k} stride {stride} {sc:?} relu {relu}");
+                            conv2d(&x, &conv_p, sc_p, zp_out, relu, &mut got).unwrap();
+                            assert_eq!(
+                                got, want,
+                                "packed: c_in {c_in} c_out {c_out} k {k} stride {stride} relu {relu}"
+                            );
                             runs[is_narrow(&conv, c_in, sc.is_some()) as usize] += 1;
                         }
                     }
@@ -910,7 +960,7 @@ mod tests {
         // All-ones 3x3 kernel over a constant tensor: corners see 4 taps, edges 6, centre 9.
         let data = [3i8; 9];
         let x = Tensor { data: &data, h: 3, w: 3, c: 1, zero_point: 1 };
-        let conv = Conv { k: 3, stride: 1, c_out: 1, weights: &[1; 9], bias: &[0], requant: &[ONE] };
+        let conv = Conv { k: 3, stride: 1, c_out: 1, weights: &[1; 9], packed: false, bias: &[0], requant: &[ONE] };
         let mut out = [0i8; 9];
         conv2d(&x, &conv, None, 0, false, &mut out).unwrap();
         assert_eq!(out, [8, 12, 8, 12, 18, 12, 8, 12, 8]);
@@ -920,7 +970,7 @@ mod tests {
     fn short_buffers_and_bad_shapes_are_errors_not_panics() {
         let data = [0i8; 8];
         let x = Tensor { data: &data, h: 3, w: 3, c: 1, zero_point: 0 };
-        let conv = Conv { k: 3, stride: 1, c_out: 1, weights: &[1; 9], bias: &[0], requant: &[ONE] };
+        let conv = Conv { k: 3, stride: 1, c_out: 1, weights: &[1; 9], packed: false, bias: &[0], requant: &[ONE] };
         assert_eq!(conv2d(&x, &conv, None, 0, false, &mut [0; 9]), Err(KernelError::BufferTooSmall));
         let x = Tensor { data: &[0; 9], ..x };
         assert_eq!(conv2d(&x, &conv, None, 0, false, &mut [0; 8]), Err(KernelError::BufferTooSmall));

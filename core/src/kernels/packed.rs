@@ -42,6 +42,43 @@ pub const fn packed_len(k: usize, c_in: usize, c_out: usize) -> usize {
     c_out.div_ceil(LANES) * groups(k * k * c_in) * GROUP
 }
 
+/// Where weight `t` of output channel `co`'s patch of `taps` lies packed.
+#[inline(always)]
+pub const fn weight_at(taps: usize, co: usize, t: usize) -> usize {
+    (co / LANES) * groups(taps) * GROUP + (t / 4) * GROUP + (co % LANES) * 4 + t % 4
+}
+
+/// Whether every place of the layout past `c_out` channels or `taps` taps
+/// holds zero (what [`pack`] writes; a blob stored packed must, so that the
+/// SIMD kernels, which read those places, and the portable ones, which do
+/// not, agree).
+pub fn padding_is_zero(packed: &[u8], taps: usize, c_out: usize) -> bool {
+    let blocks = c_out.div_ceil(LANES);
+    packed.len() == blocks * groups(taps) * GROUP
+        && packed.chunks_exact(GROUP).enumerate().all(|(i, group)| {
+            let (block, g) = (i / groups(taps), i % groups(taps));
+            group.chunks_exact(4).enumerate().all(|(lane, w)| {
+                let co = block * LANES + lane;
+                w.iter().enumerate().all(|(j, &b)| b == 0 || (co < c_out && 4 * g + j < taps))
+            })
+        })
+}
+
+/// Weights `from..from + out.len()` (`from` a multiple of 4) of output
+/// channel `co`'s patch of `taps` in a packed convolution, in the blob's
+/// order, into `out`. Places past the patch's last group are left as they
+/// are (the portable kernel's patches are zero there); places past `taps` in
+/// the last group hold the layout's padding. The portable kernels read a
+/// packed blob so.
+#[inline(always)]
+pub fn unpack_taps(packed: &[u8], taps: usize, co: usize, from: usize, out: &mut [u8]) {
+    let block = &packed[(co / LANES) * groups(taps) * GROUP..][..groups(taps) * GROUP];
+    let lane = (co % LANES) * 4;
+    for (dst, group) in out.chunks_exact_mut(4).zip(block.chunks_exact(GROUP).skip(from / 4)) {
+        dst.copy_from_slice(&group[lane..lane + 4]);
+    }
+}
+
 /// A convolution with its weights packed: the SIMD kernels' [`super::Conv`].
 #[derive(Clone, Copy, Debug)]
 pub struct PackedConv<'a> {
@@ -132,7 +169,7 @@ pub fn pack(weights: &[u8], (k, c_in, c_out): (usize, usize, usize), packed: &mu
         let dst = &mut packed[(co / LANES) * block_len..][..block_len];
         let lane = co % LANES;
         for (t, &w) in row.iter().enumerate() {
-            dst[(t / 4) * GROUP + lane * 4 + t % 4] = w;
+            dst[weight_at(taps, lane, t)] = w;
         }
     }
     Ok(())
@@ -141,16 +178,27 @@ pub fn pack(weights: &[u8], (k, c_in, c_out): (usize, usize, usize), packed: &mu
 /// Each output channel's starting accumulator for tensors in u8 form, in
 /// place: `values` holds the biases of its channels and becomes
 /// `bias[c] - (zp_in + 128) * sum w[c]` over the `taps` weights of channel
-/// `c` (blob order, bytes read as i8).
-pub fn start_values(weights: &[u8], taps: usize, zp_in: i32, values: &mut [i32]) -> Result<(), KernelError> {
+/// `c` (bytes read as i8; in blob order, or packed when `is_packed`).
+pub fn start_values(
+    weights: &[u8],
+    is_packed: bool,
+    taps: usize,
+    zp_in: i32,
+    values: &mut [i32],
+) -> Result<(), KernelError> {
     if taps == 0 {
         return Err(KernelError::BadShape);
     }
-    if weights.len() < taps * values.len() {
+    let need = if is_packed { packed_len(1, taps, values.len()) } else { taps * values.len() };
+    if weights.len() < need {
         return Err(KernelError::BufferTooSmall);
     }
-    for (v, row) in values.iter_mut().zip(weights.chunks_exact(taps)) {
-        let sum: i32 = row.iter().map(|&w| w as i8 as i32).sum();
+    for (co, v) in values.iter_mut().enumerate() {
+        let sum: i32 = if is_packed {
+            (0..taps).map(|t| weights[weight_at(taps, co, t)] as i8 as i32).sum()
+        } else {
+            weights[co * taps..][..taps].iter().map(|&w| w as i8 as i32).sum()
+        };
         // Wrapping, like the accumulators: exact whenever the true sum fits.
         *v = v.wrapping_sub((zp_in + 128).wrapping_mul(sum));
     }
@@ -169,7 +217,17 @@ mod tests {
         let mut packed = [0xffu8; packed_len(3, 3, 17)];
         let mut init = [10i32; 17]; // the biases, made starting values in place
         pack(&w, (k, c_in, c_out), &mut packed).unwrap();
-        start_values(&w, 27, -3, &mut init).unwrap();
+        start_values(&w, false, 27, -3, &mut init).unwrap();
+        let mut from_packed = [10i32; 17];
+        start_values(&packed, true, 27, -3, &mut from_packed).unwrap();
+        assert_eq!(from_packed, init);
+        assert!(padding_is_zero(&packed, 27, 17));
+        let mut row = [0xffu8; 32];
+        unpack_taps(&packed, 27, 16, 0, &mut row);
+        assert_eq!(row[..27], w[16 * 27..][..27]);
+        assert_eq!(row[27..], [0, 0xff, 0xff, 0xff, 0xff]); // padding, then past the last group
+        unpack_taps(&packed, 27, 16, 8, &mut row[..8]);
+        assert_eq!(row[..8], w[16 * 27 + 8..][..8]);
         assert_eq!(packed.len(), 2 * 7 * 64);
         for co in 0..c_out {
             for t in 0..27 {
@@ -183,7 +241,14 @@ mod tests {
         assert_eq!(packed[6 * 64 + 3], 0);
         assert!(packed[7 * 64..].chunks(4).skip(1).step_by(16).all(|g| g == [0; 4]));
         assert_eq!(pack(&w, (k, c_in, c_out), &mut packed[..100]), Err(KernelError::BufferTooSmall));
-        assert_eq!(start_values(&w, 28, 0, &mut init), Err(KernelError::BufferTooSmall));
+        assert_eq!(start_values(&w, false, 28, 0, &mut init), Err(KernelError::BufferTooSmall));
+        let mut stray = packed;
+        stray[6 * 64 + 3] = 1; // tap 27 of channel 0
+        assert!(!padding_is_zero(&stray, 27, 17));
+        stray = packed;
+        stray[7 * 64 + 4] = 1; // channel 17, past c_out
+        assert!(!padding_is_zero(&stray, 27, 17));
+        assert!(!padding_is_zero(&packed[..64], 27, 17));
     }
 }
 

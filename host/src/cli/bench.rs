@@ -38,6 +38,11 @@ pub struct Args {
     /// Write the figures as JSON here.
     #[arg(long)]
     report: Option<PathBuf>,
+    /// Time the blob stored packed, as the x86 firmware image embeds it
+    /// (`blob::pack_blob`): the SIMD kernels read the same bytes as from
+    /// the packed copy, the portable ones copy each channel's row out first.
+    #[arg(long)]
+    stored_packed: bool,
 }
 
 /// The kernel sets `name` asks for, all of which this CPU runs.
@@ -130,7 +135,13 @@ fn fixed_views(side: usize) -> [Vec<u8>; 4] {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    let bytes = std::fs::read(&a.model).with_context(|| format!("reading {}", a.model.display()))?;
+    let mut bytes = std::fs::read(&a.model).with_context(|| format!("reading {}", a.model.display()))?;
+    if a.stored_packed {
+        let model = inference::parse(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", a.model.display()))?;
+        let mut packed = vec![0u8; handcount_core::blob::packed_blob_len(&model)];
+        handcount_core::blob::pack_blob(&model, &mut packed).map_err(|e| anyhow::anyhow!("packing: {e}"))?;
+        bytes = packed;
+    }
     let model = inference::parse(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", a.model.display()))?;
     let sets = kernel_sets(&a.kernels)?;
     let views: [Vec<u8>; 4] = match &a.capture {
@@ -146,8 +157,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     };
     let packed = inference::packed_weights(&model).map_err(|e| anyhow::anyhow!(e))?;
     println!(
-        "{}: {} px views, {} layers; {} inferences per kernel set, one thread{}",
+        "{}{}: {} px views, {} layers; {} inferences per kernel set, one thread{}",
         a.model.display(),
+        if a.stored_packed { format!(" (stored packed: {} bytes)", bytes.len()) } else { String::new() },
         model.view_side,
         model.layers,
         a.runs,

@@ -43,6 +43,7 @@ pub fn to_blob(net: &QuantNet) -> Result<Vec<u8>, QuantizeError> {
             kind: l.kind,
             relu: l.relu,
             projection: l.projection,
+            packed: false,
             k: fit(l.k as i64, &format!("layer {i}: kernel"))?,
             stride: fit(l.stride as i64, &format!("layer {i}: stride"))?,
             c_in: fit(l.c_in as i64, &format!("layer {i}: input channels"))?,
@@ -202,7 +203,21 @@ pub fn from_blob(b: &[u8]) -> Result<QuantNet, ReadError> {
         let (weights, bias) = if !kind.has_weights() {
             (vec![], vec![])
         } else {
-            let w = section(16, "weights", c_out * k * k * c_in)?.iter().map(|&v| v as i8).collect();
+            let taps = k * k * c_in;
+            let w = if rec[1] & 4 != 0 {
+                // Stored packed (the layout's blocks of 16 channels, groups of
+                // 4 taps): back to [c_out][k][k][c_in].
+                let groups = taps.div_ceil(4);
+                let p = section(16, "weights (packed)", c_out.div_ceil(16) * groups * 64)?;
+                (0..c_out * taps)
+                    .map(|i| {
+                        let (co, t) = (i / taps, i % taps);
+                        p[(co / 16) * groups * 64 + (t / 4) * 64 + (co % 16) * 4 + t % 4] as i8
+                    })
+                    .collect()
+            } else {
+                section(16, "weights", c_out * taps)?.iter().map(|&v| v as i8).collect()
+            };
             let bias = section(20, "biases", 4 * c_out)?
                 .chunks_exact(4)
                 .map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]))
@@ -301,6 +316,12 @@ mod tests {
         assert_eq!((l.k, l.stride, l.c_in, l.c_out, l.zp_in, l.zp_out), (3, 2, 3, 5, 5, 5));
         assert_eq!(l.requant(4), Requant { m: (1 << 30) + 4, n: 32 });
         assert_eq!(l.bias(2), 1993);
+        // The core's packed form of it (an x86 firmware image's) reads back
+        // to the same network, from the layout's text.
+        let mut packed = vec![0u8; handcount_core::blob::packed_blob_len(&m)];
+        handcount_core::blob::pack_blob(&m, &mut packed).unwrap();
+        assert_ne!(packed, b);
+        assert_eq!(from_blob(&packed).unwrap(), net);
     }
 
     #[test]
