@@ -139,6 +139,34 @@ fn a_run_from_a_shipped_model_takes_its_network_shape() {
 }
 
 #[test]
+fn a_run_from_any_model_takes_its_whole_shape() {
+    // A model of another view side, count range, head and Fourier weight:
+    // a run from it with none of those options given trains that shape.
+    let t = tempfile::tempdir().unwrap();
+    let (data, first, second) = (t.path().join("d"), t.path().join("first"), t.path().join("second"));
+    let d = data.to_str().unwrap();
+    let o = handcount(&["simulate", "--n", "16", "--size", "16", "--max", "2", "--counts", "balanced", "--out", d]);
+    assert!(o.status.success(), "{}", text(&o));
+    let short = ["--contrastive-epochs", "1", "--classifier-epochs", "1", "--batch", "8"];
+    let shape = ["--size", "16", "--max", "2", "--pooling", "spatial", "--fourier-weight", "0.25"];
+    let o = handcount(&[&["train", "--data", d, "--out", first.to_str().unwrap()][..], &short, &shape].concat());
+    assert!(o.status.success(), "{}", text(&o));
+    let init = first.join("model.bpk");
+    let from = ["train", "--data", d, "--init", init.to_str().unwrap()];
+    let o = handcount(&[&from[..], &short, &["--out", second.to_str().unwrap()]].concat());
+    assert!(o.status.success(), "{}", text(&o));
+    let config = |run: &std::path::Path| -> serde_json::Value {
+        serde_json::from_slice::<serde_json::Value>(&std::fs::read(run.join("train.json")).unwrap()).unwrap()["config"]
+            .clone()
+    };
+    let (a, b) = (config(&first), config(&second));
+    for key in ["view_size", "max_count", "pooling", "fourier_weight", "widths", "depth"] {
+        assert_eq!(a[key], b[key], "{key}");
+    }
+    assert_eq!((&b["view_size"], &b["pooling"]), (&serde_json::json!(16), &serde_json::json!("spatial")));
+}
+
+#[test]
 fn train_then_eval_writes_a_model_curves_and_a_report() {
     let t = tempfile::tempdir().unwrap();
     let (data, run) = (t.path().join("d"), t.path().join("run"));

@@ -128,14 +128,16 @@ pub struct Args {
     /// head reads, so the views must be associated (it sums to the count).
     #[arg(long, value_enum, default_value_t = recipe().density_mass)]
     density_mass: DensityMass,
-    /// w1 in z' = z + w1*F(z); 0 is plain SupCon.
-    #[arg(long, default_value_t = recipe().fourier_weight)]
-    fourier_weight: f32,
+    /// w1 in z' = z + w1*F(z); 0 is plain SupCon (default below: the --init
+    /// model's, else the recipe's).
+    #[arg(long, help = from_init("w1 in z' = z + w1*F(z); 0 is plain SupCon", recipe().fourier_weight))]
+    fourier_weight: Option<f32>,
     #[arg(long, default_value_t = recipe().seed)]
     seed: u64,
-    /// Largest count the classifier predicts.
-    #[arg(long, default_value_t = recipe().max_count)]
-    max: usize,
+    /// Largest count the classifier predicts (default below: the --init
+    /// model's, else the recipe's).
+    #[arg(long, help = from_init("Largest count the classifier predicts", recipe().max_count))]
+    max: Option<usize>,
     /// CPU backend: flex (Burn's pure-Rust one, fast here) or ndarray (needs
     /// handcount built with `--features ndarray`).
     #[arg(long, value_enum, default_value_t = recipe().backend)]
@@ -144,22 +146,33 @@ pub struct Args {
     /// count taken (the paper's comparison).
     #[arg(long, value_enum, default_value_t = recipe().views)]
     views: Views,
-    /// Side of each view the model reads (views are resized to it).
-    #[arg(long, default_value_t = recipe().view_size)]
-    size: u32,
+    /// Side of each view the model reads (views are resized to it; default
+    /// below: the --init model's, else the recipe's).
+    #[arg(long, help = from_init("Side of each view the model reads (views are resized to it)", recipe().view_size))]
+    size: Option<u32>,
     /// Channels of the stem and the three residual stages, comma-separated
-    /// [default: the --init model's, else 16,24,48,64]. The stem's width sizes
-    /// the core's arena (RAM); wider later stages cost flash (int8 weights) and
-    /// time, little RAM (docs/TRAINING.md).
-    #[arg(long, value_delimiter = ',')]
+    /// (default below: the --init model's, else the recipe's). The stem's
+    /// width sizes the core's arena (RAM); wider later stages cost flash
+    /// (int8 weights) and time, little RAM (docs/TRAINING.md).
+    #[arg(long, value_delimiter = ',', help = from_init(
+        "Channels of the stem and the three residual stages, comma-separated. The stem's width sizes the core's \
+         arena (RAM); wider later stages cost flash (int8 weights) and time, little RAM (docs/TRAINING.md)",
+        list(&recipe().widths),
+    ))]
     widths: Option<Vec<usize>>,
     /// Residual blocks at stride 1 after each of the three down blocks,
-    /// comma-separated [default: the --init model's, else 0,0,0, the paper's
-    /// three-block encoder]. Each costs two 3x3 convolutions and a 1x1 at its
-    /// stage's width: flash, plan channels (`verify` refuses a blob over the
-    /// core's plan) and inference time; RAM stays. `handcount export` takes
-    /// them (the core's block shape).
-    #[arg(long, value_delimiter = ',')]
+    /// comma-separated (default below: the --init model's, else the recipe's,
+    /// the paper's three-block encoder). Each costs two 3x3 convolutions and
+    /// a 1x1 at its stage's width: flash, plan channels (`verify` refuses a
+    /// blob over the core's plan) and inference time; RAM stays. `handcount
+    /// export` takes them (the core's block shape).
+    #[arg(long, value_delimiter = ',', help = from_init(
+        "Residual blocks at stride 1 after each of the three down blocks, comma-separated (0,0,0: the paper's \
+         three-block encoder). Each costs two 3x3 convolutions and a 1x1 at its stage's width: flash, plan \
+         channels (`verify` refuses a blob over the core's plan) and inference time; RAM stays. `handcount \
+         export` takes them (the core's block shape)",
+        list(&recipe().depth),
+    ))]
     depth: Option<Vec<usize>>,
     /// How the encoder's last map is pooled for the head: global (one
     /// average over the tiled image, the paper's) or per-view (one per view,
@@ -168,8 +181,16 @@ pub struct Args {
     /// thing is in each view) or attention (a transformer block across the
     /// cells before the average). `handcount export` takes global and
     /// spatial; per-view and attention are float only (docs/TRAINING.md).
-    #[arg(long, value_enum, default_value_t = recipe().pooling)]
-    pooling: Pooling,
+    /// Default below: the --init model's, else the recipe's.
+    #[arg(long, value_enum, help = from_init(
+        "How the encoder's last map is pooled for the head: global (one average over the tiled image, the \
+         paper's) or per-view (one per view, concatenated, so the head can tell the views apart) or spatial (no \
+         pool: every cell of a narrowed last map, so the head sees where each thing is in each view) or attention \
+         (a transformer block across the cells before the average). `handcount export` takes global and spatial; \
+         per-view and attention are float only (docs/TRAINING.md)",
+        clap::ValueEnum::to_possible_value(&recipe().pooling).map_or(String::new(), |v| v.get_name().to_owned()),
+    ))]
+    pooling: Option<Pooling>,
     /// Turn off augmentation (colour jitter, noise, per-view shifts).
     #[arg(long)]
     no_augment: bool,
@@ -198,6 +219,16 @@ fn recipe() -> TrainConfig {
     TrainConfig::default()
 }
 
+/// Help for a network-shape option: it defaults to the `--init` model's
+/// value (that model's weights fit no other shape), else the recipe's.
+fn from_init(what: &str, recipe: impl std::fmt::Display) -> String {
+    format!("{what} [default: the --init model's, else {recipe}]")
+}
+
+fn list(v: &[usize]) -> String {
+    v.iter().map(|n| n.to_string()).collect::<Vec<_>>().join(",")
+}
+
 /// The simulated stream's defaults ([`SimulatedData::new`]).
 fn sim() -> SimulatedData {
     SimulatedData::new(ObjectShape::Sphere)
@@ -224,7 +255,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             // Only the tactile MLP has two recipes; the others train with their loss.
             objective: if a.method == Method::Tactile { a.objective } else { Objective::CrossEntropy },
             temperature: a.temperature,
-            fourier_weight: a.fourier_weight,
+            fourier_weight: a.fourier_weight.unwrap_or(recipe().fourier_weight),
             epochs: a.epochs.with_context(|| format!("--method {:?} needs --epochs", a.method).to_lowercase())?,
             batch: a.batch,
             lr: a.lr,
@@ -234,8 +265,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             seed: a.seed,
             test_share: recipe().test_share,
             augment: !a.no_augment,
-            max_count: a.max,
-            view_size: a.size,
+            max_count: a.max.unwrap_or(recipe().max_count),
+            view_size: a.size.unwrap_or(recipe().view_size),
             simulate,
             replicas: a.replicas,
         };
@@ -244,7 +275,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             "--loss is for --method transformer and tactile-images (the others have a loss of their own)"
         );
         config.check()?;
-        return train_run(&a, |set, bar| {
+        return train_run(&a, config.view_size, |set, bar| {
             handcount::baselines::train(set, &config, &a.out, a.resume, bar, a.stop_after_epochs)
         });
     }
@@ -261,8 +292,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             baselines.join(", ")
         );
     }
-    // The network's shape, where not given, is the --init model's: its
-    // weights fit no other.
+    // The network's shape (classes, view side, widths, depth, head, Fourier
+    // weight), where not given, is the --init model's: its weights fit no
+    // other (a value given that differs is refused by the run).
     let inherited = match &a.init {
         Some(path) => {
             handcount::train::model::saved_config(path).with_context(|| format!("--init {}", path.display()))?
@@ -278,12 +310,14 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         lr: a.lr,
         temperature: a.temperature,
         contrastive_views: a.contrastive_views,
-        fourier_weight: a.fourier_weight,
+        fourier_weight: a
+            .fourier_weight
+            .unwrap_or_else(|| inherited.map_or(recipe().fourier_weight, |n| n.fourier_weight)),
         seed: a.seed,
         augment: !a.no_augment,
         backend: a.backend,
-        max_count: a.max,
-        view_size: a.size,
+        max_count: a.max.unwrap_or_else(|| inherited.map_or(recipe().max_count, |n| n.classes - 1)),
+        view_size: a.size.unwrap_or_else(|| inherited.map_or(recipe().view_size, |n| n.view_size as u32)),
         widths: match &a.widths {
             Some(w) => w.as_slice().try_into().context("--widths takes four numbers, as 16,24,48,64")?,
             None => inherited.map_or(recipe().widths, |n| n.widths),
@@ -303,18 +337,20 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         memory: a.memory,
         density_weight: a.density_weight,
         density_mass: a.density_mass,
-        pooling: a.pooling,
+        pooling: a.pooling.unwrap_or_else(|| inherited.and_then(Pooling::of).unwrap_or(recipe().pooling)),
         ..recipe()
     };
     // Bad options stop here, before any data is read or simulated.
     config.check()?;
-    train_run(&a, |set, bar| train_for(set, &config, &a.out, a.resume, bar, a.stop_after_epochs))
+    train_run(&a, config.view_size, |set, bar| train_for(set, &config, &a.out, a.resume, bar, a.stop_after_epochs))
 }
 
 /// The run folder prepared (refused when it holds a run, unless --resume or
-/// --force), the data loaded, `train` run on it, and its epochs reported.
+/// --force), the data loaded (views resized to `view_size`), `train` run on
+/// it, and its epochs reported.
 fn train_run(
     a: &Args,
+    view_size: u32,
     train: impl FnOnce(
         Option<&handcount::dataset::Dataset>,
         &indicatif::ProgressBar,
@@ -340,7 +376,7 @@ fn train_run(
     }
     let set = match &a.data {
         Some(dir) => {
-            let set = load(dir, &LoadOptions { size: a.size, require_counts: true, skip_bad: false })?;
+            let set = load(dir, &LoadOptions { size: view_size, require_counts: true, skip_bad: false })?;
             println!("loaded {} captures from {} in {:.2} s", set.len(), dir.display(), set.load_time.as_secs_f64());
             Some(set)
         }
