@@ -33,10 +33,11 @@ mkdir -p "$work"
 # default's whole recipe did not in 89.1 (int8 95.65 against 95.00 % on the
 # paper set, float 80.10 against 78.65 % on the balanced set); the cube's
 # the same way in 78.7 minutes (int8 99.15 against 98.60 %, balanced 83.40
-# against 78.75 %).
+# against 78.75 %), and the sphere's in 74.2 (beside builds; int8 98.70
+# against 97.65 %, balanced 92.50 against 89.40 %).
 epochs_for() {
   case $1 in
-    sphere) echo --contrastive-epochs 12 --classifier-epochs 2 --finetune-epochs 2 --density-weight 1 ;;
+    sphere) echo --contrastive-epochs 12 --classifier-epochs 2 --finetune-epochs 2 --density-weight 1 --depth 1,1,1 ;;
     *) echo --contrastive-epochs 12 --classifier-epochs 2 --finetune-epochs 0 --density-weight 1 --depth 1,1,1 ;;
   esac
 }

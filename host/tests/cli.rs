@@ -386,14 +386,18 @@ fn bench_times_every_kernel_set_this_cpu_runs_and_refuses_others() {
     let o = handcount(&["bench", "--model", &model, "--runs", "3", "--layers", "--report", report.to_str().unwrap()]);
     assert!(o.status.success(), "{}", text(&o));
     let out = text(&o);
-    assert!(out.contains("23.63 M multiply-accumulates"), "{out}");
+    assert!(out.contains("51.02 M multiply-accumulates"), "{out}");
+    // The blob stored packed, as the x86 firmware image embeds it: the same network.
+    let o = handcount(&["bench", "--model", &model, "--runs", "2", "--kernels", "portable", "--stored-packed"]);
+    assert!(o.status.success() && text(&o).contains("(stored packed: 296876 bytes)"), "{}", text(&o));
+    assert!(text(&o).contains("51.02 M multiply-accumulates"), "{}", text(&o));
     assert!(out.lines().any(|l| l.starts_with("portable ")), "{out}");
     assert!(out.contains("per step (median)") && out.contains("conv + shortcut"), "{out}");
     let json: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
     let timings = json["timings"].as_array().unwrap();
     assert_eq!(timings[0]["kernels"], "portable");
     assert!(
-        timings.iter().all(|t| t["median_us"].as_f64().unwrap() > 0.0 && t["steps_us"].as_array().unwrap().len() == 12)
+        timings.iter().all(|t| t["median_us"].as_f64().unwrap() > 0.0 && t["steps_us"].as_array().unwrap().len() == 18)
     );
     let o = handcount(&["bench", "--model", &model, "--kernels", "sse9"]);
     assert!(!o.status.success() && text(&o).contains("unknown kernel set"), "{}", text(&o));

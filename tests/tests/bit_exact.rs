@@ -263,7 +263,9 @@ fn the_layer_analysis_of_a_shipped_model_finds_int8_close_to_float() {
     let idx: Vec<usize> = (0..set.len()).collect();
     let report = handcount::eval::layers::layer_errors(&float, &net, &set, &idx).unwrap();
     let handovers: Vec<&str> = report.hybrid.iter().map(|(c, _)| c.as_str()).collect();
-    assert_eq!(handovers, ["stem", "block1.out", "block2.out", "block3.out", "pool", "head1", "z'", "fc1", "logits"]);
+    // The deeper encoder (`--depth 1,1,1`): a block at stride 1 after each down block.
+    let blocks = ["block1.out", "block2.out", "block3.out", "block4.out", "block5.out", "block6.out"];
+    assert_eq!(handovers, [&["stem"][..], &blocks, &["pool", "head1", "z'", "fc1", "logits"]].concat());
     for (tensor, share) in &report.hybrid {
         assert!(*share >= 5.0 / 6.0, "int8 to {tensor}: {share}");
     }
