@@ -8,10 +8,11 @@
 use std::path::Path;
 use std::sync::{LazyLock, Mutex};
 
+use handcount::eval::inference;
 use handcount_core::View;
 use handcount_core::blob::Model;
 use handcount_core::decide::{CostModel, decide};
-use handcount_core::forward::{self, Arena, Kernels, MAX_CLASSES, MAX_VIEW_SIDE, Plan};
+use handcount_core::forward::{Arena, Kernels, Logits, MAX_CLASSES, MAX_VIEW_SIDE, Plan};
 use handcount_firmware::{COUNT, Console, Failure, run};
 
 /// A fuzz target's body: panics only on a bug.
@@ -42,6 +43,16 @@ pub fn fix_up_blob(blob: &mut [u8]) {
     blob[body..].copy_from_slice(&crc.to_le_bytes());
 }
 
+/// One capture of four copies of `view` through `plan`: once planned,
+/// nothing can fail for size reasons.
+fn infer(arena: &mut Arena, model: &Model, plan: &Plan, view: &[u8]) -> Logits {
+    arena.clear();
+    for v in View::ALL {
+        arena.put_view(model, v, view).expect("a parsed model takes views of its side");
+    }
+    arena.infer(plan).expect("a planned model runs")
+}
+
 /// Model blob, then a forward pass with every kernel set this CPU has.
 ///
 /// Input: one flag byte (bit 0: fix up the length and CRC), the blob's
@@ -67,8 +78,7 @@ pub fn blob_forward(data: &[u8]) {
     };
     let mut arena = arena();
     let mut results = Vec::new();
-    let mut packed = vec![0u8; forward::packed_len(&model)];
-    forward::pack_weights(&model, &mut packed).expect("a parsed model packs");
+    let packed = inference::packed_weights(&model).expect("a parsed model packs");
     for kernels in Kernels::available() {
         // A model that parses may still be one the executor cannot plan
         // (too many channels in all): refused, and then for every kernel set.
@@ -79,12 +89,7 @@ pub fn blob_forward(data: &[u8]) {
                 continue;
             }
         };
-        arena.clear();
-        for v in View::ALL {
-            arena.put_view(&model, v, &view).expect("a parsed model takes views of its side");
-        }
-        // Once planned, nothing can fail for size reasons.
-        let logits = Ok(arena.infer(&plan).expect("a planned model runs"));
+        let logits = Ok(infer(&mut arena, &model, &plan, &view));
         if let Ok(l) = &logits {
             assert_eq!(l.classes(), model.classes);
             let d = decide(l, &CostModel::default());
@@ -97,16 +102,10 @@ pub fn blob_forward(data: &[u8]) {
             assert_eq!(first, other, "portable kernels and {kernels:?} disagree");
         }
     }
-    let stored_packed = stored_packed(&model);
+    let stored_packed = inference::stored_packed(&model).expect("a parsed model packs");
     let packed_model = Model::parse(&stored_packed, MAX_VIEW_SIDE, MAX_CLASSES).expect("a packed blob parses");
     for (kernels, want) in results {
-        let got = Plan::new(&packed_model, kernels, &[]).map(|plan| {
-            arena.clear();
-            for v in View::ALL {
-                arena.put_view(&packed_model, v, &view).expect("the same side");
-            }
-            arena.infer(&plan).expect("a planned model runs")
-        });
+        let got = Plan::new(&packed_model, kernels, &[]).map(|plan| infer(&mut arena, &packed_model, &plan, &view));
         assert_eq!(got.map_err(|_| ()), want.map_err(|_| ()), "{kernels:?}: the blob stored packed differs");
     }
 }
@@ -172,15 +171,8 @@ pub static FUZZ_BLOB: LazyLock<Vec<u8>> = LazyLock::new(|| {
 /// image's build embeds it).
 pub static FUZZ_BLOB_PACKED: LazyLock<Vec<u8>> = LazyLock::new(|| {
     let model = Model::parse(&FUZZ_BLOB, MAX_VIEW_SIDE, MAX_CLASSES).expect("the fuzz blob parses");
-    stored_packed(&model)
+    inference::stored_packed(&model).expect("a parsed model packs")
 });
-
-/// `model` stored packed ([`handcount_core::blob::pack_blob`]).
-fn stored_packed(model: &Model) -> Vec<u8> {
-    let mut blob = vec![0u8; handcount_core::blob::packed_blob_len(model)];
-    handcount_core::blob::pack_blob(model, &mut blob).expect("a parsed model packs");
-    blob
-}
 
 /// The view side of [`FUZZ_BLOB`].
 pub const FUZZ_SIDE: usize = 16;

@@ -138,9 +138,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let mut bytes = std::fs::read(&a.model).with_context(|| format!("reading {}", a.model.display()))?;
     if a.stored_packed {
         let model = inference::parse(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", a.model.display()))?;
-        let mut packed = vec![0u8; handcount_core::blob::packed_blob_len(&model)];
-        handcount_core::blob::pack_blob(&model, &mut packed).map_err(|e| anyhow::anyhow!("packing: {e}"))?;
-        bytes = packed;
+        bytes = inference::stored_packed(&model).map_err(|e| anyhow::anyhow!("packing: {e}"))?;
     }
     let model = inference::parse(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", a.model.display()))?;
     let sets = kernel_sets(&a.kernels)?;

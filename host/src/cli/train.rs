@@ -128,14 +128,10 @@ pub struct Args {
     /// head reads, so the views must be associated (it sums to the count).
     #[arg(long, value_enum, default_value_t = recipe().density_mass)]
     density_mass: DensityMass,
-    /// w1 in z' = z + w1*F(z); 0 is plain SupCon (default below: the --init
-    /// model's, else the recipe's).
     #[arg(long, help = from_init("w1 in z' = z + w1*F(z); 0 is plain SupCon", recipe().fourier_weight))]
     fourier_weight: Option<f32>,
     #[arg(long, default_value_t = recipe().seed)]
     seed: u64,
-    /// Largest count the classifier predicts (default below: the --init
-    /// model's, else the recipe's).
     #[arg(long, help = from_init("Largest count the classifier predicts", recipe().max_count))]
     max: Option<usize>,
     /// CPU backend: flex (Burn's pure-Rust one, fast here) or ndarray (needs
@@ -146,26 +142,14 @@ pub struct Args {
     /// count taken (the paper's comparison).
     #[arg(long, value_enum, default_value_t = recipe().views)]
     views: Views,
-    /// Side of each view the model reads (views are resized to it; default
-    /// below: the --init model's, else the recipe's).
     #[arg(long, help = from_init("Side of each view the model reads (views are resized to it)", recipe().view_size))]
     size: Option<u32>,
-    /// Channels of the stem and the three residual stages, comma-separated
-    /// (default below: the --init model's, else the recipe's). The stem's
-    /// width sizes the core's arena (RAM); wider later stages cost flash
-    /// (int8 weights) and time, little RAM (docs/TRAINING.md).
     #[arg(long, value_delimiter = ',', help = from_init(
         "Channels of the stem and the three residual stages, comma-separated. The stem's width sizes the core's \
          arena (RAM); wider later stages cost flash (int8 weights) and time, little RAM (docs/TRAINING.md)",
         list(&recipe().widths),
     ))]
     widths: Option<Vec<usize>>,
-    /// Residual blocks at stride 1 after each of the three down blocks,
-    /// comma-separated (default below: the --init model's, else the recipe's,
-    /// the paper's three-block encoder). Each costs two 3x3 convolutions and
-    /// a 1x1 at its stage's width: flash, plan channels (`verify` refuses a
-    /// blob over the core's plan) and inference time; RAM stays. `handcount
-    /// export` takes them (the core's block shape).
     #[arg(long, value_delimiter = ',', help = from_init(
         "Residual blocks at stride 1 after each of the three down blocks, comma-separated (0,0,0: the paper's \
          three-block encoder). Each costs two 3x3 convolutions and a 1x1 at its stage's width: flash, plan \
@@ -174,14 +158,6 @@ pub struct Args {
         list(&recipe().depth),
     ))]
     depth: Option<Vec<usize>>,
-    /// How the encoder's last map is pooled for the head: global (one
-    /// average over the tiled image, the paper's) or per-view (one per view,
-    /// concatenated, so the head can tell the views apart) or spatial (no
-    /// pool: every cell of a narrowed last map, so the head sees where each
-    /// thing is in each view) or attention (a transformer block across the
-    /// cells before the average). `handcount export` takes global and
-    /// spatial; per-view and attention are float only (docs/TRAINING.md).
-    /// Default below: the --init model's, else the recipe's.
     #[arg(long, value_enum, help = from_init(
         "How the encoder's last map is pooled for the head: global (one average over the tiled image, the \
          paper's) or per-view (one per view, concatenated, so the head can tell the views apart) or spatial (no \
@@ -220,7 +196,9 @@ fn recipe() -> TrainConfig {
 }
 
 /// Help for a network-shape option: it defaults to the `--init` model's
-/// value (that model's weights fit no other shape), else the recipe's.
+/// value (that model's weights fit no other shape), else the recipe's. The
+/// shape options carry their help as `help = from_init(..)`, not as doc
+/// comments, so that the recipe's default is written in one place.
 fn from_init(what: &str, recipe: impl std::fmt::Display) -> String {
     format!("{what} [default: the --init model's, else {recipe}]")
 }

@@ -35,6 +35,14 @@ pub fn packed_weights(model: &Model) -> Result<Vec<u8>, CoreError> {
     Ok(packed)
 }
 
+/// `model` stored packed ([`handcount_core::blob::pack_blob`]), as the x86
+/// firmware image embeds it: no packed copy needed beside it.
+pub fn stored_packed(model: &Model) -> Result<Vec<u8>, CoreError> {
+    let mut blob = vec![0u8; handcount_core::blob::packed_blob_len(model)];
+    handcount_core::blob::pack_blob(model, &mut blob)?;
+    Ok(blob)
+}
+
 /// `model` planned for `kernels` ([`Plan::new`]; `packed` from
 /// [`packed_weights`], unused by the portable kernels), boxed: a plan is
 /// about 20 KiB.
