@@ -264,8 +264,17 @@ fn a_simulated_run_draws_fresh_balanced_captures_every_epoch_and_resumes_exactly
     for c in 0..4 {
         assert_eq!(e0.rows.iter().filter(|r| r.count == Some(c)).count(), 6);
     }
-    // Made on one thread or on the pool, an epoch is the same.
+    // Made on one thread or on the pool, an epoch is the same; and so is the
+    // training feed's, whether the background thread made it alone, shared it
+    // with the waiting trainer, or was never asked (epoch 0, or a resume).
     assert_eq!(sim.epoch(1, 16, 3, true).unwrap().pixels, e1.pixels);
+    let mut feed = handcount::train::source::EpochFeed::new(sim.clone(), 16, 3);
+    let fed = feed.take(0).unwrap();
+    assert_eq!((names(&fed), &fed.pixels), (names(&e0), &e0.pixels));
+    assert_eq!(feed.take(1).unwrap().pixels, e1.pixels);
+    std::thread::sleep(std::time::Duration::from_millis(50));
+    assert_eq!(feed.take(2).unwrap().pixels, sim.epoch(2, 16, 3, false).unwrap().pixels);
+    assert_eq!(feed.take(5).unwrap().pixels, sim.epoch(5, 16, 3, false).unwrap().pixels);
 
     let whole = tempfile::tempdir().unwrap();
     let a = train(None, &cfg, whole.path(), false, &ProgressBar::hidden()).unwrap();

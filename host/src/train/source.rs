@@ -15,6 +15,8 @@ use crate::sim::{self, CountSpec, ObjectShape, SimConfig};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, OnceLock};
 use std::thread::JoinHandle;
 use std::time::Instant;
 
@@ -61,24 +63,30 @@ impl SimulatedData {
     /// The captures of training epoch `epoch` (on the current rayon pool when
     /// `parallel`, else on this thread).
     pub fn epoch(&self, epoch: usize, view_size: u32, max_count: usize, parallel: bool) -> anyhow::Result<Dataset> {
-        let n = self.captures_per_epoch;
+        let one = |i: usize| self.capture(epoch, i, view_size, max_count);
+        let captures: Vec<sim::Capture> = if parallel {
+            (0..self.captures_per_epoch).into_par_iter().map(one).collect::<anyhow::Result<_>>()?
+        } else {
+            (0..self.captures_per_epoch).map(one).collect::<anyhow::Result<_>>()?
+        };
+        Ok(self.as_epoch(epoch, view_size, captures))
+    }
+
+    /// Capture `i` of training epoch `epoch`: stream index `epoch * N + i`,
+    /// which fixes its count and its random draws.
+    fn capture(&self, epoch: usize, i: usize, view_size: u32, max_count: usize) -> anyhow::Result<sim::Capture> {
         let config = SimConfig {
             randomize: self.randomize,
-            ..self.sim_config(self.seed, n, view_size, max_count, CountSpec::Balanced)
+            ..self.sim_config(self.seed, self.captures_per_epoch, view_size, max_count, CountSpec::Balanced)
         };
-        let first = epoch * n;
-        let one = |i: usize| {
-            let index = first + i;
-            let mut rng = sim::capture_rng(config.seed, index);
-            sim::simulate_with_count(&config, index, index % (max_count + 1), &mut rng)
-                .map_err(|e| anyhow::anyhow!("simulated capture {index} (epoch {epoch}): {e}"))
-        };
-        let captures: Vec<sim::Capture> = if parallel {
-            (0..n).into_par_iter().map(one).collect::<anyhow::Result<_>>()?
-        } else {
-            (0..n).map(one).collect::<anyhow::Result<_>>()?
-        };
-        Ok(as_dataset(format!("simulated {} seed {} epoch {epoch}", self.shape.name(), self.seed), view_size, captures))
+        let index = epoch * self.captures_per_epoch + i;
+        let mut rng = sim::capture_rng(config.seed, index);
+        sim::simulate_with_count(&config, index, index % (max_count + 1), &mut rng)
+            .map_err(|e| anyhow::anyhow!("simulated capture {index} (epoch {epoch}): {e}"))
+    }
+
+    fn as_epoch(&self, epoch: usize, view_size: u32, captures: Vec<sim::Capture>) -> Dataset {
+        as_dataset(format!("simulated {} seed {} epoch {epoch}", self.shape.name(), self.seed), view_size, captures)
     }
 
     /// The fixed held-out set, simulated on the current rayon pool.
@@ -157,45 +165,92 @@ fn as_dataset(root: String, size: u32, captures: Vec<sim::Capture>) -> Dataset {
 }
 
 /// Training epochs of a simulated run, each made on a background thread while
-/// the one before it trains.
+/// the one before it trains. A trainer that is already waiting for its next
+/// epoch (a classifier epoch is shorter than its simulation) simulates the
+/// rest of it on every core, beside that thread; while the trainer is busy
+/// the simulation keeps to its one thread, so it does not compete with the
+/// training step (`docs/TRAINING.md`, "Short epochs wait for the simulator").
 pub struct EpochFeed {
-    data: SimulatedData,
+    data: Arc<SimulatedData>,
     view_size: u32,
     max_count: usize,
-    next: Option<(usize, JoinHandle<anyhow::Result<Dataset>>)>,
+    next: Option<(Arc<EpochWork>, Option<JoinHandle<()>>)>,
+}
+
+/// Captures claimed per turn: about a tenth of a second of simulation, so
+/// that a waiting trainer's helpers and the background thread finish together.
+const CLAIM: usize = 8;
+
+/// One epoch's simulation, shared by whoever works on it: each worker claims
+/// the next `CLAIM` capture indices and fills their slots. Every capture is
+/// seeded by its index, so who simulates it does not change it.
+struct EpochWork {
+    epoch: usize,
+    next: AtomicUsize,
+    slots: Vec<OnceLock<anyhow::Result<sim::Capture>>>,
+}
+
+impl EpochWork {
+    fn new(epoch: usize, n: usize) -> Self {
+        EpochWork { epoch, next: AtomicUsize::new(0), slots: (0..n).map(|_| OnceLock::new()).collect() }
+    }
+
+    /// Simulate claimed captures until none is left to claim.
+    fn work(&self, data: &SimulatedData, view_size: u32, max_count: usize) {
+        loop {
+            let start = self.next.fetch_add(CLAIM, Ordering::Relaxed);
+            if start >= self.slots.len() {
+                return;
+            }
+            for i in start..(start + CLAIM).min(self.slots.len()) {
+                let _ = self.slots[i].set(data.capture(self.epoch, i, view_size, max_count));
+            }
+        }
+    }
 }
 
 impl EpochFeed {
     pub fn new(data: SimulatedData, view_size: u32, max_count: usize) -> Self {
-        EpochFeed { data, view_size, max_count, next: None }
+        EpochFeed { data: Arc::new(data), view_size, max_count, next: None }
     }
 
-    /// Epoch `epoch`'s captures (waiting for the background thread if it is
-    /// still at them, simulating on every core if it was not asked for them),
-    /// and epoch `epoch + 1` started in the background.
+    /// Epoch `epoch`'s captures (what the background thread has not yet
+    /// made, simulated on every core of the current rayon pool), and epoch
+    /// `epoch + 1` started in the background.
     pub fn take(&mut self, epoch: usize) -> anyhow::Result<Dataset> {
-        let set = match self.next.take() {
-            Some((e, handle)) if e == epoch => {
-                handle.join().map_err(|_| anyhow::anyhow!("the simulator thread panicked"))??
-            }
-            _ => self.data.epoch(epoch, self.view_size, self.max_count, true)?,
+        let (work, thread) = match self.next.take() {
+            Some((work, thread)) if work.epoch == epoch => (work, thread),
+            _ => (Arc::new(EpochWork::new(epoch, self.data.captures_per_epoch)), None),
         };
+        let (data, size, max) = (&*self.data, self.view_size, self.max_count);
+        rayon::broadcast(|_| work.work(data, size, max));
+        if let Some(thread) = thread {
+            // It finishes the captures it had claimed; a panic there leaves its slots empty.
+            let _ = thread.join();
+        }
+        let work = Arc::try_unwrap(work).map_err(|_| anyhow::anyhow!("the simulator thread still holds the epoch"))?;
+        let captures = work
+            .slots
+            .into_iter()
+            .enumerate()
+            .map(|(i, slot)| slot.into_inner().unwrap_or_else(|| Err(anyhow::anyhow!("capture {i} was not simulated"))))
+            .collect::<anyhow::Result<Vec<_>>>()?;
         self.prefetch(epoch + 1);
-        Ok(set)
+        Ok(self.data.as_epoch(epoch, size, captures))
     }
 
     /// Start simulating epoch `epoch` in the background.
     pub fn prefetch(&mut self, epoch: usize) {
-        if self.next.as_ref().is_some_and(|(e, _)| *e == epoch) {
+        if self.next.as_ref().is_some_and(|(work, _)| work.epoch == epoch) {
             return;
         }
-        let (data, size, max) = (self.data.clone(), self.view_size, self.max_count);
-        // Without a thread, `take` simulates the epoch itself when it is due.
-        if let Ok(handle) = std::thread::Builder::new()
+        let work = Arc::new(EpochWork::new(epoch, self.data.captures_per_epoch));
+        let (data, size, max, mine) = (self.data.clone(), self.view_size, self.max_count, work.clone());
+        // Without a thread, `take` simulates the whole epoch when it is due.
+        let thread = std::thread::Builder::new()
             .name(format!("simulate-epoch-{epoch}"))
-            .spawn(move || data.epoch(epoch, size, max, false))
-        {
-            self.next = Some((epoch, handle));
-        }
+            .spawn(move || mine.work(&data, size, max))
+            .ok();
+        self.next = Some((work, thread));
     }
 }
