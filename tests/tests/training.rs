@@ -272,6 +272,7 @@ fn a_simulated_run_draws_fresh_balanced_captures_every_epoch_and_resumes_exactly
     let fed = feed.take(0).unwrap();
     assert_eq!((names(&fed), &fed.pixels), (names(&e0), &e0.pixels));
     assert_eq!(feed.take(1).unwrap().pixels, e1.pixels);
+    // (The pause lets the thread get ahead of the trainer; nothing may depend on it.)
     std::thread::sleep(std::time::Duration::from_millis(50));
     assert_eq!(feed.take(2).unwrap().pixels, sim.epoch(2, 16, 3, false).unwrap().pixels);
     assert_eq!(feed.take(5).unwrap().pixels, sim.epoch(5, 16, 3, false).unwrap().pixels);

@@ -225,8 +225,8 @@ impl EpochFeed {
         let (data, size, max) = (&*self.data, self.view_size, self.max_count);
         rayon::broadcast(|_| work.work(data, size, max));
         if let Some(thread) = thread {
-            // It finishes the captures it had claimed; a panic there leaves its slots empty.
-            let _ = thread.join();
+            // It finishes the captures it had claimed.
+            thread.join().map_err(|_| anyhow::anyhow!("the simulator thread panicked"))?;
         }
         let work = Arc::try_unwrap(work).map_err(|_| anyhow::anyhow!("the simulator thread still holds the epoch"))?;
         let captures = work
