@@ -9,6 +9,7 @@ mod export;
 mod export_onnx;
 mod frames;
 mod preview;
+mod second_look;
 mod simulate;
 mod train;
 mod verify;
@@ -48,6 +49,7 @@ pub struct Cli {
 pub enum Command {
     Demo(demo::Args),
     Simulate(simulate::Args),
+    SecondLook(second_look::Args),
     Preview(preview::Args),
     Check(check::Args),
     Train(train::Args),
@@ -64,6 +66,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Demo(a) => demo::run(a),
         Command::Simulate(a) => simulate::run(a),
+        Command::SecondLook(a) => second_look::run(a),
         Command::Preview(a) => preview::run(a),
         Command::Check(a) => check::run(a),
         Command::Train(a) => train::run(a),
