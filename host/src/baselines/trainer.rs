@@ -258,6 +258,8 @@ fn finish<M: BaselineNet>(
         seconds: start.elapsed().as_secs_f64(),
         finished: true,
         init_comparison: None,
+        kept_epochs: Vec::new(),
+        kept_start: false,
     };
     let json = serde_json::json!({
         "method": config.method,

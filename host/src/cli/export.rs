@@ -67,6 +67,25 @@ pub enum Clip {
     None,
 }
 
+impl Args {
+    /// The export of `model` calibrated on `calibration`, every quantizer
+    /// option at its default (what `handcount fine-tune` writes).
+    pub(crate) fn defaults(model: PathBuf, calibration: PathBuf, prior: Option<CountSpec>, out: PathBuf) -> Args {
+        let c = Calibration::default();
+        Args {
+            model,
+            calibration,
+            captures: c.captures,
+            quantile: c.quantile,
+            clip: Clip::LeastSquares,
+            bias_passes: c.bias_passes,
+            equalize: c.equalize,
+            prior,
+            out,
+        }
+    }
+}
+
 pub fn run(a: Args) -> anyhow::Result<()> {
     let (config, _) = handcount::train::trained_run(&a.model)?;
     anyhow::ensure!(

@@ -7,6 +7,7 @@ mod demo;
 mod eval;
 mod export;
 mod export_onnx;
+mod fine_tune;
 mod frames;
 mod preview;
 mod second_look;
@@ -33,7 +34,8 @@ pub struct ZoomArg {
 /// The data path: `simulate` makes four-view grasp captures in the capture
 /// format (docs/CAPTURE_FORMAT.md), `preview` draws a contact sheet of any
 /// capture dataset, `check` loads one as training does and reports on it,
-/// `train` and `eval` make and score a float model, `export` quantizes it to
+/// `train` and `eval` make and score a float model (`fine-tune`
+/// adapts a shipped one to your cell's captures and exports it), `export` quantizes it to
 /// the int8 blob the no_std core runs (`export-onnx` writes it as ONNX),
 /// `count` and `verify` run it, `bench`
 /// times it, `frames` feeds a capture to the firmware image, `demo` runs the
@@ -53,6 +55,7 @@ pub enum Command {
     Preview(preview::Args),
     Check(check::Args),
     Train(train::Args),
+    FineTune(fine_tune::Args),
     Eval(eval::Args),
     Export(export::Args),
     ExportOnnx(export_onnx::Args),
@@ -70,6 +73,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Preview(a) => preview::run(a),
         Command::Check(a) => check::run(a),
         Command::Train(a) => train::run(a),
+        Command::FineTune(a) => fine_tune::run(a),
         Command::Eval(a) => eval::run(a),
         Command::Export(a) => export::run(a),
         Command::ExportOnnx(a) => export_onnx::run(a),

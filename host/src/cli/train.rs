@@ -334,60 +334,108 @@ fn train_run(
         &indicatif::ProgressBar,
     ) -> anyhow::Result<handcount::train::TrainReport>,
 ) -> anyhow::Result<()> {
-    use handcount::train::run_files;
-    let earlier = [run_files::CHECKPOINT, run_files::MODEL].into_iter().find(|f| a.out.join(f).exists());
-    if let (Some(file), false, false) = (earlier, a.resume, a.force) {
-        anyhow::bail!(
-            "{} already holds a training run ({file}): pass --resume to continue it, or --force to start over \
-             and replace it",
-            a.out.display()
-        );
-    }
-    if a.force {
-        // Nothing of the replaced run may outlive it beside the new one.
-        for file in run_files::ALL {
-            let path = a.out.join(file);
-            if path.exists() {
-                std::fs::remove_file(&path).with_context(|| format!("removing {}", path.display()))?;
-            }
-        }
-    }
+    let folder = RunFolder { out: &a.out, resume: a.resume, force: a.force, init: a.init.as_deref() };
+    folder.prepare()?;
     let set = match &a.data {
-        Some(dir) => {
-            let set = load(dir, &LoadOptions { size: view_size, require_counts: true, skip_bad: false })?;
-            println!("loaded {} captures from {} in {:.2} s", set.len(), dir.display(), set.load_time.as_secs_f64());
-            Some(set)
-        }
+        Some(dir) => Some(load_training_set(dir, view_size)?),
         None => None,
     };
-    let bar = super::progress_bar(0, "train");
-    let report = train(set.as_ref(), &bar).with_context(|| format!("training into {}", a.out.display()))?;
-    bar.finish_and_clear();
-    for e in &report.history {
-        println!("{}", handcount::train::epoch_line(e));
-    }
-    if !report.finished {
-        println!(
-            "stopped after {} epochs as asked; continue with the same options and --resume ({})",
-            report.history.len(),
-            report.model_path.display()
-        );
-        return Ok(());
-    }
-    if let Some(c) = report.init_comparison {
-        let pct = |a: f64| 100.0 * a;
-        if c.worse() {
-            println!(
-                "WARNING: this run made the model worse on its held-out captures: {:.2} % -> {:.2} %; the starting \
-                 model {} is unchanged",
-                pct(c.before),
-                pct(c.after),
-                a.init.as_ref().map_or(String::new(), |p| p.display().to_string())
+    folder.run(set.as_ref(), train).map(|_| ())
+}
+
+/// A training run's folder and how to treat a run already in it.
+pub(crate) struct RunFolder<'a> {
+    pub out: &'a std::path::Path,
+    pub resume: bool,
+    pub force: bool,
+    pub init: Option<&'a std::path::Path>,
+}
+
+/// A labelled capture folder loaded as training reads it (views resized to `view_size`).
+pub(crate) fn load_training_set(dir: &std::path::Path, view_size: u32) -> anyhow::Result<handcount::dataset::Dataset> {
+    let set = load(dir, &LoadOptions { size: view_size, require_counts: true, skip_bad: false })?;
+    println!("loaded {} captures from {} in {:.2} s", set.len(), dir.display(), set.load_time.as_secs_f64());
+    Ok(set)
+}
+
+impl RunFolder<'_> {
+    /// Refuses a folder that holds a run unless resuming or forcing; with
+    /// force, removes the replaced run's files.
+    pub(crate) fn prepare(&self) -> anyhow::Result<()> {
+        use handcount::train::run_files;
+        let earlier = [run_files::CHECKPOINT, run_files::MODEL].into_iter().find(|f| self.out.join(f).exists());
+        if let (Some(file), false, false) = (earlier, self.resume, self.force) {
+            anyhow::bail!(
+                "{} already holds a training run ({file}): pass --resume to continue it, or --force to start over \
+                 and replace it",
+                self.out.display()
             );
-        } else {
-            println!("held-out accuracy {:.2} % at the start (--init), {:.2} % now", pct(c.before), pct(c.after));
         }
+        if self.force {
+            // Nothing of the replaced run may outlive it beside the new one.
+            for file in run_files::ALL {
+                let path = self.out.join(file);
+                if path.exists() {
+                    std::fs::remove_file(&path).with_context(|| format!("removing {}", path.display()))?;
+                }
+            }
+        }
+        Ok(())
     }
-    println!("wrote {} ({:.1} min)", report.model_path.display(), report.seconds / 60.0);
-    Ok(())
+
+    /// `train` run under a progress bar, its epochs and outcome printed.
+    pub(crate) fn run(
+        &self,
+        set: Option<&handcount::dataset::Dataset>,
+        train: impl FnOnce(
+            Option<&handcount::dataset::Dataset>,
+            &indicatif::ProgressBar,
+        ) -> anyhow::Result<handcount::train::TrainReport>,
+    ) -> anyhow::Result<handcount::train::TrainReport> {
+        let bar = super::progress_bar(0, "train");
+        let report = train(set, &bar).with_context(|| format!("training into {}", self.out.display()))?;
+        bar.finish_and_clear();
+        for e in &report.history {
+            println!("{}", handcount::train::epoch_line(e));
+        }
+        if !report.finished {
+            println!(
+                "stopped after {} epochs as asked; continue with the same options and --resume ({})",
+                report.history.len(),
+                report.model_path.display()
+            );
+            return Ok(report);
+        }
+        for b in &report.kept_epochs {
+            println!(
+                "stage {}: kept epoch {}, its best on the held-out split ({:.2} %)",
+                b.stage,
+                b.epoch,
+                100.0 * b.score
+            );
+        }
+        if let Some(c) = report.init_comparison {
+            let pct = |a: f64| 100.0 * a;
+            let init = self.init.map_or(String::new(), |p| p.display().to_string());
+            if report.kept_start {
+                println!(
+                    "the run ended worse on its held-out captures than the model it started from ({:.2} % -> {:.2} \
+                     %): its model is that starting model, {init}, unchanged",
+                    pct(c.before),
+                    pct(c.after),
+                );
+            } else if c.worse() {
+                println!(
+                    "WARNING: this run made the model worse on its held-out captures: {:.2} % -> {:.2} %; the \
+                     starting model {init} is unchanged",
+                    pct(c.before),
+                    pct(c.after),
+                );
+            } else {
+                println!("held-out accuracy {:.2} % at the start (--init), {:.2} % now", pct(c.before), pct(c.after));
+            }
+        }
+        println!("wrote {} ({:.1} min)", report.model_path.display(), report.seconds / 60.0);
+        Ok(report)
+    }
 }

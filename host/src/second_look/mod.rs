@@ -107,8 +107,14 @@ impl SecondLook {
             let el = rng.random_range(0.05..0.3f32);
             let dist = rng.random_range(0.40..0.50);
             let pos = aim + Vec3::new(az.cos() * el.cos(), az.sin() * el.cos(), el.sin()) * dist;
-            let cam =
-                Camera::look_at(pos, aim, rng.random_range(-0.08..0.08), rng.random_range(34f32..42.0).to_radians(), WIDTH, HEIGHT);
+            let cam = Camera::look_at(
+                pos,
+                aim,
+                rng.random_range(-0.08..0.08),
+                rng.random_range(34f32..42.0).to_radians(),
+                WIDTH,
+                HEIGHT,
+            );
             let (linear, seen) = scene.render(&stage, &cam, count);
             views[v.index()] = sensor.expose(&linear, &mut rng);
             visible[v.index()] = seen;
@@ -195,7 +201,8 @@ fn jpeg(rgb: &[u8], quality: u8) -> Vec<u8> {
 /// A plain studio: one floor colour, one backdrop, one light.
 fn stage<R: Rng>(rng: &mut R) -> Stage {
     let grey = |v: f32| Vec3::splat(v);
-    let floors = [grey(0.35), grey(0.12), Vec3::new(0.42, 0.36, 0.28), Vec3::new(0.12, 0.2, 0.32), Vec3::new(0.2, 0.3, 0.18)];
+    let floors =
+        [grey(0.35), grey(0.12), Vec3::new(0.42, 0.36, 0.28), Vec3::new(0.12, 0.2, 0.32), Vec3::new(0.2, 0.3, 0.18)];
     let floor = floors[rng.random_range(0..floors.len())] * rng.random_range(0.7..1.2);
     let backdrops = [grey(0.6), grey(0.2), Vec3::new(0.55, 0.6, 0.7), Vec3::new(0.65, 0.6, 0.5)];
     let horizon = backdrops[rng.random_range(0..backdrops.len())] * rng.random_range(0.6..1.1);
@@ -242,7 +249,9 @@ impl Sensor {
         let (w, h) = (WIDTH as usize, HEIGHT as usize);
         let src: Vec<Vec3> = if self.blur {
             // A 3x3 binomial blur.
-            let at = |x: isize, y: isize| linear[(y.clamp(0, h as isize - 1) as usize) * w + x.clamp(0, w as isize - 1) as usize];
+            let at = |x: isize, y: isize| {
+                linear[(y.clamp(0, h as isize - 1) as usize) * w + x.clamp(0, w as isize - 1) as usize]
+            };
             (0..h * w)
                 .map(|i| {
                     let (x, y) = ((i % w) as isize, (i / w) as isize);

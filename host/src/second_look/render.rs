@@ -8,14 +8,30 @@ use parry3d::math::{Mat3, Vec3};
 /// A solid as a signed distance field.
 #[derive(Clone, Copy, Debug)]
 pub enum Sdf {
-    Sphere { centre: Vec3, radius: f32 },
+    Sphere {
+        centre: Vec3,
+        radius: f32,
+    },
     /// The segment `a`-`b` swept by a ball of `radius`.
-    Capsule { a: Vec3, b: Vec3, radius: f32 },
+    Capsule {
+        a: Vec3,
+        b: Vec3,
+        radius: f32,
+    },
     /// A flat-ended cylinder from `a` to `b`.
-    Cylinder { a: Vec3, b: Vec3, radius: f32 },
+    Cylinder {
+        a: Vec3,
+        b: Vec3,
+        radius: f32,
+    },
     /// A box with rounded edges: `axes` maps local to world, `half` the
     /// half-extents before the rounding `round` is added.
-    RoundBox { centre: Vec3, axes: Mat3, half: Vec3, round: f32 },
+    RoundBox {
+        centre: Vec3,
+        axes: Mat3,
+        half: Vec3,
+        round: f32,
+    },
 }
 
 impl Sdf {
@@ -76,10 +92,24 @@ pub enum Paint {
     Plain(Finish),
     /// `base`, with `band` where the point's coordinate along `axis` from
     /// `origin` lies in `from..to` (metres).
-    Band { base: Finish, band: Finish, origin: Vec3, axis: Vec3, from: f32, to: f32 },
+    Band {
+        base: Finish,
+        band: Finish,
+        origin: Vec3,
+        axis: Vec3,
+        from: f32,
+        to: f32,
+    },
     /// `base`, with `ribbon` where the point lies within `width` of either
     /// plane through `centre` normal to `u` or to `v` (a ribbon tied round a box).
-    Ribbon { base: Finish, ribbon: Finish, centre: Vec3, u: Vec3, v: Vec3, width: f32 },
+    Ribbon {
+        base: Finish,
+        ribbon: Finish,
+        centre: Vec3,
+        u: Vec3,
+        v: Vec3,
+        width: f32,
+    },
 }
 
 impl Paint {
@@ -120,7 +150,9 @@ impl Piece {
             Sdf::Sphere { centre, radius } => Sdf::Sphere { centre: p(centre), radius },
             Sdf::Capsule { a, b, radius } => Sdf::Capsule { a: p(a), b: p(b), radius },
             Sdf::Cylinder { a, b, radius } => Sdf::Cylinder { a: p(a), b: p(b), radius },
-            Sdf::RoundBox { centre, axes, half, round } => Sdf::RoundBox { centre: p(centre), axes: rot * axes, half, round },
+            Sdf::RoundBox { centre, axes, half, round } => {
+                Sdf::RoundBox { centre: p(centre), axes: rot * axes, half, round }
+            }
         };
         let paint = match self.paint {
             Paint::Plain(f) => Paint::Plain(f),

@@ -13,6 +13,7 @@ pub mod data;
 pub mod loss;
 pub mod model;
 pub mod profile;
+pub mod select;
 pub mod source;
 pub mod step;
 
@@ -149,6 +150,12 @@ pub struct TrainConfig {
     /// How the encoder's last map is pooled for the projection head.
     #[serde(default)]
     pub pooling: Pooling,
+    /// Learning rate of stage 2 (the classifier alone); `lr` when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub classifier_lr: Option<f64>,
+    /// Model selection on the held-out split ([`select::Selection`]; off by default).
+    #[serde(default, skip_serializing_if = "select::Selection::is_off")]
+    pub selection: select::Selection,
 }
 
 /// How the encoder's last map becomes the vector the projection head reads
@@ -262,6 +269,8 @@ impl Default for TrainConfig {
             density_weight: 0.0,
             density_mass: data::DensityMass::View,
             pooling: Pooling::Global,
+            classifier_lr: None,
+            selection: select::Selection::default(),
         }
     }
 }
@@ -336,6 +345,13 @@ impl TrainConfig {
         ensure!((1..classes).contains(&self.max_count), "--max {} is out of range 1..={}", self.max_count, classes - 1);
         let v = self.finetune_lr;
         ensure!(v > 0.0 && v <= 1.0, "--finetune-lr {v} must be a number above 0 and at most 1");
+        if let Some(v) = self.classifier_lr {
+            ensure!(v > 0.0 && v <= 1.0, "--classifier-lr {v} must be a number above 0 and at most 1");
+        }
+        ensure!(
+            !self.selection.keep_better || self.init.is_some(),
+            "keeping the better of the start and the trained model needs a start: --init"
+        );
         ensure!(
             self.temperature >= 0.01 && self.temperature <= 10.0,
             "--temperature {} must be a number in 0.01..=10 (SupCon divides by it)",
@@ -413,6 +429,36 @@ impl RunChecks<'_> {
     }
 }
 
+impl TrainConfig {
+    /// Distinct training samples one optimiser step of a `kind` stage reads:
+    /// stage 1 draws `batch / views` samples and repeats each `views` times.
+    fn samples_per_step(&self, kind: StageKind) -> usize {
+        if kind == StageKind::Contrastive { (self.batch / self.repeats()).max(1) } else { self.batch }
+    }
+
+    /// Augmented copies of each sample in a stage-1 batch.
+    fn repeats(&self) -> usize {
+        if self.objective == Objective::Supcon { self.contrastive_views.clamp(1, self.batch) } else { 1 }
+    }
+
+    /// Epochs of stage 1 (`contrastive`) or stage 2 that give at least
+    /// `steps` optimiser steps over `train_samples` training samples (at
+    /// least one epoch when `steps > 0`): a schedule in steps, for sets of a
+    /// few hundred captures whose epoch is a dozen steps.
+    pub fn epochs_for_steps(&self, steps: usize, train_samples: usize, contrastive: bool) -> usize {
+        let kind = if contrastive { StageKind::Contrastive } else { StageKind::Classifier };
+        let per_epoch = train_samples.div_ceil(self.samples_per_step(kind)).max(1);
+        steps.div_ceil(per_epoch)
+    }
+
+    /// Training samples of a folder run on `captures` captures (what its
+    /// seeded split leaves for training).
+    pub fn train_samples(&self, captures: usize) -> usize {
+        let (train, _) = data::split(captures, self.test_share, self.seed);
+        self.views.samples(&train).len()
+    }
+}
+
 /// What a stage trains.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum StageKind {
@@ -446,7 +492,7 @@ impl Stage {
         match config.objective {
             Objective::Supcon => vec![
                 stage(1, StageKind::Contrastive, config.contrastive_epochs, config.lr),
-                stage(2, StageKind::Classifier, config.classifier_epochs, config.lr),
+                stage(2, StageKind::Classifier, config.classifier_epochs, config.classifier_lr.unwrap_or(config.lr)),
                 stage(3, StageKind::EndToEnd, config.finetune_epochs, config.finetune_lr),
             ],
             Objective::CrossEntropy => {
@@ -496,6 +542,12 @@ struct CheckpointHeader {
     /// are fixed by its options); absent in checkpoints made before it existed.
     #[serde(default)]
     data: Option<String>,
+    /// With model selection: the best epoch of the stage in progress (its
+    /// weights in [`select::BEST_WEIGHTS`]) and the epochs earlier stages kept.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    best: Option<select::Best>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    kept: Vec<select::Best>,
 }
 
 /// The files of a training run's folder: the checkpoint after every epoch,
@@ -506,7 +558,7 @@ pub mod run_files {
     pub const REPORT: &str = "train.json";
     pub const CURVES: &str = "curves.png";
     /// Every file a run writes (what `train --force` removes first).
-    pub const ALL: [&str; 4] = [CHECKPOINT, MODEL, REPORT, CURVES];
+    pub const ALL: [&str; 5] = [CHECKPOINT, MODEL, REPORT, CURVES, super::select::BEST_WEIGHTS];
 }
 use run_files::CHECKPOINT;
 
@@ -527,6 +579,13 @@ pub struct TrainReport {
     /// on this run's held-out captures (training may have made it worse).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub init_comparison: Option<InitComparison>,
+    /// With model selection: the epoch each stage kept, where it was not its last.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub kept_epochs: Vec<select::Best>,
+    /// The run ended worse than its `--init` model on the held-out split,
+    /// and its model file is that starting model ([`select::Selection::keep_better`]).
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub kept_start: bool,
 }
 
 impl TrainReport {
@@ -541,6 +600,8 @@ impl TrainReport {
             seconds: start.elapsed().as_secs_f64(),
             finished: false,
             init_comparison: None,
+            kept_epochs: Vec::new(),
+            kept_start: false,
         }
     }
 }
@@ -1256,8 +1317,9 @@ pub fn train_for(
     )?;
     let train_len = captures.samples_per_epoch();
     let data_identity = captures.identity();
-    let Start { mut model, mut history, mut done, optim: mut optim_bytes } =
+    let Start { mut model, mut history, mut done, optim: mut optim_bytes, best, mut kept } =
         starting_point(config, out, resume, data_identity.as_deref(), &device)?;
+    let mut tracker = select::Tracker { best };
     // Training minutes before this process started (a resumed run's curve goes on).
     let minutes_before = history.last().map_or(0.0, |e: &EpochLog| e.minutes);
 
@@ -1265,11 +1327,7 @@ pub fn train_for(
     let stages = Stage::plan(config);
     // A simulated run's epochs are numbered over all stages: each draws its own captures.
     let epoch_offset = |stage: u8| stages.iter().take_while(|s| s.number != stage).map(|s| s.epochs).sum::<usize>();
-    // Stage 1 draws `batch / views` samples per step and repeats each `views` times.
-    let views = if config.objective == Objective::Supcon { config.contrastive_views.clamp(1, config.batch) } else { 1 };
-    let per_step =
-        |kind: StageKind| if kind == StageKind::Contrastive { (config.batch / views).max(1) } else { config.batch };
-    let steps_per_epoch = |kind: StageKind| train_len.div_ceil(per_step(kind));
+    let steps_per_epoch = |kind: StageKind| train_len.div_ceil(config.samples_per_step(kind));
     bar.set_length(stages.iter().map(|s| (s.epochs * steps_per_epoch(s.kind)) as u64).sum());
 
     for &current in &stages {
@@ -1288,6 +1346,7 @@ pub fn train_for(
         }
         let total_steps = epochs * steps_per_epoch(kind);
         let mut frozen = None;
+        let (mut last, mut stopped) = (first, false);
         for epoch in first..epochs {
             if budget == 0 {
                 return Ok(TrainReport::unfinished(history, out, start));
@@ -1316,11 +1375,15 @@ pub fn train_for(
             if kind == StageKind::Classifier && frozen.is_none() {
                 if epoch == 0 {
                     recalibrate_batch_norm(&model, set, &order, config, &device);
+                    if config.selection.centroid_classifier {
+                        model = select::centroid_classifier(model, set, &pool, &sample_labels, config, &device);
+                    }
                 }
                 frozen = Some(model.embedder.valid());
             }
             let chunks: Vec<Vec<usize>> =
-                data::batches(&order, config.batch, if kind == StageKind::Contrastive { views } else { 1 }).collect();
+                data::batches(&order, config.batch, if kind == StageKind::Contrastive { config.repeats() } else { 1 })
+                    .collect();
             let place = EpochPlace { stage: current, epoch, first_step: epoch * steps_per_epoch(kind), total_steps };
             let batches = EpochBatches { set, chunks: &chunks, labels: &sample_labels, aug, rng };
             let sums;
@@ -1331,6 +1394,12 @@ pub fn train_for(
             let minutes = minutes_before + start.elapsed().as_secs_f64() / 60.0;
             history.push(EpochLog::of(&current, epoch, &sums, (probe_accuracy, test_accuracy), config, t0, minutes));
             print_line(bar, &epoch_line(history.last().expect("pushed above")));
+            // Model selection: the stage's best epoch so far, and whether it is time to stop.
+            let score = if kind == StageKind::Contrastive { probe_accuracy } else { test_accuracy };
+            if let (p @ 1.., Some(score)) = (config.selection.patience, score) {
+                stopped = tracker.after_epoch(stage, epoch + 1, score, &model, p, out)?;
+            }
+            last = epoch + 1;
             let optim_state = optim.into_bytes().map_err(|e| anyhow::anyhow!("{e:?}"))?;
             let header = CheckpointHeader {
                 config: config.clone(),
@@ -1338,13 +1407,50 @@ pub fn train_for(
                 epochs_done: epoch + 1,
                 history: history.clone(),
                 data: data_identity.clone(),
+                best: tracker.best,
+                kept: kept.clone(),
             };
             save_checkpoint(out, &header, &model, &optim_state)?;
+            if stopped {
+                bar.inc(((epochs - last) * steps_per_epoch(kind)) as u64);
+                print_line(
+                    bar,
+                    &format!(
+                        "stage {stage}: no better held-out epoch in {} epochs, stage ended",
+                        config.selection.patience
+                    ),
+                );
+                break;
+            }
+        }
+        if config.selection.patience > 0 {
+            let restored;
+            (model, restored) = tracker.restore(stage, last, model, out)?;
+            if let Some(b) = restored {
+                print_line(
+                    bar,
+                    &format!("stage {stage}: kept epoch {}, its best ({:.2} % held out)", b.epoch, 100.0 * b.score),
+                );
+                kept.push(b);
+            }
+            // The stage is done, with the weights it keeps: a resumed run goes on from here.
+            if restored.is_some() || stopped {
+                let header = CheckpointHeader {
+                    config: config.clone(),
+                    stage,
+                    epochs_done: epochs,
+                    history: history.clone(),
+                    data: data_identity.clone(),
+                    best: None,
+                    kept: kept.clone(),
+                };
+                save_checkpoint(out, &header, &model, &[])?;
+            }
         }
         done = (stage + 1, 0);
     }
 
-    finish(model, history, config, out, &captures.held_out, start, &device)
+    finish(model, history, kept, config, out, &captures.held_out, start, &device)
 }
 
 /// After an epoch of stage kind `kind` on `order` of `set`: the batch-norm
@@ -1422,6 +1528,8 @@ struct Start {
     history: Vec<EpochLog>,
     done: (u8, usize),
     optim: Option<Vec<u8>>,
+    best: Option<select::Best>,
+    kept: Vec<select::Best>,
 }
 
 /// The [`Start`] of `config`'s run in `out`. A checkpoint made with other
@@ -1450,7 +1558,14 @@ fn starting_point(
         let record = burn::store::ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(weights))
             .map_err(|e| anyhow::anyhow!("{e:?}"))?;
         let model = model.try_load_record(record).map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        return Ok(Start { model, history: head.history, done: (head.stage, head.epochs_done), optim: Some(optim) });
+        return Ok(Start {
+            model,
+            history: head.history,
+            done: (head.stage, head.epochs_done),
+            optim: Some(optim),
+            best: head.best,
+            kept: head.kept,
+        });
     }
     let (model, history) = match &config.init {
         Some(init) => {
@@ -1459,14 +1574,16 @@ fn starting_point(
         }
         None => (model, Vec::new()),
     };
-    Ok(Start { model, history, done: (1, 0), optim: None })
+    Ok(Start { model, history, done: (1, 0), optim: None, best: None, kept: Vec::new() })
 }
 
 /// The end of a finished run: `model.bpk`, the comparison with the `--init`
 /// model on the held-out captures, `train.json` and `curves.png`.
+#[allow(clippy::too_many_arguments)]
 fn finish(
     mut model: CountModel,
     history: Vec<EpochLog>,
+    kept_epochs: Vec<select::Best>,
     config: &TrainConfig,
     out: &Path,
     held_out: &HeldOutSet,
@@ -1475,23 +1592,28 @@ fn finish(
 ) -> anyhow::Result<TrainReport> {
     model.embedder.sync_running_stats();
     (model.density, model.scene) = (None, None);
+    // A folder run names its held-out split; a simulated run's is its own set.
+    let (test_indices, test_captures) = held_out.listing(config.simulate.is_none());
+    // Both models on the same held-out captures: what the run bought, or lost.
+    let mut kept_start = false;
+    let init_comparison = match &config.init {
+        Some(init) if !held_out.captures.is_empty() => {
+            let before = load_model(init, device)?;
+            let c = InitComparison {
+                before: held_out_accuracy(&before, held_out, config, device),
+                after: held_out_accuracy(&model, held_out, config, device),
+            };
+            if config.selection.keep_better && c.worse() {
+                (model, kept_start) = (before, true);
+            }
+            Some(c)
+        }
+        _ => None,
+    };
     let model_path = out.join(run_files::MODEL);
     let tmp = out.join("model.bpk.tmp");
     model::save(&model, &tmp)?;
     std::fs::rename(&tmp, &model_path)?;
-    // A folder run names its held-out split; a simulated run's is its own set.
-    let (test_indices, test_captures) = held_out.listing(config.simulate.is_none());
-    // Both models on the same held-out captures: what the run bought, or lost.
-    let init_comparison = match &config.init {
-        Some(init) if !held_out.captures.is_empty() => {
-            let before = load_model(init, device)?;
-            Some(InitComparison {
-                before: held_out_accuracy(&before, held_out, config, device),
-                after: held_out_accuracy(&model, held_out, config, device),
-            })
-        }
-        _ => None,
-    };
     let report = TrainReport {
         history,
         test_indices,
@@ -1500,6 +1622,8 @@ fn finish(
         seconds: start.elapsed().as_secs_f64(),
         finished: true,
         init_comparison,
+        kept_epochs,
+        kept_start,
     };
     let side = config.views.input_side(config.view_size as usize);
     let json = serde_json::json!({

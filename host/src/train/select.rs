@@ -1,0 +1,227 @@
+//! Model selection for runs on a few hundred recorded captures (`handcount
+//! fine-tune`): each stage keeps its best epoch on the run's held-out split
+//! and stops once it has not improved for a while, the classifier stage can
+//! start from the class centroids of the features it reads, and a run that
+//! ends worse than the model it started from keeps that model.
+//!
+//! Why: with 300 captures an epoch is a dozen steps, the held-out split a few
+//! dozen captures, and a stage's last epoch is often not its best (the
+//! README's earlier recipe ended a sphere run at 3 % held out, from 20 %).
+
+use super::model::CountModel;
+use super::{TrainConfig, embed};
+use crate::dataset::Dataset;
+use burn::module::Module;
+use burn::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// What a run selects on its held-out split; all off by default (every
+/// epoch runs, the last is kept, as a long simulated run wants).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Selection {
+    /// Keep each stage's best epoch (stage 1 by the centroid probe, the
+    /// later stages by held-out accuracy), and end a stage after this many
+    /// epochs without a better one. 0: off.
+    pub patience: usize,
+    /// Start the classifier stage from the features' class centroids: the
+    /// output layer set to the linear discriminant of the hidden layer's
+    /// class means (shared isotropic variance), so the stage starts where a
+    /// nearest-centroid reading of the new features is, not where the
+    /// inherited classifier, fitted to another look, was.
+    pub centroid_classifier: bool,
+    /// With `--init`: when the trained model counts fewer held-out captures
+    /// right than the starting model, write the starting model as the
+    /// run's model (and say so).
+    pub keep_better: bool,
+}
+
+impl Selection {
+    pub fn is_off(&self) -> bool {
+        *self == Selection::default()
+    }
+}
+
+/// The best epoch a stage has had so far.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Best {
+    pub stage: u8,
+    /// 1-based, as the epoch log counts.
+    pub epoch: usize,
+    pub score: f64,
+}
+
+/// Where the best epoch's weights are kept beside the checkpoint.
+pub const BEST_WEIGHTS: &str = "best.bin";
+
+/// Model bytes in the checkpoint's form.
+pub(crate) fn weights_of(model: &CountModel) -> anyhow::Result<Vec<u8>> {
+    model.embedder.sync_running_stats();
+    Ok(model.clone().into_record().into_bytes().map_err(|e| anyhow::anyhow!("{e:?}"))?.to_vec())
+}
+
+/// `model` with the weights `bytes` hold.
+pub(crate) fn with_weights(model: CountModel, bytes: Vec<u8>) -> anyhow::Result<CountModel> {
+    let record = burn::store::ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(bytes))
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    model.try_load_record(record).map_err(|e| anyhow::anyhow!("{e:?}"))
+}
+
+/// The selection state of a stage in progress.
+pub(crate) struct Tracker {
+    pub(crate) best: Option<Best>,
+}
+
+impl Tracker {
+    /// After epoch `epoch` (1-based) of `stage` scored `score`: keep its
+    /// weights in `out` if it is the stage's best so far. Returns whether
+    /// the stage should stop (`patience` epochs since its best).
+    pub(crate) fn after_epoch(
+        &mut self,
+        stage: u8,
+        epoch: usize,
+        score: f64,
+        model: &CountModel,
+        patience: usize,
+        out: &Path,
+    ) -> anyhow::Result<bool> {
+        let better = match self.best {
+            Some(b) if b.stage == stage => score > b.score,
+            _ => true,
+        };
+        if better {
+            super::write_atomically(&out.join(BEST_WEIGHTS), &[&weights_of(model)?])?;
+            self.best = Some(Best { stage, epoch, score });
+        }
+        let since = self.best.map_or(0, |b| epoch - b.epoch);
+        Ok(since >= patience)
+    }
+
+    /// At the end of `stage` after `last` epochs: the stage's best weights
+    /// when an earlier epoch was better than the last.
+    pub(crate) fn restore(
+        &self,
+        stage: u8,
+        last: usize,
+        model: CountModel,
+        out: &Path,
+    ) -> anyhow::Result<(CountModel, Option<Best>)> {
+        match self.best {
+            Some(b) if b.stage == stage && b.epoch != last => {
+                let bytes = std::fs::read(out.join(BEST_WEIGHTS))
+                    .map_err(|e| anyhow::anyhow!("{}: {e}", out.join(BEST_WEIGHTS).display()))?;
+                Ok((with_weights(model, bytes)?, Some(b)))
+            }
+            _ => Ok((model, None)),
+        }
+    }
+}
+
+/// `model` with its output layer set from the class means of the hidden
+/// layer's activations over `samples` of `set` ([`Selection::centroid_classifier`]):
+/// for class `c` with mean `m_c` and a variance `s2` shared by every class
+/// and dimension, weights `m_c / s2` and bias `-|m_c|^2 / (2 s2)`, the
+/// linear discriminant with equal priors (the classifier trains on
+/// balanced counts). A class with no sample gets zero weights and a bias
+/// below every other, so it is not predicted until training says so.
+pub(crate) fn centroid_classifier(
+    mut model: CountModel,
+    set: &Dataset,
+    samples: &[usize],
+    labels: &[u32],
+    config: &TrainConfig,
+    device: &Device,
+) -> CountModel {
+    let rows = embed(&model, set, samples, config, device);
+    let classes = config.max_count + 1;
+    let inner = device.clone().inner();
+    let fc1 = model.classifier.valid().fc1;
+    let p = super::model::PROJECTION;
+    let flat: Vec<f32> = rows.iter().flatten().copied().collect();
+    let z = Tensor::<2>::from_data(TensorData::new(flat, [rows.len(), p]), &inner);
+    let h: Vec<f32> = burn::tensor::activation::relu(fc1.forward(z)).into_data().iter::<f32>().collect();
+    let hidden = h.len() / rows.len().max(1);
+    let mut means = vec![vec![0.0f64; hidden]; classes];
+    let mut n = vec![0usize; classes];
+    for (row, &i) in h.chunks(hidden).zip(samples) {
+        let c = labels[i] as usize;
+        n[c] += 1;
+        means[c].iter_mut().zip(row).for_each(|(m, &v)| *m += v as f64);
+    }
+    for (m, &k) in means.iter_mut().zip(&n) {
+        m.iter_mut().for_each(|v| *v /= k.max(1) as f64);
+    }
+    let spread: f64 = h
+        .chunks(hidden)
+        .zip(samples)
+        .map(|(row, &i)| row.iter().zip(&means[labels[i] as usize]).map(|(&v, m)| (v as f64 - m).powi(2)).sum::<f64>())
+        .sum::<f64>();
+    let s2 = (spread / (rows.len() * hidden).max(1) as f64).max(1e-6);
+    let mut weight = vec![0.0f32; hidden * classes];
+    let mut bias = vec![0.0f32; classes];
+    for c in (0..classes).filter(|&c| n[c] > 0) {
+        for (j, &m) in means[c].iter().enumerate() {
+            weight[j * classes + c] = (m / s2) as f32;
+        }
+        bias[c] = (-means[c].iter().map(|m| m * m).sum::<f64>() / (2.0 * s2)) as f32;
+    }
+    // The discriminant's scale is that of a Gaussian with the pooled
+    // variance, far too sure where the classes overlap (the stage would
+    // start from a loss of ~10): scale it to the least cross-entropy on the
+    // samples it was fitted to, so the stage starts calibrated.
+    let scale = best_scale(&h, hidden, samples, labels, &weight, &bias, classes);
+    weight.iter_mut().for_each(|w| *w *= scale);
+    bias.iter_mut().for_each(|b| *b *= scale);
+    let floor = bias.iter().zip(&n).filter(|(_, k)| **k > 0).map(|(b, _)| *b).fold(f32::MAX, f32::min);
+    for c in (0..classes).filter(|&c| n[c] == 0) {
+        bias[c] = floor - 10.0;
+    }
+    let fc2 = &mut model.classifier.fc2;
+    fc2.weight = fc2.weight.clone().map(|w| {
+        let d = w.device();
+        Tensor::from_data(TensorData::new(weight, [hidden, classes]), &d)
+    });
+    fc2.bias = fc2.bias.take().map(|b| {
+        b.map(|b| {
+            let d = b.device();
+            Tensor::from_data(TensorData::new(bias, [classes]), &d)
+        })
+    });
+    model
+}
+
+/// Of the scales 2^0, 2^-1, ..., 2^-12 of the logits `h W + b`, the one with
+/// the least mean cross-entropy over `samples` (rows of `h`).
+fn best_scale(
+    h: &[f32],
+    hidden: usize,
+    samples: &[usize],
+    labels: &[u32],
+    weight: &[f32],
+    bias: &[f32],
+    classes: usize,
+) -> f32 {
+    let logits: Vec<Vec<f64>> = h
+        .chunks(hidden)
+        .map(|row| {
+            (0..classes)
+                .map(|c| {
+                    bias[c] as f64
+                        + row.iter().enumerate().map(|(j, &v)| v as f64 * weight[j * classes + c] as f64).sum::<f64>()
+                })
+                .collect()
+        })
+        .collect();
+    let loss = |scale: f64| {
+        logits
+            .iter()
+            .zip(samples)
+            .map(|(l, &i)| {
+                let top = l.iter().fold(f64::MIN, |a, &b| a.max(b)) * scale;
+                let sum: f64 = l.iter().map(|&v| (v * scale - top).exp()).sum();
+                top + sum.ln() - l[labels[i] as usize] * scale
+            })
+            .sum::<f64>()
+    };
+    (0..=12).map(|k| 0.5f64.powi(k)).min_by(|a, b| loss(*a).total_cmp(&loss(*b))).unwrap_or(1.0) as f32
+}
