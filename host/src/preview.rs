@@ -1,7 +1,7 @@
 //! Contact sheets: a grid of captures, each as its 2x2 tiled views with the
 //! count and shape written under it, so a person can look at a dataset.
 
-use crate::dataset::{DatasetError, Zoom, read::decode_view, read::find_view, read_labels};
+use crate::dataset::{DatasetError, read::decode_view, read::find_view, read_labels};
 use font8x8::UnicodeFonts;
 use handcount_core::View;
 use image::{Rgb, RgbImage};
@@ -83,13 +83,13 @@ pub fn contact_sheet(dir: &Path, options: &SheetOptions) -> Result<RgbImage, Dat
     let lines = (chosen.len() as u32).div_ceil(cols).max(1);
     let mut sheet = RgbImage::from_pixel(cols * tile_w + GAP, lines * tile_h + GAP, Rgb([24, 24, 28]));
     // The views as the model sees them: the dataset's zoom applied.
-    let zoom = Zoom::of_dataset(dir)?;
+    let framing = crate::dataset::crop::Framing::of_dataset(dir)?;
     for (slot, &i) in chosen.iter().enumerate() {
         let row = &rows[i];
         let (tx, ty) = (GAP + (slot as u32 % cols) * tile_w, GAP + (slot as u32 / cols) * tile_h);
         let capture_dir = dir.join(&row.capture);
         for view in View::ALL {
-            let pixels = decode_view(&find_view(&capture_dir, view)?, v, zoom)?;
+            let pixels = decode_view(&find_view(&capture_dir, view)?, v, framing.fit(view))?;
             let (c, r) = view.tile();
             let (ox, oy) = (tx + c as u32 * v, ty + r as u32 * v);
             for (k, px) in pixels.chunks_exact(3).enumerate() {

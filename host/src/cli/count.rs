@@ -46,16 +46,22 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let packed = inference::packed_weights(&model).map_err(|e| anyhow::anyhow!(e))?;
     let plan = inference::plan(&model, kernels, &packed).map_err(|e| anyhow::anyhow!(e))?;
     let mut arena = Box::new(Arena::new());
+    let framing = a.zoom.framing()?;
     for v in View::ALL {
         let path = find_view(&a.capture, v)?;
         // The capture format's policy (`ViewFit`): say what was done to a
         // view of another size.
-        let (rgb, fit) = decode_view_fitted(&path, model.view_side as u32, a.zoom.zoom)?;
+        let (rgb, fit) = decode_view_fitted(&path, model.view_side as u32, framing.fit(v))?;
         if fit.cropped || fit.resized {
             let ((w, h), side) = (fit.from, model.view_side);
             let mut done = Vec::new();
             if fit.cropped {
-                done.push(format!("cut to its centred {0}x{0}", fit.window.2));
+                done.push(match framing.crops {
+                    Some(_) => {
+                        format!("cropped to the {0}x{0} at ({1}, {2})", fit.window.2, fit.window.0, fit.window.1)
+                    }
+                    None => format!("cut to its centred {0}x{0}", fit.window.2),
+                });
             }
             if fit.resized {
                 done.push(format!("resized to the model's {side}x{side}"));

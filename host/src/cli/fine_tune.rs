@@ -66,6 +66,9 @@ pub struct Args {
     /// Shards of each batch, each on its own thread.
     #[arg(long, default_value_t = TrainConfig::default().replicas)]
     replicas: usize,
+    /// Write the float model only (no model.hcm): for sweeping the recipe.
+    #[arg(long)]
+    no_export: bool,
     /// Continue the run folder's last checkpoint.
     #[arg(long)]
     resume: bool,
@@ -146,7 +149,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         a.patience
     );
     let report = folder.run(Some(&set), |set, bar| train_for(set, &config, &a.out, a.resume, bar, None))?;
-    if !report.finished {
+    if !report.finished || a.no_export {
         return Ok(());
     }
     super::export::run(super::export::Args::defaults(

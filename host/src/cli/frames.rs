@@ -33,8 +33,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let header = Header::new(side);
     let mut bytes = header.emit().to_vec();
     let mut crc = FramesCrc::default();
+    let framing = a.zoom.framing()?;
     for v in header.order {
-        let frame = decode_view(&find_view(&a.capture, v)?, a.size, a.zoom.zoom)?;
+        let frame = decode_view(&find_view(&a.capture, v)?, a.size, framing.fit(v))?;
         crc.update(&frame);
         bytes.extend(frame);
     }

@@ -1,6 +1,7 @@
 //! Subcommands, one file each: parse, call the library, print.
 
 mod bench;
+mod calibrate;
 mod check;
 mod count;
 mod demo;
@@ -19,14 +20,39 @@ use clap::{Parser, Subcommand};
 
 /// `--zoom`, for the commands that read one capture folder (a dataset names
 /// its zoom in its `dataset.json`: `"view_zoom"`).
-#[derive(clap::Args, Debug, Clone, Copy)]
+#[derive(clap::Args, Debug, Clone)]
 pub struct ZoomArg {
     /// Keep the centred 1/ZOOM of each view's square before resizing (1 to
     /// 4): for cameras that see wider than the simulator's, whose objects
     /// come out smaller than any the model trained on and are under-counted
     /// (1.15 undoes 15 % wider; docs/CAPTURE_FORMAT.md, "Images").
-    #[arg(long, default_value_t = handcount::dataset::Zoom::NONE)]
+    #[arg(long, default_value_t = handcount::dataset::Zoom::NONE, conflicts_with = "crops_from")]
     pub zoom: handcount::dataset::Zoom,
+    /// Crop each view as this dataset's cameras are cropped (`"view_crops"`
+    /// in its `dataset.json`, written by `handcount calibrate`): the set
+    /// recorded in the same cell.
+    #[arg(long)]
+    pub crops_from: Option<std::path::PathBuf>,
+}
+
+impl ZoomArg {
+    /// How each view is fitted: the zoom, or the named set's crops (refused
+    /// when that set has none).
+    pub fn framing(&self) -> anyhow::Result<handcount::dataset::crop::Framing> {
+        use handcount::dataset::crop::Framing;
+        let Some(dir) = &self.crops_from else {
+            return Ok(Framing { zoom: self.zoom, crops: None });
+        };
+        let framing = Framing::of_dataset(dir)?;
+        anyhow::ensure!(
+            framing.crops.is_some(),
+            "--crops-from {}: its dataset.json has no `{}`; run `handcount calibrate {}` first",
+            dir.display(),
+            handcount::dataset::crop::CROPS_KEY,
+            dir.display()
+        );
+        Ok(framing)
+    }
 }
 
 /// Count the objects a robot hand is holding, from four camera views.
@@ -54,6 +80,7 @@ pub enum Command {
     SecondLook(second_look::Args),
     Preview(preview::Args),
     Check(check::Args),
+    Calibrate(calibrate::Args),
     Train(train::Args),
     FineTune(fine_tune::Args),
     Eval(eval::Args),
@@ -72,6 +99,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::SecondLook(a) => second_look::run(a),
         Command::Preview(a) => preview::run(a),
         Command::Check(a) => check::run(a),
+        Command::Calibrate(a) => calibrate::run(a),
         Command::Train(a) => train::run(a),
         Command::FineTune(a) => fine_tune::run(a),
         Command::Eval(a) => eval::run(a),

@@ -2,6 +2,7 @@
 //! writing simulated sets ([`write`]) and loading any set, simulated or
 //! recorded, into memory once ([`read`]).
 
+pub mod crop;
 pub mod read;
 pub mod write;
 

@@ -2,6 +2,7 @@
 //! decoded once, in parallel, and kept in memory at the model's input size, so
 //! training never decodes a PNG twice.
 
+use super::crop::{Fit, Framing, ViewCrops};
 use super::{IMAGE_EXTENSIONS, LABELS, valid_capture_name};
 use handcount_core::View;
 use image::imageops::FilterType;
@@ -70,7 +71,7 @@ pub fn read_labels(dir: &Path) -> Result<Vec<LabelRow>, DatasetError> {
 
 /// The same; without `need_counts`, a file with no `count` column lists
 /// unlabelled captures (the capture format allows it).
-fn read_labels_with(dir: &Path, need_counts: bool) -> Result<Vec<LabelRow>, DatasetError> {
+pub(crate) fn read_labels_with(dir: &Path, need_counts: bool) -> Result<Vec<LabelRow>, DatasetError> {
     let path = dir.join(LABELS);
     let text = std::fs::read(&path).map_err(|source| DatasetError::Io { path: path.clone(), source })?;
     parse_labels(&text, &path, need_counts)
@@ -174,6 +175,8 @@ pub struct Dataset {
     pub tactile: Option<Vec<Vec<f32>>>,
     /// The zoom its `dataset.json` names ([`Zoom`]), applied to every view.
     pub zoom: Zoom,
+    /// Each camera's crop its `dataset.json` names ([`super::crop`]), applied instead of the zoom.
+    pub crops: Option<ViewCrops>,
     /// Views cut to a smaller square: not square, or zoomed ([`ViewFit`]).
     pub cropped_views: usize,
     /// Views of another side than `size`, resized to it.
@@ -309,7 +312,7 @@ impl Zoom {
     }
 
     /// The side kept of a square of side `side`: at least one pixel.
-    fn keep(self, side: u32) -> u32 {
+    pub(crate) fn keep(self, side: u32) -> u32 {
         ((side as f32 / self.0).round() as u32).clamp(1, side)
     }
 
@@ -355,10 +358,10 @@ impl std::str::FromStr for Zoom {
 
 /// `img` fitted to `size` x `size` ([`ViewFit`]'s policy): its centred
 /// square, of which `zoom` keeps the centred `1 / zoom`, resized.
-pub fn fit_view(img: image::RgbImage, size: u32, zoom: Zoom) -> (image::RgbImage, ViewFit) {
+pub fn fit_view(img: image::RgbImage, size: u32, fit: impl Into<Fit>) -> (image::RgbImage, ViewFit) {
     let (w, h) = img.dimensions();
-    let side = zoom.keep(w.min(h));
-    let window = ((w - side) / 2, (h - side) / 2, side);
+    let window = fit.into().window(w, h);
+    let side = window.2;
     let cropped = side != w || side != h;
     let img = if cropped { image::imageops::crop_imm(&img, window.0, window.1, side, side).to_image() } else { img };
     let resized = side != size;
@@ -367,34 +370,34 @@ pub fn fit_view(img: image::RgbImage, size: u32, zoom: Zoom) -> (image::RgbImage
 }
 
 /// Decode one image file to RGB8 at `size` x `size` ([`ViewFit`]'s policy).
-pub fn decode_view(path: &Path, size: u32, zoom: Zoom) -> Result<Vec<u8>, DatasetError> {
-    Ok(decode_view_fitted(path, size, zoom)?.0)
+pub fn decode_view(path: &Path, size: u32, fit: impl Into<Fit>) -> Result<Vec<u8>, DatasetError> {
+    Ok(decode_view_fitted(path, size, fit)?.0)
 }
 
 /// [`decode_view`], and how the view was fitted.
-pub fn decode_view_fitted(path: &Path, size: u32, zoom: Zoom) -> Result<(Vec<u8>, ViewFit), DatasetError> {
+pub fn decode_view_fitted(path: &Path, size: u32, fit: impl Into<Fit>) -> Result<(Vec<u8>, ViewFit), DatasetError> {
     let bytes = std::fs::read(path).map_err(|source| DatasetError::Io { path: path.to_owned(), source })?;
-    decode_view_bytes_fitted(&bytes, path, size, zoom)
+    decode_view_bytes_fitted(&bytes, path, size, fit.into())
 }
 
 /// Decode an image file's bytes (`path` names it in errors) to RGB8 at
 /// `size` x `size` ([`ViewFit`]'s policy).
-pub fn decode_view_bytes(bytes: &[u8], path: &Path, size: u32, zoom: Zoom) -> Result<Vec<u8>, DatasetError> {
-    Ok(decode_view_bytes_fitted(bytes, path, size, zoom)?.0)
+pub fn decode_view_bytes(bytes: &[u8], path: &Path, size: u32, fit: impl Into<Fit>) -> Result<Vec<u8>, DatasetError> {
+    Ok(decode_view_bytes_fitted(bytes, path, size, fit.into())?.0)
 }
 
 fn decode_view_bytes_fitted(
     bytes: &[u8],
     path: &Path,
     size: u32,
-    zoom: Zoom,
+    fit: Fit,
 ) -> Result<(Vec<u8>, ViewFit), DatasetError> {
     if !super::VIEW_SIDES.contains(&size) {
         return Err(DatasetError::BadViewSide { size });
     }
     let bad = |message: String| DatasetError::BadImage { path: path.to_owned(), message };
     let img = image::load_from_memory(bytes).map_err(|e| bad(e.to_string()))?.to_rgb8();
-    let (img, fit) = fit_view(img, size, zoom);
+    let (img, fit) = fit_view(img, size, fit);
     Ok((img.into_raw(), fit))
 }
 
@@ -484,7 +487,13 @@ pub fn read_tactile(dir: &Path) -> Result<Option<Vec<f32>>, DatasetError> {
     Ok(Some(values))
 }
 
-fn load_capture(root: &Path, labels: &Path, row: &LabelRow, size: u32, zoom: Zoom) -> Result<Decoded, DatasetError> {
+fn load_capture(
+    root: &Path,
+    labels: &Path,
+    row: &LabelRow,
+    size: u32,
+    framing: &Framing,
+) -> Result<Decoded, DatasetError> {
     let dir = root.join(&row.capture);
     if !dir.is_dir() {
         return Err(DatasetError::MissingCapture { labels: labels.to_owned(), line: row.line, path: dir });
@@ -492,7 +501,7 @@ fn load_capture(root: &Path, labels: &Path, row: &LabelRow, size: u32, zoom: Zoo
     let mut views: [Vec<u8>; 4] = Default::default();
     let mut fits = [None; 4];
     for v in View::ALL {
-        let (pixels, fit) = decode_view_fitted(&find_view(&dir, v)?, size, zoom)?;
+        let (pixels, fit) = decode_view_fitted(&find_view(&dir, v)?, size, framing.fit(v))?;
         (views[v.index()], fits[v.index()]) = (pixels, Some(fit));
     }
     let objects = read_objects(&dir, &fits, size)?;
@@ -510,9 +519,9 @@ pub fn load(dir: &Path, options: &LoadOptions) -> Result<Dataset, DatasetError> 
     if let Some(r) = rows.iter().find(|r| options.require_counts && r.count.is_none()) {
         return Err(DatasetError::MissingCount { path: labels, line: r.line, name: r.capture.clone() });
     }
-    let zoom = Zoom::of_dataset(dir)?;
+    let framing = Framing::of_dataset(dir)?;
     let decoded: Vec<Result<Decoded, DatasetError>> =
-        rows.par_iter().map(|row| load_capture(dir, &labels, row, options.size, zoom)).collect();
+        rows.par_iter().map(|row| load_capture(dir, &labels, row, options.size, &framing)).collect();
 
     let mut kept_rows = Vec::with_capacity(rows.len());
     let mut pixels = Vec::with_capacity(rows.len());
@@ -552,7 +561,8 @@ pub fn load(dir: &Path, options: &LoadOptions) -> Result<Dataset, DatasetError> 
         // objects.csv says where each object shows in each view, not where it is.
         places: None,
         tactile: tactile.into_iter().collect::<Option<Vec<_>>>().filter(|t| !t.is_empty()),
-        zoom,
+        zoom: framing.zoom,
+        crops: framing.crops,
         cropped_views,
         resized_views,
         unlisted_folders,
