@@ -50,7 +50,18 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             set.zoom, set.zoom
         );
     }
-    if set.cropped_views > 0 {
+    if let Some(crops) = &set.crops {
+        let sides: Vec<String> = handcount_core::View::ALL
+            .iter()
+            .map(|v| format!("{} {:.0} %", v.name(), 100.0 * crops.0[v.index()].side))
+            .collect();
+        println!(
+            "crops (dataset.json `{}`, from `handcount calibrate`): each camera's window, side of the shorter \
+             side: {}",
+            handcount::dataset::crop::CROPS_KEY,
+            sides.join(", ")
+        );
+    } else if set.cropped_views > 0 {
         println!(
             "cut {} views to a smaller centred square (not square, or zoomed: the capture format's policy)",
             set.cropped_views

@@ -1,6 +1,5 @@
-use anyhow::Context;
 use handcount::sim::CountSpec;
-use handcount::train::select::Selection;
+use handcount::train::select::FineTune;
 use handcount::train::{TrainConfig, train_for};
 use std::path::PathBuf;
 
@@ -35,29 +34,36 @@ pub struct Args {
     #[arg(long)]
     out: PathBuf,
     /// Optimiser steps of stage 1 (the encoder, contrastive loss).
-    #[arg(long, default_value_t = RECIPE.contrastive_steps)]
+    #[arg(long, default_value_t = recipe().contrastive_steps)]
     contrastive_steps: usize,
     /// Optimiser steps of stage 2 (the classifier on the frozen encoder).
-    #[arg(long, default_value_t = RECIPE.classifier_steps)]
+    #[arg(long, default_value_t = recipe().classifier_steps)]
     classifier_steps: usize,
-    /// Learning rate of stage 1 (low: the encoder moves from a trained one).
-    #[arg(long, default_value_t = RECIPE.lr)]
+    /// Learning rate of stage 1.
+    #[arg(long, default_value_t = recipe().lr)]
     lr: f64,
     /// Learning rate of stage 2.
-    #[arg(long, default_value_t = RECIPE.classifier_lr)]
+    #[arg(long, default_value_t = recipe().classifier_lr)]
     classifier_lr: f64,
+    /// Optimiser steps of stage 3: encoder, head and classifier together,
+    /// cross-entropy (0: no stage 3).
+    #[arg(long, default_value_t = recipe().end_to_end_steps)]
+    end_to_end_steps: usize,
+    /// Learning rate of stage 3.
+    #[arg(long, default_value_t = recipe().end_to_end_lr)]
+    end_to_end_lr: f64,
     /// Warm-up steps at the start of each stage, then cosine decay.
-    #[arg(long, default_value_t = RECIPE.warmup_steps)]
+    #[arg(long, default_value_t = recipe().warmup_steps)]
     warmup_steps: usize,
     /// A stage ends after this many epochs without a better held-out score.
-    #[arg(long, default_value_t = RECIPE.patience)]
+    #[arg(long, default_value_t = recipe().patience)]
     patience: usize,
     /// Share of the captures held out for model selection (not trained on,
     /// not used to calibrate).
-    #[arg(long, default_value_t = RECIPE.held_out_share)]
+    #[arg(long, default_value_t = recipe().held_out_share)]
     held_out_share: f64,
     /// Seed of the held-out split, the augmentation and the sampling.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = recipe().seed)]
     seed: u64,
     /// Count frequencies the blob's scores assume (`paper`, `balanced`, or
     /// weights `w0,w1,...`; `handcount export --help`).
@@ -77,64 +83,31 @@ pub struct Args {
     force: bool,
 }
 
-/// The fine-tune recipe's defaults, in one place (docs/lab/fine-tune.md has
-/// the runs that chose them).
-pub struct Recipe {
-    pub contrastive_steps: usize,
-    pub classifier_steps: usize,
-    pub lr: f64,
-    pub classifier_lr: f64,
-    pub warmup_steps: usize,
-    pub patience: usize,
-    pub held_out_share: f64,
+/// The recipe's defaults (one place: [`FineTune::default`]).
+fn recipe() -> FineTune {
+    FineTune::default()
 }
 
-pub const RECIPE: Recipe = Recipe {
-    contrastive_steps: 300,
-    classifier_steps: 600,
-    lr: 3e-4,
-    classifier_lr: 3e-3,
-    warmup_steps: 20,
-    patience: 10,
-    held_out_share: 0.2,
-};
-
 pub fn run(a: Args) -> anyhow::Result<()> {
-    let net = handcount::train::model::saved_config(&a.init)
-        .with_context(|| format!("--init {}", a.init.display()))?
-        .with_context(|| {
-        format!("--init {}: no train.json beside it to say the network's shape", a.init.display())
-    })?;
-    anyhow::ensure!(
-        (0.05..0.5).contains(&a.held_out_share),
-        "--held-out-share {} is out of range 0.05..0.5 (selection needs a held-out split, training the rest)",
-        a.held_out_share
-    );
-    let mut config = TrainConfig {
-        lr: a.lr,
-        classifier_lr: Some(a.classifier_lr),
-        warmup_steps: a.warmup_steps,
-        seed: a.seed,
-        test_share: a.held_out_share,
-        replicas: a.replicas,
-        max_count: net.classes - 1,
-        view_size: net.view_size as u32,
-        widths: net.widths,
-        depth: net.depth(),
-        fourier_weight: net.fourier_weight,
-        pooling: handcount::train::Pooling::of(&net).unwrap_or(TrainConfig::default().pooling),
-        finetune_epochs: 0,
-        init: Some(a.init.clone()),
-        selection: Selection { patience: a.patience, centroid_classifier: true, keep_better: true },
-        ..TrainConfig::default()
-    };
     let folder = super::train::RunFolder { out: &a.out, resume: a.resume, force: a.force, init: Some(&a.init) };
     folder.prepare()?;
-    let set = super::train::load_training_set(&a.data, config.view_size)?;
+    let recipe = FineTune {
+        contrastive_steps: a.contrastive_steps,
+        classifier_steps: a.classifier_steps,
+        lr: a.lr,
+        classifier_lr: a.classifier_lr,
+        end_to_end_steps: a.end_to_end_steps,
+        end_to_end_lr: a.end_to_end_lr,
+        warmup_steps: a.warmup_steps,
+        patience: a.patience,
+        held_out_share: a.held_out_share,
+        seed: a.seed,
+    };
+    // The network's view side is the --init model's: read it before the set.
+    let view_size = recipe.config(&a.init, 1000)?.view_size;
+    let set = super::train::load_training_set(&a.data, view_size)?;
+    let config = TrainConfig { replicas: a.replicas, ..recipe.config(&a.init, set.len())? };
     let train_samples = config.train_samples(set.len());
-    config.contrastive_epochs = config.epochs_for_steps(a.contrastive_steps, train_samples, true);
-    config.classifier_epochs = config.epochs_for_steps(a.classifier_steps, train_samples, false);
-    config.check()?;
     println!(
         "fine-tune on {train_samples} of {} captures ({} held out): stage 1 {} epochs ({} steps at {}), stage 2 {} \
          epochs ({} steps at {}), each ending after {} epochs without a better held-out score",

@@ -225,3 +225,85 @@ fn best_scale(
     };
     (0..=12).map(|k| 0.5f64.powi(k)).min_by(|a, b| loss(*a).total_cmp(&loss(*b))).unwrap_or(1.0) as f32
 }
+
+/// The fine-tune recipe (`handcount fine-tune`): a shipped model adapted to a
+/// few hundred captures of a user's cell. Its defaults are the recipe; the
+/// runs that chose them are in docs/lab/fine-tune.md.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FineTune {
+    /// Optimiser steps of stage 1 (the encoder, contrastive loss).
+    pub contrastive_steps: usize,
+    /// Optimiser steps of stage 2 (the classifier on the frozen encoder).
+    pub classifier_steps: usize,
+    /// Stage 1's learning rate (the shipped models trained at 1e-3; a new
+    /// look needs the encoder to move: 3e-4 moved it too little).
+    pub lr: f64,
+    pub classifier_lr: f64,
+    /// Optimiser steps of stage 3 (everything, cross-entropy; 0: none).
+    pub end_to_end_steps: usize,
+    pub end_to_end_lr: f64,
+    /// Warm-up steps at the start of each stage, then cosine decay.
+    pub warmup_steps: usize,
+    /// A stage ends after this many epochs without a better held-out score.
+    pub patience: usize,
+    /// Share of the captures held out for model selection.
+    pub held_out_share: f64,
+    pub seed: u64,
+}
+
+impl Default for FineTune {
+    fn default() -> Self {
+        FineTune {
+            contrastive_steps: 300,
+            classifier_steps: 600,
+            lr: 3e-3,
+            classifier_lr: 3e-3,
+            end_to_end_steps: 0,
+            end_to_end_lr: 1e-4,
+            warmup_steps: 20,
+            patience: 10,
+            held_out_share: 0.2,
+            seed: 0,
+        }
+    }
+}
+
+impl FineTune {
+    /// The training run of this recipe from the model `init` on a folder of
+    /// `captures` captures: the network's shape is `init`'s, both stages'
+    /// epochs are what give their step budgets, selection is on.
+    pub fn config(&self, init: &Path, captures: usize) -> anyhow::Result<TrainConfig> {
+        use anyhow::Context;
+        let net = super::model::saved_config(init)
+            .with_context(|| format!("--init {}", init.display()))?
+            .with_context(|| format!("--init {}: it does not say its network's shape (no settings)", init.display()))?;
+        anyhow::ensure!(
+            (0.05..0.5).contains(&self.held_out_share),
+            "the held-out share {} is out of range 0.05..0.5 (selection needs a held-out split, training the rest)",
+            self.held_out_share
+        );
+        let mut config = TrainConfig {
+            lr: self.lr,
+            classifier_lr: Some(self.classifier_lr),
+            warmup_steps: self.warmup_steps,
+            seed: self.seed,
+            test_share: self.held_out_share,
+            max_count: net.classes - 1,
+            view_size: net.view_size as u32,
+            widths: net.widths,
+            depth: net.depth(),
+            fourier_weight: net.fourier_weight,
+            pooling: super::Pooling::of(&net).unwrap_or(TrainConfig::default().pooling),
+            finetune_lr: self.end_to_end_lr,
+            init: Some(init.to_owned()),
+            selection: Selection { patience: self.patience, centroid_classifier: true, keep_better: true },
+            ..TrainConfig::default()
+        };
+        let samples = config.train_samples(captures);
+        config.contrastive_epochs = config.epochs_for_steps(self.contrastive_steps, samples, true);
+        config.classifier_epochs = config.epochs_for_steps(self.classifier_steps, samples, false);
+        config.finetune_epochs = config.epochs_for_steps(self.end_to_end_steps, samples, false);
+        config.check()?;
+        Ok(config)
+    }
+}

@@ -1,0 +1,83 @@
+#!/usr/bin/env bash
+# How the shipped blobs transfer to a cell no training run saw: the second
+# look (`handcount second-look`, an independent renderer: another gripper,
+# objects, rig, light and sensor), zero-shot as recorded, zero-shot with the
+# crops `handcount calibrate` finds, and after the README's fine-tune
+# (`handcount fine-tune`) on 300 captures. Writes models/<shape>/transfer.json
+# and the card's section "## A second look: another renderer's cell".
+#
+#   scripts/transfer-report.sh [WORK_DIR] [SHAPE...]   (default /tmp/hc-transfer, all three; needs jq)
+#
+# Seeds (docs/SEEDS.md): fine-tuning set 73 (its own calibrate), test set 74
+# (the crops copied from 73: the same cameras), 300 captures each,
+# --counts paper. No recipe choice was made on them (those used 71 and 72).
+# Sets and runs under WORK_DIR are reused when the script runs again.
+set -euo pipefail
+source "$(dirname "$0")/card-section.sh"
+work=${1:-/tmp/hc-transfer}; shift || true
+shapes=${*:-sphere cylinder cube}
+bin=${HANDCOUNT:-target/release/handcount}
+mkdir -p "$work"
+look() { # look SHAPE SEED DIR
+  [[ -d "$3" ]] || $bin second-look --shape "$1" --n 300 --seed "$2" --counts paper --out "$3" > /dev/null
+}
+for shape in $shapes; do
+  tune="$work/$shape-73" test="$work/$shape-74" plain="$work/$shape-74-uncropped" run="$work/runs/$shape"
+  look "$shape" 73 "$tune"
+  look "$shape" 74 "$plain"
+  $bin calibrate "$tune" > "$work/$shape-crops.txt"
+  [[ -d "$test" ]] || cp -r "$plain" "$test"
+  $bin calibrate "$test" --from "$tune" > /dev/null
+  $bin eval --model "models/$shape.hcm" --data "$plain" --report "$work/$shape-zero-shot.json" > /dev/null
+  $bin eval --model "models/$shape.hcm" --data "$test" --report "$work/$shape-zero-shot-cropped.json" > /dev/null
+  if [[ ! -f "$run/timing.json" ]]; then
+    mkdir -p "$run"
+    t0=$(date +%s.%N)
+    $bin fine-tune --data "$tune" --init "models/$shape/model.bpk" --out "$run" --force > "$run/fine-tune.log"
+    jq -n --arg t "$(echo "$(date +%s.%N) - $t0" | bc)" '{seconds: ($t | tonumber)}' > "$run/timing.json"
+  fi
+  $bin eval --model "$run/model.hcm" --data "$test" --report "$run/eval-74.json" > /dev/null
+  jq -n --arg shape "$shape" --arg commit "$(git rev-parse --short HEAD)" \
+    --slurpfile zs "$work/$shape-zero-shot.json" --slurpfile zc "$work/$shape-zero-shot-cropped.json" \
+    --slurpfile ft "$run/eval-74.json" --slurpfile tr "$run/train.json" --slurpfile tm "$run/timing.json" \
+    --slurpfile ds "$test/dataset.json" '
+    def scores(e): { accuracy: e.accuracy, rmse: e.rmse, over_count_rate: e.over_count_rate, under_count_rate: e.under_count_rate,
+                     per_count_accuracy: e.per_count_accuracy, look_again_rate: e.decision.look_again_rate,
+                     acted_over_count_rate: e.decision.acted_over_count_rate };
+    { shape: $shape, measured_at_commit: $commit, model: ("../" + $shape + ".hcm and model.bpk"),
+      look: "handcount second-look --n 300 --counts paper; fine-tuning seed 73, test seed 74 (docs/SEEDS.md)",
+      crops: $ds[0].view_crops,
+      zero_shot: scores($zs[0]), zero_shot_cropped: scores($zc[0]),
+      fine_tuned: (scores($ft[0]) + { seconds: $tm[0].seconds, kept_start: ($tr[0].report.kept_start // false),
+                   held_out_split: { captures: ($tr[0].report.test_captures | length),
+                                     before: $tr[0].report.init_comparison.before, after: $tr[0].report.init_comparison.after } }),
+      recipe: "handcount calibrate SET; handcount fine-tune --data SET --init model.bpk --out RUN (defaults)",
+      targets: { zero_shot_accuracy: 0.90, fine_tuned_accuracy: 0.97, fine_tuned_rmse: 0.2, acted_over_count_rate: 0.005 } }' \
+    > "models/$shape/transfer.json"
+  j="models/$shape/transfer.json"
+  row() { # row LABEL JQ-PATH
+    jq -r --arg l "$1" "$2 as \$r | \"| \(\$l) | \(\$r.accuracy * 10000 | round / 100) % | \(\$r.rmse * 1000 | round / 1000) | \(\$r.over_count_rate * 10000 | round / 100) / \(\$r.under_count_rate * 10000 | round / 100) % | \(\$r.look_again_rate * 10000 | round / 100) / \(\$r.acted_over_count_rate * 10000 | round / 100) % |\"" "$j"
+  }
+  replace_section "models/$shape/README.md" "## A second look: another renderer's cell" <<MD
+The int8 blob through the core on captures from an independent renderer
+(\`handcount second-look\`: another gripper, objects, camera rig with the
+hand small and high in a 4:3 frame, studio light, sensor and JPEG; 300
+captures of seed 74), as recorded, with the crops \`handcount calibrate\`
+found on the fine-tuning set (seed 73), and after \`handcount fine-tune\` on
+those 300 captures with its defaults (held-out split
+$(jq -r '.fine_tuned.held_out_split | "\(.captures) captures, \(.before * 10000 | round / 100) -> \(.after * 10000 | round / 100) %"' "$j");
+$(jq -r '.fine_tuned.seconds / 6 | round / 10' "$j") minutes with the export). Measured by
+\`scripts/transfer-report.sh\` at commit \`$(jq -r .measured_at_commit "$j")\`;
+every figure in \`transfer.json\`.
+
+| model | accuracy | RMSE | over / under | decision helper: looks again / over-counts acted on |
+| --- | --- | --- | --- | --- |
+$(row "shipped, as recorded" .zero_shot)
+$(row "shipped, cropped" .zero_shot_cropped)
+$(row "fine-tuned on 300" .fine_tuned)
+
+Targets (the transfer issue): zero-shot >= 90 %; fine-tuned >= 97 % with
+RMSE <= 0.2, over-counts acted on <= 0.5 %, never below zero-shot.
+MD
+  jq -c '{shape, zero_shot: .zero_shot.accuracy, cropped: .zero_shot_cropped.accuracy, fine_tuned: .fine_tuned.accuracy, rmse: .fine_tuned.rmse, acted: .fine_tuned.acted_over_count_rate}' "$j"
+done
