@@ -46,14 +46,11 @@ fn calibrate_finds_the_small_high_hand_of_the_second_look_and_every_reader_crops
     assert_eq!(cropped.crops, Some(crops));
     assert_eq!(cropped.cropped_views, 16 * 4);
     assert_ne!(plain.pixels, cropped.pixels);
-    // The JSON round trip keeps the crops (to four decimals) and the other keys.
+    // Writing the crops keeps the set's other keys.
     let meta: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("dataset.json")).unwrap()).unwrap();
     assert_eq!(meta["generator"], "handcount second-look");
-    let back = ViewCrops::from_json(&meta["view_crops"]).unwrap();
-    for (a, b) in back.0.iter().zip(crops.0) {
-        assert!((a.x - b.x).abs() < 1e-4 && (a.y - b.y).abs() < 1e-4 && (a.side - b.side).abs() < 1e-4);
-    }
+    assert_eq!(ViewCrops::from_json(&meta["view_crops"]).unwrap(), crops);
     // The pixels of a crop: inside the view, whatever the view's size.
     let w = Window::new(0.9, 0.9, 0.5).unwrap();
     assert_eq!(w.pixels(160, 120), (100, 60, 60));

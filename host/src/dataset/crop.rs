@@ -287,7 +287,9 @@ fn find_in_view(dir: &Path, picked: &[&str], v: View, margin: f32) -> Result<Win
     let side = (side_px / short).max(Window::MIN_SIDE);
     let x = (cx - 0.5 * side_px / w as f32).clamp(0.0, 1.0 - side_px / w as f32);
     let y = (cy - 0.5 * side_px / h as f32).clamp(0.0, 1.0 - side_px / h as f32);
-    Window::new(x, y, side).map_err(|_| FindError::Flat { view: v.name() })
+    // At the precision dataset.json keeps, so a set reads the crop it was given.
+    let stored = |v: f32| (v * 1e4).round() / 1e4;
+    Window::new(stored(x), stored(y), stored(side)).map_err(|_| FindError::Flat { view: v.name() })
 }
 
 /// The first and last index between which all but `tail` of `mass` lies at
