@@ -139,11 +139,13 @@ fn tiny_model(run: &Path) -> std::path::PathBuf {
 }
 
 #[test]
-fn the_fine_tune_recipe_never_ends_below_its_start_where_the_earlier_recipe_does() {
+fn the_fine_tune_recipe_learns_a_shifted_look_where_the_earlier_recipe_does_not_and_never_ends_below_its_start() {
     let first = tempfile::tempdir().unwrap();
     let init = tiny_model(first.path());
     let shifted = tempfile::tempdir().unwrap();
     second_look(shifted.path(), 60, 9);
+    // The own-cell path: crop to the hand first.
+    write_crops(shifted.path(), &find_crops(shifted.path(), &FindOptions::default()).unwrap()).unwrap();
     let set = dataset::load(shifted.path(), &LoadOptions { size: 16, ..LoadOptions::default() }).unwrap();
 
     // The README's earlier recipe: five epochs a stage at 3e-4, the
@@ -166,10 +168,17 @@ fn the_fine_tune_recipe_never_ends_below_its_start_where_the_earlier_recipe_does
     let (o, n) = (old_run.init_comparison.unwrap(), new_run.init_comparison.unwrap());
     eprintln!("held out: start {:.3}, earlier recipe {:.3}, fine-tune {:.3}", o.before, o.after, n.after);
     assert_eq!(o.before, n.before, "both runs hold out the same captures");
-    assert!(o.after < o.before, "the earlier recipe should end below its start here: {o:?}");
+    // The earlier recipe gains nothing on this look (its stages are starved of steps).
+    assert!(o.after <= o.before, "{o:?}");
     // The recipe: its model is never worse than the start on the held-out
     // split (it is the start, and says so, when training made it worse).
     let ends = if new_run.kept_start { n.before } else { n.after };
     assert_eq!(new_run.kept_start, n.after < n.before);
     assert!(ends >= n.before && ends > o.after, "{n:?} against the earlier recipe's {o:?}");
+    // And here it learns the new look: most of the held-out captures right.
+    assert!(n.after >= 0.8 && !new_run.kept_start, "{n:?}");
+    // The model is the classifier stage's best epoch, scored again at the end.
+    if let Some(best) = new_run.kept_epochs.iter().find(|b| b.stage == 2) {
+        assert!((best.score - n.after).abs() < 1e-9, "{best:?} against {n:?}");
+    }
 }
