@@ -1,8 +1,8 @@
 //! A tiny training run (seconds): the losses fall, checkpoints resume, the
 //! saved model loads and predicts.
 
-use handcount::dataset::{self, LoadOptions, simulate_to_dir};
-use handcount::sim::{CountSpec, ObjectShape, SimConfig};
+use handcount::dataset;
+use handcount::sim::{CountSpec, ObjectShape};
 use handcount::train::data::DensityMass;
 use handcount::train::source::SimulatedData;
 use handcount::train::{
@@ -10,46 +10,15 @@ use handcount::train::{
 };
 use indicatif::ProgressBar;
 
+mod common;
+use common::{tiny_config as config, tiny_set};
+
 /// Burn's random generator is per device and process-wide: tests that train
 /// take turns, so that each run's dropout draws are its own.
 static TRAINING: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 fn one_at_a_time() -> std::sync::MutexGuard<'static, ()> {
     TRAINING.lock().unwrap_or_else(|e| e.into_inner())
-}
-
-fn tiny_set(dir: &std::path::Path) -> dataset::Dataset {
-    // Small views keep the run to seconds; counts 0 and 3 are easy to tell apart.
-    let cfg = SimConfig {
-        shape: ObjectShape::Sphere,
-        n: 48,
-        seed: 21,
-        size: 16,
-        max_count: 3,
-        counts: CountSpec::Weights(vec![1.0, 0.0, 0.0, 1.0]),
-        ..SimConfig::default()
-    };
-    simulate_to_dir(&cfg, dir, &ProgressBar::hidden()).unwrap();
-    dataset::load(dir, &LoadOptions { size: 16, ..LoadOptions::default() }).unwrap()
-}
-
-fn config() -> TrainConfig {
-    TrainConfig {
-        contrastive_epochs: 4,
-        classifier_epochs: 4,
-        batch: 16,
-        max_count: 3,
-        augment: false,
-        backend: Backend::Flex,
-        seed: 5,
-        view_size: 16,
-        // One replica and a constant rate, not the recipe's: a few steps
-        // each, and the simulated runs below set their own.
-        replicas: 1,
-        schedule: Schedule::Constant,
-        warmup_steps: 0,
-        ..TrainConfig::default()
-    }
 }
 
 #[test]

@@ -3,13 +3,15 @@
 //! the fine-tune recipe on a shifted set, where the earlier recipe fails.
 
 use handcount::dataset::crop::{FindError, FindOptions, Framing, ViewCrops, Window, find_crops, write_crops};
-use handcount::dataset::{self, DatasetError, LoadOptions, simulate_to_dir};
+use handcount::dataset::{self, DatasetError, LoadOptions};
 use handcount::second_look::SecondLook;
-use handcount::sim::{CountSpec, ObjectShape, SimConfig};
+use handcount::sim::{CountSpec, ObjectShape};
 use handcount::train::select::FineTune;
-use handcount::train::{Backend, Schedule, TrainConfig, train};
+use handcount::train::{TrainConfig, train};
 use indicatif::ProgressBar;
 use std::path::Path;
+
+mod common;
 
 fn hidden() -> ProgressBar {
     ProgressBar::hidden()
@@ -109,32 +111,8 @@ fn calibrate_refuses_too_few_captures_flat_views_mixed_sizes_and_bad_crops() {
 /// A tiny model of the simulator's look (16 px views, counts 0 and 3).
 fn tiny_model(run: &Path) -> std::path::PathBuf {
     let data = tempfile::tempdir().unwrap();
-    let cfg = SimConfig {
-        shape: ObjectShape::Sphere,
-        n: 48,
-        seed: 21,
-        size: 16,
-        max_count: 3,
-        counts: CountSpec::Weights(vec![1.0, 0.0, 0.0, 1.0]),
-        ..SimConfig::default()
-    };
-    simulate_to_dir(&cfg, data.path(), &hidden()).unwrap();
-    let set = dataset::load(data.path(), &LoadOptions { size: 16, ..LoadOptions::default() }).unwrap();
-    let config = TrainConfig {
-        contrastive_epochs: 4,
-        classifier_epochs: 4,
-        batch: 16,
-        max_count: 3,
-        augment: false,
-        backend: Backend::Flex,
-        seed: 5,
-        view_size: 16,
-        replicas: 1,
-        schedule: Schedule::Constant,
-        warmup_steps: 0,
-        ..TrainConfig::default()
-    };
-    train(Some(&set), &config, run, false, &hidden()).unwrap();
+    let set = common::tiny_set(data.path());
+    train(Some(&set), &common::tiny_config(), run, false, &hidden()).unwrap();
     run.join("model.bpk")
 }
 

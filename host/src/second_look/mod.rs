@@ -64,18 +64,6 @@ fn rng_of(seed: u64, index: usize) -> rand_chacha::ChaCha8Rng {
     capture_rng(seed ^ 0x5ec0_d100_c000_0000, index)
 }
 
-fn draw_count<R: Rng>(probs: &[f64], rng: &mut R) -> usize {
-    let u: f64 = rng.random();
-    let mut acc = 0.0;
-    for (c, p) in probs.iter().enumerate() {
-        acc += p;
-        if u < acc {
-            return c;
-        }
-    }
-    probs.len() - 1
-}
-
 impl SecondLook {
     pub fn check(&self) -> anyhow::Result<()> {
         anyhow::ensure!(self.n >= 1, "--n must be at least 1");
@@ -86,7 +74,8 @@ impl SecondLook {
     /// Capture `index` of the set.
     pub fn capture(&self, index: usize) -> anyhow::Result<Capture> {
         let mut rng = rng_of(self.seed, index);
-        let count = draw_count(&self.counts.probabilities(self.shape, self.max_count), &mut rng);
+        // Counts are drawn as the simulator draws them (not scene code).
+        let count = crate::sim::draw_count(&mut rng, &self.counts.probabilities(self.shape, self.max_count));
         let grasp = (0..GRASP_TRIES)
             .find_map(|_| scene::grasp(self.shape, count, &mut rng))
             .ok_or_else(|| anyhow::anyhow!("capture {index}: no grasp of {count} fits in {GRASP_TRIES} tries"))?;

@@ -310,7 +310,7 @@ pub fn capture_rng(seed: u64, index: usize) -> ChaCha8Rng {
     rng
 }
 
-fn draw_count<R: Rng>(rng: &mut R, probs: &[f64]) -> usize {
+pub(crate) fn draw_count<R: Rng>(rng: &mut R, probs: &[f64]) -> usize {
     let u: f64 = rng.random();
     let mut acc = 0.0;
     for (c, p) in probs.iter().enumerate() {

@@ -62,3 +62,40 @@ pub fn random_blob_of(
     let e = quantize::export(&net, &set, &options, &[]).unwrap();
     (net, e.net, e.bytes, set)
 }
+
+/// A tiny simulated set: 48 spheres at 16 px, counts 0 and 3.
+pub fn tiny_set(dir: &std::path::Path) -> dataset::Dataset {
+    // Small views keep the run to seconds; counts 0 and 3 are easy to tell apart.
+    let cfg = SimConfig {
+        shape: ObjectShape::Sphere,
+        n: 48,
+        seed: 21,
+        size: 16,
+        max_count: 3,
+        counts: CountSpec::Weights(vec![1.0, 0.0, 0.0, 1.0]),
+        ..SimConfig::default()
+    };
+    simulate_to_dir(&cfg, dir, &ProgressBar::hidden()).unwrap();
+    dataset::load(dir, &LoadOptions { size: 16, ..LoadOptions::default() }).unwrap()
+}
+
+/// A tiny run's options on [`tiny_set`].
+pub fn tiny_config() -> handcount::train::TrainConfig {
+    use handcount::train::{Schedule, TrainConfig};
+    TrainConfig {
+        contrastive_epochs: 4,
+        classifier_epochs: 4,
+        batch: 16,
+        max_count: 3,
+        augment: false,
+        backend: Backend::Flex,
+        seed: 5,
+        view_size: 16,
+        // One replica and a constant rate, not the recipe's: a few steps
+        // each, and the simulated runs below set their own.
+        replicas: 1,
+        schedule: Schedule::Constant,
+        warmup_steps: 0,
+        ..TrainConfig::default()
+    }
+}
