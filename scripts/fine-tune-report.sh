@@ -15,6 +15,8 @@
 # the folder's 9:1 split), exported with `--calibration SET --prior paper`,
 # and scored int8 through the core on the shifted test set and on the normal
 # fresh set (seed 12, 2,000 captures, the one the card's other figures use).
+# This is the earlier recipe's measurement, kept for the cards' history;
+# scripts/transfer-report.sh measures `handcount fine-tune` (the README's).
 # Runs are kept under WORK_DIR/runs and reused when the script runs again
 # (remove them after the models change).
 # MODELS=DIR reads DIR/<shape>.hcm and DIR/<shape>/model.bpk and writes the
