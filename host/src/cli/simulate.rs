@@ -49,7 +49,9 @@ pub struct Args {
     /// (noise textures on the room), light (any colour, wider direction,
     /// intensity and exposure), camera (wider pose and field of view),
     /// material (matte to mirror-like), blur (on about half the views), noise
-    /// (0.5-8 levels of sensor noise), jpeg (compression at quality 40-95).
+    /// (0.5-8 levels of sensor noise), jpeg (compression at quality 40-95),
+    /// hand (another gripper's look: link thickness, palm shape, flange,
+    /// each part's colour).
     /// The shifted style's looks are never drawn by it.
     #[arg(long, default_value_t = Randomize::default())]
     randomize: Randomize,

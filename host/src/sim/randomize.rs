@@ -37,11 +37,17 @@ pub struct Randomize {
     pub noise: bool,
     /// JPEG compression of each view at quality 40..=95.
     pub jpeg: bool,
+    /// Another hand's look: links 0.7-1.5 times as thick, the palm a box of
+    /// other proportions or a disc, a flange on the wrist, palm, fingers and
+    /// wrist each their own colour (a look, not physics: the grasp is the
+    /// one simulated).
+    #[serde(default)]
+    pub hand: bool,
 }
 
 impl Randomize {
     /// The kinds by name, in the order `--randomize` lists them.
-    pub const KINDS: [&str; 8] = ["clutter", "texture", "light", "camera", "material", "blur", "noise", "jpeg"];
+    pub const KINDS: [&str; 9] = ["clutter", "texture", "light", "camera", "material", "blur", "noise", "jpeg", "hand"];
 
     /// Every kind.
     pub const ALL: Randomize = Randomize {
@@ -53,10 +59,21 @@ impl Randomize {
         blur: true,
         noise: true,
         jpeg: true,
+        hand: true,
     };
 
-    fn flags(&self) -> [bool; 8] {
-        [self.clutter, self.texture, self.light, self.camera, self.material, self.blur, self.noise, self.jpeg]
+    fn flags(&self) -> [bool; 9] {
+        [
+            self.clutter,
+            self.texture,
+            self.light,
+            self.camera,
+            self.material,
+            self.blur,
+            self.noise,
+            self.jpeg,
+            self.hand,
+        ]
     }
 
     /// Whether any kind is on.
@@ -69,8 +86,8 @@ impl Randomize {
 impl FromStr for Randomize {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        let [clutter, texture, light, camera, material, blur, noise, jpeg] = parse_kinds(s, Randomize::KINDS)?;
-        Ok(Randomize { clutter, texture, light, camera, material, blur, noise, jpeg })
+        let [clutter, texture, light, camera, material, blur, noise, jpeg, hand] = parse_kinds(s, Randomize::KINDS)?;
+        Ok(Randomize { clutter, texture, light, camera, material, blur, noise, jpeg, hand })
     }
 }
 
@@ -153,6 +170,56 @@ pub fn world<R: Rng>(world: &mut World, shape: ObjectShape, r: Randomize, rng: &
     }
     if r.clutter {
         clutter(world, shape, rng);
+    }
+    if r.hand {
+        hand(world, rng);
+    }
+}
+
+/// A colour a gripper part may have: dark or light metal, black or white
+/// plastic, or a coloured anodised or painted finish.
+fn hand_colour<R: Rng>(rng: &mut R) -> Vec3 {
+    match rng.random_range(0..4) {
+        0 => Vec3::splat(rng.random_range(0.02..0.1)),
+        1 => Vec3::splat(rng.random_range(0.3..0.85)),
+        _ => random_colour(rng) * rng.random_range(0.15..0.8),
+    }
+}
+
+/// Another hand's look ([`Randomize::hand`]): the palm (part 0), the wrist
+/// (part [`super::render::ARM_PART`]) and every finger link redrawn.
+fn hand<R: Rng>(world: &mut World, rng: &mut R) {
+    let thick = rng.random_range(0.7..1.5f32);
+    let (palm_colour, finger_colour, wrist_colour) = (hand_colour(rng), hand_colour(rng), hand_colour(rng));
+    let arm = super::render::ARM_PART;
+    let Some(Solid::Cuboid { center, axes, half }) = world.parts.first().map(|p| p.solid) else { return };
+    world.parts[0].solid = if rng.random_bool(0.4) {
+        // A disc, as many grippers' palms are, about as wide as the box.
+        let r = half.x.max(half.y) * rng.random_range(0.85..1.1);
+        let h = axes * Vec3::Z * half.z * rng.random_range(0.6..1.6);
+        Solid::Cylinder { a: center - h, b: center + h, radius: r }
+    } else {
+        let scale = Vec3::new(rng.random_range(0.8..1.1), rng.random_range(0.8..1.1), rng.random_range(0.6..1.6));
+        Solid::Cuboid { center, axes, half: half * scale }
+    };
+    world.parts[0].material.albedo = palm_colour;
+    let wrist = world.parts.get(arm).map(|p| p.solid);
+    if let Some(Solid::Cylinder { a, b, radius }) = wrist {
+        world.parts[arm].solid = Solid::Cylinder { a, b, radius: radius * rng.random_range(0.7..1.3) };
+        world.parts[arm].material.albedo = wrist_colour;
+        if rng.random_bool(0.5) {
+            // A flange between the wrist and the palm.
+            let up = (b - a).normalize_or_zero() * rng.random_range(0.008..0.02);
+            let material = Material { albedo: hand_colour(rng), ..world.parts[arm].material };
+            let solid = Solid::Cylinder { a, b: a + up, radius: radius * rng.random_range(1.2..1.6) };
+            world.parts.push(Part { solid, material, object: None });
+        }
+    }
+    for (i, part) in world.parts.iter_mut().enumerate() {
+        if let (true, Solid::Capsule { a, b, radius }) = (i > arm && part.object.is_none(), part.solid) {
+            part.solid = Solid::Capsule { a, b, radius: radius * thick };
+            part.material.albedo = finger_colour;
+        }
     }
 }
 
