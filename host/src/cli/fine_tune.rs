@@ -107,6 +107,13 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let view_size = recipe.config(&a.init, 1000)?.view_size;
     let set = super::train::load_training_set(&a.data, view_size)?;
     let config = TrainConfig { replicas: a.replicas, ..recipe.config(&a.init, set.len())? };
+    // The export's prior is checked now, not after the training it follows.
+    anyhow::ensure!(
+        a.no_export || a.prior != CountSpec::Paper || set.shape().is_some(),
+        "--prior paper needs the objects' shape, and {}/labels.csv names none (a `shape` column of sphere, \
+         cylinder or cube): add it, or give --prior balanced or the counts' weights w0,w1,...",
+        a.data.display()
+    );
     let train_samples = config.train_samples(set.len());
     println!(
         "fine-tune on {train_samples} of {} captures ({} held out): stage 1 {} epochs ({} steps at {}), stage 2 {} \
