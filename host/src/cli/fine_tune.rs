@@ -103,10 +103,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         held_out_share: a.held_out_share,
         seed: a.seed,
     };
-    // The network's view side is the --init model's: read it before the set.
-    let view_size = recipe.config(&a.init, 1000)?.view_size;
-    let set = super::train::load_training_set(&a.data, view_size)?;
-    let config = TrainConfig { replicas: a.replicas, ..recipe.config(&a.init, set.len())? };
+    let start = TrainConfig { replicas: a.replicas, ..recipe.start(&a.init)? };
+    // Bad options stop here, before any capture is read.
+    start.check()?;
+    let set = super::train::load_training_set(&a.data, start.view_size)?;
+    let config = recipe.budget(start, set.len())?;
     // The export's prior is checked now, not after the training it follows.
     anyhow::ensure!(
         a.no_export || a.prior != CountSpec::Paper || set.shape().is_some(),

@@ -16,7 +16,7 @@
 //! holding the middle 96 % of their mass, widened by a margin and made
 //! square, is the crop.
 
-use super::read::{DatasetError, Zoom, find_view, read_labels_with};
+use super::read::{DatasetError, Zoom, find_view, read_labels_with, read_metadata};
 use handcount_core::View;
 use std::path::Path;
 
@@ -146,15 +146,9 @@ impl Framing {
     /// The framing a dataset's `dataset.json` names (none when it has no
     /// such file or keys); a bad value, or both a zoom and crops, is refused.
     pub fn of_dataset(dir: &Path) -> Result<Framing, DatasetError> {
-        let path = dir.join(super::METADATA);
-        let zoom = Zoom::of_dataset(dir)?;
-        let text = match std::fs::read_to_string(&path) {
-            Ok(text) => text,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Framing::default()),
-            Err(source) => return Err(DatasetError::Io { path, source }),
-        };
+        let Some((path, value)) = read_metadata(dir)? else { return Ok(Framing::default()) };
+        let zoom = Zoom::of_metadata(&path, &value)?;
         let bad = |message: String| DatasetError::BadMetadata { path: path.clone(), message };
-        let value: serde_json::Value = serde_json::from_str(&text).map_err(|e| bad(format!("not JSON: {e}")))?;
         let crops = match value.get(CROPS_KEY) {
             None => None,
             Some(v) => Some(ViewCrops::from_json(v).map_err(|e| bad(format!("`{CROPS_KEY}`: {e}")))?),
@@ -336,13 +330,7 @@ fn box_blur(map: &[f32], w: usize, h: usize, r: usize) -> Vec<f32> {
 /// Write `crops` into the `dataset.json` of `dir` (made when absent; every
 /// other key kept).
 pub fn write_crops(dir: &Path, crops: &ViewCrops) -> Result<(), DatasetError> {
-    let path = dir.join(super::METADATA);
-    let mut value: serde_json::Value = match std::fs::read_to_string(&path) {
-        Ok(text) => serde_json::from_str(&text)
-            .map_err(|e| DatasetError::BadMetadata { path: path.clone(), message: format!("not JSON: {e}") })?,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => serde_json::json!({}),
-        Err(source) => return Err(DatasetError::Io { path, source }),
-    };
+    let (path, mut value) = read_metadata(dir)?.unwrap_or_else(|| (dir.join(super::METADATA), serde_json::json!({})));
     let object = value
         .as_object_mut()
         .ok_or_else(|| DatasetError::BadMetadata { path: path.clone(), message: "not a JSON object".into() })?;

@@ -319,14 +319,15 @@ impl Zoom {
     /// The zoom a dataset's `dataset.json` names (`"view_zoom"`), or
     /// [`Zoom::NONE`] when it has no such file or key.
     pub fn of_dataset(dir: &Path) -> Result<Zoom, DatasetError> {
-        let path = dir.join(super::METADATA);
-        let text = match std::fs::read_to_string(&path) {
-            Ok(text) => text,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Zoom::NONE),
-            Err(source) => return Err(DatasetError::Io { path, source }),
-        };
-        let bad = |message: String| DatasetError::BadMetadata { path: path.clone(), message };
-        let value: serde_json::Value = serde_json::from_str(&text).map_err(|e| bad(format!("not JSON: {e}")))?;
+        match read_metadata(dir)? {
+            Some((path, value)) => Zoom::of_metadata(&path, &value),
+            None => Ok(Zoom::NONE),
+        }
+    }
+
+    /// The zoom the metadata `value` (read from `path`) names.
+    pub(crate) fn of_metadata(path: &Path, value: &serde_json::Value) -> Result<Zoom, DatasetError> {
+        let bad = |message: String| DatasetError::BadMetadata { path: path.to_owned(), message };
         match value.get(ZOOM_KEY) {
             None => Ok(Zoom::NONE),
             Some(v) => {
@@ -334,6 +335,20 @@ impl Zoom {
                 Zoom::new(factor as f32).map_err(|e| bad(format!("`{ZOOM_KEY}`: {e}")))
             }
         }
+    }
+}
+
+/// A dataset's `dataset.json`, parsed, and its path; `None` when it has none.
+pub(crate) fn read_metadata(dir: &Path) -> Result<Option<(PathBuf, serde_json::Value)>, DatasetError> {
+    let path = dir.join(super::METADATA);
+    let text = match std::fs::read_to_string(&path) {
+        Ok(text) => text,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(source) => return Err(DatasetError::Io { path, source }),
+    };
+    match serde_json::from_str(&text) {
+        Ok(value) => Ok(Some((path, value))),
+        Err(e) => Err(DatasetError::BadMetadata { path, message: format!("not JSON: {e}") }),
     }
 }
 

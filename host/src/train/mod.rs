@@ -680,9 +680,20 @@ pub(crate) fn write_atomically(path: &Path, parts: &[&[u8]]) -> std::io::Result<
 }
 
 fn save_checkpoint(dir: &Path, header: &CheckpointHeader, model: &CountModel, optim: &[u8]) -> anyhow::Result<()> {
+    write_checkpoint(dir, header, &weights_of(model)?, optim)
+}
+
+/// `model`'s weights in the checkpoint's form (burnpack).
+fn weights_of(model: &CountModel) -> anyhow::Result<Vec<u8>> {
     model.embedder.sync_running_stats();
-    let weights = model.clone().into_record().into_bytes().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    write_checkpoint(dir, header, &weights, optim)
+    Ok(model.clone().into_record().into_bytes().map_err(|e| anyhow::anyhow!("{e:?}"))?.to_vec())
+}
+
+/// `model` with the weights `bytes` ([`weights_of`]) hold.
+fn with_weights(model: CountModel, bytes: Vec<u8>) -> anyhow::Result<CountModel> {
+    let record = burn::store::ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(bytes))
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    model.try_load_record(record).map_err(|e| anyhow::anyhow!("{e:?}"))
 }
 
 fn write_checkpoint(dir: &Path, header: &CheckpointHeader, weights: &[u8], optim: &[u8]) -> anyhow::Result<()> {
@@ -1347,6 +1358,16 @@ pub fn train_for(
         let total_steps = epochs * steps_per_epoch(kind);
         let mut frozen = None;
         let (mut last, mut stopped) = (first, false);
+        // The checkpoint's header after `epochs_done` epochs of this stage.
+        let header_after = |epochs_done: usize, history: &[EpochLog], best, kept: &[select::Best]| CheckpointHeader {
+            config: config.clone(),
+            stage,
+            epochs_done,
+            history: history.to_vec(),
+            data: data_identity.clone(),
+            best,
+            kept: kept.to_vec(),
+        };
         for epoch in first..epochs {
             if budget == 0 {
                 return Ok(TrainReport::unfinished(history, out, start));
@@ -1395,22 +1416,15 @@ pub fn train_for(
             history.push(EpochLog::of(&current, epoch, &sums, (probe_accuracy, test_accuracy), config, t0, minutes));
             print_line(bar, &epoch_line(history.last().expect("pushed above")));
             // Model selection: the stage's best epoch so far, and whether it is time to stop.
+            let weights = weights_of(&model)?;
             let score = if kind == StageKind::Contrastive { probe_accuracy } else { test_accuracy };
             if let (p @ 1.., Some(score)) = (config.selection.patience, score) {
-                stopped = tracker.after_epoch(stage, epoch + 1, score, &model, p, out)?;
+                stopped = tracker.after_epoch(stage, epoch + 1, score, &weights, p, out)?;
             }
             last = epoch + 1;
             let optim_state = optim.into_bytes().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-            let header = CheckpointHeader {
-                config: config.clone(),
-                stage,
-                epochs_done: epoch + 1,
-                history: history.clone(),
-                data: data_identity.clone(),
-                best: tracker.best,
-                kept: kept.clone(),
-            };
-            save_checkpoint(out, &header, &model, &optim_state)?;
+            let header = header_after(epoch + 1, &history, tracker.best, &kept);
+            write_checkpoint(out, &header, &weights, &optim_state)?;
             if stopped {
                 bar.inc(((epochs - last) * steps_per_epoch(kind)) as u64);
                 print_line(
@@ -1435,16 +1449,7 @@ pub fn train_for(
             }
             // The stage is done, with the weights it keeps: a resumed run goes on from here.
             if restored.is_some() || stopped {
-                let header = CheckpointHeader {
-                    config: config.clone(),
-                    stage,
-                    epochs_done: epochs,
-                    history: history.clone(),
-                    data: data_identity.clone(),
-                    best: None,
-                    kept: kept.clone(),
-                };
-                save_checkpoint(out, &header, &model, &[])?;
+                save_checkpoint(out, &header_after(epochs, &history, None, &kept), &model, &[])?;
             }
         }
         done = (stage + 1, 0);
@@ -1555,9 +1560,7 @@ fn starting_point(
                 out.display()
             );
         }
-        let record = burn::store::ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(weights))
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        let model = model.try_load_record(record).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let model = with_weights(model, weights)?;
         return Ok(Start {
             model,
             history: head.history,

@@ -54,19 +54,6 @@ pub struct Best {
 /// Where the best epoch's weights are kept beside the checkpoint.
 pub const BEST_WEIGHTS: &str = "best.bin";
 
-/// Model bytes in the checkpoint's form.
-pub(crate) fn weights_of(model: &CountModel) -> anyhow::Result<Vec<u8>> {
-    model.embedder.sync_running_stats();
-    Ok(model.clone().into_record().into_bytes().map_err(|e| anyhow::anyhow!("{e:?}"))?.to_vec())
-}
-
-/// `model` with the weights `bytes` hold.
-pub(crate) fn with_weights(model: CountModel, bytes: Vec<u8>) -> anyhow::Result<CountModel> {
-    let record = burn::store::ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(bytes))
-        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    model.try_load_record(record).map_err(|e| anyhow::anyhow!("{e:?}"))
-}
-
 /// The selection state of a stage in progress.
 pub(crate) struct Tracker {
     pub(crate) best: Option<Best>,
@@ -74,14 +61,15 @@ pub(crate) struct Tracker {
 
 impl Tracker {
     /// After epoch `epoch` (1-based) of `stage` scored `score`: keep its
-    /// weights in `out` if it is the stage's best so far. Returns whether
-    /// the stage should stop (`patience` epochs since its best).
+    /// `weights` (the checkpoint's form) in `out` if it is the stage's best
+    /// so far. Returns whether the stage should stop (`patience` epochs
+    /// since its best).
     pub(crate) fn after_epoch(
         &mut self,
         stage: u8,
         epoch: usize,
         score: f64,
-        model: &CountModel,
+        weights: &[u8],
         patience: usize,
         out: &Path,
     ) -> anyhow::Result<bool> {
@@ -90,7 +78,7 @@ impl Tracker {
             _ => true,
         };
         if better {
-            super::write_atomically(&out.join(BEST_WEIGHTS), &[&weights_of(model)?])?;
+            super::write_atomically(&out.join(BEST_WEIGHTS), &[weights])?;
             self.best = Some(Best { stage, epoch, score });
         }
         let since = self.best.map_or(0, |b| epoch - b.epoch);
@@ -110,7 +98,7 @@ impl Tracker {
             Some(b) if b.stage == stage && b.epoch != last => {
                 let bytes = std::fs::read(out.join(BEST_WEIGHTS))
                     .map_err(|e| anyhow::anyhow!("{}: {e}", out.join(BEST_WEIGHTS).display()))?;
-                Ok((with_weights(model, bytes)?, Some(b)))
+                Ok((super::with_weights(model, bytes)?, Some(b)))
             }
             _ => Ok((model, None)),
         }
@@ -270,9 +258,15 @@ impl Default for FineTune {
 
 impl FineTune {
     /// The training run of this recipe from the model `init` on a folder of
-    /// `captures` captures: the network's shape is `init`'s, both stages'
-    /// epochs are what give their step budgets, selection is on.
+    /// `captures` captures: [`Self::start`], then [`Self::budget`].
     pub fn config(&self, init: &Path, captures: usize) -> anyhow::Result<TrainConfig> {
+        self.budget(self.start(init)?, captures)
+    }
+
+    /// The run from `init` before its epochs are known: the network's shape
+    /// is `init`'s (its view side says how to load the captures), selection
+    /// is on.
+    pub fn start(&self, init: &Path) -> anyhow::Result<TrainConfig> {
         use anyhow::Context;
         let net = super::model::saved_config(init)
             .with_context(|| format!("--init {}", init.display()))?
@@ -282,7 +276,7 @@ impl FineTune {
             "the held-out share {} is out of range 0.05..0.5 (selection needs a held-out split, training the rest)",
             self.held_out_share
         );
-        let mut config = TrainConfig {
+        Ok(TrainConfig {
             lr: self.lr,
             classifier_lr: Some(self.classifier_lr),
             warmup_steps: self.warmup_steps,
@@ -298,7 +292,12 @@ impl FineTune {
             init: Some(init.to_owned()),
             selection: Selection { patience: self.patience, centroid_classifier: true, keep_better: true },
             ..TrainConfig::default()
-        };
+        })
+    }
+
+    /// `config` ([`Self::start`]) with each stage's epochs those that give
+    /// its step budget over a folder of `captures` captures, checked.
+    pub fn budget(&self, mut config: TrainConfig, captures: usize) -> anyhow::Result<TrainConfig> {
         let samples = config.train_samples(captures);
         config.contrastive_epochs = config.epochs_for_steps(self.contrastive_steps, samples, true);
         config.classifier_epochs = config.epochs_for_steps(self.classifier_steps, samples, false);
