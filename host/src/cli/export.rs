@@ -33,7 +33,7 @@ pub struct Args {
     /// How each activation range is narrowed inside that: `least-squares`
     /// picks the range with the least mean square quantization error on the
     /// calibration values (clipping the rare tail), `none` keeps it.
-    #[arg(long, value_enum, default_value_t = Clip::LeastSquares)]
+    #[arg(long, value_enum, default_value_t = Clip::of(&Calibration::default()))]
     clip: Clip,
     /// Sweeps of empirical bias correction: layer by layer, the int8
     /// reference runs on the calibration captures and each channel's mean
@@ -67,6 +67,13 @@ pub enum Clip {
     None,
 }
 
+impl Clip {
+    /// The clip `options` ask for.
+    fn of(options: &Calibration) -> Clip {
+        if options.least_squares { Clip::LeastSquares } else { Clip::None }
+    }
+}
+
 impl Args {
     /// The export of `model` calibrated on `calibration`, every quantizer
     /// option at its default (what `handcount fine-tune` writes).
@@ -77,7 +84,7 @@ impl Args {
             calibration,
             captures: c.captures,
             quantile: c.quantile,
-            clip: Clip::LeastSquares,
+            clip: Clip::of(&c),
             bias_passes: c.bias_passes,
             equalize: c.equalize,
             prior,
