@@ -32,6 +32,9 @@ fn main() {
     std::fs::write(&out, blob).unwrap();
     println!("cargo:rustc-env=HANDCOUNT_FIRMWARE_BLOB_PATH={}", out.display());
     let os = std::env::var("CARGO_CFG_TARGET_OS").unwrap_or_default();
+    if arch == "arm" {
+        board_link(&root);
+    }
     if arch == "x86_64" && os == "linux" {
         link::freestanding_linux();
         // defmt's linker script (from the defmt crate's build output, on the
@@ -50,5 +53,27 @@ fn main() {
                 println!("cargo:rustc-env=DEFMT_LOG=info");
             }
         }
+    }
+}
+
+/// The Arm board image: the board's memory map (`HANDCOUNT_BOARD`, default
+/// `an386`: `firmware/boards/<board>/memory.x`) on the linker's search path
+/// for cortex-m-rt's `link.x`, and defmt's `defmt.x`.
+fn board_link(root: &std::path::Path) {
+    println!("cargo:rerun-if-env-changed=HANDCOUNT_BOARD");
+    let board = std::env::var("HANDCOUNT_BOARD").unwrap_or_else(|_| "an386".into());
+    let map = root.join("firmware/boards").join(&board).join("memory.x");
+    println!("cargo:rerun-if-changed={}", map.display());
+    let Ok(text) = std::fs::read(&map) else {
+        panic!("HANDCOUNT_BOARD={board}: no memory map at {} (boards: an386, an500)", map.display());
+    };
+    let out = PathBuf::from(std::env::var("OUT_DIR").unwrap());
+    std::fs::write(out.join("memory.x"), text).unwrap();
+    println!("cargo:rustc-link-search={}", out.display());
+    for script in ["-Tlink.x", "-Tdefmt.x"] {
+        println!("cargo:rustc-link-arg-bins={script}");
+    }
+    if std::env::var_os("DEFMT_LOG").is_none() {
+        println!("cargo:rustc-env=DEFMT_LOG=info");
     }
 }

@@ -1,13 +1,15 @@
 //! The freestanding firmware image: `#![no_std]`, `#![no_main]`, no
 //! allocator, no libc. On x86_64 Linux it is a static executable with its own
 //! `_start` that talks to the kernel through raw system calls (`linux::sys`);
-//! on an Arm board the same inference sits behind `cortex-m-rt`'s entry
-//! ([`board`]: type-checked for `thumbv7em-none-eabihf`, not linked without
-//! a board's memory map). See firmware/README.md.
+//! on an Arm board the same protocol sits behind `cortex-m-rt`'s entry
+//! ([`board`]: QEMU's MPS2 boards, the stream through semihosting). See
+//! firmware/README.md.
 #![no_std]
 #![no_main]
 
-use handcount_core::forward::{Arena, Kernels, MAX_VIEW_SIDE, Plan};
+use handcount_core::forward::{Arena, MAX_VIEW_SIDE, Plan};
+#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+use handcount_core::forward::Kernels;
 #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
 use handcount_firmware::{event, run, say_failure};
 
@@ -56,73 +58,12 @@ extern "C" fn main_linux(sp: *const usize) -> ! {
 }
 
 #[cfg(target_arch = "arm")]
-mod board {
-    //! The wrist board (Cortex-M4F/M7, `thumbv7em-none-eabihf`): cortex-m-rt's
-    //! entry, defmt over RTT, the views from the board's camera link, one at a
-    //! time as the arm turns the hand. Type-checked here (`cargo check
-    //! --target thumbv7em-none-eabihf`, firmware/README.md), not linked: the
-    //! board support package provides the memory map and the two functions
-    //! below.
-    use super::{ARENA, FRAME, Kernels, PLAN};
-    use cortex_m_rt::entry;
-    use defmt_rtt as _;
-    use handcount_firmware::Console;
-    use handcount_firmware::{count, prepare};
+#[path = "board.rs"]
+mod board;
 
-    unsafe extern "C" {
-        /// Block until the capture stream's next `len` bytes (header, a view, the trailer)
-        /// are in `buf`; false if the link failed.
-        fn board_read_frame(buf: *mut u8, len: usize) -> bool;
-        /// Send a result line to the robot controller.
-        fn board_send(bytes: *const u8, len: usize);
-    }
-
-    struct Link;
-
-    impl Console for Link {
-        fn write(&mut self, bytes: &[u8]) {
-            // SAFETY: the slice is valid for `len` bytes.
-            unsafe { board_send(bytes.as_ptr(), bytes.len()) }
-        }
-        fn read_exact(&mut self, buf: &mut [u8]) -> bool {
-            // SAFETY: the slice is valid and writable for `len` bytes.
-            unsafe { board_read_frame(buf.as_mut_ptr(), buf.len()) }
-        }
-        fn at_end(&mut self) -> bool {
-            // The link carries one capture after another: a capture ends at
-            // its trailer, and the next header starts the next one.
-            true
-        }
-    }
-
-    #[entry]
-    fn main() -> ! {
-        // SAFETY: `main` runs once and is the only user of these statics.
-        let (arena, frame, plan) = unsafe {
-            (
-                &mut *core::ptr::addr_of_mut!(ARENA),
-                &mut *core::ptr::addr_of_mut!(FRAME),
-                &mut *core::ptr::addr_of_mut!(PLAN),
-            )
-        };
-        // Parsed and planned once; then one capture after another.
-        let model = match prepare(&mut Link, super::MODEL, Kernels::Portable, plan) {
-            Ok(model) => model,
-            Err(e) => loop {
-                defmt::error!("the embedded model cannot run: {}", e);
-                cortex_m::asm::wfi();
-            },
-        };
-        loop {
-            if let Err(e) = count(&mut Link, &model, plan, arena, frame) {
-                defmt::error!("capture failed: {}", e);
-            }
-        }
-    }
-}
-
-/// A board stops where it panicked (the Linux image's handler is in `linux`).
-#[cfg(not(all(target_arch = "x86_64", target_os = "linux")))]
+/// Any other target stops where it panicked (the Linux image's handler is in
+/// `linux`, the board's in `board`).
+#[cfg(not(any(all(target_arch = "x86_64", target_os = "linux"), target_arch = "arm")))]
 #[panic_handler]
 fn panic(_: &core::panic::PanicInfo) -> ! {
     loop {

@@ -1,0 +1,10 @@
+/* MPS2 with the AN500 FPGA image (Cortex-M7), as QEMU's `mps2-an500` maps
+   it: code in ZBT SSRAM1 (4 MiB at 0), data in ZBT SSRAM2&3 (4 MiB at
+   0x2000_0000; the 16 MiB PSRAM sits at 0x6000_0000, unused). The real
+   board's sizes; the wrist module's budgets (512 KiB flash, 128 KiB RAM)
+   are checked by scripts/board.sh on the linked ELF. */
+MEMORY
+{
+  FLASH : ORIGIN = 0x00000000, LENGTH = 4M
+  RAM   : ORIGIN = 0x20000000, LENGTH = 4M
+}

@@ -1,0 +1,286 @@
+//! The wrist board (Cortex-M4F/M7, `thumbv7em-none-eabihf`), as it runs on
+//! QEMU's MPS2 boards (`mps2-an386`: Cortex-M4F, `mps2-an500`: Cortex-M7;
+//! their memory maps are `firmware/boards/*/memory.x`): cortex-m-rt's entry,
+//! the capture stream read through semihosting (the camera link's stand-in:
+//! a host file, read header, view, trailer as they come), the result lines
+//! written to the host's standard output and the exit status handed to it
+//! (semihosting `SYS_EXIT_EXTENDED`), defmt's log on UART0 (QEMU's
+//! `-serial file:LOG`; decode with `defmt-print -e IMAGE < LOG`).
+//!
+//! The image's command line (semihosting `SYS_GET_CMDLINE`, QEMU's
+//! `-semihosting-config arg=...`): `handcount STREAM [portable|dsp]`. The
+//! inference runs with the stack below it painted (the measured stack) and
+//! the board's 32-bit timer running: under `qemu-system-arm -icount shift=0`
+//! the emulated clock advances 1 ns per instruction and the timer counts at
+//! 25 MHz, so `timer_ticks` x 40 is the inference's instruction count
+//! (firmware/README.md, "The board").
+use super::{ARENA, FRAME, PLAN};
+use cortex_m_rt::entry;
+use cortex_m_semihosting::{nr, syscall, syscall1};
+use handcount_core::forward::Kernels;
+use handcount_firmware::{Console, count, prepare, say, say_failure};
+
+/// Prefix of the timer line: ticks of the 25 MHz timer over one inference.
+const TIMER_TICKS: &str = "timer_ticks ";
+
+/// Exit status for a command line the image cannot use (no stream, a stream
+/// that does not open, unknown kernels); 2..=7 are [`handcount_firmware::Failure::status`].
+const BAD_COMMAND_LINE: i32 = 8;
+
+/// Ends the run with `status` as QEMU's own exit status (semihosting
+/// `SYS_EXIT_EXTENDED`, reason `ADP_Stopped_ApplicationExit`).
+fn exit(status: i32) -> ! {
+    const APPLICATION_EXIT: usize = 0x20026;
+    const SYS_EXIT_EXTENDED: usize = 0x20;
+    let block = [APPLICATION_EXIT, status as u32 as usize];
+    // SAFETY: a semihosting call with its parameter block.
+    unsafe { cortex_m_semihosting::syscall(SYS_EXIT_EXTENDED, &block) };
+    loop {
+        cortex_m::asm::wfi();
+    }
+}
+
+/// The board's first 32-bit down-counter (CMSDK APB timer 0 at 0x4000_0000,
+/// clocked at the board's 25 MHz).
+mod timer {
+    const BASE: usize = 0x4000_0000;
+    const CTRL: usize = BASE;
+    const VALUE: usize = BASE + 0x4;
+    const RELOAD: usize = BASE + 0x8;
+
+    fn write(at: usize, v: u32) {
+        // SAFETY: a register of the timer in the board's peripheral region.
+        unsafe { core::ptr::write_volatile(at as *mut u32, v) }
+    }
+
+    /// Start counting down from `u32::MAX`.
+    pub fn start() {
+        write(CTRL, 0);
+        write(RELOAD, u32::MAX);
+        write(VALUE, u32::MAX);
+        write(CTRL, 1);
+    }
+
+    /// Ticks since [`start`].
+    pub fn elapsed() -> u32 {
+        // SAFETY: as in `write`.
+        u32::MAX - unsafe { core::ptr::read_volatile(VALUE as *const u32) }
+    }
+}
+
+/// defmt's frames on UART0 (CMSDK APB UART at 0x4000_4000), polled.
+mod uart_log {
+    use core::sync::atomic::{AtomicBool, Ordering};
+
+    const BASE: usize = 0x4000_4000;
+    const DATA: usize = BASE;
+    const STATE: usize = BASE + 0x4;
+    const CTRL: usize = BASE + 0x8;
+    const BAUDDIV: usize = BASE + 0x10;
+    const TX_FULL: u32 = 1;
+    const TX_ENABLE: u32 = 1;
+
+    static TAKEN: AtomicBool = AtomicBool::new(false);
+    static mut ENCODER: defmt::Encoder = defmt::Encoder::new();
+    static mut RESTORE: critical_section::RestoreState = critical_section::RestoreState::invalid();
+
+    /// Enable the transmitter (16: the smallest divisor the UART takes).
+    pub fn init() {
+        // SAFETY: registers of UART0 in the board's peripheral region.
+        unsafe {
+            core::ptr::write_volatile(BAUDDIV as *mut u32, 16);
+            core::ptr::write_volatile(CTRL as *mut u32, TX_ENABLE);
+        }
+    }
+
+    fn send(bytes: &[u8]) {
+        for &b in bytes {
+            // SAFETY: as in `init`.
+            unsafe {
+                while core::ptr::read_volatile(STATE as *const u32) & TX_FULL != 0 {}
+                core::ptr::write_volatile(DATA as *mut u32, b as u32);
+            }
+        }
+    }
+
+    #[defmt::global_logger]
+    struct UartLogger;
+
+    // SAFETY: frames are written inside a critical section taken in
+    // `acquire` and released in `release`, one at a time (`TAKEN`).
+    unsafe impl defmt::Logger for UartLogger {
+        fn acquire() {
+            // SAFETY: released in `release`.
+            let restore = unsafe { critical_section::acquire() };
+            if TAKEN.swap(true, Ordering::Relaxed) {
+                panic!("defmt logger taken reentrantly");
+            }
+            // SAFETY: inside the critical section, only this frame's user.
+            unsafe {
+                RESTORE = restore;
+                (*core::ptr::addr_of_mut!(ENCODER)).start_frame(send);
+            }
+        }
+
+        unsafe fn flush() {}
+
+        unsafe fn release() {
+            // SAFETY: acquired in `acquire`.
+            unsafe {
+                (*core::ptr::addr_of_mut!(ENCODER)).end_frame(send);
+                TAKEN.store(false, Ordering::Relaxed);
+                critical_section::release(RESTORE);
+            }
+        }
+
+        unsafe fn write(bytes: &[u8]) {
+            // SAFETY: between `acquire` and `release`.
+            unsafe { (*core::ptr::addr_of_mut!(ENCODER)).write(bytes, send) }
+        }
+    }
+}
+
+/// The capture stream (a host file through semihosting) and the host's
+/// standard output, with the stack painted and the timer read around the
+/// inference.
+struct Semihosted {
+    stream: usize,
+    stdout: usize,
+    ticks: u32,
+}
+
+unsafe extern "C" {
+    /// cortex-m-rt: the lowest address the stack may grow to (the end of
+    /// `.bss` and `.uninit`).
+    static _stack_end: u32;
+}
+
+/// The byte pattern painted below the stack.
+const PAINT: u32 = 0xA5A5_A5A5;
+/// Bytes left unpainted right below [`Console::paint_stack`]'s own frame.
+const PAINT_MARGIN: usize = 64;
+
+impl Semihosted {
+    fn open(path: &[u8], mode: usize) -> Option<usize> {
+        // SAFETY: a NUL-terminated path and its length (without the NUL).
+        let fd = unsafe { syscall!(OPEN, path.as_ptr(), mode, path.len() - 1) };
+        (fd != usize::MAX).then_some(fd)
+    }
+}
+
+impl Console for Semihosted {
+    fn write(&mut self, bytes: &[u8]) {
+        // SAFETY: the slice is valid for its length.
+        unsafe { syscall!(WRITE, self.stdout, bytes.as_ptr(), bytes.len()) };
+    }
+
+    fn read_exact(&mut self, buf: &mut [u8]) -> bool {
+        // SYS_READ returns how many bytes it did *not* read.
+        // SAFETY: the slice is valid and writable for its length.
+        let left = unsafe { syscall!(READ, self.stream, buf.as_mut_ptr(), buf.len()) };
+        left == 0
+    }
+
+    fn at_end(&mut self) -> bool {
+        let mut byte = [0u8; 1];
+        !self.read_exact(&mut byte)
+    }
+
+    #[inline(never)]
+    fn paint_stack(&mut self) -> usize {
+        let sp = cortex_m::register::msp::read() as usize;
+        let bottom = core::ptr::addr_of!(_stack_end) as usize;
+        let mut at = bottom;
+        while at + 4 <= sp - PAINT_MARGIN {
+            // SAFETY: free stack below this frame, above the statics.
+            unsafe { core::ptr::write_volatile(at as *mut u32, PAINT) };
+            at += 4;
+        }
+        timer::start();
+        sp
+    }
+
+    #[inline(never)]
+    fn stack_used(&mut self, mark: usize) -> usize {
+        self.ticks = timer::elapsed();
+        let mut at = core::ptr::addr_of!(_stack_end) as usize;
+        // SAFETY: the painted region, read back.
+        while at < mark && unsafe { core::ptr::read_volatile(at as *const u32) } == PAINT {
+            at += 4;
+        }
+        mark - at
+    }
+}
+
+/// The command line's words after the program's name: the stream's path
+/// (NUL-terminated into `path`) and the kernels.
+fn command_line(path: &mut [u8; 256]) -> Option<(usize, Kernels)> {
+    let mut line = [0u8; 512];
+    let mut block = [line.as_mut_ptr() as usize, line.len()];
+    // SAFETY: the parameter block names a writable buffer and its length.
+    if unsafe { syscall1(nr::GET_CMDLINE, block.as_mut_ptr() as usize) } != 0 {
+        return None;
+    }
+    let line = line.get(..block[1])?;
+    let mut words = line.split(|&b| b == b' ').filter(|w| !w.is_empty()).skip(1);
+    let stream = words.next()?;
+    let kernels = match words.next() {
+        None | Some(b"portable") => Kernels::Portable,
+        Some(_) => return None,
+    };
+    let n = stream.len();
+    if n + 1 > path.len() {
+        return None;
+    }
+    path[..n].copy_from_slice(stream);
+    path[n] = 0;
+    Some((n + 1, kernels))
+}
+
+#[entry]
+fn main() -> ! {
+    uart_log::init();
+    let stdout = Semihosted::open(b":tt\0", nr::open::W_TRUNC).unwrap_or(1);
+    let mut path = [0u8; 256];
+    let Some((len, kernels)) = command_line(&mut path) else {
+        let mut out = Semihosted { stream: 0, stdout, ticks: 0 };
+        let _ = say!(&mut out, "error: usage: handcount STREAM [portable]");
+        exit(BAD_COMMAND_LINE)
+    };
+    let Some(stream) = Semihosted::open(&path[..len], nr::open::R_BINARY) else {
+        let mut out = Semihosted { stream: 0, stdout, ticks: 0 };
+        let _ = say!(&mut out, "error: cannot open the capture stream");
+        exit(BAD_COMMAND_LINE)
+    };
+    let mut link = Semihosted { stream, stdout, ticks: 0 };
+    defmt::info!("kernels {}", kernels);
+    // SAFETY: `main` runs once and is the only user of these statics.
+    let (arena, frame, plan) = unsafe {
+        (
+            &mut *core::ptr::addr_of_mut!(ARENA),
+            &mut *core::ptr::addr_of_mut!(FRAME),
+            &mut *core::ptr::addr_of_mut!(PLAN),
+        )
+    };
+    let result = prepare(&mut link, super::MODEL, kernels, plan).and_then(|model| count(&mut link, &model, plan, arena, frame));
+    match result {
+        Ok(()) => {
+            let ticks = link.ticks;
+            let _ = say!(&mut link, "{}{}", TIMER_TICKS, ticks);
+            exit(0)
+        }
+        Err(e) => {
+            defmt::error!("failed: {}", e);
+            say_failure(&mut link, e);
+            exit(e.status())
+        }
+    }
+}
+
+/// A panic (none is expected: the core returns errors) ends the run with
+/// status 101 and says so, rather than hanging the board.
+#[panic_handler]
+fn panic(_: &core::panic::PanicInfo) -> ! {
+    defmt::error!("panicked");
+    exit(101)
+}
