@@ -165,6 +165,10 @@ impl defmt::Format for Logits {
 pub enum Kernels {
     /// Plain Rust, any target, the blob's weights as they are.
     Portable,
+    /// The DSP extension's dual multiply-accumulate ([`kernels::dsp`]),
+    /// ARMv7E-M (Cortex-M4, M7); the blob's weights as they are.
+    #[cfg(handcount_dsp)]
+    Dsp,
     /// AVX2 ([`kernels::avx2`]), x86_64 CPUs that have it; packed weights.
     #[cfg(target_arch = "x86_64")]
     Avx2,
@@ -192,6 +196,8 @@ impl Kernels {
     pub fn available() -> heapless::Vec<Kernels, 3> {
         let mut all = heapless::Vec::new();
         let _ = all.push(Kernels::Portable);
+        #[cfg(handcount_dsp)]
+        let _ = all.push(Kernels::Dsp);
         #[cfg(target_arch = "x86_64")]
         {
             if kernels::avx2::available() {
@@ -209,15 +215,24 @@ impl Kernels {
         Kernels::available().contains(&self)
     }
 
-    /// Whether the kernels read packed weights and tensors in u8 form.
+    /// Whether the kernels read packed weights and tensors in u8 form (the
+    /// x86 SIMD kernels).
     pub fn packed(self) -> bool {
-        self != Kernels::Portable
+        match self {
+            Kernels::Portable => false,
+            #[cfg(handcount_dsp)]
+            Kernels::Dsp => false,
+            #[cfg(target_arch = "x86_64")]
+            Kernels::Avx2 | Kernels::Avx512Vnni => true,
+        }
     }
 
-    /// Short name (`portable`, `avx2`, `avx512-vnni`).
+    /// Short name (`portable`, `dsp`, `avx2`, `avx512-vnni`).
     pub fn name(self) -> &'static str {
         match self {
             Kernels::Portable => "portable",
+            #[cfg(handcount_dsp)]
+            Kernels::Dsp => "dsp",
             #[cfg(target_arch = "x86_64")]
             Kernels::Avx2 => "avx2",
             #[cfg(target_arch = "x86_64")]
@@ -813,25 +828,30 @@ fn run_conv(
     out: &mut [i8],
 ) -> Result<(), KernelError> {
     let (zp_out, relu) = (step.zp_out, step.relu);
+    // The kernels that read the blob's weights as they are.
+    type Unpacked = fn(&Tensor, &Conv, Option<&Shortcut>, i32, bool, &mut [i8]) -> Result<(), KernelError>;
+    let unpacked = |run: Unpacked, out: &mut [i8]| {
+        let conv =
+            Conv { k: m.k, stride: m.stride, c_out: m.c_out, weights: m.weights, packed: m.packed, bias, requant };
+        let sc = shortcut.map(|(s, input, (b, r))| Shortcut {
+            input,
+            conv: Conv {
+                k: s.k,
+                stride: s.stride,
+                c_out: s.c_out,
+                weights: s.weights,
+                packed: s.packed,
+                bias: b,
+                requant: r,
+            },
+            to_main: r,
+        });
+        run(x, &conv, sc.as_ref(), zp_out, relu, out)
+    };
     match kernels {
-        Kernels::Portable => {
-            let conv =
-                Conv { k: m.k, stride: m.stride, c_out: m.c_out, weights: m.weights, packed: m.packed, bias, requant };
-            let sc = shortcut.map(|(s, input, (b, r))| Shortcut {
-                input,
-                conv: Conv {
-                    k: s.k,
-                    stride: s.stride,
-                    c_out: s.c_out,
-                    weights: s.weights,
-                    packed: s.packed,
-                    bias: b,
-                    requant: r,
-                },
-                to_main: r,
-            });
-            kernels::conv2d(x, &conv, sc.as_ref(), zp_out, relu, out)
-        }
+        Kernels::Portable => unpacked(kernels::conv2d, out),
+        #[cfg(handcount_dsp)]
+        Kernels::Dsp => unpacked(kernels::dsp::conv2d, out),
         #[cfg(target_arch = "x86_64")]
         Kernels::Avx2 | Kernels::Avx512Vnni => {
             let conv = PackedConv {

@@ -11,7 +11,7 @@
 //! exports the blobs and holds a slow reference of every op written from
 //! [`quant`]; the workspace tests check the core against it bit for bit.
 #![no_std]
-// Unsafe code only in `kernels::avx2` and `kernels::avx512` (SIMD
+// Unsafe code only in `kernels::avx2`, `kernels::avx512` and `kernels::dsp` (SIMD
 // intrinsics) and `kernels::packed::as_u8`, each block with its SAFETY
 // argument; everything else is safe Rust.
 #![deny(unsafe_code)]

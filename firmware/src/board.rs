@@ -17,7 +17,8 @@
 use super::{ARENA, FRAME, PLAN};
 use cortex_m_rt::entry;
 use cortex_m_semihosting::{nr, syscall, syscall1};
-use handcount_core::forward::Kernels;
+use handcount_core::blob::MAX_LAYERS;
+use handcount_core::forward::{Kernels, Plan};
 use handcount_firmware::{Console, count, prepare, say, say_failure};
 
 /// Prefix of the timer line: ticks of the 25 MHz timer over one inference.
@@ -146,7 +147,16 @@ mod uart_log {
 struct Semihosted {
     stream: usize,
     stdout: usize,
+    /// Timer ticks at the end of the inference.
     ticks: u32,
+    /// Timer ticks at the end of each planned step.
+    step_ticks: [u32; MAX_LAYERS],
+}
+
+impl Semihosted {
+    fn new(stream: usize, stdout: usize) -> Self {
+        Semihosted { stream, stdout, ticks: 0, step_ticks: [0; MAX_LAYERS] }
+    }
 }
 
 unsafe extern "C" {
@@ -200,6 +210,12 @@ impl Console for Semihosted {
         sp
     }
 
+    fn after_step(&mut self, step: usize) {
+        if let Some(t) = self.step_ticks.get_mut(step) {
+            *t = timer::elapsed();
+        }
+    }
+
     #[inline(never)]
     fn stack_used(&mut self, mark: usize) -> usize {
         self.ticks = timer::elapsed();
@@ -212,9 +228,24 @@ impl Console for Semihosted {
     }
 }
 
-/// The command line's words after the program's name: the stream's path
-/// (NUL-terminated into `path`) and the kernels.
-fn command_line(path: &mut [u8; 256]) -> Option<(usize, Kernels)> {
+/// What the command line asks for.
+struct Command {
+    kernels: Kernels,
+    /// Print each planned step's timer ticks (`layers`).
+    layers: bool,
+    /// The stream's path, NUL-terminated, and its length with the NUL.
+    path: [u8; 256],
+    path_len: usize,
+}
+
+/// The command line's words after the program's name (semihosting
+/// `SYS_GET_CMDLINE`): `STREAM [portable|dsp] [layers]`, or `calibrate`.
+enum Request {
+    Count(Command),
+    Calibrate,
+}
+
+fn command_line() -> Option<Request> {
     let mut line = [0u8; 512];
     let mut block = [line.as_mut_ptr() as usize, line.len()];
     // SAFETY: the parameter block names a writable buffer and its length.
@@ -224,36 +255,94 @@ fn command_line(path: &mut [u8; 256]) -> Option<(usize, Kernels)> {
     let line = line.get(..block[1])?;
     let mut words = line.split(|&b| b == b' ').filter(|w| !w.is_empty()).skip(1);
     let stream = words.next()?;
-    let kernels = match words.next() {
-        None | Some(b"portable") => Kernels::Portable,
-        Some(_) => return None,
-    };
-    let n = stream.len();
-    if n + 1 > path.len() {
-        return None;
+    if stream == b"calibrate" {
+        return Some(Request::Calibrate);
     }
-    path[..n].copy_from_slice(stream);
-    path[n] = 0;
-    Some((n + 1, kernels))
+    let mut command = Command { kernels: Kernels::Portable, layers: false, path: [0; 256], path_len: stream.len() + 1 };
+    for word in words {
+        match word {
+            b"portable" => command.kernels = Kernels::Portable,
+            b"dsp" => command.kernels = Kernels::Dsp,
+            b"layers" => command.layers = true,
+            _ => return None,
+        }
+    }
+    command.path.get_mut(..stream.len())?.copy_from_slice(stream);
+    *command.path.get_mut(stream.len())? = 0;
+    Some(Request::Count(command))
+}
+
+/// Instructions of the calibration loop below, per iteration: `subs`, `bne`.
+const CALIBRATION_ITERATIONS: u32 = 1_000_000;
+
+/// Timer ticks over a loop of exactly `2 * CALIBRATION_ITERATIONS`
+/// instructions: the scale from ticks to instructions, measured (under
+/// `-icount shift=0` at 25 MHz, 40 instructions a tick).
+fn calibrate() -> u32 {
+    timer::start();
+    // SAFETY: a register-only countdown loop.
+    unsafe {
+        core::arch::asm!(
+            "2:",
+            "subs {n}, #1",
+            "bne 2b",
+            n = inout(reg) CALIBRATION_ITERATIONS => _,
+            options(nomem, nostack),
+        )
+    };
+    timer::elapsed()
+}
+
+/// One line per planned step: what it is and the timer ticks it took.
+fn say_layers(link: &mut Semihosted, plan: &Plan) {
+    let mut before = 0;
+    for i in 0..plan.steps() {
+        let (Some(s), Some(&t)) = (plan.step(i), link.step_ticks.get(i)) else { break };
+        let _ = say!(
+            link,
+            "step {} layer {} {} {}px {}->{} k{} macs {} ticks {}",
+            i,
+            s.layer,
+            s.kind,
+            s.in_side,
+            s.c_in,
+            s.c_out,
+            s.k,
+            s.macs,
+            t.wrapping_sub(before)
+        );
+        before = t;
+    }
 }
 
 #[entry]
 fn main() -> ! {
     uart_log::init();
     let stdout = Semihosted::open(b":tt\0", nr::open::W_TRUNC).unwrap_or(1);
-    let mut path = [0u8; 256];
-    let Some((len, kernels)) = command_line(&mut path) else {
-        let mut out = Semihosted { stream: 0, stdout, ticks: 0 };
-        let _ = say!(&mut out, "error: usage: handcount STREAM [portable]");
+    let command = match command_line() {
+        Some(Request::Count(c)) => c,
+        Some(Request::Calibrate) => {
+            let ticks = calibrate();
+            let _ = say!(
+                &mut Semihosted::new(0, stdout),
+                "calibration {} instructions {}{}",
+                2 * CALIBRATION_ITERATIONS,
+                TIMER_TICKS,
+                ticks
+            );
+            exit(0)
+        }
+        None => {
+            let _ = say!(&mut Semihosted::new(0, stdout), "error: usage: handcount STREAM [portable|dsp] [layers]");
+            exit(BAD_COMMAND_LINE)
+        }
+    };
+    let Some(stream) = Semihosted::open(&command.path[..command.path_len], nr::open::R_BINARY) else {
+        let _ = say!(&mut Semihosted::new(0, stdout), "error: cannot open the capture stream");
         exit(BAD_COMMAND_LINE)
     };
-    let Some(stream) = Semihosted::open(&path[..len], nr::open::R_BINARY) else {
-        let mut out = Semihosted { stream: 0, stdout, ticks: 0 };
-        let _ = say!(&mut out, "error: cannot open the capture stream");
-        exit(BAD_COMMAND_LINE)
-    };
-    let mut link = Semihosted { stream, stdout, ticks: 0 };
-    defmt::info!("kernels {}", kernels);
+    let mut link = Semihosted::new(stream, stdout);
+    defmt::info!("kernels {}", command.kernels);
     // SAFETY: `main` runs once and is the only user of these statics.
     let (arena, frame, plan) = unsafe {
         (
@@ -262,11 +351,15 @@ fn main() -> ! {
             &mut *core::ptr::addr_of_mut!(PLAN),
         )
     };
-    let result = prepare(&mut link, super::MODEL, kernels, plan).and_then(|model| count(&mut link, &model, plan, arena, frame));
+    let result = prepare(&mut link, super::MODEL, command.kernels, plan)
+        .and_then(|model| count(&mut link, &model, plan, arena, frame));
     match result {
         Ok(()) => {
             let ticks = link.ticks;
             let _ = say!(&mut link, "{}{}", TIMER_TICKS, ticks);
+            if command.layers {
+                say_layers(&mut link, plan);
+            }
             exit(0)
         }
         Err(e) => {

@@ -69,6 +69,10 @@ pub trait Console {
     fn stack_used(&mut self, _mark: usize) -> usize {
         0
     }
+    /// Called after each planned step of the inference
+    /// ([`Arena::infer_observed`]: a profile reads its clock here). The
+    /// default does nothing.
+    fn after_step(&mut self, _step: usize) {}
 }
 
 /// Longest line the image prints, newline included. The longest it makes
@@ -270,7 +274,7 @@ fn infer_measured<C: Console>(
     plan: &Plan,
 ) -> Result<handcount_core::forward::Logits, Failure> {
     let mark = c.paint_stack();
-    let logits = infer_alone(arena, plan).map_err(Failure::Inference);
+    let logits = infer_alone(arena, plan, &mut |i| c.after_step(i)).map_err(Failure::Inference);
     let used = c.stack_used(mark);
     crate::say!(c, "{}{}", STACK_PEAK, used)?;
     logits
@@ -282,8 +286,9 @@ fn infer_measured<C: Console>(
 fn infer_alone(
     arena: &mut Arena,
     plan: &Plan,
+    after_step: &mut dyn FnMut(usize),
 ) -> Result<handcount_core::forward::Logits, handcount_core::forward::InferenceError> {
-    arena.infer(plan)
+    arena.infer_observed(plan, after_step)
 }
 
 /// The `error:` line for a stream the image refused (a blob or inference

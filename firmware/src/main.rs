@@ -7,9 +7,9 @@
 #![no_std]
 #![no_main]
 
-use handcount_core::forward::{Arena, MAX_VIEW_SIDE, Plan};
 #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
 use handcount_core::forward::Kernels;
+use handcount_core::forward::{Arena, MAX_VIEW_SIDE, Plan};
 #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
 use handcount_firmware::{event, run, say_failure};
 

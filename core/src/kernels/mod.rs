@@ -7,6 +7,9 @@ use wide::{i8x16, i16x8, i16x16, i32x4, i32x8};
 
 pub mod packed;
 
+#[cfg(handcount_dsp)]
+pub mod dsp;
+
 #[cfg(target_arch = "x86_64")]
 pub mod avx2;
 #[cfg(target_arch = "x86_64")]
@@ -158,7 +161,7 @@ impl Conv<'_> {
     /// (`ox0 + p >= ow`) repeat the last one. Each weight row is read once
     /// for the whole block.
     #[inline(always)]
-    fn accumulate_block(
+    fn accumulate_block<D: Dot4>(
         &self,
         x: &Tensor,
         oy: usize,
@@ -189,7 +192,7 @@ impl Conv<'_> {
                 for from in (0..padded).step_by(ROW_CHUNK) {
                     let n = (padded - from).min(ROW_CHUNK);
                     packed::unpack_taps(self.weights, taps, co, from, &mut row[..n]);
-                    let part = dot4([a0, a1, a2, a3].map(|a| &a[from..from + n]), &row[..n]);
+                    let part = D::dot4([a0, a1, a2, a3].map(|a| &a[from..from + n]), &row[..n]);
                     for (s, p) in s.iter_mut().zip(part) {
                         *s = s.wrapping_add(p);
                     }
@@ -201,7 +204,7 @@ impl Conv<'_> {
                     Some(w) => w,
                     None => &self.weights[start..start + taps],
                 };
-                dot4([a0, a1, a2, a3], w)
+                D::dot4([a0, a1, a2, a3], w)
             };
             for (a, s) in acc.iter_mut().zip(s) {
                 // Wrapping, as the SIMD kernels' lanes do: exact whenever the
@@ -319,7 +322,7 @@ const MAX_TAPS: usize = 9 * MAX_CHANNELS;
 const ROW_CHUNK: usize = 256;
 
 /// Taps a dot product's row is padded to: the compiler's vector loop in
-/// [`dot4`] takes 16 at a time on x86-64 (two 8-lane steps), so a row of a
+/// [`dot4_wide`] takes 16 at a time on x86-64 (two 8-lane steps), so a row of a
 /// multiple of 16 has no scalar tail (which cost 8 % of the time at 216 taps).
 const DOT_STEP: usize = 16;
 
@@ -338,7 +341,7 @@ fn dot(a: &[i16], w: &[u8]) -> i32 {
 /// target without one, such as a Cortex-M). Exact: every product is at most
 /// 255 * 128 in size, so a pair's sum fits i32 by far.
 #[inline(always)]
-fn dot4(a: [&[i16]; BLOCK], w: &[u8]) -> [i32; BLOCK] {
+fn dot4_wide(a: [&[i16]; BLOCK], w: &[u8]) -> [i32; BLOCK] {
     let n = w.len();
     let [a0, a1, a2, a3] = a.map(|a| &a[..n.min(a.len())]);
     let n = a0.len().min(a1.len()).min(a2.len()).min(a3.len());
@@ -365,7 +368,27 @@ fn dot4(a: [&[i16]; BLOCK], w: &[u8]) -> [i32; BLOCK] {
     out
 }
 
-/// Taps [`dot4`] takes at a time: one 16-byte load of weights.
+/// The multiply-accumulate at the heart of the portable convolution: four
+/// dot products of one weight row (bytes read as i8) with four pixels'
+/// patches (i16, zero point removed), exact in wrapping i32. The portable
+/// kernels use [`dot4_wide`]; the ARMv7E-M kernels ([`dsp`]) the DSP
+/// extension's dual multiply-accumulate, with the same gather, blocking and
+/// output stage around it.
+pub(crate) trait Dot4 {
+    fn dot4(a: [&[i16]; BLOCK], w: &[u8]) -> [i32; BLOCK];
+}
+
+/// [`dot4_wide`]: plain Rust with [`wide`]'s vectors.
+pub(crate) struct Wide;
+
+impl Dot4 for Wide {
+    #[inline(always)]
+    fn dot4(a: [&[i16]; BLOCK], w: &[u8]) -> [i32; BLOCK] {
+        dot4_wide(a, w)
+    }
+}
+
+/// Taps [`dot4_wide`] takes at a time: one 16-byte load of weights.
 const LANES: usize = 16;
 
 /// A fused shortcut: a convolution of another tensor whose accumulator is
@@ -443,11 +466,24 @@ pub fn conv2d(
     relu: bool,
     out: &mut [i8],
 ) -> Result<(), KernelError> {
+    conv2d_with::<Wide>(x, conv, shortcut, zp_out, relu, out)
+}
+
+/// [`conv2d`] with the dot products of `D`.
+#[inline(always)]
+pub(crate) fn conv2d_with<D: Dot4>(
+    x: &Tensor,
+    conv: &Conv,
+    shortcut: Option<&Shortcut>,
+    zp_out: i32,
+    relu: bool,
+    out: &mut [i8],
+) -> Result<(), KernelError> {
     let sides = check_conv(x, conv, shortcut, zp_out, out)?;
     if is_narrow(conv, x.c, shortcut.is_some()) {
         conv_narrow(x, conv, zp_out, relu, out, sides);
     } else {
-        conv_blocked(x, conv, shortcut, zp_out, relu, out, sides);
+        conv_blocked::<D>(x, conv, shortcut, zp_out, relu, out, sides);
     }
     Ok(())
 }
@@ -536,13 +572,13 @@ fn conv_narrow(x: &Tensor, conv: &Conv, zp_out: i32, relu: bool, out: &mut [i8],
 /// The portable convolution for every other layer. Output pixels go in
 /// blocks of `BLOCK` along a row: their patches are gathered (zero point
 /// removed, as i16) and each weight row is read once for the block, four
-/// dot products of 16 taps a step ([`dot4`]).
+/// dot products of 16 taps a step ([`dot4_wide`]).
 ///
 /// Never inlined: its ~13 KiB of patches and accumulators then sit on the
 /// stack only while it runs, not in the frame of a caller that runs the
 /// SIMD kernels or [`conv_narrow`] instead.
 #[inline(never)]
-fn conv_blocked(
+fn conv_blocked<D: Dot4>(
     x: &Tensor,
     conv: &Conv,
     shortcut: Option<&Shortcut>,
@@ -570,14 +606,14 @@ fn conv_blocked(
                 a[..c_out].fill(0);
             }
             if let (Some(s), Some(to_main)) = (shortcut, &to_main) {
-                s.conv.accumulate_block(&s.input, oy, (ox0, ow), &mut patches, &mut acc, &mut row);
+                s.conv.accumulate_block::<D>(&s.input, oy, (ox0, ow), &mut patches, &mut acc, &mut row);
                 for a in &mut acc {
                     for (a, &scale) in a[..c_out].iter_mut().zip(&to_main[..c_out]) {
                         *a = scale.rescale(*a);
                     }
                 }
             }
-            conv.accumulate_block(x, oy, (ox0, ow), &mut patches, &mut acc, &mut row);
+            conv.accumulate_block::<D>(x, oy, (ox0, ow), &mut patches, &mut acc, &mut row);
             for (p, a) in acc.iter().enumerate().take(ow - ox0) {
                 let dst = &mut out[(oy * ow + ox0 + p) * c_out..][..c_out];
                 stage.apply_all(dst, &a[..c_out], &out_scales[..c_out]);
