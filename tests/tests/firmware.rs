@@ -6,15 +6,14 @@
 
 use handcount::dataset::{self, LoadOptions};
 use handcount_core::View;
-use handcount_core::frames::{FramesCrc, Header};
 use handcount_firmware::{COUNT, DECISION, ERROR, HEAP_PEAK, LOGITS, STACK_PEAK};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
-}
+#[path = "common/image.rs"]
+mod image;
+use image::{field, refusals, root, stream};
 
 /// Build the image with `model` embedded (its own target dir, so the outer
 /// cargo's build lock is not in the way) and return its path.
@@ -44,20 +43,6 @@ fn firmware_build(name: &str, profile: &str, args: &[&str], (var, value): (&str,
     target
 }
 
-/// The capture stream of `views` (in `View::ALL` order), sent in `order`,
-/// as `handcount frames` writes it.
-fn stream(views: &[Vec<u8>; 4], side: u16, order: [View; 4]) -> Vec<u8> {
-    let header = Header { side, order };
-    let mut bytes = header.emit().to_vec();
-    let mut crc = FramesCrc::default();
-    for v in order {
-        crc.update(&views[v.index()]);
-        bytes.extend(&views[v.index()]);
-    }
-    bytes.extend(crc.trailer());
-    bytes
-}
-
 /// Run the image on `input`; its exit status and standard output.
 fn run_image_status(image: &Path, input: &[u8], args: &[&str]) -> (Option<i32>, String) {
     let mut child =
@@ -73,10 +58,6 @@ fn run_image(image: &Path, input: &[u8], args: &[&str]) -> String {
     let (status, out) = run_image_status(image, input, args);
     assert_eq!(status, Some(0), "image exit status:\n{out}");
     out
-}
-
-fn field<'a>(out: &'a str, prefix: &str) -> &'a str {
-    out.lines().find_map(|l| l.strip_prefix(prefix)).unwrap_or_else(|| panic!("no {prefix:?} line in {out}"))
 }
 
 #[test]
@@ -128,33 +109,17 @@ fn the_image_refuses_streams_that_do_not_fit_its_model_or_are_malformed() {
     let want = logits(&run_image(&image, &good, &[]));
 
     // Views sent in another order, and said so, count the same.
-    let shuffled = stream(views, 64, [View::Right, View::Left, View::Back, View::Front]);
-    assert_eq!(logits(&run_image(&image, &shuffled, &[])), want);
+    assert_eq!(logits(&run_image(&image, &image::shuffled(), &[])), want);
 
-    // Frames of another size than the model's: refused before counting (5).
-    let big = dataset::load(&root().join("tests/golden/sphere"), &LoadOptions { size: 96, ..LoadOptions::default() })
-        .unwrap();
-    let (status, out) = run_image_status(&image, &stream(&big.pixels[3], 96, View::ALL), &[]);
-    assert_eq!(status, Some(5), "{out}");
-    assert!(field(&out, ERROR).contains("96 px") && !out.contains(COUNT), "{out}");
-
-    // Malformed streams (6) and short ones (3), none counted.
-    let mut flipped = good.clone();
-    flipped[16 + 1000] ^= 1;
-    let mut trailing = good.clone();
-    trailing.push(0);
-    let raw: Vec<u8> = views.concat();
-    for (what, input, code) in [
-        ("a corrupted frame", flipped, 6),
-        ("a byte after the trailer", trailing, 6),
-        ("bare frames, no header", raw, 6),
-        ("no trailer", good[..good.len() - 8].to_vec(), 3),
-        ("half a frame", good[..16 + 64 * 64 * 3 / 2].to_vec(), 3),
-        ("nothing", vec![], 3),
-    ] {
+    // Frames of another size (5), malformed streams (6) and short ones (3),
+    // none counted: the cases every image refuses (common/image.rs).
+    for (what, input, code) in refusals() {
         let (status, out) = run_image_status(&image, &input, &[]);
         assert_eq!(status, Some(code), "{what}:\n{out}");
         assert!(out.contains(ERROR) && !out.contains(COUNT), "{what}:\n{out}");
+        if code == 5 {
+            assert!(field(&out, ERROR).contains("96 px"), "{out}");
+        }
     }
 }
 
