@@ -6,7 +6,7 @@
 //! portable kernels read too. Other targets embed the file as it is (their
 //! portable kernels read the blob's own order fastest).
 use handcount_core::blob::{Model, pack_blob, packed_blob_len};
-use handcount_core::forward::{MAX_CLASSES, MAX_VIEW_SIDE};
+use handcount_core::forward::{ARENA_LEN, Kernels, MAX_CLASSES, MAX_VIEW_SIDE, Plan};
 use std::path::PathBuf;
 
 #[path = "build_link.rs"]
@@ -21,7 +21,21 @@ fn main() {
     // A blob that does not parse is embedded as it is: the image refuses it
     // at run time (exit 2), as it would any bad blob.
     let bytes = std::fs::read(&model).unwrap_or_default();
-    let blob = match Model::parse(&bytes, MAX_VIEW_SIDE, MAX_CLASSES) {
+    let parsed = Model::parse(&bytes, MAX_VIEW_SIDE, MAX_CLASSES);
+    // The arena: what the board's kernels (portable, DSP: the same plan)
+    // need for this blob; the x86 image keeps the full arena for its SIMD
+    // kernels; a blob that does not plan gets the full arena too.
+    let arena = match &parsed {
+        Ok(m) if arch != "x86_64" => Plan::new(m, Kernels::Portable, &[]).map_or(ARENA_LEN, |p| p.arena_len()),
+        _ => ARENA_LEN,
+    };
+    let out_dir = PathBuf::from(std::env::var("OUT_DIR").unwrap());
+    std::fs::write(
+        out_dir.join("arena.rs"),
+        format!("/// Bytes of the image's arena (build.rs).\nconst ARENA_BYTES: usize = {arena};\n"),
+    )
+    .unwrap();
+    let blob = match parsed {
         Ok(m) if arch == "x86_64" => {
             let mut v = vec![0u8; packed_blob_len(&m)];
             pack_blob(&m, &mut v).map(|_| v).unwrap_or(bytes)

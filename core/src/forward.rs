@@ -34,6 +34,7 @@ use crate::kernels::packed;
 #[cfg(target_arch = "x86_64")]
 use crate::kernels::packed::{PackedConv, PackedShortcut};
 use crate::kernels::{self, Conv, KernelError, MAX_CHANNELS, MAX_VECTOR, Shortcut, Tensor};
+use crate::planner;
 use crate::quant::Requant;
 
 /// Largest view side the arena is sized for.
@@ -52,12 +53,18 @@ pub const ARENA_LEN: usize = INPUT_LEN + WIDE_LEN;
 /// after every down block, `--depth 1,1,1`, 1,070).
 pub const PLAN_CHANNELS: usize = 1280;
 
-/// The working memory of one inference. Keep it in a `static` or on a stack
-/// that can hold it; nothing is allocated.
-pub struct Arena {
-    bytes: [i8; ARENA_LEN],
-    /// Which views are in the input region.
-    views_in: [bool; 4],
+/// The working memory of one inference, `N` bytes (heapless-style: the
+/// capacity is the type's). `Arena` (of [`ARENA_LEN`]) runs every model the
+/// core plans, with any kernels; a board sizes it to its model's plan
+/// ([`Plan::arena_len`]: the firmware's build script plans the embedded
+/// blob). Keep it in a `static` or on a stack that can hold it; nothing is
+/// allocated.
+pub struct Arena<const N: usize = ARENA_LEN> {
+    bytes: [i8; N],
+    /// Rows of each view in the input region so far.
+    rows_in: [u16; 4],
+    /// The view side they were put in for (0: none yet).
+    side: u16,
 }
 
 impl Default for Arena {
@@ -76,6 +83,8 @@ pub enum InferenceError {
     MissingViews,
     /// The plan is [`Plan::EMPTY`] or for another view side.
     NotPlanned,
+    /// The plan needs more bytes than the arena has ([`Plan::arena_len`]).
+    ArenaTooSmall,
     /// A kernel refused its arguments (which layer); the plan checked them,
     /// so this is a bug, reported rather than a panic.
     Kernel(u8, KernelError),
@@ -107,6 +116,7 @@ impl core::fmt::Display for InferenceError {
             InferenceError::FrameSize => f.write_str("a view is not side x side x 3 bytes for the model's view side"),
             InferenceError::MissingViews => f.write_str("not all four views are in"),
             InferenceError::NotPlanned => f.write_str("the plan is empty or for another model"),
+            InferenceError::ArenaTooSmall => f.write_str("the plan needs a larger arena"),
             InferenceError::Kernel(l, e) => write!(f, "layer {l}: {e} (a bug: the plan checked it)"),
         }
     }
@@ -227,6 +237,14 @@ impl Kernels {
         }
     }
 
+    /// Whether the kernels write a convolution's output rows in order, each
+    /// only after reading the input rows under it (the portable and DSP
+    /// kernels): then the plan lets an output overwrite input rows already
+    /// read, which shrinks the arena ([`crate::planner`]).
+    pub fn writes_rows_in_order(self) -> bool {
+        !self.packed()
+    }
+
     /// Short name (`portable`, `dsp`, `avx2`, `avx512-vnni`).
     pub fn name(self) -> &'static str {
         match self {
@@ -248,17 +266,15 @@ struct Slot {
     len: usize,
 }
 
-const HALF: usize = INPUT_LEN / 2;
-const SLOTS: [Slot; 3] =
-    [Slot { at: INPUT_LEN, len: WIDE_LEN }, Slot { at: 0, len: HALF }, Slot { at: HALF, len: INPUT_LEN - HALF }];
-const INPUT: Slot = Slot { at: 0, len: INPUT_LEN };
 const NO_SLOT: Slot = Slot { at: 0, len: 0 };
 
+#[cfg(target_arch = "x86_64")]
 fn overlaps(a: Slot, b: Slot) -> bool {
     a.at < b.at + b.len && b.at < a.at + a.len
 }
 
 /// `out` mutably and up to two other regions immutably, all disjoint.
+#[cfg(target_arch = "x86_64")]
 fn split(bytes: &mut [i8], out: Slot, a: Slot, b: Option<Slot>) -> Option<(&mut [i8], &[i8], &[i8])> {
     if overlaps(out, a) || b.is_some_and(|b| overlaps(out, b)) || out.at + out.len > bytes.len() {
         return None;
@@ -419,6 +435,10 @@ pub struct Plan<'a> {
     input_zero_point: i32,
     fourier_weight: f32,
     classifier_input_scale: f32,
+    /// Where the tiled input goes in the arena.
+    input: Slot,
+    /// Bytes of arena the plan uses.
+    arena_len: usize,
 }
 
 impl<'a> Plan<'a> {
@@ -433,6 +453,8 @@ impl<'a> Plan<'a> {
         input_zero_point: 0,
         fourier_weight: 0.0,
         classifier_input_scale: 1.0,
+        input: NO_SLOT,
+        arena_len: 0,
     };
 
     /// Plan `model` for `kernels`. The packed kernels need `packed` from
@@ -480,9 +502,21 @@ impl<'a> Plan<'a> {
         self.fourier_weight = model.fourier_weight;
         self.classifier_input_scale = model.classifier_input_scale;
         let mut channels_at = 0usize;
-        let (mut cur, mut side, mut c, mut zp) = (INPUT, 2 * model.view_side, 3usize, model.input_zero_point);
-        // A shortcut waiting for its block's second conv (two layers on).
-        let mut pending: Option<(usize, Operand<'a>)> = None;
+        // The tensors (0: the tiled input, then each convolution's output)
+        // with the steps that write and last read them (the input is written
+        // at step 0, planned step `j` is step `j + 1`), placed in the arena
+        // once all are known (crate::planner).
+        let input_len = 3 * (2 * model.view_side) * (2 * model.view_side);
+        let mut tensors = [planner::Lifetime { len: 0, first: 0, last: 0 }; planner::MAX_TENSORS];
+        tensors[0] = planner::Lifetime { len: input_len, first: 0, last: 0 };
+        let mut n_tensors = 1;
+        // Per planned step: the tensors it reads (main, shortcut) and writes.
+        let mut reads = [None::<(usize, Option<usize>)>; MAX_LAYERS];
+        let mut writes = [None::<usize>; MAX_LAYERS];
+        let (mut cur, mut side, mut c, mut zp) = (0usize, 2 * model.view_side, 3usize, model.input_zero_point);
+        // A shortcut waiting for its block's second conv (two layers on),
+        // with the tensor it reads.
+        let mut pending: Option<(usize, Operand<'a>, usize)> = None;
         for i in 0..model.layers {
             let tag = i as u8;
             let l = model.layer(i).ok_or(PlanError::Unsupported(tag))?;
@@ -520,10 +554,11 @@ impl<'a> Plan<'a> {
                 weights,
                 packed: weights_packed,
                 at,
-                input: cur,
+                input: NO_SLOT,
                 side,
                 zp_in: zp,
             };
+            let step_no = self.len + 1;
             let mut step = Step {
                 layer: tag,
                 op: Op::Dense,
@@ -538,19 +573,26 @@ impl<'a> Plan<'a> {
             };
             match l.kind {
                 LayerKind::Shortcut => {
-                    pending = Some((i, operand));
+                    pending = Some((i, operand, cur));
                     continue;
                 }
                 LayerKind::Conv => {
-                    let fused = pending.filter(|p| p.0 + 2 == i).map(|p| p.1);
-                    let block_in = pending.map(|p| p.1.input);
+                    let fused = pending.filter(|p| p.0 + 2 == i).map(|p| (p.1, p.2));
                     let out_side = kernels::out_side(side, l.k, l.stride);
                     let need = out_side * out_side * l.c_out;
-                    let out = *SLOTS
-                        .iter()
-                        .find(|s| s.len >= need && !overlaps(**s, cur) && block_in.is_none_or(|b| !overlaps(**s, b)))
-                        .ok_or(PlanError::ArenaTooSmall(tag))?;
-                    if let Some(sc) = fused {
+                    if n_tensors == planner::MAX_TENSORS {
+                        return Err(PlanError::Unsupported(tag));
+                    }
+                    let out = n_tensors;
+                    n_tensors += 1;
+                    tensors[out] = planner::Lifetime { len: need, first: step_no, last: step_no };
+                    tensors[cur].last = step_no;
+                    reads[self.len] = Some((cur, fused.map(|f| f.1)));
+                    writes[self.len] = Some(out);
+                    if let Some((_, block_in)) = fused {
+                        tensors[block_in].last = step_no;
+                    }
+                    if let Some((sc, _)) = fused {
                         let sc_out = kernels::out_side(sc.side, sc.k, sc.stride);
                         if sc.c_out != l.c_out || sc_out != out_side {
                             return Err(PlanError::Unsupported(tag));
@@ -558,22 +600,25 @@ impl<'a> Plan<'a> {
                         pending = None;
                     }
                     step.op = Op::Conv;
-                    step.shortcut = fused;
-                    step.output = Slot { at: out.at, len: need };
+                    step.shortcut = fused.map(|f| f.0);
                     step.out_side = out_side;
-                    (cur, side, c, zp) = (step.output, out_side, l.c_out, l.zp_out);
+                    (cur, side, c, zp) = (out, out_side, l.c_out, l.zp_out);
                 }
                 LayerKind::GlobalAveragePool => {
                     if pending.is_some() {
                         return Err(PlanError::Unsupported(tag));
                     }
+                    tensors[cur].last = step_no;
+                    reads[self.len] = Some((cur, None));
                     step.op = Op::Pool;
                     (c, zp) = (l.c_out, l.zp_out);
                 }
                 LayerKind::Flatten => {
-                    if pending.is_some() || cur == INPUT || l.c_out != side * side * c || l.c_out > MAX_VECTOR {
+                    if pending.is_some() || cur == 0 || l.c_out != side * side * c || l.c_out > MAX_VECTOR {
                         return Err(PlanError::Unsupported(tag));
                     }
+                    tensors[cur].last = step_no;
+                    reads[self.len] = Some((cur, None));
                     step.op = Op::Flatten;
                     (c, zp) = (l.c_out, l.zp_out);
                 }
@@ -594,8 +639,65 @@ impl<'a> Plan<'a> {
         if pending.is_some() || self.len == 0 || self.steps[self.len - 1].op != Op::Dense {
             return Err(PlanError::Unsupported(model.layers.saturating_sub(1) as u8));
         }
+        self.place(kernels, &tensors[..n_tensors], &reads, &writes)?;
         self.view_side = model.view_side;
         Ok(())
+    }
+
+    /// Place the tensors in the arena and give each step its slots. The
+    /// portable and DSP kernels write their output rows in order behind
+    /// their reads, so an output may start below an input it reads for the
+    /// last time and overlap it ([`planner::overlap_gap`]); the x86 SIMD
+    /// kernels read ahead, and their tensors never share bytes.
+    fn place(
+        &mut self,
+        kernels: Kernels,
+        tensors: &[planner::Lifetime],
+        reads: &[Option<(usize, Option<usize>)>; MAX_LAYERS],
+        writes: &[Option<usize>; MAX_LAYERS],
+    ) -> Result<(), PlanError> {
+        let mut overlaps = [planner::Overlap { below: 0, above: 0, gap: 0 }; planner::MAX_OVERLAPS];
+        let mut n = 0;
+        for (j, step) in self.steps[..self.len].iter().enumerate() {
+            let (Some(out), Some((main, shortcut))) = (writes[j], reads[j]) else { continue };
+            if !kernels.writes_rows_in_order() {
+                continue;
+            }
+            let out_row = step.out_side * step.main.c_out;
+            let operands = [Some((main, step.main)), shortcut.zip(step.shortcut)];
+            for (t, o) in operands.into_iter().flatten() {
+                if tensors[t].last == j + 1 && n < overlaps.len() {
+                    let gap = planner::overlap_gap(out_row, step.out_side, o.side * o.c_in, o.stride, o.k);
+                    overlaps[n] = planner::Overlap { below: out, above: t, gap };
+                    n += 1;
+                }
+            }
+        }
+        let mut at = [0usize; planner::MAX_TENSORS];
+        let extent = planner::place(tensors, &overlaps[..n], &mut at);
+        if extent > ARENA_LEN {
+            return Err(PlanError::ArenaTooSmall(self.steps[self.len - 1].layer));
+        }
+        let slot = |t: usize| Slot { at: at[t], len: tensors[t].len };
+        self.input = slot(0);
+        for (j, step) in self.steps[..self.len].iter_mut().enumerate() {
+            let Some((main, shortcut)) = reads[j] else { continue };
+            step.main.input = slot(main);
+            if let (Some(sc), Some(t)) = (step.shortcut.as_mut(), shortcut) {
+                sc.input = slot(t);
+            }
+            if let Some(t) = writes[j] {
+                step.output = slot(t);
+            }
+        }
+        self.arena_len = extent;
+        Ok(())
+    }
+
+    /// Bytes of arena this plan's inference uses (an [`Arena`] of at least
+    /// as many runs it).
+    pub fn arena_len(&self) -> usize {
+        self.arena_len
     }
 
     /// The kernels this plan runs.
@@ -655,38 +757,78 @@ pub struct StepInfo {
 }
 
 impl Arena {
+    /// An arena that runs every model the core plans.
     pub const fn new() -> Arena {
-        Arena { bytes: [0; ARENA_LEN], views_in: [false; 4] }
+        Arena::sized()
+    }
+}
+
+impl<const N: usize> Arena<N> {
+    /// An arena of `N` bytes.
+    pub const fn sized() -> Arena<N> {
+        Arena { bytes: [0; N], rows_in: [0; 4], side: 0 }
     }
 
     /// Forget the views put in so far (the next capture starts).
     pub fn clear(&mut self) {
-        self.views_in = [false; 4];
+        self.rows_in = [0; 4];
     }
 
     /// Put one view (RGB8, `side * side * 3` bytes, rows top to bottom) into
-    /// its tile of the input. Returns whether all four are now in.
-    pub fn put_view(&mut self, model: &Model, view: View, rgb: &[u8]) -> Result<bool, InferenceError> {
-        let s = model.view_side;
-        if rgb.len() != s * s * 3 || s > MAX_VIEW_SIDE {
+    /// its tile of the input, where `plan` places it. Returns whether all
+    /// four are now in.
+    pub fn put_view(&mut self, plan: &Plan, view: View, rgb: &[u8]) -> Result<bool, InferenceError> {
+        if rgb.len() != plan.view_side * plan.view_side * 3 {
+            return Err(if plan.view_side == 0 { InferenceError::NotPlanned } else { InferenceError::FrameSize });
+        }
+        self.rows_in[view.index()] = 0;
+        self.put_rows(plan, view, 0, rgb)
+    }
+
+    /// Put rows `first_row..` of one view (whole RGB8 rows, `side * 3` bytes
+    /// each) into its tile, as a camera link delivers them: the rows of a
+    /// view must come in order, from row 0 (a row out of order is
+    /// [`InferenceError::FrameSize`]). Returns whether all four views are
+    /// now complete.
+    pub fn put_rows(&mut self, plan: &Plan, view: View, first_row: usize, rgb: &[u8]) -> Result<bool, InferenceError> {
+        let s = plan.view_side;
+        if s == 0 {
+            return Err(InferenceError::NotPlanned);
+        }
+        let row_len = s * 3;
+        let rows = rgb.len() / row_len;
+        if s > MAX_VIEW_SIDE
+            || !rgb.len().is_multiple_of(row_len)
+            || first_row != self.rows_in[view.index()] as usize
+            || first_row + rows > s
+        {
             return Err(InferenceError::FrameSize);
+        }
+        if self.side as usize != s {
+            // Views put in for another plan's side are not this capture's.
+            self.rows_in = [0; 4];
+            self.side = s as u16;
+            if first_row != 0 {
+                return Err(InferenceError::FrameSize);
+            }
         }
         let (col, row) = view.tile();
         let side = 2 * s;
-        for y in 0..s {
-            let src = &rgb[y * s * 3..(y + 1) * s * 3];
-            let dst = &mut self.bytes[((row * s + y) * side + col * s) * 3..][..s * 3];
+        let input =
+            self.bytes.get_mut(plan.input.at..plan.input.at + plan.input.len).ok_or(InferenceError::ArenaTooSmall)?;
+        for (y, src) in (first_row..).zip(rgb.chunks_exact(row_len)) {
+            let dst = &mut input[((row * s + y) * side + col * s) * 3..][..row_len];
             for (d, &v) in dst.iter_mut().zip(src) {
                 *d = (v as i32 - 128) as i8;
             }
         }
-        self.views_in[view.index()] = true;
-        Ok(self.views_in.iter().all(|&v| v))
+        self.rows_in[view.index()] += rows as u16;
+        Ok(self.complete())
     }
 
     /// Whether all four views are in.
     pub fn complete(&self) -> bool {
-        self.views_in.iter().all(|&v| v)
+        self.side > 0 && self.rows_in.iter().all(|&r| r == self.side)
     }
 
     /// Run the planned model on the views put in. The layers overwrite the
@@ -706,11 +848,17 @@ impl Arena {
         if plan.len == 0 {
             return Err(InferenceError::NotPlanned);
         }
-        self.views_in = [false; 4];
+        if plan.arena_len > N {
+            return Err(InferenceError::ArenaTooSmall);
+        }
+        if self.side as usize != plan.view_side {
+            return Err(InferenceError::MissingViews);
+        }
+        self.rows_in = [0; 4];
         let packed = plan.kernels.packed();
         if packed {
-            let side = 2 * plan.view_side;
-            let input = self.bytes.get_mut(..side * side * 3).ok_or(InferenceError::NotPlanned)?;
+            let input =
+                self.bytes.get_mut(plan.input.at..plan.input.at + plan.input.len).ok_or(InferenceError::NotPlanned)?;
             packed::to_u8_form(input);
         }
         after_step(usize::MAX);
@@ -731,27 +879,33 @@ impl Arena {
             let (bias, requant) = values(m);
             match step.op {
                 Op::Conv => {
-                    let (dst, src, sc_src) =
-                        split(&mut self.bytes, step.output, m.input, step.shortcut.map(|s| s.input))
-                            .ok_or(InferenceError::Kernel(tag, KernelError::BufferTooSmall))?;
-                    let x = Tensor { data: src, h: m.side, w: m.side, c: m.c_in, zero_point: m.zp_in };
-                    let sc_x = step.shortcut.map(|s| Tensor {
-                        data: sc_src,
-                        h: s.side,
-                        w: s.side,
-                        c: s.c_in,
-                        zero_point: s.zp_in,
-                    });
-                    run_conv(
-                        plan.kernels,
-                        &x,
-                        m,
-                        (bias, requant),
-                        step.shortcut.zip(sc_x).map(|(s, t)| (s, t, values(&s))),
-                        step,
-                        dst,
-                    )
-                    .map_err(kernel_error)?;
+                    let shape =
+                        |o: &Operand| Tensor { data: &[], h: o.side, w: o.side, c: o.c_in, zero_point: o.zp_in };
+                    let shortcut = step.shortcut.map(|s| (s, shape(&s), values(&s)));
+                    if !packed {
+                        // The portable and DSP kernels: the tensors in place in
+                        // the arena, where the output may overlap an input.
+                        let range = |s: Slot| s.at..s.at + s.len;
+                        let mut mem = kernels::InArena {
+                            buf: &mut self.bytes,
+                            input: range(m.input),
+                            shortcut_input: step.shortcut.map_or(0..0, |s| range(s.input)),
+                            out: range(step.output),
+                        };
+                        run_unpacked(plan.kernels, &mut mem, &shape(m), m, (bias, requant), shortcut, step)
+                            .map_err(kernel_error)?;
+                    } else {
+                        #[cfg(target_arch = "x86_64")]
+                        {
+                            let (dst, src, sc_src) =
+                                split(&mut self.bytes, step.output, m.input, step.shortcut.map(|s| s.input))
+                                    .ok_or(InferenceError::Kernel(tag, KernelError::BufferTooSmall))?;
+                            let x = Tensor { data: src, ..shape(m) };
+                            let shortcut = shortcut.map(|(s, t, v)| (s, Tensor { data: sc_src, ..t }, v));
+                            run_packed(plan.kernels, &x, m, (bias, requant), shortcut, step, dst)
+                                .map_err(kernel_error)?;
+                        }
+                    }
                 }
                 Op::Pool => {
                     let t =
@@ -817,8 +971,48 @@ impl Arena {
 /// values (starting values or biases, and multipliers to the main scale).
 type PlannedShortcut<'a> = (Operand<'a>, Tensor<'a>, (&'a [i32], &'a [Requant]));
 
-/// One planned convolution through the plan's kernels.
-fn run_conv(
+/// The main and shortcut convolutions as the unpacked kernels take them.
+fn unpacked_convs<'a>(
+    m: &Operand<'a>,
+    (bias, requant): (&'a [i32], &'a [Requant]),
+    shortcut: Option<PlannedShortcut<'a>>,
+) -> (Conv<'a>, Option<Shortcut<'a>>) {
+    let conv = |o: &Operand<'a>, bias, requant| Conv {
+        k: o.k,
+        stride: o.stride,
+        c_out: o.c_out,
+        weights: o.weights,
+        packed: o.packed,
+        bias,
+        requant,
+    };
+    let sc = shortcut.map(|(s, input, (b, r))| Shortcut { input, conv: conv(&s, b, r), to_main: r });
+    (conv(m, bias, requant), sc)
+}
+
+/// One planned convolution through the portable or DSP kernels, its
+/// tensors in the arena (`mem`; `x` and the shortcut's input: shapes).
+fn run_unpacked(
+    kernels: Kernels,
+    mem: &mut kernels::InArena,
+    x: &Tensor,
+    m: &Operand,
+    values: (&[i32], &[Requant]),
+    shortcut: Option<PlannedShortcut>,
+    step: &Step,
+) -> Result<(), KernelError> {
+    let (conv, sc) = unpacked_convs(m, values, shortcut);
+    match kernels {
+        #[cfg(handcount_dsp)]
+        Kernels::Dsp => kernels::dsp::conv2d_in(mem, x, &conv, sc.as_ref(), step.zp_out, step.relu),
+        _ => kernels::conv2d_in(mem, x, &conv, sc.as_ref(), step.zp_out, step.relu),
+    }
+}
+
+/// One planned convolution through the x86 SIMD kernels (packed weights,
+/// tensors in u8 form, never overlapping).
+#[cfg(target_arch = "x86_64")]
+fn run_packed(
     kernels: Kernels,
     x: &Tensor,
     m: &Operand,
@@ -828,30 +1022,7 @@ fn run_conv(
     out: &mut [i8],
 ) -> Result<(), KernelError> {
     let (zp_out, relu) = (step.zp_out, step.relu);
-    // The kernels that read the blob's weights as they are.
-    type Unpacked = fn(&Tensor, &Conv, Option<&Shortcut>, i32, bool, &mut [i8]) -> Result<(), KernelError>;
-    let unpacked = |run: Unpacked, out: &mut [i8]| {
-        let conv =
-            Conv { k: m.k, stride: m.stride, c_out: m.c_out, weights: m.weights, packed: m.packed, bias, requant };
-        let sc = shortcut.map(|(s, input, (b, r))| Shortcut {
-            input,
-            conv: Conv {
-                k: s.k,
-                stride: s.stride,
-                c_out: s.c_out,
-                weights: s.weights,
-                packed: s.packed,
-                bias: b,
-                requant: r,
-            },
-            to_main: r,
-        });
-        run(x, &conv, sc.as_ref(), zp_out, relu, out)
-    };
     match kernels {
-        Kernels::Portable => unpacked(kernels::conv2d, out),
-        #[cfg(handcount_dsp)]
-        Kernels::Dsp => unpacked(kernels::dsp::conv2d, out),
         #[cfg(target_arch = "x86_64")]
         Kernels::Avx2 | Kernels::Avx512Vnni => {
             let conv = PackedConv {
@@ -882,6 +1053,7 @@ fn run_conv(
                 kernels::avx512::conv2d(x, &conv, sc.as_ref(), zp_out, relu, out)
             }
         }
+        _ => Err(KernelError::Unsupported),
     }
 }
 
@@ -907,16 +1079,26 @@ mod tests {
         let mut arena = Arena::new();
         assert_eq!(arena.infer(&plan), Err(InferenceError::MissingViews));
         for (k, v) in View::ALL.into_iter().enumerate() {
-            assert_eq!(arena.put_view(&model, v, &frame(k as u8)).unwrap(), k == 3);
+            assert_eq!(arena.put_view(&plan, v, &frame(k as u8)).unwrap(), k == 3);
         }
         let a = arena.infer(&plan).unwrap();
         assert_eq!(a.classes(), 3);
         let mut again = Arena::new();
         for (k, v) in View::ALL.into_iter().enumerate().rev() {
-            again.put_view(&model, v, &frame(k as u8)).unwrap();
+            again.put_view(&plan, v, &frame(k as u8)).unwrap();
         }
         assert_eq!(again.infer(&plan).unwrap(), a);
-        assert_eq!(arena.put_view(&model, View::Back, &[0; 10]), Err(InferenceError::FrameSize));
+        assert_eq!(arena.put_view(&plan, View::Back, &[0; 10]), Err(InferenceError::FrameSize));
+        // Rows as a link delivers them, a few at a time: the same logits.
+        let row = 16 * 3;
+        for (k, v) in View::ALL.into_iter().enumerate() {
+            let f = frame(k as u8);
+            assert_eq!(again.put_rows(&plan, v, 1, &f[..row]), Err(InferenceError::FrameSize), "rows in order");
+            for (i, rows) in f.chunks(5 * row).enumerate() {
+                assert_eq!(again.put_rows(&plan, v, 5 * i, rows).unwrap(), k == 3 && 5 * i + 5 >= 16);
+            }
+        }
+        assert_eq!(again.infer(&plan).unwrap(), a);
     }
 
     #[test]
@@ -935,7 +1117,7 @@ mod tests {
         let mut arena = Arena::new();
         let mut run = |plan: &Plan, seed: u8| {
             for v in View::ALL {
-                arena.put_view(&model, v, &frame(seed.wrapping_add(v.index() as u8))).unwrap();
+                arena.put_view(plan, v, &frame(seed.wrapping_add(v.index() as u8))).unwrap();
             }
             let logits = arena.infer(plan);
             assert_eq!(arena.infer(plan), Err(InferenceError::MissingViews));
@@ -979,10 +1161,15 @@ mod tests {
             assert_eq!(Plan::new(&model, simd, &other[..n]).err(), Some(PlanError::PackedMismatch));
         }
         let mut arena = Arena::new();
+        assert_eq!(arena.put_view(&Plan::EMPTY, View::Back, &frame(1)), Err(InferenceError::NotPlanned));
+        let plan = Plan::new(&model, Kernels::Portable, &[]).unwrap();
         for v in View::ALL {
-            arena.put_view(&model, v, &frame(1)).unwrap();
+            arena.put_view(&plan, v, &frame(1)).unwrap();
         }
         assert_eq!(arena.infer(&Plan::EMPTY), Err(InferenceError::NotPlanned));
+        // A plan that needs more bytes than the arena has is refused, not run.
+        let mut small = Arena::<64>::sized();
+        assert_eq!(small.put_view(&plan, View::Back, &frame(1)), Err(InferenceError::ArenaTooSmall));
     }
 
     #[test]
@@ -1015,7 +1202,7 @@ mod tests {
                     arena.clear();
                     for v in View::ALL {
                         let f = [rand() as u8; MAX_VIEW_SIDE * MAX_VIEW_SIDE * 3];
-                        let _ = arena.put_view(&model, v, &f[..model.view_side * model.view_side * 3]);
+                        let _ = arena.put_view(&plan, v, &f[..model.view_side * model.view_side * 3]);
                     }
                     // Planned means it runs: no size or shape failure is left.
                     assert!(arena.infer(&plan).is_ok(), "{kernels:?}: planned but failed");

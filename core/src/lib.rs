@@ -22,6 +22,7 @@ pub mod forward;
 pub mod fourier;
 pub mod frames;
 pub mod kernels;
+pub mod planner;
 pub mod quant;
 
 /// One of the four cameras around the hand.

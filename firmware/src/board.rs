@@ -14,7 +14,7 @@
 //! the emulated clock advances 1 ns per instruction and the timer counts at
 //! 25 MHz, so `timer_ticks` x 40 is the inference's instruction count
 //! (firmware/README.md, "The board").
-use super::{ARENA, FRAME, PLAN};
+use super::{ARENA, CHUNK, PLAN};
 use cortex_m_rt::entry;
 use cortex_m_semihosting::{nr, syscall, syscall1};
 use handcount_core::blob::MAX_LAYERS;
@@ -240,9 +240,12 @@ struct Command {
 
 /// The command line's words after the program's name (semihosting
 /// `SYS_GET_CMDLINE`): `STREAM [portable|dsp] [layers]`, or `calibrate`.
+#[allow(clippy::large_enum_variant)] // made once, on the stack
 enum Request {
     Count(Command),
     Calibrate,
+    /// `kernels-agree [FUZZ_INPUT...]`: [`kernels_agree`].
+    KernelsAgree,
 }
 
 fn command_line() -> Option<Request> {
@@ -257,6 +260,9 @@ fn command_line() -> Option<Request> {
     let stream = words.next()?;
     if stream == b"calibrate" {
         return Some(Request::Calibrate);
+    }
+    if stream == b"kernels-agree" {
+        return Some(Request::KernelsAgree);
     }
     let mut command = Command { kernels: Kernels::Portable, layers: false, path: [0; 256], path_len: stream.len() + 1 };
     for word in words {
@@ -291,6 +297,80 @@ fn calibrate() -> u32 {
         )
     };
     timer::elapsed()
+}
+
+/// Exit status when the kernel sets disagree.
+const KERNELS_DISAGREE: i32 = 9;
+
+/// The DSP kernels against the portable ones, on the board: pseudo-random
+/// convolutions ([`handcount_core::kernels::dsp::agree_with_portable`]),
+/// then each `blob_forward` fuzz input named on the command line (a flag
+/// byte, the blob's length as u32, the blob, the bytes the views are filled
+/// from: fuzz/README.md) whose blob parses and plans, inferred with both
+/// kernel sets: the same logits. The fuzz target itself runs on the host
+/// (libFuzzer); this runs its comparison on Arm instructions.
+fn kernels_agree(out: &mut Semihosted) -> i32 {
+    use handcount_core::blob::Model;
+    use handcount_core::forward::{MAX_CLASSES, MAX_VIEW_SIDE};
+    use handcount_core::kernels::dsp;
+    let convolutions = match dsp::agree_with_portable() {
+        Ok(n) => n,
+        Err(d) => {
+            let _ = say!(out, "error: the kernel sets disagree on a convolution: {:?}", d);
+            return KERNELS_DISAGREE;
+        }
+    };
+    let mut line = [0u8; 512];
+    let mut block = [line.as_mut_ptr() as usize, line.len()];
+    // SAFETY: the parameter block names a writable buffer and its length.
+    let line =
+        if unsafe { syscall1(nr::GET_CMDLINE, block.as_mut_ptr() as usize) } == 0 { &line[..block[1]] } else { &[] };
+    let mut input = [0u8; 256 * 1024];
+    let (mut blobs, mut files) = (0, 0);
+    for name in line.split(|&b| b == b' ').filter(|w| !w.is_empty()).skip(2) {
+        files += 1;
+        let mut path = [0u8; 256];
+        let Some(p) = path.get_mut(..name.len()) else { continue };
+        p.copy_from_slice(name);
+        let Some(fd) = Semihosted::open(&path[..name.len() + 1], nr::open::R_BINARY) else {
+            let _ = say!(out, "error: cannot open a fuzz input");
+            return BAD_COMMAND_LINE;
+        };
+        // SAFETY: a handle the host opened.
+        let len = unsafe { syscall!(FLEN, fd) }.min(input.len());
+        // SAFETY: the buffer is writable for `len` bytes.
+        let _ = unsafe { syscall!(READ, fd, input.as_mut_ptr(), len) };
+        let data = &input[..len];
+        let Some((_, rest)) = data.split_first() else { continue };
+        let Some((blob_len, rest)) = rest.split_first_chunk::<4>() else { continue };
+        let (blob, pixels) = rest.split_at((u32::from_le_bytes(*blob_len) as usize).min(rest.len()));
+        let Ok(model) = Model::parse(blob, MAX_VIEW_SIDE, MAX_CLASSES) else { continue };
+        let mut view = [0u8; MAX_VIEW_SIDE * MAX_VIEW_SIDE * 3];
+        let view = &mut view[..model.view_side * model.view_side * 3];
+        for (v, &p) in view.iter_mut().zip(pixels.iter().cycle()) {
+            *v = p;
+        }
+        // SAFETY: this mode is the only user of the arena.
+        let arena = unsafe { &mut *core::ptr::addr_of_mut!(ARENA) };
+        let mut plan = Plan::EMPTY;
+        let plan = &mut plan;
+        let mut infer = |kernels| {
+            plan.prepare(&model, kernels, &[]).ok()?;
+            arena.clear();
+            for v in handcount_core::View::ALL {
+                arena.put_view(plan, v, view).ok()?;
+            }
+            arena.infer(plan).ok()
+        };
+        let portable = infer(Kernels::Portable);
+        if portable != infer(Kernels::Dsp) {
+            let _ = say!(out, "error: the kernel sets disagree on fuzz input {}", files);
+            return KERNELS_DISAGREE;
+        }
+        blobs += usize::from(portable.is_some());
+    }
+    let _ = say!(out, "kernels agree: {} convolutions, {} of {} fuzz inputs inferred", convolutions, blobs, files);
+    0
 }
 
 /// One line per planned step: what it is and the timer ticks it took.
@@ -332,8 +412,12 @@ fn main() -> ! {
             );
             exit(0)
         }
+        Some(Request::KernelsAgree) => exit(kernels_agree(&mut Semihosted::new(0, stdout))),
         None => {
-            let _ = say!(&mut Semihosted::new(0, stdout), "error: usage: handcount STREAM [portable|dsp] [layers]");
+            let _ = say!(
+                &mut Semihosted::new(0, stdout),
+                "error: usage: handcount STREAM [portable|dsp] [layers] | calibrate | kernels-agree [FUZZ_INPUT...]"
+            );
             exit(BAD_COMMAND_LINE)
         }
     };
@@ -347,7 +431,7 @@ fn main() -> ! {
     let (arena, frame, plan) = unsafe {
         (
             &mut *core::ptr::addr_of_mut!(ARENA),
-            &mut *core::ptr::addr_of_mut!(FRAME),
+            &mut *core::ptr::addr_of_mut!(CHUNK),
             &mut *core::ptr::addr_of_mut!(PLAN),
         )
     };

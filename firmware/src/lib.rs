@@ -189,31 +189,31 @@ pub fn prepare<'a, C: Console>(
 }
 
 /// [`prepare`], then one capture ([`count`]).
-pub fn run<'a, C: Console>(
+pub fn run<'a, C: Console, const N: usize>(
     c: &mut C,
     blob: &'a [u8],
     kernels: Kernels,
     plan: &mut Plan<'a>,
-    arena: &mut Arena,
-    frame: &mut [u8; MAX_VIEW_SIDE * MAX_VIEW_SIDE * 3],
+    arena: &mut Arena<N>,
+    chunk: &mut [u8; RECEIVE_CHUNK],
 ) -> Result<(), Failure> {
     let model = prepare(c, blob, kernels, plan)?;
-    count(c, &model, plan, arena, frame)
+    count(c, &model, plan, arena, chunk)
 }
 
 /// One capture: check the stream's header against the model, stream the
 /// four views in, check the trailer and the end, infer, report. On an error
 /// nothing has been counted; [`say_failure`] writes its `error:` line.
-pub fn count<C: Console>(
+pub fn count<C: Console, const N: usize>(
     c: &mut C,
     model: &Model,
     plan: &Plan,
-    arena: &mut Arena,
-    frame: &mut [u8; MAX_VIEW_SIDE * MAX_VIEW_SIDE * 3],
+    arena: &mut Arena<N>,
+    chunk: &mut [u8; RECEIVE_CHUNK],
 ) -> Result<(), Failure> {
     arena.clear();
-    receive(c, model.view_side, frame, |v, pixels| {
-        arena.put_view(model, v, pixels).map(|_| ()).map_err(Failure::Inference)
+    receive(c, model.view_side, chunk, |v, row, pixels| {
+        arena.put_rows(plan, v, row, pixels).map(|_| ()).map_err(Failure::Inference)
     })?;
     let logits = infer_measured(c, arena, plan)?;
     let costs = CostModel::default();
@@ -224,16 +224,24 @@ pub fn count<C: Console>(
     Ok(())
 }
 
+/// Bytes the int8 images read from the link at a time: four rows of the
+/// largest view. A view goes into the arena as its rows arrive
+/// (`Arena::put_rows`), so no whole frame is buffered (12 KiB of RAM at
+/// 64 px).
+pub const RECEIVE_CHUNK: usize = 4 * MAX_VIEW_SIDE * 3;
+
 /// Read one capture stream of views `view_side` px a side: the header
-/// (checked against that side), the four views one after another into
-/// `frame`, each handed to `put` as it comes (as the arm turns the hand),
-/// the trailer (the views' CRC) and the end of input. The caller may infer
-/// only when this returns `Ok`: then the trailer has vouched for all four.
+/// (checked against that side), then the four views one after another,
+/// each read into `buf` as many whole rows at a time as it holds and handed
+/// to `put` with the index of its first row (as the arm turns the hand and
+/// the camera sends them), the trailer (the views' CRC) and the end of
+/// input. The caller may infer only when this returns `Ok`: then the
+/// trailer has vouched for all four.
 pub fn receive<C: Console>(
     c: &mut C,
     view_side: usize,
-    frame: &mut [u8; MAX_VIEW_SIDE * MAX_VIEW_SIDE * 3],
-    mut put: impl FnMut(View, &[u8]) -> Result<(), Failure>,
+    buf: &mut [u8],
+    mut put: impl FnMut(View, usize, &[u8]) -> Result<(), Failure>,
 ) -> Result<(), Failure> {
     let mut header = [0u8; frames::HEADER_LEN];
     if !c.read_exact(&mut header) {
@@ -241,17 +249,26 @@ pub fn receive<C: Console>(
     }
     let header = frames::Header::parse(&header).map_err(Failure::Stream)?;
     header.check_side(view_side).map_err(Failure::Stream)?;
-    let len = header.frame_len();
+    let side = header.side as usize;
+    let row = side * 3;
+    // A side whose row the buffer cannot hold is refused like any other wrong side.
+    let rows_at_once = buf.len() / row.max(1);
+    if rows_at_once == 0 {
+        return Err(Failure::Stream(FrameError::WrongSide {
+            frames: header.side,
+            model: view_side.min(u16::MAX as usize) as u16,
+        }));
+    }
     let mut crc = frames::FramesCrc::default();
     for (k, v) in header.order.into_iter().enumerate() {
-        // A side the buffer cannot hold is refused like any other wrong side.
-        let wrong = FrameError::WrongSide { frames: header.side, model: view_side.min(u16::MAX as usize) as u16 };
-        let Some(frame) = frame.get_mut(..len) else { return Err(Failure::Stream(wrong)) };
-        if !c.read_exact(frame) {
-            return Err(Failure::ShortInput);
+        for first in (0..side).step_by(rows_at_once) {
+            let rows = &mut buf[..rows_at_once.min(side - first) * row];
+            if !c.read_exact(rows) {
+                return Err(Failure::ShortInput);
+            }
+            crc.update(rows);
+            put(v, first, rows)?;
         }
-        crc.update(frame);
-        put(v, frame)?;
         crate::say!(c, "view {} in ({} of 4)", v.name(), k + 1)?;
     }
     let mut trailer = [0u8; frames::TRAILER_LEN];
@@ -268,9 +285,9 @@ pub fn receive<C: Console>(
 /// Run the inference with the stack below painted (where the console can),
 /// and report how deep it went.
 #[inline(never)]
-fn infer_measured<C: Console>(
+fn infer_measured<C: Console, const N: usize>(
     c: &mut C,
-    arena: &mut Arena,
+    arena: &mut Arena<N>,
     plan: &Plan,
 ) -> Result<handcount_core::forward::Logits, Failure> {
     let mark = c.paint_stack();
@@ -283,8 +300,8 @@ fn infer_measured<C: Console>(
 /// The inference in a frame of its own, below the painted mark (inlined into
 /// its caller, its locals would sit above the mark, unmeasured).
 #[inline(never)]
-fn infer_alone(
-    arena: &mut Arena,
+fn infer_alone<const N: usize>(
+    arena: &mut Arena<N>,
     plan: &Plan,
     after_step: &mut dyn FnMut(usize),
 ) -> Result<handcount_core::forward::Logits, handcount_core::forward::InferenceError> {

@@ -9,7 +9,8 @@
 
 #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
 use handcount_core::forward::Kernels;
-use handcount_core::forward::{Arena, MAX_VIEW_SIDE, Plan};
+use handcount_core::forward::{Arena, Plan};
+use handcount_firmware::RECEIVE_CHUNK;
 #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
 use handcount_firmware::{event, run, say_failure};
 
@@ -24,9 +25,13 @@ mod linux;
 #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
 use linux::sys;
 
-static mut ARENA: Arena = Arena::new();
+// The arena the embedded blob's plan needs (build.rs plans it; on x86 the
+// SIMD kernels' plans, which share no bytes between tensors, take the
+// core's full `ARENA_LEN`).
+include!(concat!(env!("OUT_DIR"), "/arena.rs"));
+static mut ARENA: Arena<ARENA_BYTES> = Arena::sized();
 static mut PLAN: Plan<'static> = Plan::EMPTY;
-static mut FRAME: [u8; MAX_VIEW_SIDE * MAX_VIEW_SIDE * 3] = [0; MAX_VIEW_SIDE * MAX_VIEW_SIDE * 3];
+static mut CHUNK: [u8; RECEIVE_CHUNK] = [0; RECEIVE_CHUNK];
 
 /// The entry point after `linux::_start` (`sp`: the process's initial stack, argc
 /// then argv): one capture from standard input. `handcount-firmware portable`
@@ -41,7 +46,7 @@ extern "C" fn main_linux(sp: *const usize) -> ! {
     let (arena, frame, plan) = unsafe {
         (
             &mut *core::ptr::addr_of_mut!(ARENA),
-            &mut *core::ptr::addr_of_mut!(FRAME),
+            &mut *core::ptr::addr_of_mut!(CHUNK),
             &mut *core::ptr::addr_of_mut!(PLAN),
         )
     };

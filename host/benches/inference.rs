@@ -34,7 +34,7 @@ fn inference(c: &mut Criterion) {
             b.iter(|| {
                 arena.clear();
                 for v in View::ALL {
-                    arena.put_view(&model, v, &views[v.index()]).unwrap();
+                    arena.put_view(&plan, v, &views[v.index()]).unwrap();
                 }
                 black_box(arena.infer(&plan).unwrap())
             })

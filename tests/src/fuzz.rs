@@ -45,10 +45,10 @@ pub fn fix_up_blob(blob: &mut [u8]) {
 
 /// One capture of four copies of `view` through `plan`: once planned,
 /// nothing can fail for size reasons.
-fn infer(arena: &mut Arena, model: &Model, plan: &Plan, view: &[u8]) -> Logits {
+fn infer(arena: &mut Arena, plan: &Plan, view: &[u8]) -> Logits {
     arena.clear();
     for v in View::ALL {
-        arena.put_view(model, v, view).expect("a parsed model takes views of its side");
+        arena.put_view(plan, v, view).expect("a parsed model takes views of its side");
     }
     arena.infer(plan).expect("a planned model runs")
 }
@@ -89,7 +89,7 @@ pub fn blob_forward(data: &[u8]) {
                 continue;
             }
         };
-        let logits = Ok(infer(&mut arena, &model, &plan, &view));
+        let logits = Ok(infer(&mut arena, &plan, &view));
         if let Ok(l) = &logits {
             assert_eq!(l.classes(), model.classes);
             let d = decide(l, &CostModel::default());
@@ -105,7 +105,7 @@ pub fn blob_forward(data: &[u8]) {
     let stored_packed = inference::stored_packed(&model).expect("a parsed model packs");
     let packed_model = Model::parse(&stored_packed, MAX_VIEW_SIDE, MAX_CLASSES).expect("a packed blob parses");
     for (kernels, want) in results {
-        let got = Plan::new(&packed_model, kernels, &[]).map(|plan| infer(&mut arena, &packed_model, &plan, &view));
+        let got = Plan::new(&packed_model, kernels, &[]).map(|plan| infer(&mut arena, &plan, &view));
         assert_eq!(got.map_err(|_| ()), want.map_err(|_| ()), "{kernels:?}: the blob stored packed differs");
     }
 }
@@ -208,9 +208,9 @@ pub fn firmware_stream(data: &[u8]) {
         fix_up_stream(&mut stream);
     }
     let mut c = MemoryConsole { input: &stream, output: Vec::new() };
-    let mut frame = [0u8; MAX_VIEW_SIDE * MAX_VIEW_SIDE * 3];
+    let mut chunk = [0u8; handcount_firmware::RECEIVE_CHUNK];
     let mut plan: Box<Plan> = Box::new(Plan::EMPTY);
-    let result = run(&mut c, &FUZZ_BLOB_PACKED, Kernels::best(), &mut plan, &mut arena(), &mut frame);
+    let result = run(&mut c, &FUZZ_BLOB_PACKED, Kernels::best(), &mut plan, &mut arena(), &mut chunk);
     let text = String::from_utf8(c.output.clone()).expect("the image writes text");
     let counted = text.lines().any(|l| l.starts_with(COUNT));
     match result {

@@ -49,7 +49,7 @@ fn shipped_blobs_reproduce_their_golden_logits_in_the_core_and_the_reference() {
             // Every kernel set this CPU runs (portable, AVX2, AVX-512 VNNI).
             for plan in &plans {
                 for v in View::ALL {
-                    arena.put_view(&model, v, &set.pixels[i][v.index()]).unwrap();
+                    arena.put_view(plan, v, &set.pixels[i][v.index()]).unwrap();
                 }
                 let l = arena.infer(plan).unwrap();
                 assert_eq!(l.values[..], want[..], "{}: {:?} on {}", shape.name(), plan.kernels(), row.capture);

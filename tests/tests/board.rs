@@ -128,3 +128,29 @@ fn the_board_image_refuses_what_the_x86_image_refuses() {
     assert_eq!(out.status.code(), Some(8));
     assert!(String::from_utf8_lossy(&out.stdout).contains("error: cannot open the capture stream"));
 }
+
+/// The DSP kernels give the portable kernels' bytes on Arm instructions:
+/// pseudo-random convolutions of every shape the network uses and awkward
+/// ones, and the `blob_forward` fuzz seeds' blobs inferred with both (the
+/// fuzz target's comparison; the fuzzer itself runs on the host).
+#[test]
+fn the_dsp_kernels_agree_with_the_portable_ones_on_the_board() {
+    tools();
+    let seeds = root().join("fuzz/seeds/blob_forward");
+    let mut inputs: Vec<PathBuf> = std::fs::read_dir(&seeds).unwrap().map(|e| e.unwrap().path()).collect();
+    inputs.sort();
+    for board in BOARDS {
+        let image = board_image(board, "sphere");
+        let out = Command::new(root().join("firmware/boards/qemu-run"))
+            .arg(&image)
+            .arg("kernels-agree")
+            .args(&inputs)
+            .env("HANDCOUNT_BOARD", board)
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert_eq!(out.status.code(), Some(0), "{board}:\n{text}");
+        let line = field(&text, "kernels agree: ");
+        assert!(line.starts_with("512 convolutions, 2 of 3 fuzz inputs inferred"), "{board}: {line}");
+    }
+}

@@ -43,11 +43,11 @@ fn the_seeds_go_past_the_parsers() {
     // The image's protocol on a stream, with the fuzz target's blob: its lines.
     let count = |stream: &[u8]| {
         let mut c = MemoryConsole { input: stream, output: Vec::new() };
-        let mut frame = [0u8; handcount_core::forward::MAX_VIEW_SIDE * handcount_core::forward::MAX_VIEW_SIDE * 3];
+        let mut chunk = [0u8; handcount_firmware::RECEIVE_CHUNK];
         let kernels = handcount_core::forward::Kernels::Portable;
         let mut plan = Box::new(handcount_core::forward::Plan::EMPTY);
         let arena = &mut handcount_tests::fuzz::arena();
-        handcount_firmware::run(&mut c, &FUZZ_BLOB, kernels, &mut plan, arena, &mut frame)
+        handcount_firmware::run(&mut c, &FUZZ_BLOB, kernels, &mut plan, arena, &mut chunk)
             .map(|()| String::from_utf8(c.output).unwrap())
     };
     let lines = count(&stream[1..]).expect("the seed stream counts");

@@ -47,7 +47,7 @@ fn one_inference_allocates_nothing() {
     let n = forward::pack_weights(&model, &mut packed).unwrap();
     plan.prepare(&model, Kernels::best(), &packed[..n]).unwrap();
     for v in View::ALL {
-        arena.put_view(&model, v, &set.pixels[0][v.index()]).unwrap();
+        arena.put_view(&plan, v, &set.pixels[0][v.index()]).unwrap();
     }
     let logits = arena.infer(&plan).unwrap();
     let decision = decide(&logits, &CostModel::default());

@@ -10,6 +10,8 @@ pub mod packed;
 #[cfg(handcount_dsp)]
 pub mod dsp;
 
+mod rand;
+
 #[cfg(target_arch = "x86_64")]
 pub mod avx2;
 #[cfg(target_arch = "x86_64")]
@@ -161,7 +163,7 @@ impl Conv<'_> {
     /// (`ox0 + p >= ow`) repeat the last one. Each weight row is read once
     /// for the whole block.
     #[inline(always)]
-    fn accumulate_block<D: Dot4>(
+    fn accumulate_block<D: Taps>(
         &self,
         x: &Tensor,
         oy: usize,
@@ -178,11 +180,8 @@ impl Conv<'_> {
         // remainder to run. The last rows, whose padded span would leave the
         // weights, stay exact.
         let padded = taps.next_multiple_of(DOT_STEP).min(MAX_TAPS);
-        for (p, patch) in patches.iter_mut().enumerate() {
-            self.gather(x, oy, (ox0 + p).min(ow - 1), patch);
-            patch[taps..padded].fill(0);
-        }
-        let [a0, a1, a2, a3] = patches.each_ref().map(|p| &p[..padded]);
+        D::gather_block(self, x, oy, (ox0, ow), (taps, padded), patches);
+        let patches = &*patches;
         for (co, &bias) in self.bias[..self.c_out].iter().enumerate() {
             let s = if self.packed {
                 // A packed row: copied out in the blob's order ROW_CHUNK taps
@@ -192,7 +191,7 @@ impl Conv<'_> {
                 for from in (0..padded).step_by(ROW_CHUNK) {
                     let n = (padded - from).min(ROW_CHUNK);
                     packed::unpack_taps(self.weights, taps, co, from, &mut row[..n]);
-                    let part = D::dot4([a0, a1, a2, a3].map(|a| &a[from..from + n]), &row[..n]);
+                    let part = D::dot4(patches, from, &row[..n]);
                     for (s, p) in s.iter_mut().zip(part) {
                         *s = s.wrapping_add(p);
                     }
@@ -204,7 +203,7 @@ impl Conv<'_> {
                     Some(w) => w,
                     None => &self.weights[start..start + taps],
                 };
-                D::dot4([a0, a1, a2, a3], w)
+                D::dot4(patches, 0, w)
             };
             for (a, s) in acc.iter_mut().zip(s) {
                 // Wrapping, as the SIMD kernels' lanes do: exact whenever the
@@ -368,23 +367,58 @@ fn dot4_wide(a: [&[i16]; BLOCK], w: &[u8]) -> [i32; BLOCK] {
     out
 }
 
-/// The multiply-accumulate at the heart of the portable convolution: four
-/// dot products of one weight row (bytes read as i8) with four pixels'
-/// patches (i16, zero point removed), exact in wrapping i32. The portable
-/// kernels use [`dot4_wide`]; the ARMv7E-M kernels ([`dsp`]) the DSP
-/// extension's dual multiply-accumulate, with the same gather, blocking and
-/// output stage around it.
-pub(crate) trait Dot4 {
-    fn dot4(a: [&[i16]; BLOCK], w: &[u8]) -> [i32; BLOCK];
+/// The heart of the blocked convolution: how a block's [`BLOCK`] patches
+/// (input values under the kernel, zero point removed, as i16) are laid out
+/// in the patch buffer, and the four dot products of one weight row (bytes
+/// read as i8) with them, exact in wrapping i32. The portable kernels
+/// ([`Wide`]) keep one patch per pixel in the weights' order; the ARMv7E-M
+/// kernels ([`dsp`]) interleave them for the DSP extension's dual
+/// multiply-accumulate. The blocking, weight rows and output stage around
+/// them are the same code.
+pub(crate) trait Taps {
+    /// Gather the patches of output pixels `(oy, ox0 + p)` (past the row's
+    /// end, `ox0 + p >= ow`, the last one again), taps `taps..padded` zero.
+    fn gather_block(
+        conv: &Conv,
+        x: &Tensor,
+        oy: usize,
+        cols: (usize, usize),
+        taps: (usize, usize),
+        patches: &mut [[i16; MAX_TAPS]; BLOCK],
+    );
+    /// The four dot products of taps `from..from + w.len()` with `w`.
+    fn dot4(patches: &[[i16; MAX_TAPS]; BLOCK], from: usize, w: &[u8]) -> [i32; BLOCK];
 }
 
-/// [`dot4_wide`]: plain Rust with [`wide`]'s vectors.
+/// A block's patch buffer, word-aligned: the ARMv7E-M kernels read it two
+/// words at a time (`LDRD`, which faults on an address that is not).
+#[repr(align(4))]
+struct Patches([[i16; MAX_TAPS]; BLOCK]);
+
+/// The portable layout and dot products ([`dot4_wide`], plain Rust with
+/// [`wide`]'s vectors).
 pub(crate) struct Wide;
 
-impl Dot4 for Wide {
+impl Taps for Wide {
     #[inline(always)]
-    fn dot4(a: [&[i16]; BLOCK], w: &[u8]) -> [i32; BLOCK] {
-        dot4_wide(a, w)
+    fn gather_block(
+        conv: &Conv,
+        x: &Tensor,
+        oy: usize,
+        (ox0, ow): (usize, usize),
+        (taps, padded): (usize, usize),
+        patches: &mut [[i16; MAX_TAPS]; BLOCK],
+    ) {
+        for (p, patch) in patches.iter_mut().enumerate() {
+            conv.gather(x, oy, (ox0 + p).min(ow - 1), patch);
+            patch[taps..padded].fill(0);
+        }
+    }
+
+    #[inline(always)]
+    fn dot4(patches: &[[i16; MAX_TAPS]; BLOCK], from: usize, w: &[u8]) -> [i32; BLOCK] {
+        let to = (from + w.len()).min(MAX_TAPS);
+        dot4_wide(patches.each_ref().map(|p| &p[from..to]), w)
     }
 }
 
@@ -409,7 +443,7 @@ fn check_conv(
     conv: &Conv,
     shortcut: Option<&Shortcut>,
     zp_out: i32,
-    out: &[i8],
+    out_len: usize,
 ) -> Result<(usize, usize), KernelError> {
     x.check()?;
     conv.check(x.c)?;
@@ -429,7 +463,7 @@ fn check_conv(
     }
     let sc =
         shortcut.map(|s| (s.conv.c_out, (s.conv.out_side(s.input.h), s.conv.out_side(s.input.w)), s.to_main.len()));
-    check_fit(conv.c_out, (oh, ow), sc, out)?;
+    check_fit(conv.c_out, (oh, ow), sc, out_len)?;
     Ok((oh, ow))
 }
 
@@ -440,14 +474,14 @@ pub(crate) fn check_fit(
     c_out: usize,
     (oh, ow): (usize, usize),
     shortcut: Option<(usize, (usize, usize), usize)>,
-    out: &[i8],
+    out_len: usize,
 ) -> Result<(), KernelError> {
     if let Some((sc_c_out, sides, to_main)) = shortcut
         && (sc_c_out != c_out || sides != (oh, ow) || to_main < c_out)
     {
         return Err(KernelError::BadShape);
     }
-    if out.len() < oh * ow * c_out {
+    if out_len < oh * ow * c_out {
         return Err(KernelError::BufferTooSmall);
     }
     Ok(())
@@ -466,24 +500,101 @@ pub fn conv2d(
     relu: bool,
     out: &mut [i8],
 ) -> Result<(), KernelError> {
-    conv2d_with::<Wide>(x, conv, shortcut, zp_out, relu, out)
+    let mut mem = Separate { input: x.data, shortcut_input: shortcut.map_or(&[], |s| s.input.data), out };
+    conv2d_with::<Wide, _>(x, conv, shortcut, zp_out, relu, &mut mem, true)
 }
 
-/// [`conv2d`] with the dot products of `D`.
-#[inline(always)]
-pub(crate) fn conv2d_with<D: Dot4>(
+/// Where a convolution reads its inputs and writes its output: separate
+/// slices ([`conv2d`]), or one buffer ([`InArena`]) in which the output may
+/// share bytes with an input it writes over once read. The kernels borrow
+/// each afresh around every block of pixels (read, then write), which is
+/// what lets both live in one buffer in safe Rust.
+pub(crate) trait Memory {
+    fn input(&self) -> &[i8];
+    fn shortcut_input(&self) -> &[i8];
+    fn out(&mut self) -> &mut [i8];
+}
+
+pub(crate) struct Separate<'a> {
+    pub input: &'a [i8],
+    pub shortcut_input: &'a [i8],
+    pub out: &'a mut [i8],
+}
+
+impl Memory for Separate<'_> {
+    fn input(&self) -> &[i8] {
+        self.input
+    }
+    fn shortcut_input(&self) -> &[i8] {
+        self.shortcut_input
+    }
+    fn out(&mut self) -> &mut [i8] {
+        self.out
+    }
+}
+
+/// A convolution's tensors in one buffer, the arena, as byte ranges; the
+/// output may overlap an input it reads for the last time if it starts far
+/// enough below it ([`crate::planner::overlap_gap`]): the portable and DSP
+/// kernels write output row `r` only after reading the input rows under
+/// it, never rows above those they still need. A range outside the buffer
+/// reads as empty (the kernels' checks then refuse it).
+pub struct InArena<'a> {
+    pub buf: &'a mut [i8],
+    pub input: core::ops::Range<usize>,
+    pub shortcut_input: core::ops::Range<usize>,
+    pub out: core::ops::Range<usize>,
+}
+
+impl Memory for InArena<'_> {
+    fn input(&self) -> &[i8] {
+        self.buf.get(self.input.clone()).unwrap_or(&[])
+    }
+    fn shortcut_input(&self) -> &[i8] {
+        self.buf.get(self.shortcut_input.clone()).unwrap_or(&[])
+    }
+    fn out(&mut self) -> &mut [i8] {
+        self.buf.get_mut(self.out.clone()).unwrap_or(&mut [])
+    }
+}
+
+/// [`conv2d`] over tensors in the arena (`x`'s and the shortcut input's
+/// `data` are not read: `mem` says where they are).
+pub fn conv2d_in(
+    mem: &mut InArena,
     x: &Tensor,
     conv: &Conv,
     shortcut: Option<&Shortcut>,
     zp_out: i32,
     relu: bool,
-    out: &mut [i8],
 ) -> Result<(), KernelError> {
-    let sides = check_conv(x, conv, shortcut, zp_out, out)?;
-    if is_narrow(conv, x.c, shortcut.is_some()) {
-        conv_narrow(x, conv, zp_out, relu, out, sides);
+    conv2d_with::<Wide, _>(x, conv, shortcut, zp_out, relu, mem, true)
+}
+
+/// [`conv2d`] with the patches and dot products of `D`, over `mem`;
+/// `narrow`: whether the few-taps layers (the stem) go to [`conv_narrow`].
+#[inline(always)]
+pub(crate) fn conv2d_with<D: Taps, M: Memory>(
+    x: &Tensor,
+    conv: &Conv,
+    shortcut: Option<&Shortcut>,
+    zp_out: i32,
+    relu: bool,
+    mem: &mut M,
+    narrow: bool,
+) -> Result<(), KernelError> {
+    let out_len = mem.out().len();
+    let x = Tensor { data: mem.input(), ..*x };
+    let sc = shortcut.map(|s| Shortcut { input: Tensor { data: mem.shortcut_input(), ..s.input }, ..*s });
+    // The checks see the real slices; the output's length is all they read of it.
+    let sides = check_conv(&x, conv, sc.as_ref(), zp_out, out_len)?;
+    // The shapes only, from here on (the kernels read the data through `mem`).
+    let x = Tensor { data: &[], ..x };
+    let sc = shortcut.map(|s| Shortcut { input: Tensor { data: &[], ..s.input }, ..*s });
+    if narrow && is_narrow(conv, x.c, sc.is_some()) {
+        conv_narrow(&x, conv, zp_out, relu, mem, sides);
     } else {
-        conv_blocked::<D>(x, conv, shortcut, zp_out, relu, out, sides);
+        conv_blocked::<D, M>(&x, conv, sc.as_ref(), zp_out, relu, mem, sides);
     }
     Ok(())
 }
@@ -516,7 +627,7 @@ const NARROW_PIXELS: usize = 32;
 ///
 /// Never inlined, as [`conv_blocked`].
 #[inline(never)]
-fn conv_narrow(x: &Tensor, conv: &Conv, zp_out: i32, relu: bool, out: &mut [i8], (oh, ow): (usize, usize)) {
+fn conv_narrow<M: Memory>(x: &Tensor, conv: &Conv, zp_out: i32, relu: bool, mem: &mut M, (oh, ow): (usize, usize)) {
     const PAIRS: usize = NARROW_TAPS / 2;
     const GROUPS: usize = NARROW_CHANNELS / 4;
     let (taps, c_out) = (conv.k * conv.k * x.c, conv.c_out);
@@ -544,9 +655,11 @@ fn conv_narrow(x: &Tensor, conv: &Conv, zp_out: i32, relu: bool, out: &mut [i8],
     for oy in 0..oh {
         for ox0 in (0..ow).step_by(NARROW_PIXELS) {
             let n = (ow - ox0).min(NARROW_PIXELS);
+            let x = Tensor { data: mem.input(), ..*x };
             for (i, patch) in patches[..n].iter_mut().enumerate() {
-                conv.gather(x, oy, ox0 + i, patch); // the tail past `taps` stays 0
+                conv.gather(&x, oy, ox0 + i, patch); // the tail past `taps` stays 0
             }
+            let out = mem.out();
             for (i, patch) in patches[..n].iter().enumerate() {
                 let mut acc = [i32x4::ZERO; GROUPS];
                 for (pair, wp) in patch.chunks_exact(2).zip(&w).take(pairs) {
@@ -578,20 +691,21 @@ fn conv_narrow(x: &Tensor, conv: &Conv, zp_out: i32, relu: bool, out: &mut [i8],
 /// stack only while it runs, not in the frame of a caller that runs the
 /// SIMD kernels or [`conv_narrow`] instead.
 #[inline(never)]
-fn conv_blocked<D: Dot4>(
+fn conv_blocked<D: Taps, M: Memory>(
     x: &Tensor,
     conv: &Conv,
     shortcut: Option<&Shortcut>,
     zp_out: i32,
     relu: bool,
-    out: &mut [i8],
+    mem: &mut M,
     (oh, ow): (usize, usize),
 ) {
     let lo = if relu { zp_out } else { -128 };
     let stage = OutputStage::new(zp_out, lo);
     let out_scales = scales(conv.requant, conv.c_out);
     let to_main = shortcut.map(|s| scales(s.to_main, conv.c_out));
-    let mut patches = [[0i16; MAX_TAPS]; BLOCK];
+    let mut buffer = Patches([[0i16; MAX_TAPS]; BLOCK]);
+    let patches = &mut buffer.0;
     let mut acc = [[0i32; MAX_CHANNELS]; BLOCK];
     // A piece of one channel's weights of a packed convolution, in the
     // blob's order.
@@ -606,14 +720,16 @@ fn conv_blocked<D: Dot4>(
                 a[..c_out].fill(0);
             }
             if let (Some(s), Some(to_main)) = (shortcut, &to_main) {
-                s.conv.accumulate_block::<D>(&s.input, oy, (ox0, ow), &mut patches, &mut acc, &mut row);
+                let input = Tensor { data: mem.shortcut_input(), ..s.input };
+                s.conv.accumulate_block::<D>(&input, oy, (ox0, ow), patches, &mut acc, &mut row);
                 for a in &mut acc {
                     for (a, &scale) in a[..c_out].iter_mut().zip(&to_main[..c_out]) {
                         *a = scale.rescale(*a);
                     }
                 }
             }
-            conv.accumulate_block::<D>(x, oy, (ox0, ow), &mut patches, &mut acc, &mut row);
+            conv.accumulate_block::<D>(&Tensor { data: mem.input(), ..*x }, oy, (ox0, ow), patches, &mut acc, &mut row);
+            let out = mem.out();
             for (p, a) in acc.iter().enumerate().take(ow - ox0) {
                 let dst = &mut out[(oy * ow + ox0 + p) * c_out..][..c_out];
                 stage.apply_all(dst, &a[..c_out], &out_scales[..c_out]);
@@ -688,29 +804,7 @@ pub(crate) mod testing {
     pub type PackedKernel =
         fn(&Tensor, &PackedConv, Option<&PackedShortcut>, i32, bool, &mut [i8]) -> Result<(), KernelError>;
 
-    /// xorshift: the same pseudo-random bytes on every run.
-    struct Rand(u32);
-    impl Rand {
-        fn next(&mut self) -> u32 {
-            self.0 ^= self.0 << 13;
-            self.0 ^= self.0 >> 17;
-            self.0 ^= self.0 << 5;
-            self.0
-        }
-        fn i8s<const N: usize>(&mut self) -> [i8; N] {
-            core::array::from_fn(|_| self.next() as i8)
-        }
-        /// `high`: every shift at least 32 (the SIMD kernels' i32 output path).
-        fn requant(&mut self, high: bool) -> Requant {
-            let low_n = if high { 32 } else { 1 };
-            match self.next() % 8 {
-                0 => Requant { m: 0, n: low_n },
-                1 => Requant { m: i32::MAX, n: low_n + (self.next() % 8) as u8 }, // saturates
-                _ if high => Requant { m: (1 << 30) + (self.next() >> 2) as i32, n: 32 + (self.next() % 24) as u8 },
-                _ => Requant { m: (1 << 30) + (self.next() >> 2) as i32, n: 8 + (self.next() % 16) as u8 },
-            }
-        }
-    }
+    use super::rand::Rand;
 
     /// Room for every tensor of the cases below (the widest: 3 x 301 x 16).
     const BYTES: usize = 3 * 301 * 16;

@@ -148,7 +148,7 @@ pub fn check(
     }
     let sc =
         shortcut.map(|s| (s.conv.c_out, (s.conv.out_side(s.input.h), s.conv.out_side(s.input.w)), s.to_main.len()));
-    super::check_fit(conv.c_out, (oh, ow), sc, out)?;
+    super::check_fit(conv.c_out, (oh, ow), sc, out.len())?;
     Ok((oh, ow))
 }
 

@@ -169,8 +169,9 @@ fn count(out: &mut sys::Stdio, runs: usize) -> Result<(), Failure> {
     let mut input = alloc::vec![0.0f32; 3 * side * side];
     // SAFETY: single-threaded image, and this is the only reference made.
     let frame = unsafe { &mut *core::ptr::addr_of_mut!(FRAME) };
-    receive(out, VIEW_SIDE, frame, |v, pixels| {
-        // The frame holds exactly one view of VIEW_SIDE (receive checked the side).
+    receive(out, VIEW_SIDE, frame, |v, _first_row, pixels| {
+        // The frame holds exactly one view of VIEW_SIDE (receive checked the
+        // side), so each view comes whole, from row 0.
         handcount_net::put_view(&mut input, VIEW_SIDE, v.tile(), pixels);
         Ok(())
     })?;

@@ -76,7 +76,7 @@ struct Timing {
     steps: Vec<f64>,
 }
 
-fn time(plan: &Plan, model: &handcount_core::blob::Model, views: &[Vec<u8>; 4], runs: u32, layers: bool) -> Timing {
+fn time(plan: &Plan, views: &[Vec<u8>; 4], runs: u32, layers: bool) -> Timing {
     let mut arena = Box::new(Arena::new());
     let n = plan.steps();
     let mut per_step: Vec<Vec<f64>> = vec![Vec::with_capacity(runs as usize); n];
@@ -97,7 +97,7 @@ fn time(plan: &Plan, model: &handcount_core::blob::Model, views: &[Vec<u8>; 4], 
             }
         };
         for v in View::ALL {
-            arena.put_view(model, v, &views[v.index()]).expect("views of the model's size");
+            arena.put_view(plan, v, &views[v.index()]).expect("views of the model's size");
         }
         std::hint::black_box(arena.infer_observed(plan, &mut on_step).expect("a planned model runs"));
         let dt = t.elapsed().as_secs_f64();
@@ -172,7 +172,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     for &k in &sets {
         let plan = inference::plan(&model, k, &packed).map_err(|e| anyhow::anyhow!(e))?;
         macs = plan.macs();
-        let t = time(&plan, &model, &views, a.runs, a.layers);
+        let t = time(&plan, &views, a.runs, a.layers);
         timings.push(t);
         plans.push(plan);
     }

@@ -68,7 +68,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             }
             println!("note: {} is {w}x{h} px, {}", path.display(), done.join(", "));
         }
-        arena.put_view(&model, v, &rgb).map_err(|e| anyhow::anyhow!("{}: {e:?}", v.name()))?;
+        arena.put_view(&plan, v, &rgb).map_err(|e| anyhow::anyhow!("{}: {e:?}", v.name()))?;
     }
     let logits = arena.infer(&plan).map_err(|e| anyhow::anyhow!("inference: {e:?}"))?;
     let costs = CostModel::new(a.over_cost, a.min_confidence).map_err(|e| anyhow::anyhow!("{e}"))?;

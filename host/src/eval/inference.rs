@@ -88,7 +88,7 @@ pub fn core_run(
                 arena.clear();
                 let failed = |source| CoreError::Inference { capture: set.rows[i].capture.clone(), source };
                 for v in View::ALL {
-                    arena.put_view(model, v, &set.pixels[i][v.index()]).map_err(failed)?;
+                    arena.put_view(plan, v, &set.pixels[i][v.index()]).map_err(failed)?;
                 }
                 arena.infer(plan).map_err(failed)
             },
