@@ -113,8 +113,8 @@ estimate() {  # name MHz cpi_lo cpi_hi
       n, f, lo, hi, d * lo / 1e6, d * hi / 1e6, d * lo / f / 1e3, d * hi / f / 1e3, m / (d * hi), m / (d * lo),
       p * lo / f / 1e3, p * hi / f / 1e3 }'
 }
-estimate "Cortex-M4" 168 1.0 1.45
-estimate "Cortex-M7" 480 0.6 1.0
+estimate "Cortex-M4" 168 1.35 1.7
+estimate "Cortex-M7" 480 0.65 1.0
 budget_flash=$(( 512 * 1024 )) budget_ram=$(( 128 * 1024 ))
 echo "budgets: flash $(kib $flash) of $(kib $budget_flash), ram $(kib $ram) of $(kib $budget_ram): $( (( flash <= budget_flash && ram <= budget_ram )) && echo within || echo OVER)"
 (( good == all ))

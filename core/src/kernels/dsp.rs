@@ -118,8 +118,24 @@ impl Taps for Smlad {
             // Inside the input with whole words of taps per kernel row: each
             // row's taps straight from the input, four at a time.
             let inside = iy0 >= 0 && iy0 as usize + k <= x.h && ix0 >= 0 && ix0 as usize + k <= x.w;
-            if !(inside && run.is_multiple_of(4)) {
+            if !inside {
                 Self::gather_placed(conv, x, (oy, ox), p, flat);
+                continue;
+            }
+            if !run.is_multiple_of(4) {
+                // Inside, but kernel rows that are not whole words of taps
+                // (the 3-channel stem's 9): each row's run straight in, a
+                // value at a time.
+                let zp = x.zero_point as i16;
+                for ky in 0..k {
+                    let at = ((iy0 as usize + ky) * x.w + ix0 as usize) * c_in;
+                    let Some(src) = x.data.get(at..at + run) else { continue };
+                    for (j, &v) in src.iter().enumerate() {
+                        if let Some(d) = flat.get_mut(slot(ky * run + j, p)) {
+                            *d = v as i16 - zp;
+                        }
+                    }
+                }
                 continue;
             }
             for ky in 0..k {
