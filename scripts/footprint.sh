@@ -5,18 +5,12 @@
 # the inference on a golden capture, and reports the deepest byte touched),
 # for the portable kernels (what a board runs) and the fastest on this CPU.
 #
-#   scripts/footprint.sh [--float] [--board] [MODEL.hcm]     (default models/sphere.hcm)
+#   scripts/footprint.sh [--float] [MODEL.hcm]     (default models/sphere.hcm)
 #
 # Budgets: flash (code + read-only data) <= 512 KiB, static RAM + stack
 # <= 192 KiB, no heap (the image has no allocator).
 #
-# --board: also link the board image (Cortex-M4F/M7, thumbv7em-none-eabihf;
-# `rustup target add thumbv7em-none-eabihf`) into a memory map of exactly the
-# budgets (512 KiB flash, 192 KiB RAM: the linker refuses what does not fit),
-# the board support package's two functions stood in by address 0 (a size
-# build, never run), and print its sections. Its stack is not measured (no
-# board here); the RAM line adds the x86 image's portable-kernel stack as the
-# estimate.
+# The board image (Cortex-M4F/M7 on QEMU, measured there): scripts/board.sh.
 #
 # --float: also build the float comparison image (firmware/float-image: the
 # same network in f32 on Burn's ndarray backend, no std, with a heap) with
@@ -27,12 +21,11 @@
 # 1,000), the float image by its own `time` (median of 51).
 set -euo pipefail
 flash_budget=$(( 512 * 1024 )) ram_budget=$(( 192 * 1024 ))
-float=0 board=0
+float=0
 while [[ ${1:-} == --* ]]; do
   case $1 in
     --float) float=1 ;;
-    --board) board=1 ;;
-    *) echo "unknown option $1 (--float, --board)" >&2; exit 2 ;;
+    *) echo "unknown option $1 (--float; the board: scripts/board.sh)" >&2; exit 2 ;;
   esac
   shift
 done
@@ -65,33 +58,6 @@ printf '%-40s %s   (budget %s)\n' "RAM = static + worst stack" "$(kib $(( ram + 
 printf '%-40s %s\n' "heap" "none (no allocator linked)"
 within=1; (( flash <= flash_budget && ram + worst <= ram_budget )) || within=0
 (( within )) && echo "within budget" || echo "OVER BUDGET"
-
-if (( board )); then
-  target=thumbv7em-none-eabihf
-  rustup target list --installed 2>/dev/null | grep -qx $target \
-    || { echo "--board needs the Arm target: rustup target add $target" >&2; exit 2; }
-  map=$(mktemp -d)
-  printf 'MEMORY\n{\n  FLASH : ORIGIN = 0x08000000, LENGTH = %d\n  RAM   : ORIGIN = 0x20000000, LENGTH = %d\n}\n' \
-    $flash_budget $ram_budget > "$map/memory.x"
-  HANDCOUNT_FIRMWARE_MODEL=$model CARGO_TARGET_DIR=target/board \
-    CARGO_TARGET_THUMBV7EM_NONE_EABIHF_RUSTFLAGS="-L $map -C link-arg=-Tlink.x -C link-arg=-Tdefmt.x -C link-arg=--defsym=board_read_frame=0 -C link-arg=--defsym=board_send=0" \
-    cargo build -q -p handcount-firmware --features image,defmt --profile firmware --target $target
-  bimage=target/board/$target/firmware/handcount-firmware
-  bvec=$(sec .vector_table "$bimage") btext=$(sec .text "$bimage") brodata=$(sec .rodata "$bimage")
-  bdata=$(sec .data "$bimage") bbss=$(( $(sec .bss "$bimage") + $(sec .uninit "$bimage") ))
-  bflash=$(( bvec + btext + brodata + bdata )) bram=$(( bdata + bbss ))
-  echo
-  echo "board image ($target, portable kernels, defmt over RTT): $bimage"
-  printf '%-40s %s\n' "code (.vector_table + .text)" "$(kib $(( bvec + btext )))"
-  printf '%-40s %s\n' "read-only data (.rodata, model inside)" "$(kib "$brodata")"
-  printf '%-40s %s\n' "initialised data (.data: the plan)" "$(kib "$bdata")"
-  printf '%-40s %s\n' "static RAM (.bss, .uninit)" "$(kib "$bbss")"
-  printf '%-40s %s   (budget %s)\n' "flash = code + read-only + data" "$(kib $bflash)" "$(kib $flash_budget)"
-  printf '%-40s %s   (budget %s)\n' "RAM = data + static + x86 stack" "$(kib $(( bram + stack_portable )))" "$(kib $ram_budget)"
-  if (( bflash <= flash_budget && bram + stack_portable <= ram_budget )); then echo "within budget"
-  else echo "OVER BUDGET"; within=0; fi
-  rm -r "$map"
-fi
 
 if (( float )); then
   bpk=$(dirname "$model")/$(basename "$model" .hcm)/model.bpk

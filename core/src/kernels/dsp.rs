@@ -1,12 +1,16 @@
-//! The ARMv7E-M kernels (Cortex-M4, M7): the portable convolution's gather,
-//! blocking and output stage, with its dot products on the DSP extension's
-//! dual 16-bit multiply-accumulate, as CMSIS-NN's `arm_nn_mat_mult` kernels
-//! do it: four weights are loaded as one word and sign-extended into two
-//! pairs of i16 (`SXTB16`, `PKHBT`/`PKHTB`), each pair multiplied with a
-//! pixel's two i16 taps and both products added to the accumulator by one
-//! `SMLAD`. A weight word serves the four pixels of a block, so 16
-//! multiply-accumulates take one weight load, four widening instructions,
-//! eight activation loads and eight `SMLAD`s.
+//! The ARMv7E-M kernels (Cortex-M4, M7): the portable convolution's
+//! blocking, weight rows and output stage, with its patches and dot
+//! products on the DSP extension, the way CMSIS-NN's `arm_nn_mat_mult`
+//! kernels do it: int8 widened to pairs of int16 and multiplied pairwise by
+//! the dual multiply-accumulate `SMLAD`. CMSIS-NN reorders the weights
+//! offline so that `SXTB16` (which sign-extends bytes 0 and 2 of a word, or
+//! 1 and 3 after a rotation) yields pairs in the activations' order; here
+//! the weights stay as the blob has them and the gathered patches are
+//! interleaved instead ([`Smlad`]: taps `t0 t2 t1 t3`), so a word of four
+//! weights is two `SXTB16`s and serves the four pixels of a block: 16
+//! multiply-accumulates take one weight load, two widenings, four `LDRD`s
+//! of taps and eight `SMLAD`s (17 instructions with the loop's compare and
+//! branch, on the board: firmware/README.md, "The board").
 //!
 //! Bit-exact with the portable kernels: every product is at most 255 * 128
 //! in size, and `SMLAD`'s sum wraps as the portable kernels' wrapping i32
