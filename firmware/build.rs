@@ -18,9 +18,11 @@ fn main() {
     let model = model.canonicalize().unwrap_or(model);
     println!("cargo:rerun-if-changed={}", model.display());
     let arch = std::env::var("CARGO_CFG_TARGET_ARCH").unwrap_or_default();
-    // A blob that does not parse is embedded as it is: the image refuses it
-    // at run time (exit 2), as it would any bad blob.
-    let bytes = std::fs::read(&model).unwrap_or_default();
+    // A file that is not there is refused here, by name; a blob that does
+    // not parse is embedded as it is: the image refuses it at run time
+    // (exit 2), as it would any bad blob.
+    let bytes = std::fs::read(&model)
+        .unwrap_or_else(|e| panic!("HANDCOUNT_FIRMWARE_MODEL: cannot read the blob {}: {e}", model.display()));
     let parsed = Model::parse(&bytes, MAX_VIEW_SIDE, MAX_CLASSES);
     // The arena: what the board's kernels (portable, DSP: the same plan)
     // need for this blob; the x86 image keeps the full arena for its SIMD

@@ -26,7 +26,7 @@ for shape in $shapes; do
   train="$work/$shape-calibration" fresh="$work/$shape-fresh"
   [[ -d "$train" ]] || $bin simulate --shape "$shape" --n 2000 --seed 11 --counts paper --out "$train"
   [[ -d "$fresh" ]] || $bin simulate --shape "$shape" --n 2000 --seed 12 --counts paper --out "$fresh"
-  $bin export --model "models/$shape/model.bpk" --calibration "$train" --captures 256 --prior "$prior" --out "models/$shape.hcm"
+  $bin export --model "models/$shape/model.bpk" --calibration "$train" --captures 256 --prior "$prior" --out "models/$shape.hcm" --force
   $bin verify --model "models/$shape.hcm" --data "$fresh" --float "models/$shape/model.bpk" --prior "$prior" --report "$work/$shape-verify.json" \
     || echo "warning: $shape: the core and the reference differ"
   $bin eval --model "models/$shape.hcm" --data "$fresh" --report "$work/$shape-int8-fresh.json" \

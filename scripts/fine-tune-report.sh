@@ -47,7 +47,7 @@ for shape in $shapes; do
       t0=$(date +%s.%N)
       $bin train --data "$set_dir" --init "$models/$shape/model.bpk" "${recipe[@]}" --out "$run" --force
       t1=$(date +%s.%N)
-      $bin export --model "$run/model.bpk" --calibration "$set_dir" --prior paper --out "$run/$shape.hcm"
+      $bin export --model "$run/model.bpk" --calibration "$set_dir" --prior paper --out "$run/$shape.hcm" --force
       t2=$(date +%s.%N)
       jq -n --arg t "$(echo "$t1 - $t0" | bc)" --arg e "$(echo "$t2 - $t1" | bc)" \
         '{train_seconds: ($t | tonumber), export_seconds: ($e | tonumber)}' > "$run/timing.json"

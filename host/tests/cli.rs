@@ -111,6 +111,17 @@ fn a_model_file_alone_is_enough_to_evaluate_and_export() {
     let args = ["export", "--model", alone.to_str().unwrap(), "--calibration", &golden, "--captures", "6"];
     let o = handcount(&[&args[..], &["--out", blob.to_str().unwrap()]].concat());
     assert!(o.status.success() && blob.is_file(), "{}", text(&o));
+    // An existing blob is kept unless --force; a strength outside 0..=1 is refused.
+    let before = std::fs::read(&blob).unwrap();
+    let o = handcount(&[&args[..], &["--out", blob.to_str().unwrap()]].concat());
+    assert!(!o.status.success() && text(&o).contains("use --force"), "{}", text(&o));
+    assert_eq!(std::fs::read(&blob).unwrap(), before);
+    let o = handcount(&[&args[..], &["--out", blob.to_str().unwrap(), "--force"]].concat());
+    assert!(o.status.success(), "{}", text(&o));
+    for bad in ["NaN", "2", "1.5"] {
+        let o = handcount(&[&args[..], &["--out", blob.to_str().unwrap(), "--force", "--equalize", bad]].concat());
+        assert!(!o.status.success() && text(&o).contains("--equalize"), "{bad}: {}", text(&o));
+    }
 }
 
 /// Fine-tuning a shipped model on recorded captures takes the network's shape

@@ -24,10 +24,8 @@ fn shipped_blobs_reproduce_their_golden_logits_in_the_core_and_the_reference() {
     for shape in ObjectShape::ALL {
         let blob_path = root().join("models").join(format!("{}.hcm", shape.name()));
         let golden_dir = root().join("tests/golden").join(shape.name());
-        if !blob_path.is_file() {
-            continue;
-        }
-        let bytes = std::fs::read(&blob_path).unwrap();
+        let bytes =
+            std::fs::read(&blob_path).unwrap_or_else(|e| panic!("{}: a shipped blob: {e}", blob_path.display()));
         let model = inference::parse(&bytes).expect("the shipped blob parses");
         let net = blob::from_blob(&bytes).expect("the host reads it too");
         // The writer on the core's layout writes the shipped bytes back from

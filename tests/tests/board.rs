@@ -14,7 +14,7 @@ use std::process::Command;
 
 #[path = "common/image.rs"]
 mod image;
-use image::{SHAPES, field, golden, logits, refusals, root};
+use image::{SHAPES, STACK_BUDGET, field, golden, logits, refusals, root};
 
 const TARGET: &str = "thumbv7em-none-eabihf";
 const BOARDS: [&str; 2] = ["an386", "an500"];
@@ -88,7 +88,10 @@ fn the_board_image_gives_the_golden_logits_on_both_boards_with_both_kernel_sets(
                     assert_eq!(logits(&out), want, "{board} {shape} {capture} {kernels}:\n{out}");
                     assert_eq!(out.lines().filter(|l| l.starts_with("view ")).count(), 4, "{out}");
                     let stack: usize = field(&out, STACK_PEAK).parse().unwrap();
-                    assert!(stack > 1024 && stack < 64 * 1024, "stack {stack} bytes:\n{out}");
+                    assert!(
+                        stack > 1024 && stack <= STACK_BUDGET,
+                        "stack {stack} bytes, over the {STACK_BUDGET} budget:\n{out}"
+                    );
                     // defmt's frames on UART0: rzCOBS, each ending in 0.
                     assert!(log.len() >= 3 && log.contains(&0), "{board}: no defmt frames on the UART: {log:?}");
                 }

@@ -13,7 +13,7 @@ use std::process::{Command, Stdio};
 
 #[path = "common/image.rs"]
 mod image;
-use image::{field, refusals, root, stream};
+use image::{STACK_BUDGET, field, refusals, root, stream};
 
 /// Build the image with `model` embedded (its own target dir, so the outer
 /// cargo's build lock is not in the way) and return its path.
@@ -91,7 +91,7 @@ fn the_firmware_image_prints_the_golden_logits_for_every_shipped_model() {
                 assert!(decision == format!("act on {act}") || decision.starts_with("look again (p = "), "{out}");
                 assert_eq!(out.lines().filter(|l| l.starts_with("view ")).count(), 4, "one line per streamed view");
                 let stack: usize = field(&out, STACK_PEAK).parse().unwrap();
-                assert!(stack > 0 && stack < 64 * 1024, "stack {stack} bytes");
+                assert!(stack > 0 && stack <= STACK_BUDGET, "stack {stack} bytes, over the {STACK_BUDGET} budget");
             }
             checked += 1;
         }
@@ -214,4 +214,23 @@ fn the_float_image_counts_as_the_host_float_model_on_every_golden_capture() {
         }
     }
     assert_eq!(checked, 18);
+}
+
+/// A model path that names no file is refused when the image is built, by
+/// name (not embedded as an empty blob that the image refuses later).
+#[test]
+fn building_the_image_with_a_missing_blob_fails_naming_it() {
+    // A target dir of its own: the failed build must not touch the images
+    // the other tests run.
+    let target = Path::new(env!("CARGO_TARGET_TMPDIR")).join("firmware-missing-blob");
+    let out = Command::new(env!("CARGO"))
+        .current_dir(root())
+        .args(["build", "-q", "--locked", "--profile", "firmware", "-p", "handcount-firmware", "--features", "image"])
+        .env("CARGO_TARGET_DIR", &target)
+        .env("HANDCOUNT_FIRMWARE_MODEL", "/nonexistent/model.hcm")
+        .output()
+        .expect("cargo runs");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "a build with no blob succeeded");
+    assert!(err.contains("cannot read the blob /nonexistent/model.hcm"), "{err}");
 }

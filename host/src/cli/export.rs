@@ -47,7 +47,7 @@ pub struct Args {
     /// layers reading it by the inverse (the float network computes the same
     /// function), so narrow channels get more of the tensor's 256 steps
     /// (0: off).
-    #[arg(long, default_value_t = Calibration::default().equalize)]
+    #[arg(long, default_value_t = Calibration::default().equalize, value_parser = equalize_strength)]
     equalize: f32,
     /// Correct the classifier, trained on balanced counts, for the count
     /// frequencies the robot will meet (`paper`: the source paper's for the
@@ -59,6 +59,15 @@ pub struct Args {
     /// Where to write the blob.
     #[arg(long)]
     out: PathBuf,
+    /// Overwrite `--out` if it exists.
+    #[arg(long)]
+    force: bool,
+}
+
+/// `--equalize`: a number in 0..=1 (NaN and the rest refused).
+fn equalize_strength(s: &str) -> Result<f32, String> {
+    let v: f32 = s.parse().map_err(|e| format!("{e}"))?;
+    if (0.0..=1.0).contains(&v) { Ok(v) } else { Err(format!("{s}: the strength is a number from 0 to 1")) }
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -89,11 +98,16 @@ impl Args {
             equalize: c.equalize,
             prior,
             out,
+            // The fine-tune's own run folder, checked by its `--force` / `--resume`.
+            force: true,
         }
     }
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
+    if a.out.exists() && !a.force {
+        anyhow::bail!("{} exists (use --force to overwrite it)", a.out.display());
+    }
     let (config, _) = handcount::train::trained_run(&a.model)?;
     anyhow::ensure!(
         config.views == handcount::train::data::Views::Tiled,

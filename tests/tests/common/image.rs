@@ -14,6 +14,9 @@ pub fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
+/// The inference's stack budget on every image (firmware/README.md): 16 KiB.
+pub const STACK_BUDGET: usize = 16 * 1024;
+
 /// The shipped models, each with its golden captures' directory.
 pub const SHAPES: [&str; 3] = ["sphere", "cylinder", "cube"];
 
