@@ -14,7 +14,7 @@ mod link;
 
 fn main() {
     let root = PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").unwrap()).join("..");
-    let model = link::model_file("HANDCOUNT_FIRMWARE_MODEL", root.join("models/sphere.hcm"));
+    let model = link::model_file("HANDCOUNT_FIRMWARE_MODEL", &root, root.join("models/sphere.hcm"));
     let model = model.canonicalize().unwrap_or(model);
     println!("cargo:rerun-if-changed={}", model.display());
     let arch = std::env::var("CARGO_CFG_TARGET_ARCH").unwrap_or_default();

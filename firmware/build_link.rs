@@ -12,8 +12,10 @@ pub fn freestanding_linux() {
 }
 
 /// The model file to embed: the path in the environment variable `var` if
-/// set, else `default`; the build reruns when `var` changes.
-pub fn model_file(var: &str, default: PathBuf) -> PathBuf {
+/// set (a relative one is taken from the repository root `root`, since
+/// cargo runs build scripts in the package's folder), else `default`; the
+/// build reruns when `var` changes.
+pub fn model_file(var: &str, root: &std::path::Path, default: PathBuf) -> PathBuf {
     println!("cargo:rerun-if-env-changed={var}");
-    std::env::var_os(var).map(PathBuf::from).unwrap_or(default)
+    std::env::var_os(var).map(|p| root.join(p)).unwrap_or(default)
 }

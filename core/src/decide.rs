@@ -77,7 +77,7 @@ impl CostModel {
 /// looked again on 10-12 % of cylinder grasps. On a look no model trained on
 /// (the shifted style) the over-counts acted on double at 0.55 (cylinders
 /// 0.9 -> 1.8 %): a cell whose captures differ from the simulator's, and is
-/// not fine-tuned, should ask for more (README, "Measured on this machine").
+/// not fine-tuned, should ask for more (docs/lab/readme-log.md, "Measured on this machine").
 impl Default for CostModel {
     fn default() -> Self {
         CostModel { over_cost: 3.0, min_confidence: 0.55 }

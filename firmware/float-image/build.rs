@@ -9,7 +9,7 @@ mod link;
 
 fn main() {
     let root = PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").unwrap()).join("../..");
-    let model = link::model_file("HANDCOUNT_FIRMWARE_FLOAT_MODEL", root.join("models/sphere/model.bpk"));
+    let model = link::model_file("HANDCOUNT_FIRMWARE_FLOAT_MODEL", &root, root.join("models/sphere/model.bpk"));
     let model = model.canonicalize().unwrap_or_else(|e| panic!("{}: {e}", model.display()));
     println!("cargo:rerun-if-changed={}", model.display());
     // The network's settings travel in the burnpack's metadata (the host's

@@ -318,7 +318,7 @@ const MAX_TAPS: usize = 9 * MAX_CHANNELS;
 /// Taps of a packed weight row the portable convolution copies out at a
 /// time: a multiple of [`DOT_STEP`], small on the stack (the inference's
 /// stack stays under 16 KiB; a whole row, [`MAX_TAPS`], put it over).
-const ROW_CHUNK: usize = 256;
+const ROW_CHUNK: usize = 128;
 
 /// Taps a dot product's row is padded to: the compiler's vector loop in
 /// [`dot4_wide`] takes 16 at a time on x86-64 (two 8-lane steps), so a row of a
