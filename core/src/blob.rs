@@ -541,7 +541,7 @@ impl<'a> Model<'a> {
                 LayerKind::Conv => {
                     side = crate::kernels::out_side(side, l.k, l.stride);
                     // No output may be larger than the arena's largest slot.
-                    if side * side * l.c_out > crate::forward::WIDE_LEN {
+                    if side * side * l.c_out > crate::limits::WIDE_LEN {
                         return Err(unsupported);
                     }
                     channels = l.c_out;

@@ -37,21 +37,7 @@ use crate::kernels::{self, Conv, KernelError, MAX_CHANNELS, MAX_VECTOR, Shortcut
 use crate::planner;
 use crate::quant::Requant;
 
-/// Largest view side the arena is sized for.
-pub const MAX_VIEW_SIDE: usize = 64;
-/// Most classes (counts) a model may have.
-pub const MAX_CLASSES: usize = 16;
-/// The tiled input: `3 * (2 * MAX_VIEW_SIDE)^2` bytes.
-pub const INPUT_LEN: usize = 3 * (2 * MAX_VIEW_SIDE) * (2 * MAX_VIEW_SIDE);
-/// The slot after the input region: the stem's output at the largest view side
-/// with 16 channels, `(MAX_VIEW_SIDE)^2 * 16`.
-pub const WIDE_LEN: usize = MAX_VIEW_SIDE * MAX_VIEW_SIDE * 16;
-/// Bytes of the whole arena (114,688 for 64 px views).
-pub const ARENA_LEN: usize = INPUT_LEN + WIDE_LEN;
-/// Output channels of all layers together that a plan holds biases and
-/// multipliers for (the default network has 814, one with a stride-1 block
-/// after every down block, `--depth 1,1,1`, 1,070).
-pub const PLAN_CHANNELS: usize = 1280;
+pub use crate::limits::{ARENA_LEN, INPUT_LEN, MAX_CLASSES, MAX_VIEW_SIDE, PLAN_CHANNELS, WIDE_LEN};
 
 /// The working memory of one inference, `N` bytes (heapless-style: the
 /// capacity is the type's). `Arena` (of [`ARENA_LEN`]) runs every model the

@@ -22,6 +22,7 @@ pub mod forward;
 pub mod fourier;
 pub mod frames;
 pub mod kernels;
+pub mod limits;
 pub mod planner;
 pub mod quant;
 

@@ -7,18 +7,24 @@ use std::path::PathBuf;
 #[path = "../build_link.rs"]
 mod link;
 
+/// The metadata key, from handcount-net's own source (a build script cannot
+/// take the crate without Burn).
+#[path = "../../net/src/metadata_key.rs"]
+#[allow(dead_code)]
+mod key;
+
 fn main() {
     let root = PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").unwrap()).join("../..");
     let model = link::model_file("HANDCOUNT_FIRMWARE_FLOAT_MODEL", &root, root.join("models/sphere/model.bpk"));
     let model = model.canonicalize().unwrap_or_else(|e| panic!("{}: {e}", model.display()));
     println!("cargo:rerun-if-changed={}", model.display());
     // The network's settings travel in the burnpack's metadata (the host's
-    // `train::model::save`, key `handcount.net`), as NetConfig's JSON.
+    // `train::model::save`, under handcount-net's key), as NetConfig's JSON.
     let bytes = std::fs::read(&model).unwrap_or_else(|e| panic!("{}: {e}", model.display()));
     let pack = burn_pack::Reader::from_bytes(burn_pack::Bytes::from_bytes_vec(bytes))
         .unwrap_or_else(|e| panic!("{}: {e:?}", model.display()));
-    let net = pack.metadata().get("handcount.net").unwrap_or_else(|| {
-        panic!("{}: names no network settings (handcount.net); save it with this handcount", model.display())
+    let net = pack.metadata().get(key::NET_CONFIG_KEY).unwrap_or_else(|| {
+        panic!("{}: names no network settings ({}); save it with this handcount", model.display(), key::NET_CONFIG_KEY)
     });
     let json: serde_json::Value = serde_json::from_str(net).unwrap_or_else(|e| panic!("{}: {e}", model.display()));
     // How the views are laid out is the run's (train.json): this image tiles them.

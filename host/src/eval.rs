@@ -5,7 +5,7 @@
 pub mod inference;
 pub mod layers;
 
-use crate::preview::draw_text;
+use crate::text::draw_text;
 use image::{Rgb, RgbImage};
 use serde::Serialize;
 

@@ -17,6 +17,7 @@ pub mod quantize;
 pub mod second_look;
 pub mod sim;
 pub mod tables;
+pub mod text;
 pub mod train;
 
 /// The geometry library the simulator's types are built on, re-exported so

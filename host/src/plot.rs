@@ -1,7 +1,7 @@
 //! Small line plots drawn straight into an image (axes, series, labels with
 //! the 8x8 font), for training curves: no font files or plotting runtime.
 
-use crate::preview::draw_text;
+use crate::text::draw_text;
 use image::{Rgb, RgbImage};
 
 /// One line of a plot.

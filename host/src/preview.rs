@@ -2,7 +2,7 @@
 //! count and shape written under it, so a person can look at a dataset.
 
 use crate::dataset::{DatasetError, read::decode_view, read::find_view, read_labels};
-use font8x8::UnicodeFonts;
+use crate::text::draw_text;
 use handcount_core::View;
 use image::{Rgb, RgbImage};
 use std::collections::BTreeMap;
@@ -26,29 +26,6 @@ impl Default for SheetOptions {
 
 const CAPTION: u32 = 20;
 const GAP: u32 = 4;
-
-/// Draw `text` with the 8x8 font at `scale`, top-left at (x, y).
-pub fn draw_text(img: &mut RgbImage, x: u32, y: u32, text: &str, scale: u32, colour: Rgb<u8>) {
-    for (i, ch) in text.chars().enumerate() {
-        let Some(glyph) = font8x8::BASIC_FONTS.get(ch) else { continue };
-        for (row, bits) in glyph.iter().enumerate() {
-            for col in 0..8 {
-                if bits & (1 << col) == 0 {
-                    continue;
-                }
-                for dy in 0..scale {
-                    for dx in 0..scale {
-                        let px = x + (i as u32 * 8 + col) * scale + dx;
-                        let py = y + row as u32 * scale + dy;
-                        if px < img.width() && py < img.height() {
-                            img.put_pixel(px, py, colour);
-                        }
-                    }
-                }
-            }
-        }
-    }
-}
 
 /// Pick up to `n` captures, taking them in turn from each count so that every
 /// count on the sheet is seen.

@@ -58,6 +58,10 @@ use alloc::vec::Vec;
 #[cfg(feature = "train-kernels")]
 pub mod train_kernels;
 
+#[path = "metadata_key.rs"]
+mod metadata_key;
+pub use metadata_key::NET_CONFIG_KEY;
+
 /// Length of the projection (a power of two: the core FFTs it, at this length).
 pub const PROJECTION: usize = 128;
 

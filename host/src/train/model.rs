@@ -8,9 +8,7 @@ use burn::module::Module;
 use burn::prelude::*;
 use std::path::Path;
 
-/// The burnpack metadata key under which a model file keeps its
-/// [`NetConfig`] (as JSON).
-pub const NET_CONFIG_KEY: &str = "handcount.net";
+pub use handcount_net::NET_CONFIG_KEY;
 
 /// Write `model` to `path` as a burnpack whose metadata holds its
 /// [`NetConfig`], so [`load`] needs nothing beside the file.
