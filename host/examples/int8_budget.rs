@@ -8,7 +8,8 @@
 //!
 //!     cargo run --release -p handcount --example int8_budget -- MODEL.bpk CALIBRATION_SET EVAL_SET [N]
 use handcount::dataset::{LoadOptions, load};
-use handcount::quantize::{self, Trained, budget, int8::Calibration, net::QuantNet};
+use handcount::quantize::{self, Trained, int8::Calibration, net::QuantNet};
+use handcount::research::budget;
 use std::path::Path;
 
 fn main() -> anyhow::Result<()> {

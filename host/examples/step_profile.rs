@@ -1,13 +1,14 @@
 //! Where one batch-32 stage-1 training step spends its time, part by part
-//! (`handcount::train::profile`), then whole steps with 1 and 2 replicas and
+//! (`handcount::research::profile`), then whole steps with 1 and 2 replicas and
 //! the simulator's cost per capture; each with the training convolutions
 //! (`handcount_net::train_kernels`) and with Burn's own, alternating:
 //! `cargo run --release -p handcount --example step_profile [REPS]`.
 //! Run it pinned for a one-core figure: `taskset -c 0 ... --example step_profile`.
 use burn::optim::AdamConfig;
+use handcount::research::profile;
 use handcount::sim::ObjectShape;
 use handcount::train::source::SimulatedData;
-use handcount::train::{Backend, loss, model::CountModel, profile, step};
+use handcount::train::{Backend, loss, model::CountModel, step};
 use std::time::Instant;
 
 fn main() {

@@ -14,6 +14,7 @@ pub mod eval;
 pub mod plot;
 pub mod preview;
 pub mod quantize;
+pub mod research;
 pub mod second_look;
 pub mod sim;
 pub mod tables;

@@ -218,9 +218,6 @@ impl NetConfig {
     }
 }
 
-/// Whether strided 1x1 convolutions take [`ConvBn::conv_forward`]'s direct path (the profile compares both).
-pub static FAST_STRIDED_1X1: core::sync::atomic::AtomicBool = core::sync::atomic::AtomicBool::new(true);
-
 /// conv 3x3 (+ batch norm) with the given stride, "same" padding.
 #[derive(Module, Debug)]
 pub struct ConvBn {
@@ -274,7 +271,7 @@ impl ConvBn {
         {
             return train_kernels::conv2d(x, self.conv.weight.val(), s, padding);
         }
-        if k == 1 && s > 1 && FAST_STRIDED_1X1.load(core::sync::atomic::Ordering::Relaxed) {
+        if k == 1 && s > 1 {
             let x = x.slice(burn::tensor::s![.., .., ..;s as isize, ..;s as isize]);
             let options = burn::tensor::ops::ConvOptions::new([1, 1], [0, 0], [1, 1], 1);
             return burn::tensor::module::conv2d(

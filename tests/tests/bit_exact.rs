@@ -4,7 +4,8 @@
 
 use handcount::dataset::{self, LoadOptions};
 use handcount::eval::inference;
-use handcount::quantize::{self, blob, budget, float::FloatNet, int8::Calibration, reference};
+use handcount::quantize::{self, blob, float::FloatNet, int8::Calibration, reference};
+use handcount::research::budget;
 use handcount::sim::{CountSpec, ObjectShape};
 use handcount::train::{Backend, model::NetConfig};
 use handcount_core::View;

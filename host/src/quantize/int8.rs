@@ -226,13 +226,13 @@ fn corrected_bias(w: &[f32], b: &[f32], scales: &[f32], q: &[i8], x_mean: &[f64]
 /// What the int8 input's half-step offset (`q = v - 128` against training's
 /// `v - 127.5`) moves each of the stem's output channels by: the part of
 /// the int8 stem's bias that is not the float one.
-pub(super) fn input_offset(stem: &FloatLayer) -> Vec<f32> {
+pub(crate) fn input_offset(stem: &FloatLayer) -> Vec<f32> {
     let taps = stem.k * stem.k * stem.c_in;
     (0..stem.c_out).map(|co| 0.5 * INPUT_SCALE * stem.weights[co * taps..(co + 1) * taps].iter().sum::<f32>()).collect()
 }
 
 /// Symmetric per-channel weights: scales and int8 values.
-pub(super) fn quantize_weights(w: &[f32], c_out: usize) -> (Vec<f32>, Vec<i8>) {
+pub(crate) fn quantize_weights(w: &[f32], c_out: usize) -> (Vec<f32>, Vec<i8>) {
     let per = w.len() / c_out;
     let mut scales = Vec::with_capacity(c_out);
     let mut q = Vec::with_capacity(w.len());

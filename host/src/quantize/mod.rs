@@ -6,7 +6,6 @@
 //! part to show what each part costs.
 
 pub mod blob;
-pub mod budget;
 pub mod float;
 pub mod graph;
 pub mod int8;

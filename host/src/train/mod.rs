@@ -12,7 +12,6 @@
 pub mod data;
 pub mod loss;
 pub mod model;
-pub mod profile;
 pub mod select;
 pub mod source;
 pub mod step;

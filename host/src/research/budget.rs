@@ -13,12 +13,12 @@
 //! float: their rounding is far below an activation step. With every part
 //! rounded the emulation follows the integer pipeline (tested).
 
-use super::QuantizeError;
-use super::float::{FloatLayer, FloatNet};
-use super::graph::{Graph, Source};
-use super::int8::{INPUT_SCALE, input_offset, quantize_weights};
-use super::net::{Kind, QuantNet};
 use crate::dataset::Dataset;
+use crate::quantize::QuantizeError;
+use crate::quantize::float::{FloatLayer, FloatNet};
+use crate::quantize::graph::{Graph, Source};
+use crate::quantize::int8::{INPUT_SCALE, input_offset, quantize_weights};
+use crate::quantize::net::{Kind, QuantNet};
 use crate::train::data::{self, Augment, Views};
 use crate::train::loss::{fourier_features, l2_normalize};
 use burn::prelude::*;

@@ -12,10 +12,10 @@
 //! with `x` requiring a gradient (its input gradient and its weight gradient),
 //! so the parts add up to about a whole step without its bookkeeping.
 
-use super::data::{self, Augment, Views};
-use super::loss;
-use super::model::{ConvBn, CountModel};
 use crate::dataset::Dataset;
+use crate::train::data::{self, Augment, Views};
+use crate::train::loss;
+use crate::train::model::{ConvBn, CountModel};
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::prelude::*;
 use std::sync::atomic::Ordering;
@@ -89,9 +89,9 @@ pub fn stage1(set: &Dataset, batch: usize, view: usize, reps: usize, device: &De
                 [("conv", shape, &(|x| c.conv_forward(x)) as &dyn Fn(Tensor<4>) -> Tensor<4>), (what, out, &norm)]
             {
                 parts.push(time_part(&format!("{name}: {part}"), shape, reps, device, f));
-                let own = super::model::train_kernels::OWN_KERNELS.swap(false, Ordering::Relaxed);
+                let own = crate::train::model::train_kernels::OWN_KERNELS.swap(false, Ordering::Relaxed);
                 let burns = time_part(&format!("{name}: {part}, Burn's"), shape, reps, device, f);
-                super::model::train_kernels::OWN_KERNELS.store(own, Ordering::Relaxed);
+                crate::train::model::train_kernels::OWN_KERNELS.store(own, Ordering::Relaxed);
                 parts.push(Part { alternative: true, ..burns });
             }
         };
@@ -135,7 +135,7 @@ pub fn stage1(set: &Dataset, batch: usize, view: usize, reps: usize, device: &De
     }));
     parts.push(time_part("projection head", [batch, last], reps, device, |h| model.embedder.head(h)));
     let labels: Vec<u32> = (0..batch as u32).map(|i| (i / 2) % 6).collect();
-    parts.push(time_part("Fourier term + SupCon loss", [batch, super::model::PROJECTION], reps, device, |z| {
+    parts.push(time_part("Fourier term + SupCon loss", [batch, crate::train::model::PROJECTION], reps, device, |z| {
         loss::supcon_loss(loss::fourier_features(loss::l2_normalize(z), model.fourier_weight()), &labels, 0.1)
             .reshape([1, 1])
     }));
