@@ -3,7 +3,9 @@
 //! shipped blob and run by `firmware/boards/qemu-run` as CI runs it: every
 //! golden capture gives the golden logits bit for bit, with the portable
 //! and the DSP (`SMLAD`) kernels, and every stream the x86 image refuses is
-//! refused the same way, with the same exit status.
+//! refused the same way, with the same exit status; and each image fits the
+//! wrist module's flash (512 KiB) and RAM (128 KiB, the stack painted on
+//! the board included).
 //!
 //! Needs the Arm target and `qemu-system-arm` (`scripts/setup-board.sh`,
 //! which `.ci/run` runs); without either the tests fail and say which.
@@ -17,6 +19,28 @@ mod image;
 use image::{SHAPES, STACK_BUDGET, field, golden, logits, refusals, root};
 
 const TARGET: &str = "thumbv7em-none-eabihf";
+/// The board's flash and RAM budgets (firmware/README.md, "The board").
+const FLASH_BUDGET: u64 = 512 * 1024;
+const RAM_BUDGET: u64 = 128 * 1024;
+
+/// Flash (vector table, code, read-only data, `.data`'s load image) and
+/// static RAM (`.data`, `.bss`, `.uninit`) of a linked image, by `size -A`
+/// (what scripts/board.sh reads).
+fn footprint(image: &Path) -> (u64, u64) {
+    let out = Command::new("size").args(["-A", "-d"]).arg(image).output().expect("binutils' size runs");
+    let text = String::from_utf8_lossy(&out.stdout);
+    let section = |name: &str| -> u64 {
+        text.lines()
+            .find_map(|l| {
+                let mut w = l.split_whitespace();
+                (w.next() == Some(name)).then(|| w.next().and_then(|n| n.parse().ok())).flatten()
+            })
+            .unwrap_or(0)
+    };
+    let flash = section(".vector_table") + section(".text") + section(".rodata") + section(".data");
+    assert!(flash > 0, "no sections in {}:\n{text}", image.display());
+    (flash, section(".data") + section(".bss") + section(".uninit"))
+}
 const BOARDS: [&str; 2] = ["an386", "an500"];
 
 /// The Arm target and QEMU are there, or the test fails saying how to get them.
@@ -81,6 +105,7 @@ fn the_board_image_gives_the_golden_logits_on_both_boards_with_both_kernel_sets(
     for board in BOARDS {
         for shape in SHAPES {
             let image = board_image(board, shape);
+            let mut deepest = 0;
             for (capture, input, want) in golden(shape) {
                 for kernels in ["portable", "dsp"] {
                     let (status, out, log) = run_board(board, &image, &input, &[kernels]);
@@ -97,6 +122,12 @@ fn the_board_image_gives_the_golden_logits_on_both_boards_with_both_kernel_sets(
                 }
                 checked += 1;
             }
+            // The wrist module's budgets (an STM32F4 / nRF52840 class part),
+            // from the linked image and the stack painted on the board.
+            let (flash, ram) = footprint(&image);
+            let ram = ram + deepest as u64;
+            assert!(flash <= FLASH_BUDGET, "{board} {shape}: flash {flash} bytes, over {FLASH_BUDGET}");
+            assert!(ram <= RAM_BUDGET, "{board} {shape}: RAM {ram} bytes (static + stack), over {RAM_BUDGET}");
         }
     }
     assert_eq!(checked, 2 * 18, "every golden capture of every shipped blob, on both boards");
