@@ -117,6 +117,7 @@ fn the_board_image_gives_the_golden_logits_on_both_boards_with_both_kernel_sets(
                         stack > 1024 && stack <= STACK_BUDGET,
                         "stack {stack} bytes, over the {STACK_BUDGET} budget:\n{out}"
                     );
+                    deepest = deepest.max(stack);
                     // defmt's frames on UART0: rzCOBS, each ending in 0.
                     assert!(log.len() >= 3 && log.contains(&0), "{board}: no defmt frames on the UART: {log:?}");
                 }
