@@ -183,6 +183,29 @@ pub enum LayerKind {
     Flatten,
 }
 
+/// How one layer is wired into the chain: the one statement of the rule
+/// (the parser, the plan and the host's quantizer graph all read it here).
+/// A shortcut reads the input of the convolution after it, and its
+/// accumulator is added into the convolution two layers on (the block's
+/// second); every other layer reads the output of the layer before it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Wiring {
+    /// For a convolution: the shortcut layer whose accumulator it adds.
+    pub adds: Option<usize>,
+    /// For a shortcut: the convolution that adds its accumulator (`None`
+    /// when layer `i + 2` is not a convolution: a malformed chain).
+    pub added_by: Option<usize>,
+}
+
+/// The [`Wiring`] of layer `i` of a chain whose layer kinds `kind` gives
+/// (`None` past the end).
+pub fn wiring(kind: impl Fn(usize) -> Option<LayerKind>, i: usize) -> Wiring {
+    let here = kind(i);
+    let adds = (here == Some(LayerKind::Conv) && i >= 2 && kind(i - 2) == Some(LayerKind::Shortcut)).then(|| i - 2);
+    let added_by = (here == Some(LayerKind::Shortcut) && kind(i + 2) == Some(LayerKind::Conv)).then_some(i + 2);
+    Wiring { adds, added_by }
+}
+
 impl LayerKind {
     /// The kind byte of a layer record.
     pub const fn code(self) -> u8 {
@@ -550,9 +573,10 @@ impl<'a> Model<'a> {
                 }
                 LayerKind::Shortcut => {
                     // Then the block: conv1 on the same input, conv2 on conv1's
-                    // output, both landing where the shortcut does.
+                    // output ([`wiring`]), both landing where the shortcut does.
+                    let into = wiring(|j| model.view(j).map(|v| v.kind), i).added_by.ok_or(unsupported)?;
                     let conv1 = model.view(i + 1).filter(|n| n.kind == LayerKind::Conv).ok_or(unsupported)?;
-                    let conv2 = model.view(i + 2).filter(|n| n.kind == LayerKind::Conv).ok_or(unsupported)?;
+                    let conv2 = model.view(into).ok_or(unsupported)?;
                     if conv1.c_out != l.c_out || conv1.stride != l.stride || conv2.c_out != l.c_out || conv2.stride != 1
                     {
                         return Err(unsupported);

@@ -563,7 +563,8 @@ impl<'a> Plan<'a> {
                     continue;
                 }
                 LayerKind::Conv => {
-                    let fused = pending.filter(|p| p.0 + 2 == i).map(|p| (p.1, p.2));
+                    let adds = crate::blob::wiring(|j| model.layer(j).map(|l| l.kind), i).adds;
+                    let fused = pending.filter(|p| Some(p.0) == adds).map(|p| (p.1, p.2));
                     let out_side = kernels::out_side(side, l.k, l.stride);
                     let need = out_side * out_side * l.c_out;
                     if n_tensors == planner::MAX_TENSORS {

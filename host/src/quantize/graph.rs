@@ -87,9 +87,9 @@ impl Graph {
         let (mut blocks, mut heads, mut fcs, mut after_projection) = (0, 0, 0, false);
         let last = layers.len().saturating_sub(1);
         for (i, l) in layers.iter().enumerate() {
-            let adds = (i >= 2 && layers[i - 2].kind == Kind::Shortcut && l.kind == Kind::Conv).then(|| i - 2);
-            let added_by =
-                (l.kind == Kind::Shortcut && layers.get(i + 2).is_some_and(|c| c.kind == Kind::Conv)).then_some(i + 2);
+            // The wiring rule is the core's, stated once.
+            let handcount_core::blob::Wiring { adds, added_by } =
+                handcount_core::blob::wiring(|j| layers.get(j).map(|l| l.kind), i);
             if l.kind == Kind::Shortcut {
                 steps.push(Step { reads: current, writes: None, adds: None, added_by });
                 blocks += 1;
