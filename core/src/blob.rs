@@ -872,6 +872,20 @@ mod tests {
     }
 
     #[test]
+    fn a_shortcut_adds_into_the_convolution_two_layers_on() {
+        use LayerKind::*;
+        let chain = [Conv, Shortcut, Conv, Conv, GlobalAveragePool, Dense];
+        let w = |i| wiring(|j| chain.get(j).copied(), i);
+        assert_eq!(w(1), Wiring { adds: None, added_by: Some(3) });
+        assert_eq!(w(3), Wiring { adds: Some(1), added_by: None });
+        assert_eq!(w(2), Wiring { adds: None, added_by: None }, "the block's first conv adds nothing");
+        assert_eq!(w(0), Wiring { adds: None, added_by: None });
+        // A shortcut with no convolution two layers on is wired to nothing.
+        let short = [Shortcut, Conv, GlobalAveragePool];
+        assert_eq!(wiring(|j| short.get(j).copied(), 0).added_by, None);
+    }
+
+    #[test]
     fn a_well_formed_blob_parses_and_reads_back() {
         let b = emit(&NET, 16, 3);
         let m = Model::parse(&b[..total(&b)], 64, 8).expect("parses");
