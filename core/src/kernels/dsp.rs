@@ -21,7 +21,7 @@
 //! Rust does not expose the unstable `target_feature = "dsp"` to `cfg`.
 #![allow(unsafe_code)]
 
-use super::{BLOCK, Conv, InArena, KernelError, MAX_TAPS, Separate, Shortcut, Taps, Tensor, conv2d_with};
+use super::{BLOCK, Conv, InArena, KernelError, MAX_TAPS, Shortcut, Taps, Tensor, conv2d_separate, conv2d_with};
 use crate::quant::Requant;
 use core::arch::asm;
 
@@ -244,8 +244,7 @@ pub fn conv2d(
     relu: bool,
     out: &mut [i8],
 ) -> Result<(), KernelError> {
-    let mut mem = Separate { input: x.data, shortcut_input: shortcut.map_or(&[], |s| s.input.data), out };
-    conv2d_with::<Smlad, _>(x, conv, shortcut, zp_out, relu, &mut mem, false)
+    conv2d_separate::<Smlad>(x, conv, shortcut, zp_out, relu, out, false)
 }
 
 /// [`super::conv2d_in`] on the DSP extension.

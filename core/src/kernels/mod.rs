@@ -500,8 +500,21 @@ pub fn conv2d(
     relu: bool,
     out: &mut [i8],
 ) -> Result<(), KernelError> {
+    conv2d_separate::<Wide>(x, conv, shortcut, zp_out, relu, out, true)
+}
+
+/// [`conv2d_with`] over separate slices (the tensors' own data and `out`).
+pub(crate) fn conv2d_separate<D: Taps>(
+    x: &Tensor,
+    conv: &Conv,
+    shortcut: Option<&Shortcut>,
+    zp_out: i32,
+    relu: bool,
+    out: &mut [i8],
+    narrow: bool,
+) -> Result<(), KernelError> {
     let mut mem = Separate { input: x.data, shortcut_input: shortcut.map_or(&[], |s| s.input.data), out };
-    conv2d_with::<Wide, _>(x, conv, shortcut, zp_out, relu, &mut mem, true)
+    conv2d_with::<D, _>(x, conv, shortcut, zp_out, relu, &mut mem, narrow)
 }
 
 /// Where a convolution reads its inputs and writes its output: separate
