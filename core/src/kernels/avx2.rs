@@ -636,7 +636,10 @@ mod tests {
     #[test]
     fn the_avx2_kernel_matches_the_portable_one_bit_for_bit() {
         if !available() {
-            return; // nothing to compare on this CPU
+            // Nothing to compare on this CPU: said, not passed silently.
+            extern crate std;
+            std::eprintln!("skipped: this CPU has no AVX2 (the kernel is compared wherever it has)");
+            return;
         }
         assert_eq!(super::super::testing::random_convolutions_agree(conv2d), 245);
     }

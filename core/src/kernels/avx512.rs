@@ -286,7 +286,9 @@ mod tests {
     #[test]
     fn the_vnni_kernel_matches_the_portable_one_bit_for_bit() {
         if !available() {
-            // Nothing to compare on this CPU; the portable kernel is tested elsewhere.
+            // Nothing to compare on this CPU: said, not passed silently.
+            extern crate std;
+            std::eprintln!("skipped: this CPU has no AVX-512 VNNI (the kernel is compared wherever it has)");
             return;
         }
         assert_eq!(super::super::testing::random_convolutions_agree(conv2d), 245);
