@@ -645,11 +645,9 @@ impl<'a> Plan<'a> {
     ) -> Result<(), PlanError> {
         let mut overlaps = [planner::Overlap { below: 0, above: 0, gap: 0 }; planner::MAX_OVERLAPS];
         let mut n = 0;
-        for (j, step) in self.steps[..self.len].iter().enumerate() {
+        let row_ordered = if kernels.writes_rows_in_order() { self.len } else { 0 };
+        for (j, step) in self.steps[..row_ordered].iter().enumerate() {
             let (Some(out), Some((main, shortcut))) = (writes[j], reads[j]) else { continue };
-            if !kernels.writes_rows_in_order() {
-                continue;
-            }
             let out_row = step.out_side * step.main.c_out;
             let operands = [Some((main, step.main)), shortcut.zip(step.shortcut)];
             for (t, o) in operands.into_iter().flatten() {

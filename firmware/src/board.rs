@@ -8,7 +8,9 @@
 //! `-serial file:LOG`; decode with `defmt-print -e IMAGE < LOG`).
 //!
 //! The image's command line (semihosting `SYS_GET_CMDLINE`, QEMU's
-//! `-semihosting-config arg=...`): `handcount STREAM [portable|dsp]`. The
+//! `-semihosting-config arg=...`): `handcount STREAM [portable|dsp]
+//! [layers]`, `handcount calibrate` or `handcount kernels-agree
+//! [FUZZ_INPUT...]` (firmware/boards/qemu-run says what each does). The
 //! inference runs with the stack below it painted (the measured stack) and
 //! the board's 32-bit timer running: under `qemu-system-arm -icount shift=0`
 //! the emulated clock advances 1 ns per instruction and the timer counts at
@@ -171,9 +173,9 @@ const PAINT: u32 = 0xA5A5_A5A5;
 const PAINT_MARGIN: usize = 64;
 
 impl Semihosted {
-    fn open(path: &[u8], mode: usize) -> Option<usize> {
+    fn open(path: &HostPath, mode: usize) -> Option<usize> {
         // SAFETY: a NUL-terminated path and its length (without the NUL).
-        let fd = unsafe { syscall!(OPEN, path.as_ptr(), mode, path.len() - 1) };
+        let fd = unsafe { syscall!(OPEN, path.bytes.as_ptr(), mode, path.len - 1) };
         (fd != usize::MAX).then_some(fd)
     }
 }
@@ -228,14 +230,39 @@ impl Console for Semihosted {
     }
 }
 
+/// A host file's path, NUL-terminated for semihosting `SYS_OPEN`.
+struct HostPath {
+    bytes: [u8; 256],
+    /// Its length with the NUL.
+    len: usize,
+}
+
+impl HostPath {
+    /// `name` and a NUL; `None` if that does not fit.
+    fn new(name: &[u8]) -> Option<HostPath> {
+        let mut bytes = [0u8; 256];
+        bytes.get_mut(..name.len() + 1)?[..name.len()].copy_from_slice(name);
+        Some(HostPath { bytes, len: name.len() + 1 })
+    }
+}
+
+/// The command line (semihosting `SYS_GET_CMDLINE`, read into `line`) as
+/// words, the program's name first; none if the host gives no line.
+fn command_words(line: &mut [u8; 512]) -> impl Iterator<Item = &[u8]> {
+    let mut block = [line.as_mut_ptr() as usize, line.len()];
+    // SAFETY: the parameter block names a writable buffer and its length.
+    let ok = unsafe { syscall1(nr::GET_CMDLINE, block.as_mut_ptr() as usize) } == 0;
+    let line: &[u8] = if ok { line.get(..block[1]).unwrap_or(&[]) } else { &[] };
+    line.split(|&b| b == b' ').filter(|w| !w.is_empty())
+}
+
 /// What the command line asks for.
 struct Command {
     kernels: Kernels,
     /// Print each planned step's timer ticks (`layers`).
     layers: bool,
-    /// The stream's path, NUL-terminated, and its length with the NUL.
-    path: [u8; 256],
-    path_len: usize,
+    /// The capture stream.
+    path: HostPath,
 }
 
 /// The command line's words after the program's name (semihosting
@@ -250,13 +277,7 @@ enum Request {
 
 fn command_line() -> Option<Request> {
     let mut line = [0u8; 512];
-    let mut block = [line.as_mut_ptr() as usize, line.len()];
-    // SAFETY: the parameter block names a writable buffer and its length.
-    if unsafe { syscall1(nr::GET_CMDLINE, block.as_mut_ptr() as usize) } != 0 {
-        return None;
-    }
-    let line = line.get(..block[1])?;
-    let mut words = line.split(|&b| b == b' ').filter(|w| !w.is_empty()).skip(1);
+    let mut words = command_words(&mut line).skip(1);
     let stream = words.next()?;
     if stream == b"calibrate" {
         return Some(Request::Calibrate);
@@ -264,7 +285,7 @@ fn command_line() -> Option<Request> {
     if stream == b"kernels-agree" {
         return Some(Request::KernelsAgree);
     }
-    let mut command = Command { kernels: Kernels::Portable, layers: false, path: [0; 256], path_len: stream.len() + 1 };
+    let mut command = Command { kernels: Kernels::Portable, layers: false, path: HostPath::new(stream)? };
     for word in words {
         match word {
             b"portable" => command.kernels = Kernels::Portable,
@@ -273,8 +294,6 @@ fn command_line() -> Option<Request> {
             _ => return None,
         }
     }
-    command.path.get_mut(..stream.len())?.copy_from_slice(stream);
-    *command.path.get_mut(stream.len())? = 0;
     Some(Request::Count(command))
 }
 
@@ -321,18 +340,11 @@ fn kernels_agree(out: &mut Semihosted) -> i32 {
         }
     };
     let mut line = [0u8; 512];
-    let mut block = [line.as_mut_ptr() as usize, line.len()];
-    // SAFETY: the parameter block names a writable buffer and its length.
-    let line =
-        if unsafe { syscall1(nr::GET_CMDLINE, block.as_mut_ptr() as usize) } == 0 { &line[..block[1]] } else { &[] };
     let mut input = [0u8; 256 * 1024];
     let (mut blobs, mut files) = (0, 0);
-    for name in line.split(|&b| b == b' ').filter(|w| !w.is_empty()).skip(2) {
+    for name in command_words(&mut line).skip(2) {
         files += 1;
-        let mut path = [0u8; 256];
-        let Some(p) = path.get_mut(..name.len()) else { continue };
-        p.copy_from_slice(name);
-        let Some(fd) = Semihosted::open(&path[..name.len() + 1], nr::open::R_BINARY) else {
+        let Some(fd) = HostPath::new(name).and_then(|p| Semihosted::open(&p, nr::open::R_BINARY)) else {
             let _ = say!(out, "error: cannot open a fuzz input");
             return BAD_COMMAND_LINE;
         };
@@ -398,7 +410,7 @@ fn say_layers(link: &mut Semihosted, plan: &Plan) {
 #[entry]
 fn main() -> ! {
     uart_log::init();
-    let stdout = Semihosted::open(b":tt\0", nr::open::W_TRUNC).unwrap_or(1);
+    let stdout = HostPath::new(b":tt").and_then(|p| Semihosted::open(&p, nr::open::W_TRUNC)).unwrap_or(1);
     let command = match command_line() {
         Some(Request::Count(c)) => c,
         Some(Request::Calibrate) => {
@@ -421,7 +433,7 @@ fn main() -> ! {
             exit(BAD_COMMAND_LINE)
         }
     };
-    let Some(stream) = Semihosted::open(&command.path[..command.path_len], nr::open::R_BINARY) else {
+    let Some(stream) = Semihosted::open(&command.path, nr::open::R_BINARY) else {
         let _ = say!(&mut Semihosted::new(0, stdout), "error: cannot open the capture stream");
         exit(BAD_COMMAND_LINE)
     };

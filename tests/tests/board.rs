@@ -79,6 +79,13 @@ fn board_image(board: &str, shape: &str) -> PathBuf {
     image
 }
 
+/// `firmware/boards/qemu-run IMAGE ARGS...` on `board`, as CI runs it.
+fn qemu_run<'a>(board: &str, image: &Path, args: impl IntoIterator<Item = &'a std::ffi::OsStr>) -> Command {
+    let mut c = Command::new(root().join("firmware/boards/qemu-run"));
+    c.arg(image).args(args).env("HANDCOUNT_BOARD", board);
+    c
+}
+
 /// Run `image` on `board` with the capture stream `input` (written to a
 /// file the board reads through semihosting) and `args`; its exit status,
 /// standard output and defmt log.
@@ -86,11 +93,7 @@ fn run_board(board: &str, image: &Path, input: &[u8], args: &[&str]) -> (Option<
     let dir = tempfile::tempdir().unwrap();
     let (stream, log) = (dir.path().join("stream"), dir.path().join("defmt.log"));
     std::fs::write(&stream, input).unwrap();
-    let out = Command::new(root().join("firmware/boards/qemu-run"))
-        .arg(image)
-        .arg(&stream)
-        .args(args)
-        .env("HANDCOUNT_BOARD", board)
+    let out = qemu_run(board, image, [stream.as_os_str()].into_iter().chain(args.iter().map(|a| a.as_ref())))
         .env("HANDCOUNT_DEFMT_LOG", &log)
         .output()
         .expect("qemu-run starts");
@@ -155,11 +158,7 @@ fn the_board_image_refuses_what_the_x86_image_refuses() {
     let (status, out, _) = run_board(board, &image, &[], &["avx2"]);
     assert_eq!(status, Some(8), "{out}");
     assert!(field(&out, ERROR).starts_with("usage: "), "{out}");
-    let out = Command::new(root().join("firmware/boards/qemu-run"))
-        .args([image.to_str().unwrap(), "/nonexistent/stream"])
-        .env("HANDCOUNT_BOARD", board)
-        .output()
-        .unwrap();
+    let out = qemu_run(board, &image, ["/nonexistent/stream".as_ref()]).output().unwrap();
     assert_eq!(out.status.code(), Some(8));
     assert!(String::from_utf8_lossy(&out.stdout).contains("error: cannot open the capture stream"));
 }
@@ -176,13 +175,8 @@ fn the_dsp_kernels_agree_with_the_portable_ones_on_the_board() {
     inputs.sort();
     for board in BOARDS {
         let image = board_image(board, "sphere");
-        let out = Command::new(root().join("firmware/boards/qemu-run"))
-            .arg(&image)
-            .arg("kernels-agree")
-            .args(&inputs)
-            .env("HANDCOUNT_BOARD", board)
-            .output()
-            .unwrap();
+        let args = [std::ffi::OsStr::new("kernels-agree")].into_iter().chain(inputs.iter().map(|p| p.as_os_str()));
+        let out = qemu_run(board, &image, args).output().unwrap();
         let text = String::from_utf8_lossy(&out.stdout);
         assert_eq!(out.status.code(), Some(0), "{board}:\n{text}");
         let line = field(&text, "kernels agree: ");

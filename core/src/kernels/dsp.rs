@@ -21,7 +21,7 @@
 //! Rust does not expose the unstable `target_feature = "dsp"` to `cfg`.
 #![allow(unsafe_code)]
 
-use super::{BLOCK, Conv, InArena, KernelError, MAX_TAPS, Shortcut, Taps, Tensor, conv2d_separate, conv2d_with};
+use super::{BLOCK, Conv, InArena, KernelError, MAX_TAPS, Shortcut, Taps, Tensor, conv2d_with};
 use crate::quant::Requant;
 use core::arch::asm;
 
@@ -235,19 +235,8 @@ impl Taps for Smlad {
     }
 }
 
-/// [`super::conv2d`] on the DSP extension: the same arguments, checks and bytes.
-pub fn conv2d(
-    x: &Tensor,
-    conv: &Conv,
-    shortcut: Option<&Shortcut>,
-    zp_out: i32,
-    relu: bool,
-    out: &mut [i8],
-) -> Result<(), KernelError> {
-    conv2d_separate::<Smlad>(x, conv, shortcut, zp_out, relu, out, false)
-}
-
-/// [`super::conv2d_in`] on the DSP extension.
+/// [`super::conv2d_in`] on the DSP extension: the same arguments, checks
+/// and bytes.
 pub fn conv2d_in(
     mem: &mut InArena,
     x: &Tensor,
@@ -276,7 +265,7 @@ pub struct Disagreement {
 
 /// Pseudo-random convolutions (every shape the network uses and awkward
 /// ones: 3, 5 and 17 input channels, one pixel, shortcuts, packed weights)
-/// through [`conv2d`] and the portable [`super::conv2d`]: the number of
+/// through [`conv2d_in`] and the portable [`super::conv2d_in`]: the number of
 /// cases, all of which gave the same bytes, or the first that did not. What
 /// the board image's `kernels-agree` runs, on the board (tests/tests/board.rs).
 pub fn agree_with_portable() -> Result<usize, Disagreement> {

@@ -10,6 +10,7 @@ pub mod packed;
 #[cfg(handcount_dsp)]
 pub mod dsp;
 
+#[cfg(any(test, handcount_dsp))]
 mod rand;
 
 #[cfg(target_arch = "x86_64")]
@@ -500,21 +501,8 @@ pub fn conv2d(
     relu: bool,
     out: &mut [i8],
 ) -> Result<(), KernelError> {
-    conv2d_separate::<Wide>(x, conv, shortcut, zp_out, relu, out, true)
-}
-
-/// [`conv2d_with`] over separate slices (the tensors' own data and `out`).
-pub(crate) fn conv2d_separate<D: Taps>(
-    x: &Tensor,
-    conv: &Conv,
-    shortcut: Option<&Shortcut>,
-    zp_out: i32,
-    relu: bool,
-    out: &mut [i8],
-    narrow: bool,
-) -> Result<(), KernelError> {
     let mut mem = Separate { input: x.data, shortcut_input: shortcut.map_or(&[], |s| s.input.data), out };
-    conv2d_with::<D, _>(x, conv, shortcut, zp_out, relu, &mut mem, narrow)
+    conv2d_with::<Wide, _>(x, conv, shortcut, zp_out, relu, &mut mem, true)
 }
 
 /// Where a convolution reads its inputs and writes its output: separate
@@ -528,10 +516,10 @@ pub(crate) trait Memory {
     fn out(&mut self) -> &mut [i8];
 }
 
-pub(crate) struct Separate<'a> {
-    pub input: &'a [i8],
-    pub shortcut_input: &'a [i8],
-    pub out: &'a mut [i8],
+struct Separate<'a> {
+    input: &'a [i8],
+    shortcut_input: &'a [i8],
+    out: &'a mut [i8],
 }
 
 impl Memory for Separate<'_> {
@@ -837,25 +825,20 @@ pub(crate) mod testing {
     ) -> bool {
         let x_data: [i8; BYTES] = r.i8s();
         let sc_data: [i8; BYTES] = r.i8s();
-        let mut w: [u8; 9 * 24 * 40] = core::array::from_fn(|_| r.next() as u8);
-        for b in &mut w {
-            if *b == 0x80 {
-                *b = 0; // the blob never holds -128
-            }
-        }
+        let w: [u8; 9 * 24 * 40] = r.weights();
         let bias: [i32; 40] = core::array::from_fn(|_| (r.next() as i32) >> 12);
         let bias_sc: [i32; 40] = core::array::from_fn(|_| (r.next() as i32) >> 12);
         let high = r.next().is_multiple_of(2);
         let rq: [Requant; 40] = core::array::from_fn(|_| r.requant(high));
         let to_main: [Requant; 40] = core::array::from_fn(|_| r.requant(false));
-        let zp = |r: &mut Rand| (r.next() % 256) as i32 - 128;
-        let x = Tensor { data: &x_data[..h * w_side * c_in], h, w: w_side, c: c_in, zero_point: zp(r) };
+        let x = Tensor { data: &x_data[..h * w_side * c_in], h, w: w_side, c: c_in, zero_point: r.zero_point() };
         let conv = Conv { k, stride, c_out, weights: &w, packed: false, bias: &bias, requant: &rq };
         let sc_c = 16;
-        let sc_input = Tensor { data: &sc_data[..h * w_side * sc_c], h, w: w_side, c: sc_c, zero_point: zp(r) };
+        let sc_input =
+            Tensor { data: &sc_data[..h * w_side * sc_c], h, w: w_side, c: sc_c, zero_point: r.zero_point() };
         let sc_conv = Conv { k: 1, stride, c_out, weights: &w, packed: false, bias: &bias_sc, requant: &rq };
         let shortcut = Shortcut { input: sc_input, conv: sc_conv, to_main: &to_main };
-        let (zp_out, relu) = (zp(r), r.next().is_multiple_of(2));
+        let (zp_out, relu) = (r.zero_point(), r.next().is_multiple_of(2));
         let n = conv.out_side(h) * conv.out_side(w_side) * c_out;
         let mut want = [0i8; BYTES];
         conv2d(&x, &conv, fused.then_some(&shortcut), zp_out, relu, &mut want[..n]).unwrap();

@@ -1,8 +1,6 @@
 //! Pseudo-random convolution arguments for the checks that two kernel sets
 //! give the same bytes: the x86 SIMD kernels' tests and the ARMv7E-M
 //! kernels' check on the board ([`super::dsp::agree_with_portable`]).
-#![allow(dead_code)] // each check uses some of it
-
 use crate::quant::Requant;
 
 /// xorshift: the same pseudo-random bytes on every run.
