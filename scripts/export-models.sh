@@ -2,42 +2,46 @@
 # Quantize the shipped float models to the int8 blobs models/<shape>.hcm and
 # write each blob's card (models/<shape>/int8.json): calibration set, the
 # core checked against the reference bit for bit, int8/float agreement and
-# int8 accuracy on the fresh test set.
+# int8 figures on the fresh test sets.
 #
 #   scripts/export-models.sh [WORK_DIR] [SHAPES...]   (needs jq; HANDCOUNT=binary)
 #
 # Calibration: 256 captures of a simulated `--counts paper` set of seed 11
-# (no training epoch and no test set draws from it); fresh test set: 2,000
-# captures, seed 12, the paper's count distribution (the set
-# scripts/train-models.sh scores). Count prior: the float models are trained
-# on balanced counts; the blob's classifier is corrected for the paper's count
-# frequencies (PRIOR=paper, the default; PRIOR=balanced keeps it as trained),
-# and the int8/float agreement compares it with the float model corrected the
-# same way.
+# (no training epoch and no test set draws from it); fresh test sets: 2,000
+# captures of seed 12 with the paper's count distribution (the set
+# scripts/train-models.sh scores), and 2,000 balanced captures of seed 15.
+# Count prior: the blob carries the model's own scores (trained on balanced
+# counts); the task's prior is applied at decision time, so each set is
+# scored with the prior of its counts: `--prior paper` on the paper set
+# (int8 and float alike, and their agreement), `--prior uniform` on the
+# balanced one.
 set -euo pipefail
 source "$(dirname "$0")/card-section.sh"
-prior=${PRIOR:-paper}
 work=${1:-/tmp/handcount-export}
 shift || true
 shapes=${*:-sphere cylinder cube}
 bin=${HANDCOUNT:-target/release/handcount}
 mkdir -p "$work"
 for shape in $shapes; do
-  train="$work/$shape-calibration" fresh="$work/$shape-fresh"
+  train="$work/$shape-calibration" fresh="$work/$shape-fresh" balanced="$work/$shape-balanced"
   [[ -d "$train" ]] || $bin simulate --shape "$shape" --n 2000 --seed 11 --counts paper --out "$train"
   [[ -d "$fresh" ]] || $bin simulate --shape "$shape" --n 2000 --seed 12 --counts paper --out "$fresh"
-  $bin export --model "models/$shape/model.bpk" --calibration "$train" --captures 256 --prior "$prior" --out "models/$shape.hcm" --force
-  $bin verify --model "models/$shape.hcm" --data "$fresh" --float "models/$shape/model.bpk" --prior "$prior" --report "$work/$shape-verify.json" \
+  [[ -d "$balanced" ]] || $bin simulate --shape "$shape" --n 2000 --seed 15 --counts balanced --out "$balanced"
+  $bin export --model "models/$shape/model.bpk" --calibration "$train" --captures 256 --out "models/$shape.hcm" --force
+  $bin verify --model "models/$shape.hcm" --data "$fresh" --float "models/$shape/model.bpk" --prior paper --report "$work/$shape-verify.json" \
     || echo "warning: $shape: the core and the reference differ"
-  $bin eval --model "models/$shape.hcm" --data "$fresh" --report "$work/$shape-int8-fresh.json" \
+  $bin eval --model "models/$shape.hcm" --data "$fresh" --prior paper --report "$work/$shape-int8-fresh.json" \
     --confusion "models/$shape/confusion-int8-fresh.png" > /dev/null
-  $bin eval --model "models/$shape/model.bpk" --data "$fresh" --prior "$prior" --report "$work/$shape-float-fresh.json" > /dev/null
+  $bin eval --model "models/$shape.hcm" --data "$balanced" --prior uniform --report "$work/$shape-int8-balanced.json" \
+    --confusion "models/$shape/confusion-int8-balanced.png" > /dev/null
+  $bin eval --model "models/$shape/model.bpk" --data "$fresh" --prior paper --report "$work/$shape-float-fresh.json" > /dev/null
   jq -n --arg shape "$shape" --arg commit "$(git rev-parse --short HEAD)" --arg bytes "$(stat -c %s "models/$shape.hcm")" \
-    --arg prior "$prior" --slurpfile v "$work/$shape-verify.json" --slurpfile q "$work/$shape-int8-fresh.json" \
+    --slurpfile v "$work/$shape-verify.json" --slurpfile q "$work/$shape-int8-fresh.json" \
+    --slurpfile qb "$work/$shape-int8-balanced.json" \
     --slurpfile f "$work/$shape-float-fresh.json" --slurpfile dt "$train/dataset.json" '{
       model: ($shape + " int8 blob for handcount-core"), file: ("../" + $shape + ".hcm"), bytes: ($bytes | tonumber),
       source: "model.bpk (this folder)", exported_at_commit: $commit,
-      count_prior: ("classifier corrected from the balanced training counts to `" + $prior + "` (export --prior)"),
+      count_prior: "none folded in: the scores are the model own, trained on balanced counts; the task gives the prior at run time (count and eval --prior, the firmware prior= word)",
       calibration: { data: $dt[0].options, captures: 256,
                      ranges: "max of per-capture extremes, narrowed to the least-squares range",
                      equalization: "cross-layer, each channel scaled by (widest channel range / its range)^0.5",
@@ -47,12 +51,17 @@ for shape in $shapes; do
                     int8: { accuracy: $q[0].accuracy, rmse: $q[0].rmse, over_count_rate: $q[0].over_count_rate,
                             under_count_rate: $q[0].under_count_rate, per_count_accuracy: $q[0].per_count_accuracy },
                     decision_helper: $q[0].decision,
+                    prior: "paper",
                     float_same_prior: { accuracy: $f[0].accuracy, rmse: $f[0].rmse } },
+      balanced_test: { captures: $qb[0].captures, seed: 15, prior: "uniform",
+                       int8: { accuracy: $qb[0].accuracy, rmse: $qb[0].rmse, over_count_rate: $qb[0].over_count_rate,
+                               under_count_rate: $qb[0].under_count_rate, per_count_accuracy: $qb[0].per_count_accuracy },
+                       decision_helper: $qb[0].decision },
       goals: { int8_float_agreement: 0.995, accuracy_within: 0.005 }
     }' > "models/$shape/int8.json"
   jq -c '{shape: "'"$shape"'", agreement: .fresh_test.int8_float_agreement, int8: .fresh_test.int8.accuracy, float: .fresh_test.float_same_prior.accuracy}' "models/$shape/int8.json"
   pct() { jq -r "$1 * 10000 | round / 100" "models/$shape/int8.json"; }
   replace_section "models/$shape/README.md" "## Int8 blob" <<MD
-\`../$shape.hcm\` ($(jq -r .bytes "models/$shape/int8.json") bytes), exported from this checkpoint by \`scripts/export-models.sh\` with its classifier corrected for the \`$prior\` count prior (\`export --prior\`); its card is \`int8.json\` (calibration set, method, figures). On the fresh 2,000-capture set: the core equals the host reference on $(jq -r '"\(.fresh_test.core_equals_reference) / \(.fresh_test.captures)"' "models/$shape/int8.json") captures, int8 count = float count on $(pct .fresh_test.int8_float_agreement) %, int8 accuracy $(pct .fresh_test.int8.accuracy) %, over-count $(pct .fresh_test.int8.over_count_rate) % (\`confusion-int8-fresh.png\`). With the decision helper at its defaults (over-count cost $(jq -r .fresh_test.decision_helper.over_cost "models/$shape/int8.json"), minimum confidence $(jq -r '.fresh_test.decision_helper.min_confidence * 100 | round / 100' "models/$shape/int8.json")) the arm looks again on $(pct .fresh_test.decision_helper.look_again_rate) % of the captures and acts on the rest, over-counting $(pct .fresh_test.decision_helper.acted_over_count_rate) % of all captures.
+\`../$shape.hcm\` ($(jq -r .bytes "models/$shape/int8.json") bytes), exported from this checkpoint by \`scripts/export-models.sh\`, with the model'"'"'s own scores (no count prior folded in: the task gives it at run time, \`--prior\`); its card is \`int8.json\` (calibration set, method, figures). On the fresh 2,000-capture paper-count set, with \`--prior paper\`: the core equals the host reference on $(jq -r '"\(.fresh_test.core_equals_reference) / \(.fresh_test.captures)"' "models/$shape/int8.json") captures, int8 count = float count on $(pct .fresh_test.int8_float_agreement) %, int8 accuracy $(pct .fresh_test.int8.accuracy) %, over-count $(pct .fresh_test.int8.over_count_rate) % (\`confusion-int8-fresh.png\`). With the decision helper at its defaults (over-count cost $(jq -r .fresh_test.decision_helper.over_cost "models/$shape/int8.json"), minimum confidence $(jq -r '.fresh_test.decision_helper.min_confidence * 100 | round / 100' "models/$shape/int8.json")) the arm looks again on $(pct .fresh_test.decision_helper.look_again_rate) % of the captures and acts on the rest, over-counting $(pct .fresh_test.decision_helper.acted_over_count_rate) % of all captures. On 2,000 balanced captures (seed 15), with \`--prior uniform\`: int8 accuracy $(pct .balanced_test.int8.accuracy) %, right per count 0..5 $(jq -r '[.balanced_test.int8.per_count_accuracy[] * 1000 | round / 10 | tostring + " %"] | join(" / ")' "models/$shape/int8.json") (\`confusion-int8-balanced.png\`); the decision helper looks again on $(pct .balanced_test.decision_helper.look_again_rate) % and over-counts $(pct .balanced_test.decision_helper.acted_over_count_rate) % of all captures.
 MD
 done

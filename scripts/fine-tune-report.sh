@@ -12,7 +12,7 @@
 # 300 captures, and its first 100. Each fine-tuning is the recipe in
 # docs/TRAINING.md (`handcount train --data SET --init models/SHAPE/model.bpk
 # --contrastive-epochs 5 --classifier-epochs 5 --lr 3e-4 --warmup-steps 10`,
-# the folder's 9:1 split), exported with `--calibration SET --prior paper`,
+# the folder's 9:1 split), exported with `--calibration SET` and scored with `--prior paper`,
 # and scored int8 through the core on the shifted test set and on the normal
 # fresh set (seed 12, 2,000 captures, the one the card's other figures use).
 # This is the earlier recipe's measurement, kept for the cards' history;
@@ -37,8 +37,8 @@ for shape in $shapes; do
   test="$work/$shape-shifted-test" fresh="$work/$shape-fresh"
   shifted "$shape" 41 1000 "$test"
   [[ -d "$fresh" ]] || $bin simulate --shape "$shape" --n 2000 --seed 12 --counts paper --out "$fresh" > /dev/null
-  $bin eval --model "$models/$shape.hcm" --data "$test" --report "$runs_dir/$shape-zero-shot-shifted.json" > /dev/null
-  $bin eval --model "$models/$shape.hcm" --data "$fresh" --report "$runs_dir/$shape-zero-shot-normal.json" > /dev/null
+  $bin eval --model "$models/$shape.hcm" --data "$test" --prior paper --report "$runs_dir/$shape-zero-shot-shifted.json" > /dev/null
+  $bin eval --model "$models/$shape.hcm" --data "$fresh" --prior paper --report "$runs_dir/$shape-zero-shot-normal.json" > /dev/null
   runs=()
   for n in 100 300; do
     set_dir="$work/$shape-shifted-$n" run="$runs_dir/$shape-fine-tuned-$n"
@@ -47,13 +47,13 @@ for shape in $shapes; do
       t0=$(date +%s.%N)
       $bin train --data "$set_dir" --init "$models/$shape/model.bpk" "${recipe[@]}" --out "$run" --force
       t1=$(date +%s.%N)
-      $bin export --model "$run/model.bpk" --calibration "$set_dir" --prior paper --out "$run/$shape.hcm" --force
+      $bin export --model "$run/model.bpk" --calibration "$set_dir" --out "$run/$shape.hcm" --force
       t2=$(date +%s.%N)
       jq -n --arg t "$(echo "$t1 - $t0" | bc)" --arg e "$(echo "$t2 - $t1" | bc)" \
         '{train_seconds: ($t | tonumber), export_seconds: ($e | tonumber)}' > "$run/timing.json"
     fi
-    $bin eval --model "$run/$shape.hcm" --data "$test" --report "$run/eval-shifted.json" > /dev/null
-    $bin eval --model "$run/$shape.hcm" --data "$fresh" --report "$run/eval-normal.json" > /dev/null
+    $bin eval --model "$run/$shape.hcm" --data "$test" --prior paper --report "$run/eval-shifted.json" > /dev/null
+    $bin eval --model "$run/$shape.hcm" --data "$fresh" --prior paper --report "$run/eval-normal.json" > /dev/null
     runs+=("$run")
   done
   jq -n --arg shape "$shape" --arg commit "$(git rev-parse --short HEAD)" --arg recipe "${recipe[*]}" \
@@ -69,7 +69,7 @@ for shape in $shapes; do
                      shifted: scores(s), normal: scores(nn) };
     { shape: $shape, measured_at_commit: $commit, model: ("../" + $shape + ".hcm and the model.bpk it was exported from"),
       shifted_test: { options: $ds[0].options, per_count: $ds[0].report.per_count },
-      fine_tuning: { recipe: ("handcount train --data SET --init model.bpk " + $recipe), export: "--calibration SET --prior paper",
+      fine_tuning: { recipe: ("handcount train --data SET --init model.bpk " + $recipe), export: "--calibration SET; eval --prior paper",
                      sets: "seed 40, --style shifted --size 96 --counts paper: 300 captures and its first 100 (9:1 split inside)" },
       zero_shot: { shifted: scores($zs[0]), normal: scores($zn[0]) },
       fine_tuned: [ tuned(100; $t1[0]; $s1[0]; $n1[0]; $m1[0]), tuned(300; $t3[0]; $s3[0]; $n3[0]; $m3[0]) ],

@@ -17,7 +17,7 @@ score() {
   local shape=$1 name=$2; shift 2
   local dir="$work/$shape-$name"
   [[ -d "$dir" ]] || $bin simulate --shape "$shape" --counts paper --seed 41 --n 1000 --out "$dir" "$@" > /dev/null
-  [[ -f "$dir.json" ]] || $bin eval --model "models/$shape.hcm" --data "$dir" --report "$dir.json" > /dev/null
+  [[ -f "$dir.json" ]] || $bin eval --model "models/$shape.hcm" --data "$dir" --prior paper --report "$dir.json" > /dev/null
   jq -r '"\(.accuracy * 10000 | round / 100) % | \(.under_count_rate * 10000 | round / 100) %"' "$dir.json"
 }
 for shape in $shapes; do

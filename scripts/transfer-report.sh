@@ -10,7 +10,8 @@
 #
 # Seeds (docs/SEEDS.md): fine-tuning set 73 (its own calibrate), test set 74
 # (the crops copied from 73: the same cameras), 300 captures each,
-# --counts paper. No recipe choice was made on them (those used 71 and 72).
+# --counts paper, so they are scored with the paper's count prior (`eval
+# --prior paper`). No recipe choice was made on them (those used 71 and 72).
 # Sets and runs under WORK_DIR are reused when the script runs again.
 set -euo pipefail
 source "$(dirname "$0")/card-section.sh"
@@ -28,15 +29,15 @@ for shape in $shapes; do
   $bin calibrate "$tune" > "$work/$shape-crops.txt"
   [[ -d "$test" ]] || cp -r "$plain" "$test"
   $bin calibrate "$test" --from "$tune" > /dev/null
-  $bin eval --model "models/$shape.hcm" --data "$plain" --report "$work/$shape-zero-shot.json" > /dev/null
-  $bin eval --model "models/$shape.hcm" --data "$test" --report "$work/$shape-zero-shot-cropped.json" > /dev/null
+  $bin eval --model "models/$shape.hcm" --data "$plain" --prior paper --report "$work/$shape-zero-shot.json" > /dev/null
+  $bin eval --model "models/$shape.hcm" --data "$test" --prior paper --report "$work/$shape-zero-shot-cropped.json" > /dev/null
   if [[ ! -f "$run/timing.json" ]]; then
     mkdir -p "$run"
     t0=$(date +%s.%N)
     $bin fine-tune --data "$tune" --init "models/$shape/model.bpk" --out "$run" --force > "$run/fine-tune.log"
     jq -n --arg t "$(echo "$(date +%s.%N) - $t0" | bc)" '{seconds: ($t | tonumber)}' > "$run/timing.json"
   fi
-  $bin eval --model "$run/model.hcm" --data "$test" --report "$run/eval-74.json" > /dev/null
+  $bin eval --model "$run/model.hcm" --data "$test" --prior paper --report "$run/eval-74.json" > /dev/null
   jq -n --arg shape "$shape" --arg commit "$(git rev-parse --short HEAD)" \
     --slurpfile zs "$work/$shape-zero-shot.json" --slurpfile zc "$work/$shape-zero-shot-cropped.json" \
     --slurpfile ft "$run/eval-74.json" --slurpfile tr "$run/train.json" --slurpfile tm "$run/timing.json" \

@@ -17,7 +17,14 @@
 //!   16  4  f32 Fourier weight w1
 //!   20  4  f32 input scale (zero point in the next byte)
 //!   24  1  i8 input zero point
-//!   25  3  reserved, zero
+//!   25  1  the scores' count prior (Scores): 0 not recorded (blobs made
+//!          before this byte was: the shipped ones folded the paper's in),
+//!          1 as trained (balanced counts; the task's prior is applied at
+//!          decision time, see the contract), 2 a prior folded into the
+//!          classifier at export
+//!   26  1  the objects it was trained on (Shape): 0 not recorded, 1 sphere,
+//!          2 cylinder, 3 cube (names the paper's count frequencies)
+//!   27  1  reserved, zero
 //!   28  4  f32 classifier input scale s' (of z', see the contract; <= 1)
 //! layer table, 32 bytes per layer, in execution order
 //!    0  1  kind: 1 conv, 2 shortcut conv (reads the same input as the next
@@ -90,7 +97,9 @@ pub mod field {
     pub const FOURIER_WEIGHT: Range<usize> = 16..20;
     pub const INPUT_SCALE: Range<usize> = 20..24;
     pub const INPUT_ZERO_POINT: usize = 24;
-    pub const RESERVED: Range<usize> = 25..28;
+    pub const SCORES: usize = 25;
+    pub const SHAPE: usize = 26;
+    pub const RESERVED: usize = 27;
     pub const CLASSIFIER_INPUT_SCALE: Range<usize> = 28..32;
 
     /// A layer record's fields, from the record's start.
@@ -126,6 +135,77 @@ pub mod flag {
     pub const RELU: u8 = 1;
     pub const PROJECTION: u8 = 2;
     pub const PACKED: u8 = 4;
+}
+
+/// What count prior the blob's scores carry (header byte 25).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum Scores {
+    /// Made before the blob said (until then `export --prior` folded a prior
+    /// in unrecorded; the shipped blobs had the paper's): the scores are
+    /// used as they are, and a task's prior cannot be applied.
+    NotRecorded,
+    /// The model's own scores, trained on balanced counts: the task's prior
+    /// is applied at decision time (`decide::Prior`).
+    AsTrained,
+    /// A count prior was folded into the classifier at export: the scores
+    /// are used as they are, and another prior is refused.
+    PriorFolded,
+}
+
+impl Scores {
+    pub const fn code(self) -> u8 {
+        match self {
+            Scores::NotRecorded => 0,
+            Scores::AsTrained => 1,
+            Scores::PriorFolded => 2,
+        }
+    }
+
+    pub const fn from_code(code: u8) -> Option<Scores> {
+        match code {
+            0 => Some(Scores::NotRecorded),
+            1 => Some(Scores::AsTrained),
+            2 => Some(Scores::PriorFolded),
+            _ => None,
+        }
+    }
+
+    /// Whether a task's prior may weigh these scores.
+    pub const fn takes_a_prior(self) -> bool {
+        matches!(self, Scores::AsTrained)
+    }
+}
+
+/// The objects a model was trained to count (header byte 26).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum Shape {
+    NotRecorded,
+    Sphere,
+    Cylinder,
+    Cube,
+}
+
+impl Shape {
+    pub const fn code(self) -> u8 {
+        match self {
+            Shape::NotRecorded => 0,
+            Shape::Sphere => 1,
+            Shape::Cylinder => 2,
+            Shape::Cube => 3,
+        }
+    }
+
+    pub const fn from_code(code: u8) -> Option<Shape> {
+        match code {
+            0 => Some(Shape::NotRecorded),
+            1 => Some(Shape::Sphere),
+            2 => Some(Shape::Cylinder),
+            3 => Some(Shape::Cube),
+            _ => None,
+        }
+    }
 }
 
 /// Why a blob was refused.
@@ -246,6 +326,8 @@ pub struct Header {
     pub fourier_weight: f32,
     pub input_scale: f32,
     pub input_zero_point: i8,
+    pub scores: Scores,
+    pub shape: Shape,
     pub classifier_input_scale: f32,
 }
 
@@ -261,6 +343,8 @@ impl Header {
         b[field::FOURIER_WEIGHT].copy_from_slice(&self.fourier_weight.to_le_bytes());
         b[field::INPUT_SCALE].copy_from_slice(&self.input_scale.to_le_bytes());
         b[field::INPUT_ZERO_POINT] = self.input_zero_point as u8;
+        b[field::SCORES] = self.scores.code();
+        b[field::SHAPE] = self.shape.code();
         b[field::CLASSIFIER_INPUT_SCALE].copy_from_slice(&self.classifier_input_scale.to_le_bytes());
         b
     }
@@ -445,6 +529,10 @@ pub struct Model<'a> {
     pub fourier_weight: f32,
     pub input_scale: f32,
     pub input_zero_point: i32,
+    /// The count prior the scores carry.
+    pub scores: Scores,
+    /// The objects it was trained on.
+    pub shape: Shape,
     /// Scale of the classifier's int8 input `z'`.
     pub classifier_input_scale: f32,
 }
@@ -516,8 +604,10 @@ impl<'a> Model<'a> {
         if !finite_positive(input_scale) {
             return Err(bad(f::INPUT_SCALE.start));
         }
-        if bytes[f::RESERVED].iter().any(|&b| b != 0) {
-            return Err(bad(f::RESERVED.start));
+        let scores = Scores::from_code(bytes[f::SCORES]).ok_or(bad(f::SCORES))?;
+        let shape = Shape::from_code(bytes[f::SHAPE]).ok_or(bad(f::SHAPE))?;
+        if bytes[f::RESERVED] != 0 {
+            return Err(bad(f::RESERVED));
         }
         let classifier_input_scale = f32_at(bytes, f::CLASSIFIER_INPUT_SCALE.start);
         if !finite_positive(classifier_input_scale) || classifier_input_scale > 1.0 {
@@ -534,6 +624,8 @@ impl<'a> Model<'a> {
             fourier_weight,
             input_scale,
             input_zero_point: bytes[f::INPUT_ZERO_POINT] as i8 as i32,
+            scores,
+            shape,
             classifier_input_scale,
         };
         for i in 0..layers {
@@ -786,6 +878,8 @@ pub(crate) mod test_blob {
             fourier_weight: 0.5,
             input_scale: 1.0 / 64.0,
             input_zero_point: 0,
+            scores: Scores::AsTrained,
+            shape: Shape::NotRecorded,
             classifier_input_scale: 1.0 / 127.0,
         };
         b[..HEADER_LEN].copy_from_slice(&header.emit());
@@ -955,6 +1049,9 @@ mod tests {
         check(&|b| b[12] = 200, BlobError::BadHeader(12)); // wider than the compiled buffers
         check(&|b| b[14] = 1, BlobError::BadHeader(14));
         check(&|b| b[20..24].copy_from_slice(&f32::NAN.to_le_bytes()), BlobError::BadHeader(20));
+        check(&|b| b[field::SCORES] = 3, BlobError::BadHeader(25)); // no such count prior
+        check(&|b| b[field::SHAPE] = 4, BlobError::BadHeader(26)); // no such shape
+        check(&|b| b[field::RESERVED] = 1, BlobError::BadHeader(27));
         let layer = |i: usize, field: usize| HEADER_LEN + i * LAYER_LEN + field;
         check(&|b| b[layer(2, 0)] = 7, BlobError::BadLayer(2)); // unknown kind
         check(&|b| b[layer(0, 2)] = 5, BlobError::BadLayer(0)); // 5x5 kernel

@@ -1,6 +1,7 @@
-//! From logits to what the robot does: probabilities, the count that
-//! minimises an expected cost in which over-counting costs more than
-//! under-counting, and an `uncertain` flag so the arm can look again.
+//! From logits to what the robot does: probabilities under the task's count
+//! prior, the count that minimises an expected cost in which over-counting
+//! costs more than under-counting, and an `uncertain` flag so the arm can
+//! look again.
 
 use crate::forward::{Logits, MAX_CLASSES};
 
@@ -161,12 +162,172 @@ impl core::fmt::Display for Report<'_> {
     }
 }
 
-/// Softmax of `scale * (l - max l)` with `libm::expf`, summed upwards.
-pub fn probabilities(logits: &Logits) -> Probabilities {
+/// How often each count is met where the model counts: the task's, not the
+/// model's. A blob's scores are the model's own, as trained on balanced
+/// counts (`blob::Scores::AsTrained`); the prior weighs them at decision
+/// time ([`probabilities`]), so one blob serves a bin of mostly single
+/// objects and a cell that is asked for four alike. Made only through
+/// [`Prior::new`] or [`Prior::parse`]: every weight a finite number in
+/// `0..=`[`Prior::MAX_WEIGHT`], at least one above zero. The weights are
+/// relative (`1,1,1` is uniform) and used as given, not normalised.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Prior {
+    /// Empty: uniform (the scores as they are).
+    weights: heapless::Vec<f32, MAX_CLASSES>,
+}
+
+/// Why a prior was refused.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum PriorError {
+    /// A weight is not a number in `0..=MAX_WEIGHT`.
+    Weight,
+    /// Every weight is zero: no count is possible.
+    AllZero,
+    /// More weights than the core has counts (`MAX_CLASSES`).
+    TooMany,
+    /// Not `uniform` nor weights separated by commas.
+    Syntax,
+    /// The prior has `prior` weights and the model `model` counts.
+    Classes { prior: usize, model: usize },
+    /// The blob's scores already carry a prior (folded at export, or not
+    /// recorded): only the uniform prior leaves them as they are.
+    ScoresCarryAPrior,
+}
+
+impl PriorError {
+    pub const fn message(self) -> &'static str {
+        match self {
+            PriorError::Weight => "every prior weight must be a number from 0 to 1e6",
+            PriorError::AllZero => "a prior needs at least one weight above 0",
+            PriorError::TooMany => "a prior has at most one weight per count the core knows (16)",
+            PriorError::Syntax => {
+                "a prior is `uniform` or one whole-number weight per count, separated by commas (200,400,...)"
+            }
+            PriorError::Classes { .. } => "the prior needs one weight per count of the model",
+            PriorError::ScoresCarryAPrior => {
+                "this blob's scores already carry a count prior (folded in at export, or a blob too old to \
+                 say): re-export it without --prior to choose the prior at run time"
+            }
+        }
+    }
+}
+
+impl core::fmt::Display for PriorError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            PriorError::Classes { prior, model } => {
+                write!(f, "the prior has {prior} weights, the model counts 0..={}", model.saturating_sub(1))
+            }
+            e => f.write_str(e.message()),
+        }
+    }
+}
+
+impl Prior {
+    /// Every count as likely as the next: the model's scores as they are.
+    pub const UNIFORM: Prior = Prior { weights: heapless::Vec::new() };
+    /// The largest weight accepted (products with probabilities stay far
+    /// from `f32`'s range).
+    pub const MAX_WEIGHT: f32 = 1e6;
+
+    pub fn new(weights: &[f32]) -> Result<Prior, PriorError> {
+        // Written so that NaN fails the test.
+        if !weights.iter().all(|&w| (0.0..=Self::MAX_WEIGHT).contains(&w)) {
+            return Err(PriorError::Weight);
+        }
+        if !weights.iter().any(|&w| w > 0.0) {
+            return Err(PriorError::AllZero);
+        }
+        Ok(Prior { weights: heapless::Vec::from_slice(weights).map_err(|_| PriorError::TooMany)? })
+    }
+
+    /// `uniform`, or whole-number weights of counts 0, 1, ... separated by
+    /// commas (the images' `prior=` word; `handcount count --prior` prints
+    /// the weights it used in this form). Whole numbers up to
+    /// [`Prior::MAX_WEIGHT`] are exact in f32, so the text means the same
+    /// weights everywhere, and parsing them needs no float parser in flash
+    /// (that would cost a board image about 21 KiB).
+    pub fn parse(text: &str) -> Result<Prior, PriorError> {
+        if text == "uniform" {
+            return Ok(Prior::UNIFORM);
+        }
+        let mut weights: heapless::Vec<f32, MAX_CLASSES> = heapless::Vec::new();
+        for w in text.split(',') {
+            let w = w.trim();
+            if w.is_empty() || !w.bytes().all(|b| b.is_ascii_digit()) {
+                return Err(PriorError::Syntax);
+            }
+            // More digits than u32 holds is out of range, not bad syntax.
+            let w = w.parse::<u32>().map_or(f32::INFINITY, |w| w as f32);
+            weights.push(w).map_err(|_| PriorError::TooMany)?;
+        }
+        Prior::new(&weights)
+    }
+
+    /// Whether the prior is uniform.
+    pub fn is_uniform(&self) -> bool {
+        self.weights.is_empty()
+    }
+
+    /// The weights (empty when uniform).
+    pub fn weights(&self) -> &[f32] {
+        &self.weights
+    }
+
+    /// The prior is uniform or has one weight per count of a model of `classes`.
+    pub fn fits(&self, classes: usize) -> Result<(), PriorError> {
+        match self.weights.len() {
+            0 => Ok(()),
+            n if n == classes => Ok(()),
+            n => Err(PriorError::Classes { prior: n, model: classes }),
+        }
+    }
+
+    /// [`Prior::fits`] the model's counts, and the model's scores take a
+    /// prior (`Scores::AsTrained`) unless this one is uniform: checked once,
+    /// before the first capture, by every image and `handcount count`.
+    pub fn fits_model(&self, model: &crate::blob::Model) -> Result<(), PriorError> {
+        self.fits(model.classes)?;
+        if self.is_uniform() || model.scores.takes_a_prior() { Ok(()) } else { Err(PriorError::ScoresCarryAPrior) }
+    }
+}
+
+#[cfg(feature = "defmt")]
+impl defmt::Format for Prior {
+    fn format(&self, f: defmt::Formatter) {
+        if self.is_uniform() {
+            defmt::write!(f, "uniform")
+        } else {
+            defmt::write!(f, "{=[?]}", self.weights.as_slice())
+        }
+    }
+}
+
+impl Default for Prior {
+    /// Uniform: the README's recommendation when the task's counts are not
+    /// known (it assumes nothing about the bin; the over-count cost, not
+    /// the prior, keeps the arm from over-counting).
+    fn default() -> Self {
+        Prior::UNIFORM
+    }
+}
+
+/// The count probabilities under `prior`, as the numeric contract
+/// (`quant`, "Logits") states them: `e[c] = libm::expf(scale * (l[c] - max
+/// l))`, times the prior's weight `w[c]` unless the prior is uniform (one f32
+/// multiply; a count past the prior's weights has weight 0), then each
+/// divided by their sum, summed upwards (all zero when the sum is).
+pub fn probabilities(logits: &Logits, prior: &Prior) -> Probabilities {
     let max = logits.values.iter().copied().max().unwrap_or(0);
     // The same capacity as the logits: every push fits.
     let mut p: Probabilities =
         logits.values.iter().map(|&l| libm::expf(logits.scale * (l as i64 - max as i64) as f32)).collect();
+    if !prior.is_uniform() {
+        for (c, v) in p.iter_mut().enumerate() {
+            *v *= prior.weights.get(c).copied().unwrap_or(0.0);
+        }
+    }
     let sum: f32 = p.iter().sum();
     if sum > 0.0 {
         for v in &mut p {
@@ -176,9 +337,9 @@ pub fn probabilities(logits: &Logits) -> Probabilities {
     p
 }
 
-/// Decide from `logits` under `costs`.
-pub fn decide(logits: &Logits, costs: &CostModel) -> Decision {
-    let p = probabilities(logits);
+/// Decide from `logits` under the task's `prior` and `costs`.
+pub fn decide(logits: &Logits, costs: &CostModel, prior: &Prior) -> Decision {
+    let p = probabilities(logits, prior);
     let n = p.len();
     // No logits (no model gives none): nothing to act on.
     if n == 0 {
@@ -218,7 +379,7 @@ mod tests {
 
     #[test]
     fn probabilities_sum_to_one_and_follow_the_logits() {
-        let p = probabilities(&logits(&[0, 100, 200], 0.01));
+        let p = probabilities(&logits(&[0, 100, 200], 0.01), &Prior::UNIFORM);
         assert!((p[..3].iter().sum::<f32>() - 1.0).abs() < 1e-6);
         assert!(p[2] > p[1] && p[1] > p[0]);
         assert!((p[2] / p[1] - core::f32::consts::E).abs() < 1e-4);
@@ -229,15 +390,15 @@ mod tests {
         // p ~ (0, 0.45, 0.55): the most probable is 2, but saying 2 when it is
         // 1 costs 3x, so the decision is 1, and it is uncertain.
         let l = logits(&[-1000, 0, 20], 0.01);
-        let d = decide(&l, &CostModel::default());
+        let d = decide(&l, &CostModel::default(), &Prior::UNIFORM);
         assert_eq!(d.most_probable, 2);
         assert_eq!(d.count, 1);
         assert!(d.uncertain);
         // With symmetric costs the most probable count wins.
-        let d = decide(&l, &CostModel::new(1.0, 0.5).unwrap());
+        let d = decide(&l, &CostModel::new(1.0, 0.5).unwrap(), &Prior::UNIFORM);
         assert_eq!((d.count, d.uncertain), (2, false));
         // A confident answer is not uncertain.
-        let d = decide(&logits(&[0, 0, 1000], 0.01), &CostModel::default());
+        let d = decide(&logits(&[0, 0, 1000], 0.01), &CostModel::default(), &Prior::UNIFORM);
         assert_eq!((d.count, d.uncertain), (2, false));
     }
 
@@ -246,12 +407,12 @@ mod tests {
         extern crate std;
         use std::string::ToString;
         let costs = CostModel::default();
-        let d = decide(&logits(&[-1000, 0, 20], 0.01), &costs);
+        let d = decide(&logits(&[-1000, 0, 20], 0.01), &costs, &Prior::UNIFORM);
         assert_eq!(
             Report { decision: &d, costs: &costs }.to_string(),
             "count 1 (most probable 2, p = 0.450)\ndecision: look again (p = 0.450 < 0.550) before dropping"
         );
-        let d = decide(&logits(&[0, 0, 1000], 0.01), &costs);
+        let d = decide(&logits(&[0, 0, 1000], 0.01), &costs, &Prior::UNIFORM);
         assert_eq!(
             Report { decision: &d, costs: &costs }.to_string(),
             "count 2 (most probable 2, p = 1.000)\ndecision: act on 2"
@@ -269,5 +430,50 @@ mod tests {
         let d = CostModel::default();
         assert_eq!(CostModel::new(d.over_cost(), d.min_confidence()), Ok(d));
         assert!(CostModel::new(0.5, 1.0).is_ok());
+    }
+
+    #[test]
+    fn the_prior_weighs_the_scores_and_uniform_changes_nothing() {
+        let l = logits(&[0, 100, 200], 0.01);
+        let uniform = probabilities(&l, &Prior::UNIFORM);
+        // Weights of one are the uniform prior, bit for bit.
+        assert_eq!(probabilities(&l, &Prior::parse("1,1,1").unwrap()), uniform);
+        assert_eq!(probabilities(&l, &Prior::new(&[1.0; 3]).unwrap()), uniform);
+        // p ~ (0.09, 0.24, 0.67); a task that meets ones four times as often
+        // as twos makes one the most probable.
+        let p = probabilities(&l, &Prior::parse("1, 4, 1").unwrap());
+        assert!(p[1] > p[2] && (p.iter().sum::<f32>() - 1.0).abs() < 1e-6);
+        let d = decide(&l, &CostModel::new(1.0, 0.5).unwrap(), &Prior::parse("1,4,1").unwrap());
+        assert_eq!(d.most_probable, 1);
+        // A zero weight rules a count out.
+        let d = decide(&l, &CostModel::new(1.0, 0.5).unwrap(), &Prior::parse("1,1,0").unwrap());
+        assert_eq!((d.count, d.probabilities[2]), (1, 0.0));
+        assert_eq!(Prior::default(), Prior::UNIFORM);
+    }
+
+    #[test]
+    fn priors_that_cannot_be_weighed_are_refused() {
+        for (text, e) in [
+            ("", PriorError::Syntax),
+            ("1,,2", PriorError::Syntax),
+            ("balanced", PriorError::Syntax),
+            ("1,NaN", PriorError::Syntax),
+            ("-1,2", PriorError::Syntax),
+            ("0.5,1", PriorError::Syntax),
+            ("2000000", PriorError::Weight),
+            ("99999999999", PriorError::Weight),
+            ("0,0,0", PriorError::AllZero),
+            ("1,1,1,1,1,1,1,1,1,1,1,1,1,1,1,1,1", PriorError::TooMany),
+        ] {
+            assert_eq!(Prior::parse(text), Err(e), "{text:?}");
+        }
+        let p = Prior::parse("2, 1,1").unwrap();
+        assert_eq!(p.weights(), &[2.0, 1.0, 1.0]);
+        for bad in [f32::NAN, f32::INFINITY, -1.0, 2e6] {
+            assert_eq!(Prior::new(&[1.0, bad]), Err(PriorError::Weight), "{bad}");
+        }
+        assert_eq!(p.fits(3), Ok(()));
+        assert_eq!(p.fits(6), Err(PriorError::Classes { prior: 3, model: 6 }));
+        assert_eq!(Prior::UNIFORM.fits(6), Ok(()));
     }
 }

@@ -9,7 +9,7 @@
 //!
 //! The image's command line (semihosting `SYS_GET_CMDLINE`, QEMU's
 //! `-semihosting-config arg=...`): `handcount STREAM [portable|dsp]
-//! [layers]`, `handcount calibrate` or `handcount kernels-agree
+//! [layers] [prior=uniform|W0,W1,...]`, `handcount calibrate` or `handcount kernels-agree
 //! [FUZZ_INPUT...]` (firmware/boards/qemu-run says what each does). The
 //! inference runs with the stack below it painted (the measured stack) and
 //! the board's 32-bit timer running: under `qemu-system-arm -icount shift=0`
@@ -20,15 +20,16 @@ use super::{ARENA, CHUNK, PLAN};
 use cortex_m_rt::entry;
 use cortex_m_semihosting::{nr, syscall, syscall1};
 use handcount_core::blob::MAX_LAYERS;
+use handcount_core::decide::Prior;
 use handcount_core::forward::{Kernels, Plan};
-use handcount_firmware::{Console, count, prepare, say, say_failure};
+use handcount_firmware::{BAD_COMMAND_LINE, Console, Failure, Setting, count, prepare, say, say_failure};
 
 /// Prefix of the timer line: ticks of the 25 MHz timer over one inference.
 const TIMER_TICKS: &str = "timer_ticks ";
 
-/// Exit status for a command line the image cannot use (no stream, a stream
-/// that does not open, unknown kernels); 2..=7 are [`handcount_firmware::Failure::status`].
-const BAD_COMMAND_LINE: i32 = 8;
+/// The board's command line, for its usage line.
+const USAGE: &str =
+    "handcount STREAM [portable|dsp] [layers] [prior=uniform|W0,W1,...] | calibrate | kernels-agree [FUZZ_INPUT...]";
 
 /// Ends the run with `status` as QEMU's own exit status (semihosting
 /// `SYS_EXIT_EXTENDED`, reason `ADP_Stopped_ApplicationExit`).
@@ -258,7 +259,8 @@ fn command_words(line: &mut [u8; 512]) -> impl Iterator<Item = &[u8]> {
 
 /// What the command line asks for.
 struct Command {
-    kernels: Kernels,
+    /// The kernels and the task's prior.
+    setting: Setting,
     /// Print each planned step's timer ticks (`layers`).
     layers: bool,
     /// The capture stream.
@@ -266,7 +268,8 @@ struct Command {
 }
 
 /// The command line's words after the program's name (semihosting
-/// `SYS_GET_CMDLINE`): `STREAM [portable|dsp] [layers]`, or `calibrate`.
+/// `SYS_GET_CMDLINE`): `STREAM [portable|dsp] [layers] [prior=...]`, or
+/// `calibrate`; a bad prior is its own failure (its `error:` line says why).
 #[allow(clippy::large_enum_variant)] // made once, on the stack
 enum Request {
     Count(Command),
@@ -275,26 +278,28 @@ enum Request {
     KernelsAgree,
 }
 
-fn command_line() -> Option<Request> {
+fn command_line() -> Result<Request, Failure> {
     let mut line = [0u8; 512];
     let mut words = command_words(&mut line).skip(1);
-    let stream = words.next()?;
+    let stream = words.next().ok_or(Failure::Usage)?;
     if stream == b"calibrate" {
-        return Some(Request::Calibrate);
+        return Ok(Request::Calibrate);
     }
     if stream == b"kernels-agree" {
-        return Some(Request::KernelsAgree);
+        return Ok(Request::KernelsAgree);
     }
-    let mut command = Command { kernels: Kernels::Portable, layers: false, path: HostPath::new(stream)? };
+    let path = HostPath::new(stream).ok_or(Failure::Usage)?;
+    let setting = Setting { kernels: Kernels::Portable, prior: Prior::UNIFORM };
+    let mut command = Command { setting, layers: false, path };
     for word in words {
         match word {
-            b"portable" => command.kernels = Kernels::Portable,
-            b"dsp" => command.kernels = Kernels::Dsp,
+            b"dsp" => command.setting.kernels = Kernels::Dsp,
             b"layers" => command.layers = true,
-            _ => return None,
+            _ if command.setting.word(word)? => {}
+            _ => return Err(Failure::Usage),
         }
     }
-    Some(Request::Count(command))
+    Ok(Request::Count(command))
 }
 
 /// Instructions of the calibration loop below, per iteration: `subs`, `bne`.
@@ -412,8 +417,8 @@ fn main() -> ! {
     uart_log::init();
     let stdout = HostPath::new(b":tt").and_then(|p| Semihosted::open(&p, nr::open::W_TRUNC)).unwrap_or(1);
     let command = match command_line() {
-        Some(Request::Count(c)) => c,
-        Some(Request::Calibrate) => {
+        Ok(Request::Count(c)) => c,
+        Ok(Request::Calibrate) => {
             let ticks = calibrate();
             let _ = say!(
                 &mut Semihosted::new(0, stdout),
@@ -424,13 +429,14 @@ fn main() -> ! {
             );
             exit(0)
         }
-        Some(Request::KernelsAgree) => exit(kernels_agree(&mut Semihosted::new(0, stdout))),
-        None => {
-            let _ = say!(
-                &mut Semihosted::new(0, stdout),
-                "error: usage: handcount STREAM [portable|dsp] [layers] | calibrate | kernels-agree [FUZZ_INPUT...]"
-            );
+        Ok(Request::KernelsAgree) => exit(kernels_agree(&mut Semihosted::new(0, stdout))),
+        Err(Failure::Usage) => {
+            let _ = say!(&mut Semihosted::new(0, stdout), "error: usage: {}", USAGE);
             exit(BAD_COMMAND_LINE)
+        }
+        Err(e) => {
+            say_failure(&mut Semihosted::new(0, stdout), e);
+            exit(e.status())
         }
     };
     let Some(stream) = Semihosted::open(&command.path, nr::open::R_BINARY) else {
@@ -438,7 +444,7 @@ fn main() -> ! {
         exit(BAD_COMMAND_LINE)
     };
     let mut link = Semihosted::new(stream, stdout);
-    defmt::info!("kernels {}", command.kernels);
+    defmt::info!("kernels {}, prior {}", command.setting.kernels, command.setting.prior);
     // SAFETY: `main` runs once and is the only user of these statics.
     let (arena, frame, plan) = unsafe {
         (
@@ -447,8 +453,9 @@ fn main() -> ! {
             &mut *core::ptr::addr_of_mut!(PLAN),
         )
     };
-    let result = prepare(&mut link, super::MODEL, command.kernels, plan)
-        .and_then(|model| count(&mut link, &model, plan, arena, frame));
+    let setting = &command.setting;
+    let result = prepare(&mut link, super::MODEL, setting, plan)
+        .and_then(|model| count(&mut link, &model, plan, &setting.prior, arena, frame));
     match result {
         Ok(()) => {
             let ticks = link.ticks;

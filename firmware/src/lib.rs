@@ -18,11 +18,17 @@
 //! logits -565786 -220931 230621 383884 -553906 -714736
 //! ```
 //!
+//! The count prior is the task's, given on the command line (`prior=W0,W1,...`
+//! or `prior=uniform`, the default; [`handcount_core::decide::Prior::parse`]):
+//! the decision weighs the blob's scores with it, as `handcount count
+//! --prior` does.
+//!
 //! Exit status 0 when it counted; 2 the embedded blob does not parse or plan, 3 the
 //! input ended early, 4 the inference failed, 5 the frames are not the
 //! model's view size, 6 a malformed stream (header, view order, CRC, bytes
 //! after the trailer), 7 a result line longer than its buffer (none is),
-//! each with an `error:` line saying which.
+//! 8 a command line it does not take (a prior that does not parse or fit
+//! the model), each with an `error:` line saying which.
 //!
 //! [`run`] is the whole protocol over any [`Console`]; the image's entry
 //! points (`src/main.rs`) give it standard input and output or a board's link,
@@ -30,11 +36,15 @@
 #![no_std]
 
 use handcount_core::blob::Model;
-use handcount_core::decide::{CostModel, Report, decide};
+use handcount_core::decide::{CostModel, Prior, PriorError, Report, decide};
 use handcount_core::forward::{Arena, Kernels, MAX_CLASSES, MAX_VIEW_SIDE, Plan};
 use handcount_core::frames::{self, FrameError};
 
 pub use handcount_core::View;
+
+/// The Linux image's command line (the board's adds its stream's path and
+/// its own words).
+pub const USAGE: &str = "handcount-firmware [portable] [prior=uniform|W0,W1,...] < STREAM";
 
 /// Prefix of the logits line.
 pub const LOGITS: &str = "logits ";
@@ -153,13 +163,17 @@ pub enum Failure {
     /// A result line longer than [`LINE_CAPACITY`] (none is, for a model of
     /// at most [`MAX_CLASSES`] counts).
     LineTooLong,
+    /// The command line's prior does not parse or does not fit the model.
+    Prior(PriorError),
+    /// A command-line word the image does not know.
+    Usage,
 }
 
 impl Failure {
     /// 2: the embedded blob does not parse or plan; 3: the input ended early; 4: the
     /// inference failed; 5: the frames do not fit the model (view size); 6: a
     /// malformed stream (header, view order, CRC, bytes after the end); 7: a
-    /// result line did not fit its buffer.
+    /// result line did not fit its buffer; 8: a command line it does not take.
     pub fn status(self) -> i32 {
         match self {
             Failure::Blob(_) | Failure::Plan(_) => 2,
@@ -168,23 +182,52 @@ impl Failure {
             Failure::Stream(FrameError::WrongSide { .. }) => 5,
             Failure::Stream(_) | Failure::TrailingInput => 6,
             Failure::LineTooLong => 7,
+            Failure::Prior(_) | Failure::Usage => BAD_COMMAND_LINE,
         }
     }
 }
 
-/// Parse the model `blob` and plan it for `kernels` into `plan` (once,
-/// before the first capture). The SIMD kernels need the blob stored packed
-/// (`blob::pack_blob`, what the image's build embeds: the weights in flash
-/// once); the portable ones run either form.
+/// Exit status of a command line the image does not take.
+pub const BAD_COMMAND_LINE: i32 = 8;
+
+/// What the command line asks of a count: the kernels and the task's prior.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Setting {
+    pub kernels: Kernels,
+    pub prior: Prior,
+}
+
+impl Setting {
+    /// Read one command-line word into the setting, `portable` or
+    /// `prior=...`: false for a word it does not know (the board reads its
+    /// own words first).
+    pub fn word(&mut self, word: &[u8]) -> Result<bool, Failure> {
+        if word == b"portable" {
+            self.kernels = Kernels::Portable;
+        } else if let Some(text) = word.strip_prefix(b"prior=") {
+            let text = core::str::from_utf8(text).map_err(|_| Failure::Prior(PriorError::Syntax))?;
+            self.prior = Prior::parse(text).map_err(Failure::Prior)?;
+        } else {
+            return Ok(false);
+        }
+        Ok(true)
+    }
+}
+
+/// Parse the model `blob`, check the prior against it, and plan it for
+/// `kernels` into `plan` (once, before the first capture). The SIMD kernels
+/// need the blob stored packed (`blob::pack_blob`, what the image's build
+/// embeds: the weights in flash once); the portable ones run either form.
 pub fn prepare<'a, C: Console>(
     c: &mut C,
     blob: &'a [u8],
-    kernels: Kernels,
+    setting: &Setting,
     plan: &mut Plan<'a>,
 ) -> Result<Model<'a>, Failure> {
     let model = Model::parse(blob, MAX_VIEW_SIDE, MAX_CLASSES).map_err(Failure::Blob)?;
     crate::event!(c, "model {} px views, {} counts, {} layers", model.view_side, model.classes, model.layers);
-    plan.prepare(&model, kernels, &[]).map_err(Failure::Plan)?;
+    setting.prior.fits_model(&model).map_err(Failure::Prior)?;
+    plan.prepare(&model, setting.kernels, &[]).map_err(Failure::Plan)?;
     Ok(model)
 }
 
@@ -192,22 +235,24 @@ pub fn prepare<'a, C: Console>(
 pub fn run<'a, C: Console, const N: usize>(
     c: &mut C,
     blob: &'a [u8],
-    kernels: Kernels,
+    setting: &Setting,
     plan: &mut Plan<'a>,
     arena: &mut Arena<N>,
     chunk: &mut [u8; RECEIVE_CHUNK],
 ) -> Result<(), Failure> {
-    let model = prepare(c, blob, kernels, plan)?;
-    count(c, &model, plan, arena, chunk)
+    let model = prepare(c, blob, setting, plan)?;
+    count(c, &model, plan, &setting.prior, arena, chunk)
 }
 
 /// One capture: check the stream's header against the model, stream the
-/// four views in, check the trailer and the end, infer, report. On an error
+/// four views in, check the trailer and the end, infer, decide under the
+/// task's `prior` (checked by [`prepare`]), report. On an error
 /// nothing has been counted; [`say_failure`] writes its `error:` line.
 pub fn count<C: Console, const N: usize>(
     c: &mut C,
     model: &Model,
     plan: &Plan,
+    prior: &Prior,
     arena: &mut Arena<N>,
     chunk: &mut [u8; RECEIVE_CHUNK],
 ) -> Result<(), Failure> {
@@ -217,7 +262,7 @@ pub fn count<C: Console, const N: usize>(
     })?;
     let logits = infer_measured(c, arena, plan)?;
     let costs = CostModel::default();
-    let d = decide(&logits, &costs);
+    let d = decide(&logits, &costs, prior);
     crate::say!(c, "{}", Report { decision: &d, costs: &costs })?;
     crate::say!(c, "{}{}", LOGITS, Spaced(&logits.values))?;
     crate::event!(c, "counted {} (most probable {})", d.count as u32, d.most_probable as u32);
@@ -320,6 +365,8 @@ pub fn say_failure<C: Console>(c: &mut C, e: Failure) {
         Failure::TrailingInput => crate::say!(c, "{}input goes on after the capture's trailer", ERROR),
         Failure::ShortInput => crate::say!(c, "{}the input ended before the capture did", ERROR),
         Failure::LineTooLong => crate::say!(c, "{}a result line is longer than {} bytes", ERROR, LINE_CAPACITY),
+        Failure::Prior(p) => crate::say!(c, "{}prior: {}", ERROR, p),
+        Failure::Usage => crate::say!(c, "{}usage: {}", ERROR, USAGE),
         Failure::Blob(_) | Failure::Plan(_) | Failure::Inference(_) => Ok(()),
     };
 }

@@ -180,21 +180,37 @@ pub extern "C" fn _start() -> ! {
     core::arch::naked_asm!("xor ebp, ebp", "mov rdi, rsp", "and rsp, -16", "call {main}", "ud2", main = sym crate::main_linux);
 }
 
-/// Whether the process's first argument is `want` (`sp`: the initial stack
-/// pointer `_start` passes on: argc, then argc + 1 argv pointers, the last
-/// null, each string NUL-terminated).
+/// The process's arguments after its name (`sp`: the initial stack pointer
+/// `_start` passes on: argc, then argc + 1 argv pointers, the last null,
+/// each string NUL-terminated), each without its NUL.
 ///
 /// # Safety
 /// `sp` must be the process's initial stack pointer.
-pub unsafe fn first_arg_is(sp: *const usize, want: &[u8]) -> bool {
-    // SAFETY: the kernel lays out argc and argv at `sp` as described.
-    unsafe {
-        let argc = *sp;
-        argc > 1 && {
-            let arg = *sp.add(2) as *const u8;
-            (0..want.len()).all(|i| *arg.add(i) == want[i]) && *arg.add(want.len()) == 0
+pub unsafe fn args(sp: *const usize) -> impl Iterator<Item = &'static [u8]> {
+    // SAFETY: the kernel lays out argc and argv at `sp` as described, and
+    // the strings live as long as the process.
+    let argc = unsafe { *sp };
+    (1..argc).map(move |i| unsafe {
+        let arg = *sp.add(1 + i) as *const u8;
+        let mut len = 0;
+        // Volatile, so the loop is not made a call to `strlen`, which this
+        // image (no libc) does not have.
+        while core::ptr::read_volatile(arg.add(len)) != 0 {
+            len += 1;
         }
-    }
+        core::slice::from_raw_parts(arg, len)
+    })
+}
+
+/// Whether the process's first argument is `want` (the float image's `time`;
+/// this file is its too).
+///
+/// # Safety
+/// `sp` must be the process's initial stack pointer.
+#[allow(dead_code)] // used by the float image only
+pub unsafe fn first_arg_is(sp: *const usize, want: &[u8]) -> bool {
+    // SAFETY: the caller passes the initial stack pointer.
+    unsafe { args(sp) }.next() == Some(want)
 }
 
 /// defmt's global logger on the Linux image: encoded frames to standard error

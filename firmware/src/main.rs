@@ -7,12 +7,12 @@
 #![no_std]
 #![no_main]
 
-#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
-use handcount_core::forward::Kernels;
 use handcount_core::forward::{Arena, Plan};
+#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+use handcount_core::{decide::Prior, forward::Kernels};
 use handcount_firmware::RECEIVE_CHUNK;
 #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
-use handcount_firmware::{event, run, say_failure};
+use handcount_firmware::{Failure, Setting, event, run, say_failure};
 
 /// The model blob, embedded at build time (build.rs picks the file; on
 /// x86_64 it embeds the blob stored packed for the SIMD kernels, which the
@@ -36,12 +36,20 @@ static mut CHUNK: [u8; RECEIVE_CHUNK] = [0; RECEIVE_CHUNK];
 /// The entry point after `linux::_start` (`sp`: the process's initial stack, argc
 /// then argv): one capture from standard input. `handcount-firmware portable`
 /// runs the portable kernels (what a board without AVX-512 runs), otherwise
-/// the fastest this CPU has.
+/// the fastest this CPU has; `prior=W0,W1,...` is the task's count prior
+/// (uniform when not given).
 #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
 extern "C" fn main_linux(sp: *const usize) -> ! {
+    let mut out = sys::Stdio;
+    let mut setting = Setting { kernels: Kernels::best(), prior: Prior::UNIFORM };
     // SAFETY: `_start` passes the initial stack pointer.
-    let portable = unsafe { linux::first_arg_is(sp, b"portable") };
-    let kernels = if portable { Kernels::Portable } else { Kernels::best() };
+    for word in unsafe { linux::args(sp) } {
+        match setting.word(word) {
+            Ok(true) => {}
+            Ok(false) => fail(&mut out, Failure::Usage),
+            Err(e) => fail(&mut out, e),
+        }
+    }
     // SAFETY: single-threaded image, and these are the only references made.
     let (arena, frame, plan) = unsafe {
         (
@@ -50,16 +58,19 @@ extern "C" fn main_linux(sp: *const usize) -> ! {
             &mut *core::ptr::addr_of_mut!(PLAN),
         )
     };
-    let mut out = sys::Stdio;
-    event!(&mut out, "kernels {:?}", kernels);
-    match run(&mut out, MODEL, kernels, plan, arena, frame) {
+    event!(&mut out, "kernels {:?}", setting.kernels);
+    match run(&mut out, MODEL, &setting, plan, arena, frame) {
         Ok(()) => sys::exit(0),
-        Err(e) => {
-            event!(&mut out, "failed: {:?}", e);
-            say_failure(&mut out, e);
-            sys::exit(e.status())
-        }
+        Err(e) => fail(&mut out, e),
     }
+}
+
+/// Log the failure, say its `error:` line, exit with its status.
+#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+fn fail(out: &mut sys::Stdio, e: Failure) -> ! {
+    event!(out, "failed: {:?}", e);
+    say_failure(out, e);
+    sys::exit(e.status())
 }
 
 #[cfg(target_arch = "arm")]

@@ -4,6 +4,7 @@
 
 pub mod inference;
 pub mod layers;
+pub mod prior;
 
 use crate::text::draw_text;
 use image::{Rgb, RgbImage};

@@ -1,6 +1,6 @@
 //! The shipped models' figures as they appear in README.md and
 //! models/README.md, written from the committed measurements (each model's
-//! `int8.json`, `eval-balanced.json` and `transfer.json` under `models/`),
+//! `int8.json` and `transfer.json` under `models/`),
 //! so that no table can go stale: `cargo run -p handcount --example tables`
 //! rewrites them, and a test fails when a file's table differs from what
 //! this module writes.
@@ -40,17 +40,18 @@ fn pct(x: f64) -> String {
 /// `<shape>/int8.json` and the rest).
 pub fn shipped_models(models: &Path) -> anyhow::Result<String> {
     let mut out = String::from(
-        "| shape | int8 core, 2,000 paper-count captures: accuracy / RMSE / raw over-count | decision helper at its \
-         defaults: looks again / over-counts acted on | core = host reference | float, 2,000 balanced captures: all / \
-         threes / fours | a second look (300 captures): zero-shot / fine-tuned on 300 |\n\
+        "| shape | int8 core, 2,000 paper-count captures, `--prior paper`: accuracy / RMSE / raw over-count | decision \
+         helper at its defaults: looks again / over-counts acted on | core = host reference | int8 core, 2,000 \
+         balanced captures, `--prior uniform`: all / threes / fours | a second look (300 captures), `--prior paper`: \
+         zero-shot / fine-tuned on 300 |\n\
          | --- | --- | --- | --- | --- | --- |\n",
     );
     for shape in SHAPES {
         let dir = models.join(shape);
         let int8 = read(&dir.join("int8.json"))?;
-        let balanced = read(&dir.join("eval-balanced.json"))?;
         let transfer = read(&dir.join("transfer.json"))?;
         let t = &int8["fresh_test"];
+        let balanced = &int8["balanced_test"]["int8"];
         let per_count = |i: usize| balanced["per_count_accuracy"][i].as_f64().context("per_count_accuracy");
         out += &format!(
             "| {shape} | {} / {:.3} / {} | {} / {} | {:.0} / {:.0} bit-exact | {} / {} / {} | {} / {} |\n",
@@ -61,7 +62,7 @@ pub fn shipped_models(models: &Path) -> anyhow::Result<String> {
             pct(number(t, &["decision_helper", "acted_over_count_rate"])?),
             number(t, &["core_equals_reference"])?,
             number(t, &["captures"])?,
-            pct(number(&balanced, &["accuracy"])?),
+            pct(number(balanced, &["accuracy"])?),
             pct(per_count(3)?),
             pct(per_count(4)?),
             pct(number(&transfer, &["zero_shot", "accuracy"])?),

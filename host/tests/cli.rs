@@ -433,3 +433,66 @@ fn export_onnx_writes_a_graph_and_keeps_an_existing_file() {
     assert!(o.status.success());
     assert_eq!(std::fs::read(&out).unwrap(), first, "the same blob exports the same bytes");
 }
+
+/// The count prior is the task's, given at run time: `count --prior` weighs
+/// the blob's own scores and prints the weights the images take; a prior
+/// that does not fit is refused; a blob whose scores already carry a prior
+/// (one made before blobs recorded it) still counts, says so, and refuses
+/// another prior.
+#[test]
+fn count_takes_the_tasks_prior_and_an_older_blob_says_it_cannot() {
+    let model = workspace("models/sphere.hcm");
+    let capture = workspace("tests/golden/sphere/c000003");
+    let count = |model: &str, extra: &[&str]| handcount(&[&["count", "--model", model, &capture][..], extra].concat());
+    let line = |o: &Output, prefix: &str| {
+        text(o).lines().find_map(|l| l.strip_prefix(prefix).map(str::to_string)).unwrap_or_default()
+    };
+    let uniform = count(&model, &[]);
+    assert!(uniform.status.success() && line(&uniform, "prior ") == "uniform (balanced)", "{}", text(&uniform));
+    let four = count(&model, &["--prior", "0,0,0,1,1,1"]);
+    assert!(four.status.success() && line(&four, "prior ") == "0,0,0,1,1,1 (0,0,0,1,1,1)", "{}", text(&four));
+    assert!(
+        line(&four, "count ").starts_with('3'),
+        "two balls, in a cell that always holds three or more: {}",
+        text(&four)
+    );
+    assert_ne!(line(&four, "probabilities "), line(&uniform, "probabilities "));
+    // Weights that are not whole numbers are scaled to whole ones, the largest 1e6 (what the images take).
+    let paper = count(&model, &["--prior", "paper"]);
+    assert!(paper.status.success() && line(&paper, "prior ").ends_with("(paper)"), "{}", text(&paper));
+    assert!(line(&paper, "prior ").split(' ').next().unwrap().split(',').any(|w| w == "1000000"), "{}", text(&paper));
+    for (bad, says) in [("1,2", "the prior has 2 weights"), ("0,0,0,0,0,0", "not all zero")] {
+        let o = count(&model, &["--prior", bad]);
+        assert!(!o.status.success() && text(&o).contains(says), "{bad}: {}", text(&o));
+    }
+    // A blob made before byte 25 said what its scores carry.
+    let t = tempfile::tempdir().unwrap();
+    let mut blob = std::fs::read(&model).unwrap();
+    blob[handcount_core::blob::field::SCORES] = 0;
+    handcount_core::blob::seal(&mut blob).unwrap();
+    let old = t.path().join("old.hcm");
+    std::fs::write(&old, &blob).unwrap();
+    let old = old.to_str().unwrap();
+    let o = count(old, &[]);
+    assert!(o.status.success() && line(&o, "note: ").contains("does not record its count prior"), "{}", text(&o));
+    assert_eq!(line(&o, "logits "), line(&uniform, "logits "));
+    let o = count(old, &["--prior", "paper"]);
+    assert!(!o.status.success() && text(&o).contains("already carry a count prior"), "{}", text(&o));
+    // `eval` takes the same prior and records it.
+    let report = t.path().join("eval.json");
+    let golden = workspace("tests/golden/sphere");
+    let o = handcount(&[
+        "eval",
+        "--model",
+        &model,
+        "--data",
+        &golden,
+        "--prior",
+        "paper",
+        "--report",
+        report.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let json: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    assert_eq!(json["prior"], "paper");
+}

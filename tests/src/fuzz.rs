@@ -11,7 +11,7 @@ use std::sync::{LazyLock, Mutex};
 use handcount::eval::inference;
 use handcount_core::View;
 use handcount_core::blob::Model;
-use handcount_core::decide::{CostModel, decide};
+use handcount_core::decide::{CostModel, Prior, decide};
 use handcount_core::forward::{Arena, Kernels, Logits, MAX_CLASSES, MAX_VIEW_SIDE, Plan};
 use handcount_firmware::{COUNT, Console, Failure, run};
 
@@ -92,7 +92,7 @@ pub fn blob_forward(data: &[u8]) {
         let logits = Ok(infer(&mut arena, &plan, &view));
         if let Ok(l) = &logits {
             assert_eq!(l.classes(), model.classes);
-            let d = decide(l, &CostModel::default());
+            let d = decide(l, &CostModel::default(), &Prior::UNIFORM);
             assert!((d.count as usize) < model.classes && (d.most_probable as usize) < model.classes);
         }
         results.push((kernels, logits));
@@ -210,7 +210,8 @@ pub fn firmware_stream(data: &[u8]) {
     let mut c = MemoryConsole { input: &stream, output: Vec::new() };
     let mut chunk = [0u8; handcount_firmware::RECEIVE_CHUNK];
     let mut plan: Box<Plan> = Box::new(Plan::EMPTY);
-    let result = run(&mut c, &FUZZ_BLOB_PACKED, Kernels::best(), &mut plan, &mut arena(), &mut chunk);
+    let setting = handcount_firmware::Setting { kernels: Kernels::best(), prior: Prior::UNIFORM };
+    let result = run(&mut c, &FUZZ_BLOB_PACKED, &setting, &mut plan, &mut arena(), &mut chunk);
     let text = String::from_utf8(c.output.clone()).expect("the image writes text");
     let counted = text.lines().any(|l| l.starts_with(COUNT));
     match result {

@@ -6,7 +6,7 @@ use handcount::dataset::{self, LoadOptions};
 use handcount::eval::inference;
 use handcount::quantize::{self, blob, float::FloatNet, int8::Calibration, reference};
 use handcount::research::budget;
-use handcount::sim::{CountSpec, ObjectShape};
+use handcount::sim::ObjectShape;
 use handcount::train::{Backend, model::NetConfig};
 use handcount_core::View;
 use handcount_core::forward::{Arena, Kernels};
@@ -252,11 +252,10 @@ fn the_layer_analysis_of_a_shipped_model_finds_int8_close_to_float() {
     let bytes = std::fs::read(root().join("models/sphere.hcm")).unwrap();
     let net = blob::from_blob(&bytes).unwrap();
     let device = Backend::Flex.device();
-    // The blob was exported with `--prior paper` (its card): the float model too.
+    // The blob carries the model's own scores (no prior folded in): so does the float model.
     let bpk = root().join("models/sphere/model.bpk");
     let (config, _) = handcount::train::trained_run(&bpk).unwrap();
-    let prior = CountSpec::Paper;
-    let float = handcount::train::load_with_prior(&bpk, &config, Some(&prior), Some(ObjectShape::Sphere), &device);
+    let float = handcount::train::load_with_prior(&bpk, &config, None, Some(ObjectShape::Sphere), &device);
     let float = FloatNet::fold(&float.unwrap());
     let set = dataset::load(&root().join("tests/golden/sphere"), &LoadOptions::default()).unwrap();
     let idx: Vec<usize> = (0..set.len()).collect();

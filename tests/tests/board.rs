@@ -154,6 +154,16 @@ fn the_board_image_refuses_what_the_x86_image_refuses() {
             assert!(field(&out, ERROR).contains("96 px"), "{out}");
         }
     }
+    // The task's prior on the command line: the host core's decision.
+    for (word, want) in image::prior_cases() {
+        let (status, out, _) = run_board(board, &image, &golden("sphere")[3].1, &["dsp", word.as_str()]);
+        assert!(status == Some(0) && out.contains(&want), "{word}: want\n{want}\nin\n{out}");
+    }
+    for (word, says) in image::BAD_PRIORS {
+        let (status, out, _) = run_board(board, &image, &golden("sphere")[3].1, &[word]);
+        assert_eq!(status, Some(8), "{word}:\n{out}");
+        assert!(field(&out, ERROR).contains(says) && !out.contains(COUNT), "{word}:\n{out}");
+    }
     // A command line the image cannot use, and a stream that is not there: 8.
     let (status, out, _) = run_board(board, &image, &[], &["avx2"]);
     assert_eq!(status, Some(8), "{out}");

@@ -124,6 +124,26 @@ fn the_image_refuses_streams_that_do_not_fit_its_model_or_are_malformed() {
 }
 
 #[test]
+fn the_image_decides_under_the_prior_on_its_command_line_as_the_host_core_does() {
+    let image = build_image(&root().join("models/sphere.hcm"));
+    let set = dataset::load(&root().join("tests/golden/sphere"), &LoadOptions::default()).unwrap();
+    let good = stream(&set.pixels[3], 64, View::ALL);
+    for (word, want) in image::prior_cases() {
+        for args in [&[word.as_str()][..], &["portable", word.as_str()][..]] {
+            let out = run_image(&image, &good, args);
+            assert!(out.contains(&want), "{args:?}: want\n{want}\nin\n{out}");
+        }
+    }
+    // With no word the prior is uniform.
+    assert!(run_image(&image, &good, &[]).contains(&image::prior_cases()[0].1));
+    for (word, says) in image::BAD_PRIORS.iter().copied().chain([("fast", "usage")]) {
+        let (status, out) = run_image_status(&image, &good, &[word]);
+        assert_eq!(status, Some(8), "{word}:\n{out}");
+        assert!(field(&out, ERROR).contains(says) && !out.contains(COUNT), "{word}:\n{out}");
+    }
+}
+
+#[test]
 fn the_defmt_image_logs_frames_and_still_counts() {
     // Decoding needs defmt-print (firmware/README.md), which CI does not
     // install: here the image links with defmt's section, counts as before,

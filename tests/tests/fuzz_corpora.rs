@@ -44,10 +44,13 @@ fn the_seeds_go_past_the_parsers() {
     let count = |stream: &[u8]| {
         let mut c = MemoryConsole { input: stream, output: Vec::new() };
         let mut chunk = [0u8; handcount_firmware::RECEIVE_CHUNK];
-        let kernels = handcount_core::forward::Kernels::Portable;
+        let setting = handcount_firmware::Setting {
+            kernels: handcount_core::forward::Kernels::Portable,
+            prior: handcount_core::decide::Prior::UNIFORM,
+        };
         let mut plan = Box::new(handcount_core::forward::Plan::EMPTY);
         let arena = &mut handcount_tests::fuzz::arena();
-        handcount_firmware::run(&mut c, &FUZZ_BLOB, kernels, &mut plan, arena, &mut chunk)
+        handcount_firmware::run(&mut c, &FUZZ_BLOB, &setting, &mut plan, arena, &mut chunk)
             .map(|()| String::from_utf8(c.output).unwrap())
     };
     let lines = count(&stream[1..]).expect("the seed stream counts");

@@ -4,7 +4,7 @@
 use handcount::dataset::{self, LoadOptions};
 use handcount_core::View;
 use handcount_core::blob::Model;
-use handcount_core::decide::{CostModel, decide};
+use handcount_core::decide::{CostModel, Prior, decide};
 use handcount_core::forward::{self, Arena, Kernels, MAX_CLASSES, MAX_VIEW_SIDE, Plan};
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
@@ -50,7 +50,7 @@ fn one_inference_allocates_nothing() {
         arena.put_view(&plan, v, &set.pixels[0][v.index()]).unwrap();
     }
     let logits = arena.infer(&plan).unwrap();
-    let decision = decide(&logits, &CostModel::default());
+    let decision = decide(&logits, &CostModel::default(), &Prior::UNIFORM);
     WATCHING.with(|w| w.set(false));
 
     assert!(decision.count < MAX_CLASSES);

@@ -87,6 +87,21 @@
 //! i32 logits at the layer's output scale, `rescale(acc)` without the int8
 //! clamp; these i32 values are what the bit-exactness checks compare.
 //! Probabilities are a softmax in f32 (`libm::expf`) of `scale * (l - max l)`.
+//!
+//! # The count prior (f32, after the network)
+//! The logits are the model's own scores, as trained on balanced counts
+//! (the blob header says so: `Scores::AsTrained`). The task's count prior,
+//! weights `w[c]` (finite, `0..=1e6`, at least one above 0; given at run
+//! time, not stored in the blob), enters the probabilities, in this order:
+//! `e[c] = expf(scale * (l[c] - max l))` as f32 (`(l[c] - max l)` exact in
+//! i64, then converted to f32, then the product); `e[c] = e[c] * w[c]`
+//! (skipped for the uniform prior, which is the same as `w[c] = 1`);
+//! `sum = e[0] + e[1] + ...` upwards; `p[c] = e[c] / sum`, or every `p[c] = 0`
+//! when `sum` is 0. The most probable count is the first largest `p[c]`; the
+//! count acted on is the first `k` of least expected cost
+//! `sum over t of p[t] * (over_cost * (k - t) if k > t else t - k)`, summed
+//! upwards in `t`. Every step is a correctly rounded IEEE f32 operation or
+//! `libm::expf`, so the images and the host decide alike.
 mod requant;
 
 pub use requant::{Requant, requantize, rescale_exact};

@@ -7,9 +7,10 @@ use handcount_core::forward::Arena;
 use std::path::PathBuf;
 
 /// Count the objects in one capture folder (four view images) with an int8
-/// blob, run by the no_std core: the count, the probabilities, and the
-/// decision the robot should act on (over-counting costs more than
-/// under-counting; below the confidence threshold it should look again).
+/// blob, run by the no_std core: the count, the probabilities under the
+/// task's count prior, and the decision the robot should act on
+/// (over-counting costs more than under-counting; below the confidence
+/// threshold it should look again).
 #[derive(clap::Args, Debug)]
 pub struct Args {
     /// An int8 blob (`.hcm`), e.g. models/sphere.hcm.
@@ -25,6 +26,16 @@ pub struct Args {
     /// "uncertain" (above 0, at most 1; 1 always looks again).
     #[arg(long, default_value_t = CostModel::default().min_confidence(), value_parser = min_confidence)]
     min_confidence: f32,
+    /// The task's count prior: how often each count is met in this cell.
+    /// `uniform` (the default) assumes nothing about the bin; `paper` is the
+    /// source paper's bin for the objects the blob was trained on (mostly
+    /// ones and twos); `W0,W1,...` one weight per count (a cell asked for
+    /// four objects meets many fours). The blob's scores are its own,
+    /// trained on balanced counts; the prior weighs them here, as the
+    /// images' `prior=` word does (the line `prior ...` prints the weights
+    /// to give them).
+    #[arg(long, default_value = "uniform")]
+    prior: handcount::sim::CountSpec,
     #[command(flatten)]
     zoom: super::ZoomArg,
 }
@@ -45,6 +56,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let kernels = handcount_core::forward::Kernels::best();
     let packed = inference::packed_weights(&model).map_err(|e| anyhow::anyhow!(e))?;
     let plan = inference::plan(&model, kernels, &packed).map_err(|e| anyhow::anyhow!(e))?;
+    let prior = handcount::eval::prior::for_blob(&a.prior, &model, None)?;
+    let costs = CostModel::new(a.over_cost, a.min_confidence).map_err(|e| anyhow::anyhow!("{e}"))?;
     let mut arena = Box::new(Arena::new());
     let framing = a.zoom.framing()?;
     for v in View::ALL {
@@ -71,13 +84,16 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         arena.put_view(&plan, v, &rgb).map_err(|e| anyhow::anyhow!("{}: {e:?}", v.name()))?;
     }
     let logits = arena.infer(&plan).map_err(|e| anyhow::anyhow!("inference: {e:?}"))?;
-    let costs = CostModel::new(a.over_cost, a.min_confidence).map_err(|e| anyhow::anyhow!("{e}"))?;
-    let d = decide(&logits, &costs);
+    let d = decide(&logits, &costs, &prior);
     // The same two lines the firmware image prints (`decide::Report`).
     println!("{}", Report { decision: &d, costs: &costs });
     let probs: Vec<String> = d.probabilities.iter().enumerate().map(|(c, p)| format!("{c}: {p:.3}")).collect();
     println!("probabilities {}", probs.join("  "));
     let logits_text: Vec<String> = logits.values.iter().map(i32::to_string).collect();
     println!("logits {} (scale {:e})", logits_text.join(" "), logits.scale);
+    match model.scores.takes_a_prior() {
+        true => println!("prior {} ({})", handcount::eval::prior::weights_text(&prior), a.prior),
+        false => println!("note: {}", handcount::eval::prior::scores_note(&model)),
+    }
     Ok(())
 }

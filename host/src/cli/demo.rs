@@ -49,7 +49,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             let bytes = std::fs::read(&model_path).with_context(|| format!("reading {}", model_path.display()))?;
             let model = inference::parse(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", model_path.display()))?;
             let set = load(&dir, &LoadOptions { size: model.view_side as u32, ..LoadOptions::default() })?;
-            let m = inference::core_metrics(&model, &set)?;
+            // The sets hold the paper's bin, so the blob decides under its prior.
+            let prior = match model.scores.takes_a_prior() {
+                true => handcount::eval::prior::for_blob(&CountSpec::Paper, &model, Some(shape))?,
+                false => handcount_core::decide::Prior::UNIFORM,
+            };
+            let m = inference::core_metrics(&model, &set, &prior)?;
             let confusion_path = a.out.join(format!("{}-confusion.png", shape.name()));
             m.confusion_image(&format!("{} int8, {} grasps", shape.name(), set.len()))
                 .save(&confusion_path)

@@ -33,10 +33,14 @@ pub struct Args {
     /// the `train.json` beside the model); DATA must be that run's dataset.
     #[arg(long)]
     held_out: bool,
-    /// Float models: correct the balanced counts the model was trained on for
-    /// captures met with these count frequencies (`paper`: the source paper's
-    /// for the shape the data holds, `balanced`, or weights `w0,w1,...`), by
-    /// shifting the classifier's output biases (`train::adjust_prior`).
+    /// The task's count prior: how often each count is met where the robot
+    /// works (`paper`: the source paper's frequencies for the objects the
+    /// blob records, or the data's `shape` column; `uniform`, the default:
+    /// every count alike; or weights `W0,W1,...`, one per count). An int8
+    /// blob weighs its scores with it at decision time, as `count` and the
+    /// images do; a float model's classifier biases are shifted by it
+    /// (`train::adjust_prior`), the same correction. Score a set with the
+    /// prior of its counts: `paper` for a `--counts paper` set.
     #[arg(long)]
     prior: Option<CountSpec>,
     /// Density-map and detector baselines (`train --method density`,
@@ -55,23 +59,23 @@ const TRADE_OFF_CONFIDENCES: [f32; 10] = [0.4, 0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 
 /// [`TRADE_OFF_CONFIDENCES`].
 fn run_blob(a: &Args) -> anyhow::Result<(inference::Scores, handcount::dataset::Dataset)> {
     anyhow::ensure!(!a.held_out, "--held-out needs a float model (its train.json lists the split)");
-    anyhow::ensure!(
-        a.prior.is_none(),
-        "--prior applies to float models (model.bpk); a blob counts with the prior it was exported with \
-         (`handcount export --prior`)"
-    );
     let bytes = std::fs::read(&a.model).with_context(|| format!("reading {}", a.model.display()))?;
     let model = inference::parse(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", a.model.display()))?;
     let set =
         load(&a.data, &LoadOptions { size: model.view_side as u32, require_counts: true, ..LoadOptions::default() })?;
     anyhow::ensure!(!set.is_empty(), "{} holds no captures to score", a.data.display());
     counts_within(&set, model.classes, a)?;
+    let prior =
+        handcount::eval::prior::for_blob(a.prior.as_ref().unwrap_or(&CountSpec::Balanced), &model, set.shape())?;
+    if !model.scores.takes_a_prior() {
+        println!("note: {}", handcount::eval::prior::scores_note(&model));
+    }
     let default = CostModel::default();
     let mut costs = vec![default];
     for c in TRADE_OFF_CONFIDENCES {
         costs.push(CostModel::new(default.over_cost(), c).expect("valid by construction"));
     }
-    Ok((inference::core_scores(&model, &set, &costs)?, set))
+    Ok((inference::core_scores(&model, &set, &costs, &prior)?, set))
 }
 
 /// Every labelled count is one the model can say (a count above its largest
@@ -263,7 +267,7 @@ fn report(
             json["decision"] = serde_json::to_value(d)?;
             json["decision_trade_off"] = serde_json::to_value(trade_off)?;
         }
-        json["prior"] = serde_json::json!(a.prior.as_ref().map(|p| p.to_string()));
+        json["prior"] = serde_json::json!(a.prior.as_ref().unwrap_or(&CountSpec::Balanced).to_string());
         json["model"] = serde_json::json!(a.model);
         json["data"] = serde_json::json!(a.data);
         json["held_out_only"] = serde_json::json!(a.held_out);

@@ -2,7 +2,6 @@ use anyhow::Context;
 use handcount::dataset::{LoadOptions, load};
 use handcount::eval::inference::parse;
 use handcount::quantize::{Trained, export, int8::Calibration};
-use handcount::sim::CountSpec;
 use std::path::PathBuf;
 
 /// Quantize a trained float model to an int8 blob (`.hcm`) for the core.
@@ -14,7 +13,10 @@ use std::path::PathBuf;
 /// quantized per output channel, biases are corrected for the mean shift int8
 /// causes, and the blob is written with a CRC (layout: the `handcount_core::blob` docs; numeric contract:
 /// the `handcount_core::quant` docs). The blob is parsed back by the core
-/// before the command reports success.
+/// before the command reports success. It carries the model's own scores,
+/// as trained on balanced counts, and the objects of the calibration set's
+/// `shape` column: the task's count prior is given at run time (`count
+/// --prior`, the images' `prior=`).
 #[derive(clap::Args, Debug)]
 pub struct Args {
     /// A float model (`model.bpk`, `train.json` beside it).
@@ -49,13 +51,6 @@ pub struct Args {
     /// (0: off).
     #[arg(long, default_value_t = Calibration::default().equalize, value_parser = equalize_strength)]
     equalize: f32,
-    /// Correct the classifier, trained on balanced counts, for the count
-    /// frequencies the robot will meet (`paper`: the source paper's for the
-    /// calibration data's shape, or the run's simulated shape; `balanced`:
-    /// as trained; weights `w0,w1,...`) before quantizing: the blob's scores
-    /// and the decision helper's probabilities are then those of that prior.
-    #[arg(long)]
-    prior: Option<CountSpec>,
     /// Where to write the blob.
     #[arg(long)]
     out: PathBuf,
@@ -86,7 +81,7 @@ impl Clip {
 impl Args {
     /// The export of `model` calibrated on `calibration`, every quantizer
     /// option at its default (what `handcount fine-tune` writes).
-    pub(crate) fn defaults(model: PathBuf, calibration: PathBuf, prior: Option<CountSpec>, out: PathBuf) -> Args {
+    pub(crate) fn defaults(model: PathBuf, calibration: PathBuf, out: PathBuf) -> Args {
         let c = Calibration::default();
         Args {
             model,
@@ -96,7 +91,6 @@ impl Args {
             clip: Clip::of(&c),
             bias_passes: c.bias_passes,
             equalize: c.equalize,
-            prior,
             out,
             // The fine-tune's own run folder, checked by its `--force` / `--resume`.
             force: true,
@@ -114,7 +108,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "only tiled-input models can be exported (this one reads single views)"
     );
     let set = load(&a.calibration, &LoadOptions { size: config.view_size, require_counts: false, skip_bad: false })?;
-    let Trained { net, held_out: exclude, .. } = Trained::load_with_prior(&a.model, a.prior.as_ref(), set.shape())?;
+    let Trained { net, held_out: exclude, .. } = Trained::load(&a.model)?;
     let t = std::time::Instant::now();
     let options = Calibration {
         captures: a.captures,
@@ -128,11 +122,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     std::fs::write(&a.out, &e.bytes).with_context(|| format!("writing {}", a.out.display()))?;
     let offsets: Vec<String> = e.bias_offsets.iter().map(|o| format!("{o:.2}")).collect();
     println!(
-        "wrote {} ({} bytes; count prior: {}; calibrated on {} captures of {} in {:.1} s; largest channel mean \
+        "wrote {} ({} bytes; the model's own scores, the count prior given at run time; objects: {}; calibrated \
+         on {} captures of {} in {:.1} s; largest channel mean \
          offset from float in output steps, before and after each bias-correction sweep: {})",
         a.out.display(),
         e.bytes.len(),
-        a.prior.as_ref().map_or("balanced, as trained".to_string(), |p| p.to_string()),
+        set.shape().map_or("not recorded (the calibration set's labels.csv names no shape)", |s| s.name()),
         e.captures,
         a.calibration.display(),
         t.elapsed().as_secs_f64(),

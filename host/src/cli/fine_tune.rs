@@ -1,4 +1,3 @@
-use handcount::sim::CountSpec;
 use handcount::train::select::FineTune;
 use handcount::train::{TrainConfig, train_for};
 use std::path::PathBuf;
@@ -15,7 +14,8 @@ use std::path::PathBuf;
 /// has not improved for `--patience` epochs. If the run ends worse on that
 /// split than the model it started from, it keeps the starting model and
 /// says so. Then `model.hcm` is calibrated on the training captures (the
-/// held-out fifth left out) with the count prior `--prior`.
+/// held-out fifth left out), with the model's own scores: the count prior
+/// is the task's, given at run time (`count --prior`).
 ///
 /// Writes into --out what `handcount train` writes (`model.bpk`,
 /// `train.json`, `curves.png`, checkpoints: `--resume` continues a killed
@@ -65,10 +65,6 @@ pub struct Args {
     /// Seed of the held-out split, the augmentation and the sampling.
     #[arg(long, default_value_t = recipe().seed)]
     seed: u64,
-    /// Count frequencies the blob's scores assume (`paper`, `balanced`, or
-    /// weights `w0,w1,...`; `handcount export --help`).
-    #[arg(long, default_value_t = CountSpec::Paper)]
-    prior: CountSpec,
     /// Shards of each batch, each on its own thread.
     #[arg(long, default_value_t = TrainConfig::default().replicas)]
     replicas: usize,
@@ -108,13 +104,6 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     start.check()?;
     let set = super::train::load_training_set(&a.data, start.view_size)?;
     let config = recipe.budget(start, set.len())?;
-    // The export's prior is checked now, not after the training it follows.
-    anyhow::ensure!(
-        a.no_export || a.prior != CountSpec::Paper || set.shape().is_some(),
-        "--prior paper needs the objects' shape, and {}/labels.csv names none (a `shape` column of sphere, \
-         cylinder or cube): add it, or give --prior balanced or the counts' weights w0,w1,...",
-        a.data.display()
-    );
     let train_samples = config.train_samples(set.len());
     println!(
         "fine-tune on {train_samples} of {} captures ({} held out): stage 1 {} epochs ({} steps at {}), stage 2 {} \
@@ -136,7 +125,6 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     super::export::run(super::export::Args::defaults(
         report.model_path.clone(),
         a.data.clone(),
-        Some(a.prior.clone()),
         a.out.join("model.hcm"),
     ))
 }

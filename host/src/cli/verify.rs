@@ -21,9 +21,10 @@ pub struct Args {
     /// The float model the blob was exported from (`model.bpk`).
     #[arg(long)]
     float: Option<PathBuf>,
-    /// With --float: correct the float model for this count prior first, as
-    /// the blob was with `handcount export --prior` (`paper`, `balanced`,
-    /// weights `w0,w1,...`).
+    /// With --float: the count prior both are compared under (`paper`,
+    /// `uniform`, weights `W0,W1,...`; `handcount count --help`): the blob's
+    /// scores weighed by it as the core decides, the float model's
+    /// classifier corrected for it.
     #[arg(long, requires = "float")]
     prior: Option<CountSpec>,
     /// Check only the first N captures.
@@ -53,7 +54,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let idx: Vec<usize> = (0..a.n.unwrap_or(set.len()).min(set.len())).collect();
     anyhow::ensure!(!idx.is_empty(), "no captures to check in {} (--n {:?})", a.data.display(), a.n);
     let t = std::time::Instant::now();
-    let core = inference::core_logits(&model, &set, &idx)?;
+    let core_out = inference::core_run(&model, &set, &idx, handcount_core::forward::Kernels::best())?;
+    let core: Vec<Vec<i32>> = core_out.iter().map(|l| l.values.to_vec()).collect();
     let reference = quantize::reference_logits(&net, &set, &idx);
     let bad = quantize::mismatches(&idx, &core, &reference);
     println!(
@@ -85,13 +87,18 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         if a.layers {
             layer_errors(&fmodel, &net, &set, &idx)?;
         }
-        let agree = core.iter().zip(&fpred).filter(|(l, p)| inference::argmax(l) == **p).count();
+        let spec = a.prior.clone().unwrap_or(CountSpec::Balanced);
+        let prior = handcount::eval::prior::for_blob(&spec, &model, set.shape())?;
+        let costs = handcount_core::decide::CostModel::default();
+        let int8_count = |l| handcount_core::decide::decide(l, &costs, &prior).most_probable as u32;
+        let agree = core_out.iter().zip(&fpred).filter(|(l, p)| int8_count(l) == **p).count();
         println!(
             "int8 count = float count on {agree} of {} captures ({:.2} %)",
             idx.len(),
             100.0 * agree as f64 / idx.len() as f64
         );
         report["float"] = serde_json::json!(float);
+        report["prior"] = serde_json::json!(spec.to_string());
         report["int8_float_agreement"] = serde_json::json!(agree as f64 / idx.len() as f64);
     }
     if let Some(path) = &a.report {

@@ -6,6 +6,7 @@
 use crate::dataset::Dataset;
 use handcount_core::View;
 use handcount_core::blob::{BlobError, Model};
+use handcount_core::decide::{CostModel, Prior, decide};
 use handcount_core::forward::{self, Arena, InferenceError, Kernels, MAX_CLASSES, MAX_VIEW_SIDE, Plan, PlanError};
 
 /// Why the core could not run a blob over a dataset: the core's own errors,
@@ -107,41 +108,41 @@ pub fn argmax(logits: &[i32]) -> u32 {
     best as u32
 }
 
-/// The core's counts (largest logit) on `set` and their metrics against the
-/// labels (`set` loaded with counts required).
-pub fn core_metrics(model: &Model, set: &Dataset) -> Result<super::Metrics, CoreError> {
-    Ok(core_scores(model, set, &[])?.metrics)
+/// The core's counts (the most probable under `prior`) on `set` and their
+/// metrics against the labels (`set` loaded with counts required).
+pub fn core_metrics(model: &Model, set: &Dataset, prior: &Prior) -> Result<super::Metrics, CoreError> {
+    Ok(core_scores(model, set, &[], prior)?.metrics)
 }
 
 /// What one run of the core over a dataset gives: each capture's count, their
 /// metrics, and what the decision helper does for each cost model asked for.
 pub struct Scores {
-    /// Largest logit of each capture, in the dataset's order.
+    /// The most probable count of each capture under the prior, in the
+    /// dataset's order.
     pub counts: Vec<u32>,
     pub metrics: super::Metrics,
     pub decisions: Vec<super::DecisionMetrics>,
 }
 
-/// From one run of the core over `set`: its counts (largest logit) and their
+/// From one run of the core over `set`: its counts (the most probable under
+/// the task's `prior`; the largest logit when it is uniform) and their
 /// metrics, and, for each of `costs`, what its decision helper
-/// ([`handcount_core::decide`]) does: how often the arm would look again, and
-/// the over- and under-counts among the captures it would act on.
-pub fn core_scores(
-    model: &Model,
-    set: &Dataset,
-    costs: &[handcount_core::decide::CostModel],
-) -> Result<Scores, CoreError> {
+/// ([`handcount_core::decide`]) does under that prior: how often the arm
+/// would look again, and the over- and under-counts among the captures it
+/// would act on.
+pub fn core_scores(model: &Model, set: &Dataset, costs: &[CostModel], prior: &Prior) -> Result<Scores, CoreError> {
     let idx: Vec<usize> = (0..set.len()).collect();
     let logits = core_run(model, set, &idx, Kernels::best())?;
     let truth: Vec<u32> = set.rows.iter().map(|r| r.count.unwrap_or(0)).collect();
-    let counts: Vec<u32> = logits.iter().map(|l| argmax(&l.values)).collect();
+    let counts: Vec<u32> =
+        logits.iter().map(|l| decide(l, &CostModel::default(), prior).most_probable as u32).collect();
     let decisions = costs
         .iter()
         .map(|costs| {
             let decided: Vec<(u32, bool)> = logits
                 .iter()
                 .map(|l| {
-                    let d = handcount_core::decide::decide(l, costs);
+                    let d = decide(l, costs, prior);
                     (d.count as u32, d.uncertain)
                 })
                 .collect();

@@ -33,6 +33,8 @@ pub fn to_blob(net: &QuantNet) -> Result<Vec<u8>, QuantizeError> {
         fourier_weight: net.fourier_weight,
         input_scale: net.input_scale,
         input_zero_point: fit(net.input_zero_point as i64, "the input zero point")?,
+        scores: net.scores,
+        shape: net.shape,
         classifier_input_scale: net.classifier_input_scale,
     };
     let mut b = header.emit().to_vec();
@@ -102,6 +104,8 @@ pub enum ReadError {
     BadCrc { stored: u32, computed: u32 },
     #[error("{0} layers: a blob holds 1 to 32")]
     BadLayerCount(usize),
+    #[error("unknown {what} code {code}")]
+    BadCode { what: &'static str, code: u8 },
     #[error("layer {layer}: unknown kind {kind}")]
     BadKind { layer: usize, kind: u8 },
     #[error("layer {layer}: {what} at {at} (length {len}) is not inside the blob's {body} data bytes")]
@@ -252,6 +256,14 @@ pub fn from_blob(b: &[u8]) -> Result<QuantNet, ReadError> {
         input_scale: r.f32(20, "the input scale")?,
         input_zero_point: r.u8(24, "the input zero point")? as i8 as i32,
         classifier_input_scale: r.f32(28, "the classifier input scale")?,
+        scores: {
+            let code = r.u8(25, "the scores' prior")?;
+            layout::Scores::from_code(code).ok_or(ReadError::BadCode { what: "scores' count prior", code })?
+        },
+        shape: {
+            let code = r.u8(26, "the objects")?;
+            layout::Shape::from_code(code).ok_or(ReadError::BadCode { what: "objects", code })?
+        },
         layers,
     })
 }
@@ -293,6 +305,8 @@ mod tests {
             input_scale: 1.0 / 63.75,
             input_zero_point: 5,
             classifier_input_scale: 1.0 / 127.0,
+            scores: layout::Scores::AsTrained,
+            shape: layout::Shape::Cube,
             layers: vec![
                 layer(Kind::Conv, true, false, 3, 2, 3, 5), // 135 weight bytes: not 4-aligned
                 layer(Kind::Shortcut, false, false, 1, 2, 5, 6),

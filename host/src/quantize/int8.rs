@@ -462,6 +462,8 @@ impl QuantNet {
             input_scale: INPUT_SCALE,
             input_zero_point: 0,
             classifier_input_scale: z_prime,
+            scores: handcount_core::blob::Scores::AsTrained,
+            shape: handcount_core::blob::Shape::NotRecorded,
             layers,
         };
         let offsets = q.correct_biases(calibration, &float_means, options.bias_passes)?;

@@ -101,7 +101,8 @@ pub fn export(
     exclude: &[String],
 ) -> Result<Exported, QuantizeError> {
     let picked = calibration_captures(set, options.captures, exclude)?;
-    let (net, bias_offsets) = net::QuantNet::quantize(net, &picked, set.size as usize, options)?;
+    let (mut net, bias_offsets) = net::QuantNet::quantize(net, &picked, set.size as usize, options)?;
+    net.shape = crate::eval::prior::shape_code(set.shape());
     let bytes = blob::to_blob(&net)?;
     Ok(Exported { net, bytes, captures: picked.len(), bias_offsets })
 }

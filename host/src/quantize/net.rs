@@ -37,5 +37,10 @@ pub struct QuantNet {
     pub input_zero_point: i32,
     /// Scale of `z'`, the classifier's int8 input.
     pub classifier_input_scale: f32,
+    /// The count prior the scores carry (the host writes the model's own:
+    /// `AsTrained`).
+    pub scores: handcount_core::blob::Scores,
+    /// The objects the model was trained on (the calibration set's).
+    pub shape: handcount_core::blob::Shape,
     pub layers: Vec<QuantLayer>,
 }

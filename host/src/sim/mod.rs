@@ -42,7 +42,8 @@ impl FromStr for CountSpec {
     fn from_str(s: &str) -> Result<Self, String> {
         match s {
             "paper" => Ok(CountSpec::Paper),
-            "balanced" => Ok(CountSpec::Balanced),
+            // As a count prior, balanced counts are the uniform prior.
+            "balanced" | "uniform" => Ok(CountSpec::Balanced),
             list => {
                 let w: Result<Vec<f64>, _> = list.split(',').map(|x| x.trim().parse::<f64>()).collect();
                 match w {
@@ -54,7 +55,7 @@ impl FromStr for CountSpec {
                         Ok(CountSpec::Weights(w))
                     }
                     _ => Err(format!(
-                        "`{s}`: expected `paper`, `balanced`, or comma-separated weights >= 0 for counts 0,1,2,... (not all zero)"
+                        "`{s}`: expected `paper`, `balanced` (or `uniform`), or comma-separated weights >= 0 for counts 0,1,2,... (not all zero)"
                     )),
                 }
             }

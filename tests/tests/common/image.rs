@@ -90,3 +90,41 @@ pub fn shuffled() -> Vec<u8> {
     let set = dataset::load(&root().join("tests/golden/sphere"), &LoadOptions::default()).unwrap();
     stream(&set.pixels[3], 64, [View::Right, View::Left, View::Back, View::Front])
 }
+
+/// The `prior=` words every image takes, each with the two result lines
+/// (`decide::Report`) the host's core gives under it for the sphere model's
+/// golden capture c000003 (two balls): uniform, the paper's bin for spheres
+/// (the weights `handcount count --prior paper` prints: p = 0.984 -> 0.994),
+/// and a cell that always holds three or more (the count becomes 3).
+pub fn prior_cases() -> Vec<(String, String)> {
+    use handcount::eval::{inference, prior};
+    use handcount_core::decide::{CostModel, Report, decide};
+    let bytes = std::fs::read(root().join("models/sphere.hcm")).unwrap();
+    let model = inference::parse(&bytes).unwrap();
+    let set = dataset::load(&root().join("tests/golden/sphere"), &LoadOptions::default()).unwrap();
+    let logits = inference::core_run(&model, &set, &[3], handcount_core::forward::Kernels::Portable).unwrap();
+    let paper = prior::for_blob(&handcount::sim::CountSpec::Paper, &model, None).unwrap();
+    let words =
+        ["prior=uniform".to_string(), format!("prior={}", prior::weights_text(&paper)), "prior=0,0,0,1,1,1".into()];
+    let costs = CostModel::default();
+    let cases: Vec<(String, String)> = words
+        .into_iter()
+        .map(|w| {
+            let p = handcount_core::decide::Prior::parse(&w["prior=".len()..]).unwrap();
+            let d = decide(&logits[0], &costs, &p);
+            (w, Report { decision: &d, costs: &costs }.to_string())
+        })
+        .collect();
+    // The priors change the decision, or the test would not tell them apart.
+    assert!(cases[0].1 != cases[1].1 && cases[0].1 != cases[2].1 && cases[2].1.starts_with("count 3"), "{cases:?}");
+    cases
+}
+
+/// `prior=` words every image refuses before it counts (exit status 8),
+/// each with a word its `error:` line holds.
+pub const BAD_PRIORS: [(&str, &str); 4] = [
+    ("prior=1,2", "the prior has 2 weights"),
+    ("prior=0.5,x", "whole-number weight per count"),
+    ("prior=0,0,0,0,0,0", "at least one weight"),
+    ("prior=2000000,1,1,1,1,1", "from 0 to 1e6"),
+];

@@ -1,0 +1,149 @@
+//! Which familiarity score tells a capture unlike the training look from
+//! one like it (the unfamiliar-capture issue): on an int8 blob through the
+//! host reference, each capture's classifier input z' (a unit vector) and
+//! logits give
+//!
+//! - `centroid`: the least squared distance from z' to a class centroid
+//!   (the per-count means of z' on the calibration set, in real units);
+//! - `cosine`: 1 - the largest cosine between z' and a centroid;
+//! - `msp`: 1 - the largest softmax probability (uniform prior);
+//! - `energy`: -logsumexp of the scaled logits.
+//!
+//! For each score: the AUROC of the familiar set against each unfamiliar
+//! one, and at the threshold that flags `SHARE` (default 1 %) of the
+//! calibration captures, the share flagged of each set and the share of
+//! each set's wrong answers that are flagged, or flagged or looked at again
+//! (the decision helper's defaults). For choosing the score on validation
+//! seeds, not for reporting.
+//!
+//!     cargo run --release -p handcount --example familiarity -- BLOB CALIBRATION FAMILIAR UNFAMILIAR...
+use handcount::dataset::{Dataset, LoadOptions, load};
+use handcount::eval::inference;
+use handcount::quantize::{blob::from_blob, reference};
+use handcount_core::decide::{CostModel, Prior, decide};
+use handcount_core::forward::Logits;
+use rayon::prelude::*;
+use std::path::Path;
+
+/// z' (real units) and the logits of every capture of `set`.
+fn traces(net: &handcount::quantize::net::QuantNet, set: &Dataset) -> Vec<(Vec<f32>, Vec<i32>)> {
+    (0..set.len())
+        .into_par_iter()
+        .map(|i| {
+            let (logits, t) = reference::trace(net, &set.pixels[i]);
+            // The trace's second-to-last entry is z' when the classifier is fc1 + logits:
+            // find it as the first 128-long vector after the projection (unit length).
+            let z =
+                t.iter().rev().find(|v| v.len() == 128 && (v.iter().map(|x| x * x).sum::<f32>() - 1.0).abs() < 0.05);
+            (z.expect("a unit z' in the trace").clone(), logits)
+        })
+        .collect()
+}
+
+fn auroc(familiar: &[f64], unfamiliar: &[f64]) -> f64 {
+    let mut wins = 0.0;
+    for &u in unfamiliar {
+        for &f in familiar {
+            wins += if u > f {
+                1.0
+            } else if u == f {
+                0.5
+            } else {
+                0.0
+            };
+        }
+    }
+    wins / (familiar.len() * unfamiliar.len()) as f64
+}
+
+fn main() -> anyhow::Result<()> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    anyhow::ensure!(args.len() >= 4, "usage: familiarity BLOB CALIBRATION FAMILIAR UNFAMILIAR...");
+    let share: f64 = std::env::var("SHARE").ok().and_then(|s| s.parse().ok()).unwrap_or(0.01);
+    let bytes = std::fs::read(&args[0])?;
+    let model = inference::parse(&bytes).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let net = from_blob(&bytes)?;
+    let options = LoadOptions { size: model.view_side as u32, require_counts: true, skip_bad: false };
+    let scale = {
+        let set = load(Path::new(&args[2]), &options)?;
+        let idx = [0usize];
+        inference::core_run(&model, &set, &idx, handcount_core::forward::Kernels::best())?[0].scale
+    };
+    let calibration = load(Path::new(&args[1]), &options)?;
+    let cal = traces(&net, &calibration);
+    let classes = model.classes;
+    let mut centroids = vec![vec![0f64; 128]; classes];
+    let mut n = vec![0usize; classes];
+    for ((z, _), row) in cal.iter().zip(&calibration.rows) {
+        let c = row.count.unwrap_or(0) as usize;
+        n[c] += 1;
+        for (m, &v) in centroids[c].iter_mut().zip(z) {
+            *m += v as f64;
+        }
+    }
+    for (m, &k) in centroids.iter_mut().zip(&n) {
+        m.iter_mut().for_each(|v| *v /= k.max(1) as f64);
+    }
+    let names = ["centroid", "cosine", "msp", "energy"];
+    let score = |z: &[f32], logits: &[i32]| -> [f64; 4] {
+        let d2 = |m: &[f64]| z.iter().zip(m).map(|(&a, &b)| (a as f64 - b).powi(2)).sum::<f64>();
+        let cos = |m: &[f64]| {
+            let norm = m.iter().map(|v| v * v).sum::<f64>().sqrt().max(1e-12);
+            z.iter().zip(m).map(|(&a, &b)| a as f64 * b).sum::<f64>() / norm
+        };
+        let live: Vec<&Vec<f64>> = centroids.iter().zip(&n).filter(|(_, k)| **k > 0).map(|(m, _)| m).collect();
+        let nearest = live.iter().map(|m| d2(m)).fold(f64::INFINITY, f64::min);
+        let best_cos = live.iter().map(|m| cos(m)).fold(f64::NEG_INFINITY, f64::max);
+        let l: Vec<f64> = logits.iter().map(|&v| v as f64 * scale as f64).collect();
+        let max = l.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        let sum: f64 = l.iter().map(|v| (v - max).exp()).sum();
+        [nearest, 1.0 - best_cos, 1.0 - 1.0 / sum, -(max + sum.ln())]
+    };
+    let cal_scores: Vec<[f64; 4]> = cal.iter().map(|(z, l)| score(z, l)).collect();
+    let thresholds: Vec<f64> = (0..4)
+        .map(|k| {
+            let mut v: Vec<f64> = cal_scores.iter().map(|s| s[k]).collect();
+            v.sort_by(f64::total_cmp);
+            v[((1.0 - share) * (v.len() - 1) as f64).round() as usize]
+        })
+        .collect();
+    let costs = CostModel::default();
+    let mut familiar: Option<Vec<[f64; 4]>> = None;
+    println!("flag threshold: the calibration set's top {:.1} %", 100.0 * share);
+    for path in &args[2..] {
+        let set = load(Path::new(path), &options)?;
+        let t = traces(&net, &set);
+        let scores: Vec<[f64; 4]> = t.iter().map(|(z, l)| score(z, l)).collect();
+        let decided: Vec<(bool, bool)> = t
+            .iter()
+            .zip(&set.rows)
+            .map(|((_, l), row)| {
+                let logits = Logits { values: l.iter().copied().collect(), scale };
+                let d = decide(&logits, &costs, &Prior::UNIFORM);
+                (d.count as u32 != row.count.unwrap_or(0), d.uncertain)
+            })
+            .collect();
+        let wrong = decided.iter().filter(|d| d.0).count().max(1);
+        println!("{path}: {} captures, {} wrong at the helper's count", set.len(), wrong);
+        for k in 0..4 {
+            let flagged: Vec<bool> = scores.iter().map(|s| s[k] > thresholds[k]).collect();
+            let share_flagged = flagged.iter().filter(|&&f| f).count() as f64 / set.len() as f64;
+            let caught = decided.iter().zip(&flagged).filter(|(d, f)| d.0 && **f).count() as f64 / wrong as f64;
+            let caught_or_look =
+                decided.iter().zip(&flagged).filter(|(d, f)| d.0 && (**f || d.1)).count() as f64 / wrong as f64;
+            let au = familiar.as_ref().map(|fam| {
+                auroc(&fam.iter().map(|s| s[k]).collect::<Vec<_>>(), &scores.iter().map(|s| s[k]).collect::<Vec<_>>())
+            });
+            println!(
+                "  {:<8} flagged {:5.1} %  wrong ones flagged {:5.1} %, flagged or looked again {:5.1} %{}",
+                names[k],
+                100.0 * share_flagged,
+                100.0 * caught,
+                100.0 * caught_or_look,
+                au.map_or(String::new(), |a| format!("  AUROC vs the familiar set {a:.3}"))
+            );
+        }
+        familiar.get_or_insert(scores);
+    }
+    Ok(())
+}
