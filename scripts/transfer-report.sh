@@ -44,7 +44,8 @@ for shape in $shapes; do
     --slurpfile ds "$test/dataset.json" '
     def scores(e): { accuracy: e.accuracy, rmse: e.rmse, over_count_rate: e.over_count_rate, under_count_rate: e.under_count_rate,
                      per_count_accuracy: e.per_count_accuracy, look_again_rate: e.decision.look_again_rate,
-                     acted_over_count_rate: e.decision.acted_over_count_rate };
+                     acted_over_count_rate: e.decision.acted_over_count_rate,
+                     unfamiliar_rate: e.familiarity.unfamiliar_rate, wrong_flagged: e.familiarity.wrong_flagged };
     { shape: $shape, measured_at_commit: $commit, model: ("../" + $shape + ".hcm and model.bpk"),
       look: "handcount second-look --n 300 --counts paper; fine-tuning seed 73, test seed 74 (docs/SEEDS.md)",
       crops: $ds[0].view_crops,

@@ -57,7 +57,11 @@
 //!   24  4  offset of the requantization: per output channel i32 m, u8 n,
 //!          3 zero bytes (for a shortcut conv: its accumulator to the next
 //!          conv's accumulator scale; none for flatten: zero)
-//!   28  4  reserved, zero
+//!   28  4  offset of the familiarity statistics (the projection layer
+//!          only, and optional: zero for none; every other layer zero):
+//!          i32 threshold, then `classes` centroids of z', 128 i8 each, at
+//!          the classifier input scale s' (zero point 0); see the contract's
+//!          "Familiarity"
 //! data sections (each starts 4-aligned)
 //! CRC-32 (IEEE 802.3, as zlib) of every byte before it, 4 bytes
 //! ```
@@ -74,7 +78,7 @@ use crate::quant::Requant;
 pub const MAGIC: [u8; 4] = *b"HCM1";
 pub const FORMAT_VERSION: u16 = 1;
 pub const HEADER_LEN: usize = field::CLASSIFIER_INPUT_SCALE.end;
-pub const LAYER_LEN: usize = field::layer::RESERVED_TAIL.end;
+pub const LAYER_LEN: usize = field::layer::FAMILIARITY.end;
 /// Bytes of one output channel's requantization entry (`m`, `n`, padding).
 pub const REQUANT_LEN: usize = 8;
 /// The CRC trailer.
@@ -118,7 +122,7 @@ pub mod field {
         pub const WEIGHTS: Range<usize> = 16..20;
         pub const BIAS: Range<usize> = 20..24;
         pub const REQUANT: Range<usize> = 24..28;
-        pub const RESERVED_TAIL: Range<usize> = 28..32;
+        pub const FAMILIARITY: Range<usize> = 28..32;
     }
 
     /// A requantization entry's fields.
@@ -370,6 +374,8 @@ pub struct LayerRecord {
     pub weights: u32,
     pub bias: u32,
     pub requant: u32,
+    /// The familiarity statistics' offset (0: none; the projection layer only).
+    pub familiarity: u32,
 }
 
 impl LayerRecord {
@@ -379,10 +385,7 @@ impl LayerRecord {
     pub fn parse(r: &[u8; LAYER_LEN]) -> Option<LayerRecord> {
         use field::layer as f;
         let flags = r[f::FLAGS];
-        if flags & !(flag::RELU | flag::PROJECTION | flag::PACKED) != 0
-            || r[f::RESERVED].iter().any(|&z| z != 0)
-            || r[f::RESERVED_TAIL].iter().any(|&z| z != 0)
-        {
+        if flags & !(flag::RELU | flag::PROJECTION | flag::PACKED) != 0 || r[f::RESERVED].iter().any(|&z| z != 0) {
             return None;
         }
         Some(LayerRecord {
@@ -400,6 +403,7 @@ impl LayerRecord {
             weights: u32_at(r, f::WEIGHTS.start),
             bias: u32_at(r, f::BIAS.start),
             requant: u32_at(r, f::REQUANT.start),
+            familiarity: u32_at(r, f::FAMILIARITY.start),
         })
     }
 
@@ -423,6 +427,7 @@ impl LayerRecord {
         }
         if self.kind != LayerKind::Flatten {
             r[f::REQUANT].copy_from_slice(&self.requant.to_le_bytes());
+            r[f::FAMILIARITY].copy_from_slice(&self.familiarity.to_le_bytes());
         }
         r
     }
@@ -482,6 +487,48 @@ pub struct Layer<'a> {
     pub packed: bool,
     bias: &'a [u8],
     requant: &'a [u8],
+    /// The familiarity statistics (the projection layer's; empty for none).
+    familiarity: &'a [u8],
+}
+
+/// What the blob knows of the captures it was made on (the export's
+/// calibration set): where each count's z' lies, and how far from the
+/// nearest of them a familiar capture falls. The core measures every
+/// capture against it (the contract's "Familiarity").
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Statistics<'a> {
+    /// The largest squared distance (in steps of s') of a familiar capture.
+    pub threshold: i32,
+    /// `classes` centroids of 128 i8 each.
+    centroids: &'a [u8],
+}
+
+impl<'a> Statistics<'a> {
+    /// Bytes of the statistics of a model of `classes` counts.
+    pub const fn len(classes: usize) -> usize {
+        4 + classes * crate::fourier::N
+    }
+
+    /// Read a section of [`Statistics::len`] bytes (the parser checked it).
+    fn read(section: &'a [u8]) -> Option<Statistics<'a>> {
+        let threshold = i32::from_le_bytes(*section.first_chunk::<4>()?);
+        (threshold >= 0).then(|| Statistics { threshold, centroids: &section[4..] })
+    }
+
+    /// The centroid of count `c` (empty past the last).
+    pub fn centroid(&self, c: usize) -> &'a [u8] {
+        self.centroids.get(c * crate::fourier::N..(c + 1) * crate::fourier::N).unwrap_or(&[])
+    }
+
+    /// The least squared distance from `z` (z' as the classifier reads it)
+    /// to a centroid: exact in i32 (at most `128 * 254^2`).
+    pub fn distance(&self, z: &[i8; crate::fourier::N]) -> i32 {
+        self.centroids
+            .chunks_exact(crate::fourier::N)
+            .map(|c| z.iter().zip(c).map(|(&a, &b)| (a as i32 - b as i8 as i32).pow(2)).sum::<i32>())
+            .min()
+            .unwrap_or(0)
+    }
 }
 
 impl Layer<'_> {
@@ -754,6 +801,12 @@ impl<'a> Model<'a> {
         } else {
             (&b[..0], &b[..0])
         };
+        // Only the projection may carry the familiarity statistics.
+        let familiarity = match (rec.familiarity, rec.projection) {
+            (0, _) => &b[..0],
+            (at, true) => section(b, at, Statistics::len(self.classes)).filter(|s| Statistics::read(s).is_some())?,
+            (_, false) => return None,
+        };
         let requant = if kind == LayerKind::Flatten {
             if rec.weights != 0 || rec.bias != 0 || rec.requant != 0 || rec.relu {
                 return None;
@@ -777,7 +830,16 @@ impl<'a> Model<'a> {
             packed: rec.packed,
             bias,
             requant,
+            familiarity,
         })
+    }
+
+    /// The familiarity statistics, if the blob carries them (blobs made
+    /// before they were, or without labelled calibration captures, do not:
+    /// their captures' familiarity cannot be told).
+    pub fn statistics(&self) -> Option<Statistics<'a>> {
+        let projection = (0..self.layers).filter_map(|i| self.view(i)).find(|l| l.projection)?;
+        Statistics::read(projection.familiarity)
     }
 
     /// Layer `i` of the table (`None` past the end).
@@ -807,7 +869,7 @@ fn packed_sections_len(l: &Layer) -> usize {
         LayerKind::Conv | LayerKind::Shortcut => packed::packed_len(l.k, l.c_in, l.c_out),
         _ => l.weights.len(),
     };
-    weights.next_multiple_of(4) + l.bias.len() + l.requant.len()
+    weights.next_multiple_of(4) + l.bias.len() + l.requant.len() + l.familiarity.len()
 }
 
 /// Copy `bytes` to `out[*at..]`, move `*at` past them (to a multiple of 4);
@@ -856,6 +918,9 @@ pub fn pack_blob(model: &Model, out: &mut [u8]) -> Result<usize, BlobError> {
         if l.kind != LayerKind::Flatten {
             rec.requant = put(out, l.requant, &mut at);
         }
+        if !l.familiarity.is_empty() {
+            rec.familiarity = put(out, l.familiarity, &mut at);
+        }
         out[HEADER_LEN + i * LAYER_LEN..][..LAYER_LEN].copy_from_slice(&rec.emit());
     }
     seal(out)?;
@@ -901,6 +966,7 @@ pub(crate) mod test_blob {
                 weights: 0,
                 bias: 0,
                 requant: 0,
+                familiarity: 0,
             };
             let (c_in, c_out, k) = (c_in as usize, c_out as usize, k as usize);
             if kind.has_weights() {
@@ -1098,6 +1164,48 @@ mod tests {
         assert_eq!(pack_blob(&model, &mut p[..len - 1]), Err(BlobError::Truncated));
     }
 
+    /// `emit(&NET, 16, 3)` with familiarity statistics (threshold, three
+    /// centroids) appended and pointed to from layer `layer`'s record.
+    fn with_statistics(layer: usize, threshold: i32) -> ([u8; 8192], usize) {
+        let mut b = emit(&NET, 16, 3);
+        let at = total(&b) - CRC_LEN;
+        b[at..at + 4].copy_from_slice(&threshold.to_le_bytes());
+        for (i, v) in b[at + 4..at + Statistics::len(3)].iter_mut().enumerate() {
+            *v = (i % 7) as u8;
+        }
+        let end = at + Statistics::len(3) + CRC_LEN;
+        let tail = HEADER_LEN + layer * LAYER_LEN + field::layer::FAMILIARITY.start;
+        b[tail..tail + 4].copy_from_slice(&(at as u32).to_le_bytes());
+        seal(&mut b[..end]).unwrap();
+        (b, end)
+    }
+
+    #[test]
+    fn familiarity_statistics_hang_off_the_projection_and_survive_packing() {
+        let projection = (0..NET.len()).find(|&i| NET[i].1 & flag::PROJECTION != 0).unwrap();
+        let (b, len) = with_statistics(projection, 300);
+        let model = Model::parse(&b[..len], 64, 8).unwrap();
+        let stats = model.statistics().expect("statistics");
+        assert_eq!(stats.threshold, 300);
+        assert_eq!(&stats.centroid(1)[..3], &[2, 3, 4]);
+        assert!(stats.centroid(3).is_empty());
+        // The least squared distance, exactly: the zero vector to centroid 0.
+        let want: i32 = stats.centroid(0).iter().map(|&v| (v as i8 as i32).pow(2)).sum();
+        let others = (1..3).map(|c| stats.centroid(c).iter().map(|&v| (v as i8 as i32).pow(2)).sum::<i32>());
+        assert_eq!(stats.distance(&[0; 128]), others.fold(want, i32::min));
+        let mut p = [0u8; 8192];
+        let n = pack_blob(&model, &mut p).unwrap();
+        assert_eq!(Model::parse(&p[..n], 64, 8).unwrap().statistics(), Some(stats));
+        // Blobs without them say so; on another layer, or with a negative
+        // threshold, they are refused.
+        let plain = emit(&NET, 16, 3);
+        assert_eq!(Model::parse(&plain[..total(&plain)], 64, 8).map(|m| m.statistics()), Ok(None));
+        let (b, len) = with_statistics(0, 300);
+        assert_eq!(Model::parse(&b[..len], 64, 8).unwrap_err(), BlobError::BadLayer(0));
+        let (b, len) = with_statistics(projection, -1);
+        assert_eq!(Model::parse(&b[..len], 64, 8).unwrap_err(), BlobError::BadLayer(projection as u8));
+    }
+
     #[test]
     fn a_layer_record_reads_back_what_it_wrote_and_refuses_reserved_bits() {
         let rec = LayerRecord {
@@ -1115,12 +1223,11 @@ mod tests {
             weights: 1024,
             bias: 6144,
             requant: 6656,
+            familiarity: 7680,
         };
         let bytes = rec.emit();
         assert_eq!(LayerRecord::parse(&bytes), Some(rec));
-        for (at, bits) in
-            [(field::layer::FLAGS, 8u8), (field::layer::RESERVED.start, 1), (field::layer::RESERVED_TAIL.end - 1, 1)]
-        {
+        for (at, bits) in [(field::layer::FLAGS, 8u8), (field::layer::RESERVED.start, 1)] {
             let mut bad = bytes;
             bad[at] |= bits;
             assert_eq!(LayerRecord::parse(&bad), None, "byte {at}");

@@ -1,9 +1,10 @@
 //! From logits to what the robot does: probabilities under the task's count
 //! prior, the count that minimises an expected cost in which over-counting
-//! costs more than under-counting, and an `uncertain` flag so the arm can
-//! look again.
+//! costs more than under-counting, an `uncertain` flag so the arm can look
+//! again, and the capture's familiarity, so that it does not act at all on a
+//! capture unlike those the blob was made on ([`Action`]).
 
-use crate::forward::{Logits, MAX_CLASSES};
+use crate::forward::{Familiarity, Logits, MAX_CLASSES};
 
 /// How to weigh mistakes. Made only through [`CostModel::new`] (or
 /// `default`), so a decision never runs on a cost that switches a safety
@@ -98,6 +99,35 @@ pub struct Decision {
     pub uncertain: bool,
     /// Probability of each count, 0..classes.
     pub probabilities: Probabilities,
+    /// How familiar the capture is (`None`: the blob cannot tell).
+    pub familiarity: Option<Familiarity>,
+}
+
+/// What the robot does with a decision: the one place the rule is written.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum Action {
+    /// The capture is unlike those the blob was made on: do not act on any
+    /// count (the cell needs captures and fine-tuning).
+    Unfamiliar,
+    /// Too unsure of the count: look again before dropping.
+    LookAgain,
+    /// Act on this count.
+    Act(usize),
+}
+
+impl Decision {
+    /// Unfamiliar first (a confident count on a capture the network never
+    /// saw the like of is no count), then below the minimum confidence, else act.
+    pub fn action(&self) -> Action {
+        if self.familiarity.is_some_and(|f| f.unfamiliar()) {
+            Action::Unfamiliar
+        } else if self.uncertain {
+            Action::LookAgain
+        } else {
+            Action::Act(self.count)
+        }
+    }
 }
 
 /// One probability per count (as many as the logits).
@@ -108,12 +138,13 @@ impl defmt::Format for Decision {
     fn format(&self, f: defmt::Formatter) {
         defmt::write!(
             f,
-            "Decision {{ count: {}, most_probable: {}, confidence: {}, uncertain: {}, probabilities: {=[?]} }}",
+            "Decision {{ count: {}, most_probable: {}, confidence: {}, uncertain: {}, probabilities: {=[?]}, familiarity: {} }}",
             self.count,
             self.most_probable,
             self.confidence,
             self.uncertain,
-            self.probabilities.as_slice()
+            self.probabilities.as_slice(),
+            self.familiarity
         )
     }
 }
@@ -126,8 +157,15 @@ impl defmt::Format for Decision {
 /// decision: look again (p = 0.450 < 0.550) before dropping
 /// ```
 ///
-/// or, when the decision is confident, `decision: act on 1`. `count` is the
-/// count to act on (the lowest expected cost), not the most probable one.
+/// or, when the decision is confident, `decision: act on 1`; on a capture
+/// unlike those the blob was made on (whatever the confidence):
+///
+/// ```text
+/// decision: unfamiliar (distance 9120 > 5210): do not act; record captures of this cell and fine-tune
+/// ```
+///
+/// `count` is the count to act on (the lowest expected cost), not the most
+/// probable one.
 /// Probabilities are printed to three decimals without float formatting
 /// (which the image does not link).
 pub struct Report<'a> {
@@ -149,15 +187,19 @@ impl core::fmt::Display for Report<'_> {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
         let d = self.decision;
         writeln!(f, "count {} (most probable {}, p = {})", d.count, d.most_probable, Milli(d.confidence))?;
-        if d.uncertain {
-            write!(
+        match (d.action(), d.familiarity) {
+            (Action::Unfamiliar, Some(u)) => write!(
+                f,
+                "decision: unfamiliar (distance {} > {}): do not act; record captures of this cell and fine-tune",
+                u.distance, u.threshold
+            ),
+            (Action::Act(count), _) => write!(f, "decision: act on {count}"),
+            _ => write!(
                 f,
                 "decision: look again (p = {} < {}) before dropping",
                 Milli(d.confidence),
                 Milli(self.costs.min_confidence)
-            )
-        } else {
-            write!(f, "decision: act on {}", d.count)
+            ),
         }
     }
 }
@@ -343,7 +385,14 @@ pub fn decide(logits: &Logits, costs: &CostModel, prior: &Prior) -> Decision {
     let n = p.len();
     // No logits (no model gives none): nothing to act on.
     if n == 0 {
-        return Decision { most_probable: 0, count: 0, confidence: 0.0, uncertain: true, probabilities: p };
+        return Decision {
+            most_probable: 0,
+            count: 0,
+            confidence: 0.0,
+            uncertain: true,
+            probabilities: p,
+            familiarity: logits.familiarity,
+        };
     }
     let mut most_probable = 0;
     for c in 1..n {
@@ -366,6 +415,7 @@ pub fn decide(logits: &Logits, costs: &CostModel, prior: &Prior) -> Decision {
         confidence: p[count],
         uncertain: p[count] < costs.min_confidence,
         probabilities: p,
+        familiarity: logits.familiarity,
     }
 }
 
@@ -374,7 +424,7 @@ mod tests {
     use super::*;
 
     fn logits(v: &[i32], scale: f32) -> Logits {
-        Logits { values: heapless::Vec::from_slice(v).unwrap(), scale }
+        Logits { values: heapless::Vec::from_slice(v).unwrap(), scale, familiarity: None }
     }
 
     #[test]
@@ -417,6 +467,27 @@ mod tests {
             Report { decision: &d, costs: &costs }.to_string(),
             "count 2 (most probable 2, p = 1.000)\ndecision: act on 2"
         );
+    }
+
+    #[test]
+    fn an_unfamiliar_capture_is_not_acted_on_however_confident() {
+        extern crate std;
+        use std::string::ToString;
+        let costs = CostModel::default();
+        let mut l = logits(&[0, 0, 1000], 0.01);
+        l.familiarity = Some(Familiarity { distance: 9120, threshold: 5210 });
+        let d = decide(&l, &costs, &Prior::UNIFORM);
+        assert_eq!((d.count, d.uncertain, d.action()), (2, false, Action::Unfamiliar));
+        assert_eq!(
+            Report { decision: &d, costs: &costs }.to_string(),
+            "count 2 (most probable 2, p = 1.000)\ndecision: unfamiliar (distance 9120 > 5210): do not act; \
+             record captures of this cell and fine-tune"
+        );
+        // At the threshold it is familiar.
+        l.familiarity = Some(Familiarity { distance: 5210, threshold: 5210 });
+        assert_eq!(decide(&l, &costs, &Prior::UNIFORM).action(), Action::Act(2));
+        l.familiarity = None;
+        assert_eq!(decide(&l, &costs, &Prior::UNIFORM).action(), Action::Act(2));
     }
 
     #[test]

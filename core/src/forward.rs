@@ -131,12 +131,33 @@ impl core::fmt::Display for PlanError {
 impl core::error::Error for PlanError {}
 
 /// The result of one inference: one i32 logit per count the model knows, at
-/// `scale` (what the bit-exactness checks compare). At most [`MAX_CLASSES`]:
-/// a model with more is refused ([`PlanError::Unsupported`]), never cut.
+/// `scale` (what the bit-exactness checks compare), and how familiar the
+/// capture is, where the blob carries the statistics to tell. At most
+/// [`MAX_CLASSES`]: a model with more is refused ([`PlanError::Unsupported`]),
+/// never cut.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Logits {
     pub values: heapless::Vec<i32, MAX_CLASSES>,
     pub scale: f32,
+    /// `None`: the blob has no familiarity statistics.
+    pub familiarity: Option<Familiarity>,
+}
+
+/// How far a capture's z' lies from the nearest count's centroid, against
+/// the farthest a familiar capture lay (the contract's "Familiarity";
+/// [`crate::blob::Statistics`]): integers, the same on every target.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct Familiarity {
+    pub distance: i32,
+    pub threshold: i32,
+}
+
+impl Familiarity {
+    /// Unlike the captures the blob was made on: the counts cannot be trusted.
+    pub fn unfamiliar(&self) -> bool {
+        self.distance > self.threshold
+    }
 }
 
 impl Logits {
@@ -150,7 +171,13 @@ impl Logits {
 #[cfg(feature = "defmt")]
 impl defmt::Format for Logits {
     fn format(&self, f: defmt::Formatter) {
-        defmt::write!(f, "Logits {{ values: {=[?]}, scale: {} }}", self.values.as_slice(), self.scale)
+        defmt::write!(
+            f,
+            "Logits {{ values: {=[?]}, scale: {}, familiarity: {} }}",
+            self.values.as_slice(),
+            self.scale,
+            self.familiarity
+        )
     }
 }
 
@@ -421,6 +448,8 @@ pub struct Plan<'a> {
     input_zero_point: i32,
     fourier_weight: f32,
     classifier_input_scale: f32,
+    /// The blob's familiarity statistics, if it has them.
+    statistics: Option<crate::blob::Statistics<'a>>,
     /// Where the tiled input goes in the arena.
     input: Slot,
     /// Bytes of arena the plan uses.
@@ -439,6 +468,7 @@ impl<'a> Plan<'a> {
         input_zero_point: 0,
         fourier_weight: 0.0,
         classifier_input_scale: 1.0,
+        statistics: None,
         input: NO_SLOT,
         arena_len: 0,
     };
@@ -487,6 +517,7 @@ impl<'a> Plan<'a> {
         self.input_zero_point = model.input_zero_point;
         self.fourier_weight = model.fourier_weight;
         self.classifier_input_scale = model.classifier_input_scale;
+        self.statistics = model.statistics();
         let mut channels_at = 0usize;
         // The tensors (0: the tiled input, then each convolution's output)
         // with the steps that write and last read them (the input is written
@@ -849,7 +880,7 @@ impl<const N: usize> Arena<N> {
         after_step(usize::MAX);
         let mut vector = [0i8; MAX_VECTOR];
         let mut vector_zp = 0i32;
-        let mut logits = Logits { values: heapless::Vec::new(), scale: 1.0 };
+        let mut logits = Logits { values: heapless::Vec::new(), scale: 1.0, familiarity: None };
         for (i, step) in plan.steps[..plan.len.min(MAX_LAYERS)].iter().enumerate() {
             if i > 0 {
                 after_step(i - 1);
@@ -944,6 +975,8 @@ impl<const N: usize> Arena<N> {
                         );
                         vector[..fourier::N].copy_from_slice(&z);
                         vector_zp = 0;
+                        logits.familiarity =
+                            plan.statistics.map(|s| Familiarity { distance: s.distance(&z), threshold: s.threshold });
                     }
                 }
             }

@@ -16,7 +16,11 @@
 //! count 3 (most probable 3, p = 0.912)
 //! decision: act on 3
 //! logits -565786 -220931 230621 383884 -553906 -714736
+//! familiarity 4120 5210
 //! ```
+//!
+//! On a capture farther from every count's centroid than the blob's
+//! threshold the decision line says `decision: unfamiliar (...)`: do not act.
 //!
 //! The count prior is the task's, given on the command line (`prior=W0,W1,...`
 //! or `prior=uniform`, the default; [`handcount_core::decide::Prior::parse`]):
@@ -48,6 +52,10 @@ pub const USAGE: &str = "handcount-firmware [portable] [prior=uniform|W0,W1,...]
 
 /// Prefix of the logits line.
 pub const LOGITS: &str = "logits ";
+/// Prefix of the familiarity line: the capture's distance and the blob's
+/// threshold (`familiarity 4120 5210`), or `familiarity unknown` for a blob
+/// without the statistics.
+pub const FAMILIARITY: &str = "familiarity ";
 /// Prefix of the count line.
 pub const COUNT: &str = "count ";
 /// Prefix of the decision line.
@@ -265,6 +273,10 @@ pub fn count<C: Console, const N: usize>(
     let d = decide(&logits, &costs, prior);
     crate::say!(c, "{}", Report { decision: &d, costs: &costs })?;
     crate::say!(c, "{}{}", LOGITS, Spaced(&logits.values))?;
+    match logits.familiarity {
+        Some(f) => crate::say!(c, "{}{} {}", FAMILIARITY, f.distance, f.threshold)?,
+        None => crate::say!(c, "{}unknown", FAMILIARITY)?,
+    }
     crate::event!(c, "counted {} (most probable {})", d.count as u32, d.most_probable as u32);
     Ok(())
 }

@@ -118,7 +118,7 @@ fn main() -> anyhow::Result<()> {
             .iter()
             .zip(&set.rows)
             .map(|((_, l), row)| {
-                let logits = Logits { values: l.iter().copied().collect(), scale };
+                let logits = Logits { values: l.iter().copied().collect(), scale, familiarity: None };
                 let d = decide(&logits, &costs, &Prior::UNIFORM);
                 (d.count as u32 != row.count.unwrap_or(0), d.uncertain)
             })

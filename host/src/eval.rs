@@ -31,14 +31,17 @@ pub struct Metrics {
 }
 
 /// What a robot that follows the decision helper does: it acts on a count
-/// unless the helper marks it uncertain, and then looks again. Rates are
-/// shares of all captures.
+/// unless the helper marks the capture unfamiliar (it does not act at all)
+/// or the count uncertain (it looks again). Rates are shares of all captures.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct DecisionMetrics {
     pub captures: usize,
     pub over_cost: f32,
     pub min_confidence: f32,
-    /// Marked uncertain: the arm looks again.
+    /// Marked unfamiliar (the blob's familiarity statistics): no count is
+    /// acted on. Zero for a blob without them.
+    pub unfamiliar_rate: f64,
+    /// Familiar but uncertain: the arm looks again.
     pub look_again_rate: f64,
     /// Acted on with a count that is too high (the costly error).
     pub acted_over_count_rate: f64,
@@ -48,22 +51,27 @@ pub struct DecisionMetrics {
     pub acted_accuracy: f64,
 }
 
-/// [`DecisionMetrics`] of `decided` (count, uncertain) against `truth`.
+/// [`DecisionMetrics`] of `decided` (the count and the action,
+/// `decide::Action`) against `truth`.
 pub fn decision_metrics(
     truth: &[u32],
-    decided: &[(u32, bool)],
+    decided: &[(u32, handcount_core::decide::Action)],
     over_cost: f32,
     min_confidence: f32,
 ) -> DecisionMetrics {
+    use handcount_core::decide::Action;
     assert_eq!(truth.len(), decided.len(), "one decision per capture");
     let n = truth.len();
-    let acted: Vec<(u32, u32)> = truth.iter().zip(decided).filter(|(_, d)| !d.1).map(|(&t, d)| (t, d.0)).collect();
+    let acted: Vec<(u32, u32)> =
+        truth.iter().zip(decided).filter(|(_, d)| matches!(d.1, Action::Act(_))).map(|(&t, d)| (t, d.0)).collect();
+    let unfamiliar = decided.iter().filter(|d| d.1 == Action::Unfamiliar).count();
     let frac = |k: usize, of: usize| if of == 0 { 0.0 } else { k as f64 / of as f64 };
     DecisionMetrics {
         captures: n,
         over_cost,
         min_confidence,
-        look_again_rate: frac(n - acted.len(), n),
+        unfamiliar_rate: frac(unfamiliar, n),
+        look_again_rate: frac(n - acted.len() - unfamiliar, n),
         acted_over_count_rate: frac(acted.iter().filter(|(t, p)| p > t).count(), n),
         acted_under_count_rate: frac(acted.iter().filter(|(t, p)| p < t).count(), n),
         acted_accuracy: frac(acted.iter().filter(|(t, p)| p == t).count(), acted.len()),
@@ -204,16 +212,19 @@ mod tests {
 
     #[test]
     fn decisions_split_into_look_agains_and_acted_on_errors() {
-        // truth, (count, uncertain): one right, one over, one under, two looked at again.
-        let truth = [1, 2, 3, 0, 4];
-        let decided = [(1, false), (3, false), (2, false), (2, true), (4, true)];
+        use handcount_core::decide::Action::{Act, LookAgain, Unfamiliar};
+        // truth, (count, action): one right, one over, one under, two looked
+        // at again, one unfamiliar (its count not acted on).
+        let truth = [1, 2, 3, 0, 4, 1];
+        let decided = [(1, Act(1)), (3, Act(3)), (2, Act(2)), (2, LookAgain), (4, LookAgain), (0, Unfamiliar)];
         let d = decision_metrics(&truth, &decided, 3.0, 0.8);
-        assert_eq!(d.captures, 5);
-        assert!((d.look_again_rate - 0.4).abs() < 1e-12);
-        assert!((d.acted_over_count_rate - 0.2).abs() < 1e-12);
-        assert!((d.acted_under_count_rate - 0.2).abs() < 1e-12);
+        assert_eq!(d.captures, 6);
+        assert!((d.unfamiliar_rate - 1.0 / 6.0).abs() < 1e-12);
+        assert!((d.look_again_rate - 2.0 / 6.0).abs() < 1e-12);
+        assert!((d.acted_over_count_rate - 1.0 / 6.0).abs() < 1e-12);
+        assert!((d.acted_under_count_rate - 1.0 / 6.0).abs() < 1e-12);
         assert!((d.acted_accuracy - 1.0 / 3.0).abs() < 1e-12);
         // Nothing acted on: no accuracy to divide by zero for.
-        assert_eq!(decision_metrics(&[1], &[(0, true)], 3.0, 0.8).acted_accuracy, 0.0);
+        assert_eq!(decision_metrics(&[1], &[(0, LookAgain)], 3.0, 0.8).acted_accuracy, 0.0);
     }
 }

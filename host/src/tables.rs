@@ -43,8 +43,9 @@ pub fn shipped_models(models: &Path) -> anyhow::Result<String> {
         "| shape | int8 core, 2,000 paper-count captures, `--prior paper`: accuracy / RMSE / raw over-count | decision \
          helper at its defaults: looks again / over-counts acted on | core = host reference | int8 core, 2,000 \
          balanced captures, `--prior uniform`: all / threes / fours | a second look (300 captures), `--prior paper`: \
-         zero-shot / fine-tuned on 300 |\n\
-         | --- | --- | --- | --- | --- | --- |\n",
+         zero-shot / fine-tuned on 300 | unfamiliar: paper-count set / second look zero-shot (its wrong counts \
+         flagged) / fine-tuned |\n\
+         | --- | --- | --- | --- | --- | --- | --- |\n",
     );
     for shape in SHAPES {
         let dir = models.join(shape);
@@ -54,7 +55,7 @@ pub fn shipped_models(models: &Path) -> anyhow::Result<String> {
         let balanced = &int8["balanced_test"]["int8"];
         let per_count = |i: usize| balanced["per_count_accuracy"][i].as_f64().context("per_count_accuracy");
         out += &format!(
-            "| {shape} | {} / {:.3} / {} | {} / {} | {:.0} / {:.0} bit-exact | {} / {} / {} | {} / {} |\n",
+            "| {shape} | {} / {:.3} / {} | {} / {} | {:.0} / {:.0} bit-exact | {} / {} / {} | {} / {} | {} / {} ({}) / {} |\n",
             pct(number(t, &["int8", "accuracy"])?),
             number(t, &["int8", "rmse"])?,
             pct(number(t, &["int8", "over_count_rate"])?),
@@ -67,6 +68,10 @@ pub fn shipped_models(models: &Path) -> anyhow::Result<String> {
             pct(per_count(4)?),
             pct(number(&transfer, &["zero_shot", "accuracy"])?),
             pct(number(&transfer, &["fine_tuned", "accuracy"])?),
+            pct(number(t, &["familiarity", "unfamiliar_rate"])?),
+            pct(number(&transfer, &["zero_shot", "unfamiliar_rate"])?),
+            pct(number(&transfer, &["zero_shot", "wrong_flagged"])?),
+            pct(number(&transfer, &["fine_tuned", "unfamiliar_rate"])?),
         );
     }
     Ok(out)

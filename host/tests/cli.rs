@@ -400,7 +400,7 @@ fn bench_times_every_kernel_set_this_cpu_runs_and_refuses_others() {
     assert!(out.contains("51.02 M multiply-accumulates"), "{out}");
     // The blob stored packed, as the x86 firmware image embeds it: the same network.
     let o = handcount(&["bench", "--model", &model, "--runs", "2", "--kernels", "portable", "--stored-packed"]);
-    assert!(o.status.success() && text(&o).contains("(stored packed: 296876 bytes)"), "{}", text(&o));
+    assert!(o.status.success() && text(&o).contains("(stored packed: 297648 bytes)"), "{}", text(&o));
     assert!(text(&o).contains("51.02 M multiply-accumulates"), "{}", text(&o));
     assert!(out.lines().any(|l| l.starts_with("portable ")), "{out}");
     assert!(out.contains("per step (median)") && out.contains("conv + shortcut"), "{out}");

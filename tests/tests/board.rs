@@ -2,7 +2,8 @@
 //! `mps2-an500`: Cortex-M7), built for `thumbv7em-none-eabihf` with each
 //! shipped blob and run by `firmware/boards/qemu-run` as CI runs it: every
 //! golden capture gives the golden logits bit for bit, with the portable
-//! and the DSP (`SMLAD`) kernels, and every stream the x86 image refuses is
+//! and the DSP (`SMLAD`) kernels (and the golden familiarity distance), and
+//! every stream the x86 image refuses is
 //! refused the same way, with the same exit status; and each image fits the
 //! wrist module's flash (512 KiB) and RAM (128 KiB, the stack painted on
 //! the board included).
@@ -10,7 +11,7 @@
 //! Needs the Arm target and `qemu-system-arm` (`scripts/setup-board.sh`,
 //! which `.ci/run` runs); without either the tests fail and say which.
 
-use handcount_firmware::{COUNT, ERROR, STACK_PEAK};
+use handcount_firmware::{COUNT, ERROR, FAMILIARITY, STACK_PEAK};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -114,6 +115,7 @@ fn the_board_image_gives_the_golden_logits_on_both_boards_with_both_kernel_sets(
                     let (status, out, log) = run_board(board, &image, &input, &[kernels]);
                     assert_eq!(status, Some(0), "{board} {shape} {capture} {kernels}:\n{out}");
                     assert_eq!(logits(&out), want, "{board} {shape} {capture} {kernels}:\n{out}");
+                    assert_eq!(field(&out, FAMILIARITY), image::familiarity(shape, &capture), "{out}");
                     assert_eq!(out.lines().filter(|l| l.starts_with("view ")).count(), 4, "{out}");
                     let stack: usize = field(&out, STACK_PEAK).parse().unwrap();
                     assert!(

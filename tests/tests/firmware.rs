@@ -6,7 +6,7 @@
 
 use handcount::dataset::{self, LoadOptions};
 use handcount_core::View;
-use handcount_firmware::{COUNT, DECISION, ERROR, HEAP_PEAK, LOGITS, STACK_PEAK};
+use handcount_firmware::{COUNT, DECISION, ERROR, FAMILIARITY, HEAP_PEAK, LOGITS, STACK_PEAK};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -82,6 +82,7 @@ fn the_firmware_image_prints_the_golden_logits_for_every_shipped_model() {
                 let out = run_image(&image, &frames, args);
                 let logits: Vec<i32> = field(&out, LOGITS).split(' ').map(|v| v.parse().unwrap()).collect();
                 assert_eq!(logits, want, "{shape} {} {args:?}:\n{out}", row.capture);
+                assert_eq!(field(&out, FAMILIARITY), image::familiarity(shape, &row.capture), "{out}");
                 // The count line names the count to act on and the most probable one.
                 let argmax = (0..want.len()).fold(0, |b, c| if want[c] > want[b] { c } else { b });
                 let count = field(&out, COUNT);

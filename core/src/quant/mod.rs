@@ -88,6 +88,15 @@
 //! clamp; these i32 values are what the bit-exactness checks compare.
 //! Probabilities are a softmax in f32 (`libm::expf`) of `scale * (l - max l)`.
 //!
+//! # Familiarity (i32, beside the classifier)
+//! A blob may carry statistics of z' on the captures it was calibrated on
+//! (the projection layer's record points to them): a threshold `T` (i32,
+//! `>= 0`) and one centroid per count, `c[k][i]` i8 at the classifier input
+//! scale s'. For the classifier input `q'` of step 6 above,
+//! `distance = min over k of sum over i of (q'[i] - c[k][i])^2`, exactly in
+//! i32 (at most `128 * 254^2`). The capture is unfamiliar when
+//! `distance > T`: no count is acted on, whatever its probability.
+//!
 //! # The count prior (f32, after the network)
 //! The logits are the model's own scores, as trained on balanced counts
 //! (the blob header says so: `Scores::AsTrained`). The task's count prior,

@@ -91,6 +91,15 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     println!("probabilities {}", probs.join("  "));
     let logits_text: Vec<String> = logits.values.iter().map(i32::to_string).collect();
     println!("logits {} (scale {:e})", logits_text.join(" "), logits.scale);
+    match logits.familiarity {
+        Some(f) if f.unfamiliar() => println!(
+            "familiarity {} (threshold {}): unfamiliar, unlike the captures the blob was made on; do not trust the \
+             count, record captures of this cell and fine-tune",
+            f.distance, f.threshold
+        ),
+        Some(f) => println!("familiarity {} (threshold {}): familiar", f.distance, f.threshold),
+        None => println!("familiarity unknown (the blob carries no statistics)"),
+    }
     match model.scores.takes_a_prior() {
         true => println!("prior {} ({})", handcount::eval::prior::weights_text(&prior), a.prior),
         false => println!("note: {}", handcount::eval::prior::scores_note(&model)),

@@ -99,6 +99,24 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     if a.model.extension().is_some_and(|e| e == "hcm") {
         let (scores, set) = run_blob(&a)?;
         let (d, trade_off) = scores.decisions.split_first().expect("the default cost model is always asked for");
+        match &scores.familiarity {
+            Some(f) => println!(
+                "familiarity: {:.1} % of the captures are unfamiliar (farther from every count's centroid than the \
+                 blob's threshold, {}): {}; the rest are counted {:.2} % right; {:.1} % of the wrong counts are \
+                 flagged",
+                100.0 * f.unfamiliar_rate,
+                f.threshold,
+                if f.unfamiliar_rate > 0.05 {
+                    "more than 5 %: this cell's captures are unlike the model's, record some and fine-tune \
+                     (README, \"On your own cell\")"
+                } else {
+                    "the model knows this look"
+                },
+                100.0 * f.familiar_accuracy,
+                100.0 * f.wrong_flagged
+            ),
+            None => println!("familiarity: this blob carries no statistics (re-export it to tell unfamiliar captures)"),
+        }
         println!("decision helper, over-cost {}: minimum confidence -> looks again, over-counts acted on", d.over_cost);
         for t in trade_off {
             println!(
@@ -110,10 +128,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             );
         }
         println!(
-            "decision helper (over-cost {}, min confidence {}): looks again on {:.1} %, acts on the rest: \
-             {:.2} % right, over-counts {:.2} % and under-counts {:.2} % of all captures",
+            "decision helper (over-cost {}, min confidence {}): does not act on {:.1} % (unfamiliar), looks again \
+             on {:.1} %, acts on the rest: {:.2} % right, over-counts {:.2} % and under-counts {:.2} % of all captures",
             d.over_cost,
             d.min_confidence,
+            100.0 * d.unfamiliar_rate,
             100.0 * d.look_again_rate,
             100.0 * d.acted_accuracy,
             100.0 * d.acted_over_count_rate,
@@ -121,7 +140,13 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         );
         let idx: Vec<usize> = (0..set.len()).collect();
         write_predictions(&a, &set, &idx, &scores.counts)?;
-        return report(&a, &scores.metrics, Some((d, trade_off)));
+        report(&a, &scores.metrics, Some((d, trade_off)))?;
+        if let (Some(path), Some(f)) = (&a.report, &scores.familiarity) {
+            let mut json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path)?)?;
+            json["familiarity"] = serde_json::to_value(f)?;
+            std::fs::write(path, serde_json::to_string_pretty(&json)?)?;
+        }
+        return Ok(());
     }
     let device = Backend::Flex.device();
     if let Some(model) = handcount::baselines::SavedBaseline::load(&a.model, &device)? {

@@ -51,12 +51,26 @@ pub struct Args {
     /// (0: off).
     #[arg(long, default_value_t = Calibration::default().equalize, value_parser = equalize_strength)]
     equalize: f32,
+    /// Share of the calibration captures flagged unfamiliar by the
+    /// familiarity threshold stored in the blob (a number in 0..0.5). The
+    /// blob stores each count's centroid of z' over the calibration set's
+    /// labelled captures and the squared distance that leaves this share of
+    /// them farther from their nearest centroid; the core flags a capture
+    /// farther than that `unfamiliar` (an unlabelled set gives no statistics).
+    #[arg(long, default_value_t = Calibration::default().unfamiliar_share, value_parser = unfamiliar_share)]
+    unfamiliar_share: f64,
     /// Where to write the blob.
     #[arg(long)]
     out: PathBuf,
     /// Overwrite `--out` if it exists.
     #[arg(long)]
     force: bool,
+}
+
+/// `--unfamiliar-share`: a number in 0..0.5.
+fn unfamiliar_share(s: &str) -> Result<f64, String> {
+    let v: f64 = s.parse().map_err(|e| format!("{e}"))?;
+    if (0.0..0.5).contains(&v) { Ok(v) } else { Err(format!("{s}: the share is a number from 0 to below 0.5")) }
 }
 
 /// `--equalize`: a number in 0..=1 (NaN and the rest refused).
@@ -91,6 +105,7 @@ impl Args {
             clip: Clip::of(&c),
             bias_passes: c.bias_passes,
             equalize: c.equalize,
+            unfamiliar_share: c.unfamiliar_share,
             out,
             // The fine-tune's own run folder, checked by its `--force` / `--resume`.
             force: true,
@@ -116,6 +131,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         least_squares: a.clip == Clip::LeastSquares,
         bias_passes: a.bias_passes,
         equalize: a.equalize,
+        unfamiliar_share: a.unfamiliar_share,
     };
     let e = export(&net, &set, &options, &exclude)?;
     parse(&e.bytes)?;
@@ -133,5 +149,18 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         t.elapsed().as_secs_f64(),
         offsets.join(" -> ")
     );
+    match &e.net.familiarity {
+        Some(f) => println!(
+            "familiarity: each count's centroid of z' over the calibration set's captures; threshold {} (squared \
+             distance to the nearest, in steps of z'), beyond which {:.1} % of them lie: the core calls a capture \
+             farther than that unfamiliar",
+            f.threshold,
+            100.0 * a.unfamiliar_share
+        ),
+        None => println!(
+            "familiarity: not measured ({} has captures without a count): this blob cannot tell an unfamiliar capture",
+            a.calibration.display()
+        ),
+    }
     Ok(())
 }

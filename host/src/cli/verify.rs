@@ -56,21 +56,45 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let t = std::time::Instant::now();
     let core_out = inference::core_run(&model, &set, &idx, handcount_core::forward::Kernels::best())?;
     let core: Vec<Vec<i32>> = core_out.iter().map(|l| l.values.to_vec()).collect();
-    let reference = quantize::reference_logits(&net, &set, &idx);
+    let outputs = quantize::reference_outputs(&net, &set, &idx);
+    let reference: Vec<Vec<i32>> = outputs.iter().map(|o| o.logits.clone()).collect();
     let bad = quantize::mismatches(&idx, &core, &reference);
+    // The familiarity distance, where the blob has the statistics: the same contract, the same check.
+    let distances_equal =
+        core_out.iter().zip(&outputs).filter(|(c, o)| c.familiarity.map(|f| f.distance) == o.distance).count();
     println!(
         "core vs reference: {} of {} captures bit-exact ({:.1} s)",
         idx.len() - bad.len(),
         idx.len(),
         t.elapsed().as_secs_f64()
     );
+    match model.statistics() {
+        Some(s) => {
+            let unfamiliar = core_out.iter().filter(|l| l.familiarity.is_some_and(|f| f.unfamiliar())).count();
+            println!(
+                "familiarity distance, core vs reference: {distances_equal} of {} equal; {unfamiliar} captures \
+                 unfamiliar (distance > {})",
+                idx.len(),
+                s.threshold
+            );
+        }
+        None => println!("familiarity: this blob carries no statistics (it cannot tell an unfamiliar capture)"),
+    }
     if let Some((i, core, reference)) = bad.first() {
         println!("first mismatch: capture {}: core {core:?}, reference {reference:?}", set.rows[*i].capture);
     }
     if let Some(path) = &a.write_logits {
         let golden: serde_json::Map<String, serde_json::Value> =
             idx.iter().zip(&reference).map(|(&i, r)| (set.rows[i].capture.clone(), serde_json::json!(r))).collect();
-        let json = serde_json::json!({ "model": a.model, "logits": golden });
+        let mut json = serde_json::json!({ "model": a.model, "logits": golden });
+        if let Some(s) = model.statistics() {
+            let far: serde_json::Map<String, serde_json::Value> = idx
+                .iter()
+                .zip(&outputs)
+                .map(|(&i, o)| (set.rows[i].capture.clone(), serde_json::json!(o.distance)))
+                .collect();
+            json["familiarity"] = serde_json::json!({ "threshold": s.threshold, "distance": far });
+        }
         std::fs::write(path, serde_json::to_string_pretty(&json)?)
             .with_context(|| format!("writing {}", path.display()))?;
         println!("wrote {}", path.display());
@@ -78,6 +102,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let mut report = serde_json::json!({
         "model": a.model, "data": a.data, "captures": idx.len(), "bit_exact": idx.len() - bad.len(),
         "kernels": handcount_core::forward::Kernels::best().name(),
+        "familiarity_distances_equal": model.statistics().map(|_| distances_equal),
     });
     if let Some(float) = &a.float {
         let (config, _) = trained_run(float)?;
@@ -106,6 +131,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             .with_context(|| format!("writing {}", path.display()))?;
     }
     anyhow::ensure!(bad.is_empty(), "{} captures differ", bad.len());
+    anyhow::ensure!(distances_equal == idx.len(), "{} familiarity distances differ", idx.len() - distances_equal);
     Ok(())
 }
 

@@ -122,6 +122,23 @@ pub struct Scores {
     pub counts: Vec<u32>,
     pub metrics: super::Metrics,
     pub decisions: Vec<super::DecisionMetrics>,
+    /// Where the blob carries familiarity statistics: how many captures are
+    /// unfamiliar and how the rest are counted.
+    pub familiarity: Option<FamiliarityScores>,
+}
+
+/// A set's familiarity as the blob's statistics see it: the share of
+/// captures flagged unfamiliar, the counting on the rest (the figure a
+/// cell that only acts on familiar captures gets), and the share of the
+/// wrong counts that the flag catches.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct FamiliarityScores {
+    pub threshold: i32,
+    pub unfamiliar_rate: f64,
+    /// Accuracy of the most probable count on the familiar captures.
+    pub familiar_accuracy: f64,
+    /// Of the captures whose most probable count is wrong, the share flagged.
+    pub wrong_flagged: f64,
 }
 
 /// From one run of the core over `set`: its counts (the most probable under
@@ -139,15 +156,28 @@ pub fn core_scores(model: &Model, set: &Dataset, costs: &[CostModel], prior: &Pr
     let decisions = costs
         .iter()
         .map(|costs| {
-            let decided: Vec<(u32, bool)> = logits
+            let decided: Vec<(u32, handcount_core::decide::Action)> = logits
                 .iter()
                 .map(|l| {
                     let d = decide(l, costs, prior);
-                    (d.count as u32, d.uncertain)
+                    (d.count as u32, d.action())
                 })
                 .collect();
             super::decision_metrics(&truth, &decided, costs.over_cost(), costs.min_confidence())
         })
         .collect();
-    Ok(Scores { metrics: super::metrics(&truth, &counts, model.classes), counts, decisions })
+    let familiarity = model.statistics().map(|s| {
+        let flagged: Vec<bool> = logits.iter().map(|l| l.familiarity.is_some_and(|f| f.unfamiliar())).collect();
+        let frac = |k: usize, of: usize| if of == 0 { 0.0 } else { k as f64 / of as f64 };
+        let rows = || truth.iter().zip(&counts).zip(&flagged);
+        let familiar = rows().filter(|(_, f)| !**f).count();
+        let wrong = rows().filter(|((t, c), _)| t != c).count();
+        FamiliarityScores {
+            threshold: s.threshold,
+            unfamiliar_rate: frac(truth.len() - familiar, truth.len()),
+            familiar_accuracy: frac(rows().filter(|((t, c), f)| !**f && t == c).count(), familiar),
+            wrong_flagged: frac(rows().filter(|((t, c), f)| **f && t != c).count(), wrong),
+        }
+    });
+    Ok(Scores { metrics: super::metrics(&truth, &counts, model.classes), counts, decisions, familiarity })
 }

@@ -7,7 +7,7 @@
 //! [`ReadError`] instead of indexing blindly.
 
 use super::QuantizeError;
-use super::net::{Kind, QuantLayer, QuantNet};
+use super::net::{Kind, QuantLayer, QuantNet, Statistics};
 use handcount_core::blob::{self as layout, CRC_LEN, HEADER_LEN, LAYER_LEN, LayerRecord, MAX_LAYERS, REQUANT_LEN};
 use handcount_core::quant::Requant;
 
@@ -56,6 +56,7 @@ pub fn to_blob(net: &QuantNet) -> Result<Vec<u8>, QuantizeError> {
             weights: 0,
             bias: 0,
             requant: 0,
+            familiarity: 0,
         };
         if l.kind.has_weights() {
             align4(&mut b);
@@ -72,6 +73,20 @@ pub fn to_blob(net: &QuantNet) -> Result<Vec<u8>, QuantizeError> {
             record.requant = offset(&b)?;
             for &(m, n) in &l.requant {
                 b.extend_from_slice(&layout::emit_requant(Requant { m, n }));
+            }
+        }
+        if let (true, Some(stats)) = (l.projection, &net.familiarity) {
+            if stats.centroids.len() != net.classes {
+                return Err(QuantizeError::DoesNotFit {
+                    field: "the familiarity centroids, one per count".into(),
+                    value: stats.centroids.len() as i64,
+                });
+            }
+            align4(&mut b);
+            record.familiarity = offset(&b)?;
+            b.extend_from_slice(&stats.threshold.to_le_bytes());
+            for c in &stats.centroids {
+                b.extend(c.iter().map(|&v| v as u8));
             }
         }
         b[HEADER_LEN + i * LAYER_LEN..][..LAYER_LEN].copy_from_slice(&record.emit());
@@ -177,6 +192,8 @@ pub fn from_blob(b: &[u8]) -> Result<QuantNet, ReadError> {
         return Err(ReadError::BadLayerCount(n));
     }
     let mut layers = Vec::with_capacity(n);
+    let classes = r.u8(14, "the class count")? as usize;
+    let mut familiarity = None;
     for i in 0..n {
         let at = 32 + i * 32;
         let what = format!("layer {i}'s record");
@@ -228,6 +245,14 @@ pub fn from_blob(b: &[u8]) -> Result<QuantNet, ReadError> {
                 .collect();
             (w, bias)
         };
+        // Bytes 28..32: the projection's familiarity statistics (0: none).
+        if field(28) != 0 {
+            let s = section(28, "familiarity statistics", 4 + classes * 128)?;
+            familiarity = Some(Statistics {
+                threshold: i32::from_le_bytes([s[0], s[1], s[2], s[3]]),
+                centroids: s[4..].chunks_exact(128).map(|c| std::array::from_fn(|i| c[i] as i8)).collect(),
+            });
+        }
         let multipliers = if kind == Kind::Flatten { 0 } else { c_out };
         let requant = section(24, "requantization", REQUANT_LEN * multipliers)?
             .chunks_exact(REQUANT_LEN)
@@ -256,6 +281,7 @@ pub fn from_blob(b: &[u8]) -> Result<QuantNet, ReadError> {
         input_scale: r.f32(20, "the input scale")?,
         input_zero_point: r.u8(24, "the input zero point")? as i8 as i32,
         classifier_input_scale: r.f32(28, "the classifier input scale")?,
+        familiarity,
         scores: {
             let code = r.u8(25, "the scores' prior")?;
             layout::Scores::from_code(code).ok_or(ReadError::BadCode { what: "scores' count prior", code })?
@@ -305,6 +331,7 @@ mod tests {
             input_scale: 1.0 / 63.75,
             input_zero_point: 5,
             classifier_input_scale: 1.0 / 127.0,
+            familiarity: Some(Statistics { threshold: 77, centroids: (0..6).map(|c| [c as i8 - 3; 128]).collect() }),
             scores: layout::Scores::AsTrained,
             shape: layout::Shape::Cube,
             layers: vec![

@@ -65,11 +65,25 @@ pub struct Calibration {
     /// Cross-layer range equalization strength, 0..=1 (0: none;
     /// [`FloatNet::equalize`]).
     pub equalize: f32,
+    /// Share of the calibration set's captures the familiarity threshold
+    /// leaves beyond it (flagged unfamiliar). 1.5 %: chosen on decide seeds
+    /// (docs/lab/familiarity.md) as the most that keeps the simulator's own
+    /// look under 2 % flagged with a margin (2 % flagged 1.6 % of seed 13);
+    /// more catches more of another cell's wrong counts (1 %: 74-76 % of
+    /// the second look's, 2 %: 79-81 %).
+    pub unfamiliar_share: f64,
 }
 
 impl Default for Calibration {
     fn default() -> Calibration {
-        Calibration { captures: 256, quantile: 1.0, least_squares: true, bias_passes: 1, equalize: 0.5 }
+        Calibration {
+            captures: 256,
+            quantile: 1.0,
+            least_squares: true,
+            bias_passes: 1,
+            equalize: 0.5,
+            unfamiliar_share: 0.015,
+        }
     }
 }
 
@@ -464,6 +478,7 @@ impl QuantNet {
             classifier_input_scale: z_prime,
             scores: handcount_core::blob::Scores::AsTrained,
             shape: handcount_core::blob::Shape::NotRecorded,
+            familiarity: None,
             layers,
         };
         let offsets = q.correct_biases(calibration, &float_means, options.bias_passes)?;

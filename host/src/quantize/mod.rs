@@ -103,6 +103,8 @@ pub fn export(
     let picked = calibration_captures(set, options.captures, exclude)?;
     let (mut net, bias_offsets) = net::QuantNet::quantize(net, &picked, set.size as usize, options)?;
     net.shape = crate::eval::prior::shape_code(set.shape());
+    let every: Vec<usize> = (0..set.len()).filter(|i| !exclude.contains(&set.rows[*i].capture)).collect();
+    net.familiarity = familiarity_statistics(&net, set, &every, options.unfamiliar_share);
     let bytes = blob::to_blob(&net)?;
     Ok(Exported { net, bytes, captures: picked.len(), bias_offsets })
 }
@@ -143,8 +145,55 @@ pub type Mismatch = (usize, Vec<i32>, Vec<i32>);
 
 /// The reference's logits for each capture of `set` listed in `captures`.
 pub fn reference_logits(net: &net::QuantNet, set: &Dataset, captures: &[usize]) -> Vec<Vec<i32>> {
+    reference_outputs(net, set, captures).into_iter().map(|o| o.logits).collect()
+}
+
+/// The reference's whole output ([`reference::Out`]) for each capture of
+/// `set` listed in `captures`.
+pub fn reference_outputs(net: &net::QuantNet, set: &Dataset, captures: &[usize]) -> Vec<reference::Out> {
     use rayon::prelude::*;
-    captures.par_iter().map(|&i| reference::forward(net, &set.pixels[i])).collect()
+    captures.par_iter().map(|&i| reference::forward_all(net, &set.pixels[i])).collect()
+}
+
+/// The familiarity statistics of `net` on the labelled captures `captures`
+/// of `set` (the export's calibration set): each count's centroid of the
+/// classifier input q' (the mean, rounded, in i8; a count with no capture
+/// gets the mean of all, so no centroid is spurious), and the threshold
+/// that leaves `share` of those captures beyond it (the least squared
+/// distance at that quantile, rounded up). `None` when the set has no counts.
+pub fn familiarity_statistics(
+    net: &net::QuantNet,
+    set: &Dataset,
+    captures: &[usize],
+    share: f64,
+) -> Option<net::Statistics> {
+    let labelled: Vec<usize> = captures.iter().copied().filter(|&i| set.rows[i].count.is_some()).collect();
+    if labelled.is_empty() || labelled.len() < captures.len() {
+        return None;
+    }
+    let out = reference_outputs(net, set, &labelled);
+    let mean = |rows: &[&Vec<i8>]| -> [i8; 128] {
+        std::array::from_fn(|k| {
+            let sum: f64 = rows.iter().map(|z| z[k] as f64).sum();
+            (sum / rows.len().max(1) as f64).round().clamp(-127.0, 127.0) as i8
+        })
+    };
+    let all: Vec<&Vec<i8>> = out.iter().map(|o| &o.classifier_input).collect();
+    let centroids: Vec<[i8; 128]> = (0..net.classes)
+        .map(|c| {
+            let rows: Vec<&Vec<i8>> = labelled
+                .iter()
+                .zip(&out)
+                .filter(|(i, _)| set.rows[**i].count == Some(c as u32))
+                .map(|(_, o)| &o.classifier_input)
+                .collect();
+            if rows.is_empty() { mean(&all) } else { mean(&rows) }
+        })
+        .collect();
+    let mut d: Vec<i32> = all.iter().map(|z| reference::distance(z, &centroids)).collect();
+    d.sort_unstable();
+    let at = (((1.0 - share) * d.len() as f64).ceil() as usize).clamp(1, d.len()) - 1;
+    Some(net::Statistics { threshold: d[at], centroids })
 }
 
 /// The captures (from `captures`) whose `core` and `reference` logits (one row

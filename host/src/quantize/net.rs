@@ -42,5 +42,17 @@ pub struct QuantNet {
     pub scores: handcount_core::blob::Scores,
     /// The objects the model was trained on (the calibration set's).
     pub shape: handcount_core::blob::Shape,
+    /// Where each count's z' lies on the calibration captures, and how far
+    /// a familiar capture may be from the nearest (`None`: not measured).
+    pub familiarity: Option<Statistics>,
     pub layers: Vec<QuantLayer>,
+}
+
+/// The familiarity statistics as the blob stores them (the contract's
+/// "Familiarity"): z' centroids at the classifier input scale, one per
+/// count, and the threshold on the least squared distance to one.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Statistics {
+    pub threshold: i32,
+    pub centroids: Vec<[i8; 128]>,
 }

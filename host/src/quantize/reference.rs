@@ -119,7 +119,31 @@ pub fn input(views: &[Vec<u8>; 4], side: usize) -> Vec<i8> {
 
 /// The i32 logits of one capture.
 pub fn forward(net: &QuantNet, views: &[Vec<u8>; 4]) -> Vec<i32> {
+    run(net, views, None).logits
+}
+
+/// What one reference pass gives.
+pub struct Out {
+    pub logits: Vec<i32>,
+    /// The classifier input `q'` (int8 at the classifier input scale).
+    pub classifier_input: Vec<i8>,
+    /// Where the net carries familiarity statistics: the least squared
+    /// distance from `q'` to a count's centroid (the contract's "Familiarity").
+    pub distance: Option<i32>,
+}
+
+/// The logits, the classifier input and the familiarity distance.
+pub fn forward_all(net: &QuantNet, views: &[Vec<u8>; 4]) -> Out {
     run(net, views, None)
+}
+
+/// `min over k of sum over i of (q[i] - c[k][i])^2`.
+pub fn distance(q: &[i8], centroids: &[[i8; 128]]) -> i32 {
+    centroids
+        .iter()
+        .map(|c| q.iter().zip(c).map(|(&a, &b)| (a as i32 - b as i32) * (a as i32 - b as i32)).sum())
+        .min()
+        .unwrap_or(0)
 }
 
 /// The logits and every layer's output in real units (`(q - zp) * scale`): each
@@ -128,11 +152,12 @@ pub fn forward(net: &QuantNet, views: &[Vec<u8>; 4]) -> Vec<i32> {
 /// [`super::graph::Graph`].
 pub fn trace(net: &QuantNet, views: &[Vec<u8>; 4]) -> (Vec<i32>, Vec<Vec<f32>>) {
     let mut t = vec![];
-    let logits = run(net, views, Some(&mut t));
+    let logits = run(net, views, Some(&mut t)).logits;
     (logits, t)
 }
 
-fn run(net: &QuantNet, views: &[Vec<u8>; 4], mut trace: Option<&mut Vec<Vec<f32>>>) -> Vec<i32> {
+fn run(net: &QuantNet, views: &[Vec<u8>; 4], mut trace: Option<&mut Vec<Vec<f32>>>) -> Out {
+    let (mut far, mut z) = (None, vec![]);
     let mut record = |q: &[i8], zp: i32, scale: f32| {
         if let Some(t) = trace.as_mut() {
             t.push(q.iter().map(|&q| (q as i32 - zp) as f32 * scale).collect());
@@ -188,7 +213,7 @@ fn run(net: &QuantNet, views: &[Vec<u8>; 4], mut trace: Option<&mut Vec<Vec<f32>
                     if let Some(t) = trace.as_mut() {
                         t.push(logits.iter().map(|&v| v as f32 * l.scale_out).collect());
                     }
-                    return logits;
+                    return Out { logits, classifier_input: z, distance: far };
                 }
                 vector = acc.iter().zip(&l.requant).map(|(&a, &rq)| to_i8(a, rq, l.zp_out, l.relu)).collect();
                 vector_zp = l.zp_out;
@@ -203,9 +228,11 @@ fn run(net: &QuantNet, views: &[Vec<u8>; 4], mut trace: Option<&mut Vec<Vec<f32>
                     );
                     vector_zp = 0;
                     record(&vector, 0, net.classifier_input_scale);
+                    far = net.familiarity.as_ref().map(|s| distance(&vector, &s.centroids));
+                    z = vector.clone();
                 }
             }
         }
     }
-    vec![]
+    Out { logits: vec![], classifier_input: z, distance: far }
 }

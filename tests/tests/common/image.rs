@@ -128,3 +128,13 @@ pub const BAD_PRIORS: [(&str, &str); 4] = [
     ("prior=0,0,0,0,0,0", "at least one weight"),
     ("prior=2000000,1,1,1,1,1", "from 0 to 1e6"),
 ];
+
+/// The familiarity line (after its prefix) the images print for a shipped
+/// model's golden capture: the reference's distance and the blob's
+/// threshold, from `logits.json` (`handcount verify --write-logits`).
+pub fn familiarity(shape: &str, capture: &str) -> String {
+    let path = root().join("tests/golden").join(shape).join("logits.json");
+    let json: serde_json::Value = serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap();
+    let f = &json["familiarity"];
+    format!("{} {}", f["distance"][capture], f["threshold"])
+}
