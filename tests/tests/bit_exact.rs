@@ -274,3 +274,20 @@ fn the_layer_analysis_of_a_shipped_model_finds_int8_close_to_float() {
         assert!(err.is_finite() && *err < 0.1, "{layer}: {err}");
     }
 }
+
+/// The wrist's time budget, in multiply-accumulates per inference: 1.5 ms
+/// of the core on one AVX2 core at the 40 GMAC/s its kernels reach there
+/// (docs/TRAINING.md, "Depth"), 60 M. Every shipped blob fits it (the
+/// default network's own bound, 25 M, is `training.rs`'s).
+const MAC_BUDGET: u64 = 60_000_000;
+
+#[test]
+fn every_shipped_blob_fits_the_wrists_time_budget() {
+    for shape in ObjectShape::ALL {
+        let bytes = std::fs::read(root().join(format!("models/{}.hcm", shape.name()))).unwrap();
+        let model = inference::parse(&bytes).unwrap();
+        let plan = inference::plan(&model, handcount_core::forward::Kernels::Portable, &[]).unwrap();
+        let macs = plan.macs();
+        assert!(macs <= MAC_BUDGET, "{}: {macs} multiply-accumulates, over the {MAC_BUDGET} budget", shape.name());
+    }
+}
