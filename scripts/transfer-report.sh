@@ -58,7 +58,7 @@ for shape in $shapes; do
     > "models/$shape/transfer.json"
   j="models/$shape/transfer.json"
   row() { # row LABEL JQ-PATH
-    jq -r --arg l "$1" "$2 as \$r | \"| \(\$l) | \(\$r.accuracy * 10000 | round / 100) % | \(\$r.rmse * 1000 | round / 1000) | \(\$r.over_count_rate * 10000 | round / 100) / \(\$r.under_count_rate * 10000 | round / 100) % | \(\$r.look_again_rate * 10000 | round / 100) / \(\$r.acted_over_count_rate * 10000 | round / 100) % |\"" "$j"
+    jq -r --arg l "$1" "$2 as \$r | \"| \(\$l) | \(\$r.accuracy * 10000 | round / 100) % | \(\$r.rmse * 1000 | round / 1000) | \(\$r.over_count_rate * 10000 | round / 100) / \(\$r.under_count_rate * 10000 | round / 100) % | \(\$r.look_again_rate * 10000 | round / 100) / \(\$r.acted_over_count_rate * 10000 | round / 100) % | \(\$r.unfamiliar_rate * 10000 | round / 100) / \(\$r.wrong_flagged * 10000 | round / 100) % |\"" "$j"
   }
   replace_section "models/$shape/README.md" "## A second look: another renderer's cell" <<MD
 The int8 blob through the core on captures from an independent renderer
@@ -72,14 +72,17 @@ $(jq -r '.fine_tuned.seconds / 6 | round / 10' "$j") minutes with the export). M
 \`scripts/transfer-report.sh\` at commit \`$(jq -r .measured_at_commit "$j")\`;
 every figure in \`transfer.json\`.
 
-| model | accuracy | RMSE | over / under | decision helper: looks again / over-counts acted on |
-| --- | --- | --- | --- | --- |
+| model | accuracy | RMSE | over / under | decision helper: looks again / over-counts acted on | unfamiliar (not acted on) / wrong counts flagged |
+| --- | --- | --- | --- | --- | --- |
 $(row "shipped, as recorded" .zero_shot)
 $(row "shipped, cropped" .zero_shot_cropped)
 $(row "fine-tuned on 300" .fine_tuned)
 
 Targets (the transfer issue): zero-shot >= 90 %; fine-tuned >= 97 % with
-RMSE <= 0.2, over-counts acted on <= 0.5 %, never below zero-shot.
+RMSE <= 0.2, over-counts acted on <= 0.5 %, never below zero-shot. The
+familiarity check (the unfamiliar-capture issue): most of the shipped
+blob's wrong counts flagged zero-shot, at most 5 % of the captures flagged
+after the fine-tune.
 MD
   jq -c '{shape, zero_shot: .zero_shot.accuracy, cropped: .zero_shot_cropped.accuracy, fine_tuned: .fine_tuned.accuracy, rmse: .fine_tuned.rmse, acted: .fine_tuned.acted_over_count_rate}' "$j"
 done
