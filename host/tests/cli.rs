@@ -122,6 +122,11 @@ fn a_model_file_alone_is_enough_to_evaluate_and_export() {
         let o = handcount(&[&args[..], &["--out", blob.to_str().unwrap(), "--force", "--equalize", bad]].concat());
         assert!(!o.status.success() && text(&o).contains("--equalize"), "{bad}: {}", text(&o));
     }
+    for bad in ["NaN", "0.5", "-0.1"] {
+        let share = format!("--unfamiliar-share={bad}");
+        let o = handcount(&[&args[..], &["--out", blob.to_str().unwrap(), "--force", &share]].concat());
+        assert!(!o.status.success() && text(&o).contains("--unfamiliar-share"), "{bad}: {}", text(&o));
+    }
 }
 
 /// Fine-tuning a shipped model on recorded captures takes the network's shape

@@ -140,13 +140,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         );
         let idx: Vec<usize> = (0..set.len()).collect();
         write_predictions(&a, &set, &idx, &scores.counts)?;
-        report(&a, &scores.metrics, Some((d, trade_off)))?;
-        if let (Some(path), Some(f)) = (&a.report, &scores.familiarity) {
-            let mut json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path)?)?;
-            json["familiarity"] = serde_json::to_value(f)?;
-            std::fs::write(path, serde_json::to_string_pretty(&json)?)?;
-        }
-        return Ok(());
+        return report(
+            &a,
+            &scores.metrics,
+            Some(Decisions { default: d, trade_off, familiarity: &scores.familiarity }),
+        );
     }
     let device = Backend::Flex.device();
     if let Some(model) = handcount::baselines::SavedBaseline::load(&a.model, &device)? {
@@ -280,17 +278,24 @@ fn write_predictions(
     std::fs::write(path, csv).with_context(|| format!("writing {}", path.display()))
 }
 
-fn report(
-    a: &Args,
-    m: &handcount::eval::Metrics,
-    decisions: Option<(&handcount::eval::DecisionMetrics, &[handcount::eval::DecisionMetrics])>,
-) -> anyhow::Result<()> {
+/// What a blob's scoring adds to the report: the decision helper at its
+/// defaults and along the trade-off, and the familiarity figures.
+struct Decisions<'a> {
+    default: &'a handcount::eval::DecisionMetrics,
+    trade_off: &'a [handcount::eval::DecisionMetrics],
+    familiarity: &'a Option<inference::FamiliarityScores>,
+}
+
+fn report(a: &Args, m: &handcount::eval::Metrics, decisions: Option<Decisions>) -> anyhow::Result<()> {
     print!("{}", m.table());
     if let Some(path) = &a.report {
         let mut json = serde_json::to_value(m)?;
-        if let Some((d, trade_off)) = decisions {
-            json["decision"] = serde_json::to_value(d)?;
-            json["decision_trade_off"] = serde_json::to_value(trade_off)?;
+        if let Some(d) = decisions {
+            json["decision"] = serde_json::to_value(d.default)?;
+            json["decision_trade_off"] = serde_json::to_value(d.trade_off)?;
+            if let Some(f) = d.familiarity {
+                json["familiarity"] = serde_json::to_value(f)?;
+            }
         }
         json["prior"] = serde_json::json!(a.prior.as_ref().unwrap_or(&CountSpec::Balanced).to_string());
         json["model"] = serde_json::json!(a.model);

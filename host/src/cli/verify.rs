@@ -59,6 +59,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let outputs = quantize::reference_outputs(&net, &set, &idx);
     let reference: Vec<Vec<i32>> = outputs.iter().map(|o| o.logits.clone()).collect();
     let bad = quantize::mismatches(&idx, &core, &reference);
+    let statistics = model.statistics();
     // The familiarity distance, where the blob has the statistics: the same contract, the same check.
     let distances_equal =
         core_out.iter().zip(&outputs).filter(|(c, o)| c.familiarity.map(|f| f.distance) == o.distance).count();
@@ -68,7 +69,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         idx.len(),
         t.elapsed().as_secs_f64()
     );
-    match model.statistics() {
+    match statistics {
         Some(s) => {
             let unfamiliar = core_out.iter().filter(|l| l.familiarity.is_some_and(|f| f.unfamiliar())).count();
             println!(
@@ -87,7 +88,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let golden: serde_json::Map<String, serde_json::Value> =
             idx.iter().zip(&reference).map(|(&i, r)| (set.rows[i].capture.clone(), serde_json::json!(r))).collect();
         let mut json = serde_json::json!({ "model": a.model, "logits": golden });
-        if let Some(s) = model.statistics() {
+        if let Some(s) = statistics {
             let far: serde_json::Map<String, serde_json::Value> = idx
                 .iter()
                 .zip(&outputs)
@@ -102,7 +103,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let mut report = serde_json::json!({
         "model": a.model, "data": a.data, "captures": idx.len(), "bit_exact": idx.len() - bad.len(),
         "kernels": handcount_core::forward::Kernels::best().name(),
-        "familiarity_distances_equal": model.statistics().map(|_| distances_equal),
+        "familiarity_distances_equal": statistics.map(|_| distances_equal),
     });
     if let Some(float) = &a.float {
         let (config, _) = trained_run(float)?;

@@ -155,23 +155,21 @@ pub fn reference_outputs(net: &net::QuantNet, set: &Dataset, captures: &[usize])
     captures.par_iter().map(|&i| reference::forward_all(net, &set.pixels[i])).collect()
 }
 
-/// The familiarity statistics of `net` on the labelled captures `captures`
-/// of `set` (the export's calibration set): each count's centroid of the
+/// The familiarity statistics of `net` on the captures `captures` of `set` (the export's calibration set): each count's centroid of the
 /// classifier input q' (the mean, rounded, in i8; a count with no capture
 /// gets the mean of all, so no centroid is spurious), and the threshold
 /// that leaves `share` of those captures beyond it (the least squared
-/// distance at that quantile, rounded up). `None` when the set has no counts.
+/// distance at that quantile, rounded up). `None` when a capture has no count.
 pub fn familiarity_statistics(
     net: &net::QuantNet,
     set: &Dataset,
     captures: &[usize],
     share: f64,
 ) -> Option<net::Statistics> {
-    let labelled: Vec<usize> = captures.iter().copied().filter(|&i| set.rows[i].count.is_some()).collect();
-    if labelled.is_empty() || labelled.len() < captures.len() {
+    if captures.is_empty() || captures.iter().any(|&i| set.rows[i].count.is_none()) {
         return None;
     }
-    let out = reference_outputs(net, set, &labelled);
+    let out = reference_outputs(net, set, captures);
     let mean = |rows: &[&Vec<i8>]| -> [i8; 128] {
         std::array::from_fn(|k| {
             let sum: f64 = rows.iter().map(|z| z[k] as f64).sum();
@@ -181,7 +179,7 @@ pub fn familiarity_statistics(
     let all: Vec<&Vec<i8>> = out.iter().map(|o| &o.classifier_input).collect();
     let centroids: Vec<[i8; 128]> = (0..net.classes)
         .map(|c| {
-            let rows: Vec<&Vec<i8>> = labelled
+            let rows: Vec<&Vec<i8>> = captures
                 .iter()
                 .zip(&out)
                 .filter(|(i, _)| set.rows[**i].count == Some(c as u32))
