@@ -641,7 +641,7 @@ mod tests {
             std::eprintln!("skipped: this CPU has no AVX2 (the kernel is compared wherever it has)");
             return;
         }
-        assert_eq!(super::super::testing::random_convolutions_agree(conv2d), 245);
+        assert_eq!(super::super::testing::random_convolutions_agree(conv2d), 445);
     }
 
     #[test]

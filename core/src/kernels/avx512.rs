@@ -4,20 +4,23 @@
 //! requantization here is the contract's, lane by lane in i64.
 //!
 //! Tensors in u8 form and weights in the packed layout of [`super::packed`]
-//! (made once by the plan). The accumulators of one pixel are one register
-//! of 16 output channels (a channel block); each 4-byte group of the pixel's
-//! patch is broadcast to all lanes and multiplied with one 64-byte group of
-//! packed weights. When `c_in` is a multiple of 4 the groups are read
-//! straight from the input tensor for pixels whose kernel window lies inside
-//! it; border pixels (and the stem, `c_in = 3`) have their patch gathered
-//! first, padding included. Up to [`PIXELS`] pixels share each weight load.
+//! (made once by the plan). The output is computed in tiles: up to 16 pixels
+//! (in row-major order, across rows) by up to four blocks of 16 output
+//! channels, at most 24 accumulator registers, so that each 64-byte weight
+//! group is loaded once for all the tile's pixels and each pixel's 4-byte
+//! input group is broadcast once for all its blocks. The pixels read their
+//! taps straight from the input tensor (taps outside it from a row of
+//! padding bytes), with no patch copied, unless `c_in` is not a multiple of 4
+//! (the stem's RGB), whose patches are gathered first. A fused shortcut is
+//! accumulated over the same tile, and the requantization of both works on
+//! the accumulator registers before the tile's bytes are stored.
 //!
 //! Used only when [`available`] says the CPU and OS support it: compiled in on
 //! every x86_64 target, chosen at run time by `cpuid` (or statically when the
-//! build enables `avx512vnni`). The same tests run against both kernels.
+//! build enables the features). The same tests run against every kernel set.
 #![allow(unsafe_code)]
 
-use super::packed::{self, GROUP, Geometry, PackedConv, PackedShortcut, Source, as_u8};
+use super::packed::{self, GROUP, Geometry, PackedConv, PackedShortcut, as_u8};
 use super::{KernelError, MAX_CHANNELS, Tensor};
 use crate::quant::Requant;
 use core::arch::x86_64::*;
@@ -25,8 +28,6 @@ use core::sync::atomic::{AtomicU8, Ordering};
 
 pub use super::packed::to_u8_form;
 
-/// Pixels whose accumulators are computed together (one register each).
-pub const PIXELS: usize = 8;
 /// Lanes (output channels) per block.
 const LANES: usize = packed::LANES;
 /// Longest patch: a 3x3 kernel over [`MAX_CHANNELS`] channels (a multiple of 4).
@@ -34,10 +35,15 @@ const MAX_TAPS: usize = 9 * MAX_CHANNELS;
 
 static DETECTED: AtomicU8 = AtomicU8::new(0);
 
-/// Whether this CPU and its OS run the AVX-512 VNNI kernel (AVX-512 F, BW and
-/// VNNI, and the OS saving the ZMM registers). Detected once.
+/// Whether this CPU and its OS run the AVX-512 VNNI kernel (AVX-512 F, BW, VL
+/// and VNNI, and the OS saving the ZMM registers). Detected once.
 pub fn available() -> bool {
-    if cfg!(all(target_feature = "avx512f", target_feature = "avx512bw", target_feature = "avx512vnni")) {
+    if cfg!(all(
+        target_feature = "avx512f",
+        target_feature = "avx512bw",
+        target_feature = "avx512vl",
+        target_feature = "avx512vnni"
+    )) {
         return true;
     }
     match DETECTED.load(Ordering::Relaxed) {
@@ -56,7 +62,11 @@ fn detect() -> bool {
     // SAFETY: cpuid exists on every x86_64 CPU.
     let (leaf1, leaf7) = unsafe { (__cpuid_count(1, 0), __cpuid_count(7, 0)) };
     let xsave = leaf1.ecx & (1 << 26) != 0 && leaf1.ecx & (1 << 27) != 0; // XSAVE, OSXSAVE
-    let cpu = leaf7.ebx & (1 << 16) != 0 && leaf7.ebx & (1 << 30) != 0 && leaf7.ecx & (1 << 11) != 0;
+    // AVX-512 F (ebx 16), BW (ebx 30), VL (ebx 31), VNNI (ecx 11).
+    let cpu = leaf7.ebx & (1 << 16) != 0
+        && leaf7.ebx & (1 << 30) != 0
+        && leaf7.ebx & (1 << 31) != 0
+        && leaf7.ecx & (1 << 11) != 0;
     if !(xsave && cpu) {
         return false;
     }
@@ -132,94 +142,264 @@ fn widen(a: __m512i) -> [__m512i; 2] {
     [_mm512_cvtepi32_epi64(_mm512_castsi512_si256(a)), _mm512_cvtepi32_epi64(_mm512_extracti64x4_epi64::<1>(a))]
 }
 
-/// The output bytes (u8 form) of one pixel's channel block: the contract's
-/// `clamp(zp_out + rescale(acc + rescale_sc(acc_sc)), lo, 127)`, with the
-/// shortcut's term saturated to i32 and the sum saturated to i32 as
-/// `i32::saturating_add` does.
+/// One output pixel's channel block, stored in u8 form: the contract's
+/// `clamp(zp_out + rescale(acc), lo, 127)` where `acc` is the 16 lanes
+/// widened to i64 (`a`, the shortcut's term already added). `rescale`
+/// saturates to i32 (`vpmovsqd`) and `zp_out` is then added saturating;
+/// clamping to `[lo, 127] - zp_out` before adding it is the same.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+fn store_block(a: [__m512i; 2], rq: &Lanes64, zp_out: i32, lo: i32, dst: &mut [u8]) {
+    let low = _mm512_cvtsepi64_epi32(rescale64(a[0], rq, 0));
+    let high = _mm512_cvtsepi64_epi32(rescale64(a[1], rq, 1));
+    let v = _mm512_inserti64x4::<1>(_mm512_castsi256_si512(low), high);
+    let v = _mm512_min_epi32(_mm512_max_epi32(v, _mm512_set1_epi32(lo - zp_out)), _mm512_set1_epi32(127 - zp_out));
+    let bytes = _mm512_cvtepi32_epi8(_mm512_add_epi32(v, _mm512_set1_epi32(zp_out + 128)));
+    let n = dst.len().min(LANES);
+    // SAFETY: writes the first `n <= dst.len()` bytes of `dst` (the mask).
+    unsafe { _mm_mask_storeu_epi8(dst.as_mut_ptr().cast(), ((1u32 << n) - 1) as u16, bytes) };
+}
+
+/// The shortcut's term of one pixel's channel block: `rescale_sc(acc_sc)`
+/// saturated to i32.
 #[target_feature(enable = "avx512f")]
-fn output_bytes(acc: __m512i, sc: Option<(__m512i, &Lanes64)>, rq: &Lanes64, zp_out: i32, lo: i32) -> [u8; LANES] {
-    let (i32_lo, i32_hi) = (i32::MIN as i64, i32::MAX as i64);
+fn shortcut_term(acc: __m512i, q: &Lanes64) -> __m512i {
     let a = widen(acc);
-    let s = sc.map(|(s, q)| (widen(s), q));
-    let mut bytes = [0u8; LANES];
-    for half in 0..2 {
-        let mut v = a[half];
-        if let Some((s, q)) = &s {
-            let add = clamp64(rescale64(s[half], q, half), i32_lo, i32_hi);
-            v = clamp64(_mm512_add_epi64(v, add), i32_lo, i32_hi);
+    let low = _mm512_cvtsepi64_epi32(rescale64(a[0], q, 0));
+    let high = _mm512_cvtsepi64_epi32(rescale64(a[1], q, 1));
+    _mm512_inserti64x4::<1>(_mm512_castsi256_si512(low), high)
+}
+
+/// Most output pixels of one tile (the width of [`Reads`]).
+const TILE: usize = 16;
+/// Bytes for the gathered patches of one tile (convolutions whose `c_in`
+/// is not a multiple of 4: the stem's 28-byte patches, 16 of them).
+const PATCH_BYTES: usize = MAX_TAPS;
+
+/// Output pixels per tile when `blocks` channel blocks are accumulated at
+/// once: as many as fit the 32 zmm registers beside the `blocks` weight
+/// registers and the broadcast (`pixels * blocks <= 24`).
+const fn tile_pixels(blocks: usize) -> usize {
+    match blocks {
+        0 | 1 => 16,
+        2 => 12,
+        3 => 8,
+        _ => 6,
+    }
+}
+
+/// Where each pixel of a tile reads each tap's 4-byte groups: straight from
+/// the input tensor, from a row of padding bytes for taps outside it, or
+/// (when `c_in` is not a multiple of 4) from the pixel's gathered patch, then
+/// read as a single tap. Every pointer has `4 * groups` readable bytes.
+struct Reads {
+    at: [[*const u8; TILE]; 9],
+    taps: usize,
+    groups: usize,
+}
+
+/// What one tile's reads are built from: the input in u8 form, its zero
+/// point's padding row, and each tap's offset from a pixel's first byte.
+struct Input<'a> {
+    bytes: &'a [u8],
+    g: Geometry,
+    pad: [u8; MAX_CHANNELS],
+    offsets: [usize; 9],
+}
+
+impl<'a> Input<'a> {
+    fn new(bytes: &'a [u8], zp: i32, g: Geometry) -> Input<'a> {
+        let mut offsets = [0; 9];
+        g.direct_offsets(0, &[], &mut [], &mut offsets);
+        Input { bytes, g, pad: [(zp + 128) as u8; MAX_CHANNELS], offsets }
+    }
+
+    fn gathered(&self) -> bool {
+        !self.g.c_in.is_multiple_of(4)
+    }
+
+    /// Most pixels a tile gathers for (at least one): the patches, and the
+    /// 16 bytes a kernel row's copy may write past the last.
+    fn gathered_pixels(&self) -> usize {
+        if self.gathered() { ((PATCH_BYTES - 16) / self.g.taps).clamp(1, TILE) } else { TILE }
+    }
+
+    /// The reads of the output pixels `first..first + n` (of `ow` a row),
+    /// the columns from `n` on repeating pixel `n - 1`; `1 <= n <= TILE` and
+    /// `n <= gathered_pixels()`.
+    fn reads(&self, (first, n, ow): (usize, usize, usize), patches: &mut [u8; PATCH_BYTES]) -> Reads {
+        let g = &self.g;
+        let mut r = Reads { at: [[self.pad.as_ptr(); TILE]; 9], taps: g.k * g.k, groups: g.c_in / 4 };
+        let n = n.clamp(1, TILE);
+        if self.gathered() {
+            (r.taps, r.groups) = (1, g.taps / 4);
         }
-        // rescale saturates to i32 and then adds zp_out saturating; clamping
-        // the i64 result to [lo, 127] - zp_out first is the same.
-        let v = clamp64(rescale64(v, rq, half), (lo - zp_out) as i64, (127 - zp_out) as i64);
-        let v = _mm512_add_epi64(v, _mm512_set1_epi64(zp_out as i64 + 128));
-        let b = _mm512_cvtepi64_epi8(v);
-        let mut eight = [0u8; 16];
-        // SAFETY: writes 16 bytes into a 16-byte array.
-        unsafe { _mm_storeu_si128(eight.as_mut_ptr().cast(), b) };
-        bytes[half * 8..half * 8 + 8].copy_from_slice(&eight[..8]);
-    }
-    bytes
-}
-
-/// The accumulators of up to [`PIXELS`] pixels of one channel block.
-#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
-fn accumulate(src: &Source, packed: &[u8], init: __m512i) -> [__m512i; PIXELS] {
-    macro_rules! run {
-        ($($p:literal)*) => {
-            match src.bases.len() {
-                $($p => {
-                    let acc = accumulate_n::<$p>(src, packed, init);
-                    let mut all = [init; PIXELS];
-                    all[..$p].copy_from_slice(&acc);
-                    all
-                })*
-                _ => [init; PIXELS],
+        let (mut oy, mut ox) = (first / ow.max(1), first % ow.max(1));
+        for j in 0..n {
+            if self.gathered() {
+                let at = j * g.taps;
+                self.gather(oy, ox, &mut patches[at..]);
+                r.at[0][j] = patches[at..].as_ptr();
+            } else if g.direct(oy, ox) {
+                // The window lies inside the tensor: base + offset + c_in
+                // <= h * w * c_in <= bytes.len() (`packed::check`).
+                let base = ((oy * g.stride - g.pad) * g.w + ox * g.stride - g.pad) * g.c_in;
+                for (at, off) in r.at.iter_mut().zip(&self.offsets[..g.k * g.k]) {
+                    at[j] = self.bytes.as_ptr().wrapping_add(base + off);
+                }
+            } else {
+                for ky in 0..g.k {
+                    let iy = (oy * g.stride + ky).wrapping_sub(g.pad);
+                    for kx in 0..g.k {
+                        let ix = (ox * g.stride + kx).wrapping_sub(g.pad);
+                        if iy < g.h && ix < g.w {
+                            r.at[ky * g.k + kx][j] = self.bytes[(iy * g.w + ix) * g.c_in..].as_ptr();
+                        }
+                    }
+                }
             }
-        };
+            ox += 1;
+            if ox == ow {
+                (oy, ox) = (oy + 1, 0);
+            }
+        }
+        for at in &mut r.at[..r.taps.min(9)] {
+            let last = at[n - 1];
+            at[n..].fill(last);
+        }
+        r
     }
-    run!(1 2 3 4 5 6 7 8)
+
+    /// The patch of output pixel (`oy`, `ox`) into `dst` (`[tap][c_in]`,
+    /// padding taps holding the padding byte). A window inside the tensor
+    /// whose kernel rows are at most 16 bytes (the stem's 9) is copied 16
+    /// bytes a row, each row's excess overwritten by the next row or lying
+    /// past the patch, where the weights are zero.
+    fn gather(&self, oy: usize, ox: usize, dst: &mut [u8]) {
+        let g = &self.g;
+        let row = g.k * g.c_in;
+        if row <= 16 && g.direct_rows(oy, ox) && dst.len() >= (g.k - 1) * row + 16 {
+            let base = ((oy * g.stride - g.pad) * g.w + ox * g.stride - g.pad) * g.c_in;
+            for ky in 0..g.k {
+                let from = base + ky * g.w * g.c_in;
+                if let (Some(src), Some(d)) = (self.bytes.get(from..from + 16), dst.get_mut(ky * row..ky * row + 16)) {
+                    d.copy_from_slice(src);
+                    continue;
+                }
+                return packed::gather(self.bytes, g, self.pad[0] as i32 - 128, oy, ox, dst);
+            }
+            return;
+        }
+        packed::gather(self.bytes, g, self.pad[0] as i32 - 128, oy, ox, dst)
+    }
 }
 
+/// The accumulators of `P` pixels by `B` channel blocks, each block's
+/// starting values `init`: for every tap and 4-byte group, the `B` weight
+/// registers are loaded once for the `P` pixels, and each pixel's group is
+/// broadcast once for the `B` blocks.
+///
+/// # Safety
+/// `reads` holds pointers as [`Reads`] says, `P <= TILE`, and `weights` has
+/// `B` blocks of `block_len >= reads.taps * reads.groups * GROUP` bytes.
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
-fn accumulate_n<const P: usize>(src: &Source, packed: &[u8], init: __m512i) -> [__m512i; P] {
-    let mut acc = [init; P];
-    // Every read below is inside `src.bytes` and `packed`: checked here once.
-    if !src.in_bounds::<P>(packed) {
-        return acc;
-    }
-    let g = src.groups_per_tap;
-    let bases: [usize; P] = core::array::from_fn(|j| src.bases[j]);
-    let x = src.bytes.as_ptr();
-    let mut wp = packed.as_ptr();
-    for &off in src.offsets {
-        for gi in 0..g {
-            // SAFETY: `wp` advances one 64-byte group per step, offsets.len()
-            // * g steps in all, within `packed` (checked above).
-            let w = unsafe { _mm512_loadu_si512(wp.cast()) };
-            wp = wp.wrapping_add(GROUP);
+unsafe fn accumulate<const B: usize, const P: usize>(
+    reads: &Reads,
+    weights: *const u8,
+    block_len: usize,
+    init: &[__m512i; B],
+) -> [[__m512i; B]; P] {
+    let mut acc = [*init; P];
+    let groups = reads.groups;
+    for (t, at) in reads.at[..reads.taps.min(9)].iter().enumerate() {
+        let px: [*const u8; P] = core::array::from_fn(|j| at[j]);
+        // SAFETY (every read below): weights of tap t, group gi, block b lie
+        // at b * block_len + (t * groups + gi) * GROUP < B * block_len; each
+        // pointer has 4 * groups bytes (the function's contract).
+        let wt = unsafe { weights.add(t * groups * GROUP) };
+        for gi in 0..groups {
+            let w: [__m512i; B] =
+                core::array::from_fn(|b| unsafe { _mm512_loadu_si512(wt.add(b * block_len + gi * GROUP).cast()) });
             for j in 0..P {
-                // SAFETY: bases[j] + off + 4 * gi + 4 <= bases[j] + last <=
-                // bytes.len() (offsets ascend; checked above).
-                let a = unsafe { x.add(bases[j] + off + 4 * gi).cast::<i32>().read_unaligned() };
-                acc[j] = _mm512_dpbusd_epi32(acc[j], _mm512_set1_epi32(a), w);
+                let a = _mm512_set1_epi32(unsafe { px[j].add(4 * gi).cast::<i32>().read_unaligned() });
+                for b in 0..B {
+                    acc[j][b] = _mm512_dpbusd_epi32(acc[j][b], a, w[b]);
+                }
             }
         }
     }
     acc
 }
 
-/// Accumulators of the pixels `xs` of row `oy` for one convolution.
-#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
-fn accumulate_pixels(
-    input: (&[u8], i32),
-    g: &Geometry,
-    row: (usize, &[usize]),
-    packed: &[u8],
-    init: __m512i,
-    patches: &mut [u8; PIXELS * MAX_TAPS],
-) -> [__m512i; PIXELS] {
-    let (mut bases, mut offsets) = ([0usize; PIXELS], [0usize; 9]);
-    accumulate(&g.source(input, row, patches, &mut bases, &mut offsets), packed, init)
+/// One layer's fixed parts as a tile sees them.
+struct Layer<'a> {
+    conv: &'a PackedConv<'a>,
+    g: Geometry,
+    /// The shortcut's conv and geometry.
+    shortcut: Option<(&'a PackedShortcut<'a>, Geometry)>,
+    zp_out: i32,
+    lo: i32,
+}
+
+/// Starting values of `B` blocks from channel block `block0` on.
+#[target_feature(enable = "avx512f")]
+fn starts<const B: usize>(init: &[i32], block0: usize, c_out: usize) -> [__m512i; B] {
+    core::array::from_fn(|b| load_i32x16(&init[((block0 + b) * LANES).min(c_out)..c_out]))
+}
+
+/// Tile `(first, n)` of the output, channel blocks `block0..block0 + B`.
+///
+/// # Safety
+/// As [`accumulate`] for both reads; `P` is at least the tile's width.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni")]
+unsafe fn tile<const B: usize, const P: usize>(
+    l: &Layer,
+    (reads, sc_reads): (&Reads, Option<&Reads>),
+    (first, n): (usize, usize),
+    block0: usize,
+    out: &mut [i8],
+) {
+    let c_out = l.conv.c_out;
+    let init = starts::<B>(l.conv.init, block0, c_out);
+    let block_len = l.g.block_len();
+    let weights = l.conv.weights[block0 * block_len..].as_ptr();
+    // SAFETY: the caller's contract; B blocks from block0 lie in `weights`
+    // (`packed::check`: ceil(c_out / 16) blocks).
+    let acc = unsafe { accumulate::<B, P>(reads, weights, block_len, &init) };
+    let mut terms = [[_mm512_setzero_si512(); B]; P];
+    if let (Some((s, sg)), Some(sc_reads)) = (l.shortcut, sc_reads) {
+        let sc_init = starts::<B>(s.conv.init, block0, c_out);
+        let sc_len = sg.block_len();
+        let sc_weights = s.conv.weights[block0 * sc_len..].as_ptr();
+        // SAFETY: as above, for the shortcut's conv.
+        let sc_acc = unsafe { accumulate::<B, P>(sc_reads, sc_weights, sc_len, &sc_init) };
+        for b in 0..B {
+            let q = lanes64(s.to_main, (block0 + b) * LANES, c_out);
+            for j in 0..P.min(n) {
+                terms[j][b] = shortcut_term(sc_acc[j][b], &q);
+            }
+        }
+    }
+    let out = as_u8_mut(out);
+    let (i32_lo, i32_hi) = (i32::MIN as i64, i32::MAX as i64);
+    for b in 0..B {
+        let co0 = (block0 + b) * LANES;
+        let rq = lanes64(l.conv.requant, co0, c_out);
+        for j in 0..P.min(n) {
+            let mut a = widen(acc[j][b]);
+            if l.shortcut.is_some() {
+                let t = widen(terms[j][b]);
+                a = [0, 1].map(|h| clamp64(_mm512_add_epi64(a[h], t[h]), i32_lo, i32_hi));
+            }
+            let dst = &mut out[(first + j) * c_out + co0..][..LANES.min(c_out - co0)];
+            store_block(a, &rq, l.zp_out, l.lo, dst);
+        }
+    }
+}
+
+/// `out` reinterpreted as bytes.
+fn as_u8_mut(x: &mut [i8]) -> &mut [u8] {
+    // SAFETY: i8 and u8 have the same size, alignment and validity.
+    unsafe { core::slice::from_raw_parts_mut(x.as_mut_ptr().cast(), x.len()) }
 }
 
 #[target_feature(enable = "avx512f")]
@@ -231,7 +411,17 @@ fn load_i32x16(v: &[i32]) -> __m512i {
     unsafe { _mm512_loadu_si512(a.as_ptr().cast()) }
 }
 
-#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+/// The channel blocks of one tile pass: `blocks` split into passes of at
+/// most 4, as even as they come (8 = 4 + 4, 7 = 4 + 3, 5 = 3 + 2).
+fn passes(blocks: usize) -> impl Iterator<Item = (usize, usize)> {
+    let n = blocks.div_ceil(4).max(1);
+    (0..n).map(move |i| {
+        let from = i * blocks / n;
+        (from, (i + 1) * blocks / n - from)
+    })
+}
+
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni")]
 fn conv_u8(
     x: &Tensor,
     conv: &PackedConv,
@@ -241,38 +431,41 @@ fn conv_u8(
     out: &mut [i8],
     (oh, ow): (usize, usize),
 ) {
-    let lo = if relu { zp_out } else { -128 };
     let g = Geometry::of(x, conv);
-    let bytes = as_u8(x.data);
-    let sc = shortcut.map(|s| (s, Geometry::of(&s.input, &s.conv), as_u8(s.input.data)));
-    let mut patches = [0u8; PIXELS * MAX_TAPS];
-    let c_out = conv.c_out;
-    for co0 in (0..c_out).step_by(LANES) {
-        let lanes = LANES.min(c_out - co0);
-        let block = co0 / LANES;
-        let weights = &conv.weights[block * g.block_len()..][..g.block_len()];
-        let init_v = load_i32x16(&conv.init[co0..c_out]);
-        let rq = lanes64(conv.requant, co0, c_out);
-        let sc_block = sc.map(|(s, sg, sb)| {
-            let w = &s.conv.weights[block * sg.block_len()..][..sg.block_len()];
-            (s, sg, sb, w, load_i32x16(&s.conv.init[co0..c_out]), lanes64(s.to_main, co0, c_out))
-        });
-        for oy in 0..oh {
-            for (xs, n) in g.runs::<PIXELS>(oy, ow) {
-                let xs = &xs[..n];
-                let acc = accumulate_pixels((bytes, x.zero_point), &g, (oy, xs), weights, init_v, &mut patches);
-                let mut acc_sc = None;
-                if let Some((s, sg, sb, w, init, q)) = &sc_block {
-                    let a = accumulate_pixels((sb, s.input.zero_point), sg, (oy, xs), w, *init, &mut patches);
-                    acc_sc = Some((a, q));
-                }
-                for (j, &px) in xs.iter().enumerate() {
-                    let sc_j = acc_sc.as_ref().map(|(a, q)| (a[j], *q));
-                    let b = output_bytes(acc[j], sc_j, &rq, zp_out, lo);
-                    let dst = &mut out[(oy * ow + px) * c_out + co0..][..lanes];
-                    for (d, &v) in dst.iter_mut().zip(&b[..lanes]) {
-                        *d = v as i8;
-                    }
+    let layer = Layer {
+        conv,
+        g,
+        shortcut: shortcut.map(|s| (s, Geometry::of(&s.input, &s.conv))),
+        zp_out,
+        lo: if relu { zp_out } else { -128 },
+    };
+    let input = Input::new(as_u8(x.data), x.zero_point, g);
+    let sc_input =
+        shortcut.map(|s| Input::new(as_u8(s.input.data), s.input.zero_point, Geometry::of(&s.input, &s.conv)));
+    let blocks = conv.c_out.div_ceil(LANES);
+    let widest = passes(blocks).map(|(_, b)| b).max().unwrap_or(1);
+    let pixels =
+        tile_pixels(widest).min(input.gathered_pixels()).min(sc_input.as_ref().map_or(TILE, |s| s.gathered_pixels()));
+    let mut patches = [0u8; PATCH_BYTES];
+    let mut sc_patches = [0u8; PATCH_BYTES];
+    let total = oh * ow;
+    for first in (0..total).step_by(pixels) {
+        let n = pixels.min(total - first);
+        let reads = input.reads((first, n, ow), &mut patches);
+        let sc_reads = sc_input.as_ref().map(|s| s.reads((first, n, ow), &mut sc_patches));
+        for (block0, b) in passes(blocks) {
+            let (r, t) = ((&reads, sc_reads.as_ref()), (first, n));
+            // SAFETY: `packed::check` validated every shape and length; the
+            // reads are built as `Reads` says, every column; each arm's `P`
+            // is at least the tile's `pixels` (a pass narrower than the
+            // widest computes columns past them, repeats of the last pixel,
+            // and stores none of them).
+            unsafe {
+                match b {
+                    1 => tile::<1, 16>(&layer, r, t, block0, out),
+                    2 => tile::<2, 12>(&layer, r, t, block0, out),
+                    3 => tile::<3, 8>(&layer, r, t, block0, out),
+                    _ => tile::<4, 6>(&layer, r, t, block0, out),
                 }
             }
         }
@@ -291,7 +484,7 @@ mod tests {
             std::eprintln!("skipped: this CPU has no AVX-512 VNNI (the kernel is compared wherever it has)");
             return;
         }
-        assert_eq!(super::super::testing::random_convolutions_agree(conv2d), 245);
+        assert_eq!(super::super::testing::random_convolutions_agree(conv2d), 445);
     }
 
     #[test]

@@ -807,8 +807,11 @@ pub(crate) mod testing {
 
     use super::rand::Rand;
 
-    /// Room for every tensor of the cases below (the widest: 3 x 301 x 16).
-    const BYTES: usize = 3 * 301 * 16;
+    /// Room for every tensor of the cases below (the largest: 16 x 16 x 128).
+    const BYTES: usize = 16 * 16 * 128;
+    /// Most input and output channels of the cases below.
+    const C_IN: usize = 64;
+    const C_OUT: usize = 128;
 
     /// One random convolution (with or without a shortcut) through both
     /// kernels; returns whether they agree.
@@ -825,12 +828,12 @@ pub(crate) mod testing {
     ) -> bool {
         let x_data: [i8; BYTES] = r.i8s();
         let sc_data: [i8; BYTES] = r.i8s();
-        let w: [u8; 9 * 24 * 40] = r.weights();
-        let bias: [i32; 40] = core::array::from_fn(|_| (r.next() as i32) >> 12);
-        let bias_sc: [i32; 40] = core::array::from_fn(|_| (r.next() as i32) >> 12);
+        let w: [u8; 9 * C_IN * C_OUT] = r.weights();
+        let bias: [i32; C_OUT] = core::array::from_fn(|_| (r.next() as i32) >> 12);
+        let bias_sc: [i32; C_OUT] = core::array::from_fn(|_| (r.next() as i32) >> 12);
         let high = r.next().is_multiple_of(2);
-        let rq: [Requant; 40] = core::array::from_fn(|_| r.requant(high));
-        let to_main: [Requant; 40] = core::array::from_fn(|_| r.requant(false));
+        let rq: [Requant; C_OUT] = core::array::from_fn(|_| r.requant(high));
+        let to_main: [Requant; C_OUT] = core::array::from_fn(|_| r.requant(false));
         let x = Tensor { data: &x_data[..h * w_side * c_in], h, w: w_side, c: c_in, zero_point: r.zero_point() };
         let conv = Conv { k, stride, c_out, weights: &w, packed: false, bias: &bias, requant: &rq };
         let sc_c = 16;
@@ -843,13 +846,13 @@ pub(crate) mod testing {
         let mut want = [0i8; BYTES];
         conv2d(&x, &conv, fused.then_some(&shortcut), zp_out, relu, &mut want[..n]).unwrap();
 
-        let mut pw = [0u8; packed::packed_len(3, 24, 48)];
-        let mut init = [0i32; 40];
+        let mut pw = [0u8; packed::packed_len(3, C_IN, C_OUT)];
+        let mut init = [0i32; C_OUT];
         packed::pack(&w, (k, c_in, c_out), &mut pw).unwrap();
         init[..c_out].copy_from_slice(&bias[..c_out]);
         packed::start_values(&w, false, k * k * c_in, x.zero_point, &mut init[..c_out]).unwrap();
-        let mut pw_sc = [0u8; packed::packed_len(1, 16, 48)];
-        let mut init_sc = [0i32; 40];
+        let mut pw_sc = [0u8; packed::packed_len(1, 16, C_OUT)];
+        let mut init_sc = [0i32; C_OUT];
         packed::pack(&w, (1, sc_c, c_out), &mut pw_sc).unwrap();
         init_sc[..c_out].copy_from_slice(&bias_sc[..c_out]);
         packed::start_values(&w, false, sc_c, sc_input.zero_point, &mut init_sc[..c_out]).unwrap();
@@ -883,7 +886,12 @@ pub(crate) mod testing {
     pub fn random_convolutions_agree(simd: PackedKernel) -> usize {
         let mut r = Rand(0x9e37_79b9);
         let mut cases = 0;
-        for &(c_in, c_out) in &[(3, 16), (16, 24), (24, 24), (24, 40), (8, 3), (1, 17)] {
+        // The tiles of the AVX-512 kernel: one to four channel blocks, a
+        // last block of 8 or 3 channels, two passes (128; 80 in passes of
+        // two and three blocks, the stem's gathered patches among them).
+        let channels =
+            [(3, 16), (16, 24), (24, 24), (24, 40), (8, 3), (1, 17), (48, 48), (64, 64), (20, 72), (12, 128), (3, 80)];
+        for &(c_in, c_out) in &channels {
             for &(k, stride) in &[(3, 1), (3, 2), (1, 2), (1, 1)] {
                 for &side in &[1, 2, 5, 8, 16] {
                     for fused in [false, true] {

@@ -281,8 +281,14 @@ impl Geometry {
     /// Whether the kernel window of output pixel (`oy`, `ox`) lies inside
     /// the input and its groups can be read from the tensor directly.
     pub fn direct(&self, oy: usize, ox: usize) -> bool {
+        self.c_in.is_multiple_of(4) && self.direct_rows(oy, ox)
+    }
+
+    /// Whether the kernel window of output pixel (`oy`, `ox`) lies inside
+    /// the input (whatever `c_in`).
+    pub fn direct_rows(&self, oy: usize, ox: usize) -> bool {
         let inside = |o: usize, n: usize| o * self.stride >= self.pad && o * self.stride - self.pad + self.k <= n;
-        self.c_in.is_multiple_of(4) && inside(oy, self.h) && inside(ox, self.w)
+        inside(oy, self.h) && inside(ox, self.w)
     }
 
     /// Each direct pixel's first byte (`bases`, for the pixels `xs` of row
