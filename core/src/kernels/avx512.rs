@@ -91,6 +91,10 @@ pub fn conv2d(
     if !available() {
         return Err(KernelError::Unsupported);
     }
+    // Reads hold offsets below 2^31 (no tensor of the core comes near).
+    if x.data.len() >= IN_SCRATCH as usize || shortcut.is_some_and(|s| s.input.data.len() >= IN_SCRATCH as usize) {
+        return Err(KernelError::BadShape);
+    }
     // SAFETY: the CPU has the features (just checked) and `packed::check`
     // validated every shape, length and zero point the kernel relies on.
     unsafe { conv_u8(x, conv, shortcut, zp_out, relu, out, (oh, ow)) };
@@ -190,11 +194,34 @@ const fn tile_pixels(blocks: usize) -> usize {
 /// Where each pixel of a tile reads each tap's 4-byte groups: straight from
 /// the input tensor, from a row of padding bytes for taps outside it, or
 /// (when `c_in` is not a multiple of 4) from the pixel's gathered patch, then
-/// read as a single tap. Every pointer has `4 * groups` readable bytes.
+/// read as a single tap. Each place is an offset into the input or, with
+/// [`IN_SCRATCH`] set, into the scratch (the padding row, then the patches):
+/// half a pointer's size, for the stack. Every place has `4 * groups`
+/// readable bytes.
 struct Reads {
-    at: [[*const u8; TILE]; 9],
+    at: [[u32; TILE]; 9],
+    input: *const u8,
+    scratch: *const u8,
     taps: usize,
     groups: usize,
+}
+
+/// The flag of an offset into the scratch.
+const IN_SCRATCH: u32 = 1 << 31;
+/// Scratch bytes of one input: a padding row, then the gathered patches.
+const SCRATCH_BYTES: usize = MAX_CHANNELS + PATCH_BYTES;
+
+impl Reads {
+    /// The first `P` pixels' places of tap `t`.
+    #[inline(always)]
+    fn tap<const P: usize>(&self, t: usize) -> [*const u8; P] {
+        let at = &self.at[t.min(8)];
+        core::array::from_fn(|j| {
+            let o = at[j.min(TILE - 1)];
+            let base = if o & IN_SCRATCH != 0 { self.scratch } else { self.input };
+            base.wrapping_add((o & !IN_SCRATCH) as usize)
+        })
+    }
 }
 
 /// What one tile's reads are built from: the input in u8 form, its zero
@@ -202,7 +229,8 @@ struct Reads {
 struct Input<'a> {
     bytes: &'a [u8],
     g: Geometry,
-    pad: [u8; MAX_CHANNELS],
+    /// The padding byte: the zero point in u8 form.
+    pad: u8,
     offsets: [usize; 9],
 }
 
@@ -210,7 +238,12 @@ impl<'a> Input<'a> {
     fn new(bytes: &'a [u8], zp: i32, g: Geometry) -> Input<'a> {
         let mut offsets = [0; 9];
         g.direct_offsets(0, &[], &mut [], &mut offsets);
-        Input { bytes, g, pad: [(zp + 128) as u8; MAX_CHANNELS], offsets }
+        Input { bytes, g, pad: (zp + 128) as u8, offsets }
+    }
+
+    /// A scratch for [`Input::reads`]: the padding row filled.
+    fn scratch(&self) -> [u8; SCRATCH_BYTES] {
+        [self.pad; SCRATCH_BYTES]
     }
 
     fn gathered(&self) -> bool {
@@ -226,9 +259,17 @@ impl<'a> Input<'a> {
     /// The reads of the output pixels `first..first + n` (of `ow` a row),
     /// the columns from `n` on repeating pixel `n - 1`; `1 <= n <= TILE` and
     /// `n <= gathered_pixels()`.
-    fn reads(&self, (first, n, ow): (usize, usize, usize), patches: &mut [u8; PATCH_BYTES]) -> Reads {
+    /// The input is shorter than 2^31 bytes (`conv2d` checks), so every
+    /// offset fits below [`IN_SCRATCH`].
+    fn reads(&self, (first, n, ow): (usize, usize, usize), scratch: &mut [u8; SCRATCH_BYTES]) -> Reads {
         let g = &self.g;
-        let mut r = Reads { at: [[self.pad.as_ptr(); TILE]; 9], taps: g.k * g.k, groups: g.c_in / 4 };
+        let mut r = Reads {
+            at: [[IN_SCRATCH; TILE]; 9], // the padding row
+            input: self.bytes.as_ptr(),
+            scratch: scratch.as_ptr(),
+            taps: g.k * g.k,
+            groups: g.c_in / 4,
+        };
         let n = n.clamp(1, TILE);
         if self.gathered() {
             (r.taps, r.groups) = (1, g.taps / 4);
@@ -236,15 +277,15 @@ impl<'a> Input<'a> {
         let (mut oy, mut ox) = (first / ow.max(1), first % ow.max(1));
         for j in 0..n {
             if self.gathered() {
-                let at = j * g.taps;
-                self.gather(oy, ox, &mut patches[at..]);
-                r.at[0][j] = patches[at..].as_ptr();
+                let at = MAX_CHANNELS + j * g.taps;
+                self.gather(oy, ox, &mut scratch[at..]);
+                r.at[0][j] = IN_SCRATCH | at as u32;
             } else if g.direct(oy, ox) {
                 // The window lies inside the tensor: base + offset + c_in
                 // <= h * w * c_in <= bytes.len() (`packed::check`).
                 let base = ((oy * g.stride - g.pad) * g.w + ox * g.stride - g.pad) * g.c_in;
                 for (at, off) in r.at.iter_mut().zip(&self.offsets[..g.k * g.k]) {
-                    at[j] = self.bytes.as_ptr().wrapping_add(base + off);
+                    at[j] = (base + off) as u32;
                 }
             } else {
                 for ky in 0..g.k {
@@ -252,7 +293,7 @@ impl<'a> Input<'a> {
                     for kx in 0..g.k {
                         let ix = (ox * g.stride + kx).wrapping_sub(g.pad);
                         if iy < g.h && ix < g.w {
-                            r.at[ky * g.k + kx][j] = self.bytes[(iy * g.w + ix) * g.c_in..].as_ptr();
+                            r.at[ky * g.k + kx][j] = ((iy * g.w + ix) * g.c_in) as u32;
                         }
                     }
                 }
@@ -285,11 +326,11 @@ impl<'a> Input<'a> {
                     d.copy_from_slice(src);
                     continue;
                 }
-                return packed::gather(self.bytes, g, self.pad[0] as i32 - 128, oy, ox, dst);
+                return packed::gather(self.bytes, g, self.pad as i32 - 128, oy, ox, dst);
             }
             return;
         }
-        packed::gather(self.bytes, g, self.pad[0] as i32 - 128, oy, ox, dst)
+        packed::gather(self.bytes, g, self.pad as i32 - 128, oy, ox, dst)
     }
 }
 
@@ -310,8 +351,8 @@ unsafe fn accumulate<const B: usize, const P: usize>(
 ) -> [[__m512i; B]; P] {
     let mut acc = [*init; P];
     let groups = reads.groups;
-    for (t, at) in reads.at[..reads.taps.min(9)].iter().enumerate() {
-        let px: [*const u8; P] = core::array::from_fn(|j| at[j]);
+    for t in 0..reads.taps.min(9) {
+        let px: [*const u8; P] = reads.tap::<P>(t);
         // SAFETY (every read below): weights of tap t, group gi, block b lie
         // at b * block_len + (t * groups + gi) * GROUP < B * block_len; each
         // pointer has 4 * groups bytes (the function's contract).
@@ -346,32 +387,55 @@ fn starts<const B: usize>(init: &[i32], block0: usize, c_out: usize) -> [__m512i
     core::array::from_fn(|b| load_i32x16(&init[((block0 + b) * LANES).min(c_out)..c_out]))
 }
 
-/// Tile `(first, n)` of the output, channel blocks `block0..block0 + B`.
+/// What every tile of one pass (channel blocks `block0..block0 + B`)
+/// shares: starting values and requantization constants, made once.
+struct Pass<const B: usize> {
+    block0: usize,
+    init: [__m512i; B],
+    requant: [Lanes64; B],
+    /// The shortcut's starting values (its to-main constants are made per
+    /// tile: the stack holds one pass's constants, not two).
+    shortcut: Option<[__m512i; B]>,
+}
+
+impl<const B: usize> Pass<B> {
+    #[target_feature(enable = "avx512f")]
+    fn new(l: &Layer, block0: usize) -> Pass<B> {
+        let c_out = l.conv.c_out;
+        let consts = |rq: &[Requant]| core::array::from_fn(|b| lanes64(rq, (block0 + b) * LANES, c_out));
+        Pass {
+            block0,
+            init: starts::<B>(l.conv.init, block0, c_out),
+            requant: consts(l.conv.requant),
+            shortcut: l.shortcut.map(|(s, _)| starts::<B>(s.conv.init, block0, c_out)),
+        }
+    }
+}
+
+/// Tile `(first, n)` of the output, the pass's channel blocks.
 ///
 /// # Safety
 /// As [`accumulate`] for both reads; `P` is at least the tile's width.
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni")]
 unsafe fn tile<const B: usize, const P: usize>(
     l: &Layer,
+    pass: &Pass<B>,
     (reads, sc_reads): (&Reads, Option<&Reads>),
     (first, n): (usize, usize),
-    block0: usize,
-    out: &mut [i8],
+    out: &mut [u8],
 ) {
-    let c_out = l.conv.c_out;
-    let init = starts::<B>(l.conv.init, block0, c_out);
+    let (c_out, block0) = (l.conv.c_out, pass.block0);
     let block_len = l.g.block_len();
     let weights = l.conv.weights[block0 * block_len..].as_ptr();
     // SAFETY: the caller's contract; B blocks from block0 lie in `weights`
     // (`packed::check`: ceil(c_out / 16) blocks).
-    let acc = unsafe { accumulate::<B, P>(reads, weights, block_len, &init) };
+    let acc = unsafe { accumulate::<B, P>(reads, weights, block_len, &pass.init) };
     let mut terms = [[_mm512_setzero_si512(); B]; P];
-    if let (Some((s, sg)), Some(sc_reads)) = (l.shortcut, sc_reads) {
-        let sc_init = starts::<B>(s.conv.init, block0, c_out);
+    if let (Some((s, sg)), Some(sc_reads), Some(sc_init)) = (l.shortcut, sc_reads, &pass.shortcut) {
         let sc_len = sg.block_len();
         let sc_weights = s.conv.weights[block0 * sc_len..].as_ptr();
         // SAFETY: as above, for the shortcut's conv.
-        let sc_acc = unsafe { accumulate::<B, P>(sc_reads, sc_weights, sc_len, &sc_init) };
+        let sc_acc = unsafe { accumulate::<B, P>(sc_reads, sc_weights, sc_len, sc_init) };
         for b in 0..B {
             let q = lanes64(s.to_main, (block0 + b) * LANES, c_out);
             for j in 0..P.min(n) {
@@ -379,11 +443,9 @@ unsafe fn tile<const B: usize, const P: usize>(
             }
         }
     }
-    let out = as_u8_mut(out);
     let (i32_lo, i32_hi) = (i32::MIN as i64, i32::MAX as i64);
-    for b in 0..B {
+    for (b, rq) in pass.requant.iter().enumerate() {
         let co0 = (block0 + b) * LANES;
-        let rq = lanes64(l.conv.requant, co0, c_out);
         for j in 0..P.min(n) {
             let mut a = widen(acc[j][b]);
             if l.shortcut.is_some() {
@@ -391,8 +453,34 @@ unsafe fn tile<const B: usize, const P: usize>(
                 a = [0, 1].map(|h| clamp64(_mm512_add_epi64(a[h], t[h]), i32_lo, i32_hi));
             }
             let dst = &mut out[(first + j) * c_out + co0..][..LANES.min(c_out - co0)];
-            store_block(a, &rq, l.zp_out, l.lo, dst);
+            store_block(a, rq, l.zp_out, l.lo, dst);
         }
+    }
+}
+
+/// One pass over every tile of the output.
+///
+/// # Safety
+/// As [`tile`]; `P` is at least `pixels`.
+// Not inlined: the four instances' frames would otherwise add up in the
+// caller's, though only one runs at a time.
+#[inline(never)]
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni")]
+unsafe fn pass<const B: usize, const P: usize>(
+    l: &Layer,
+    (input, sc_input): (&Input, Option<&Input>),
+    (block0, pixels, total, ow): (usize, usize, usize, usize),
+    out: &mut [u8],
+) {
+    let pass = Pass::<B>::new(l, block0);
+    let mut scratch = input.scratch();
+    let mut sc_scratch = sc_input.map_or([0; SCRATCH_BYTES], |s| s.scratch());
+    for first in (0..total).step_by(pixels.max(1)) {
+        let n = pixels.min(total - first);
+        let reads = input.reads((first, n, ow), &mut scratch);
+        let sc_reads = sc_input.map(|s| s.reads((first, n, ow), &mut sc_scratch));
+        // SAFETY: the caller's contract.
+        unsafe { tile::<B, P>(l, &pass, (&reads, sc_reads.as_ref()), (first, n), out) };
     }
 }
 
@@ -446,27 +534,19 @@ fn conv_u8(
     let widest = passes(blocks).map(|(_, b)| b).max().unwrap_or(1);
     let pixels =
         tile_pixels(widest).min(input.gathered_pixels()).min(sc_input.as_ref().map_or(TILE, |s| s.gathered_pixels()));
-    let mut patches = [0u8; PATCH_BYTES];
-    let mut sc_patches = [0u8; PATCH_BYTES];
-    let total = oh * ow;
-    for first in (0..total).step_by(pixels) {
-        let n = pixels.min(total - first);
-        let reads = input.reads((first, n, ow), &mut patches);
-        let sc_reads = sc_input.as_ref().map(|s| s.reads((first, n, ow), &mut sc_patches));
-        for (block0, b) in passes(blocks) {
-            let (r, t) = ((&reads, sc_reads.as_ref()), (first, n));
-            // SAFETY: `packed::check` validated every shape and length; the
-            // reads are built as `Reads` says, every column; each arm's `P`
-            // is at least the tile's `pixels` (a pass narrower than the
-            // widest computes columns past them, repeats of the last pixel,
-            // and stores none of them).
-            unsafe {
-                match b {
-                    1 => tile::<1, 16>(&layer, r, t, block0, out),
-                    2 => tile::<2, 12>(&layer, r, t, block0, out),
-                    3 => tile::<3, 8>(&layer, r, t, block0, out),
-                    _ => tile::<4, 6>(&layer, r, t, block0, out),
-                }
+    let (inputs, out) = ((&input, sc_input.as_ref()), as_u8_mut(out));
+    for (block0, b) in passes(blocks) {
+        let at = (block0, pixels, oh * ow, ow);
+        // SAFETY: `packed::check` validated every shape and length; the
+        // reads are built as `Reads` says, every column; each arm's `P` is
+        // at least `pixels` (a pass narrower than the widest computes
+        // columns past them, repeats of the last pixel, and stores none).
+        unsafe {
+            match b {
+                1 => pass::<1, 16>(&layer, inputs, at, out),
+                2 => pass::<2, 12>(&layer, inputs, at, out),
+                3 => pass::<3, 8>(&layer, inputs, at, out),
+                _ => pass::<4, 6>(&layer, inputs, at, out),
             }
         }
     }
