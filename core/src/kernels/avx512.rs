@@ -393,9 +393,8 @@ struct Pass<const B: usize> {
     block0: usize,
     init: [__m512i; B],
     requant: [Lanes64; B],
-    /// The shortcut's starting values (its to-main constants are made per
-    /// tile: the stack holds one pass's constants, not two).
-    shortcut: Option<[__m512i; B]>,
+    /// The shortcut's starting values and its to-main constants.
+    shortcut: Option<([__m512i; B], [Lanes64; B])>,
 }
 
 impl<const B: usize> Pass<B> {
@@ -407,7 +406,7 @@ impl<const B: usize> Pass<B> {
             block0,
             init: starts::<B>(l.conv.init, block0, c_out),
             requant: consts(l.conv.requant),
-            shortcut: l.shortcut.map(|(s, _)| starts::<B>(s.conv.init, block0, c_out)),
+            shortcut: l.shortcut.map(|(s, _)| (starts::<B>(s.conv.init, block0, c_out), consts(s.to_main))),
         }
     }
 }
@@ -430,26 +429,23 @@ unsafe fn tile<const B: usize, const P: usize>(
     // SAFETY: the caller's contract; B blocks from block0 lie in `weights`
     // (`packed::check`: ceil(c_out / 16) blocks).
     let acc = unsafe { accumulate::<B, P>(reads, weights, block_len, &pass.init) };
-    let mut terms = [[_mm512_setzero_si512(); B]; P];
-    if let (Some((s, sg)), Some(sc_reads), Some(sc_init)) = (l.shortcut, sc_reads, &pass.shortcut) {
+    // The shortcut's accumulators, taken into the requantization below.
+    let mut sc = [[_mm512_setzero_si512(); B]; P];
+    let mut to_main = None;
+    if let (Some((s, sg)), Some(sc_reads), Some((sc_init, q))) = (l.shortcut, sc_reads, &pass.shortcut) {
         let sc_len = sg.block_len();
         let sc_weights = s.conv.weights[block0 * sc_len..].as_ptr();
         // SAFETY: as above, for the shortcut's conv.
-        let sc_acc = unsafe { accumulate::<B, P>(sc_reads, sc_weights, sc_len, sc_init) };
-        for b in 0..B {
-            let q = lanes64(s.to_main, (block0 + b) * LANES, c_out);
-            for j in 0..P.min(n) {
-                terms[j][b] = shortcut_term(sc_acc[j][b], &q);
-            }
-        }
+        sc = unsafe { accumulate::<B, P>(sc_reads, sc_weights, sc_len, sc_init) };
+        to_main = Some(q);
     }
     let (i32_lo, i32_hi) = (i32::MIN as i64, i32::MAX as i64);
     for (b, rq) in pass.requant.iter().enumerate() {
         let co0 = (block0 + b) * LANES;
         for j in 0..P.min(n) {
             let mut a = widen(acc[j][b]);
-            if l.shortcut.is_some() {
-                let t = widen(terms[j][b]);
+            if let Some(q) = to_main {
+                let t = widen(shortcut_term(sc[j][b], &q[b]));
                 a = [0, 1].map(|h| clamp64(_mm512_add_epi64(a[h], t[h]), i32_lo, i32_hi));
             }
             let dst = &mut out[(first + j) * c_out + co0..][..LANES.min(c_out - co0)];
