@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The ablation of docs/TRAINING.md: per shape, SupCon+Fourier (w1 = 0.5), plain
+# The ablation of docs/lab/ablation-supcon-memory.md: per shape, SupCon+Fourier (w1 = 0.5), plain
 # SupCon (w1 = 0) and the same network trained with cross-entropy alone, each
 # given about the same budget (~6 minutes on one core of the dev machine, far
 # less than the shipped models' ~35), on the training sets of

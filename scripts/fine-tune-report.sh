@@ -7,10 +7,10 @@
 #   scripts/fine-tune-report.sh [WORK_DIR] [SHAPE...]   (default /tmp/hc, all three; needs jq)
 #
 # The look: `handcount simulate --style shifted --size 96 --counts paper`
-# (docs/TRAINING.md "A look training never saw"), standing in for a user's
+# (docs/lab/fine-tuning.md), standing in for a user's
 # recorded set. Test set: seed 41, 1,000 captures. Fine-tuning sets: seed 40,
-# 300 captures, and its first 100. Each fine-tuning is the recipe in
-# docs/TRAINING.md (`handcount train --data SET --init models/SHAPE/model.bpk
+# 300 captures, and its first 100. Each fine-tuning is the recipe of
+# docs/lab/fine-tuning.md (`handcount train --data SET --init models/SHAPE/model.bpk
 # --contrastive-epochs 5 --classifier-epochs 5 --lr 3e-4 --warmup-steps 10`,
 # the folder's 9:1 split), exported with `--calibration SET` and scored with `--prior paper`,
 # and scored int8 through the core on the shifted test set and on the normal

@@ -23,13 +23,13 @@ mkdir -p "$work"
 # 96.0 % after: about no change, as in its first run); the later first runs
 # stop after stage 2 (the cylinder's continuation has one end-to-end
 # epoch). All three models train with the density loss from the start
-# (docs/TRAINING.md, "The density loss": sphere int8 97.65 % against
+# (docs/lab/density-loss.md: sphere int8 97.65 % against
 # the continued model's 96.10 %, in 102 minutes; cylinder 94.25 % against
 # 91.15 %, in 89.9; cube 98.60 % against 97.70 %, in 89.1). With the
 # training kernels (2026-12-23) the cylinder's whole recipe, continuation
 # included, took 89.1 minutes (145.6 before). The cylinder's encoder is
 # deeper (`--depth 1,1,1`, a stride-1 residual block after each down block;
-# docs/TRAINING.md "Depth"): its first run reached in 69.1 minutes what the
+# docs/lab/depth.md): its first run reached in 69.1 minutes what the
 # default's whole recipe did not in 89.1 (int8 95.65 against 95.00 % on the
 # paper set, float 80.10 against 78.65 % on the balanced set); the cube's
 # the same way in 78.7 minutes (int8 99.15 against 98.60 %, balanced 83.40
@@ -74,7 +74,7 @@ for shape in $shapes; do
   # One process trains at most RESTART_EVERY epochs (default: the whole run),
   # then the run goes on in a fresh one with --resume (which repeats the
   # uninterrupted run exactly). Restarts were a workaround for a slowdown in
-  # long-lived processes, fixed since (docs/TRAINING.md, "A slowdown"); each
+  # long-lived processes, fixed since (docs/lab/slowdown.md); each
   # costs a few minutes, the next epoch's captures simulated in the foreground.
   train "$run" "${epochs[@]}"
   if (( ${#more[@]} )); then

@@ -1,6 +1,5 @@
 //! Would an ensemble count better? Each float model's accuracy on a capture
-//! set, then that of their averaged softmax (docs/TRAINING.md, "Two models
-//! at once").
+//! set, then that of their averaged softmax (docs/lab/ensemble.md).
 //!
 //! cargo run --release -p handcount --example ensemble -- SET PRIOR MODEL.bpk MODEL.bpk...
 //! (PRIOR: `none`, or a count prior as `--counts` spells it, e.g. `paper`)

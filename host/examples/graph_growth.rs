@@ -4,7 +4,7 @@
 //! backward pass measures that map's size. This runs training steps on small
 //! (16 px) views and prints the probe's time every `EVERY` steps:
 //! `cargo run -p handcount --example graph_growth -- [supcon|classifier|ce] [replicas] [steps]`
-//! (dev profile; docs/TRAINING.md, "A slowdown in long-lived processes").
+//! (dev profile; docs/lab/slowdown.md).
 use burn::optim::AdamConfig;
 use burn::prelude::*;
 use handcount::train::{Backend, loss, step};

@@ -3,7 +3,7 @@
 //! the sum of its cells is a count read across the views. This scores that
 //! sum (rounded) beside the run's classifier (no prior) on a capture set,
 //! from the run's checkpoint, which keeps the heads `model.bpk` drops
-//! (docs/TRAINING.md, "A target that needs the views associated").
+//! (docs/lab/scene-target.md).
 //!
 //! cargo run --release -p handcount --example scene_count -- RUN_DIR SET
 use burn::module::Module;

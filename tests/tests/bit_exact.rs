@@ -277,7 +277,7 @@ fn the_layer_analysis_of_a_shipped_model_finds_int8_close_to_float() {
 
 /// The wrist's time budget, in multiply-accumulates per inference: 1.5 ms
 /// of the core on one AVX2 core at the 40 GMAC/s its kernels reach there
-/// (docs/TRAINING.md, "Depth"), 60 M. Every shipped blob fits it (the
+/// (docs/lab/depth.md), 60 M. Every shipped blob fits it (the
 /// default network's own bound, 25 M, is `training.rs`'s).
 const MAC_BUDGET: u64 = 60_000_000;
 

@@ -281,7 +281,7 @@ impl ViewFit {
 /// How much of each view's centred square a reader keeps before it resizes:
 /// `1 / zoom` of its side, so a zoom of 1.15 undoes cameras that see 15 %
 /// wider than the simulator's (the models count partly by an object's size
-/// in pixels; docs/TRAINING.md, "Which part of the look costs the points").
+/// in pixels; docs/lab/shifted-look.md, "Which part of the look costs the points").
 /// One factor per recorded set: `"view_zoom"` in its `dataset.json`
 /// ([`ZOOM_KEY`]), or `--zoom` for the commands that read one capture
 /// folder. 1 (the default) keeps the whole square.

@@ -2,7 +2,7 @@
 //! forward and backward pass at the shape it has in a real batch, the Fourier
 //! term and SupCon loss, Adam, batch assembly with augmentation and the
 //! simulator. Printed by `cargo run --release -p handcount --example
-//! step_profile`; docs/TRAINING.md keeps the table.
+//! step_profile`; docs/lab/throughput.md keeps the table.
 //!
 //! Each convolution and batch norm is timed twice: with the training kernels
 //! the step uses (`handcount_net::train_kernels`) and, as a row outside the

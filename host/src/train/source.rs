@@ -169,7 +169,7 @@ fn as_dataset(root: String, size: u32, captures: Vec<sim::Capture>) -> Dataset {
 /// epoch (a classifier epoch is shorter than its simulation) simulates the
 /// rest of it on every core, beside that thread; while the trainer is busy
 /// the simulation keeps to its one thread, so it does not compete with the
-/// training step (`docs/TRAINING.md`, "Short epochs wait for the simulator").
+/// training step (`docs/lab/epoch-feed.md`).
 pub struct EpochFeed {
     data: Arc<SimulatedData>,
     view_size: u32,

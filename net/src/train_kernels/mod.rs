@@ -7,8 +7,8 @@
 //! unfold and matrix products for the weight gradient) and took twice its
 //! forward pass, and training batch norm through a dozen tensor operations
 //! (swapped dims, reshapes, means); the convolutions were 85 % of a training
-//! step, the 3-channel stem alone a quarter at 1.2 GMAC/s (docs/TRAINING.md,
-//! "Throughput"). Here each convolution product is im2col plus one matrix
+//! step, the 3-channel stem alone a quarter at 1.2 GMAC/s
+//! (docs/lab/throughput.md). Here each convolution product is im2col plus one matrix
 //! product per image ([`conv`]) and batch norm two passes each way
 //! ([`batch_norm`]), each beside a slow reference that the tests hold it to.
 //!
