@@ -4,11 +4,13 @@
 //! sim (scene, render, tactile) -> dataset (capture format) -> train (Burn)
 //!     -> quantize (fold, calibrate, int8, blob, ONNX) -> the core (handcount-core)
 //! eval (metrics, confusion, the decision helper), preview and plot beside it;
-//! baselines (the paper's other methods, float only) train and score beside train
+//! baselines (the paper's other methods, float only) train and score beside train;
+//! codec (JPEG, the view sides) under both sim and dataset
 //! ```
 //! The CLI (`src/main.rs`, `cli/`) has one command per step.
 
 pub mod baselines;
+pub mod codec;
 pub mod dataset;
 pub mod eval;
 pub mod plot;

@@ -15,10 +15,7 @@ pub use write::{OutputError, SimulationReport, prepare_output, simulate_to_dir};
 pub const LABELS: &str = "labels.csv";
 /// Optional metadata written by the simulator.
 pub const METADATA: &str = "dataset.json";
-/// View sides (pixels) the tools read, simulate and train at: beyond them a
-/// model cannot train (too small for its strides) or a dataset would not fit
-/// in memory. The core runs views of up to `handcount_core::forward::MAX_VIEW_SIDE`.
-pub const VIEW_SIDES: std::ops::RangeInclusive<u32> = 16..=256;
+pub use crate::codec::VIEW_SIDES;
 
 /// Extensions a view file may have, in the order they are looked for.
 pub const IMAGE_EXTENSIONS: [&str; 3] = ["png", "jpg", "jpeg"];

@@ -26,14 +26,7 @@ pub fn encode_png(rgb: &[u8], size: u32) -> Vec<u8> {
     out
 }
 
-/// Encode an RGB8 image as baseline JPEG at `quality` (1..=100).
-pub fn encode_jpeg(rgb: &[u8], size: u32, quality: u8) -> Vec<u8> {
-    let mut out = Vec::with_capacity(rgb.len() / 4);
-    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, quality)
-        .write_image(rgb, size, size, ExtendedColorType::Rgb8)
-        .expect("encoding to memory cannot fail");
-    out
-}
+pub use crate::codec::encode_jpeg;
 
 fn write(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     std::fs::write(path, bytes).map_err(|e| std::io::Error::new(e.kind(), format!("{}: {e}", path.display())))

@@ -6,27 +6,12 @@
 //! images take the prior at run time.
 
 use crate::sim::{CountSpec, ObjectShape};
-use handcount_core::blob::{Model, Scores, Shape};
+use handcount_core::blob::{Model, Scores};
 use handcount_core::decide::Prior;
 
 /// The objects a blob records it was trained on, if it does.
 pub fn blob_shape(model: &Model) -> Option<ObjectShape> {
-    match model.shape {
-        Shape::NotRecorded => None,
-        Shape::Sphere => Some(ObjectShape::Sphere),
-        Shape::Cylinder => Some(ObjectShape::Cylinder),
-        Shape::Cube => Some(ObjectShape::Cube),
-    }
-}
-
-/// The blob header's code for `shape`.
-pub fn shape_code(shape: Option<ObjectShape>) -> Shape {
-    match shape {
-        None => Shape::NotRecorded,
-        Some(ObjectShape::Sphere) => Shape::Sphere,
-        Some(ObjectShape::Cylinder) => Shape::Cylinder,
-        Some(ObjectShape::Cube) => Shape::Cube,
-    }
+    ObjectShape::from_blob_code(model.shape)
 }
 
 /// The core's prior for `spec` on `model`: `paper` takes the paper's count

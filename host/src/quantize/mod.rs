@@ -102,7 +102,7 @@ pub fn export(
 ) -> Result<Exported, QuantizeError> {
     let picked = calibration_captures(set, options.captures, exclude)?;
     let (mut net, bias_offsets) = net::QuantNet::quantize(net, &picked, set.size as usize, options)?;
-    net.shape = crate::eval::prior::shape_code(set.shape());
+    net.shape = crate::sim::ObjectShape::blob_code(set.shape());
     let every: Vec<usize> = (0..set.len()).filter(|i| !exclude.contains(&set.rows[*i].capture)).collect();
     net.familiarity = familiarity_statistics(&net, set, &every, options.unfamiliar_share);
     let bytes = blob::to_blob(&net)?;

@@ -227,10 +227,10 @@ impl SimConfig {
     }
 
     /// Options the simulator can honour: a view side in
-    /// [`crate::dataset::VIEW_SIDES`], `max_count` within what the hand holds
+    /// [`crate::codec::VIEW_SIDES`], `max_count` within what the hand holds
     /// ([`ObjectShape::max_count`]), no more count weights than counts.
     pub fn check(&self) -> anyhow::Result<()> {
-        let sides = crate::dataset::VIEW_SIDES;
+        let sides = crate::codec::VIEW_SIDES;
         anyhow::ensure!(sides.contains(&self.size), "--size {} is out of range {sides:?}", self.size);
         self.shape.check_max_count(self.max_count)?;
         anyhow::ensure!(

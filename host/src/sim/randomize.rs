@@ -285,7 +285,7 @@ pub fn view<R: Rng>(img: &mut Vec<u8>, size: u32, r: Randomize, rng: &mut R) {
     }
     if r.jpeg {
         let quality = rng.random_range(40..=95u8);
-        let bytes = crate::dataset::write::encode_jpeg(img, size, quality);
+        let bytes = crate::codec::encode_jpeg(img, size, quality);
         if let Ok(decoded) = image::load_from_memory_with_format(&bytes, image::ImageFormat::Jpeg) {
             *img = decoded.to_rgb8().into_raw();
         }

@@ -81,6 +81,29 @@ const CYLINDER: Cylinder = Cylinder { half_height: 0.0305, radius: 0.0115 };
 const CUBE: Cuboid = Cuboid { half_extents: Vec3::splat(0.0254) };
 
 impl ObjectShape {
+    /// The blob header's code for the objects a model was trained on (the
+    /// core's [`handcount_core::blob::Shape`]).
+    pub fn blob_code(shape: Option<ObjectShape>) -> handcount_core::blob::Shape {
+        use handcount_core::blob::Shape;
+        match shape {
+            None => Shape::NotRecorded,
+            Some(ObjectShape::Sphere) => Shape::Sphere,
+            Some(ObjectShape::Cylinder) => Shape::Cylinder,
+            Some(ObjectShape::Cube) => Shape::Cube,
+        }
+    }
+
+    /// The objects a blob header's code names, if it names any.
+    pub fn from_blob_code(code: handcount_core::blob::Shape) -> Option<ObjectShape> {
+        use handcount_core::blob::Shape;
+        match code {
+            Shape::NotRecorded => None,
+            Shape::Sphere => Some(ObjectShape::Sphere),
+            Shape::Cylinder => Some(ObjectShape::Cylinder),
+            Shape::Cube => Some(ObjectShape::Cube),
+        }
+    }
+
     pub const ALL: [ObjectShape; 3] = [ObjectShape::Sphere, ObjectShape::Cylinder, ObjectShape::Cube];
 
     pub fn name(self) -> &'static str {
