@@ -232,7 +232,7 @@ fn randomisation_is_opt_in_per_kind_keeps_the_grasp_and_counts_no_clutter() {
         n: 4,
         ..SimConfig::default()
     };
-    for kinds in ["clutter", "texture", "light", "camera", "material", "blur", "noise", "jpeg", "hand", "all"] {
+    for kinds in ["clutter", "texture", "light", "camera", "material", "blur", "noise", "jpeg", "hand", "framing", "all"] {
         let randomized = SimConfig { randomize: kinds.parse().unwrap(), ..standard.clone() };
         for i in 0..2 {
             let (a, b) = (simulate_capture(&standard, i).unwrap(), simulate_capture(&randomized, i).unwrap());
@@ -243,4 +243,18 @@ fn randomisation_is_opt_in_per_kind_keeps_the_grasp_and_counts_no_clutter() {
             assert!(b.views.iter().all(|v| v.len() == 64 * 64 * 3));
         }
     }
+    // Another cell's framing: the held objects come out smaller (the lens
+    // zooms out 1-2 times) and off the image's centre.
+    let framed = SimConfig { randomize: "framing".parse().unwrap(), ..standard.clone() };
+    let (mut area, mut framed_area, mut off_centre) = (0u64, 0u64, 0.0f32);
+    for i in 0..8 {
+        let (a, b) = (simulate_capture(&standard, i).unwrap(), simulate_capture(&framed, i).unwrap());
+        area += a.objects.iter().flatten().map(|o| o.footprint_pixels as u64).sum::<u64>();
+        framed_area += b.objects.iter().flatten().map(|o| o.footprint_pixels as u64).sum::<u64>();
+        let offset = |c: &[f32; 2]| (c[0] - 32.0).abs().max((c[1] - 32.0).abs());
+        off_centre += b.objects.iter().flatten().map(|o| offset(&o.centre)).sum::<f32>()
+            - a.objects.iter().flatten().map(|o| offset(&o.centre)).sum::<f32>();
+    }
+    assert!(framed_area * 10 < area * 7, "framing: objects' footprint {framed_area} px against {area} px");
+    assert!(off_centre > 0.0, "framing: the objects are no further off the centre");
 }

@@ -377,6 +377,11 @@ pub fn simulate_with_count<R: Rng>(
     if r.camera {
         cameras = place_cameras(grasp_centre, config.size, &randomize::CAMERAS, 1.0, rng);
     }
+    if r.framing {
+        for camera in &mut cameras {
+            randomize::frame(camera, rng);
+        }
+    }
     let mut views: [Vec<u8>; 4] = Default::default();
     let mut objects: [Vec<ObjectInView>; 4] = Default::default();
     for v in View::ALL {

@@ -43,11 +43,18 @@ pub struct Randomize {
     /// one simulated).
     #[serde(default)]
     pub hand: bool,
+    /// Another cell's framing: each camera further out or with a wider lens
+    /// (the hand 1-2 times smaller, filling 25-100 % of the area it fills in
+    /// the standard framing), the grasp anywhere in the view that keeps it
+    /// in (the image centre shifted), and rolled up to 25 degrees more.
+    #[serde(default)]
+    pub framing: bool,
 }
 
 impl Randomize {
     /// The kinds by name, in the order `--randomize` lists them.
-    pub const KINDS: [&str; 9] = ["clutter", "texture", "light", "camera", "material", "blur", "noise", "jpeg", "hand"];
+    pub const KINDS: [&str; 10] =
+        ["clutter", "texture", "light", "camera", "material", "blur", "noise", "jpeg", "hand", "framing"];
 
     /// Every kind.
     pub const ALL: Randomize = Randomize {
@@ -60,9 +67,10 @@ impl Randomize {
         noise: true,
         jpeg: true,
         hand: true,
+        framing: true,
     };
 
-    fn flags(&self) -> [bool; 9] {
+    fn flags(&self) -> [bool; 10] {
         [
             self.clutter,
             self.texture,
@@ -73,6 +81,7 @@ impl Randomize {
             self.noise,
             self.jpeg,
             self.hand,
+            self.framing,
         ]
     }
 
@@ -86,8 +95,9 @@ impl Randomize {
 impl FromStr for Randomize {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        let [clutter, texture, light, camera, material, blur, noise, jpeg, hand] = parse_kinds(s, Randomize::KINDS)?;
-        Ok(Randomize { clutter, texture, light, camera, material, blur, noise, jpeg, hand })
+        let [clutter, texture, light, camera, material, blur, noise, jpeg, hand, framing] =
+            parse_kinds(s, Randomize::KINDS)?;
+        Ok(Randomize { clutter, texture, light, camera, material, blur, noise, jpeg, hand, framing })
     }
 }
 
@@ -290,4 +300,21 @@ pub fn view<R: Rng>(img: &mut Vec<u8>, size: u32, r: Randomize, rng: &mut R) {
             *img = decoded.to_rgb8().into_raw();
         }
     }
+}
+
+/// [`Randomize::framing`]: each camera zoomed out 1-2 times (the hand's
+/// image that much smaller), its image centre moved so the grasp sits
+/// anywhere the zoom leaves room for (up to 90 % of the margin), and rolled
+/// up to 25 degrees more about its axis.
+pub(crate) fn frame<R: Rng>(camera: &mut super::render::Camera, rng: &mut R) {
+    let zoom = rng.random_range(1.0f32..2.0);
+    camera.focal /= zoom;
+    let half = camera.size as f32 * 0.5;
+    let room = 0.9 * half * (1.0 - 1.0 / zoom);
+    camera.centre[0] += rng.random_range(-room..=room);
+    camera.centre[1] += rng.random_range(-room..=room);
+    let (s, c) = rng.random_range(-25.0f32..25.0).to_radians().sin_cos();
+    let (right, down) = (camera.right, camera.down);
+    camera.right = right * c + down * s;
+    camera.down = down * c - right * s;
 }

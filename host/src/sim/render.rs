@@ -22,6 +22,9 @@ pub struct Camera {
     pub forward: Vec3,
     /// Focal length in pixels.
     pub focal: f32,
+    /// Where the optical axis meets the image (pixels from the top-left
+    /// corner): the image's centre unless the framing is randomised.
+    pub centre: [f32; 2],
     pub size: u32,
 }
 
@@ -36,13 +39,14 @@ impl Camera {
         let right = right0 * c + down0 * s;
         let down = down0 * c - right0 * s;
         let focal = size as f32 * 0.5 / (fov * 0.5).tan();
-        Camera { position, right, down, forward, focal, size }
+        let h = size as f32 * 0.5;
+        Camera { position, right, down, forward, focal, centre: [h, h], size }
     }
 
     /// The ray through image point (x, y), in pixels from the top-left corner.
     pub fn ray(&self, x: f32, y: f32) -> Ray {
-        let h = self.size as f32 * 0.5;
-        let d = self.forward * self.focal + self.right * (x - h) + self.down * (y - h);
+        let [cx, cy] = self.centre;
+        let d = self.forward * self.focal + self.right * (x - cx) + self.down * (y - cy);
         Ray { origin: self.position, dir: d.normalize() }
     }
 
@@ -53,8 +57,8 @@ impl Camera {
         if z <= 1e-4 {
             return None;
         }
-        let h = self.size as f32 * 0.5;
-        Some([h + self.focal * v.dot(self.right) / z, h + self.focal * v.dot(self.down) / z])
+        let [cx, cy] = self.centre;
+        Some([cx + self.focal * v.dot(self.right) / z, cy + self.focal * v.dot(self.down) / z])
     }
 
     /// Conservative pixel rectangle `[x0, y0, x1, y1)` covered by an
