@@ -6,7 +6,7 @@
 # then score a fresh 2,000-capture `--counts paper` test set (seed 12) and a
 # fresh 2,000-capture balanced set (seed 15), and copy the run into models/
 # with its model card. Where a shape's model was then trained on from that
-# model (`--init`, a warm restart on a training stream of its own, seed 200),
+# model (`--init`, a warm restart on a training stream of its own, seed 300),
 # the script does the same and ships the continued run. A killed run resumes where it stopped (checkpoints
 # after every epoch); run the script again.
 #

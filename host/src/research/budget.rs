@@ -2,9 +2,9 @@
 //! in float (Burn, batched) with chosen parts rounded as the int8 network
 //! rounds them, to see which tensor's rounding costs the logits the most
 //! ([`error_budget`]; `cargo run --release -p handcount --example
-//! int8_budget`). On the shipped sphere and cylinder models no single part
-//! dominates (models/README.md), which is why agreement with the float
-//! counts does not move much with any one calibration change.
+//! int8_budget`). On the first sphere and cylinder models no single part
+//! dominated (docs/lab/int8-error.md), which is why agreement with the float
+//! counts did not move much with any one calibration change.
 //!
 //! The rounding emulated is the one [`super::int8`] and the core apply:
 //! weights symmetric per output channel at `max |w| / 127`, each activation
