@@ -13,7 +13,7 @@ use super::transformer::PatchTransformer;
 use super::{BaselineConfig, Method};
 use crate::dataset::Dataset;
 use crate::train::data::{self, Augment, Views};
-use crate::train::{Backend, Captures, EpochLog, HeldOutSet, TrainReport, run_files};
+use crate::train::{Backend, Captures, EpochLog, HeldOutSet, TrainReport};
 use burn::optim::{AdamWConfig, GradientsAccumulator, GradientsParams};
 use burn::prelude::*;
 use indicatif::ProgressBar;
@@ -245,32 +245,15 @@ fn finish<M: BaselineNet>(
     held_out: &HeldOutSet,
     start: Instant,
 ) -> anyhow::Result<TrainReport> {
-    let model_path = out.join(run_files::MODEL);
-    let tmp = out.join("model.bpk.tmp");
-    save(model, &tmp)?;
-    std::fs::rename(&tmp, &model_path)?;
-    let (test_indices, test_captures) = held_out.listing(config.simulate.is_none());
-    let report = TrainReport {
-        history,
-        test_indices,
-        test_captures,
-        model_path,
-        seconds: start.elapsed().as_secs_f64(),
-        finished: true,
-        init_comparison: None,
-        kept_epochs: Vec::new(),
-        kept_start: false,
-    };
-    let json = serde_json::json!({
-        "method": config.method,
-        "config": config,
-        "net": model.settings(),
-        "report": report,
-        "macs_per_input": model.macs(),
-        "parameters": model.num_params(),
-    });
-    crate::train::write_atomically(&out.join(run_files::REPORT), &[serde_json::to_string_pretty(&json)?.as_bytes()])?;
-    crate::train::curves(&report.history).save(out.join(run_files::CURVES))?;
+    let report = TrainReport::finished(history, held_out.listing(config.simulate.is_none()), out, start);
+    let fields = crate::train::run_fields([
+        ("method", serde_json::to_value(config.method)?),
+        ("config", serde_json::to_value(config)?),
+        ("net", serde_json::to_value(model.settings())?),
+        ("macs_per_input", model.macs().into()),
+        ("parameters", model.num_params().into()),
+    ]);
+    crate::train::write_finished_run(out, &report, |tmp| save(model, tmp), fields)?;
     Ok(report)
 }
 

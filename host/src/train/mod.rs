@@ -689,30 +689,19 @@ fn finish(
         }
         _ => None,
     };
-    let model_path = out.join(run_files::MODEL);
-    let tmp = out.join("model.bpk.tmp");
-    model::save(&model, &tmp)?;
-    std::fs::rename(&tmp, &model_path)?;
     let report = TrainReport {
-        history,
-        test_indices,
-        test_captures,
-        model_path,
-        seconds: start.elapsed().as_secs_f64(),
-        finished: true,
         init_comparison,
         kept_epochs,
         kept_start,
+        ..TrainReport::finished(history, (test_indices, test_captures), out, start)
     };
     let side = config.views.input_side(config.view_size as usize);
-    let json = serde_json::json!({
-        "config": config,
-        "report": report,
-        "macs_per_input": config.net().macs(side),
-        "parameters": model.num_params(),
-    });
-    write_atomically(&out.join(run_files::REPORT), &[serde_json::to_string_pretty(&json)?.as_bytes()])?;
-    curves(&report.history).save(out.join(run_files::CURVES))?;
+    let fields = run_fields([
+        ("config", serde_json::to_value(config)?),
+        ("macs_per_input", config.net().macs(side).into()),
+        ("parameters", model.num_params().into()),
+    ]);
+    write_finished_run(out, &report, |tmp| model::save(&model, tmp), fields)?;
     Ok(report)
 }
 

@@ -62,6 +62,27 @@ pub struct TrainReport {
 }
 
 impl TrainReport {
+    /// A finished run's report: its curve, its held-out captures (indices
+    /// and names) and its model in `out`, nothing kept back.
+    pub fn finished(
+        history: Vec<EpochLog>,
+        (test_indices, test_captures): (Vec<usize>, Vec<String>),
+        out: &Path,
+        start: Instant,
+    ) -> TrainReport {
+        TrainReport {
+            history,
+            test_indices,
+            test_captures,
+            model_path: out.join(run_files::MODEL),
+            seconds: start.elapsed().as_secs_f64(),
+            finished: true,
+            init_comparison: None,
+            kept_epochs: Vec::new(),
+            kept_start: false,
+        }
+    }
+
     /// A run stopped after the epochs asked for (`--stop-after-epochs`):
     /// its curve so far and its checkpoint in `out`, no model yet.
     pub fn unfinished(history: Vec<EpochLog>, out: &Path, start: Instant) -> TrainReport {
@@ -336,4 +357,31 @@ pub fn load_model(path: &Path, device: &Device) -> anyhow::Result<CountModel> {
             .net(),
     };
     model::load_as(path, &config, device)
+}
+
+/// Write a finished run into `out`: its model (saved by `save` to a
+/// temporary file, then renamed, so a stop never leaves half a model at
+/// [`TrainReport::model_path`]), `train.json` (the run's own `fields` and the
+/// report under `report`) and the curves.
+pub(crate) fn write_finished_run(
+    out: &Path,
+    report: &TrainReport,
+    save: impl FnOnce(&Path) -> anyhow::Result<()>,
+    mut fields: serde_json::Map<String, serde_json::Value>,
+) -> anyhow::Result<()> {
+    let tmp = out.join("model.bpk.tmp");
+    save(&tmp)?;
+    std::fs::rename(&tmp, &report.model_path)?;
+    fields.insert("report".into(), serde_json::to_value(report)?);
+    let json = serde_json::Value::Object(fields);
+    write_atomically(&out.join(run_files::REPORT), &[serde_json::to_string_pretty(&json)?.as_bytes()])?;
+    curves(&report.history).save(out.join(run_files::CURVES))?;
+    Ok(())
+}
+
+/// A run's own fields of `train.json`, by name.
+pub(crate) fn run_fields<const N: usize>(
+    fields: [(&str, serde_json::Value); N],
+) -> serde_json::Map<String, serde_json::Value> {
+    fields.into_iter().map(|(name, value)| (name.to_string(), value)).collect()
 }
