@@ -340,7 +340,7 @@ impl<'a> Input<'a> {
 /// broadcast once for the `B` blocks.
 ///
 /// # Safety
-/// `reads` holds pointers as [`Reads`] says, `P <= TILE`, and `weights` has
+/// `reads` holds places as [`Reads`] says, `P <= TILE`, and `weights` has
 /// `B` blocks of `block_len >= reads.taps * reads.groups * GROUP` bytes.
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
 unsafe fn accumulate<const B: usize, const P: usize>(
