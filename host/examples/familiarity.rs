@@ -7,7 +7,12 @@
 //!   (the per-count means of z' on the calibration set, in real units);
 //! - `cosine`: 1 - the largest cosine between z' and a centroid;
 //! - `msp`: 1 - the largest softmax probability (uniform prior);
-//! - `energy`: -logsumexp of the scaled logits.
+//! - `energy`: -logsumexp of the scaled logits;
+//! - `maha`: the least per-class Mahalanobis distance with a diagonal
+//!   covariance (each dimension's variance within the count, on the
+//!   calibration set);
+//! - `knn`: the squared distance to the 5th nearest calibration capture's z'
+//!   (leave-one-out on the calibration set itself).
 //!
 //! For each score: the AUROC of the familiar set against each unfamiliar
 //! one, and at the threshold that flags `SHARE` (default 1 %) of the
@@ -84,8 +89,30 @@ fn main() -> anyhow::Result<()> {
     for (m, &k) in centroids.iter_mut().zip(&n) {
         m.iter_mut().for_each(|v| *v /= k.max(1) as f64);
     }
-    let names = ["centroid", "cosine", "msp", "energy"];
-    let score = |z: &[f32], logits: &[i32]| -> [f64; 4] {
+    // Per count, each dimension's variance of z' (a floor keeps a dimension
+    // that never moves from dividing by zero).
+    let mut var = vec![vec![0f64; 128]; classes];
+    for ((z, _), row) in cal.iter().zip(&calibration.rows) {
+        let c = row.count.unwrap_or(0) as usize;
+        for ((v, &a), &m) in var[c].iter_mut().zip(z).zip(&centroids[c]) {
+            *v += (a as f64 - m).powi(2);
+        }
+    }
+    for (v, &k) in var.iter_mut().zip(&n) {
+        v.iter_mut().for_each(|x| *x = (*x / k.max(1) as f64).max(1e-6));
+    }
+    let bank: Vec<&Vec<f32>> = cal.iter().map(|(z, _)| z).collect();
+    const K: usize = 5;
+    // The squared distance to the K-th nearest bank entry, skipping `skip`
+    // exact matches (the capture itself when it is in the bank).
+    let knn = |z: &[f32], skip: usize| {
+        let mut d: Vec<f64> =
+            bank.iter().map(|b| b.iter().zip(z).map(|(&x, &y)| (x as f64 - y as f64).powi(2)).sum::<f64>()).collect();
+        let at = (K - 1 + skip).min(d.len() - 1);
+        *d.select_nth_unstable_by(at, f64::total_cmp).1
+    };
+    let names = ["centroid", "cosine", "msp", "energy", "maha", "knn"];
+    let score = |z: &[f32], logits: &[i32], skip: usize| -> [f64; 6] {
         let d2 = |m: &[f64]| z.iter().zip(m).map(|(&a, &b)| (a as f64 - b).powi(2)).sum::<f64>();
         let cos = |m: &[f64]| {
             let norm = m.iter().map(|v| v * v).sum::<f64>().sqrt().max(1e-12);
@@ -97,10 +124,17 @@ fn main() -> anyhow::Result<()> {
         let l: Vec<f64> = logits.iter().map(|&v| v as f64 * scale as f64).collect();
         let max = l.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
         let sum: f64 = l.iter().map(|v| (v - max).exp()).sum();
-        [nearest, 1.0 - best_cos, 1.0 - 1.0 / sum, -(max + sum.ln())]
+        let maha = centroids
+            .iter()
+            .zip(&var)
+            .zip(&n)
+            .filter(|(_, k)| **k > 0)
+            .map(|((m, v), _)| z.iter().zip(m).zip(v).map(|((&a, &b), &s)| (a as f64 - b).powi(2) / s).sum::<f64>())
+            .fold(f64::INFINITY, f64::min);
+        [nearest, 1.0 - best_cos, 1.0 - 1.0 / sum, -(max + sum.ln()), maha, knn(z, skip)]
     };
-    let cal_scores: Vec<[f64; 4]> = cal.iter().map(|(z, l)| score(z, l)).collect();
-    let thresholds: Vec<f64> = (0..4)
+    let cal_scores: Vec<[f64; 6]> = cal.iter().map(|(z, l)| score(z, l, 1)).collect();
+    let thresholds: Vec<f64> = (0..names.len())
         .map(|k| {
             let mut v: Vec<f64> = cal_scores.iter().map(|s| s[k]).collect();
             v.sort_by(f64::total_cmp);
@@ -108,12 +142,12 @@ fn main() -> anyhow::Result<()> {
         })
         .collect();
     let costs = CostModel::default();
-    let mut familiar: Option<Vec<[f64; 4]>> = None;
+    let mut familiar: Option<Vec<[f64; 6]>> = None;
     println!("flag threshold: the calibration set's top {:.1} %", 100.0 * share);
     for path in &args[2..] {
         let set = load(Path::new(path), &options)?;
         let t = traces(&net, &set);
-        let scores: Vec<[f64; 4]> = t.iter().map(|(z, l)| score(z, l)).collect();
+        let scores: Vec<[f64; 6]> = t.iter().map(|(z, l)| score(z, l, 0)).collect();
         let decided: Vec<(bool, bool)> = t
             .iter()
             .zip(&set.rows)
@@ -125,7 +159,7 @@ fn main() -> anyhow::Result<()> {
             .collect();
         let wrong = decided.iter().filter(|d| d.0).count().max(1);
         println!("{path}: {} captures, {} wrong at the helper's count", set.len(), wrong);
-        for k in 0..4 {
+        for k in 0..names.len() {
             let flagged: Vec<bool> = scores.iter().map(|s| s[k] > thresholds[k]).collect();
             let share_flagged = flagged.iter().filter(|&&f| f).count() as f64 / set.len() as f64;
             let caught = decided.iter().zip(&flagged).filter(|(d, f)| d.0 && **f).count() as f64 / wrong as f64;
