@@ -12,7 +12,8 @@
 //!   covariance (each dimension's variance within the count, on the
 //!   calibration set);
 //! - `knn`: the squared distance to the 5th nearest calibration capture's z'
-//!   (leave-one-out on the calibration set itself).
+//!   (leave-one-out on the calibration set itself; `BANK=N`: among every
+//!   (2,000 / N)-th calibration capture only).
 //!
 //! For each score: the AUROC of the familiar set against each unfamiliar
 //! one, and at the threshold that flags `SHARE` (default 1 %) of the
@@ -101,7 +102,11 @@ fn main() -> anyhow::Result<()> {
     for (v, &k) in var.iter_mut().zip(&n) {
         v.iter_mut().for_each(|x| *x = (*x / k.max(1) as f64).max(1e-6));
     }
-    let bank: Vec<&Vec<f32>> = cal.iter().map(|(z, _)| z).collect();
+    // The neighbours: every calibration capture, or (`BANK=N`) every
+    // (len / N)-th, as a blob could carry.
+    let bank_size: usize = std::env::var("BANK").ok().and_then(|s| s.parse().ok()).unwrap_or(cal.len());
+    let step = (cal.len() / bank_size.clamp(1, cal.len())).max(1);
+    let bank: Vec<&Vec<f32>> = cal.iter().step_by(step).map(|(z, _)| z).collect();
     const K: usize = 5;
     // The squared distance to the K-th nearest bank entry, skipping `skip`
     // exact matches (the capture itself when it is in the bank).
@@ -133,7 +138,8 @@ fn main() -> anyhow::Result<()> {
             .fold(f64::INFINITY, f64::min);
         [nearest, 1.0 - best_cos, 1.0 - 1.0 / sum, -(max + sum.ln()), maha, knn(z, skip)]
     };
-    let cal_scores: Vec<[f64; 6]> = cal.iter().map(|(z, l)| score(z, l, 1)).collect();
+    let cal_scores: Vec<[f64; 6]> =
+        cal.iter().enumerate().map(|(i, (z, l))| score(z, l, usize::from(i % step == 0))).collect();
     let thresholds: Vec<f64> = (0..names.len())
         .map(|k| {
             let mut v: Vec<f64> = cal_scores.iter().map(|s| s[k]).collect();
