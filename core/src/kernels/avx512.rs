@@ -20,7 +20,7 @@
 //! build enables the features). The same tests run against every kernel set.
 #![allow(unsafe_code)]
 
-use super::packed::{self, GROUP, Geometry, PackedConv, PackedShortcut, as_u8};
+use super::packed::{self, GROUP, Geometry, PackedConv, PackedShortcut, as_u8, as_u8_mut};
 use super::{KernelError, MAX_CHANNELS, Tensor};
 use crate::quant::Requant;
 use core::arch::x86_64::*;
@@ -283,7 +283,7 @@ impl<'a> Input<'a> {
             } else if g.direct(oy, ox) {
                 // The window lies inside the tensor: base + offset + c_in
                 // <= h * w * c_in <= bytes.len() (`packed::check`).
-                let base = ((oy * g.stride - g.pad) * g.w + ox * g.stride - g.pad) * g.c_in;
+                let base = g.window_start(oy, ox);
                 for (at, off) in r.at.iter_mut().zip(&self.offsets[..g.k * g.k]) {
                     at[j] = (base + off) as u32;
                 }
@@ -319,7 +319,7 @@ impl<'a> Input<'a> {
         let g = &self.g;
         let row = g.k * g.c_in;
         if row <= 16 && g.direct_rows(oy, ox) && dst.len() >= (g.k - 1) * row + 16 {
-            let base = ((oy * g.stride - g.pad) * g.w + ox * g.stride - g.pad) * g.c_in;
+            let base = g.window_start(oy, ox);
             for ky in 0..g.k {
                 let from = base + ky * g.w * g.c_in;
                 if let (Some(src), Some(d)) = (self.bytes.get(from..from + 16), dst.get_mut(ky * row..ky * row + 16)) {
@@ -480,12 +480,6 @@ unsafe fn pass<const B: usize, const P: usize>(
     }
 }
 
-/// `out` reinterpreted as bytes.
-fn as_u8_mut(x: &mut [i8]) -> &mut [u8] {
-    // SAFETY: i8 and u8 have the same size, alignment and validity.
-    unsafe { core::slice::from_raw_parts_mut(x.as_mut_ptr().cast(), x.len()) }
-}
-
 #[target_feature(enable = "avx512f")]
 fn load_i32x16(v: &[i32]) -> __m512i {
     let mut a = [0i32; LANES];
@@ -516,16 +510,10 @@ fn conv_u8(
     (oh, ow): (usize, usize),
 ) {
     let g = Geometry::of(x, conv);
-    let layer = Layer {
-        conv,
-        g,
-        shortcut: shortcut.map(|s| (s, Geometry::of(&s.input, &s.conv))),
-        zp_out,
-        lo: if relu { zp_out } else { -128 },
-    };
+    let shortcut = shortcut.map(|s| (s, Geometry::of(&s.input, &s.conv)));
+    let layer = Layer { conv, g, shortcut, zp_out, lo: if relu { zp_out } else { -128 } };
     let input = Input::new(as_u8(x.data), x.zero_point, g);
-    let sc_input =
-        shortcut.map(|s| Input::new(as_u8(s.input.data), s.input.zero_point, Geometry::of(&s.input, &s.conv)));
+    let sc_input = shortcut.map(|(s, sg)| Input::new(as_u8(s.input.data), s.input.zero_point, sg));
     let blocks = conv.c_out.div_ceil(LANES);
     let widest = passes(blocks).map(|(_, b)| b).max().unwrap_or(1);
     let pixels =

@@ -284,6 +284,12 @@ impl Geometry {
         self.c_in.is_multiple_of(4) && self.direct_rows(oy, ox)
     }
 
+    /// The first byte of output pixel (`oy`, `ox`)'s kernel window, for a
+    /// window inside the input ([`Geometry::direct_rows`]).
+    pub fn window_start(&self, oy: usize, ox: usize) -> usize {
+        ((oy * self.stride - self.pad) * self.w + ox * self.stride - self.pad) * self.c_in
+    }
+
     /// Whether the kernel window of output pixel (`oy`, `ox`) lies inside
     /// the input (whatever `c_in`).
     pub fn direct_rows(&self, oy: usize, ox: usize) -> bool {
@@ -295,7 +301,7 @@ impl Geometry {
     /// `oy`) and each tap's offset from it (`offsets[..k * k]`).
     pub fn direct_offsets(&self, oy: usize, xs: &[usize], bases: &mut [usize], offsets: &mut [usize; 9]) {
         for (b, &ox) in bases.iter_mut().zip(xs) {
-            *b = ((oy * self.stride - self.pad) * self.w + ox * self.stride - self.pad) * self.c_in;
+            *b = self.window_start(oy, ox);
         }
         for ky in 0..self.k {
             for kx in 0..self.k {
@@ -421,5 +427,15 @@ pub(crate) fn as_u8(x: &[i8]) -> &[u8] {
     #[allow(unsafe_code)]
     unsafe {
         core::slice::from_raw_parts(x.as_ptr().cast(), x.len())
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+/// `v` reinterpreted as bytes, writable.
+pub(crate) fn as_u8_mut(x: &mut [i8]) -> &mut [u8] {
+    // SAFETY: i8 and u8 have the same size, alignment and validity.
+    #[allow(unsafe_code)]
+    unsafe {
+        core::slice::from_raw_parts_mut(x.as_mut_ptr().cast(), x.len())
     }
 }
