@@ -11,6 +11,12 @@
 //! - `maha`: the least per-class Mahalanobis distance with a diagonal
 //!   covariance (each dimension's variance within the count, on the
 //!   calibration set);
+//! - `maha-s`: the same with each variance shrunk halfway to the mean
+//!   variance over every count and dimension (between `centroid`, which
+//!   treats every dimension alike, and `maha`);
+//! - `c|m`, `c|m-s`: either of `centroid` and `maha` (or `maha-s`) past its
+//!   own threshold: the larger of the two, each divided by its calibration
+//!   quantile at `SHARE`, thresholded again at `SHARE`;
 //! - `knn`: the squared distance to the 5th nearest calibration capture's z'
 //!   (leave-one-out on the calibration set itself; `BANK=N`: among every
 //!   (2,000 / N)-th calibration capture only).
@@ -102,6 +108,9 @@ fn main() -> anyhow::Result<()> {
     for (v, &k) in var.iter_mut().zip(&n) {
         v.iter_mut().for_each(|x| *x = (*x / k.max(1) as f64).max(1e-6));
     }
+    let live_var: Vec<f64> = var.iter().zip(&n).filter(|(_, k)| **k > 0).flat_map(|(v, _)| v.clone()).collect();
+    let mean_var = live_var.iter().sum::<f64>() / live_var.len().max(1) as f64;
+    let shrunk: Vec<Vec<f64>> = var.iter().map(|v| v.iter().map(|x| 0.5 * x + 0.5 * mean_var).collect()).collect();
     // The neighbours: every calibration capture, or (`BANK=N`) every
     // (len / N)-th, as a blob could carry.
     let bank_size: usize = std::env::var("BANK").ok().and_then(|s| s.parse().ok()).unwrap_or(cal.len());
@@ -116,8 +125,9 @@ fn main() -> anyhow::Result<()> {
         let at = (K - 1 + skip).min(d.len() - 1);
         *d.select_nth_unstable_by(at, f64::total_cmp).1
     };
-    let names = ["centroid", "cosine", "msp", "energy", "maha", "knn"];
-    let score = |z: &[f32], logits: &[i32], skip: usize| -> [f64; 6] {
+    let names = ["centroid", "cosine", "msp", "energy", "maha", "knn", "maha-s", "c|m", "c|m-s"];
+    const N: usize = 9;
+    let score = |z: &[f32], logits: &[i32], skip: usize| -> [f64; N] {
         let d2 = |m: &[f64]| z.iter().zip(m).map(|(&a, &b)| (a as f64 - b).powi(2)).sum::<f64>();
         let cos = |m: &[f64]| {
             let norm = m.iter().map(|v| v * v).sum::<f64>().sqrt().max(1e-12);
@@ -129,31 +139,41 @@ fn main() -> anyhow::Result<()> {
         let l: Vec<f64> = logits.iter().map(|&v| v as f64 * scale as f64).collect();
         let max = l.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
         let sum: f64 = l.iter().map(|v| (v - max).exp()).sum();
-        let maha = centroids
-            .iter()
-            .zip(&var)
-            .zip(&n)
-            .filter(|(_, k)| **k > 0)
-            .map(|((m, v), _)| z.iter().zip(m).zip(v).map(|((&a, &b), &s)| (a as f64 - b).powi(2) / s).sum::<f64>())
-            .fold(f64::INFINITY, f64::min);
-        [nearest, 1.0 - best_cos, 1.0 - 1.0 / sum, -(max + sum.ln()), maha, knn(z, skip)]
+        let maha_of = |var: &[Vec<f64>]| {
+            centroids
+                .iter()
+                .zip(var)
+                .zip(&n)
+                .filter(|(_, k)| **k > 0)
+                .map(|((m, v), _)| z.iter().zip(m).zip(v).map(|((&a, &b), &s)| (a as f64 - b).powi(2) / s).sum::<f64>())
+                .fold(f64::INFINITY, f64::min)
+        };
+        let (maha, maha_s) = (maha_of(&var), maha_of(&shrunk));
+        // The two either-or scores are filled in once the single scores' thresholds are known.
+        [nearest, 1.0 - best_cos, 1.0 - 1.0 / sum, -(max + sum.ln()), maha, knn(z, skip), maha_s, 0.0, 0.0]
     };
-    let cal_scores: Vec<[f64; 6]> =
+    let quantile = |scores: &[[f64; N]], k: usize| {
+        let mut v: Vec<f64> = scores.iter().map(|s| s[k]).collect();
+        v.sort_by(f64::total_cmp);
+        v[((1.0 - share) * (v.len() - 1) as f64).round() as usize]
+    };
+    let mut cal_scores: Vec<[f64; N]> =
         cal.iter().enumerate().map(|(i, (z, l))| score(z, l, usize::from(i % step == 0))).collect();
-    let thresholds: Vec<f64> = (0..names.len())
-        .map(|k| {
-            let mut v: Vec<f64> = cal_scores.iter().map(|s| s[k]).collect();
-            v.sort_by(f64::total_cmp);
-            v[((1.0 - share) * (v.len() - 1) as f64).round() as usize]
-        })
-        .collect();
+    let (t_centroid, t_maha, t_maha_s) = (quantile(&cal_scores, 0), quantile(&cal_scores, 4), quantile(&cal_scores, 6));
+    let either = |s: &mut [f64; N]| {
+        s[7] = (s[0] / t_centroid).max(s[4] / t_maha);
+        s[8] = (s[0] / t_centroid).max(s[6] / t_maha_s);
+    };
+    cal_scores.iter_mut().for_each(either);
+    let thresholds: Vec<f64> = (0..names.len()).map(|k| quantile(&cal_scores, k)).collect();
     let costs = CostModel::default();
-    let mut familiar: Option<Vec<[f64; 6]>> = None;
+    let mut familiar: Option<Vec<[f64; N]>> = None;
     println!("flag threshold: the calibration set's top {:.1} %", 100.0 * share);
     for path in &args[2..] {
         let set = load(Path::new(path), &options)?;
         let t = traces(&net, &set);
-        let scores: Vec<[f64; 6]> = t.iter().map(|(z, l)| score(z, l, 0)).collect();
+        let mut scores: Vec<[f64; N]> = t.iter().map(|(z, l)| score(z, l, 0)).collect();
+        scores.iter_mut().for_each(either);
         let decided: Vec<(bool, bool)> = t
             .iter()
             .zip(&set.rows)

@@ -232,9 +232,10 @@ fn randomisation_is_opt_in_per_kind_keeps_the_grasp_and_counts_no_clutter() {
         n: 4,
         ..SimConfig::default()
     };
-    for kinds in
-        ["clutter", "texture", "light", "camera", "material", "blur", "noise", "jpeg", "hand", "framing", "all"]
-    {
+    for kinds in [
+        "clutter", "texture", "light", "camera", "material", "blur", "noise", "jpeg", "hand", "framing", "backdrop",
+        "all",
+    ] {
         let randomized = SimConfig { randomize: kinds.parse().unwrap(), ..standard.clone() };
         for i in 0..2 {
             let (a, b) = (simulate_capture(&standard, i).unwrap(), simulate_capture(&randomized, i).unwrap());

@@ -51,7 +51,9 @@ pub struct Args {
     /// material (matte to mirror-like), blur (on about half the views), noise
     /// (0.5-8 levels of sensor noise), jpeg (compression at quality 40-95),
     /// hand (another gripper's look: link thickness, palm shape, flange,
-    /// each part's colour).
+    /// each part's colour), framing (the lens zoomed out 1-2x, the grasp off
+    /// centre, more roll), backdrop (a pale plain studio instead of the
+    /// patterned room, on 60 % of captures).
     /// The shifted style's looks are never drawn by it.
     #[arg(long, default_value_t = Randomize::default())]
     randomize: Randomize,

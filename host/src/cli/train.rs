@@ -46,7 +46,7 @@ pub struct Args {
     #[arg(long, default_value_t = sim().held_out_counts)]
     held_out_counts: CountSpec,
     /// Domain randomisation of the simulated training captures: `none`,
-    /// `all`, or some of clutter,texture,light,camera,material,blur,noise,jpeg,hand,framing
+    /// `all`, or some of clutter,texture,light,camera,material,blur,noise,jpeg,hand,framing,backdrop
     /// (`handcount simulate --help`). The held-out set stays standard.
     #[arg(long, default_value_t = sim().randomize)]
     randomize: Randomize,

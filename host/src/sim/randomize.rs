@@ -49,12 +49,18 @@ pub struct Randomize {
     /// in (the image centre shifted), and rolled up to 25 degrees more.
     #[serde(default)]
     pub framing: bool,
+    /// A studio instead of the patterned room, on six captures in ten: table,
+    /// walls and bin plain or softly shaded, pale and nearly grey (the
+    /// seamless backdrops of a bench cell, which the standard room's
+    /// saturated stripes and checks never are).
+    #[serde(default)]
+    pub backdrop: bool,
 }
 
 impl Randomize {
     /// The kinds by name, in the order `--randomize` lists them.
-    pub const KINDS: [&str; 10] =
-        ["clutter", "texture", "light", "camera", "material", "blur", "noise", "jpeg", "hand", "framing"];
+    pub const KINDS: [&str; 11] =
+        ["clutter", "texture", "light", "camera", "material", "blur", "noise", "jpeg", "hand", "framing", "backdrop"];
 
     /// Every kind.
     pub const ALL: Randomize = Randomize {
@@ -68,9 +74,10 @@ impl Randomize {
         jpeg: true,
         hand: true,
         framing: true,
+        backdrop: true,
     };
 
-    fn flags(&self) -> [bool; 10] {
+    fn flags(&self) -> [bool; 11] {
         [
             self.clutter,
             self.texture,
@@ -82,6 +89,7 @@ impl Randomize {
             self.jpeg,
             self.hand,
             self.framing,
+            self.backdrop,
         ]
     }
 
@@ -95,9 +103,9 @@ impl Randomize {
 impl FromStr for Randomize {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        let [clutter, texture, light, camera, material, blur, noise, jpeg, hand, framing] =
+        let [clutter, texture, light, camera, material, blur, noise, jpeg, hand, framing, backdrop] =
             parse_kinds(s, Randomize::KINDS)?;
-        Ok(Randomize { clutter, texture, light, camera, material, blur, noise, jpeg, hand, framing })
+        Ok(Randomize { clutter, texture, light, camera, material, blur, noise, jpeg, hand, framing, backdrop })
     }
 }
 
@@ -184,6 +192,41 @@ pub fn world<R: Rng>(world: &mut World, shape: ObjectShape, r: Randomize, rng: &
     if r.hand {
         hand(world, rng);
     }
+    if r.backdrop && rng.random_bool(0.6) {
+        backdrop(&mut world.room, rng);
+    }
+}
+
+/// A pale, nearly grey surface colour (linear), as a painted backdrop or a
+/// bench top is: grey 0.45-0.95 in sRGB, a tenth to a quarter of it a hue.
+fn studio_colour<R: Rng>(rng: &mut R) -> Vec3 {
+    let grey = Vec3::splat(super::linear(rng.random_range(0.45..0.95)));
+    let tint = rng.random_range(0.0..0.25);
+    grey * (1.0 - tint) + random_colour(rng) * tint
+}
+
+/// [`Randomize::backdrop`]: one colour for every wall (a seamless backdrop),
+/// another for the table, the bin the table's and a tray's height (0.5-3 cm:
+/// a bench, not a bin); each surface plain or, a third of the time, a soft
+/// shading between two close tones.
+fn backdrop<R: Rng>(room: &mut super::render::Room, rng: &mut R) {
+    let (wall, table) = (studio_colour(rng), studio_colour(rng));
+    let studio = |colour: Vec3, rng: &mut R| super::render::Pattern {
+        a: colour,
+        b: colour * rng.random_range(0.75..0.95),
+        frequency: if rng.random_bool(1.0 / 3.0) { rng.random_range(1.0..4.0) } else { 0.0 },
+        checker: false,
+        rings: false,
+        noise: true,
+        sin: 0.0,
+        cos: 1.0,
+    };
+    for w in room.wall.iter_mut() {
+        *w = studio(wall, rng);
+    }
+    room.table = studio(table, rng);
+    room.bin.albedo = table * rng.random_range(0.85..1.0);
+    room.bin_height = rng.random_range(0.005..0.03);
 }
 
 /// A colour a gripper part may have: dark or light metal, black or white
