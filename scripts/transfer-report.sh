@@ -45,7 +45,8 @@ for shape in $shapes; do
     def scores(e): { accuracy: e.accuracy, rmse: e.rmse, over_count_rate: e.over_count_rate, under_count_rate: e.under_count_rate,
                      per_count_accuracy: e.per_count_accuracy, look_again_rate: e.decision.look_again_rate,
                      acted_over_count_rate: e.decision.acted_over_count_rate,
-                     unfamiliar_rate: e.familiarity.unfamiliar_rate, wrong_flagged: e.familiarity.wrong_flagged };
+                     unfamiliar_rate: e.familiarity.unfamiliar_rate, wrong_flagged: e.familiarity.wrong_flagged,
+                     wrong_not_acted: e.familiarity.wrong_not_acted };
     { shape: $shape, measured_at_commit: $commit, model: ("../" + $shape + ".hcm and model.bpk"),
       look: "handcount second-look --n 300 --counts paper; fine-tuning seed 73, test seed 74 (docs/SEEDS.md)",
       crops: $ds[0].view_crops,
@@ -58,7 +59,7 @@ for shape in $shapes; do
     > "models/$shape/transfer.json"
   j="models/$shape/transfer.json"
   row() { # row LABEL JQ-PATH
-    jq -r --arg l "$1" "$2 as \$r | \"| \(\$l) | \(\$r.accuracy * 10000 | round / 100) % | \(\$r.rmse * 1000 | round / 1000) | \(\$r.over_count_rate * 10000 | round / 100) / \(\$r.under_count_rate * 10000 | round / 100) % | \(\$r.look_again_rate * 10000 | round / 100) / \(\$r.acted_over_count_rate * 10000 | round / 100) % | \(\$r.unfamiliar_rate * 10000 | round / 100) / \(\$r.wrong_flagged * 10000 | round / 100) % |\"" "$j"
+    jq -r --arg l "$1" "$2 as \$r | \"| \(\$l) | \(\$r.accuracy * 10000 | round / 100) % | \(\$r.rmse * 1000 | round / 1000) | \(\$r.over_count_rate * 10000 | round / 100) / \(\$r.under_count_rate * 10000 | round / 100) % | \(\$r.look_again_rate * 10000 | round / 100) / \(\$r.acted_over_count_rate * 10000 | round / 100) % | \(\$r.unfamiliar_rate * 10000 | round / 100) / \(\$r.wrong_flagged * 10000 | round / 100) / \(\$r.wrong_not_acted * 10000 | round / 100) % |\"" "$j"
   }
   replace_section "models/$shape/README.md" "## A second look: another renderer's cell" <<MD
 The int8 blob through the core on captures from an independent renderer
@@ -72,7 +73,7 @@ $(jq -r '.fine_tuned.seconds / 6 | round / 10' "$j") minutes with the export). M
 \`scripts/transfer-report.sh\` at commit \`$(jq -r .measured_at_commit "$j")\`;
 every figure in \`transfer.json\`.
 
-| model | accuracy | RMSE | over / under | decision helper: looks again / over-counts acted on | unfamiliar (not acted on) / wrong counts flagged |
+| model | accuracy | RMSE | over / under | decision helper: looks again / over-counts acted on | unfamiliar (not acted on) / wrong counts flagged / wrong counts not acted on (unfamiliar or looked again) |
 | --- | --- | --- | --- | --- | --- |
 $(row "shipped, as recorded" .zero_shot)
 $(row "shipped, cropped" .zero_shot_cropped)

@@ -57,10 +57,13 @@
 //!   24  4  offset of the requantization: per output channel i32 m, u8 n,
 //!          3 zero bytes (for a shortcut conv: its accumulator to the next
 //!          conv's accumulator scale; none for flatten: zero)
-//!   28  4  offset of the familiarity statistics (the projection layer
-//!          only, and optional: zero for none; every other layer zero):
-//!          i32 threshold, then `classes` centroids of z', 128 i8 each, at
-//!          the classifier input scale s' (zero point 0); see the contract's
+//!   28  4  offset of the familiarity statistics (optional, on at most
+//!          one layer: zero for none): on the global average pool, i32
+//!          threshold, `classes` centroids of the pooled features, c_out i8
+//!          each at the pool's output scale and zero point, then `classes` x
+//!          c_out u16 weights; on the projection (blobs made before the pool
+//!          carried them), i32 threshold, then `classes` centroids of z', 128
+//!          i8 each at the classifier input scale s'; see the contract's
 //!          "Familiarity"
 //! data sections (each starts 4-aligned)
 //! CRC-32 (IEEE 802.3, as zlib) of every byte before it, 4 bytes
@@ -374,7 +377,7 @@ pub struct LayerRecord {
     pub weights: u32,
     pub bias: u32,
     pub requant: u32,
-    /// The familiarity statistics' offset (0: none; the projection layer only).
+    /// The familiarity statistics' offset (0: none; the pool or the projection only).
     pub familiarity: u32,
 }
 
@@ -487,47 +490,116 @@ pub struct Layer<'a> {
     pub packed: bool,
     bias: &'a [u8],
     requant: &'a [u8],
-    /// The familiarity statistics (the projection layer's; empty for none).
+    /// The familiarity statistics (the pool's or the projection's; empty for none).
     familiarity: &'a [u8],
 }
 
+/// Which vector the familiarity statistics measure.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum Measured {
+    /// The pooled encoder features (the global average pool's output), with
+    /// a weight per count and feature: what the encoder saw of the look,
+    /// which the contrastive training does not teach it to forget.
+    PooledFeatures,
+    /// z' as the classifier reads it, unweighted (blobs made before the
+    /// pool carried the statistics; SupCon maps another look onto the
+    /// counts' clusters there, so it tells less).
+    ClassifierInput,
+}
+
 /// What the blob knows of the captures it was made on (the export's
-/// calibration set): where each count's z' lies, and how far from the
-/// nearest of them a familiar capture falls. The core measures every
-/// capture against it (the contract's "Familiarity").
+/// calibration set): where each count's vector lies, how much each value
+/// spreads within a count, and how far from the nearest count a familiar
+/// capture falls. The core measures every capture against it (the
+/// contract's "Familiarity").
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Statistics<'a> {
-    /// The largest squared distance (in steps of s') of a familiar capture.
+    /// The largest distance of a familiar capture.
     pub threshold: i32,
-    /// `classes` centroids of 128 i8 each.
+    /// The vector measured.
+    pub measured: Measured,
+    /// Values in a centroid (the measured vector's length).
+    pub dim: usize,
+    /// `classes` centroids of `dim` i8 each.
     centroids: &'a [u8],
+    /// `classes` x `dim` u16 weights, little-endian (empty: every weight
+    /// [`Statistics::UNIT_WEIGHT`], the classifier input's statistics).
+    weights: &'a [u8],
 }
 
 impl<'a> Statistics<'a> {
-    /// Bytes of the statistics of a model of `classes` counts.
-    pub const fn len(classes: usize) -> usize {
-        4 + classes * crate::fourier::N
+    /// The weight that leaves a squared difference as it is: the distance
+    /// is the weighted sum shifted right by [`Statistics::WEIGHT_SHIFT`].
+    pub const UNIT_WEIGHT: u32 = 1 << Self::WEIGHT_SHIFT;
+    pub const WEIGHT_SHIFT: u32 = 14;
+
+    /// Bytes of the statistics of `classes` counts measured on `measured`,
+    /// a vector of `dim` values.
+    pub const fn len(classes: usize, dim: usize, measured: Measured) -> usize {
+        match measured {
+            Measured::PooledFeatures => 4 + classes * dim * 3,
+            Measured::ClassifierInput => 4 + classes * dim,
+        }
     }
 
-    /// Read a section of [`Statistics::len`] bytes (the parser checked it).
-    fn read(section: &'a [u8]) -> Option<Statistics<'a>> {
+    /// Read a section of [`Statistics::len`] bytes (the parser sized it).
+    fn read(section: &'a [u8], classes: usize, dim: usize, measured: Measured) -> Option<Statistics<'a>> {
         let threshold = i32::from_le_bytes(*section.first_chunk::<4>()?);
-        (threshold >= 0).then(|| Statistics { threshold, centroids: &section[4..] })
+        let (centroids, weights) = section.get(4..)?.split_at_checked(classes * dim)?;
+        let weights_len = if measured == Measured::PooledFeatures { 2 * classes * dim } else { 0 };
+        let weights_valid =
+            weights.chunks_exact(2).all(|w| u16::from_le_bytes([w[0], w[1]]) as u32 <= 2 * Self::UNIT_WEIGHT);
+        (threshold >= 0 && weights.len() == weights_len && weights_valid).then_some(Statistics {
+            threshold,
+            measured,
+            dim,
+            centroids,
+            weights,
+        })
     }
 
     /// The centroid of count `c` (empty past the last).
     pub fn centroid(&self, c: usize) -> &'a [u8] {
-        self.centroids.get(c * crate::fourier::N..(c + 1) * crate::fourier::N).unwrap_or(&[])
+        self.centroids.get(c * self.dim..(c + 1) * self.dim).unwrap_or(&[])
     }
 
-    /// The least squared distance from `z` (z' as the classifier reads it)
-    /// to a centroid: exact in i32 (at most `128 * 254^2`).
-    pub fn distance(&self, z: &[i8; crate::fourier::N]) -> i32 {
-        self.centroids
-            .chunks_exact(crate::fourier::N)
-            .map(|c| z.iter().zip(c).map(|(&a, &b)| (a as i32 - b as i8 as i32).pow(2)).sum::<i32>())
+    /// The weight of value `i` for count `c` ([`Statistics::UNIT_WEIGHT`]
+    /// without weights).
+    pub fn weight(&self, c: usize, i: usize) -> u32 {
+        let at = 2 * (c * self.dim + i);
+        match self.weights.get(at..at + 2) {
+            Some(w) => u16::from_le_bytes([w[0], w[1]]) as u32,
+            None => Self::UNIT_WEIGHT,
+        }
+    }
+
+    /// The least weighted squared distance from `v` (the measured vector,
+    /// `dim` values) to a centroid: exact (the contract's "Familiarity").
+    pub fn distance(&self, v: &[i8]) -> i32 {
+        let classes = self.centroids.len() / self.dim.max(1);
+        (0..classes)
+            .map(|c| {
+                let sum: i64 = v
+                    .iter()
+                    .zip(self.centroid(c))
+                    .enumerate()
+                    .map(|(i, (&a, &b))| (a as i64 - b as i8 as i64).pow(2) * self.weight(c, i) as i64)
+                    .sum();
+                (sum >> Self::WEIGHT_SHIFT) as i32
+            })
             .min()
             .unwrap_or(0)
+    }
+}
+
+/// The vector a layer's familiarity statistics would measure (`None`: a
+/// layer that may not carry them).
+fn measured(kind: LayerKind, projection: bool) -> Option<Measured> {
+    match (kind, projection) {
+        (LayerKind::GlobalAveragePool, _) => Some(Measured::PooledFeatures),
+        (LayerKind::Dense, true) => Some(Measured::ClassifierInput),
+        _ => None,
     }
 }
 
@@ -745,6 +817,11 @@ impl<'a> Model<'a> {
                 }
             }
         }
+        // At most one set of familiarity statistics.
+        let mut with_statistics = (0..layers).filter(|&i| model.view(i).is_some_and(|l| !l.familiarity.is_empty()));
+        if let Some(second) = with_statistics.nth(1) {
+            return Err(BlobError::BadLayer(second as u8));
+        }
         let last = layers - 1;
         let projections = (0..layers).filter(|&i| model.view(i).is_some_and(|l| l.projection)).count();
         let projection_last = model.view(last).is_some_and(|l| l.projection);
@@ -801,11 +878,13 @@ impl<'a> Model<'a> {
         } else {
             (&b[..0], &b[..0])
         };
-        // Only the projection may carry the familiarity statistics.
-        let familiarity = match (rec.familiarity, rec.projection) {
+        // Only the pool (weighted) or the projection (older blobs) may carry
+        // the familiarity statistics.
+        let familiarity = match (rec.familiarity, measured(kind, rec.projection)) {
             (0, _) => &b[..0],
-            (at, true) => section(b, at, Statistics::len(self.classes)).filter(|s| Statistics::read(s).is_some())?,
-            (_, false) => return None,
+            (at, Some(m)) => section(b, at, Statistics::len(self.classes, c_out, m))
+                .filter(|s| Statistics::read(s, self.classes, c_out, m).is_some())?,
+            (_, None) => return None,
         };
         let requant = if kind == LayerKind::Flatten {
             if rec.weights != 0 || rec.bias != 0 || rec.requant != 0 || rec.relu {
@@ -838,8 +917,8 @@ impl<'a> Model<'a> {
     /// before they were, or without labelled calibration captures, do not:
     /// their captures' familiarity cannot be told).
     pub fn statistics(&self) -> Option<Statistics<'a>> {
-        let projection = (0..self.layers).filter_map(|i| self.view(i)).find(|l| l.projection)?;
-        Statistics::read(projection.familiarity)
+        let layer = (0..self.layers).filter_map(|i| self.view(i)).find(|l| !l.familiarity.is_empty())?;
+        Statistics::read(layer.familiarity, self.classes, layer.c_out, measured(layer.kind, layer.projection)?)
     }
 
     /// Layer `i` of the table (`None` past the end).
@@ -869,7 +948,7 @@ fn packed_sections_len(l: &Layer) -> usize {
         LayerKind::Conv | LayerKind::Shortcut => packed::packed_len(l.k, l.c_in, l.c_out),
         _ => l.weights.len(),
     };
-    weights.next_multiple_of(4) + l.bias.len() + l.requant.len() + l.familiarity.len()
+    weights.next_multiple_of(4) + l.bias.len() + l.requant.len() + l.familiarity.len().next_multiple_of(4)
 }
 
 /// Copy `bytes` to `out[*at..]`, move `*at` past them (to a multiple of 4);
@@ -1164,46 +1243,74 @@ mod tests {
         assert_eq!(pack_blob(&model, &mut p[..len - 1]), Err(BlobError::Truncated));
     }
 
-    /// `emit(&NET, 16, 3)` with familiarity statistics (threshold, three
-    /// centroids) appended and pointed to from layer `layer`'s record.
-    fn with_statistics(layer: usize, threshold: i32) -> ([u8; 8192], usize) {
+    /// `emit(&NET, 16, 3)` with familiarity statistics for a vector of
+    /// `dim` values (threshold, three centroids, then `weights` of each count
+    /// and value if any) appended and pointed to from layer `layer`'s record.
+    fn with_statistics(layer: usize, threshold: i32, dim: usize, weights: Option<u16>) -> ([u8; 8192], usize) {
         let mut b = emit(&NET, 16, 3);
         let at = total(&b) - CRC_LEN;
         b[at..at + 4].copy_from_slice(&threshold.to_le_bytes());
-        for (i, v) in b[at + 4..at + Statistics::len(3)].iter_mut().enumerate() {
+        for (i, v) in b[at + 4..at + 4 + 3 * dim].iter_mut().enumerate() {
             *v = (i % 7) as u8;
         }
-        let end = at + Statistics::len(3) + CRC_LEN;
+        let mut end = at + 4 + 3 * dim;
+        if let Some(w) = weights {
+            for k in 0..3 * dim {
+                b[end + 2 * k..end + 2 * k + 2].copy_from_slice(&w.to_le_bytes());
+            }
+            end += 6 * dim;
+        }
         let tail = HEADER_LEN + layer * LAYER_LEN + field::layer::FAMILIARITY.start;
         b[tail..tail + 4].copy_from_slice(&(at as u32).to_le_bytes());
+        end += CRC_LEN;
         seal(&mut b[..end]).unwrap();
         (b, end)
     }
 
     #[test]
-    fn familiarity_statistics_hang_off_the_projection_and_survive_packing() {
+    fn familiarity_statistics_hang_off_the_pool_or_the_projection_and_survive_packing() {
         let projection = (0..NET.len()).find(|&i| NET[i].1 & flag::PROJECTION != 0).unwrap();
-        let (b, len) = with_statistics(projection, 300);
+        let pool = (0..NET.len()).find(|&i| NET[i].0 == 3).unwrap();
+        // On the projection (older blobs): z' centroids, every weight the unit.
+        let (b, len) = with_statistics(projection, 300, 128, None);
         let model = Model::parse(&b[..len], 64, 8).unwrap();
         let stats = model.statistics().expect("statistics");
-        assert_eq!(stats.threshold, 300);
+        assert_eq!((stats.threshold, stats.measured, stats.dim), (300, Measured::ClassifierInput, 128));
         assert_eq!(&stats.centroid(1)[..3], &[2, 3, 4]);
         assert!(stats.centroid(3).is_empty());
         // The least squared distance, exactly: the zero vector to centroid 0.
-        let want: i32 = stats.centroid(0).iter().map(|&v| (v as i8 as i32).pow(2)).sum();
-        let others = (1..3).map(|c| stats.centroid(c).iter().map(|&v| (v as i8 as i32).pow(2)).sum::<i32>());
-        assert_eq!(stats.distance(&[0; 128]), others.fold(want, i32::min));
+        let sq = |c: usize| stats.centroid(c).iter().map(|&v| (v as i8 as i32).pow(2)).sum::<i32>();
+        assert_eq!(stats.distance(&[0; 128]), (0..3).map(sq).min().unwrap());
         let mut p = [0u8; 8192];
         let n = pack_blob(&model, &mut p).unwrap();
         assert_eq!(Model::parse(&p[..n], 64, 8).unwrap().statistics(), Some(stats));
-        // Blobs without them say so; on another layer, or with a negative
-        // threshold, they are refused.
+        // On the pool: six pooled features, weighted (here all 3/4 of the unit).
+        let (b, len) = with_statistics(pool, 20, 6, Some(3 << 12));
+        let model = Model::parse(&b[..len], 64, 8).unwrap();
+        let stats = model.statistics().expect("statistics");
+        assert_eq!((stats.threshold, stats.measured, stats.dim), (20, Measured::PooledFeatures, 6));
+        assert_eq!(stats.centroid(1), &[6, 0, 1, 2, 3, 4]);
+        assert_eq!(stats.weight(2, 5), 3 << 12);
+        let weighted = |c: usize| {
+            let sum: i64 = stats.centroid(c).iter().map(|&v| (v as i8 as i64 - 1).pow(2) * (3 << 12)).sum();
+            (sum >> 14) as i32
+        };
+        assert_eq!(stats.distance(&[1; 6]), (0..3).map(weighted).min().unwrap());
+        let n = pack_blob(&model, &mut p).unwrap();
+        assert_eq!(Model::parse(&p[..n], 64, 8).unwrap().statistics(), Some(stats));
+        // Blobs without them say so; on another layer, with a negative
+        // threshold, or with a weight above twice the unit, they are refused.
         let plain = emit(&NET, 16, 3);
         assert_eq!(Model::parse(&plain[..total(&plain)], 64, 8).map(|m| m.statistics()), Ok(None));
-        let (b, len) = with_statistics(0, 300);
+        let (b, len) = with_statistics(0, 300, 4, None);
         assert_eq!(Model::parse(&b[..len], 64, 8).unwrap_err(), BlobError::BadLayer(0));
-        let (b, len) = with_statistics(projection, -1);
+        let (b, len) = with_statistics(projection, -1, 128, None);
         assert_eq!(Model::parse(&b[..len], 64, 8).unwrap_err(), BlobError::BadLayer(projection as u8));
+        let (b, len) = with_statistics(pool, 20, 6, Some((2 << 14) + 1));
+        assert_eq!(Model::parse(&b[..len], 64, 8).unwrap_err(), BlobError::BadLayer(pool as u8));
+        // The pool's statistics without their weights are too short: refused.
+        let (b, len) = with_statistics(pool, 20, 6, None);
+        assert!(Model::parse(&b[..len], 64, 8).is_err());
     }
 
     #[test]

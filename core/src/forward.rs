@@ -28,7 +28,7 @@
 //! output channels together) that the kernels read as slices.
 
 use crate::View;
-use crate::blob::{Layer, LayerKind, MAX_LAYERS, Model};
+use crate::blob::{Layer, LayerKind, MAX_LAYERS, Measured, Model};
 use crate::fourier;
 use crate::kernels::packed;
 #[cfg(target_arch = "x86_64")]
@@ -143,8 +143,9 @@ pub struct Logits {
     pub familiarity: Option<Familiarity>,
 }
 
-/// How far a capture's z' lies from the nearest count's centroid, against
-/// the farthest a familiar capture lay (the contract's "Familiarity";
+/// How far a capture lies from the nearest count's centroid (of its pooled
+/// features, or of z' in older blobs), against the farthest a familiar
+/// capture lay (the contract's "Familiarity";
 /// [`crate::blob::Statistics`]): integers, the same on every target.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
@@ -932,6 +933,10 @@ impl<const N: usize> Arena<N> {
                     let x = Tensor { data: t, h: m.side, w: m.side, c: m.c_in, zero_point: m.zp_in };
                     kernels::global_average_pool(&x, requant, step.zp_out, &mut vector).map_err(kernel_error)?;
                     vector_zp = step.zp_out;
+                    if let Some(s) = plan.statistics.filter(|s| s.measured == Measured::PooledFeatures) {
+                        let pooled = vector.get(..m.c_in).ok_or(kernel_error(KernelError::BadShape))?;
+                        logits.familiarity = Some(Familiarity { distance: s.distance(pooled), threshold: s.threshold });
+                    }
                 }
                 Op::Flatten => {
                     // The map's bytes are the vector (cells row-major, channels
@@ -975,8 +980,9 @@ impl<const N: usize> Arena<N> {
                         );
                         vector[..fourier::N].copy_from_slice(&z);
                         vector_zp = 0;
-                        logits.familiarity =
-                            plan.statistics.map(|s| Familiarity { distance: s.distance(&z), threshold: s.threshold });
+                        if let Some(s) = plan.statistics.filter(|s| s.measured == Measured::ClassifierInput) {
+                            logits.familiarity = Some(Familiarity { distance: s.distance(&z), threshold: s.threshold });
+                        }
                     }
                 }
             }

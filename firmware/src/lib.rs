@@ -16,7 +16,7 @@
 //! count 3 (most probable 3, p = 0.912)
 //! decision: act on 3
 //! logits -565786 -220931 230621 383884 -553906 -714736
-//! familiarity 4044 34478
+//! familiarity 8952 29705
 //! ```
 //!
 //! On a capture farther from every count's centroid than the blob's

@@ -37,12 +37,30 @@ use handcount_core::forward::Logits;
 use rayon::prelude::*;
 use std::path::Path;
 
-/// z' (real units) and the logits of every capture of `set`.
+/// z' (real units), or with `FEATURE=pool` the pooled encoder features the
+/// projection head reads (which SupCon does not train to forget a look), and
+/// the logits of every capture of `set`.
 fn traces(net: &handcount::quantize::net::QuantNet, set: &Dataset) -> Vec<(Vec<f32>, Vec<i32>)> {
+    use handcount::quantize::net::Kind;
+    let pool = std::env::var("FEATURE").is_ok_and(|f| f == "pool");
+    // The trace holds one entry per conv, pool, flatten and dense layer, and z' after the projection.
+    let pool_entry = net
+        .layers
+        .iter()
+        .take_while(|l| l.kind != Kind::GlobalAveragePool)
+        .map(|l| match l.kind {
+            Kind::Shortcut => 0,
+            Kind::Dense if l.projection => 2,
+            _ => 1,
+        })
+        .sum::<usize>();
     (0..set.len())
         .into_par_iter()
         .map(|i| {
             let (logits, t) = reference::trace(net, &set.pixels[i]);
+            if pool {
+                return (t[pool_entry].clone(), logits);
+            }
             // The trace's second-to-last entry is z' when the classifier is fc1 + logits:
             // find it as the first 128-long vector after the projection (unit length).
             let z =
@@ -84,7 +102,8 @@ fn main() -> anyhow::Result<()> {
     let calibration = load(Path::new(&args[1]), &options)?;
     let cal = traces(&net, &calibration);
     let classes = model.classes;
-    let mut centroids = vec![vec![0f64; 128]; classes];
+    let dim = cal[0].0.len();
+    let mut centroids = vec![vec![0f64; dim]; classes];
     let mut n = vec![0usize; classes];
     for ((z, _), row) in cal.iter().zip(&calibration.rows) {
         let c = row.count.unwrap_or(0) as usize;
@@ -98,7 +117,7 @@ fn main() -> anyhow::Result<()> {
     }
     // Per count, each dimension's variance of z' (a floor keeps a dimension
     // that never moves from dividing by zero).
-    let mut var = vec![vec![0f64; 128]; classes];
+    let mut var = vec![vec![0f64; dim]; classes];
     for ((z, _), row) in cal.iter().zip(&calibration.rows) {
         let c = row.count.unwrap_or(0) as usize;
         for ((v, &a), &m) in var[c].iter_mut().zip(z).zip(&centroids[c]) {

@@ -405,7 +405,10 @@ fn bench_times_every_kernel_set_this_cpu_runs_and_refuses_others() {
     assert!(out.contains("51.02 M multiply-accumulates"), "{out}");
     // The blob stored packed, as the x86 firmware image embeds it: the same network.
     let o = handcount(&["bench", "--model", &model, "--runs", "2", "--kernels", "portable", "--stored-packed"]);
-    assert!(o.status.success() && text(&o).contains("(stored packed: 297648 bytes)"), "{}", text(&o));
+    let bytes = std::fs::read(&model).unwrap();
+    let parsed = handcount_core::blob::Model::parse(&bytes, 64, 8).unwrap();
+    let packed = format!("(stored packed: {} bytes)", handcount_core::blob::packed_blob_len(&parsed));
+    assert!(o.status.success() && text(&o).contains(&packed), "{}", text(&o));
     assert!(text(&o).contains("51.02 M multiply-accumulates"), "{}", text(&o));
     assert!(out.lines().any(|l| l.starts_with("portable ")), "{out}");
     assert!(out.contains("per step (median)") && out.contains("conv + shortcut"), "{out}");

@@ -7,10 +7,11 @@
 
 use handcount::dataset::{self, Dataset, LoadOptions};
 use handcount::eval::inference;
+use handcount::quantize::net::Statistics;
 use handcount::quantize::{self, blob::from_blob};
 use handcount::second_look::SecondLook;
 use handcount::sim::{CountSpec, ObjectShape, SimConfig};
-use handcount_core::blob::{HEADER_LEN, LAYER_LEN, field, seal};
+use handcount_core::blob::{HEADER_LEN, LAYER_LEN, LayerKind, Measured, field, seal};
 use handcount_core::decide::{Action, CostModel, Prior, decide};
 use handcount_core::forward::Kernels;
 use indicatif::ProgressBar;
@@ -52,10 +53,10 @@ fn flagged(bytes: &[u8], set: &Dataset) -> f64 {
     unfamiliar as f64 / set.len() as f64
 }
 
-/// The floor for another cell's captures flagged: on these 40 the sphere and
-/// cylinder blobs flag 60-65 %, the cube's 35 % (its second look is the
-/// nearest to its own: 68 % of it is counted right zero-shot).
-const MOST: f64 = 0.3;
+/// The floor for another cell's captures flagged: on these 40 the blobs
+/// (statistics of the pooled features) flag 100 / 85 / 95 % (sphere /
+/// cylinder / cube; with the older z' statistics 60-65 % and 35 %).
+const MOST: f64 = 0.75;
 
 #[test]
 fn the_shipped_blobs_know_their_own_look_from_another_cells() {
@@ -80,9 +81,10 @@ fn the_shipped_blobs_know_their_own_look_from_another_cells() {
 fn a_blob_without_statistics_says_it_cannot_tell() {
     let mut bytes = std::fs::read(root().join("models/sphere.hcm")).unwrap();
     let model = inference::parse(&bytes).unwrap();
-    assert!(model.statistics().is_some());
-    let projection = (0..model.layers).find(|&i| model.layer(i).unwrap().projection).unwrap();
-    let at = HEADER_LEN + projection * LAYER_LEN + field::layer::FAMILIARITY.start;
+    assert_eq!(model.statistics().map(|s| s.measured), Some(Measured::PooledFeatures));
+    let pool = (0..model.layers).find(|&i| model.layer(i).unwrap().kind == LayerKind::GlobalAveragePool).unwrap();
+    let at = HEADER_LEN + pool * LAYER_LEN + field::layer::FAMILIARITY.start;
+    assert_ne!(bytes[at..at + 4], [0; 4], "the shipped blob's statistics are on its pool");
     bytes[at..at + 4].fill(0);
     seal(&mut bytes).unwrap();
     let model = inference::parse(&bytes).unwrap();
@@ -94,4 +96,53 @@ fn a_blob_without_statistics_says_it_cannot_tell() {
         assert_ne!(decide(&l, &CostModel::default(), &Prior::UNIFORM).action(), Action::Unfamiliar);
     }
     assert_eq!(from_blob(&bytes).unwrap().familiarity, None);
+}
+
+/// A blob made before the pool carried the statistics (z' centroids on the
+/// projection, no weights) still loads and is measured as the contract says:
+/// the core's distance equals the reference's, and it is the plain squared
+/// distance to the nearest z' centroid.
+#[test]
+fn a_blob_with_the_older_classifier_input_statistics_still_tells() {
+    let shipped = std::fs::read(root().join("models/sphere.hcm")).unwrap();
+    let mut net = from_blob(&shipped).unwrap();
+    let set = dataset::load(&root().join("tests/golden/sphere"), &LoadOptions::default()).unwrap();
+    let idx: Vec<usize> = (0..set.len()).collect();
+    let out = quantize::reference_outputs(&net, &set, &idx);
+    // Two "centroids": the first two captures' z' themselves; the threshold
+    // between them, so some captures are familiar and some not.
+    let centroids: Vec<Vec<i8>> = (0..net.classes).map(|c| out[c.min(1)].classifier_input.clone()).collect();
+    let plain = |z: &[i8]| -> i32 {
+        centroids
+            .iter()
+            .map(|c| z.iter().zip(c).map(|(&a, &b)| (a as i32 - b as i32).pow(2)).sum::<i32>())
+            .min()
+            .unwrap()
+    };
+    let mut far: Vec<i32> = out.iter().map(|o| plain(&o.classifier_input)).collect();
+    far.sort_unstable();
+    let threshold = far[far.len() / 2];
+    net.familiarity = Some(Statistics {
+        threshold,
+        measured: Measured::ClassifierInput,
+        centroids: centroids.clone(),
+        weights: vec![],
+    });
+    let bytes = quantize::blob::to_blob(&net).unwrap();
+    let model = inference::parse(&bytes).unwrap();
+    let stats = model.statistics().expect("statistics");
+    assert_eq!((stats.measured, stats.dim, stats.threshold), (Measured::ClassifierInput, 128, threshold));
+    let back = from_blob(&bytes).unwrap();
+    let reference = quantize::reference_outputs(&back, &set, &idx);
+    let (mut familiar, mut unfamiliar) = (0, 0);
+    for kernels in Kernels::available() {
+        for ((c, r), o) in inference::core_run(&model, &set, &idx, kernels).unwrap().iter().zip(&reference).zip(&out) {
+            let f = c.familiarity.expect("statistics");
+            assert_eq!(Some(f.distance), r.distance, "{kernels:?}");
+            assert_eq!(f.distance, plain(&o.classifier_input), "{kernels:?}");
+            familiar += usize::from(!f.unfamiliar());
+            unfamiliar += usize::from(f.unfamiliar());
+        }
+    }
+    assert!(familiar > 0 && unfamiliar > 0, "{familiar} familiar, {unfamiliar} unfamiliar");
 }

@@ -89,13 +89,22 @@
 //! Probabilities are a softmax in f32 (`libm::expf`) of `scale * (l - max l)`.
 //!
 //! # Familiarity (i32, beside the classifier)
-//! A blob may carry statistics of z' on the captures it was calibrated on
-//! (the projection layer's record points to them): a threshold `T` (i32,
-//! `>= 0`) and one centroid per count, `c[k][i]` i8 at the classifier input
-//! scale s'. For the classifier input `q'` of step 6 above,
-//! `distance = min over k of sum over i of (q'[i] - c[k][i])^2`, exactly in
-//! i32 (at most `128 * 254^2`). The capture is unfamiliar when
-//! `distance > T`: no count is acted on, whatever its probability.
+//! A blob may carry statistics of the captures it was calibrated on, on one
+//! layer (that layer's record points to them): a threshold `T` (i32, `>= 0`),
+//! one centroid per count `c[k][i]` (i8) and one weight per count and value
+//! `w[k][i]` (u16, at most `2 * 2^14`), over a vector `v` of `D` i8 values:
+//!
+//! - on the global average pool (how the export writes them): `v` is the
+//!   pool's int8 output, `D` its channels, the centroids at its scale and
+//!   zero point, the weights stored;
+//! - on the projection (blobs made before the pool carried them): `v` is the
+//!   classifier input `q'` of step 6 above, `D = 128`, the centroids at
+//!   scale s', and every weight `2^14` (none stored).
+//!
+//! `distance = min over k of ((sum over i of (v[i] - c[k][i])^2 * w[k][i]) >> 14)`,
+//! the sum exact in i64 (at most `128 * 255^2 * 2^15`), the shift arithmetic,
+//! so the distance fits i32. The capture is unfamiliar when `distance > T`:
+//! no count is acted on, whatever its probability.
 //!
 //! # The count prior (f32, after the network)
 //! The logits are the model's own scores, as trained on balanced counts

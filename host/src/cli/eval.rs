@@ -103,7 +103,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             Some(f) => println!(
                 "familiarity: {:.1} % of the captures are unfamiliar (farther from every count's centroid than the \
                  blob's threshold, {}): {}; the rest are counted {:.2} % right; {:.1} % of the wrong counts are \
-                 flagged",
+                 flagged; of the counts the decision helper would get wrong it acts on none of {:.1} % (unfamiliar \
+                 or look again)",
                 100.0 * f.unfamiliar_rate,
                 f.threshold,
                 if f.unfamiliar_rate > 0.05 {
@@ -113,7 +114,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                     "the model knows this look"
                 },
                 100.0 * f.familiar_accuracy,
-                100.0 * f.wrong_flagged
+                100.0 * f.wrong_flagged,
+                100.0 * f.wrong_not_acted
             ),
             None => println!("familiarity: this blob carries no statistics (re-export it to tell unfamiliar captures)"),
         }

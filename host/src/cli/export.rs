@@ -53,10 +53,12 @@ pub struct Args {
     equalize: f32,
     /// Share of the calibration captures flagged unfamiliar by the
     /// familiarity threshold stored in the blob (a number in 0..0.5). The
-    /// blob stores each count's centroid of z' over the calibration set's
-    /// labelled captures and the squared distance that leaves this share of
-    /// them farther from their nearest centroid; the core flags a capture
-    /// farther than that `unfamiliar` (an unlabelled set gives no statistics).
+    /// blob stores each count's centroid of the pooled encoder features over
+    /// the calibration set's labelled captures, with a weight per feature
+    /// (each feature's spread within the count), and the weighted distance
+    /// that leaves this share of them farther from their nearest centroid;
+    /// the core flags a capture farther than that `unfamiliar` (an unlabelled
+    /// set gives no statistics).
     #[arg(long, default_value_t = Calibration::default().unfamiliar_share, value_parser = unfamiliar_share)]
     unfamiliar_share: f64,
     /// Where to write the blob.
@@ -151,9 +153,13 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     );
     match &e.net.familiarity {
         Some(f) => println!(
-            "familiarity: each count's centroid of z' over the calibration set's captures; threshold {} (squared \
-             distance to the nearest, in steps of z'), beyond which {:.1} % of them lie: the core calls a capture \
-             farther than that unfamiliar",
+            "familiarity: each count's centroid over the calibration set's captures, of the {}; threshold {} \
+             (weighted squared distance to the nearest, in int8 steps), beyond which {:.1} % of them lie: the core \
+             calls a capture farther than that unfamiliar",
+            match f.measured {
+                handcount_core::blob::Measured::PooledFeatures => "pooled encoder features with a weight per feature",
+                handcount_core::blob::Measured::ClassifierInput => "classifier input z'",
+            },
             f.threshold,
             100.0 * a.unfamiliar_share
         ),

@@ -139,6 +139,9 @@ pub struct FamiliarityScores {
     pub familiar_accuracy: f64,
     /// Of the captures whose most probable count is wrong, the share flagged.
     pub wrong_flagged: f64,
+    /// Of the captures the decision helper (at its defaults) counts wrong,
+    /// the share it does not act on: flagged unfamiliar or looked at again.
+    pub wrong_not_acted: f64,
 }
 
 /// From one run of the core over `set`: its counts (the most probable under
@@ -172,11 +175,16 @@ pub fn core_scores(model: &Model, set: &Dataset, costs: &[CostModel], prior: &Pr
         let rows = || truth.iter().zip(&counts).zip(&flagged);
         let familiar = rows().filter(|(_, f)| !**f).count();
         let wrong = rows().filter(|((t, c), _)| t != c).count();
+        let helper: Vec<_> = logits.iter().map(|l| decide(l, &CostModel::default(), prior)).collect();
+        let helper_wrong = || truth.iter().zip(&helper).filter(|(t, d)| d.count as u32 != **t);
+        let not_acted =
+            helper_wrong().filter(|(_, d)| !matches!(d.action(), handcount_core::decide::Action::Act(_))).count();
         FamiliarityScores {
             threshold: s.threshold,
             unfamiliar_rate: frac(truth.len() - familiar, truth.len()),
             familiar_accuracy: frac(rows().filter(|((t, c), f)| !**f && t == c).count(), familiar),
             wrong_flagged: frac(rows().filter(|((t, c), f)| **f && t != c).count(), wrong),
+            wrong_not_acted: frac(not_acted, helper_wrong().count()),
         }
     });
     Ok(Scores { metrics: super::metrics(&truth, &counts, model.classes), counts, decisions, familiarity })

@@ -8,7 +8,9 @@
 
 use super::QuantizeError;
 use super::net::{Kind, QuantLayer, QuantNet, Statistics};
-use handcount_core::blob::{self as layout, CRC_LEN, HEADER_LEN, LAYER_LEN, LayerRecord, MAX_LAYERS, REQUANT_LEN};
+use handcount_core::blob::{
+    self as layout, CRC_LEN, HEADER_LEN, LAYER_LEN, LayerRecord, MAX_LAYERS, Measured, REQUANT_LEN,
+};
 use handcount_core::quant::Requant;
 
 /// The blob format version this writer emits (the core's).
@@ -75,10 +77,20 @@ pub fn to_blob(net: &QuantNet) -> Result<Vec<u8>, QuantizeError> {
                 b.extend_from_slice(&layout::emit_requant(Requant { m, n }));
             }
         }
-        if let (true, Some(stats)) = (l.projection, &net.familiarity) {
-            if stats.centroids.len() != net.classes {
+        let carries = |m: Measured| match m {
+            Measured::PooledFeatures => l.kind == Kind::GlobalAveragePool,
+            Measured::ClassifierInput => l.projection,
+        };
+        if let Some(stats) = net.familiarity.as_ref().filter(|s| carries(s.measured)) {
+            let weighted = stats.measured == Measured::PooledFeatures;
+            let fits = |v: usize| v == l.c_out;
+            if stats.centroids.len() != net.classes
+                || !stats.centroids.iter().all(|c| fits(c.len()))
+                || (weighted && (stats.weights.len() != net.classes || !stats.weights.iter().all(|w| fits(w.len()))))
+                || (!weighted && !stats.weights.is_empty())
+            {
                 return Err(QuantizeError::DoesNotFit {
-                    field: "the familiarity centroids, one per count".into(),
+                    field: format!("the familiarity statistics, one centroid (and weights) of {} per count", l.c_out),
                     value: stats.centroids.len() as i64,
                 });
             }
@@ -87,6 +99,9 @@ pub fn to_blob(net: &QuantNet) -> Result<Vec<u8>, QuantizeError> {
             b.extend_from_slice(&stats.threshold.to_le_bytes());
             for c in &stats.centroids {
                 b.extend(c.iter().map(|&v| v as u8));
+            }
+            for w in stats.weights.iter().flatten() {
+                b.extend_from_slice(&w.to_le_bytes());
             }
         }
         b[HEADER_LEN + i * LAYER_LEN..][..LAYER_LEN].copy_from_slice(&record.emit());
@@ -245,12 +260,26 @@ pub fn from_blob(b: &[u8]) -> Result<QuantNet, ReadError> {
                 .collect();
             (w, bias)
         };
-        // Bytes 28..32: the projection's familiarity statistics (0: none).
+        // Bytes 28..32: the familiarity statistics (0: none), the pool's
+        // (centroids of its channels, then u16 weights) or the projection's
+        // (z' centroids).
         if field(28) != 0 {
-            let s = section(28, "familiarity statistics", 4 + classes * 128)?;
+            let (measured, dim) = if kind == Kind::GlobalAveragePool {
+                (Measured::PooledFeatures, c_out)
+            } else {
+                (Measured::ClassifierInput, 128)
+            };
+            let weights_len = if measured == Measured::PooledFeatures { 2 * classes * dim } else { 0 };
+            let s = section(28, "familiarity statistics", 4 + classes * dim + weights_len)?;
+            let (centroids, weights) = s[4..].split_at(classes * dim);
             familiarity = Some(Statistics {
                 threshold: i32::from_le_bytes([s[0], s[1], s[2], s[3]]),
-                centroids: s[4..].chunks_exact(128).map(|c| std::array::from_fn(|i| c[i] as i8)).collect(),
+                measured,
+                centroids: centroids.chunks_exact(dim).map(|c| c.iter().map(|&v| v as i8).collect()).collect(),
+                weights: weights
+                    .chunks_exact(2 * dim)
+                    .map(|w| w.chunks_exact(2).map(|b| u16::from_le_bytes([b[0], b[1]])).collect())
+                    .collect(),
             });
         }
         let multipliers = if kind == Kind::Flatten { 0 } else { c_out };
@@ -331,7 +360,12 @@ mod tests {
             input_scale: 1.0 / 63.75,
             input_zero_point: 5,
             classifier_input_scale: 1.0 / 127.0,
-            familiarity: Some(Statistics { threshold: 77, centroids: (0..6).map(|c| [c as i8 - 3; 128]).collect() }),
+            familiarity: Some(Statistics {
+                threshold: 77,
+                measured: Measured::PooledFeatures,
+                centroids: (0..6).map(|c| vec![c as i8 - 3; 6]).collect(),
+                weights: (0..6).map(|c| vec![1000 * c as u16 + 1; 6]).collect(),
+            }),
             scores: layout::Scores::AsTrained,
             shape: layout::Shape::Cube,
             layers: vec![

@@ -66,11 +66,10 @@ pub struct Calibration {
     /// [`FloatNet::equalize`]).
     pub equalize: f32,
     /// Share of the calibration set's captures the familiarity threshold
-    /// leaves beyond it (flagged unfamiliar). 1.5 %: chosen on decide seeds
-    /// (docs/lab/familiarity.md) as the most that keeps the simulator's own
-    /// look under 2 % flagged with a margin (2 % flagged 1.6 % of seed 13);
-    /// more catches more of another cell's wrong counts (1 %: 74-76 % of
-    /// the second look's, 2 %: 79-81 %).
+    /// leaves beyond it (flagged unfamiliar). 1 %: chosen on decide seeds
+    /// (docs/lab/familiarity.md) for the pooled features' weighted distance,
+    /// which at 1 % flags 1.0-1.2 % of the simulator's seed 13 (the goal: at
+    /// most 2 %) and nearly every wrong count of the second look.
     pub unfamiliar_share: f64,
 }
 
@@ -82,7 +81,7 @@ impl Default for Calibration {
             least_squares: true,
             bias_passes: 1,
             equalize: 0.5,
-            unfamiliar_share: 0.015,
+            unfamiliar_share: 0.01,
         }
     }
 }

@@ -155,43 +155,74 @@ pub fn reference_outputs(net: &net::QuantNet, set: &Dataset, captures: &[usize])
     captures.par_iter().map(|&i| reference::forward_all(net, &set.pixels[i])).collect()
 }
 
-/// The familiarity statistics of `net` on the captures `captures` of `set` (the export's calibration set): each count's centroid of the
-/// classifier input q' (the mean, rounded, in i8; a count with no capture
-/// gets the mean of all, so no centroid is spurious), and the threshold
-/// that leaves `share` of those captures beyond it (the least squared
-/// distance at that quantile, rounded up). `None` when a capture has no count.
+/// The familiarity statistics of `net` on the captures `captures` of `set`
+/// (the export's calibration set; the contract's "Familiarity"), or `None`
+/// when a capture has no count.
+///
+/// Measured on the pooled encoder features where the net has a pool (z'
+/// otherwise: the spatial head has none): SupCon trains z' to map every
+/// look of a count onto one cluster, so another cell's captures land inside
+/// the clusters there, while the pooled features keep what the encoder saw
+/// (docs/lab/familiarity.md). Each count's centroid is the mean, rounded; its
+/// weights are a diagonal Mahalanobis distance's, each value's variance
+/// within the count shrunk halfway to the mean variance over every count and
+/// value (so no quiet value dominates): `w = 2^14 * mean / (var + mean) * 2`,
+/// at most `2^15`. A count with no capture gets the statistics of all. The
+/// threshold leaves `share` of the captures beyond it (the distance at that
+/// quantile).
 pub fn familiarity_statistics(
     net: &net::QuantNet,
     set: &Dataset,
     captures: &[usize],
     share: f64,
 ) -> Option<net::Statistics> {
+    use handcount_core::blob::Measured;
     if captures.is_empty() || captures.iter().any(|&i| set.rows[i].count.is_none()) {
         return None;
     }
     let out = reference_outputs(net, set, captures);
-    let mean = |rows: &[&Vec<i8>]| -> [i8; 128] {
-        std::array::from_fn(|k| {
-            let sum: f64 = rows.iter().map(|z| z[k] as f64).sum();
-            (sum / rows.len().max(1) as f64).round().clamp(-127.0, 127.0) as i8
-        })
+    let pooled = out.iter().all(|o| !o.pooled.is_empty());
+    let measured = if pooled { Measured::PooledFeatures } else { Measured::ClassifierInput };
+    let vectors: Vec<&Vec<i8>> = out.iter().map(|o| if pooled { &o.pooled } else { &o.classifier_input }).collect();
+    let dim = vectors[0].len();
+    // Per count (all captures where a count has none): the mean and each value's variance.
+    let moments = |rows: &[&Vec<i8>]| -> (Vec<f64>, Vec<f64>) {
+        let n = rows.len().max(1) as f64;
+        let mean: Vec<f64> = (0..dim).map(|k| rows.iter().map(|v| v[k] as f64).sum::<f64>() / n).collect();
+        let var = (0..dim).map(|k| rows.iter().map(|v| (v[k] as f64 - mean[k]).powi(2)).sum::<f64>() / n).collect();
+        (mean, var)
     };
-    let all: Vec<&Vec<i8>> = out.iter().map(|o| &o.classifier_input).collect();
-    let centroids: Vec<[i8; 128]> = (0..net.classes)
+    let per_count: Vec<(Vec<f64>, Vec<f64>)> = (0..net.classes)
         .map(|c| {
             let rows: Vec<&Vec<i8>> = captures
                 .iter()
-                .zip(&out)
+                .zip(&vectors)
                 .filter(|(i, _)| set.rows[**i].count == Some(c as u32))
-                .map(|(_, o)| &o.classifier_input)
+                .map(|(_, v)| *v)
                 .collect();
-            if rows.is_empty() { mean(&all) } else { mean(&rows) }
+            if rows.is_empty() { moments(&vectors) } else { moments(&rows) }
         })
         .collect();
-    let mut d: Vec<i32> = all.iter().map(|z| reference::distance(z, &centroids)).collect();
+    let centroids =
+        per_count.iter().map(|(m, _)| m.iter().map(|v| v.round().clamp(-128.0, 127.0) as i8).collect()).collect();
+    let weights = match measured {
+        Measured::ClassifierInput => vec![],
+        Measured::PooledFeatures => {
+            let all: Vec<f64> = per_count.iter().flat_map(|(_, v)| v.iter().copied()).collect();
+            let mean_var = all.iter().sum::<f64>() / all.len().max(1) as f64;
+            let unit = handcount_core::blob::Statistics::UNIT_WEIGHT as f64;
+            let weight = |var: f64| {
+                if mean_var > 0.0 { (unit * 2.0 * mean_var / (var + mean_var)).round().min(2.0 * unit) } else { unit }
+            };
+            per_count.iter().map(|(_, v)| v.iter().map(|&var| weight(var) as u16).collect()).collect()
+        }
+    };
+    let mut stats = net::Statistics { threshold: 0, measured, centroids, weights };
+    let mut d: Vec<i32> = vectors.iter().map(|v| reference::distance(v, &stats)).collect();
     d.sort_unstable();
     let at = (((1.0 - share) * d.len() as f64).ceil() as usize).clamp(1, d.len()) - 1;
-    Some(net::Statistics { threshold: d[at], centroids })
+    stats.threshold = d[at];
+    Some(stats)
 }
 
 /// The captures (from `captures`) whose `core` and `reference` logits (one row

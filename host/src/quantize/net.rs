@@ -49,10 +49,15 @@ pub struct QuantNet {
 }
 
 /// The familiarity statistics as the blob stores them (the contract's
-/// "Familiarity"): z' centroids at the classifier input scale, one per
-/// count, and the threshold on the least squared distance to one.
+/// "Familiarity"): one centroid of the measured vector per count, in its
+/// int8 steps, a weight per count and value (the pooled features'; none for
+/// z', whose weights are all the unit), and the threshold on the least
+/// weighted squared distance to one.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Statistics {
     pub threshold: i32,
-    pub centroids: Vec<[i8; 128]>,
+    pub measured: handcount_core::blob::Measured,
+    pub centroids: Vec<Vec<i8>>,
+    /// Per count, per value (empty when [`Statistics::measured`] is z').
+    pub weights: Vec<Vec<u16>>,
 }

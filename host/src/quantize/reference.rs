@@ -4,7 +4,8 @@
 //! parse of the blob is under test too. Wide integers (i128) everywhere, so
 //! nothing here can wrap where the contract does not say so.
 
-use super::net::{Kind, QuantLayer, QuantNet};
+use super::net::{Kind, QuantLayer, QuantNet, Statistics};
+use handcount_core::blob::Measured;
 
 /// `(a * m + 2^(n-1)) >> n`, saturated to i32.
 pub fn rescale(a: i64, (m, n): (i32, u8)) -> i32 {
@@ -127,8 +128,12 @@ pub struct Out {
     pub logits: Vec<i32>,
     /// The classifier input `q'` (int8 at the classifier input scale).
     pub classifier_input: Vec<i8>,
-    /// Where the net carries familiarity statistics: the least squared
-    /// distance from `q'` to a count's centroid (the contract's "Familiarity").
+    /// The pooled encoder features (the global average pool's int8 output;
+    /// empty for a network without a pool).
+    pub pooled: Vec<i8>,
+    /// Where the net carries familiarity statistics: the least weighted
+    /// squared distance from the vector they measure to a count's centroid
+    /// (the contract's "Familiarity").
     pub distance: Option<i32>,
 }
 
@@ -137,11 +142,25 @@ pub fn forward_all(net: &QuantNet, views: &[Vec<u8>; 4]) -> Out {
     run(net, views, None)
 }
 
-/// `min over k of sum over i of (q[i] - c[k][i])^2`.
-pub fn distance(q: &[i8], centroids: &[[i8; 128]]) -> i32 {
-    centroids
-        .iter()
-        .map(|c| q.iter().zip(c).map(|(&a, &b)| (a as i32 - b as i32) * (a as i32 - b as i32)).sum())
+/// The contract's familiarity distance of `v`:
+/// `min over k of ((sum over i of (v[i] - c[k][i])^2 * w[k][i]) >> 14)`, the
+/// sum exact (here in i128), every weight `2^14` where the statistics have
+/// none (z').
+pub fn distance(v: &[i8], stats: &Statistics) -> i32 {
+    const UNIT: i128 = 1 << 14;
+    let weight = |k: usize, i: usize| stats.weights.get(k).map_or(UNIT, |w| w[i] as i128);
+    (0..stats.centroids.len())
+        .map(|k| {
+            let c = &stats.centroids[k];
+            let sum: i128 = (0..v.len().min(c.len()))
+                .map(|i| {
+                    let d = v[i] as i128 - c[i] as i128;
+                    d * d * weight(k, i)
+                })
+                .sum();
+            // Floor division by 2^14 (the sum is never negative).
+            (sum / UNIT) as i32
+        })
         .min()
         .unwrap_or(0)
 }
@@ -157,7 +176,7 @@ pub fn trace(net: &QuantNet, views: &[Vec<u8>; 4]) -> (Vec<i32>, Vec<Vec<f32>>) 
 }
 
 fn run(net: &QuantNet, views: &[Vec<u8>; 4], mut trace: Option<&mut Vec<Vec<f32>>>) -> Out {
-    let (mut far, mut z) = (None, vec![]);
+    let (mut far, mut z, mut pooled) = (None, vec![], vec![]);
     let mut record = |q: &[i8], zp: i32, scale: f32| {
         if let Some(t) = trace.as_mut() {
             t.push(q.iter().map(|&q| (q as i32 - zp) as f32 * scale).collect());
@@ -195,6 +214,10 @@ fn run(net: &QuantNet, views: &[Vec<u8>; 4], mut trace: Option<&mut Vec<Vec<f32>
                     .collect();
                 vector_zp = l.zp_out;
                 record(&vector, l.zp_out, l.scale_out);
+                pooled = vector.clone();
+                if let Some(s) = net.familiarity.as_ref().filter(|s| s.measured == Measured::PooledFeatures) {
+                    far = Some(distance(&vector, s));
+                }
             }
             Kind::Flatten => {
                 // Element (y * side + x) * c + ch: row y, column x, channel ch.
@@ -213,7 +236,7 @@ fn run(net: &QuantNet, views: &[Vec<u8>; 4], mut trace: Option<&mut Vec<Vec<f32>
                     if let Some(t) = trace.as_mut() {
                         t.push(logits.iter().map(|&v| v as f32 * l.scale_out).collect());
                     }
-                    return Out { logits, classifier_input: z, distance: far };
+                    return Out { logits, classifier_input: z, pooled, distance: far };
                 }
                 vector = acc.iter().zip(&l.requant).map(|(&a, &rq)| to_i8(a, rq, l.zp_out, l.relu)).collect();
                 vector_zp = l.zp_out;
@@ -228,11 +251,13 @@ fn run(net: &QuantNet, views: &[Vec<u8>; 4], mut trace: Option<&mut Vec<Vec<f32>
                     );
                     vector_zp = 0;
                     record(&vector, 0, net.classifier_input_scale);
-                    far = net.familiarity.as_ref().map(|s| distance(&vector, &s.centroids));
+                    if let Some(s) = net.familiarity.as_ref().filter(|s| s.measured == Measured::ClassifierInput) {
+                        far = Some(distance(&vector, s));
+                    }
                     z = vector.clone();
                 }
             }
         }
     }
-    Out { logits: vec![], classifier_input: z, distance: far }
+    Out { logits: vec![], classifier_input: z, pooled, distance: far }
 }
