@@ -85,6 +85,12 @@ pub struct Args {
     finetune_epochs: usize,
     #[arg(long, default_value_t = recipe().finetune_lr)]
     finetune_lr: f64,
+    /// Hard-count mining: draw count c in proportion to the c-th weight in
+    /// every stage-1 epoch (as 1,1,1,2,2,2: the threes, fours and fives
+    /// twice as often), instead of each count equally often; the classifier
+    /// stages stay balanced.
+    #[arg(long, value_delimiter = ',')]
+    count_weights: Option<Vec<f64>>,
     /// Learning rate over each stage: constant, or warm-up then cosine decay.
     #[arg(long, value_enum, default_value_t = recipe().schedule)]
     schedule: Schedule,
@@ -316,6 +322,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         density_weight: a.density_weight,
         density_mass: a.density_mass,
         pooling: a.pooling.unwrap_or_else(|| inherited.and_then(Pooling::of).unwrap_or(recipe().pooling)),
+        count_weights: a.count_weights.clone(),
         ..recipe()
     };
     // Bad options stop here, before any data is read or simulated.

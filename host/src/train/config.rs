@@ -126,6 +126,12 @@ pub struct TrainConfig {
     /// Model selection on the held-out split ([`select::Selection`]; off by default).
     #[serde(default, skip_serializing_if = "select::Selection::is_off")]
     pub selection: select::Selection,
+    /// Hard-count mining: each stage-1 epoch draws count `c` in proportion
+    /// to `count_weights[c]` instead of equally often
+    /// ([`data::weighted_epoch`]); the classifier stages stay balanced, so
+    /// the scores learn no prior from it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub count_weights: Option<Vec<f64>>,
 }
 
 /// How the encoder's last map becomes the vector the projection head reads
@@ -241,6 +247,7 @@ impl Default for TrainConfig {
             pooling: Pooling::Global,
             classifier_lr: None,
             selection: select::Selection::default(),
+            count_weights: None,
         }
     }
 }
@@ -311,6 +318,15 @@ impl TrainConfig {
             handcount_core::kernels::MAX_CHANNELS
         );
         ensure!(self.depth.iter().all(|&d| d <= 4), "--depth {:?}: at most 4 blocks a stage", self.depth);
+        if let Some(w) = &self.count_weights {
+            ensure!(
+                w.len() <= self.max_count + 1
+                    && w.iter().all(|v| v.is_finite() && (0.0..=100.0).contains(v))
+                    && w.iter().any(|&v| v > 0.0),
+                "--count-weights {w:?}: at most one weight per count 0..={}, each in 0..=100, one above 0",
+                self.max_count
+            );
+        }
         let classes = handcount_core::forward::MAX_CLASSES;
         ensure!((1..classes).contains(&self.max_count), "--max {} is out of range 1..={}", self.max_count, classes - 1);
         let v = self.finetune_lr;

@@ -31,16 +31,29 @@ pub fn split(n: usize, test_share: f64, seed: u64) -> (Vec<usize>, Vec<usize>) {
 /// is drawn equally often: each count present gets `len / counts` draws,
 /// rare ones with replacement, then the whole is shuffled.
 pub fn balanced_epoch<R: Rng>(pool: &[usize], labels: &[u32], rng: &mut R) -> Vec<usize> {
+    weighted_epoch(pool, labels, None, rng)
+}
+
+/// [`balanced_epoch`] with count `c` drawn in proportion to `weights[c]`
+/// (hard-count mining: the confused counts drawn more often; a count past
+/// the list weighs 1, `None` is the balanced epoch). The epoch holds about
+/// as many draws as the pool.
+pub fn weighted_epoch<R: Rng>(pool: &[usize], labels: &[u32], weights: Option<&[f64]>, rng: &mut R) -> Vec<usize> {
     let mut by_class: std::collections::BTreeMap<u32, Vec<usize>> = Default::default();
     for &i in pool {
         by_class.entry(labels[i]).or_default().push(i);
     }
-    let per_class = pool.len().div_ceil(by_class.len().max(1));
-    let mut out = Vec::with_capacity(per_class * by_class.len());
-    for members in by_class.values() {
+    let weight = |c: u32| weights.map_or(1.0, |w| w.get(c as usize).copied().unwrap_or(1.0));
+    let total: f64 = by_class.keys().map(|&c| weight(c)).sum();
+    let per_class = |c: u32| match weights {
+        None => pool.len().div_ceil(by_class.len().max(1)),
+        Some(_) => (pool.len() as f64 * weight(c) / total.max(f64::MIN_POSITIVE)).ceil() as usize,
+    };
+    let mut out = Vec::with_capacity(pool.len() + by_class.len());
+    for (&c, members) in &by_class {
         let mut shuffled = members.clone();
         shuffled.shuffle(rng);
-        for k in 0..per_class {
+        for k in 0..per_class(c) {
             // Every member once before any repeats, then random repeats.
             out.push(if k < shuffled.len() { shuffled[k] } else { shuffled[rng.random_range(0..shuffled.len())] });
         }
@@ -408,6 +421,22 @@ mod tests {
         }
         let common: std::collections::HashSet<_> = epoch.iter().filter(|&&i| i < 90).collect();
         assert_eq!(common.len(), 50);
+    }
+
+    #[test]
+    fn weighted_epochs_draw_each_count_in_proportion_and_equal_weights_are_the_balanced_epoch() {
+        let labels: Vec<u32> = (0..120).map(|i| i % 3).collect();
+        let pool: Vec<usize> = (0..120).collect();
+        let rng = || crate::sim::capture_rng(1, 2);
+        let epoch = weighted_epoch(&pool, &labels, Some(&[1.0, 1.0, 2.0]), &mut rng());
+        let of = |c: u32| epoch.iter().filter(|&&i| labels[i] == c).count();
+        assert_eq!((of(0), of(1), of(2)), (30, 30, 60));
+        // Every capture of the doubled count appears before any repeats.
+        assert_eq!(epoch.iter().filter(|&&i| labels[i] == 2).collect::<std::collections::HashSet<_>>().len(), 40);
+        assert_eq!(weighted_epoch(&pool, &labels, None, &mut rng()), balanced_epoch(&pool, &labels, &mut rng()));
+        // A zero weight leaves a count out.
+        let none_of_two = weighted_epoch(&pool, &labels, Some(&[1.0, 1.0, 0.0]), &mut rng());
+        assert!(none_of_two.iter().all(|&i| labels[i] != 2) && none_of_two.len() == 120);
     }
 
     #[test]

@@ -458,7 +458,10 @@ pub fn train_for(
             let mut rng = crate::sim::capture_rng(config.seed ^ (stage as u64) << 32, epoch);
             // Dropout draws from the device's generator: reseed it per epoch too.
             device.seed(rng.random());
-            let order = data::balanced_epoch(&pool, &sample_labels, &mut rng);
+            // Hard-count mining weighs stage 1 only: a classifier trained on
+            // weighted counts would learn the weights as a prior.
+            let weights = config.count_weights.as_deref().filter(|_| kind == StageKind::Contrastive);
+            let order = data::weighted_epoch(&pool, &sample_labels, weights, &mut rng);
             // Batch-norm statistics are re-estimated on `order`, the balanced
             // draw the network trains on, never on the pool as it is: the
             // projection head's batch norm centres the pooled features over
