@@ -7,7 +7,9 @@
 #   scripts/export-models.sh [WORK_DIR] [SHAPES...]   (needs jq; HANDCOUNT=binary)
 #
 # Calibration: 256 captures of a simulated `--counts paper` set of seed 11
-# (no training epoch and no test set draws from it); fresh test sets: 2,000
+# (no training epoch and no test set draws from it); the familiarity
+# statistics on 2,000 balanced captures of seed 11 (`--familiarity-data`:
+# every count's spread known, not only the paper mix's common ones); fresh test sets: 2,000
 # captures of seed 12 with the paper's count distribution (the set
 # scripts/train-models.sh scores), and 2,000 balanced captures of seed 15.
 # Count prior: the blob carries the model's own scores (trained on balanced
@@ -24,10 +26,13 @@ bin=${HANDCOUNT:-target/release/handcount}
 mkdir -p "$work"
 for shape in $shapes; do
   train="$work/$shape-calibration" fresh="$work/$shape-fresh" balanced="$work/$shape-balanced"
+  familiar="$work/$shape-familiarity"
   [[ -d "$train" ]] || $bin simulate --shape "$shape" --n 2000 --seed 11 --counts paper --out "$train"
+  [[ -d "$familiar" ]] || $bin simulate --shape "$shape" --n 2000 --seed 11 --counts balanced --out "$familiar"
   [[ -d "$fresh" ]] || $bin simulate --shape "$shape" --n 2000 --seed 12 --counts paper --out "$fresh"
   [[ -d "$balanced" ]] || $bin simulate --shape "$shape" --n 2000 --seed 15 --counts balanced --out "$balanced"
-  $bin export --model "models/$shape/model.bpk" --calibration "$train" --captures 256 --out "models/$shape.hcm" --force
+  $bin export --model "models/$shape/model.bpk" --calibration "$train" --captures 256 --familiarity-data "$familiar" \
+    --out "models/$shape.hcm" --force
   $bin verify --model "models/$shape.hcm" --data "$fresh" --float "models/$shape/model.bpk" --prior paper --report "$work/$shape-verify.json" \
     || echo "warning: $shape: the core and the reference differ"
   $bin eval --model "models/$shape.hcm" --data "$fresh" --prior paper --report "$work/$shape-int8-fresh.json" \
@@ -62,6 +67,6 @@ for shape in $shapes; do
   jq -c '{shape: "'"$shape"'", agreement: .fresh_test.int8_float_agreement, int8: .fresh_test.int8.accuracy, float: .fresh_test.float_same_prior.accuracy}' "models/$shape/int8.json"
   pct() { jq -r "$1 * 10000 | round / 100" "models/$shape/int8.json"; }
   replace_section "models/$shape/README.md" "## Int8 blob" <<MD
-\`../$shape.hcm\` ($(jq -r .bytes "models/$shape/int8.json") bytes), exported from this checkpoint by \`scripts/export-models.sh\`, with the model's own scores (no count prior folded in: the task gives it at run time, \`--prior\`); its card is \`int8.json\` (calibration set, method, figures). On the fresh 2,000-capture paper-count set, with \`--prior paper\`: the core equals the host reference on $(jq -r '"\(.fresh_test.core_equals_reference) / \(.fresh_test.captures)"' "models/$shape/int8.json") captures, int8 count = float count on $(pct .fresh_test.int8_float_agreement) %, int8 accuracy $(pct .fresh_test.int8.accuracy) %, over-count $(pct .fresh_test.int8.over_count_rate) % (\`confusion-int8-fresh.png\`). With the decision helper at its defaults (over-count cost $(jq -r .fresh_test.decision_helper.over_cost "models/$shape/int8.json"), minimum confidence $(jq -r '.fresh_test.decision_helper.min_confidence * 100 | round / 100' "models/$shape/int8.json")) the arm looks again on $(pct .fresh_test.decision_helper.look_again_rate) % of the captures and acts on the rest, over-counting $(pct .fresh_test.decision_helper.acted_over_count_rate) % of all captures, and calls $(pct .fresh_test.familiarity.unfamiliar_rate) % of them unfamiliar (its familiarity threshold $(jq -r .fresh_test.familiarity.threshold "models/$shape/int8.json"), 1 % of the calibration captures beyond it: a weighted distance over the pooled encoder features). On 2,000 balanced captures (seed 15), with \`--prior uniform\`: int8 accuracy $(pct .balanced_test.int8.accuracy) %, right per count 0..5 $(jq -r '[.balanced_test.int8.per_count_accuracy[] * 1000 | round / 10 | tostring + " %"] | join(" / ")' "models/$shape/int8.json") (\`confusion-int8-balanced.png\`); the decision helper looks again on $(pct .balanced_test.decision_helper.look_again_rate) % and over-counts $(pct .balanced_test.decision_helper.acted_over_count_rate) % of all captures.
+\`../$shape.hcm\` ($(jq -r .bytes "models/$shape/int8.json") bytes), exported from this checkpoint by \`scripts/export-models.sh\`, with the model's own scores (no count prior folded in: the task gives it at run time, \`--prior\`); its card is \`int8.json\` (calibration set, method, figures). On the fresh 2,000-capture paper-count set, with \`--prior paper\`: the core equals the host reference on $(jq -r '"\(.fresh_test.core_equals_reference) / \(.fresh_test.captures)"' "models/$shape/int8.json") captures, int8 count = float count on $(pct .fresh_test.int8_float_agreement) %, int8 accuracy $(pct .fresh_test.int8.accuracy) %, over-count $(pct .fresh_test.int8.over_count_rate) % (\`confusion-int8-fresh.png\`). With the decision helper at its defaults (over-count cost $(jq -r .fresh_test.decision_helper.over_cost "models/$shape/int8.json"), minimum confidence $(jq -r '.fresh_test.decision_helper.min_confidence * 100 | round / 100' "models/$shape/int8.json")) the arm looks again on $(pct .fresh_test.decision_helper.look_again_rate) % of the captures and acts on the rest, over-counting $(pct .fresh_test.decision_helper.acted_over_count_rate) % of all captures, and calls $(pct .fresh_test.familiarity.unfamiliar_rate) % of them unfamiliar (its familiarity threshold $(jq -r .fresh_test.familiarity.threshold "models/$shape/int8.json"), 1 % of 2,000 balanced captures of seed 11 beyond it: a weighted distance over the pooled encoder features). On 2,000 balanced captures (seed 15), with \`--prior uniform\`: int8 accuracy $(pct .balanced_test.int8.accuracy) %, right per count 0..5 $(jq -r '[.balanced_test.int8.per_count_accuracy[] * 1000 | round / 10 | tostring + " %"] | join(" / ")' "models/$shape/int8.json") (\`confusion-int8-balanced.png\`); the decision helper looks again on $(pct .balanced_test.decision_helper.look_again_rate) % and over-counts $(pct .balanced_test.decision_helper.acted_over_count_rate) % of all captures.
 MD
 done

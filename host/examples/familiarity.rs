@@ -129,7 +129,17 @@ fn main() -> anyhow::Result<()> {
     }
     let live_var: Vec<f64> = var.iter().zip(&n).filter(|(_, k)| **k > 0).flat_map(|(v, _)| v.clone()).collect();
     let mean_var = live_var.iter().sum::<f64>() / live_var.len().max(1) as f64;
-    let shrunk: Vec<Vec<f64>> = var.iter().map(|v| v.iter().map(|x| 0.5 * x + 0.5 * mean_var).collect()).collect();
+    // `maha-s`: halfway to the mean variance, or (`PSEUDO=m`) by the count's
+    // size, `a = n / (2 (n + m))` of its own variance: a count of few captures leans on the mean.
+    let pseudo: Option<f64> = std::env::var("PSEUDO").ok().and_then(|s| s.parse().ok());
+    let shrunk: Vec<Vec<f64>> = var
+        .iter()
+        .zip(&n)
+        .map(|(v, &k)| {
+            let a = pseudo.map_or(0.5, |m| 0.5 * k as f64 / (k as f64 + m));
+            v.iter().map(|x| a * x + (1.0 - a) * mean_var).collect()
+        })
+        .collect();
     // The neighbours: every calibration capture, or (`BANK=N`) every
     // (len / N)-th, as a blob could carry.
     let bank_size: usize = std::env::var("BANK").ok().and_then(|s| s.parse().ok()).unwrap_or(cal.len());
@@ -171,10 +181,27 @@ fn main() -> anyhow::Result<()> {
         // The two either-or scores are filled in once the single scores' thresholds are known.
         [nearest, 1.0 - best_cos, 1.0 - 1.0 / sum, -(max + sum.ln()), maha, knn(z, skip), maha_s, 0.0, 0.0]
     };
+    // The calibration scores' quantile at `1 - SHARE`; with `BALANCED=1`
+    // each capture weighs 1 / (its count's captures), so every count has an
+    // equal say (a paper-count set holds a few dozen fours and fives).
+    let balanced = std::env::var("BALANCED").is_ok_and(|b| b == "1");
+    let cal_counts: Vec<usize> = calibration.rows.iter().map(|r| r.count.unwrap_or(0) as usize).collect();
     let quantile = |scores: &[[f64; N]], k: usize| {
-        let mut v: Vec<f64> = scores.iter().map(|s| s[k]).collect();
-        v.sort_by(f64::total_cmp);
-        v[((1.0 - share) * (v.len() - 1) as f64).round() as usize]
+        let mut v: Vec<(f64, f64)> = scores
+            .iter()
+            .zip(&cal_counts)
+            .map(|(s, &c)| (s[k], if balanced { 1.0 / n[c].max(1) as f64 } else { 1.0 }))
+            .collect();
+        v.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let total: f64 = v.iter().map(|x| x.1).sum();
+        let mut seen = 0.0;
+        for &(score, w) in &v {
+            seen += w;
+            if seen >= (1.0 - share) * total {
+                return score;
+            }
+        }
+        v.last().map_or(0.0, |x| x.0)
     };
     let mut cal_scores: Vec<[f64; N]> =
         cal.iter().enumerate().map(|(i, (z, l))| score(z, l, usize::from(i % step == 0))).collect();

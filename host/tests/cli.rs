@@ -127,6 +127,33 @@ fn a_model_file_alone_is_enough_to_evaluate_and_export() {
         let o = handcount(&[&args[..], &["--out", blob.to_str().unwrap(), "--force", &share]].concat());
         assert!(!o.status.success() && text(&o).contains("--unfamiliar-share"), "{bad}: {}", text(&o));
     }
+    // The familiarity statistics on another labelled set: the same int8
+    // network (its logits), other statistics; the set must be labelled.
+    let other = t.path().join("other");
+    let o = handcount(&["simulate", "--shape", "sphere", "--n", "12", "--seed", "5", "--out", other.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", text(&o));
+    let measured = t.path().join("measured.hcm");
+    let with = ["--out", measured.to_str().unwrap(), "--familiarity-data", other.to_str().unwrap()];
+    let o = handcount(&[&args[..], &with].concat());
+    assert!(o.status.success() && text(&o).contains(other.to_str().unwrap()), "{}", text(&o));
+    let (a, b) = (std::fs::read(&blob).unwrap(), std::fs::read(&measured).unwrap());
+    let (a, b) = (
+        handcount_core::blob::Model::parse(&a, 64, 8).unwrap(),
+        handcount_core::blob::Model::parse(&b, 64, 8).unwrap(),
+    );
+    assert_ne!(a.statistics(), b.statistics());
+    let golden_capture = workspace("tests/golden/sphere/c000003");
+    let logits = |m: &Path| {
+        let o = handcount(&["count", "--model", m.to_str().unwrap(), &golden_capture]);
+        text(&o).lines().filter(|l| l.starts_with("logits")).map(str::to_owned).collect::<Vec<_>>()
+    };
+    assert_eq!(logits(&blob), logits(&measured));
+    std::fs::remove_file(other.join("labels.csv")).unwrap();
+    let o = handcount(
+        &[&args[..], &["--out", measured.to_str().unwrap(), "--force", "--familiarity-data", other.to_str().unwrap()]]
+            .concat(),
+    );
+    assert!(!o.status.success(), "{}", text(&o));
 }
 
 /// Fine-tuning a shipped model on recorded captures takes the network's shape

@@ -61,6 +61,13 @@ pub struct Args {
     /// set gives no statistics).
     #[arg(long, default_value_t = Calibration::default().unfamiliar_share, value_parser = unfamiliar_share)]
     unfamiliar_share: f64,
+    /// Labelled captures to measure the familiarity statistics on instead
+    /// of the calibration set (which still sets the int8 ranges): a set
+    /// that holds every count the task meets often enough (a paper-count
+    /// set holds a few dozen fours and fives, whose spread it then barely
+    /// knows, so a balanced task's crowded hands come out unfamiliar).
+    #[arg(long)]
+    familiarity_data: Option<PathBuf>,
     /// Where to write the blob.
     #[arg(long)]
     out: PathBuf,
@@ -108,6 +115,7 @@ impl Args {
             bias_passes: c.bias_passes,
             equalize: c.equalize,
             unfamiliar_share: c.unfamiliar_share,
+            familiarity_data: None,
             out,
             // The fine-tune's own run folder, checked by its `--force` / `--resume`.
             force: true,
@@ -135,7 +143,14 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         equalize: a.equalize,
         unfamiliar_share: a.unfamiliar_share,
     };
-    let e = export(&net, &set, &options, &exclude)?;
+    let mut e = export(&net, &set, &options, &exclude)?;
+    if let Some(dir) = &a.familiarity_data {
+        let other = load(dir, &LoadOptions { size: config.view_size, require_counts: true, skip_bad: false })?;
+        let every: Vec<usize> = (0..other.len()).collect();
+        e.net.familiarity =
+            handcount::quantize::familiarity_statistics(&e.net, &other, &every, options.unfamiliar_share);
+        e.bytes = handcount::quantize::blob::to_blob(&e.net)?;
+    }
     parse(&e.bytes)?;
     std::fs::write(&a.out, &e.bytes).with_context(|| format!("writing {}", a.out.display()))?;
     let offsets: Vec<String> = e.bias_offsets.iter().map(|o| format!("{o:.2}")).collect();
@@ -151,11 +166,13 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         t.elapsed().as_secs_f64(),
         offsets.join(" -> ")
     );
+    let measured_on = a.familiarity_data.as_ref().unwrap_or(&a.calibration);
     match &e.net.familiarity {
         Some(f) => println!(
-            "familiarity: each count's centroid over the calibration set's captures, of the {}; threshold {} \
-             (weighted squared distance to the nearest, in int8 steps), beyond which {:.1} % of them lie: the core \
-             calls a capture farther than that unfamiliar",
+            "familiarity: each count's centroid over the captures of {}, of the {}; threshold {} (weighted squared \
+             distance to the nearest, in int8 steps), beyond which {:.1} % of them lie: the core calls a capture \
+             farther than that unfamiliar",
+            measured_on.display(),
             match f.measured {
                 handcount_core::blob::Measured::PooledFeatures => "pooled encoder features with a weight per feature",
                 handcount_core::blob::Measured::ClassifierInput => "classifier input z'",
@@ -165,7 +182,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         ),
         None => println!(
             "familiarity: not measured ({} has captures without a count): this blob cannot tell an unfamiliar capture",
-            a.calibration.display()
+            measured_on.display()
         ),
     }
     Ok(())
