@@ -43,11 +43,15 @@ for shape in $shapes; do
   jq -n --arg shape "$shape" --arg commit "$(git rev-parse --short HEAD)" --arg bytes "$(stat -c %s "models/$shape.hcm")" \
     --slurpfile v "$work/$shape-verify.json" --slurpfile q "$work/$shape-int8-fresh.json" \
     --slurpfile qb "$work/$shape-int8-balanced.json" \
-    --slurpfile f "$work/$shape-float-fresh.json" --slurpfile dt "$train/dataset.json" '{
+    --slurpfile f "$work/$shape-float-fresh.json" --slurpfile dt "$train/dataset.json" \
+    --slurpfile fd "$familiar/dataset.json" '{
       model: ($shape + " int8 blob for handcount-core"), file: ("../" + $shape + ".hcm"), bytes: ($bytes | tonumber),
       source: "model.bpk (this folder)", exported_at_commit: $commit,
       count_prior: "none folded in: the scores are the model own, trained on balanced counts; the task gives the prior at run time (count and eval --prior, the firmware prior= word)",
       calibration: { data: $dt[0].options, captures: 256,
+                     familiarity_statistics: { data: $fd[0].options, captures: $fd[0].options.n,
+                                               vector: "the pooled encoder features, a weight per count and feature",
+                                               threshold: "1 % of those captures beyond it" },
                      ranges: "max of per-capture extremes, narrowed to the least-squares range",
                      equalization: "cross-layer, each channel scaled by (widest channel range / its range)^0.5",
                      bias_correction: "per channel: sum (w_q - w) * E[x], then one sweep of empirical correction (int8 reference mean vs float mean, layer by layer)" },
