@@ -48,7 +48,7 @@ fn main() -> anyhow::Result<()> {
         let (sweeps, alpha) = setting.split_once(':').unwrap_or((setting, "0"));
         let c = Calibration { bias_passes: sweeps.parse()?, equalize: alpha.parse()?, ..Calibration::default() };
         let t = std::time::Instant::now();
-        let e = quantize::export(&net, &calibration, &c, &exclude).map_err(anyhow::Error::msg)?;
+        let e = quantize::export(&net, &calibration, &c, &exclude, None).map_err(anyhow::Error::msg)?;
         let m = inference::parse(&e.bytes).map_err(anyhow::Error::msg)?;
         let mut line = format!("bias sweeps {sweeps}, equalize {alpha}: export {:.1} s", t.elapsed().as_secs_f64());
         let scale = e.net.layers.last().map_or(1.0, |l| l.scale_out as f64);

@@ -163,7 +163,7 @@ fn empirical_bias_correction_shrinks_the_mean_offsets() {
     let (net, _, _, set) = random_blob(16, 5, dir.path());
     for equalize in [0.0, 0.5] {
         let options = Calibration { captures: 16, bias_passes: 2, equalize, ..Calibration::default() };
-        let e = quantize::export(&net, &set, &options, &[]).unwrap();
+        let e = quantize::export(&net, &set, &options, &[], None).unwrap();
         let o = &e.bias_offsets;
         assert_eq!(o.len(), 3);
         assert!(o[1] < 0.8 * o[0], "equalize {equalize}: largest offsets per sweep {o:?}");
@@ -171,7 +171,7 @@ fn empirical_bias_correction_shrinks_the_mean_offsets() {
         // with that many sweeps gives the same network.
         let kept = (0..3).min_by(|a, b| o[*a].total_cmp(&o[*b])).unwrap();
         let again = Calibration { bias_passes: kept, ..options };
-        assert_eq!(quantize::export(&net, &set, &again, &[]).unwrap().net, e.net, "equalize {equalize}");
+        assert_eq!(quantize::export(&net, &set, &again, &[], None).unwrap().net, e.net, "equalize {equalize}");
     }
 }
 
@@ -182,7 +182,7 @@ fn the_error_budget_emulates_the_integer_pipeline() {
     let dir = tempfile::tempdir().unwrap();
     let (net, _, _, set) = random_blob(16, 6, dir.path());
     let options = Calibration { captures: 8, bias_passes: 1, equalize: 0.0, ..Calibration::default() };
-    let q = quantize::export(&net, &set, &options, &[]).unwrap().net;
+    let q = quantize::export(&net, &set, &options, &[], None).unwrap().net;
     let scale = q.layers.last().unwrap().scale_out as f64;
     let mut mse = 0.0;
     for views in &set.pixels {

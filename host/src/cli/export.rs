@@ -143,14 +143,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         equalize: a.equalize,
         unfamiliar_share: a.unfamiliar_share,
     };
-    let mut e = export(&net, &set, &options, &exclude)?;
-    if let Some(dir) = &a.familiarity_data {
-        let other = load(dir, &LoadOptions { size: config.view_size, require_counts: true, skip_bad: false })?;
-        let every: Vec<usize> = (0..other.len()).collect();
-        e.net.familiarity =
-            handcount::quantize::familiarity_statistics(&e.net, &other, &every, options.unfamiliar_share);
-        e.bytes = handcount::quantize::blob::to_blob(&e.net)?;
-    }
+    let familiar = match &a.familiarity_data {
+        Some(dir) => Some(load(dir, &LoadOptions { size: config.view_size, require_counts: true, skip_bad: false })?),
+        None => None,
+    };
+    let e = export(&net, &set, &options, &exclude, familiar.as_ref())?;
     parse(&e.bytes)?;
     std::fs::write(&a.out, &e.bytes).with_context(|| format!("writing {}", a.out.display()))?;
     let offsets: Vec<String> = e.bias_offsets.iter().map(|o| format!("{o:.2}")).collect();

@@ -92,19 +92,29 @@ impl Trained {
 
 /// Calibrate on up to `options.captures` captures of `set` spread evenly over
 /// it (leaving out `exclude`, e.g. a run's held-out split), quantize and write
-/// the blob bytes. Also returns how many captures calibrated it and the bias
-/// correction's remaining offsets ([`net::QuantNet::quantize`]).
+/// the blob bytes, with the familiarity statistics measured on `familiar`
+/// (every capture), or on `set` without `exclude` when `None`. Also returns
+/// how many captures calibrated it and the bias correction's remaining
+/// offsets ([`net::QuantNet::quantize`]).
 pub fn export(
     net: &float::FloatNet,
     set: &Dataset,
     options: &int8::Calibration,
     exclude: &[String],
+    familiar: Option<&Dataset>,
 ) -> Result<Exported, QuantizeError> {
     let picked = calibration_captures(set, options.captures, exclude)?;
     let (mut net, bias_offsets) = net::QuantNet::quantize(net, &picked, set.size as usize, options)?;
     net.shape = crate::sim::ObjectShape::blob_code(set.shape());
-    let every: Vec<usize> = (0..set.len()).filter(|i| !exclude.contains(&set.rows[*i].capture)).collect();
-    net.familiarity = familiarity_statistics(&net, set, &every, options.unfamiliar_share);
+    net.familiarity = match familiar {
+        Some(other) => {
+            familiarity_statistics(&net, other, &(0..other.len()).collect::<Vec<_>>(), options.unfamiliar_share)
+        }
+        None => {
+            let every: Vec<usize> = (0..set.len()).filter(|i| !exclude.contains(&set.rows[*i].capture)).collect();
+            familiarity_statistics(&net, set, &every, options.unfamiliar_share)
+        }
+    };
     let bytes = blob::to_blob(&net)?;
     Ok(Exported { net, bytes, captures: picked.len(), bias_offsets })
 }

@@ -59,7 +59,7 @@ pub fn random_blob_of(
     simulate_to_dir(&cfg, dir, &ProgressBar::hidden()).unwrap();
     let set = dataset::load(dir, &LoadOptions { size: view, ..LoadOptions::default() }).unwrap();
     let options = Calibration { captures: 8, bias_passes: 1, ..Calibration::default() };
-    let e = quantize::export(&net, &set, &options, &[]).unwrap();
+    let e = quantize::export(&net, &set, &options, &[], None).unwrap();
     (net, e.net, e.bytes, set)
 }
 
