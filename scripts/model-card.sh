@@ -50,7 +50,7 @@ met() {  # met ACC RMSE OVER BALANCED_MIN
 cat <<MD
 # $shape model (float)
 
-\`model.bpk\`: the $shape counting network (residual CNN encoder$(jq -r '(.training.config.depth // [0,0,0]) as $d | if ($d | add) > 0 then ", with \($d | map(tostring) | join(" / ")) stride-1 residual blocks after its three down blocks (`--depth \($d | map(tostring) | join(","))`)" else "" end' "$out/card.json"), projection
+\`model.bpk\`: the $shape counting network (residual CNN encoder$(jq -r '(.training.config.net.extra_blocks // .training.config.depth // [0,0,0]) as $d | if ($d | add) > 0 then ", with \($d | map(tostring) | join(" / ")) stride-1 residual blocks after its three down blocks (`--depth \($d | map(tostring) | join(","))`)" else "" end' "$out/card.json"), projection
 head, Fourier term, dense classifier; $(jq -r .training.macs_per_capture "$out/card.json") multiply-accumulates per
 capture), trained with \`handcount train --simulate $shape\` at commit \`$commit\`
 in $(jq -r ".training.minutes * 10 | round / 10" "$out/card.json") minutes on the 2-core dev machine (both cores,

@@ -10,7 +10,10 @@
 #   scripts/same-trained-bytes.sh [HANDCOUNT_BINARY]     (about 15 s)
 #
 # Recorded on the 2-core AMD EPYC (Zen 5) for 5bfcd32 and 14fee8a (the split
-# of train/mod.rs): a d6285f44eb6c2456, b 8873986f83d1cdf5, c 6d77e539b2d9fd53.
+# of train/mod.rs): a d6285f44eb6c2456, b 8873986f83d1cdf5, c 6d77e539b2d9fd53;
+# for 20f9cc5 (the blobs then carry pooled familiarity statistics) and the
+# nested TrainConfig with its Trainer after it: a 5541b5a850b01659,
+# b c92ed186b43fdbb1, c 6d77e539b2d9fd53.
 set -euo pipefail
 bin=${1:-target/release/handcount}
 [[ -x $bin ]] || cargo build -q --release -p handcount

@@ -22,7 +22,8 @@ fn main() -> anyhow::Result<()> {
     for m in &args[2..] {
         let path = PathBuf::from(m);
         let (config, _) = trained_run(&path)?;
-        let set = load(&data, &LoadOptions { size: config.view_size, require_counts: true, ..LoadOptions::default() })?;
+        let set =
+            load(&data, &LoadOptions { size: config.view_size(), require_counts: true, ..LoadOptions::default() })?;
         let model = load_with_prior(&path, &config, prior.as_ref(), set.shape(), &device)?;
         let valid = model.valid();
         let inner = device.clone().inner();
@@ -34,7 +35,7 @@ fn main() -> anyhow::Result<()> {
             let x = batch(&set, config.views, chunk, Augment::NONE, &mut rng, &inner);
             let p = burn::tensor::activation::softmax(valid.forward(x), 1);
             let flat: Vec<f32> = p.into_data().iter::<f32>().collect();
-            probs.extend(flat.chunks(config.max_count + 1).map(|r| r.to_vec()));
+            probs.extend(flat.chunks(config.max_count() + 1).map(|r| r.to_vec()));
         }
         let acc = probs.iter().zip(&truth).filter(|(p, t)| argmax(p) == **t).count() as f64 / truth.len() as f64;
         println!("{m}: {:.2} %", acc * 100.0);

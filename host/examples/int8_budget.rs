@@ -17,13 +17,13 @@ fn main() -> anyhow::Result<()> {
     anyhow::ensure!(args.len() >= 3, "usage: int8_budget MODEL.bpk CALIBRATION_SET EVAL_SET [N]");
     let model = Path::new(&args[0]);
     let Trained { config, net, held_out: exclude } = Trained::load(model)?;
-    let options = LoadOptions { size: config.view_size, require_counts: false, skip_bad: false };
+    let options = LoadOptions { size: config.view_size(), require_counts: false, skip_bad: false };
     let calibration = load(Path::new(&args[1]), &options)?;
     let set = load(Path::new(&args[2]), &options)?;
     let n: usize = args.get(3).map_or(Ok(500), |s| s.parse())?;
     let c = Calibration::default();
     let picked = quantize::calibration_captures(&calibration, c.captures, &exclude).map_err(anyhow::Error::msg)?;
-    let side = config.view_size as usize;
+    let side = config.view_size() as usize;
     let eq = QuantNet::equalized(&net, &picked, side, c.equalize);
     let sweeps: usize = std::env::var("SWEEPS").map_or(Ok(c.bias_passes), |s| s.parse())?;
     let ptq = Calibration { equalize: 0.0, bias_passes: sweeps, ..c };

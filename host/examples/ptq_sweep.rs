@@ -32,7 +32,7 @@ fn main() -> anyhow::Result<()> {
     anyhow::ensure!(args.len() >= 3, "usage: ptq_sweep MODEL.bpk CALIBRATION_SET FRESH_SET...");
     let model = Path::new(&args[0]);
     let Trained { config, net, held_out: exclude } = Trained::load(model)?;
-    let options = LoadOptions { size: config.view_size, require_counts: false, skip_bad: false };
+    let options = LoadOptions { size: config.view_size(), require_counts: false, skip_bad: false };
     let calibration = load(Path::new(&args[1]), &options)?;
     let mut sets: Vec<(String, Dataset, Vec<Vec<f32>>)> = vec![];
     for f in &args[2..] {

@@ -19,11 +19,11 @@ fn main() -> anyhow::Result<()> {
     let device = Backend::Flex.device();
     let (config, model) = checkpoint_model(&PathBuf::from(&args[0]), &device)?;
     anyhow::ensure!(model.scene.is_some(), "{}: not a --density-mass scene run", args[0]);
-    let set = load(&PathBuf::from(&args[1]), &LoadOptions { size: config.view_size, ..LoadOptions::default() })?;
+    let set = load(&PathBuf::from(&args[1]), &LoadOptions { size: config.view_size(), ..LoadOptions::default() })?;
     let valid = model.valid();
     let inner = device.clone().inner();
     let mut rng = handcount::sim::capture_rng(0, 0);
-    let max = config.max_count as u32;
+    let max = config.max_count() as u32;
     let idx: Vec<usize> = (0..set.len()).collect();
     let (mut by_classifier, mut by_scene) = (vec![], vec![]);
     for chunk in idx.chunks(64) {
@@ -39,7 +39,7 @@ fn main() -> anyhow::Result<()> {
     let truth: Vec<u32> = set.rows.iter().map(|r| r.count.unwrap_or(0)).collect();
     println!("{} captures of {}", truth.len(), args[1]);
     for (name, counts) in [("classifier (no prior)", &by_classifier), ("scene head, rounded sum", &by_scene)] {
-        println!("\n{name}\n{}", metrics(&truth, counts, config.max_count + 1).table());
+        println!("\n{name}\n{}", metrics(&truth, counts, config.max_count() + 1).table());
     }
     Ok(())
 }

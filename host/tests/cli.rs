@@ -174,8 +174,10 @@ fn a_run_from_a_shipped_model_takes_its_network_shape() {
     let trained: serde_json::Value = serde_json::from_slice(&std::fs::read(run.join("train.json")).unwrap()).unwrap();
     let shipped: serde_json::Value =
         serde_json::from_slice(&std::fs::read(workspace("models/cylinder/train.json")).unwrap()).unwrap();
-    assert_eq!(trained["config"]["depth"], shipped["config"]["depth"]);
-    assert_eq!(trained["config"]["widths"], shipped["config"]["widths"]);
+    // The shipped run stores its network as flat options (written before
+    // `net` was nested); the new run stores the same network under `net`.
+    assert_eq!(trained["config"]["net"]["extra_blocks"], shipped["config"]["depth"]);
+    assert_eq!(trained["config"]["net"]["widths"], shipped["config"]["widths"]);
     let other = t.path().join("other");
     let o = handcount(&[&args[..], &epochs, &["--depth", "0,0,2", "--out", other.to_str().unwrap()]].concat());
     assert!(!o.status.success() && text(&o).contains("--depth"), "{}", text(&o));
@@ -202,11 +204,10 @@ fn a_run_from_any_model_takes_its_whole_shape() {
         serde_json::from_slice::<serde_json::Value>(&std::fs::read(run.join("train.json")).unwrap()).unwrap()["config"]
             .clone()
     };
-    let (a, b) = (config(&first), config(&second));
-    for key in ["view_size", "max_count", "pooling", "fourier_weight", "widths", "depth"] {
-        assert_eq!(a[key], b[key], "{key}");
-    }
-    assert_eq!((&b["view_size"], &b["pooling"]), (&serde_json::json!(16), &serde_json::json!("spatial")));
+    let (a, b) = (config(&first)["net"].clone(), config(&second)["net"].clone());
+    assert_eq!(a, b, "the whole network");
+    assert_eq!((&b["view_size"], &b["classes"]), (&serde_json::json!(16), &serde_json::json!(3)));
+    assert_eq!((&b["spatial_channels"], &b["fourier_weight"]), (&serde_json::json!(8), &serde_json::json!(0.25)));
 }
 
 #[test]

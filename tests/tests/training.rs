@@ -6,7 +6,8 @@ use handcount::sim::{CountSpec, ObjectShape};
 use handcount::train::data::DensityMass;
 use handcount::train::source::SimulatedData;
 use handcount::train::{
-    Backend, Objective, Pooling, Schedule, TrainConfig, load_model, load_with_prior, predict, train, train_for,
+    Backend, Objective, Pooling, RunOptions, Schedule, TrainConfig, load_model, load_with_prior, predict, train,
+    train_for,
 };
 use indicatif::ProgressBar;
 
@@ -91,7 +92,7 @@ fn a_run_killed_after_any_epoch_and_resumed_is_the_uninterrupted_run_bit_for_bit
         contrastive_epochs: 2,
         classifier_epochs: 2,
         finetune_epochs: 1,
-        replicas: 2,
+        run: RunOptions { replicas: 2, ..config().run },
         memory: 24,
         ..config()
     };
@@ -166,7 +167,7 @@ fn every_shipped_model_file_describes_itself() {
         let bpk = models.join(shape).join("model.bpk");
         let saved = model::saved_config(&bpk).unwrap().unwrap_or_else(|| panic!("{shape}: no settings in the file"));
         let (run, _) = trained_run(&bpk).unwrap();
-        assert_eq!(saved.to_string(), run.net().to_string(), "{shape}");
+        assert_eq!(saved.to_string(), run.net.to_string(), "{shape}");
         let copy = alone.path().join(format!("{shape}.bpk"));
         std::fs::copy(&bpk, &copy).unwrap();
         let (a, b) = (load_model(&bpk, &device).unwrap().valid(), load_model(&copy, &device).unwrap().valid());
@@ -202,18 +203,21 @@ fn single_view_mode_trains_on_each_view_and_takes_the_largest_count() {
 
 fn simulated(config: &TrainConfig) -> TrainConfig {
     TrainConfig {
-        simulate: Some(SimulatedData {
-            shape: ObjectShape::Sphere,
-            captures_per_epoch: 24,
-            seed: 31,
-            held_out_captures: 12,
-            held_out_seed: 32,
-            held_out_counts: CountSpec::Balanced,
-            randomize: Default::default(),
-        }),
-        replicas: 2,
-        schedule: Schedule::Cosine,
-        warmup_steps: 1,
+        run: RunOptions {
+            simulate: Some(SimulatedData {
+                shape: ObjectShape::Sphere,
+                captures_per_epoch: 24,
+                seed: 31,
+                held_out_captures: 12,
+                held_out_seed: 32,
+                held_out_counts: CountSpec::Balanced,
+                randomize: Default::default(),
+            }),
+            replicas: 2,
+            schedule: Schedule::Cosine,
+            warmup_steps: 1,
+            ..config.run.clone()
+        },
         ..config.clone()
     }
 }
@@ -222,7 +226,7 @@ fn simulated(config: &TrainConfig) -> TrainConfig {
 fn a_simulated_run_draws_fresh_balanced_captures_every_epoch_and_resumes_exactly() {
     let _turn = one_at_a_time();
     let cfg = simulated(&TrainConfig { contrastive_epochs: 2, classifier_epochs: 1, finetune_epochs: 1, ..config() });
-    let sim = cfg.simulate.clone().unwrap();
+    let sim = cfg.run.simulate.clone().unwrap();
     // Epochs are disjoint stretches of the training stream, counts exactly balanced,
     // and none of them is the held-out set.
     let (e0, e1) = (sim.epoch(0, 16, 3, true).unwrap(), sim.epoch(1, 16, 3, false).unwrap());
@@ -327,7 +331,7 @@ fn a_scene_run_trains_both_heads_resumes_exactly_and_saves_the_plain_network() {
         classifier_epochs: 1,
         density_weight: 1.0,
         density_mass: DensityMass::Scene,
-        pooling: Pooling::Spatial,
+        net: Pooling::Spatial.apply(config().net),
         ..config()
     });
     let run = density_run_resumes_exactly_and_saves_the_plain_network(&cfg);
@@ -405,7 +409,7 @@ fn a_per_view_spatial_or_attention_run_trains_and_export_takes_only_the_spatial_
     let device = Backend::Flex.device();
     let mut cfg = TrainConfig { contrastive_epochs: 1, classifier_epochs: 1, ..config() };
     for pooling in [Pooling::Spatial, Pooling::PerView, Pooling::Attention] {
-        cfg.pooling = pooling;
+        cfg.net = pooling.apply(config().net);
         let dir = tempfile::tempdir().unwrap();
         let run = train(Some(&set), &cfg, dir.path(), false, &ProgressBar::hidden()).unwrap();
         assert!(run.history.iter().all(|e| e.loss.is_finite()));
@@ -439,8 +443,13 @@ fn a_run_started_from_a_trained_model_continues_it_and_compares_both() {
     assert_eq!(a.init_comparison, None);
 
     let init = first.path().join("model.bpk");
-    let more =
-        TrainConfig { contrastive_epochs: 1, classifier_epochs: 1, init: Some(init.clone()), seed: 6, ..cfg.clone() };
+    let more = TrainConfig {
+        contrastive_epochs: 1,
+        classifier_epochs: 1,
+        init: Some(init.clone()),
+        run: RunOptions { seed: 6, ..cfg.run.clone() },
+        ..cfg.clone()
+    };
     let second = tempfile::tempdir().unwrap();
     let b = train(Some(&set), &more, second.path(), false, &ProgressBar::hidden()).unwrap();
     // The first run's epochs are carried over, marked, and the minutes go on from them.
@@ -464,9 +473,9 @@ fn a_run_started_from_a_trained_model_continues_it_and_compares_both() {
     // A model trained for another input or another Fourier weight is refused.
     for other in [
         TrainConfig { views: handcount::train::data::Views::SingleMax, ..more.clone() },
-        TrainConfig { fourier_weight: 0.25, ..more.clone() },
-        TrainConfig { pooling: Pooling::Spatial, ..more.clone() },
-        TrainConfig { depth: [1, 0, 0], ..more.clone() },
+        TrainConfig { net: more.net.clone().with_fourier_weight(0.25), ..more.clone() },
+        TrainConfig { net: Pooling::Spatial.apply(more.net.clone()), ..more.clone() },
+        TrainConfig { net: more.net.clone().with_extra_blocks(Some([1, 0, 0])), ..more.clone() },
     ] {
         let dir = tempfile::tempdir().unwrap();
         let e = train(Some(&set), &other, dir.path(), false, &ProgressBar::hidden()).unwrap_err();
@@ -485,27 +494,34 @@ fn tiny_transformer(epochs: usize) -> handcount::baselines::BaselineConfig {
         temperature: 0.1,
         fourier_weight: 0.5,
         epochs,
-        batch: 16,
-        lr: 1e-3,
         weight_decay: WEIGHT_DECAY,
-        schedule: Schedule::Cosine,
-        warmup_steps: 2,
-        seed: 3,
-        test_share: 0.1,
-        augment: true,
         max_count: 3,
         view_size: 32,
-        simulate: Some(SimulatedData {
-            shape: ObjectShape::Cube,
-            captures_per_epoch: 64,
-            seed: 5,
-            held_out_captures: 16,
-            held_out_seed: 6,
-            held_out_counts: CountSpec::Balanced,
-            randomize: Default::default(),
-        }),
-        replicas: 2,
+        run: RunOptions {
+            batch: 16,
+            lr: 1e-3,
+            schedule: Schedule::Cosine,
+            warmup_steps: 2,
+            seed: 3,
+            test_share: 0.1,
+            augment: true,
+            simulate: Some(SimulatedData {
+                shape: ObjectShape::Cube,
+                captures_per_epoch: 64,
+                seed: 5,
+                held_out_captures: 16,
+                held_out_seed: 6,
+                held_out_counts: CountSpec::Balanced,
+                randomize: Default::default(),
+            }),
+            replicas: 2,
+        },
     }
+}
+
+/// A baseline's options with another learning rate.
+fn at_lr(lr: f64, config: handcount::baselines::BaselineConfig) -> handcount::baselines::BaselineConfig {
+    handcount::baselines::BaselineConfig { run: RunOptions { lr, ..config.run.clone() }, ..config }
 }
 
 #[test]
@@ -528,14 +544,15 @@ fn a_transformer_run_lowers_its_loss_resumes_exactly_and_saves_a_model_that_desc
         assert!((x - y).abs() < 1e-5 * x.abs().max(1.0), "{:?} vs {:?}", loss(&whole), loss(&rest));
     }
     // Other options on the same checkpoint are refused.
-    let other = handcount::baselines::BaselineConfig { lr: 5e-4, ..tiny_transformer(3) };
+    let other = at_lr(5e-4, tiny_transformer(3));
     assert!(train_baseline(None, &other, &split, true, &bar, None).is_err());
     // The file says what it is; it loads and counts; the contrastive loader refuses its run.
     let device = Backend::Flex.device();
     let model = baselines::SavedBaseline::load(&whole.model_path, &device).unwrap().expect("a baseline's file");
     let baselines::SavedBaseline::Transformer(t) = &model else { panic!("not the transformer: {model:?}") };
     assert_eq!(t.config.to_string(), tiny_transformer(3).transformer().to_string());
-    let held = SimulatedData { held_out_captures: 8, ..tiny_transformer(3).simulate.unwrap() }.held_out(32, 3).unwrap();
+    let held =
+        SimulatedData { held_out_captures: 8, ..tiny_transformer(3).run.simulate.unwrap() }.held_out(32, 3).unwrap();
     let counts = model.predict(&held, &(0..held.len()).collect::<Vec<_>>(), None, &device).unwrap();
     assert_eq!(counts.len(), 8);
     assert!(counts.iter().all(|&c| c <= 3));
@@ -549,7 +566,7 @@ fn a_density_map_baseline_learns_its_maps_measures_views_per_object_and_counts()
     let _turn = one_at_a_time();
     let bar = ProgressBar::hidden();
     let dir = tempfile::tempdir().unwrap();
-    let cfg = BaselineConfig { method: Method::Density, lr: 3e-3, ..tiny_transformer(4) };
+    let cfg = at_lr(3e-3, BaselineConfig { method: Method::Density, ..tiny_transformer(4) });
     let run = baselines::train(None, &cfg, dir.path(), false, &bar, None).unwrap();
     let loss: Vec<f64> = run.history.iter().map(|e| e.loss).collect();
     assert!(loss[3] < loss[0], "the map loss falls: {loss:?}");
@@ -559,7 +576,7 @@ fn a_density_map_baseline_learns_its_maps_measures_views_per_object_and_counts()
     // Objects show in more than one of the four views on average.
     let v = net.config.views_per_object;
     assert!(v > 1.0 && v <= 4.0, "views per object {v}");
-    let held = cfg.simulate.clone().unwrap().held_out(32, 3).unwrap();
+    let held = cfg.run.simulate.clone().unwrap().held_out(32, 3).unwrap();
     let all: Vec<usize> = (0..held.len()).collect();
     for rule in [Combine::MaxOverViews, Combine::MassOverViews] {
         let counts = model.predict(&held, &all, Some(rule), &device).unwrap();
@@ -567,7 +584,7 @@ fn a_density_map_baseline_learns_its_maps_measures_views_per_object_and_counts()
     }
     // No prior to correct; no object places in a folder.
     assert!(model.adjust_prior(&[0.0; 4]).is_err());
-    let folder = BaselineConfig { simulate: None, ..cfg };
+    let folder = BaselineConfig { run: RunOptions { simulate: None, ..cfg.run.clone() }, ..cfg };
     let data = tempfile::tempdir().unwrap();
     let err = baselines::train(Some(&tiny_set(data.path())), &folder, dir.path(), false, &bar, None).unwrap_err();
     assert!(err.to_string().contains("needs --simulate"), "{err}");
@@ -580,7 +597,7 @@ fn a_tactile_baseline_trains_on_the_readings_alone_with_either_recipe() {
     let bar = ProgressBar::hidden();
     for objective in [Objective::CrossEntropy, Objective::Supcon] {
         let dir = tempfile::tempdir().unwrap();
-        let cfg = BaselineConfig { method: Method::Tactile, objective, lr: 3e-3, ..tiny_transformer(4) };
+        let cfg = at_lr(3e-3, BaselineConfig { method: Method::Tactile, objective, ..tiny_transformer(4) });
         let run = baselines::train(None, &cfg, dir.path(), false, &bar, None).unwrap();
         let loss: Vec<f64> = run.history.iter().map(|e| e.loss).collect();
         assert!(loss[3] < loss[0], "{objective:?}: the loss falls: {loss:?}");
@@ -588,7 +605,7 @@ fn a_tactile_baseline_trains_on_the_readings_alone_with_either_recipe() {
         let model = baselines::SavedBaseline::load(&run.model_path, &device).unwrap().expect("a baseline's file");
         let baselines::SavedBaseline::Tactile(net) = &model else { panic!("not the tactile MLP: {model:?}") };
         assert_eq!(net.config.contrastive, objective == Objective::Supcon);
-        let held = cfg.simulate.clone().unwrap().held_out(32, 3).unwrap();
+        let held = cfg.run.simulate.clone().unwrap().held_out(32, 3).unwrap();
         let counts = model.predict(&held, &[0, 1, 2], None, &device).unwrap();
         assert!(counts.iter().all(|&c| c <= 3));
     }
@@ -596,13 +613,13 @@ fn a_tactile_baseline_trains_on_the_readings_alone_with_either_recipe() {
     let data = tempfile::tempdir().unwrap();
     let set = tiny_set(data.path());
     assert!(set.tactile.as_ref().is_some_and(|t| t.len() == set.len() && t[0].len() == 96));
+    let base = tiny_transformer(1);
     let folder = BaselineConfig {
         method: Method::Tactile,
-        simulate: None,
         view_size: 16,
         epochs: 1,
-        batch: 8,
-        ..tiny_transformer(1)
+        run: RunOptions { simulate: None, batch: 8, ..base.run.clone() },
+        ..base
     };
     let dir = tempfile::tempdir().unwrap();
     baselines::train(Some(&set), &folder, dir.path(), false, &bar, None).unwrap();
@@ -618,7 +635,7 @@ fn a_detector_baseline_learns_its_boxes_and_scores_their_average_precision() {
     let _turn = one_at_a_time();
     let bar = ProgressBar::hidden();
     let dir = tempfile::tempdir().unwrap();
-    let cfg = BaselineConfig { method: Method::Detector, lr: 3e-3, ..tiny_transformer(4) };
+    let cfg = at_lr(3e-3, BaselineConfig { method: Method::Detector, ..tiny_transformer(4) });
     let run = baselines::train(None, &cfg, dir.path(), false, &bar, None).unwrap();
     let loss: Vec<f64> = run.history.iter().map(|e| e.loss).collect();
     assert!(loss[3] < loss[0], "the detection loss falls: {loss:?}");
@@ -627,7 +644,7 @@ fn a_detector_baseline_learns_its_boxes_and_scores_their_average_precision() {
     let baselines::SavedBaseline::Detector(net) = &model else { panic!("not the detector: {model:?}") };
     let v = net.config.views_per_object;
     assert!(v > 1.0 && v <= 4.0, "views per object {v}");
-    let held = cfg.simulate.clone().unwrap().held_out(32, 3).unwrap();
+    let held = cfg.run.simulate.clone().unwrap().held_out(32, 3).unwrap();
     let all: Vec<usize> = (0..held.len()).collect();
     for rule in [Combine::MaxOverViews, Combine::MassOverViews] {
         let counts = model.predict(&held, &all, Some(rule), &device).unwrap();
@@ -658,7 +675,7 @@ fn tactile_beside_the_images_trains_resumes_exactly_and_counts() {
     let device = Backend::Flex.device();
     let model = baselines::SavedBaseline::load(&whole.model_path, &device).unwrap().expect("a baseline's file");
     assert!(matches!(model, baselines::SavedBaseline::TactileImages(_)), "{model:?}");
-    let held = cfg.simulate.clone().unwrap().held_out(32, 3).unwrap();
+    let held = cfg.run.simulate.clone().unwrap().held_out(32, 3).unwrap();
     let counts = model.predict(&held, &[0, 1, 2, 3], None, &device).unwrap();
     assert!(counts.iter().all(|&c| c <= 3));
 }

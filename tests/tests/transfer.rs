@@ -7,7 +7,7 @@ use handcount::dataset::{self, DatasetError, LoadOptions};
 use handcount::second_look::SecondLook;
 use handcount::sim::{CountSpec, ObjectShape};
 use handcount::train::select::FineTune;
-use handcount::train::{TrainConfig, train};
+use handcount::train::{RunOptions, TrainConfig, train};
 use indicatif::ProgressBar;
 use std::path::Path;
 
@@ -129,15 +129,14 @@ fn the_fine_tune_recipe_learns_a_shifted_look_where_the_earlier_recipe_does_not_
     // The README's earlier recipe: five epochs a stage at 3e-4, the
     // inherited classifier, the last epoch kept.
     let recipe = FineTune { contrastive_steps: 40, classifier_steps: 60, ..FineTune::default() };
-    let new = TrainConfig { replicas: 1, ..recipe.config(&init, set.len()).unwrap() };
+    let mut new = recipe.config(&init, set.len()).unwrap();
+    new.run.replicas = 1;
     let old = TrainConfig {
         contrastive_epochs: 5,
         classifier_epochs: 5,
-        lr: 3e-4,
-        warmup_steps: 10,
+        run: RunOptions { lr: 3e-4, warmup_steps: 10, ..new.run.clone() },
         classifier_lr: None,
         selection: Default::default(),
-        test_share: new.test_share,
         ..new.clone()
     };
     let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());

@@ -37,8 +37,7 @@ pub use nets::BaselineNet;
 pub use saved::SavedBaseline;
 pub use trainer::{step, train};
 
-use crate::train::Schedule;
-use crate::train::source::SimulatedData;
+use crate::train::RunOptions;
 use density::DensityNetConfig;
 use detector::DetectorConfig;
 use loss::CountLoss;
@@ -80,19 +79,14 @@ pub struct BaselineConfig {
     pub temperature: f32,
     pub fourier_weight: f32,
     pub epochs: usize,
-    pub batch: usize,
-    pub lr: f64,
     /// AdamW's decoupled weight decay.
     pub weight_decay: f32,
-    pub schedule: Schedule,
-    pub warmup_steps: usize,
-    pub seed: u64,
-    pub test_share: f64,
-    pub augment: bool,
     pub max_count: usize,
     pub view_size: u32,
-    pub simulate: Option<SimulatedData>,
-    pub replicas: usize,
+    /// Batches, learning rate and schedule, seed, split and captures: the
+    /// options every trainer has (stored flat in `train.json`).
+    #[serde(flatten)]
+    pub run: RunOptions,
 }
 
 /// The weight decay baselines train with (the usual one for vision
@@ -117,10 +111,9 @@ impl BaselineConfig {
 
     /// The fused network a `--method tactile-images` run trains.
     pub fn fused(&self) -> FusedNetConfig {
-        let net =
-            crate::train::TrainConfig { max_count: self.max_count, view_size: self.view_size, ..Default::default() }
-                .net()
-                .with_fourier_weight(self.fourier_weight);
+        let net = crate::train::model::NetConfig::new(self.max_count + 1)
+            .with_view_size(self.view_size as usize)
+            .with_fourier_weight(self.fourier_weight);
         FusedNetConfig::new(net).with_taxels(crate::sim::tactile::TAXELS)
     }
 
@@ -138,20 +131,11 @@ impl BaselineConfig {
         use anyhow::ensure;
         ensure!(self.method != Method::Contrastive, "the contrastive model is not a baseline");
         ensure!(
-            !matches!(self.method, Method::Density | Method::Detector) || self.simulate.is_some(),
+            !matches!(self.method, Method::Density | Method::Detector) || self.run.simulate.is_some(),
             "--method {} needs --simulate: only simulated captures say where each object is",
             if self.method == Method::Density { "density" } else { "detector" }
         );
-        crate::train::RunChecks {
-            view_size: self.view_size,
-            batch: self.batch,
-            replicas: self.replicas,
-            lr: self.lr,
-            test_share: self.test_share,
-            max_count: self.max_count,
-            simulate: self.simulate.as_ref(),
-        }
-        .check()?;
+        self.run.check(self.max_count, self.view_size)?;
         ensure!(self.epochs >= 1, "--epochs must be at least 1");
         ensure!(
             (0.0..=1.0).contains(&self.weight_decay),

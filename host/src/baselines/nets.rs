@@ -10,7 +10,7 @@ use super::tactile::{FusedNet, FusedNetConfig, TactileNet, TactileNetConfig};
 use super::transformer::{PatchTransformer, PatchTransformerConfig};
 use crate::dataset::Dataset;
 use crate::train::HeldOutSet;
-use crate::train::data::{self, Augment, Views};
+use crate::train::data::{self, Views};
 use burn::module::Module;
 use burn::prelude::*;
 
@@ -211,14 +211,8 @@ impl BaselineNet for FusedNet {
     /// epoch's balanced draw: the running averages trail weights that are
     /// still moving (as the contrastive model's do, `train`).
     fn after_epoch(&self, set: &Dataset, order: &[usize], config: &BaselineConfig, device: &Device) {
-        let aug = if config.augment { Augment::DEFAULT } else { Augment::NONE };
-        crate::train::recalibrate_embedder(
-            &self.embedder,
-            set,
-            order,
-            Views::Tiled,
-            (config.batch, aug, config.seed),
-            device,
-        );
+        let run = &config.run;
+        let how = (run.batch, run.augmentation(), run.seed);
+        crate::train::recalibrate_embedder(&self.embedder, set, order, Views::Tiled, how, device);
     }
 }

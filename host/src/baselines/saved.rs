@@ -52,7 +52,7 @@ impl SavedBaseline {
             SavedBaseline::Detector(m) => m.config.view_size,
             SavedBaseline::TactileImages(m) => m.config.net.view_size,
             // It reads no views; captures load at the training size.
-            SavedBaseline::Tactile(_) => crate::train::TrainConfig::default().view_size as usize,
+            SavedBaseline::Tactile(_) => crate::train::TrainConfig::default().net.view_size,
         }
     }
 

@@ -12,7 +12,7 @@ use super::tactile::{FusedNet, TactileNet};
 use super::transformer::PatchTransformer;
 use super::{BaselineConfig, Method};
 use crate::dataset::Dataset;
-use crate::train::data::{self, Augment, Views};
+use crate::train::data::{self, Views};
 use crate::train::{Backend, Captures, EpochLog, HeldOutSet, TrainReport};
 use burn::optim::{AdamWConfig, GradientsAccumulator, GradientsParams};
 use burn::prelude::*;
@@ -108,12 +108,11 @@ fn train_net<M: BaselineNet>(
     let start = Instant::now();
     std::fs::create_dir_all(out)?;
     let device = Backend::Flex.device();
-    device.seed(config.seed);
-    let split = (config.seed, config.test_share);
-    let mut captures =
-        Captures::new(set, config.simulate.as_ref(), Views::Tiled, config.max_count, config.view_size, split, bar)?;
+    let run = &config.run;
+    device.seed(run.seed);
+    let mut captures = Captures::new(set, run, Views::Tiled, (config.max_count, config.view_size), bar)?;
     let identity = captures.identity();
-    let steps_per_epoch = captures.samples_per_epoch().div_ceil(config.batch);
+    let steps_per_epoch = captures.samples_per_epoch().div_ceil(run.batch);
     let total_steps = config.epochs * steps_per_epoch;
     let mut optim = AdamWConfig::new().with_weight_decay(config.weight_decay).init();
     let mut model = M::build(config, &device);
@@ -138,7 +137,7 @@ fn train_net<M: BaselineNet>(
     let minutes_before = history.last().map_or(0.0, |e: &EpochLog| e.minutes);
     bar.set_length(total_steps as u64);
     bar.inc((done * steps_per_epoch) as u64);
-    let aug = if config.augment { Augment::DEFAULT } else { Augment::NONE };
+    let aug = run.augmentation();
     let mut budget = stop_after.unwrap_or(usize::MAX);
     for epoch in done..config.epochs {
         if budget == 0 {
@@ -146,15 +145,15 @@ fn train_net<M: BaselineNet>(
         }
         budget -= 1;
         let t0 = Instant::now();
-        if config.simulate.is_some() {
+        if run.simulate.is_some() {
             bar.set_message(format!("epoch {}/{}: simulating", epoch + 1, config.epochs));
         }
         let (set, pool, labels) = captures.epoch(epoch)?;
         let set: &Dataset = &set;
-        let mut rng = crate::sim::capture_rng(config.seed ^ 0xba5e_1111, epoch);
+        let mut rng = crate::sim::capture_rng(run.seed ^ 0xba5e_1111, epoch);
         device.seed(rand::Rng::random(&mut rng));
         let order = data::balanced_epoch(&pool, &labels, &mut rng);
-        let chunks: Vec<Vec<usize>> = data::batches(&order, config.batch, 1).collect();
+        let chunks: Vec<Vec<usize>> = data::batches(&order, run.batch, 1).collect();
         let (mut loss_sum, mut right, mut seen) = (0.0, 0, 0);
         model = std::thread::scope(|scope| -> anyhow::Result<M> {
             let mut model = model;
@@ -178,7 +177,7 @@ fn train_net<M: BaselineNet>(
                      readings from it or from a tactile.csv in every capture)",
                     config.method
                 );
-                let (value, r, grads) = step(&model, &inputs.tensors(&device), &y, config.loss, config.replicas);
+                let (value, r, grads) = step(&model, &inputs.tensors(&device), &y, config.loss, run.replicas);
                 anyhow::ensure!(
                     value.is_finite(),
                     "epoch {} step {}: the loss is {value}: training diverged (try a smaller --lr); the last good \
@@ -187,7 +186,7 @@ fn train_net<M: BaselineNet>(
                     k + 1,
                     out.display()
                 );
-                let lr = config.schedule.lr(config.lr, epoch * steps_per_epoch + k, total_steps, config.warmup_steps);
+                let lr = run.lr_at(run.lr, epoch * steps_per_epoch + k, total_steps);
                 model = optim.step(lr, model, grads);
                 loss_sum += value;
                 right += r;
@@ -245,7 +244,7 @@ fn finish<M: BaselineNet>(
     held_out: &HeldOutSet,
     start: Instant,
 ) -> anyhow::Result<TrainReport> {
-    let report = TrainReport::finished(history, held_out.listing(config.simulate.is_none()), out, start);
+    let report = TrainReport::finished(history, held_out.listing(config.run.simulate.is_none()), out, start);
     let fields = crate::train::run_fields([
         ("method", serde_json::to_value(config.method)?),
         ("config", serde_json::to_value(config)?),

@@ -154,16 +154,16 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     }
     anyhow::ensure!(a.combine.is_none(), "--combine is for the density-map and detector baselines");
     let (config, held_out) = trained_run(&a.model)?;
-    if let (true, Some(sim)) = (a.held_out, &config.simulate) {
+    if let (true, Some(sim)) = (a.held_out, &config.run.simulate) {
         anyhow::bail!(
             "{} was trained on simulated captures; its held-out set is simulated, not a split of a folder: \
              write it with `{}` and score it without --held-out",
             a.model.display(),
-            sim.held_out_command(config.view_size, config.max_count)
+            sim.held_out_command(config.view_size(), config.max_count())
         );
     }
-    let set = load(&a.data, &LoadOptions { size: config.view_size, require_counts: true, ..LoadOptions::default() })?;
-    let classes = config.max_count + 1;
+    let set = load(&a.data, &LoadOptions { size: config.view_size(), require_counts: true, ..LoadOptions::default() })?;
+    let classes = config.net.classes;
     counts_within(&set, classes, &a)?;
     let model = load_with_prior(&a.model, &config, a.prior.as_ref(), set.shape(), &device)?;
     let idx = scored_captures(&a, &set, held_out)?;

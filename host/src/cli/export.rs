@@ -132,7 +132,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         config.views == handcount::train::data::Views::Tiled,
         "only tiled-input models can be exported (this one reads single views)"
     );
-    let set = load(&a.calibration, &LoadOptions { size: config.view_size, require_counts: false, skip_bad: false })?;
+    let set = load(&a.calibration, &LoadOptions { size: config.view_size(), require_counts: false, skip_bad: false })?;
     let Trained { net, held_out: exclude, .. } = Trained::load(&a.model)?;
     let t = std::time::Instant::now();
     let options = Calibration {
@@ -144,7 +144,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         unfamiliar_share: a.unfamiliar_share,
     };
     let familiar = match &a.familiarity_data {
-        Some(dir) => Some(load(dir, &LoadOptions { size: config.view_size, require_counts: true, skip_bad: false })?),
+        Some(dir) => Some(load(dir, &LoadOptions { size: config.view_size(), require_counts: true, skip_bad: false })?),
         None => None,
     };
     let e = export(&net, &set, &options, &exclude, familiar.as_ref())?;

@@ -66,7 +66,7 @@ pub struct Args {
     #[arg(long, default_value_t = recipe().seed)]
     seed: u64,
     /// Shards of each batch, each on its own thread.
-    #[arg(long, default_value_t = TrainConfig::default().replicas)]
+    #[arg(long, default_value_t = TrainConfig::default().run.replicas)]
     replicas: usize,
     /// Write the float model only (no model.hcm): for sweeping the recipe.
     #[arg(long)]
@@ -99,10 +99,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         held_out_share: a.held_out_share,
         seed: a.seed,
     };
-    let start = TrainConfig { replicas: a.replicas, ..recipe.start(&a.init)? };
+    let mut start = recipe.start(&a.init)?;
+    start.run.replicas = a.replicas;
     // Bad options stop here, before any capture is read.
     start.check()?;
-    let set = super::train::load_training_set(&a.data, start.view_size)?;
+    let set = super::train::load_training_set(&a.data, start.view_size())?;
     let config = recipe.budget(start, set.len())?;
     let train_samples = config.train_samples(set.len());
     println!(

@@ -5,7 +5,7 @@ use handcount::dataset::{LoadOptions, load};
 use handcount::sim::{CountSpec, ObjectShape, Randomize};
 use handcount::train::data::{DensityMass, Views};
 use handcount::train::source::SimulatedData;
-use handcount::train::{Backend, Objective, Pooling, Schedule, TrainConfig, train_for};
+use handcount::train::{Backend, Objective, Pooling, RunOptions, Schedule, TrainConfig, train_for};
 use std::path::PathBuf;
 
 /// Train a counting model (Burn, CPU), on a capture dataset or on fresh
@@ -92,17 +92,17 @@ pub struct Args {
     #[arg(long, value_delimiter = ',')]
     count_weights: Option<Vec<f64>>,
     /// Learning rate over each stage: constant, or warm-up then cosine decay.
-    #[arg(long, value_enum, default_value_t = recipe().schedule)]
+    #[arg(long, value_enum, default_value_t = recipe().run.schedule)]
     schedule: Schedule,
     /// Warm-up steps at the start of each stage (cosine schedule).
-    #[arg(long, default_value_t = recipe().warmup_steps)]
+    #[arg(long, default_value_t = recipe().run.warmup_steps)]
     warmup_steps: usize,
     /// Shards of each batch, each on its own thread (2 uses both cores here).
-    #[arg(long, default_value_t = recipe().replicas)]
+    #[arg(long, default_value_t = recipe().run.replicas)]
     replicas: usize,
-    #[arg(long, default_value_t = recipe().batch)]
+    #[arg(long, default_value_t = recipe().run.batch)]
     batch: usize,
-    #[arg(long, default_value_t = recipe().lr)]
+    #[arg(long, default_value_t = recipe().run.lr)]
     lr: f64,
     /// SupCon temperature.
     #[arg(long, default_value_t = recipe().temperature)]
@@ -134,11 +134,11 @@ pub struct Args {
     /// head reads, so the views must be associated (it sums to the count).
     #[arg(long, value_enum, default_value_t = recipe().density_mass)]
     density_mass: DensityMass,
-    #[arg(long, help = from_init("w1 in z' = z + w1*F(z); 0 is plain SupCon", recipe().fourier_weight))]
+    #[arg(long, help = from_init("w1 in z' = z + w1*F(z); 0 is plain SupCon", recipe().net.fourier_weight))]
     fourier_weight: Option<f32>,
-    #[arg(long, default_value_t = recipe().seed)]
+    #[arg(long, default_value_t = recipe().run.seed)]
     seed: u64,
-    #[arg(long, help = from_init("Largest count the classifier predicts", recipe().max_count))]
+    #[arg(long, help = from_init("Largest count the classifier predicts", recipe().max_count()))]
     max: Option<usize>,
     /// CPU backend: flex (Burn's pure-Rust one, fast here) or ndarray (needs
     /// handcount built with `--features ndarray`).
@@ -148,12 +148,12 @@ pub struct Args {
     /// count taken (the paper's comparison).
     #[arg(long, value_enum, default_value_t = recipe().views)]
     views: Views,
-    #[arg(long, help = from_init("Side of each view the model reads (views are resized to it)", recipe().view_size))]
+    #[arg(long, help = from_init("Side of each view the model reads (views are resized to it)", recipe().view_size()))]
     size: Option<u32>,
     #[arg(long, value_delimiter = ',', help = from_init(
         "Channels of the stem and the three residual stages, comma-separated. The stem's width sizes the core's \
          arena (RAM); wider later stages cost flash (int8 weights) and time, little RAM (docs/TRAINING.md)",
-        list(&recipe().widths),
+        list(&recipe().net.widths),
     ))]
     widths: Option<Vec<usize>>,
     #[arg(long, value_delimiter = ',', help = from_init(
@@ -161,7 +161,7 @@ pub struct Args {
          three-block encoder). Each costs two 3x3 convolutions and a 1x1 at its stage's width: flash, plan \
          channels (`verify` refuses a blob over the core's plan) and inference time; RAM stays. `handcount \
          export` takes them (the core's block shape)",
-        list(&recipe().depth),
+        list(&recipe().net.depth()),
     ))]
     depth: Option<Vec<usize>>,
     #[arg(long, value_enum, help = from_init(
@@ -170,7 +170,8 @@ pub struct Args {
          pool: every cell of a narrowed last map, so the head sees where each thing is in each view) or attention \
          (a transformer block across the cells before the average). `handcount export` takes global and spatial; \
          per-view and attention are float only (docs/TRAINING.md)",
-        clap::ValueEnum::to_possible_value(&recipe().pooling).map_or(String::new(), |v| v.get_name().to_owned()),
+        clap::ValueEnum::to_possible_value(&Pooling::of(&recipe().net).unwrap_or_default())
+            .map_or(String::new(), |v| v.get_name().to_owned()),
     ))]
     pooling: Option<Pooling>,
     /// Turn off augmentation (colour jitter, noise, per-view shifts).
@@ -228,6 +229,17 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         held_out_counts: a.held_out_counts.clone(),
         randomize: a.randomize,
     });
+    let run = RunOptions {
+        batch: a.batch,
+        lr: a.lr,
+        schedule: a.schedule,
+        warmup_steps: a.warmup_steps,
+        seed: a.seed,
+        test_share: recipe().run.test_share,
+        augment: !a.no_augment,
+        simulate,
+        replicas: a.replicas,
+    };
     if a.method != Method::Contrastive {
         let config = BaselineConfig {
             method: a.method,
@@ -239,20 +251,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             // Only the tactile MLP has two recipes; the others train with their loss.
             objective: if a.method == Method::Tactile { a.objective } else { Objective::CrossEntropy },
             temperature: a.temperature,
-            fourier_weight: a.fourier_weight.unwrap_or(recipe().fourier_weight),
+            fourier_weight: a.fourier_weight.unwrap_or(recipe().net.fourier_weight),
             epochs: a.epochs.with_context(|| format!("--method {:?} needs --epochs", a.method).to_lowercase())?,
-            batch: a.batch,
-            lr: a.lr,
             weight_decay: handcount::baselines::WEIGHT_DECAY,
-            schedule: a.schedule,
-            warmup_steps: a.warmup_steps,
-            seed: a.seed,
-            test_share: recipe().test_share,
-            augment: !a.no_augment,
-            max_count: a.max.unwrap_or(recipe().max_count),
-            view_size: a.size.unwrap_or(recipe().view_size),
-            simulate,
-            replicas: a.replicas,
+            max_count: a.max.unwrap_or(recipe().max_count()),
+            view_size: a.size.unwrap_or(recipe().view_size()),
+            run,
         };
         anyhow::ensure!(
             a.loss.is_none() || matches!(a.method, Method::Transformer | Method::TactileImages),
@@ -276,58 +280,58 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             baselines.join(", ")
         );
     }
-    // The network's shape (classes, view side, widths, depth, head, Fourier
-    // weight), where not given, is the --init model's: its weights fit no
-    // other (a value given that differs is refused by the run).
+    // The network (classes, view side, widths, depth, head, Fourier weight)
+    // is the --init model's, else the recipe's, with the shape flags given
+    // applied: a value that differs from the --init model's is refused by
+    // the run (its weights fit no other shape).
     let inherited = match &a.init {
         Some(path) => {
             handcount::train::model::saved_config(path).with_context(|| format!("--init {}", path.display()))?
         }
         None => None,
     };
-    let inherited = inherited.as_ref();
+    let mut net = inherited.unwrap_or(recipe().net);
+    if let Some(max) = a.max {
+        net.classes = max.saturating_add(1);
+    }
+    if let Some(size) = a.size {
+        net.view_size = size as usize;
+    }
+    if let Some(w) = &a.widths {
+        net.widths = w.as_slice().try_into().context("--widths takes four numbers, as 16,24,48,64")?;
+    }
+    if let Some(d) = &a.depth {
+        let d: [usize; 3] = d.as_slice().try_into().context("--depth takes three numbers, as 0,0,1")?;
+        net.extra_blocks = (d != [0; 3]).then_some(d);
+    }
+    if let Some(w) = a.fourier_weight {
+        net.fourier_weight = w;
+    }
+    if let Some(p) = a.pooling {
+        net = p.apply(net);
+    }
     let config = TrainConfig {
+        net,
+        run,
         objective: a.objective,
         contrastive_epochs: a.contrastive_epochs,
         classifier_epochs: a.classifier_epochs,
-        batch: a.batch,
-        lr: a.lr,
         temperature: a.temperature,
         contrastive_views: a.contrastive_views,
-        fourier_weight: a
-            .fourier_weight
-            .unwrap_or_else(|| inherited.map_or(recipe().fourier_weight, |n| n.fourier_weight)),
-        seed: a.seed,
-        augment: !a.no_augment,
         backend: a.backend,
-        max_count: a.max.unwrap_or_else(|| inherited.map_or(recipe().max_count, |n| n.classes - 1)),
-        view_size: a.size.unwrap_or_else(|| inherited.map_or(recipe().view_size, |n| n.view_size as u32)),
-        widths: match &a.widths {
-            Some(w) => w.as_slice().try_into().context("--widths takes four numbers, as 16,24,48,64")?,
-            None => inherited.map_or(recipe().widths, |n| n.widths),
-        },
-        depth: match &a.depth {
-            Some(d) => d.as_slice().try_into().context("--depth takes three numbers, as 0,0,1")?,
-            None => inherited.map_or(recipe().depth, |n| n.depth()),
-        },
         views: a.views,
-        simulate,
-        replicas: a.replicas,
-        schedule: a.schedule,
-        warmup_steps: a.warmup_steps,
         finetune_epochs: a.finetune_epochs,
         finetune_lr: a.finetune_lr,
         init: a.init.clone(),
         memory: a.memory,
         density_weight: a.density_weight,
         density_mass: a.density_mass,
-        pooling: a.pooling.unwrap_or_else(|| inherited.and_then(Pooling::of).unwrap_or(recipe().pooling)),
         count_weights: a.count_weights.clone(),
         ..recipe()
     };
     // Bad options stop here, before any data is read or simulated.
     config.check()?;
-    train_run(&a, config.view_size, |set, bar| train_for(set, &config, &a.out, a.resume, bar, a.stop_after_epochs))
+    train_run(&a, config.view_size(), |set, bar| train_for(set, &config, &a.out, a.resume, bar, a.stop_after_epochs))
 }
 
 /// The run folder prepared (refused when it holds a run, unless --resume or

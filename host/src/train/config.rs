@@ -44,52 +44,36 @@ pub enum Objective {
     CrossEntropy,
 }
 
-/// Everything that fixes a training run.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+/// Everything that fixes a training run, nested the way Burn's examples nest
+/// a training config: the network it trains ([`model::NetConfig`], what its
+/// `model.bpk` says of itself), the optimiser ([`AdamConfig`]), the options
+/// every trainer shares ([`RunOptions`]), then the recipe's own stages.
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct TrainConfig {
+    /// The network trained. `train.json` stores it under `net`; runs written
+    /// before, as the flat options `max_count`, `view_size`, `widths`,
+    /// `depth`, `fourier_weight` and `pooling`, which still read ([`stored_net`]).
+    #[serde(flatten, with = "stored_net")]
+    pub net: model::NetConfig,
+    /// Adam's moments and epsilon (its learning rate is the stage's).
+    #[serde(default = "AdamConfig::new")]
+    pub optimizer: AdamConfig,
+    /// Batches, learning rate and schedule, seed and split, augmentation,
+    /// captures (stored flat, as the baselines store theirs).
+    #[serde(flatten)]
+    pub run: RunOptions,
     pub objective: Objective,
     pub contrastive_epochs: usize,
     pub classifier_epochs: usize,
-    pub batch: usize,
-    pub lr: f64,
     pub temperature: f32,
     /// How many independently augmented copies of each capture a stage-1
     /// batch holds (SupCon's multi-view batch): every anchor then has at
     /// least one positive of its own capture beside those of its count.
     #[serde(default = "one")]
     pub contrastive_views: usize,
-    /// `w1` of `z' = z + w1 * F(z)`; 0 is plain SupCon.
-    pub fourier_weight: f32,
-    pub seed: u64,
-    pub test_share: f64,
-    pub augment: bool,
     pub backend: Backend,
-    /// Largest count the classifier predicts (classes 0..=max).
-    pub max_count: usize,
-    /// Side of each view the model reads (the tiled input is twice that).
-    pub view_size: u32,
-    /// Channels of the stem and the three residual stages
-    /// ([`model::NetConfig::widths`]).
-    #[serde(default = "default_widths")]
-    pub widths: [usize; 4],
-    /// Stride-1 residual blocks after each of the three down blocks
-    /// ([`model::NetConfig::extra_blocks`]).
-    #[serde(default)]
-    pub depth: [usize; 3],
     /// Tiled input, or each view alone with the largest count taken.
     pub views: Views,
-    /// Train on fresh simulated captures every epoch instead of a dataset folder.
-    #[serde(default)]
-    pub simulate: Option<source::SimulatedData>,
-    /// Shards of each batch, each on its own thread and model copy ([`step`]).
-    #[serde(default = "one")]
-    pub replicas: usize,
-    /// Learning rate over each stage's steps.
-    #[serde(default)]
-    pub schedule: Schedule,
-    /// Steps of linear warm-up at the start of each stage (cosine schedule).
-    #[serde(default)]
-    pub warmup_steps: usize,
     /// Epochs of end-to-end fine-tuning (encoder, head and classifier, with
     /// cross-entropy) after stage 2 of SupCon.
     #[serde(default)]
@@ -117,9 +101,6 @@ pub struct TrainConfig {
     /// in the scene ([`data::DensityMass`]).
     #[serde(default)]
     pub density_mass: data::DensityMass,
-    /// How the encoder's last map is pooled for the projection head.
-    #[serde(default)]
-    pub pooling: Pooling,
     /// Learning rate of stage 2 (the classifier alone); `lr` when absent.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub classifier_lr: Option<f64>,
@@ -132,6 +113,149 @@ pub struct TrainConfig {
     /// the scores learn no prior from it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub count_weights: Option<Vec<f64>>,
+}
+
+/// Two configs are the same run when they store the same (`AdamConfig`
+/// has no `==`; a checkpoint is resumed only by the options it was made with).
+impl PartialEq for TrainConfig {
+    fn eq(&self, other: &Self) -> bool {
+        serde_json::to_value(self).ok() == serde_json::to_value(other).ok()
+    }
+}
+
+/// The options every trainer has, the contrastive model's and the
+/// baselines': what each batch is, how the learning rate moves, the seed and
+/// the split, the captures. Checked in one place ([`RunOptions::check`]),
+/// named as `handcount train`'s flags.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RunOptions {
+    pub batch: usize,
+    pub lr: f64,
+    /// Learning rate over each stage's steps.
+    #[serde(default)]
+    pub schedule: Schedule,
+    /// Steps of linear warm-up at the start of each stage (cosine schedule).
+    #[serde(default)]
+    pub warmup_steps: usize,
+    pub seed: u64,
+    pub test_share: f64,
+    pub augment: bool,
+    /// Train on fresh simulated captures every epoch instead of a dataset folder.
+    #[serde(default)]
+    pub simulate: Option<source::SimulatedData>,
+    /// Shards of each batch, each on its own thread and model copy ([`step`]).
+    #[serde(default = "one")]
+    pub replicas: usize,
+}
+
+/// The recipe's: `handcount train`'s flags take their defaults from here.
+impl Default for RunOptions {
+    fn default() -> Self {
+        RunOptions {
+            batch: 32,
+            lr: 1e-3,
+            schedule: Schedule::Cosine,
+            warmup_steps: 100,
+            seed: 0,
+            test_share: 0.1,
+            augment: true,
+            simulate: None,
+            replicas: 2,
+        }
+    }
+}
+
+impl RunOptions {
+    /// The learning rate at step `t` of a stage of `total` steps whose rate is `base`.
+    pub fn lr_at(&self, base: f64, t: usize, total: usize) -> f64 {
+        self.schedule.lr(base, t, total, self.warmup_steps)
+    }
+
+    /// The augmentation a run's training batches get.
+    pub fn augmentation(&self) -> Augment {
+        if self.augment { Augment::DEFAULT } else { Augment::NONE }
+    }
+
+    /// Refuse options no trainer can run with, for a network of classes
+    /// `0..=max_count` reading views of `view_size`.
+    pub fn check(&self, max_count: usize, view_size: u32) -> anyhow::Result<()> {
+        use anyhow::ensure;
+        let sides = crate::dataset::VIEW_SIDES;
+        ensure!(sides.contains(&view_size), "--size {view_size} is out of range {sides:?}");
+        ensure!((2..=4096).contains(&self.batch), "--batch {} is out of range 2..=4096", self.batch);
+        ensure!((1..=64).contains(&self.replicas), "--replicas {} is out of range 1..=64", self.replicas);
+        ensure!(
+            self.batch >= 2 * self.replicas,
+            "--batch {} is too small for {} replicas (each needs 2 captures or more)",
+            self.batch,
+            self.replicas
+        );
+        ensure!(self.lr > 0.0 && self.lr <= 1.0, "--lr {} must be a number above 0 and at most 1", self.lr);
+        ensure!((0.0..0.9).contains(&self.test_share), "the test share {} is out of range 0..0.9", self.test_share);
+        if let Some(sim) = &self.simulate {
+            ensure!(
+                sim.captures_per_epoch >= self.batch,
+                "--captures-per-epoch {} is less than one batch (--batch {})",
+                sim.captures_per_epoch,
+                self.batch
+            );
+            ensure!(sim.held_out_captures >= 1, "--held-out-captures must be at least 1");
+            sim.shape.check_max_count(max_count)?;
+        }
+        Ok(())
+    }
+}
+
+/// How `train.json` and checkpoints store a run's network: `{"net": ..}`,
+/// read also from the flat options of runs written before it was nested.
+pub mod stored_net {
+    use super::{Pooling, model::NetConfig};
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    #[derive(Serialize)]
+    struct Nested<'a> {
+        net: &'a NetConfig,
+    }
+
+    /// Either form: `net`, or the flat options (required then, as they were).
+    #[derive(Deserialize)]
+    struct Stored {
+        net: Option<NetConfig>,
+        max_count: Option<usize>,
+        view_size: Option<u32>,
+        widths: Option<[usize; 4]>,
+        #[serde(default)]
+        depth: [usize; 3],
+        fourier_weight: Option<f32>,
+        #[serde(default)]
+        pooling: Pooling,
+    }
+
+    pub fn serialize<S: Serializer>(net: &NetConfig, s: S) -> Result<S::Ok, S::Error> {
+        Nested { net }.serialize(s)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<NetConfig, D::Error> {
+        use serde::de::Error;
+        let stored = Stored::deserialize(d)?;
+        if let Some(net) = stored.net {
+            return Ok(net);
+        }
+        let (Some(max_count), Some(view_size), Some(fourier_weight)) =
+            (stored.max_count, stored.view_size, stored.fourier_weight)
+        else {
+            return Err(D::Error::custom(
+                "no network: neither `net` nor `max_count`, `view_size` and `fourier_weight`",
+            ));
+        };
+        // What the flat options meant (the conversion they had).
+        let net = NetConfig::new(max_count + 1)
+            .with_view_size(view_size as usize)
+            .with_widths(stored.widths.unwrap_or(NetConfig::new(1).widths))
+            .with_extra_blocks((stored.depth != [0; 3]).then_some(stored.depth))
+            .with_fourier_weight(fourier_weight);
+        Ok(stored.pooling.apply(net))
+    }
 }
 
 /// How the encoder's last map becomes the vector the projection head reads
@@ -217,34 +341,22 @@ pub(super) fn finetune_lr() -> f64 {
 impl Default for TrainConfig {
     fn default() -> Self {
         TrainConfig {
+            net: model::NetConfig::new(6),
+            optimizer: AdamConfig::new(),
+            run: RunOptions::default(),
             objective: Objective::Supcon,
             contrastive_epochs: 20,
             classifier_epochs: 8,
-            batch: 32,
-            lr: 1e-3,
             temperature: 0.1,
             contrastive_views: 2,
-            fourier_weight: model::NetConfig::new(1).fourier_weight,
-            seed: 0,
-            test_share: 0.1,
-            augment: true,
             backend: Backend::Flex,
-            max_count: 5,
-            view_size: model::NetConfig::new(1).view_size as u32,
-            widths: default_widths(),
-            depth: [0; 3],
             views: Views::Tiled,
-            simulate: None,
-            replicas: 2,
-            schedule: Schedule::Cosine,
-            warmup_steps: 100,
             finetune_epochs: 0,
             finetune_lr: finetune_lr(),
             init: None,
             memory: 0,
             density_weight: 0.0,
             density_mass: data::DensityMass::View,
-            pooling: Pooling::Global,
             classifier_lr: None,
             selection: select::Selection::default(),
             count_weights: None,
@@ -256,33 +368,21 @@ pub(super) fn one() -> usize {
     1
 }
 
-fn default_widths() -> [usize; 4] {
-    model::NetConfig::new(1).widths
-}
-
 impl TrainConfig {
     /// The recipe's defaults for a model of shape `net`: what a model file
     /// alone tells of its run.
     pub fn for_net(net: &model::NetConfig) -> TrainConfig {
-        TrainConfig {
-            max_count: net.classes.saturating_sub(1),
-            view_size: net.view_size as u32,
-            widths: net.widths,
-            depth: net.depth(),
-            fourier_weight: net.fourier_weight,
-            pooling: Pooling::of(net).unwrap_or_default(),
-            ..TrainConfig::default()
-        }
+        TrainConfig { net: net.clone(), ..TrainConfig::default() }
     }
 
-    /// The network this run trains: what its `model.bpk` says of itself.
-    pub fn net(&self) -> model::NetConfig {
-        let net = model::NetConfig::new(self.max_count + 1)
-            .with_view_size(self.view_size as usize)
-            .with_widths(self.widths)
-            .with_extra_blocks((self.depth != [0; 3]).then_some(self.depth))
-            .with_fourier_weight(self.fourier_weight);
-        self.pooling.apply(net)
+    /// The largest count the network predicts (its classes are 0..=this).
+    pub fn max_count(&self) -> usize {
+        self.net.classes.saturating_sub(1)
+    }
+
+    /// The side of each view the network reads.
+    pub fn view_size(&self) -> u32 {
+        self.net.view_size as u32
     }
 
     /// Refuse options a run cannot train with (named as `handcount train`'s
@@ -290,21 +390,21 @@ impl TrainConfig {
     /// inside Burn, allocate without bound, or train to NaN.
     pub fn check(&self) -> anyhow::Result<()> {
         use anyhow::ensure;
-        let common = RunChecks {
-            view_size: self.view_size,
-            batch: self.batch,
-            replicas: self.replicas,
-            lr: self.lr,
-            test_share: self.test_share,
-            max_count: self.max_count,
-            simulate: self.simulate.as_ref(),
-        };
-        common.check()?;
+        let classes = handcount_core::forward::MAX_CLASSES;
+        let net = &self.net;
+        ensure!((2..=classes).contains(&net.classes), "--max {} is out of range 1..={}", self.max_count(), classes - 1);
         ensure!(
-            (1..=self.batch).contains(&self.contrastive_views),
+            u32::try_from(net.view_size).is_ok_and(|s| crate::dataset::VIEW_SIDES.contains(&s)),
+            "--size {} is out of range {:?}",
+            net.view_size,
+            crate::dataset::VIEW_SIDES
+        );
+        self.run.check(self.max_count(), self.view_size())?;
+        ensure!(
+            (1..=self.run.batch).contains(&self.contrastive_views),
             "--contrastive-views {} is out of range 1..=--batch ({})",
             self.contrastive_views,
-            self.batch
+            self.run.batch
         );
         ensure!(
             self.backend.available(),
@@ -312,23 +412,21 @@ impl TrainConfig {
         );
         ensure!(self.memory <= 65536, "--memory {} is out of range 0..=65536", self.memory);
         ensure!(
-            self.widths.iter().all(|w| (1..=handcount_core::kernels::MAX_CHANNELS).contains(w)),
+            net.widths.iter().all(|w| (1..=handcount_core::kernels::MAX_CHANNELS).contains(w)),
             "--widths {:?}: each must be in 1..={} (the core's largest layer)",
-            self.widths,
+            net.widths,
             handcount_core::kernels::MAX_CHANNELS
         );
-        ensure!(self.depth.iter().all(|&d| d <= 4), "--depth {:?}: at most 4 blocks a stage", self.depth);
+        ensure!(net.depth().iter().all(|&d| d <= 4), "--depth {:?}: at most 4 blocks a stage", net.depth());
         if let Some(w) = &self.count_weights {
             ensure!(
-                w.len() <= self.max_count + 1
+                w.len() <= net.classes
                     && w.iter().all(|v| v.is_finite() && (0.0..=100.0).contains(v))
                     && w.iter().any(|&v| v > 0.0),
                 "--count-weights {w:?}: at most one weight per count 0..={}, each in 0..=100, one above 0",
-                self.max_count
+                self.max_count()
             );
         }
-        let classes = handcount_core::forward::MAX_CLASSES;
-        ensure!((1..classes).contains(&self.max_count), "--max {} is out of range 1..={}", self.max_count, classes - 1);
         let v = self.finetune_lr;
         ensure!(v > 0.0 && v <= 1.0, "--finetune-lr {v} must be a number above 0 and at most 1");
         if let Some(v) = self.classifier_lr {
@@ -344,9 +442,9 @@ impl TrainConfig {
             self.temperature
         );
         ensure!(
-            self.fourier_weight.is_finite() && self.fourier_weight.abs() <= 10.0,
+            net.fourier_weight.is_finite() && net.fourier_weight.abs() <= 10.0,
             "--fourier-weight {} must be a number in -10..=10",
-            self.fourier_weight
+            net.fourier_weight
         );
         ensure!(
             self.density_weight.is_finite() && (0.0..=100.0).contains(&self.density_weight),
@@ -359,57 +457,18 @@ impl TrainConfig {
             self.density_mass
         );
         ensure!(
-            self.pooling == Pooling::Global || self.views == Views::Tiled,
-            "--pooling {:?} reads the tiles of the tiled image: it needs --views tiled",
-            self.pooling
+            Pooling::of(net) == Some(Pooling::Global) || self.views == Views::Tiled,
+            "--pooling {} reads the tiles of the tiled image: it needs --views tiled",
+            Pooling::of(net)
+                .and_then(|p| clap::ValueEnum::to_possible_value(&p))
+                .map_or("(another head)".into(), |v| v.get_name().to_owned())
         );
         if self.density_weight > 0.0 {
             ensure!(
-                self.simulate.is_some() && self.views == Views::Tiled && self.objective == Objective::Supcon,
+                self.run.simulate.is_some() && self.views == Views::Tiled && self.objective == Objective::Supcon,
                 "--density-weight needs --simulate (only simulated captures say where each object is), tiled \
                  views and the SupCon objective"
             );
-        }
-        Ok(())
-    }
-}
-
-/// The options every trainer has (the contrastive model's and the
-/// baselines'), checked in one place and named as `handcount train`'s flags.
-pub(crate) struct RunChecks<'a> {
-    pub(crate) view_size: u32,
-    pub(crate) batch: usize,
-    pub(crate) replicas: usize,
-    pub(crate) lr: f64,
-    pub(crate) test_share: f64,
-    pub(crate) max_count: usize,
-    pub(crate) simulate: Option<&'a source::SimulatedData>,
-}
-
-impl RunChecks<'_> {
-    pub(crate) fn check(&self) -> anyhow::Result<()> {
-        use anyhow::ensure;
-        let sides = crate::dataset::VIEW_SIDES;
-        ensure!(sides.contains(&self.view_size), "--size {} is out of range {sides:?}", self.view_size);
-        ensure!((2..=4096).contains(&self.batch), "--batch {} is out of range 2..=4096", self.batch);
-        ensure!((1..=64).contains(&self.replicas), "--replicas {} is out of range 1..=64", self.replicas);
-        ensure!(
-            self.batch >= 2 * self.replicas,
-            "--batch {} is too small for {} replicas (each needs 2 captures or more)",
-            self.batch,
-            self.replicas
-        );
-        ensure!(self.lr > 0.0 && self.lr <= 1.0, "--lr {} must be a number above 0 and at most 1", self.lr);
-        ensure!((0.0..0.9).contains(&self.test_share), "the test share {} is out of range 0..0.9", self.test_share);
-        if let Some(sim) = self.simulate {
-            ensure!(
-                sim.captures_per_epoch >= self.batch,
-                "--captures-per-epoch {} is less than one batch (--batch {})",
-                sim.captures_per_epoch,
-                self.batch
-            );
-            ensure!(sim.held_out_captures >= 1, "--held-out-captures must be at least 1");
-            sim.shape.check_max_count(self.max_count)?;
         }
         Ok(())
     }
@@ -419,12 +478,12 @@ impl TrainConfig {
     /// Distinct training samples one optimiser step of a `kind` stage reads:
     /// stage 1 draws `batch / views` samples and repeats each `views` times.
     pub(super) fn samples_per_step(&self, kind: StageKind) -> usize {
-        if kind == StageKind::Contrastive { (self.batch / self.repeats()).max(1) } else { self.batch }
+        if kind == StageKind::Contrastive { (self.run.batch / self.repeats()).max(1) } else { self.run.batch }
     }
 
     /// Augmented copies of each sample in a stage-1 batch.
     pub(super) fn repeats(&self) -> usize {
-        if self.objective == Objective::Supcon { self.contrastive_views.clamp(1, self.batch) } else { 1 }
+        if self.objective == Objective::Supcon { self.contrastive_views.clamp(1, self.run.batch) } else { 1 }
     }
 
     /// Epochs of stage 1 (`contrastive`) or stage 2 that give at least
@@ -440,7 +499,55 @@ impl TrainConfig {
     /// Training samples of a folder run on `captures` captures (what its
     /// seeded split leaves for training).
     pub fn train_samples(&self, captures: usize) -> usize {
-        let (train, _) = data::split(captures, self.test_share, self.seed);
+        let (train, _) = data::split(captures, self.run.test_share, self.run.seed);
         self.views.samples(&train).len()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_config_stores_its_network_nested_and_reads_the_flat_options_of_older_runs() {
+        let config = TrainConfig {
+            net: Pooling::Spatial.apply(model::NetConfig::new(4).with_view_size(32).with_extra_blocks(Some([1, 0, 1]))),
+            run: RunOptions { batch: 16, seed: 9, ..RunOptions::default() },
+            ..TrainConfig::default()
+        };
+        let json = serde_json::to_value(&config).unwrap();
+        assert_eq!(json["net"]["classes"], 4);
+        assert_eq!(json["batch"], 16, "the run options stay flat, as the baselines' do");
+        assert!(json.get("max_count").is_none());
+        let read: TrainConfig = serde_json::from_value(json.clone()).unwrap();
+        assert_eq!(read, config);
+        assert_eq!(read.net.to_string(), config.net.to_string());
+
+        // A run written before the network was nested: its flat options
+        // mean the same network.
+        let mut flat = json.as_object().unwrap().clone();
+        flat.remove("net");
+        flat.remove("optimizer");
+        for (k, v) in [
+            ("max_count", serde_json::json!(3)),
+            ("view_size", serde_json::json!(32)),
+            ("widths", serde_json::json!([16, 24, 48, 64])),
+            ("depth", serde_json::json!([1, 0, 1])),
+            ("fourier_weight", serde_json::json!(0.5)),
+            ("pooling", serde_json::json!("spatial")),
+        ] {
+            flat.insert(k.into(), v);
+        }
+        let old: TrainConfig = serde_json::from_value(serde_json::Value::Object(flat.clone())).unwrap();
+        assert_eq!(old, config);
+        // Depth 0,0,0 and the global pool read as the network that never set them.
+        flat.insert("depth".into(), serde_json::json!([0, 0, 0]));
+        flat.insert("pooling".into(), serde_json::json!("global"));
+        let plain: TrainConfig = serde_json::from_value(serde_json::Value::Object(flat.clone())).unwrap();
+        assert_eq!(plain.net.to_string(), model::NetConfig::new(4).with_view_size(32).to_string());
+        // Neither form: refused, saying so.
+        flat.remove("max_count");
+        let e = serde_json::from_value::<TrainConfig>(serde_json::Value::Object(flat)).unwrap_err();
+        assert!(e.to_string().contains("no network"), "{e}");
     }
 }

@@ -44,8 +44,8 @@ pub fn load_with_prior(
 ) -> anyhow::Result<CountModel> {
     let mut model = load_model(path, device)?;
     let Some(prior) = prior else { return Ok(model) };
-    let trained_shape = config.simulate.as_ref().map(|s| s.shape);
-    let shift = balanced_to_prior(prior, data_shape.or(trained_shape), config.max_count, path)?;
+    let trained_shape = config.run.simulate.as_ref().map(|s| s.shape);
+    let shift = balanced_to_prior(prior, data_shape.or(trained_shape), config.max_count(), path)?;
     model.classifier.fc2 = shift_bias(model.classifier.fc2, &shift);
     Ok(model)
 }

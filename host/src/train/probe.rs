@@ -52,37 +52,40 @@ const PROBE_CAPTURES: usize = 600;
 
 /// How far stage 1 has come without a classifier: each held-out capture
 /// gets the count whose mean training `z'` is nearest (by dot product) to its own.
-pub(super) fn centroid_probe(
-    model: &CountModel,
-    set: &Dataset,
-    order: &[usize],
-    labels: &[u32],
-    held: &HeldOutSet,
-    config: &TrainConfig,
-    device: &Device,
-) -> Option<f64> {
-    if config.views != Views::Tiled || held.captures.is_empty() {
-        return None;
+impl Trainer<'_> {
+    pub(super) fn centroid_probe(
+        &self,
+        model: &CountModel,
+        set: &Dataset,
+        order: &[usize],
+        labels: &[u32],
+        held: &HeldOutSet,
+    ) -> Option<f64> {
+        let Trainer { config, ref device, .. } = *self;
+        if config.views != Views::Tiled || held.captures.is_empty() {
+            return None;
+        }
+        let classes = config.net.classes;
+        let probe: Vec<usize> = order.iter().copied().take(PROBE_CAPTURES).collect();
+        let mut centroids = vec![vec![0.0f32; model::PROJECTION]; classes];
+        for (z, &i) in embed(model, set, &probe, config, device).iter().zip(&probe) {
+            centroids[labels[i] as usize].iter_mut().zip(z).for_each(|(c, v)| *c += v);
+        }
+        let right = embed(model, &held.set, &held.captures, config, device)
+            .iter()
+            .zip(&held.captures)
+            .filter(|(z, i)| {
+                let score = |c: &Vec<f32>| {
+                    c.iter().zip(z.iter()).map(|(a, b)| a * b).sum::<f32>()
+                        / c.iter().map(|a| a * a).sum::<f32>().sqrt().max(1e-12)
+                };
+                let best =
+                    (0..classes).max_by(|&a, &b| score(&centroids[a]).total_cmp(&score(&centroids[b]))).unwrap_or(0);
+                best as u32 == held.labels[**i]
+            })
+            .count();
+        Some(right as f64 / held.captures.len() as f64)
     }
-    let classes = config.max_count + 1;
-    let probe: Vec<usize> = order.iter().copied().take(PROBE_CAPTURES).collect();
-    let mut centroids = vec![vec![0.0f32; model::PROJECTION]; classes];
-    for (z, &i) in embed(model, set, &probe, config, device).iter().zip(&probe) {
-        centroids[labels[i] as usize].iter_mut().zip(z).for_each(|(c, v)| *c += v);
-    }
-    let right = embed(model, &held.set, &held.captures, config, device)
-        .iter()
-        .zip(&held.captures)
-        .filter(|(z, i)| {
-            let score = |c: &Vec<f32>| {
-                c.iter().zip(z.iter()).map(|(a, b)| a * b).sum::<f32>()
-                    / c.iter().map(|a| a * a).sum::<f32>().sqrt().max(1e-12)
-            };
-            let best = (0..classes).max_by(|&a, &b| score(&centroids[a]).total_cmp(&score(&centroids[b]))).unwrap_or(0);
-            best as u32 == held.labels[**i]
-        })
-        .count();
-    Some(right as f64 / held.captures.len() as f64)
 }
 
 /// Batches used to re-estimate batch-norm statistics.
@@ -94,21 +97,18 @@ const RECALIBRATION_BATCHES: usize = 30;
 /// and inference with them scored far below the same model on batch statistics
 /// (42 against 58 of 64 captures in one run); the frozen encoder of stage 2,
 /// the stage-1 probe and the saved model read them.
-pub(super) fn recalibrate_batch_norm(
-    model: &CountModel,
-    set: &Dataset,
-    samples: &[usize],
-    config: &TrainConfig,
-    device: &Device,
-) {
-    let aug = if config.augment { Augment::DEFAULT } else { Augment::NONE };
-    recalibrate_embedder(&model.embedder, set, samples, config.views, (config.batch, aug, config.seed), device);
+impl Trainer<'_> {
+    pub(super) fn recalibrate_batch_norm(&self, model: &CountModel, set: &Dataset, samples: &[usize]) {
+        let (config, run) = (self.config, &self.config.run);
+        let how = (run.batch, run.augmentation(), run.seed);
+        recalibrate_embedder(&model.embedder, set, samples, config.views, how, &self.device);
+    }
 }
 
 /// [`recalibrate_batch_norm`] for any embedder: [`RECALIBRATION_BATCHES`]
 /// batches of `samples` (`how`: batch size, augmentation, seed), drawn in
 /// a shuffled order of their own.
-pub(crate) fn recalibrate_embedder(
+pub fn recalibrate_embedder(
     embedder: &model::Embedder,
     set: &Dataset,
     samples: &[usize],

@@ -117,55 +117,60 @@ impl InitComparison {
 /// The model a `--init` run starts from and its run's epochs, refused when
 /// it cannot be the start of `config`'s run (other classes, input or Fourier
 /// weight: the weights would not mean what the run assumes).
-pub(super) fn initial_model(
-    path: &Path,
-    config: &TrainConfig,
-    device: &Device,
-) -> anyhow::Result<(CountModel, Vec<EpochLog>)> {
-    let (was, _) = trained_run(path).with_context(|| format!("--init {}", path.display()))?;
-    // The run's curve, when its train.json is there (a model file alone has none).
-    let json = path.with_file_name(run_files::REPORT).exists().then(|| run_report(path)).transpose()?;
-    let differs = |what: &str, a: String, b: String| {
-        anyhow::anyhow!("--init {}: that model was trained with {what} {a}, this run has {b}", path.display())
-    };
-    if was.views != config.views {
-        return Err(differs("--views", format!("{:?}", was.views), format!("{:?}", config.views)));
+impl Trainer<'_> {
+    pub(super) fn initial_model(&self, path: &Path) -> anyhow::Result<(CountModel, Vec<EpochLog>)> {
+        let Trainer { config, ref device, .. } = *self;
+        let (was, _) = trained_run(path).with_context(|| format!("--init {}", path.display()))?;
+        // The run's curve, when its train.json is there (a model file alone has none).
+        let json = path.with_file_name(run_files::REPORT).exists().then(|| run_report(path)).transpose()?;
+        let differs = |what: &str, a: String, b: String| {
+            anyhow::anyhow!("--init {}: that model was trained with {what} {a}, this run has {b}", path.display())
+        };
+        if was.views != config.views {
+            return Err(differs("--views", format!("{:?}", was.views), format!("{:?}", config.views)));
+        }
+        let model = load_model(path, device).with_context(|| format!("--init {}", path.display()))?;
+        let (has, wants) = (&model.config, &config.net);
+        if has.classes != wants.classes {
+            return Err(differs("--max", (has.classes - 1).to_string(), config.max_count().to_string()));
+        }
+        if has.view_size != wants.view_size {
+            return Err(differs("--size", has.view_size.to_string(), wants.view_size.to_string()));
+        }
+        if has.widths != wants.widths {
+            return Err(differs("--widths", format!("{:?}", has.widths), format!("{:?}", wants.widths)));
+        }
+        if has.depth() != wants.depth() {
+            return Err(differs("--depth", format!("{:?}", has.depth()), format!("{:?}", wants.depth())));
+        }
+        if (has.grid(), has.spatial(), has.attention()) != (wants.grid(), wants.spatial(), wants.attention()) {
+            let name = |n| Pooling::of(n).map_or("another head".into(), |p| format!("{p:?}"));
+            return Err(differs("--pooling", name(has), name(wants)));
+        }
+        if has.fourier_weight != wants.fourier_weight {
+            return Err(differs("--fourier-weight", has.fourier_weight.to_string(), wants.fourier_weight.to_string()));
+        }
+        if (has.hidden, has.dropout) != (wants.hidden, wants.dropout) {
+            let (a, b) = (format!("{} / {}", has.hidden, has.dropout), format!("{} / {}", wants.hidden, wants.dropout));
+            return Err(differs("classifier units / dropout", a, b));
+        }
+        let mut history: Vec<EpochLog> =
+            json.and_then(|j| serde_json::from_value(j["report"]["history"].clone()).ok()).unwrap_or_default();
+        history.iter_mut().for_each(|e| e.inherited = true);
+        Ok((model, history))
     }
-    let model = load_model(path, device).with_context(|| format!("--init {}", path.display()))?;
-    let (has, wants) = (&model.config, config.net());
-    if has.classes != wants.classes {
-        return Err(differs("--max", (has.classes - 1).to_string(), config.max_count.to_string()));
-    }
-    if has.view_size != wants.view_size {
-        return Err(differs("--size", has.view_size.to_string(), config.view_size.to_string()));
-    }
-    if has.widths != wants.widths {
-        return Err(differs("--widths", format!("{:?}", has.widths), format!("{:?}", wants.widths)));
-    }
-    if has.depth() != wants.depth() {
-        return Err(differs("--depth", format!("{:?}", has.depth()), format!("{:?}", wants.depth())));
-    }
-    if Pooling::of(has) != Some(config.pooling) {
-        let was = Pooling::of(has).map_or("another head".into(), |p| format!("{p:?}"));
-        return Err(differs("--pooling", was, format!("{:?}", config.pooling)));
-    }
-    if has.fourier_weight != wants.fourier_weight {
-        return Err(differs("--fourier-weight", has.fourier_weight.to_string(), config.fourier_weight.to_string()));
-    }
-    let mut history: Vec<EpochLog> =
-        json.and_then(|j| serde_json::from_value(j["report"]["history"].clone()).ok()).unwrap_or_default();
-    history.iter_mut().for_each(|e| e.inherited = true);
-    Ok((model, history))
 }
 
 /// Share of `held`'s captures `model` counts right.
-pub(super) fn held_out_accuracy(model: &CountModel, held: &HeldOutSet, config: &TrainConfig, device: &Device) -> f64 {
-    let pred = predict(model, &held.set, &held.captures, config, device);
-    let right = pred.iter().zip(&held.captures).filter(|(p, i)| **p == held.labels[**i]).count();
-    right as f64 / held.captures.len().max(1) as f64
+impl Trainer<'_> {
+    pub(super) fn held_out_accuracy(&self, model: &CountModel, held: &HeldOutSet) -> f64 {
+        let pred = predict(model, &held.set, &held.captures, self.config, &self.device);
+        let right = pred.iter().zip(&held.captures).filter(|(p, i)| **p == held.labels[**i]).count();
+        right as f64 / held.captures.len().max(1) as f64
+    }
 }
 
-pub(crate) fn write_atomically(path: &Path, parts: &[&[u8]]) -> std::io::Result<()> {
+pub fn write_atomically(path: &Path, parts: &[&[u8]]) -> std::io::Result<()> {
     let tmp = path.with_extension("tmp");
     {
         let mut f = std::fs::File::create(&tmp)?;
@@ -215,12 +220,7 @@ pub(super) fn load_checkpoint(dir: &Path) -> anyhow::Result<(CheckpointHeader, V
 /// The checkpoint layout: magic, then header (JSON; each method has its
 /// own), weights (burnpack) and optimizer state, each behind its length as
 /// a little-endian u64.
-pub(crate) fn write_checkpoint_file<H: Serialize>(
-    dir: &Path,
-    header: &H,
-    weights: &[u8],
-    optim: &[u8],
-) -> anyhow::Result<()> {
+pub fn write_checkpoint_file<H: Serialize>(dir: &Path, header: &H, weights: &[u8], optim: &[u8]) -> anyhow::Result<()> {
     let head = serde_json::to_vec(header)?;
     let len = |b: &[u8]| (b.len() as u64).to_le_bytes();
     write_atomically(&dir.join(CHECKPOINT), &[MAGIC, &len(&head), &head, &len(weights), weights, &len(optim), optim])?;
@@ -228,9 +228,7 @@ pub(crate) fn write_checkpoint_file<H: Serialize>(
 }
 
 /// [`write_checkpoint_file`]'s header, weights and optimizer state.
-pub(crate) fn load_checkpoint_file<H: serde::de::DeserializeOwned>(
-    dir: &Path,
-) -> anyhow::Result<(H, Vec<u8>, Vec<u8>)> {
+pub fn load_checkpoint_file<H: serde::de::DeserializeOwned>(dir: &Path) -> anyhow::Result<(H, Vec<u8>, Vec<u8>)> {
     let path = dir.join(CHECKPOINT);
     let mut bytes = Vec::new();
     std::fs::File::open(&path)
@@ -269,7 +267,7 @@ pub(super) fn with_training_heads(model: CountModel, config: &TrainConfig, devic
 pub fn checkpoint_model(dir: &Path, device: &Device) -> anyhow::Result<(TrainConfig, CountModel)> {
     let (head, weights, _) = load_checkpoint(dir)?;
     let config = head.config;
-    let model = with_training_heads(config.net().init(device), &config, device);
+    let model = with_training_heads(config.net.init(device), &config, device);
     let record = burn::store::ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(weights))
         .map_err(|e| anyhow::anyhow!("{e:?}"))?;
     let model = model.try_load_record(record).map_err(|e| anyhow::anyhow!("{}: {e:?}", dir.display()))?;
@@ -349,12 +347,14 @@ pub fn run_held_out(model: &Path) -> anyhow::Result<(HeldOut, Option<crate::sim:
 pub fn load_model(path: &Path, device: &Device) -> anyhow::Result<CountModel> {
     let config = match model::saved_config(path)? {
         Some(config) => config,
-        None => trained_run(path)
-            .with_context(|| {
-                format!("{}: the file names no network settings, so they come from its run", path.display())
-            })?
-            .0
-            .net(),
+        None => {
+            trained_run(path)
+                .with_context(|| {
+                    format!("{}: the file names no network settings, so they come from its run", path.display())
+                })?
+                .0
+                .net
+        }
     };
     model::load_as(path, &config, device)
 }
@@ -363,7 +363,7 @@ pub fn load_model(path: &Path, device: &Device) -> anyhow::Result<CountModel> {
 /// temporary file, then renamed, so a stop never leaves half a model at
 /// [`TrainReport::model_path`]), `train.json` (the run's own `fields` and the
 /// report under `report`) and the curves.
-pub(crate) fn write_finished_run(
+pub fn write_finished_run(
     out: &Path,
     report: &TrainReport,
     save: impl FnOnce(&Path) -> anyhow::Result<()>,
@@ -380,7 +380,7 @@ pub(crate) fn write_finished_run(
 }
 
 /// A run's own fields of `train.json`, by name.
-pub(crate) fn run_fields<const N: usize>(
+pub fn run_fields<const N: usize>(
     fields: [(&str, serde_json::Value); N],
 ) -> serde_json::Map<String, serde_json::Value> {
     fields.into_iter().map(|(name, value)| (name.to_string(), value)).collect()

@@ -9,7 +9,7 @@
 //! README's earlier recipe ended a sphere run at 3 % held out, from 20 %).
 
 use super::model::CountModel;
-use super::{TrainConfig, embed};
+use super::{RunOptions, TrainConfig, embed};
 use crate::dataset::Dataset;
 use burn::module::Module;
 use burn::prelude::*;
@@ -55,8 +55,8 @@ pub struct Best {
 pub const BEST_WEIGHTS: &str = "best.bin";
 
 /// The selection state of a stage in progress.
-pub(crate) struct Tracker {
-    pub(crate) best: Option<Best>,
+pub(super) struct Tracker {
+    pub(super) best: Option<Best>,
 }
 
 impl Tracker {
@@ -64,7 +64,7 @@ impl Tracker {
     /// `weights` (the checkpoint's form) in `out` if it is the stage's best
     /// so far. Returns whether the stage should stop (`patience` epochs
     /// since its best).
-    pub(crate) fn after_epoch(
+    pub(super) fn after_epoch(
         &mut self,
         stage: u8,
         epoch: usize,
@@ -87,7 +87,7 @@ impl Tracker {
 
     /// At the end of `stage` after `last` epochs: the stage's best weights
     /// when an earlier epoch was better than the last.
-    pub(crate) fn restore(
+    pub(super) fn restore(
         &self,
         stage: u8,
         last: usize,
@@ -112,70 +112,74 @@ impl Tracker {
 /// linear discriminant with equal priors (the classifier trains on
 /// balanced counts). A class with no sample gets zero weights and a bias
 /// below every other, so it is not predicted until training says so.
-pub(crate) fn centroid_classifier(
-    mut model: CountModel,
-    set: &Dataset,
-    samples: &[usize],
-    labels: &[u32],
-    config: &TrainConfig,
-    device: &Device,
-) -> CountModel {
-    let rows = embed(&model, set, samples, config, device);
-    let classes = config.max_count + 1;
-    let inner = device.clone().inner();
-    let fc1 = model.classifier.valid().fc1;
-    let p = super::model::PROJECTION;
-    let flat: Vec<f32> = rows.iter().flatten().copied().collect();
-    let z = Tensor::<2>::from_data(TensorData::new(flat, [rows.len(), p]), &inner);
-    let h: Vec<f32> = burn::tensor::activation::relu(fc1.forward(z)).into_data().iter::<f32>().collect();
-    let hidden = h.len() / rows.len().max(1);
-    let mut means = vec![vec![0.0f64; hidden]; classes];
-    let mut n = vec![0usize; classes];
-    for (row, &i) in h.chunks(hidden).zip(samples) {
-        let c = labels[i] as usize;
-        n[c] += 1;
-        means[c].iter_mut().zip(row).for_each(|(m, &v)| *m += v as f64);
-    }
-    for (m, &k) in means.iter_mut().zip(&n) {
-        m.iter_mut().for_each(|v| *v /= k.max(1) as f64);
-    }
-    let spread: f64 = h
-        .chunks(hidden)
-        .zip(samples)
-        .map(|(row, &i)| row.iter().zip(&means[labels[i] as usize]).map(|(&v, m)| (v as f64 - m).powi(2)).sum::<f64>())
-        .sum::<f64>();
-    let s2 = (spread / (rows.len() * hidden).max(1) as f64).max(1e-6);
-    let mut weight = vec![0.0f32; hidden * classes];
-    let mut bias = vec![0.0f32; classes];
-    for c in (0..classes).filter(|&c| n[c] > 0) {
-        for (j, &m) in means[c].iter().enumerate() {
-            weight[j * classes + c] = (m / s2) as f32;
+impl super::Trainer<'_> {
+    pub(super) fn centroid_classifier(
+        &self,
+        mut model: CountModel,
+        set: &Dataset,
+        samples: &[usize],
+        labels: &[u32],
+    ) -> CountModel {
+        let (config, device) = (self.config, &self.device);
+        let rows = embed(&model, set, samples, config, device);
+        let classes = config.net.classes;
+        let inner = device.clone().inner();
+        let fc1 = model.classifier.valid().fc1;
+        let p = super::model::PROJECTION;
+        let flat: Vec<f32> = rows.iter().flatten().copied().collect();
+        let z = Tensor::<2>::from_data(TensorData::new(flat, [rows.len(), p]), &inner);
+        let h: Vec<f32> = burn::tensor::activation::relu(fc1.forward(z)).into_data().iter::<f32>().collect();
+        let hidden = h.len() / rows.len().max(1);
+        let mut means = vec![vec![0.0f64; hidden]; classes];
+        let mut n = vec![0usize; classes];
+        for (row, &i) in h.chunks(hidden).zip(samples) {
+            let c = labels[i] as usize;
+            n[c] += 1;
+            means[c].iter_mut().zip(row).for_each(|(m, &v)| *m += v as f64);
         }
-        bias[c] = (-means[c].iter().map(|m| m * m).sum::<f64>() / (2.0 * s2)) as f32;
+        for (m, &k) in means.iter_mut().zip(&n) {
+            m.iter_mut().for_each(|v| *v /= k.max(1) as f64);
+        }
+        let spread: f64 = h
+            .chunks(hidden)
+            .zip(samples)
+            .map(|(row, &i)| {
+                row.iter().zip(&means[labels[i] as usize]).map(|(&v, m)| (v as f64 - m).powi(2)).sum::<f64>()
+            })
+            .sum::<f64>();
+        let s2 = (spread / (rows.len() * hidden).max(1) as f64).max(1e-6);
+        let mut weight = vec![0.0f32; hidden * classes];
+        let mut bias = vec![0.0f32; classes];
+        for c in (0..classes).filter(|&c| n[c] > 0) {
+            for (j, &m) in means[c].iter().enumerate() {
+                weight[j * classes + c] = (m / s2) as f32;
+            }
+            bias[c] = (-means[c].iter().map(|m| m * m).sum::<f64>() / (2.0 * s2)) as f32;
+        }
+        // The discriminant's scale is that of a Gaussian with the pooled
+        // variance, far too sure where the classes overlap (the stage would
+        // start from a loss of ~10): scale it to the least cross-entropy on the
+        // samples it was fitted to, so the stage starts calibrated.
+        let scale = best_scale(&h, hidden, samples, labels, &weight, &bias, classes);
+        weight.iter_mut().for_each(|w| *w *= scale);
+        bias.iter_mut().for_each(|b| *b *= scale);
+        let floor = bias.iter().zip(&n).filter(|(_, k)| **k > 0).map(|(b, _)| *b).fold(f32::MAX, f32::min);
+        for c in (0..classes).filter(|&c| n[c] == 0) {
+            bias[c] = floor - 10.0;
+        }
+        let fc2 = &mut model.classifier.fc2;
+        fc2.weight = fc2.weight.clone().map(|w| {
+            let d = w.device();
+            Tensor::from_data(TensorData::new(weight, [hidden, classes]), &d)
+        });
+        fc2.bias = fc2.bias.take().map(|b| {
+            b.map(|b| {
+                let d = b.device();
+                Tensor::from_data(TensorData::new(bias, [classes]), &d)
+            })
+        });
+        model
     }
-    // The discriminant's scale is that of a Gaussian with the pooled
-    // variance, far too sure where the classes overlap (the stage would
-    // start from a loss of ~10): scale it to the least cross-entropy on the
-    // samples it was fitted to, so the stage starts calibrated.
-    let scale = best_scale(&h, hidden, samples, labels, &weight, &bias, classes);
-    weight.iter_mut().for_each(|w| *w *= scale);
-    bias.iter_mut().for_each(|b| *b *= scale);
-    let floor = bias.iter().zip(&n).filter(|(_, k)| **k > 0).map(|(b, _)| *b).fold(f32::MAX, f32::min);
-    for c in (0..classes).filter(|&c| n[c] == 0) {
-        bias[c] = floor - 10.0;
-    }
-    let fc2 = &mut model.classifier.fc2;
-    fc2.weight = fc2.weight.clone().map(|w| {
-        let d = w.device();
-        Tensor::from_data(TensorData::new(weight, [hidden, classes]), &d)
-    });
-    fc2.bias = fc2.bias.take().map(|b| {
-        b.map(|b| {
-            let d = b.device();
-            Tensor::from_data(TensorData::new(bias, [classes]), &d)
-        })
-    });
-    model
 }
 
 /// Of the scales 2^0, 2^-1, ..., 2^-12 of the logits `h W + b`, the one with
@@ -277,17 +281,15 @@ impl FineTune {
             self.held_out_share
         );
         Ok(TrainConfig {
-            lr: self.lr,
+            net,
+            run: RunOptions {
+                lr: self.lr,
+                warmup_steps: self.warmup_steps,
+                seed: self.seed,
+                test_share: self.held_out_share,
+                ..RunOptions::default()
+            },
             classifier_lr: Some(self.classifier_lr),
-            warmup_steps: self.warmup_steps,
-            seed: self.seed,
-            test_share: self.held_out_share,
-            max_count: net.classes - 1,
-            view_size: net.view_size as u32,
-            widths: net.widths,
-            depth: net.depth(),
-            fourier_weight: net.fourier_weight,
-            pooling: super::Pooling::of(&net).unwrap_or(TrainConfig::default().pooling),
             finetune_lr: self.end_to_end_lr,
             init: Some(init.to_owned()),
             selection: Selection { patience: self.patience, centroid_classifier: true, keep_better: true },

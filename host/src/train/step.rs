@@ -49,7 +49,7 @@ impl ModuleMapper for NewLeaves {
 
 /// The model for each shard: the model itself first, then copies of it
 /// whose parameters are new leaves ([`NewLeaves`]).
-pub(crate) fn replicas<M: Module>(model: &M, n: usize) -> Vec<M> {
+pub fn replicas<M: Module>(model: &M, n: usize) -> Vec<M> {
     (0..n).map(|k| if k == 0 { model.clone() } else { model.clone().map(&mut NewLeaves) }).collect()
 }
 

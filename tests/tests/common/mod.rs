@@ -81,21 +81,23 @@ pub fn tiny_set(dir: &std::path::Path) -> dataset::Dataset {
 
 /// A tiny run's options on [`tiny_set`].
 pub fn tiny_config() -> handcount::train::TrainConfig {
-    use handcount::train::{Schedule, TrainConfig};
+    use handcount::train::{RunOptions, Schedule, TrainConfig, model::NetConfig};
     TrainConfig {
-        contrastive_epochs: 4,
-        classifier_epochs: 4,
-        batch: 16,
-        max_count: 3,
-        augment: false,
-        backend: Backend::Flex,
-        seed: 5,
-        view_size: 16,
+        net: NetConfig::new(4).with_view_size(16),
         // One replica and a constant rate, not the recipe's: a few steps
         // each, and the simulated runs below set their own.
-        replicas: 1,
-        schedule: Schedule::Constant,
-        warmup_steps: 0,
+        run: RunOptions {
+            batch: 16,
+            augment: false,
+            seed: 5,
+            replicas: 1,
+            schedule: Schedule::Constant,
+            warmup_steps: 0,
+            ..RunOptions::default()
+        },
+        contrastive_epochs: 4,
+        classifier_epochs: 4,
+        backend: Backend::Flex,
         ..TrainConfig::default()
     }
 }
