@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # Two training recipes side by side: two runs on the same fresh simulated
 # stream (same seeds, same schedule), each pinned to a core of its own with
-# one replica so that both see the same machine, then both scored on the
-# fresh seed-12 `--counts paper` set. What differs is only what the two
-# option sets say.
+# one replica so that both see the same machine, then both scored on a
+# fresh 2,000-capture `--counts paper` set of the decide seed 13
+# (docs/SEEDS.md: a choice made here must not read the report seed 12).
+# What differs is only what the two option sets say.
 #
 #   scripts/side-by-side.sh WORK_DIR SHAPE TAG NAME_A "OPTIONS_A" NAME_B "OPTIONS_B"   (needs jq)
 #
@@ -16,8 +17,8 @@ work=$1 shape=$2 tag=$3 name_a=$4 opts_a=$5 name_b=$6 opts_b=$7
 epochs=${EPOCHS:-2} captures=${CAPTURES:-10000}
 read -ra extra <<< "${EXTRA:-}"
 bin=${HANDCOUNT:-target/release/handcount}
-fresh="$work/sets/$shape-fresh"
-[[ -d "$fresh" ]] || $bin simulate --shape "$shape" --n 2000 --seed 12 --counts paper --out "$fresh"
+fresh="$work/sets/$shape-decide-13"
+[[ -d "$fresh" ]] || $bin simulate --shape "$shape" --n 2000 --seed 13 --counts paper --out "$fresh"
 common=(train --simulate "$shape" --captures-per-epoch "$captures" --sim-seed 400 --contrastive-epochs "$epochs"
         --classifier-epochs 1 --finetune-epochs 0 --replicas 1 "${extra[@]}")
 run() {  # run CORE NAME OPTIONS: train (resuming) and score one variant

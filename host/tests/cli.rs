@@ -532,3 +532,27 @@ fn count_takes_the_tasks_prior_and_an_older_blob_says_it_cannot() {
     let json: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
     assert_eq!(json["prior"], "paper");
 }
+
+/// `verify --kernels all` checks each kernel set this CPU runs against the
+/// reference (a shipped blob on its golden captures), and names a set it
+/// does not know.
+#[test]
+fn verify_checks_every_kernel_set_it_is_given() {
+    let t = tempfile::tempdir().unwrap();
+    let report = t.path().join("verify.json");
+    let (model, data) = (workspace("models/sphere.hcm"), workspace("tests/golden/sphere"));
+    let args = ["verify", "--model", &model, "--data", &data, "--report", report.to_str().unwrap()];
+    let o = handcount(&[&args[..], &["--kernels", "all"]].concat());
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("core (portable) vs reference: 6 of 6 captures bit-exact"), "{}", text(&o));
+    let json: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    let names = json["kernels"].as_str().unwrap().to_owned();
+    assert!(names.starts_with("portable"), "{names}");
+    if names.contains(',') {
+        let sets = json["kernel_sets"].as_array().unwrap();
+        assert_eq!(sets.len(), names.split(',').count());
+        assert!(sets.iter().all(|s| s["bit_exact"] == 6 && s["familiarity_distances_equal"] == 6), "{sets:?}");
+    }
+    let o = handcount(&[&args[..], &["--kernels", "sse9"]].concat());
+    assert!(!o.status.success() && text(&o).contains("unknown kernel set"), "{}", text(&o));
+}

@@ -9,7 +9,7 @@ use handcount::research::budget;
 use handcount::sim::ObjectShape;
 use handcount::train::{Backend, model::NetConfig};
 use handcount_core::View;
-use handcount_core::forward::{Arena, Kernels};
+use handcount_core::forward::Arena;
 use std::path::PathBuf;
 
 mod common;
@@ -41,7 +41,7 @@ fn shipped_blobs_reproduce_their_golden_logits_in_the_core_and_the_reference() {
         let mut arena = Box::new(Arena::new());
         let packed = inference::packed_weights(&model).unwrap();
         let plans: Vec<_> =
-            Kernels::available().iter().map(|&k| inference::plan(&model, k, &packed).unwrap()).collect();
+            common::kernel_sets().into_iter().map(|k| inference::plan(&model, k, &packed).unwrap()).collect();
         for (i, row) in set.rows.iter().enumerate() {
             let want: Vec<i32> = serde_json::from_value(golden["logits"][&row.capture].clone()).unwrap();
             assert_eq!(core[i], want, "{}: core on {}", shape.name(), row.capture);
@@ -93,7 +93,7 @@ fn random_networks_run_bit_exact_in_the_core() {
         assert_eq!(blob::from_blob(&bytes).unwrap(), q, "the blob round-trips through the host reader");
         let idx: Vec<usize> = (0..set.len()).collect();
         let reference = quantize::reference_logits(&q, &set, &idx);
-        for kernels in Kernels::available() {
+        for kernels in common::kernel_sets() {
             let core = inference::core_logits_with(&model, &set, &idx, kernels).unwrap();
             let bad = quantize::mismatches(&idx, &core, &reference);
             assert!(
@@ -123,7 +123,7 @@ fn a_network_wider_than_the_plan_is_refused_not_cut() {
     assert!(channels(&q.layers) > PLAN_CHANNELS, "{} channels", channels(&q.layers));
     let model = inference::parse(&bytes).unwrap();
     let packed = inference::packed_weights(&model).unwrap();
-    for kernels in Kernels::available() {
+    for kernels in common::kernel_sets() {
         match inference::plan(&model, kernels, &packed) {
             Err(CoreError::Plan { source: PlanError::TooManyChannels(layer), .. }) => {
                 let (before, upto) = (channels(&q.layers[..layer as usize]), channels(&q.layers[..=layer as usize]));

@@ -17,6 +17,8 @@ use handcount_core::forward::Kernels;
 use indicatif::ProgressBar;
 use std::path::Path;
 
+mod common;
+
 fn root() -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
 }
@@ -135,7 +137,7 @@ fn a_blob_with_the_older_classifier_input_statistics_still_tells() {
     let back = from_blob(&bytes).unwrap();
     let reference = quantize::reference_outputs(&back, &set, &idx);
     let (mut familiar, mut unfamiliar) = (0, 0);
-    for kernels in Kernels::available() {
+    for kernels in common::kernel_sets() {
         for ((c, r), o) in inference::core_run(&model, &set, &idx, kernels).unwrap().iter().zip(&reference).zip(&out) {
             let f = c.familiarity.expect("statistics");
             assert_eq!(Some(f.distance), r.distance, "{kernels:?}");

@@ -46,7 +46,7 @@ pub struct Args {
 }
 
 /// The kernel sets `name` asks for, all of which this CPU runs.
-fn kernel_sets(name: &str) -> anyhow::Result<Vec<Kernels>> {
+pub(super) fn kernel_sets(name: &str) -> anyhow::Result<Vec<Kernels>> {
     let here = Kernels::available();
     let runs: Vec<&str> = here.iter().map(|k| k.name()).collect();
     match name {

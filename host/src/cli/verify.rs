@@ -43,6 +43,11 @@ pub struct Args {
     /// Write the reference's logits per capture as JSON (golden vectors).
     #[arg(long)]
     write_logits: Option<PathBuf>,
+    /// Kernel sets the core runs the captures with, each checked against the
+    /// reference: `best` (the fastest this CPU runs), `all` (every one it
+    /// runs), or one of `portable`, `avx2`, `avx512-vnni`.
+    #[arg(long, default_value = "best")]
+    kernels: String,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
@@ -53,22 +58,36 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         load(&a.data, &LoadOptions { size: model.view_side as u32, require_counts: false, ..LoadOptions::default() })?;
     let idx: Vec<usize> = (0..a.n.unwrap_or(set.len()).min(set.len())).collect();
     anyhow::ensure!(!idx.is_empty(), "no captures to check in {} (--n {:?})", a.data.display(), a.n);
+    let kernel_sets = super::bench::kernel_sets(&a.kernels)?;
     let t = std::time::Instant::now();
-    let core_out = inference::core_run(&model, &set, &idx, handcount_core::forward::Kernels::best())?;
-    let core: Vec<Vec<i32>> = core_out.iter().map(|l| l.values.to_vec()).collect();
     let outputs = quantize::reference_outputs(&net, &set, &idx);
     let reference: Vec<Vec<i32>> = outputs.iter().map(|o| o.logits.clone()).collect();
-    let bad = quantize::mismatches(&idx, &core, &reference);
     let statistics = model.statistics();
-    // The familiarity distance, where the blob has the statistics: the same contract, the same check.
-    let distances_equal =
-        core_out.iter().zip(&outputs).filter(|(c, o)| c.familiarity.map(|f| f.distance) == o.distance).count();
-    println!(
-        "core vs reference: {} of {} captures bit-exact ({:.1} s)",
-        idx.len() - bad.len(),
-        idx.len(),
-        t.elapsed().as_secs_f64()
-    );
+    // Each kernel set against the reference: its logits and, where the blob
+    // has the statistics, its familiarity distance (the same contract, the same check).
+    let (mut core_out, mut bad, mut distances_equal, mut per_set) = (Vec::new(), Vec::new(), idx.len(), Vec::new());
+    for &kernels in &kernel_sets {
+        let out = inference::core_run(&model, &set, &idx, kernels)?;
+        let core: Vec<Vec<i32>> = out.iter().map(|l| l.values.to_vec()).collect();
+        let differ = quantize::mismatches(&idx, &core, &reference);
+        let equal = out.iter().zip(&outputs).filter(|(c, o)| c.familiarity.map(|f| f.distance) == o.distance).count();
+        println!(
+            "core ({}) vs reference: {} of {} captures bit-exact ({:.1} s)",
+            kernels.name(),
+            idx.len() - differ.len(),
+            idx.len(),
+            t.elapsed().as_secs_f64()
+        );
+        per_set.push(serde_json::json!({
+            "kernels": kernels.name(), "bit_exact": idx.len() - differ.len(),
+            "familiarity_distances_equal": statistics.map(|_| equal),
+        }));
+        distances_equal = distances_equal.min(equal);
+        if bad.is_empty() {
+            bad = differ;
+        }
+        core_out = out;
+    }
     match statistics {
         Some(s) => {
             let unfamiliar = core_out.iter().filter(|l| l.familiarity.is_some_and(|f| f.unfamiliar())).count();
@@ -100,11 +119,17 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             .with_context(|| format!("writing {}", path.display()))?;
         println!("wrote {}", path.display());
     }
+    let names: Vec<&str> = kernel_sets.iter().map(|k| k.name()).collect();
+    // The top-level figures are the worst set's (every set's with one).
+    let worst_bit_exact = per_set.iter().filter_map(|s| s["bit_exact"].as_u64()).min().unwrap_or(0);
     let mut report = serde_json::json!({
-        "model": a.model, "data": a.data, "captures": idx.len(), "bit_exact": idx.len() - bad.len(),
-        "kernels": handcount_core::forward::Kernels::best().name(),
+        "model": a.model, "data": a.data, "captures": idx.len(), "bit_exact": worst_bit_exact,
+        "kernels": names.join(","),
         "familiarity_distances_equal": statistics.map(|_| distances_equal),
     });
+    if per_set.len() > 1 {
+        report["kernel_sets"] = serde_json::json!(per_set);
+    }
     if let Some(float) = &a.float {
         let (config, _) = trained_run(float)?;
         let device = Backend::Flex.device();
@@ -131,7 +156,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         std::fs::write(path, serde_json::to_string_pretty(&report)?)
             .with_context(|| format!("writing {}", path.display()))?;
     }
-    anyhow::ensure!(bad.is_empty(), "{} captures differ", bad.len());
+    anyhow::ensure!(worst_bit_exact as usize == idx.len(), "{} captures differ", idx.len() - worst_bit_exact as usize);
     anyhow::ensure!(distances_equal == idx.len(), "{} familiarity distances differ", idx.len() - distances_equal);
     Ok(())
 }

@@ -101,3 +101,18 @@ pub fn tiny_config() -> handcount::train::TrainConfig {
         ..TrainConfig::default()
     }
 }
+
+/// The kernel sets this CPU runs (portable first), each x86 set it lacks
+/// named on stderr: a run on a smaller CPU says what it did not check
+/// instead of passing quietly on fewer sets.
+pub fn kernel_sets() -> Vec<handcount_core::forward::Kernels> {
+    use handcount_core::forward::Kernels;
+    let have = Kernels::available();
+    #[cfg(target_arch = "x86_64")]
+    for k in [Kernels::Avx2, Kernels::Avx512Vnni] {
+        if !have.contains(&k) {
+            eprintln!("skipped the {k:?} kernels: this CPU lacks their instructions (checked: {have:?})");
+        }
+    }
+    have.to_vec()
+}
