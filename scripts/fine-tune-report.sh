@@ -76,10 +76,6 @@ for shape in $shapes; do
       targets: { shifted_zero_shot_accuracy: 0.90, fine_tuned_300_accuracy: 0.97, fine_tuned_300_rmse: 0.2,
                  normal_points_lost_at_most: 1.0, fine_tuning_minutes_at_most: 10 } }' > "$models/$shape/shifted.json"
   j="$models/$shape/shifted.json"
-  row() { # row LABEL JQ-PATH
-    jq -r --arg l "$1" "$2 as \$r | .zero_shot.normal.accuracy as \$z0 |
-      \"| \(\$l) | \(\$r.shifted.accuracy * 10000 | round / 100) % | \(\$r.shifted.rmse * 1000 | round / 1000) | \(\$r.shifted.over_count_rate * 10000 | round / 100) / \(\$r.shifted.under_count_rate * 10000 | round / 100) % | \(\$r.normal.accuracy * 10000 | round / 100) % (\((\$r.normal.accuracy - \$z0) * 10000 | round / 100)) | \(\$r.shifted.look_again_rate * 10000 | round / 100) / \(\$r.shifted.acted_over_count_rate * 10000 | round / 100) % | \(if \$r.train_seconds then \"\((\$r.train_seconds + \$r.export_seconds) / 6 | round / 10) min\" else \"\" end) |\"" "$j"
-  }
   replace_section "$models/$shape/README.md" "## A look it never saw, and fine-tuning" <<MD
 The int8 blob through the core on a look no training run saw (objects like
 the paper's real ones, other surfaces and light, wider cameras, blur, JPEG
@@ -90,11 +86,8 @@ $(jq -r .fine_tuning.export "$j")\`), with the normal fresh set beside it
 (seed 12, 2,000 captures). Measured by \`scripts/fine-tune-report.sh\` at
 commit \`$(jq -r .measured_at_commit "$j")\`; every figure in \`shifted.json\`.
 
-| model | shifted: accuracy | RMSE | over / under | normal set (change) | shifted, decision helper: looks again / over-counts acted on | fine-tuning + export |
-| --- | --- | --- | --- | --- | --- | --- |
-$(row "shipped (zero-shot)" .zero_shot)
-$(row "fine-tuned on 100" '.fine_tuned[0]')
-$(row "fine-tuned on 300" '.fine_tuned[1]')
+<!-- shifted look table: written by \`cargo run -p handcount --example tables\` -->
+<!-- end of shipped-models table -->
 
 Held-out split of the fine-tuning set (its 10 / 30 captures), before -> after:
 $(jq -r '[.fine_tuned[] | "\(.captures) captures \(.held_out_split.before * 10000 | round / 100) -> \(.held_out_split.after * 10000 | round / 100) %"] | join("; ")' "$j").
@@ -104,3 +97,6 @@ Targets (the recorded-captures issue): zero-shot >= 90 %; after 300 captures
 MD
   jq -c '{shape, zero_shot: .zero_shot.shifted.accuracy, ft100: .fine_tuned[0].shifted.accuracy, ft300: .fine_tuned[1].shifted.accuracy, ft300_normal: .fine_tuned[1].normal.accuracy}' "$j"
 done
+# The card's tables, from the JSON just written (handcount::tables; the
+# repository's models/ only: another MODELS folder keeps its blocks empty).
+if [[ $models == models ]]; then cargo run -q --release -p handcount --example tables; fi

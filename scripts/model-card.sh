@@ -39,8 +39,6 @@ jq -n --arg shape "$shape" --arg commit "$commit" \
     balanced: scores($b[0]),
     targets: { accuracy: 0.97, rmse: 0.2, over_count_rate: 0.02, balanced_per_count: 0.9 }
   }' > "$out/card.json"
-pct() { jq -r "$1 * 1000 | round / 10" "$out/card.json"; }
-num() { jq -r "$1 * 1000 | round / 1000" "$out/card.json"; }
 sim() { jq -r ".training.config.simulate.$1" "$out/card.json"; }
 met() {  # met ACC RMSE OVER BALANCED_MIN
   jq -r "if .fresh.accuracy >= .targets.accuracy and .fresh.rmse <= .targets.rmse and .fresh.over_count_rate <= .targets.over_count_rate
@@ -64,12 +62,8 @@ stream seed $(sim seed)); held out: a fixed set of $(sim held_out_captures) capt
 seed $(sim held_out_seed). Test sets (seeds no training saw): 2,000 captures \`--counts paper\`, seed
 $(jq -r .fresh_test_data.options.seed "$out/card.json"), and 2,000 balanced captures, seed $(jq -r .balanced_test_data.options.seed "$out/card.json").
 
-| test set | captures | accuracy | RMSE | over-count | under-count |
-| --- | --- | --- | --- | --- | --- |
-| fresh, \`--counts paper\`, seed $(jq -r .fresh_test_data.options.seed "$out/card.json") | $(jq -r .fresh.captures "$out/card.json") | $(pct .fresh.accuracy) % | $(num .fresh.rmse) | $(pct .fresh.over_count_rate) % | $(pct .fresh.under_count_rate) % |
-| fresh, balanced, seed $(jq -r .balanced_test_data.options.seed "$out/card.json") | $(jq -r .balanced.captures "$out/card.json") | $(pct .balanced.accuracy) % | $(num .balanced.rmse) | $(pct .balanced.over_count_rate) % | $(pct .balanced.under_count_rate) % |
-
-Balanced set, right per count 0..5: $(jq -r '[.balanced.per_count_accuracy[] | if . == null then "-" else (. * 1000 | round / 10 | tostring) + " %" end] | join(" / ")' "$out/card.json").
+<!-- test sets table: written by \`cargo run -p handcount --example tables\` -->
+<!-- end of shipped-models table -->
 
 Targets (accuracy >= 97 %, RMSE <= 0.2, over-count <= 2 % on the paper set,
 every count >= 90 % on the balanced set): $(met). Confusion matrices:
@@ -82,15 +76,13 @@ of z'; stages 2 and 3: the classifier), from \`train.json\`:
 
 ![curves](curves.png)
 
-| stage | epoch | minutes | loss | held-out accuracy |
-| --- | --- | --- | --- | --- |
-MD
-jq -r '.curve[] | "| \(.stage) | \(.epoch)\(if .inherited then " (inherited)" else "" end) | \(.minutes * 10 | round / 10) | \(.loss * 1000 | round / 1000) | \(if .held_out_accuracy == null then "-" else (.held_out_accuracy * 1000 | round / 10 | tostring) + " %" end) |"' "$out/card.json"
-cat <<MD
+<!-- learning curve table: written by \`cargo run -p handcount --example tables\` -->
+<!-- end of shipped-models table -->
 
 Reproduce with \`scripts/train-models.sh /tmp/hc $shape\`; score with
 
     handcount eval --model models/$shape/model.bpk --data DIR
 MD
 } > "$out/README.md"
+cargo run -q --release -p handcount --example tables  # the card's tables, from the JSON just written (handcount::tables)
 echo "wrote $out"

@@ -58,9 +58,6 @@ for shape in $shapes; do
       targets: { zero_shot_accuracy: 0.90, fine_tuned_accuracy: 0.97, fine_tuned_rmse: 0.2, acted_over_count_rate: 0.005 } }' \
     > "models/$shape/transfer.json"
   j="models/$shape/transfer.json"
-  row() { # row LABEL JQ-PATH
-    jq -r --arg l "$1" "$2 as \$r | \"| \(\$l) | \(\$r.accuracy * 10000 | round / 100) % | \(\$r.rmse * 1000 | round / 1000) | \(\$r.over_count_rate * 10000 | round / 100) / \(\$r.under_count_rate * 10000 | round / 100) % | \(\$r.look_again_rate * 10000 | round / 100) / \(\$r.acted_over_count_rate * 10000 | round / 100) % | \(\$r.unfamiliar_rate * 10000 | round / 100) / \(\$r.wrong_flagged * 10000 | round / 100) / \(\$r.wrong_not_acted * 10000 | round / 100) % |\"" "$j"
-  }
   replace_section "models/$shape/README.md" "## A second look: another renderer's cell" <<MD
 The int8 blob through the core on captures from an independent renderer
 (\`handcount second-look\`: another gripper, objects, camera rig with the
@@ -73,11 +70,8 @@ $(jq -r '.fine_tuned.seconds / 6 | round / 10' "$j") minutes with the export). M
 \`scripts/transfer-report.sh\` at commit \`$(jq -r .measured_at_commit "$j")\`;
 every figure in \`transfer.json\`.
 
-| model | accuracy | RMSE | over / under | decision helper: looks again / over-counts acted on | unfamiliar (not acted on) / wrong counts flagged / wrong counts not acted on (unfamiliar or looked again) |
-| --- | --- | --- | --- | --- | --- |
-$(row "shipped, as recorded" .zero_shot)
-$(row "shipped, cropped" .zero_shot_cropped)
-$(row "fine-tuned on 300" .fine_tuned)
+<!-- second look table: written by \`cargo run -p handcount --example tables\` -->
+<!-- end of shipped-models table -->
 
 Targets (the transfer issue): zero-shot >= 90 %; fine-tuned >= 97 % with
 RMSE <= 0.2, over-counts acted on <= 0.5 %, never below zero-shot. The
@@ -87,3 +81,4 @@ after the fine-tune.
 MD
   jq -c '{shape, zero_shot: .zero_shot.accuracy, cropped: .zero_shot_cropped.accuracy, fine_tuned: .fine_tuned.accuracy, rmse: .fine_tuned.rmse, acted: .fine_tuned.acted_over_count_rate}' "$j"
 done
+cargo run -q --release -p handcount --example tables  # the card's tables, from the JSON just written (handcount::tables)

@@ -19,7 +19,7 @@ fn main() {
     let model = model.canonicalize().unwrap_or_else(|e| panic!("{}: {e}", model.display()));
     println!("cargo:rerun-if-changed={}", model.display());
     // The network's settings travel in the burnpack's metadata (the host's
-    // `train::model::save`, under handcount-net's key), as NetConfig's JSON.
+    // `handcount_net::model_file::save`, under its key), as NetConfig's JSON.
     let bytes = std::fs::read(&model).unwrap_or_else(|e| panic!("{}: {e}", model.display()));
     let pack = burn_pack::Reader::from_bytes(burn_pack::Bytes::from_bytes_vec(bytes))
         .unwrap_or_else(|e| panic!("{}: {e:?}", model.display()));

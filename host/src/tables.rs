@@ -1,9 +1,10 @@
-//! The shipped models' figures as they appear in README.md and
-//! models/README.md, written from the committed measurements (each model's
-//! `int8.json` and `transfer.json` under `models/`),
-//! so that no table can go stale: `cargo run -p handcount --example tables`
-//! rewrites them, and a test fails when a file's table differs from what
-//! this module writes.
+//! The shipped models' figures as they appear in README.md,
+//! models/README.md and the model cards (`models/<shape>/README.md`),
+//! written from the committed measurements under `models/` (each model's
+//! `int8.json`, `transfer.json`, `shifted.json` and `card.json`), so that no
+//! table can go stale: `cargo run -p handcount --example tables` rewrites
+//! them ([`written`]), and a test fails when a file's table differs from
+//! what this module writes.
 
 use anyhow::Context;
 use serde_json::Value;
@@ -80,7 +81,171 @@ pub fn shipped_models(models: &Path) -> anyhow::Result<String> {
 /// `text` with the table between [`BEGIN`] and [`END`] replaced by
 /// `table`; `None` when the markers are missing.
 pub fn with_table(text: &str, table: &str) -> Option<String> {
-    let begin = text.find(BEGIN)? + BEGIN.len();
-    let end = begin + text[begin..].find(END)?;
-    Some(format!("{}\n{}{}", &text[..begin], table, &text[end..]))
+    with_block(text, BEGIN, table)
+}
+
+/// The model cards (`models/<shape>/README.md`) whose tables this module
+/// writes, each between [`card_begin`] and [`END`] lines named by table.
+pub const CARD_TABLES: [&str; 4] = ["test sets", "learning curve", "shifted look", "second look"];
+
+/// The line that opens the card table `name`.
+pub fn card_begin(name: &str) -> String {
+    format!("<!-- {name} table: written by `cargo run -p handcount --example tables` -->")
+}
+
+fn rate(v: &Value, key: &str) -> anyhow::Result<String> {
+    Ok(pct(number(v, &[key])?))
+}
+
+/// Card table `name` of the model under `dir` (`models/<shape>`), from its
+/// committed measurements: `card.json` (the float model's test sets and
+/// curve), `shifted.json` (the shifted look), `transfer.json` (the second look).
+pub fn card_table(dir: &Path, name: &str) -> anyhow::Result<String> {
+    match name {
+        "test sets" => {
+            let card = read(&dir.join("card.json"))?;
+            let mut out = String::from(
+                "| test set | captures | accuracy | RMSE | over-count | under-count |\n| --- | --- | --- | --- | --- | --- |\n",
+            );
+            for (label, scores, data) in [
+                ("fresh, `--counts paper`", "fresh", "fresh_test_data"),
+                ("fresh, balanced", "balanced", "balanced_test_data"),
+            ] {
+                let s = &card[scores];
+                out += &format!(
+                    "| {label}, seed {} | {} | {} | {:.3} | {} | {} |\n",
+                    number(&card[data], &["options", "seed"])?,
+                    number(s, &["captures"])?,
+                    rate(s, "accuracy")?,
+                    number(s, &["rmse"])?,
+                    rate(s, "over_count_rate")?,
+                    rate(s, "under_count_rate")?,
+                );
+            }
+            let per_count: Vec<String> = card["balanced"]["per_count_accuracy"]
+                .as_array()
+                .context("balanced.per_count_accuracy")?
+                .iter()
+                .map(|v| v.as_f64().map_or("-".into(), pct))
+                .collect();
+            out += &format!("\nBalanced set, right per count 0..5: {}.\n", per_count.join(" / "));
+            Ok(out)
+        }
+        "learning curve" => {
+            let card = read(&dir.join("card.json"))?;
+            let mut out = String::from(
+                "| stage | epoch | minutes | loss | held-out accuracy |\n| --- | --- | --- | --- | --- |\n",
+            );
+            for e in card["curve"].as_array().context("curve")? {
+                let inherited = if e["inherited"].as_bool() == Some(true) { " (inherited)" } else { "" };
+                out += &format!(
+                    "| {} | {}{inherited} | {:.1} | {:.3} | {} |\n",
+                    number(e, &["stage"])?,
+                    number(e, &["epoch"])?,
+                    number(e, &["minutes"])?,
+                    number(e, &["loss"])?,
+                    e["held_out_accuracy"].as_f64().map_or("-".into(), pct),
+                );
+            }
+            Ok(out)
+        }
+        "shifted look" => {
+            let j = read(&dir.join("shifted.json"))?;
+            let normal_before = number(&j, &["zero_shot", "normal", "accuracy"])?;
+            let mut out = String::from(
+                "| model | shifted: accuracy | RMSE | over / under | normal set (change) | shifted, decision helper: looks \
+                 again / over-counts acted on | fine-tuning + export |\n| --- | --- | --- | --- | --- | --- | --- |\n",
+            );
+            let tuned = j["fine_tuned"].as_array().context("fine_tuned")?;
+            let rows = std::iter::once(("shipped (zero-shot)".to_string(), &j["zero_shot"]))
+                .chain(tuned.iter().map(|t| (format!("fine-tuned on {}", t["captures"]), t)));
+            for (label, r) in rows {
+                let (s, n) = (&r["shifted"], &r["normal"]);
+                let minutes = match (r["train_seconds"].as_f64(), r["export_seconds"].as_f64()) {
+                    (Some(t), Some(e)) => format!("{:.1} min", (t + e) / 60.0),
+                    _ => String::new(),
+                };
+                out += &format!(
+                    "| {label} | {} | {:.3} | {} / {} | {} ({:+.2}) | {} / {} | {minutes} |\n",
+                    rate(s, "accuracy")?,
+                    number(s, &["rmse"])?,
+                    rate(s, "over_count_rate")?,
+                    rate(s, "under_count_rate")?,
+                    rate(n, "accuracy")?,
+                    100.0 * (number(n, &["accuracy"])? - normal_before),
+                    rate(s, "look_again_rate")?,
+                    rate(s, "acted_over_count_rate")?,
+                );
+            }
+            Ok(out)
+        }
+        "second look" => {
+            let j = read(&dir.join("transfer.json"))?;
+            let mut out = String::from(
+                "| model | accuracy | RMSE | over / under | decision helper: looks again / over-counts acted on | \
+                 unfamiliar (not acted on) / wrong counts flagged / wrong counts not acted on (unfamiliar or looked \
+                 again) |\n| --- | --- | --- | --- | --- | --- |\n",
+            );
+            for (label, key) in [
+                ("shipped, as recorded", "zero_shot"),
+                ("shipped, cropped", "zero_shot_cropped"),
+                ("fine-tuned on 300", "fine_tuned"),
+            ] {
+                let r = &j[key];
+                out += &format!(
+                    "| {label} | {} | {:.3} | {} / {} | {} / {} | {} / {} / {} |\n",
+                    rate(r, "accuracy")?,
+                    number(r, &["rmse"])?,
+                    rate(r, "over_count_rate")?,
+                    rate(r, "under_count_rate")?,
+                    rate(r, "look_again_rate")?,
+                    rate(r, "acted_over_count_rate")?,
+                    rate(r, "unfamiliar_rate")?,
+                    rate(r, "wrong_flagged")?,
+                    rate(r, "wrong_not_acted")?,
+                );
+            }
+            Ok(out)
+        }
+        _ => anyhow::bail!("no card table {name:?} (the tables: {CARD_TABLES:?})"),
+    }
+}
+
+/// `text` with the block between `begin` and [`END`] replaced by `table`;
+/// `None` when the markers are missing.
+pub fn with_block(text: &str, begin: &str, table: &str) -> Option<String> {
+    let start = text.find(begin)? + begin.len();
+    let end = start + text[start..].find(END)?;
+    Some(format!("{}\n{}{}", &text[..start], table, &text[end..]))
+}
+
+/// Every file that carries tables, relative to `root` (the repository),
+/// with its text now and its text with every table as this module writes
+/// it. README.md or models/README.md without the markers is an error
+/// naming them; a card's table is written where its section has them.
+pub fn written(root: &Path) -> anyhow::Result<Vec<(std::path::PathBuf, String, String)>> {
+    let models = root.join("models");
+    let shipped = shipped_models(&models)?;
+    let mut out = Vec::new();
+    for file in FILES {
+        let path = root.join(file);
+        let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+        let new = with_table(&text, &shipped).with_context(|| format!("{file}: no table markers ({BEGIN})"))?;
+        out.push((path, text, new));
+    }
+    for shape in SHAPES {
+        let dir = models.join(shape);
+        let path = dir.join("README.md");
+        let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+        let mut new = text.clone();
+        // A card is written section by section as its measurements come
+        // (scripts/model-card.sh, then export, the shifted look, the second
+        // look): a table whose section is not there yet is left out.
+        for name in CARD_TABLES.into_iter().filter(|n| text.contains(&card_begin(n))) {
+            new = with_block(&new, &card_begin(name), &card_table(&dir, name)?)
+                .with_context(|| format!("{}: the {name} table has no end marker ({END})", path.display()))?;
+        }
+        out.push((path, text, new));
+    }
+    Ok(out)
 }

@@ -1,4 +1,4 @@
-#![cfg_attr(not(feature = "train-kernels"), no_std)]
+#![cfg_attr(not(any(feature = "train-kernels", feature = "model-file")), no_std)]
 //! The counting network: a small residual CNN encoder over the 2x2-tiled
 //! views, a projection head, the Fourier term, and a dense classifier.
 //!
@@ -61,6 +61,8 @@ pub mod train_kernels;
 #[path = "metadata_key.rs"]
 mod metadata_key;
 pub use metadata_key::NET_CONFIG_KEY;
+#[cfg(feature = "model-file")]
+pub mod model_file;
 
 /// Length of the projection (a power of two: the core FFTs it, at this length).
 pub const PROJECTION: usize = 128;

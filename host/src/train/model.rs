@@ -4,45 +4,17 @@
 
 pub use handcount_net::*;
 
-use burn::module::Module;
-use burn::prelude::*;
-use std::path::Path;
-
-pub use handcount_net::NET_CONFIG_KEY;
-
-/// Write `model` to `path` as a burnpack whose metadata holds its
-/// [`NetConfig`], so [`load`] needs nothing beside the file.
-pub fn save(model: &CountModel, path: &Path) -> anyhow::Result<()> {
-    let bytes = model.clone().into_record().into_bytes().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    let tensors =
-        burn_pack::Reader::from_bytes(bytes).and_then(|r| r.into_tensors()).map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    burn_pack::Writer::new(tensors)
-        .with_metadata(NET_CONFIG_KEY, &model.config.to_string())
-        .auto_extension(false)
-        .write_to_file(path)
-        .map_err(|e| anyhow::anyhow!("{}: {e:?}", path.display()))
-}
-
-/// The [`NetConfig`] a model file was saved with; `None` for a file written
-/// before models described themselves (its `train.json` says, see
-/// [`crate::train::load_model`]).
-pub fn saved_config(path: &Path) -> anyhow::Result<Option<NetConfig>> {
-    let reader = burn_pack::Reader::from_file(path).map_err(|e| anyhow::anyhow!("{}: {e:?}", path.display()))?;
-    let Some(text) = reader.metadata().get(NET_CONFIG_KEY) else { return Ok(None) };
-    let config = NetConfig::load_binary(text.as_bytes())
-        .map_err(|e| anyhow::anyhow!("{}: its network settings ({NET_CONFIG_KEY}) do not read: {e}", path.display()))?;
-    Ok(Some(config))
-}
-
-/// The weights of `path` in a model built from `config`.
-pub fn load_as(path: &Path, config: &NetConfig, device: &Device) -> anyhow::Result<CountModel> {
-    let record = burn::store::ModuleRecord::load(path).map_err(|e| anyhow::anyhow!("{}: {e:?}", path.display()))?;
-    config.init(device).try_load_record(record).map_err(|e| anyhow::anyhow!("{}: {e:?}", path.display()))
-}
+/// Model files: the weights and, in their metadata, the network settings
+/// (under [`NET_CONFIG_KEY`]), written and read beside the key in
+/// `handcount-net`.
+pub use handcount_net::model_file::{ModelFileError, load_as, save, saved_config};
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use burn::config::Config;
+    use burn::module::Module;
+    use burn::prelude::*;
 
     #[test]
     fn a_saved_model_describes_itself() {

@@ -356,7 +356,7 @@ pub fn load_model(path: &Path, device: &Device) -> anyhow::Result<CountModel> {
                 .net
         }
     };
-    model::load_as(path, &config, device)
+    Ok(model::load_as(path, &config, device)?)
 }
 
 /// Write a finished run into `out`: its model (saved by `save` to a

@@ -501,7 +501,7 @@ impl Trainer<'_> {
             ("macs_per_input", config.net.macs(side).into()),
             ("parameters", model.num_params().into()),
         ]);
-        write_finished_run(out, &report, |tmp| model::save(&model, tmp), fields)?;
+        write_finished_run(out, &report, |tmp| Ok(model::save(&model, tmp)?), fields)?;
         Ok(report)
     }
 }
