@@ -94,92 +94,6 @@ pub(super) struct Trainer<'a> {
 }
 
 impl Trainer<'_> {
-    /// One epoch of `place.stage`: a step of its objective ([`step`]) on each
-    /// batch, in order. Batches are assembled and augmented on a thread of their
-    /// own, in order and from the epoch's generator (so the run is the same),
-    /// while the model trains on the batch before. A diverged loss stops the run
-    /// before its step, so the last checkpoint stays the last good one.
-    fn epoch(
-        &self,
-        model: CountModel,
-        optim: &mut burn::optim::ModuleOptimizer,
-        place: &EpochPlace,
-        batches: EpochBatches,
-        frozen: Option<&model::Embedder>,
-    ) -> anyhow::Result<(CountModel, EpochSums)> {
-        let Trainer { config, ref device, out, bar } = *self;
-        let Stage { number: stage, kind, epochs, lr: base_lr } = place.stage;
-        let EpochBatches { set, chunks, labels, aug, rng } = batches;
-        let ce = CrossEntropyLossConfig::new().init(device);
-        // Stage 1's keys of earlier batches: empty at each epoch's start, so a
-        // resumed run repeats this one.
-        let mut memory = loss::Memory::new(config.memory);
-        let mut sums = EpochSums { loss: 0.0, density: 0.0, steps: 0, correct: 0, seen: 0 };
-        let density = kind == StageKind::Contrastive && config.density_weight > 0.0;
-        let model = std::thread::scope(|scope| -> anyhow::Result<CountModel> {
-            let mut model = model;
-            let (tx, rx) = std::sync::mpsc::sync_channel(2);
-            let mut batch_rng = rng;
-            scope.spawn(move || {
-                for chunk in chunks {
-                    let (x, shifts) = data::batch_data_and_shifts(set, config.views, chunk, aug, &mut batch_rng);
-                    let targets =
-                        if density { data::density_targets(set, chunk, &shifts, config.density_mass) } else { None };
-                    if tx.send((x, targets)).is_err() {
-                        break;
-                    }
-                }
-            });
-            for (k, (chunk, (x, targets))) in chunks.iter().zip(rx).enumerate() {
-                let x = Tensor::from_data(x, device);
-                let y: Vec<u32> = chunk.iter().map(|&i| labels[i]).collect();
-                let (value, right, grads) = match (kind, frozen) {
-                    (StageKind::Contrastive, _) => {
-                        let targets = targets.map(|t| (Tensor::from_data(t, device), config.density_weight));
-                        let (value, aux, grads) =
-                            step::supcon(&model, x, &y, config.temperature, config.run.replicas, &mut memory, targets);
-                        sums.density += aux;
-                        (value, None, grads)
-                    }
-                    (StageKind::Classifier, Some(embedder)) => {
-                        let (value, right, grads) = step::classifier(&model, embedder, x, &y, &ce, config.run.replicas);
-                        (value, Some(right), grads)
-                    }
-                    (StageKind::Classifier | StageKind::EndToEnd, _) => {
-                        let (value, right, grads) = step::cross_entropy(&model, x, &y, &ce, config.run.replicas);
-                        (value, Some(right), grads)
-                    }
-                };
-                if let Some(right) = right {
-                    sums.correct += right;
-                    sums.seen += y.len();
-                }
-                anyhow::ensure!(
-                    value.is_finite(),
-                    "stage {stage} epoch {} step {}: the loss is {value}: training diverged (try a smaller --lr \
-                 or a larger --temperature); the last good checkpoint, if any, is kept in {}",
-                    place.epoch + 1,
-                    k + 1,
-                    out.display()
-                );
-                let lr = config.run.lr_at(base_lr, place.first_step + k, place.total_steps);
-                model = optim.step(lr, model, grads);
-                sums.loss += value;
-                sums.steps += 1;
-                bar.set_message(format!(
-                    "stage {stage} epoch {}/{epochs} loss {:.3}",
-                    place.epoch + 1,
-                    sums.loss / sums.steps as f64
-                ));
-                bar.inc(1);
-            }
-            Ok(model)
-        })?;
-        Ok((model, sums))
-    }
-}
-
-impl Trainer<'_> {
     /// [`train_for`]'s run: every stage [`Stage::plan`] lists, from where the
     /// checkpoint or `--init` leaves off, a checkpoint after every epoch.
     pub(super) fn run(
@@ -341,6 +255,128 @@ impl Trainer<'_> {
         self.finish(model, history, kept, &captures.held_out, start)
     }
 
+    /// The [`Start`] of the run in its folder. A checkpoint made with other
+    /// options, or on other captures than `data_identity` names, is refused.
+    fn start(&self, resume: bool, data_identity: Option<&str>) -> anyhow::Result<Start> {
+        let Trainer { config, ref device, out, .. } = *self;
+        // The density (and scene) heads train beside the encoder and live in the
+        // checkpoint, not in the finished model ([`finish`] drops them).
+        let with_head = |m: CountModel| with_training_heads(m, config, device);
+        let model = with_head(config.net.init(device));
+        if resume {
+            let (head, weights, optim) = load_checkpoint(out)?;
+            anyhow::ensure!(head.config == *config, "{}: the checkpoint was made with other options", out.display());
+            if let (Some(was), Some(now)) = (&head.data, data_identity) {
+                anyhow::ensure!(
+                    was == now,
+                    "{}: the checkpoint was trained on other captures ({was}); --data now holds {now}",
+                    out.display()
+                );
+            }
+            let model = with_weights(model, weights)?;
+            return Ok(Start {
+                model,
+                history: head.history,
+                done: (head.stage, head.epochs_done),
+                optim: Some(optim),
+                best: head.best,
+                kept: head.kept,
+            });
+        }
+        let (model, history) = match &config.init {
+            Some(init) => {
+                let (m, history) = self.initial_model(init)?;
+                (with_head(m), history)
+            }
+            None => (model, Vec::new()),
+        };
+        Ok(Start { model, history, done: (1, 0), optim: None, best: None, kept: Vec::new() })
+    }
+
+    /// One epoch of `place.stage`: a step of its objective ([`step`]) on each
+    /// batch, in order. Batches are assembled and augmented on a thread of their
+    /// own, in order and from the epoch's generator (so the run is the same),
+    /// while the model trains on the batch before. A diverged loss stops the run
+    /// before its step, so the last checkpoint stays the last good one.
+    fn epoch(
+        &self,
+        model: CountModel,
+        optim: &mut burn::optim::ModuleOptimizer,
+        place: &EpochPlace,
+        batches: EpochBatches,
+        frozen: Option<&model::Embedder>,
+    ) -> anyhow::Result<(CountModel, EpochSums)> {
+        let Trainer { config, ref device, out, bar } = *self;
+        let Stage { number: stage, kind, epochs, lr: base_lr } = place.stage;
+        let EpochBatches { set, chunks, labels, aug, rng } = batches;
+        let ce = CrossEntropyLossConfig::new().init(device);
+        // Stage 1's keys of earlier batches: empty at each epoch's start, so a
+        // resumed run repeats this one.
+        let mut memory = loss::Memory::new(config.memory);
+        let mut sums = EpochSums { loss: 0.0, density: 0.0, steps: 0, correct: 0, seen: 0 };
+        let density = kind == StageKind::Contrastive && config.density_weight > 0.0;
+        let model = std::thread::scope(|scope| -> anyhow::Result<CountModel> {
+            let mut model = model;
+            let (tx, rx) = std::sync::mpsc::sync_channel(2);
+            let mut batch_rng = rng;
+            scope.spawn(move || {
+                for chunk in chunks {
+                    let (x, shifts) = data::batch_data_and_shifts(set, config.views, chunk, aug, &mut batch_rng);
+                    let targets =
+                        if density { data::density_targets(set, chunk, &shifts, config.density_mass) } else { None };
+                    if tx.send((x, targets)).is_err() {
+                        break;
+                    }
+                }
+            });
+            for (k, (chunk, (x, targets))) in chunks.iter().zip(rx).enumerate() {
+                let x = Tensor::from_data(x, device);
+                let y: Vec<u32> = chunk.iter().map(|&i| labels[i]).collect();
+                let (value, right, grads) = match (kind, frozen) {
+                    (StageKind::Contrastive, _) => {
+                        let targets = targets.map(|t| (Tensor::from_data(t, device), config.density_weight));
+                        let (value, aux, grads) =
+                            step::supcon(&model, x, &y, config.temperature, config.run.replicas, &mut memory, targets);
+                        sums.density += aux;
+                        (value, None, grads)
+                    }
+                    (StageKind::Classifier, Some(embedder)) => {
+                        let (value, right, grads) = step::classifier(&model, embedder, x, &y, &ce, config.run.replicas);
+                        (value, Some(right), grads)
+                    }
+                    (StageKind::Classifier | StageKind::EndToEnd, _) => {
+                        let (value, right, grads) = step::cross_entropy(&model, x, &y, &ce, config.run.replicas);
+                        (value, Some(right), grads)
+                    }
+                };
+                if let Some(right) = right {
+                    sums.correct += right;
+                    sums.seen += y.len();
+                }
+                anyhow::ensure!(
+                    value.is_finite(),
+                    "stage {stage} epoch {} step {}: the loss is {value}: training diverged (try a smaller --lr \
+                 or a larger --temperature); the last good checkpoint, if any, is kept in {}",
+                    place.epoch + 1,
+                    k + 1,
+                    out.display()
+                );
+                let lr = config.run.lr_at(base_lr, place.first_step + k, place.total_steps);
+                model = optim.step(lr, model, grads);
+                sums.loss += value;
+                sums.steps += 1;
+                bar.set_message(format!(
+                    "stage {stage} epoch {}/{epochs} loss {:.3}",
+                    place.epoch + 1,
+                    sums.loss / sums.steps as f64
+                ));
+                bar.inc(1);
+            }
+            Ok(model)
+        })?;
+        Ok((model, sums))
+    }
+
     /// After an epoch of stage kind `kind` on `order` of `set`: the batch-norm
     /// statistics the next use reads, and the epoch's figures: the centroid
     /// probe (the contrastive stage, on the pool) and the held-out accuracy
@@ -367,6 +403,53 @@ impl Trainer<'_> {
         let test = (kind != StageKind::Contrastive && !held_out.captures.is_empty())
             .then(|| self.held_out_accuracy(model, held_out));
         (probe, test)
+    }
+
+    /// The end of a finished run: `model.bpk`, the comparison with the `--init`
+    /// model on the held-out captures, `train.json` and `curves.png`.
+    fn finish(
+        &self,
+        mut model: CountModel,
+        history: Vec<EpochLog>,
+        kept_epochs: Vec<select::Best>,
+        held_out: &HeldOutSet,
+        start: Instant,
+    ) -> anyhow::Result<TrainReport> {
+        let Trainer { config, ref device, out, .. } = *self;
+        model.embedder.sync_running_stats();
+        (model.density, model.scene) = (None, None);
+        // A folder run names its held-out split; a simulated run's is its own set.
+        let (test_indices, test_captures) = held_out.listing(config.run.simulate.is_none());
+        // Both models on the same held-out captures: what the run bought, or lost.
+        let mut kept_start = false;
+        let init_comparison = match &config.init {
+            Some(init) if !held_out.captures.is_empty() => {
+                let before = load_model(init, device)?;
+                let c = InitComparison {
+                    before: self.held_out_accuracy(&before, held_out),
+                    after: self.held_out_accuracy(&model, held_out),
+                };
+                if config.selection.keep_better && c.worse() {
+                    (model, kept_start) = (before, true);
+                }
+                Some(c)
+            }
+            _ => None,
+        };
+        let report = TrainReport {
+            init_comparison,
+            kept_epochs,
+            kept_start,
+            ..TrainReport::finished(history, (test_indices, test_captures), out, start)
+        };
+        let side = config.views.input_side(config.net.view_size);
+        let fields = run_fields([
+            ("config", serde_json::to_value(config)?),
+            ("macs_per_input", config.net.macs(side).into()),
+            ("parameters", model.num_params().into()),
+        ]);
+        write_finished_run(out, &report, |tmp| Ok(model::save(&model, tmp)?), fields)?;
+        Ok(report)
     }
 }
 
@@ -417,91 +500,4 @@ struct Start {
     optim: Option<Vec<u8>>,
     best: Option<select::Best>,
     kept: Vec<select::Best>,
-}
-
-impl Trainer<'_> {
-    /// The [`Start`] of the run in its folder. A checkpoint made with other
-    /// options, or on other captures than `data_identity` names, is refused.
-    fn start(&self, resume: bool, data_identity: Option<&str>) -> anyhow::Result<Start> {
-        let Trainer { config, ref device, out, .. } = *self;
-        // The density (and scene) heads train beside the encoder and live in the
-        // checkpoint, not in the finished model ([`finish`] drops them).
-        let with_head = |m: CountModel| with_training_heads(m, config, device);
-        let model = with_head(config.net.init(device));
-        if resume {
-            let (head, weights, optim) = load_checkpoint(out)?;
-            anyhow::ensure!(head.config == *config, "{}: the checkpoint was made with other options", out.display());
-            if let (Some(was), Some(now)) = (&head.data, data_identity) {
-                anyhow::ensure!(
-                    was == now,
-                    "{}: the checkpoint was trained on other captures ({was}); --data now holds {now}",
-                    out.display()
-                );
-            }
-            let model = with_weights(model, weights)?;
-            return Ok(Start {
-                model,
-                history: head.history,
-                done: (head.stage, head.epochs_done),
-                optim: Some(optim),
-                best: head.best,
-                kept: head.kept,
-            });
-        }
-        let (model, history) = match &config.init {
-            Some(init) => {
-                let (m, history) = self.initial_model(init)?;
-                (with_head(m), history)
-            }
-            None => (model, Vec::new()),
-        };
-        Ok(Start { model, history, done: (1, 0), optim: None, best: None, kept: Vec::new() })
-    }
-
-    /// The end of a finished run: `model.bpk`, the comparison with the `--init`
-    /// model on the held-out captures, `train.json` and `curves.png`.
-    fn finish(
-        &self,
-        mut model: CountModel,
-        history: Vec<EpochLog>,
-        kept_epochs: Vec<select::Best>,
-        held_out: &HeldOutSet,
-        start: Instant,
-    ) -> anyhow::Result<TrainReport> {
-        let Trainer { config, ref device, out, .. } = *self;
-        model.embedder.sync_running_stats();
-        (model.density, model.scene) = (None, None);
-        // A folder run names its held-out split; a simulated run's is its own set.
-        let (test_indices, test_captures) = held_out.listing(config.run.simulate.is_none());
-        // Both models on the same held-out captures: what the run bought, or lost.
-        let mut kept_start = false;
-        let init_comparison = match &config.init {
-            Some(init) if !held_out.captures.is_empty() => {
-                let before = load_model(init, device)?;
-                let c = InitComparison {
-                    before: self.held_out_accuracy(&before, held_out),
-                    after: self.held_out_accuracy(&model, held_out),
-                };
-                if config.selection.keep_better && c.worse() {
-                    (model, kept_start) = (before, true);
-                }
-                Some(c)
-            }
-            _ => None,
-        };
-        let report = TrainReport {
-            init_comparison,
-            kept_epochs,
-            kept_start,
-            ..TrainReport::finished(history, (test_indices, test_captures), out, start)
-        };
-        let side = config.views.input_side(config.net.view_size);
-        let fields = run_fields([
-            ("config", serde_json::to_value(config)?),
-            ("macs_per_input", config.net.macs(side).into()),
-            ("parameters", model.num_params().into()),
-        ]);
-        write_finished_run(out, &report, |tmp| Ok(model::save(&model, tmp)?), fields)?;
-        Ok(report)
-    }
 }
