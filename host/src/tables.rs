@@ -84,9 +84,10 @@ pub fn with_table(text: &str, table: &str) -> Option<String> {
     with_block(text, BEGIN, table)
 }
 
-/// The model cards (`models/<shape>/README.md`) whose tables this module
-/// writes, each between [`card_begin`] and [`END`] lines named by table.
-pub const CARD_TABLES: [&str; 4] = ["test sets", "learning curve", "shifted look", "second look"];
+/// The blocks of a model card (`models/<shape>/README.md`) this module
+/// writes, each between [`card_begin`] and [`END`] lines named by block:
+/// four tables and the int8 blob's figures.
+pub const CARD_TABLES: [&str; 5] = ["test sets", "learning curve", "shifted look", "second look", "int8 figures"];
 
 /// The line that opens the card table `name`.
 pub fn card_begin(name: &str) -> String {
@@ -99,7 +100,8 @@ fn rate(v: &Value, key: &str) -> anyhow::Result<String> {
 
 /// Card table `name` of the model under `dir` (`models/<shape>`), from its
 /// committed measurements: `card.json` (the float model's test sets and
-/// curve), `shifted.json` (the shifted look), `transfer.json` (the second look).
+/// curve), `shifted.json` (the shifted look), `transfer.json` (the second
+/// look), `int8.json` (the int8 blob's figures).
 pub fn card_table(dir: &Path, name: &str) -> anyhow::Result<String> {
     match name {
         "test sets" => {
@@ -206,6 +208,45 @@ pub fn card_table(dir: &Path, name: &str) -> anyhow::Result<String> {
                 );
             }
             Ok(out)
+        }
+        "int8 figures" => {
+            let j = read(&dir.join("int8.json"))?;
+            let (t, b) = (&j["fresh_test"], &j["balanced_test"]);
+            let per_count: Vec<String> = b["int8"]["per_count_accuracy"]
+                .as_array()
+                .context("balanced_test.int8.per_count_accuracy")?
+                .iter()
+                .map(|v| v.as_f64().map_or("-".into(), pct))
+                .collect();
+            Ok(format!(
+                "On the fresh {captures}-capture paper-count set, with `--prior paper`: the core equals the host \
+                 reference on {exact:.0} / {captures} captures, int8 count = float count on {agree}, int8 accuracy \
+                 {acc}, over-count {over} (`confusion-int8-fresh.png`). With the decision helper at its defaults \
+                 (over-count cost {cost}, minimum confidence {conf:.2}) the arm looks again on {again} of the \
+                 captures and acts on the rest, over-counting {acted} of all captures, and calls {unfamiliar} of \
+                 them unfamiliar (its familiarity threshold {threshold:.0}: 1 % of the captures its statistics \
+                 were measured on lie beyond it, `calibration.familiarity_statistics` in `int8.json`). On {bcaptures} balanced captures (seed \
+                 {bseed:.0}), with `--prior uniform`: int8 accuracy {bacc}, right per count 0..5 {per_count} \
+                 (`confusion-int8-balanced.png`); the decision helper looks again on {bagain} and over-counts \
+                 {bacted} of all captures.\n",
+                captures = number(t, &["captures"])?,
+                exact = number(t, &["core_equals_reference"])?,
+                agree = pct(number(t, &["int8_float_agreement"])?),
+                acc = pct(number(t, &["int8", "accuracy"])?),
+                over = pct(number(t, &["int8", "over_count_rate"])?),
+                cost = number(t, &["decision_helper", "over_cost"])?,
+                conf = number(t, &["decision_helper", "min_confidence"])?,
+                again = pct(number(t, &["decision_helper", "look_again_rate"])?),
+                acted = pct(number(t, &["decision_helper", "acted_over_count_rate"])?),
+                unfamiliar = pct(number(t, &["familiarity", "unfamiliar_rate"])?),
+                threshold = number(t, &["familiarity", "threshold"])?,
+                bcaptures = number(b, &["captures"])?,
+                bseed = number(b, &["seed"])?,
+                bacc = pct(number(b, &["int8", "accuracy"])?),
+                per_count = per_count.join(" / "),
+                bagain = pct(number(b, &["decision_helper", "look_again_rate"])?),
+                bacted = pct(number(b, &["decision_helper", "acted_over_count_rate"])?),
+            ))
         }
         _ => anyhow::bail!("no card table {name:?} (the tables: {CARD_TABLES:?})"),
     }
