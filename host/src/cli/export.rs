@@ -68,6 +68,13 @@ pub struct Args {
     /// knows, so a balanced task's crowded hands come out unfamiliar).
     #[arg(long)]
     familiarity_data: Option<PathBuf>,
+    /// Take the familiarity threshold on out-of-fold distances: each
+    /// capture's distance from statistics fitted on the other folds (1: on
+    /// the captures the statistics were fitted on). A set of a few hundred
+    /// captures reads its own distances small, so new captures of the same
+    /// cell come out flagged more often than `--unfamiliar-share`.
+    #[arg(long, default_value_t = Calibration::default().familiarity_folds, value_parser = familiarity_folds)]
+    familiarity_folds: usize,
     /// Where to write the blob.
     #[arg(long)]
     out: PathBuf,
@@ -80,6 +87,14 @@ pub struct Args {
 fn unfamiliar_share(s: &str) -> Result<f64, String> {
     let v: f64 = s.parse().map_err(|e| format!("{e}"))?;
     if (0.0..0.5).contains(&v) { Ok(v) } else { Err(format!("{s}: the share is a number from 0 to below 0.5")) }
+}
+
+/// `--familiarity-folds`: 1..=20.
+fn familiarity_folds(s: &str) -> Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(k @ 1..=20) => Ok(k),
+        _ => Err(format!("{s:?}: a whole number of folds in 1..=20")),
+    }
 }
 
 /// `--equalize`: a number in 0..=1 (NaN and the rest refused).
@@ -103,8 +118,9 @@ impl Clip {
 
 impl Args {
     /// The export of `model` calibrated on `calibration`, every quantizer
-    /// option at its default (what `handcount fine-tune` writes).
-    pub(crate) fn defaults(model: PathBuf, calibration: PathBuf, out: PathBuf) -> Args {
+    /// option at its default but the familiarity threshold's folds (what
+    /// `handcount fine-tune` writes).
+    pub(crate) fn defaults(model: PathBuf, calibration: PathBuf, out: PathBuf, familiarity_folds: usize) -> Args {
         let c = Calibration::default();
         Args {
             model,
@@ -116,6 +132,7 @@ impl Args {
             equalize: c.equalize,
             unfamiliar_share: c.unfamiliar_share,
             familiarity_data: None,
+            familiarity_folds,
             out,
             // The fine-tune's own run folder, checked by its `--force` / `--resume`.
             force: true,
@@ -142,6 +159,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         bias_passes: a.bias_passes,
         equalize: a.equalize,
         unfamiliar_share: a.unfamiliar_share,
+        familiarity_folds: a.familiarity_folds,
     };
     let familiar = match &a.familiarity_data {
         Some(dir) => Some(load(dir, &LoadOptions { size: config.view_size(), require_counts: true, skip_bad: false })?),
@@ -167,7 +185,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     match &e.net.familiarity {
         Some(f) => println!(
             "familiarity: each count's centroid over the captures of {}, of the {}; threshold {} (weighted squared \
-             distance to the nearest, in int8 steps), beyond which {:.1} % of them lie: the core calls a capture \
+             distance to the nearest, in int8 steps), beyond which {:.1} % of them lie{}: the core calls a capture \
              farther than that unfamiliar",
             measured_on.display(),
             match f.measured {
@@ -175,7 +193,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 handcount_core::blob::Measured::ClassifierInput => "classifier input z'",
             },
             f.threshold,
-            100.0 * a.unfamiliar_share
+            100.0 * a.unfamiliar_share,
+            if a.familiarity_folds > 1 {
+                format!(" by their distance from the statistics of the other {} folds", a.familiarity_folds - 1)
+            } else {
+                String::new()
+            }
         ),
         None => println!(
             "familiarity: not measured ({} has captures without a count): this blob cannot tell an unfamiliar capture",

@@ -65,6 +65,11 @@ pub struct Args {
     /// Seed of the held-out split, the augmentation and the sampling.
     #[arg(long, default_value_t = recipe().seed)]
     seed: u64,
+    /// Folds of the exported blob's familiarity threshold (`handcount export
+    /// --familiarity-folds`): out of fold, since a few hundred captures read
+    /// their own distances small.
+    #[arg(long, default_value_t = recipe().familiarity_folds)]
+    familiarity_folds: usize,
     /// Shards of each batch, each on its own thread.
     #[arg(long, default_value_t = TrainConfig::default().run.replicas)]
     replicas: usize,
@@ -98,6 +103,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         patience: a.patience,
         held_out_share: a.held_out_share,
         seed: a.seed,
+        familiarity_folds: a.familiarity_folds,
     };
     let mut start = recipe.start(&a.init)?;
     start.run.replicas = a.replicas;
@@ -123,9 +129,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     if !report.finished || a.no_export {
         return Ok(());
     }
+    let out = a.out.join("model.hcm");
     super::export::run(super::export::Args::defaults(
         report.model_path.clone(),
         a.data.clone(),
-        a.out.join("model.hcm"),
+        out,
+        recipe.familiarity_folds,
     ))
 }

@@ -71,6 +71,11 @@ pub struct Calibration {
     /// which at 1 % flags 1.0-1.2 % of the simulator's seed 13 (the goal: at
     /// most 2 %) and nearly every wrong count of the second look.
     pub unfamiliar_share: f64,
+    /// Folds of the familiarity threshold: 1 takes it on the distances of
+    /// the captures the statistics were fitted on; k > 1 on each capture's
+    /// distance from statistics fitted on the other k - 1 folds (out of
+    /// fold), which read larger on a small set (docs/lab/familiarity.md).
+    pub familiarity_folds: usize,
 }
 
 impl Default for Calibration {
@@ -82,6 +87,7 @@ impl Default for Calibration {
             bias_passes: 1,
             equalize: 0.5,
             unfamiliar_share: 0.01,
+            familiarity_folds: 1,
         }
     }
 }

@@ -108,11 +108,12 @@ pub fn export(
     net.shape = crate::sim::ObjectShape::blob_code(set.shape());
     net.familiarity = match familiar {
         Some(other) => {
-            familiarity_statistics(&net, other, &(0..other.len()).collect::<Vec<_>>(), options.unfamiliar_share)
+            let every: Vec<usize> = (0..other.len()).collect();
+            familiarity_statistics(&net, other, &every, options.unfamiliar_share, options.familiarity_folds)
         }
         None => {
             let every: Vec<usize> = (0..set.len()).filter(|i| !exclude.contains(&set.rows[*i].capture)).collect();
-            familiarity_statistics(&net, set, &every, options.unfamiliar_share)
+            familiarity_statistics(&net, set, &every, options.unfamiliar_share, options.familiarity_folds)
         }
     };
     let bytes = blob::to_blob(&net)?;
@@ -185,6 +186,7 @@ pub fn familiarity_statistics(
     set: &Dataset,
     captures: &[usize],
     share: f64,
+    folds: usize,
 ) -> Option<net::Statistics> {
     use handcount_core::blob::Measured;
     if captures.is_empty() || captures.iter().any(|&i| set.rows[i].count.is_none()) {
@@ -202,33 +204,60 @@ pub fn familiarity_statistics(
         let var = (0..dim).map(|k| rows.iter().map(|v| (v[k] as f64 - mean[k]).powi(2)).sum::<f64>() / n).collect();
         (mean, var)
     };
-    let per_count: Vec<(Vec<f64>, Vec<f64>)> = (0..net.classes)
-        .map(|c| {
-            let rows: Vec<&Vec<i8>> = captures
-                .iter()
-                .zip(&vectors)
-                .filter(|(i, _)| set.rows[**i].count == Some(c as u32))
-                .map(|(_, v)| *v)
-                .collect();
-            if rows.is_empty() { moments(&vectors) } else { moments(&rows) }
-        })
-        .collect();
-    let centroids =
-        per_count.iter().map(|(m, _)| m.iter().map(|v| v.round().clamp(-128.0, 127.0) as i8).collect()).collect();
-    let weights = match measured {
-        Measured::ClassifierInput => vec![],
-        Measured::PooledFeatures => {
-            let all: Vec<f64> = per_count.iter().flat_map(|(_, v)| v.iter().copied()).collect();
-            let mean_var = all.iter().sum::<f64>() / all.len().max(1) as f64;
-            let unit = handcount_core::blob::Statistics::UNIT_WEIGHT as f64;
-            let weight = |var: f64| {
-                if mean_var > 0.0 { (unit * 2.0 * mean_var / (var + mean_var)).round().min(2.0 * unit) } else { unit }
-            };
-            per_count.iter().map(|(_, v)| v.iter().map(|&var| weight(var) as u16).collect()).collect()
-        }
+    // The statistics of the captures `keep` picks (by position in `captures`).
+    let fit = |keep: &dyn Fn(usize) -> bool| -> net::Statistics {
+        let kept: Vec<&Vec<i8>> = vectors.iter().enumerate().filter(|(k, _)| keep(*k)).map(|(_, v)| *v).collect();
+        let per_count: Vec<(Vec<f64>, Vec<f64>)> = (0..net.classes)
+            .map(|c| {
+                let rows: Vec<&Vec<i8>> = captures
+                    .iter()
+                    .zip(&vectors)
+                    .enumerate()
+                    .filter(|(k, (i, _))| keep(*k) && set.rows[**i].count == Some(c as u32))
+                    .map(|(_, (_, v))| *v)
+                    .collect();
+                if rows.is_empty() { moments(&kept) } else { moments(&rows) }
+            })
+            .collect();
+        let centroids =
+            per_count.iter().map(|(m, _)| m.iter().map(|v| v.round().clamp(-128.0, 127.0) as i8).collect()).collect();
+        let weights = match measured {
+            Measured::ClassifierInput => vec![],
+            Measured::PooledFeatures => {
+                let all: Vec<f64> = per_count.iter().flat_map(|(_, v)| v.iter().copied()).collect();
+                let mean_var = all.iter().sum::<f64>() / all.len().max(1) as f64;
+                let unit = handcount_core::blob::Statistics::UNIT_WEIGHT as f64;
+                let weight = |var: f64| {
+                    if mean_var > 0.0 {
+                        (unit * 2.0 * mean_var / (var + mean_var)).round().min(2.0 * unit)
+                    } else {
+                        unit
+                    }
+                };
+                per_count.iter().map(|(_, v)| v.iter().map(|&var| weight(var) as u16).collect()).collect()
+            }
+        };
+        net::Statistics { threshold: 0, measured, centroids, weights }
     };
-    let mut stats = net::Statistics { threshold: 0, measured, centroids, weights };
-    let mut d: Vec<i32> = vectors.iter().map(|v| reference::distance(v, &stats)).collect();
+    let mut stats = fit(&|_| true);
+    // The threshold's distances: each capture's from the statistics of all
+    // (folds 1), or of the folds it is not in (position k is in fold k % folds).
+    let folds = folds.clamp(1, vectors.len());
+    let mut d: Vec<i32> = if folds == 1 {
+        vectors.iter().map(|v| reference::distance(v, &stats)).collect()
+    } else {
+        (0..folds)
+            .flat_map(|f| {
+                let other = fit(&|k| k % folds != f);
+                vectors
+                    .iter()
+                    .enumerate()
+                    .filter(|(k, _)| k % folds == f)
+                    .map(|(_, v)| reference::distance(v, &other))
+                    .collect::<Vec<_>>()
+            })
+            .collect()
+    };
     d.sort_unstable();
     let at = (((1.0 - share) * d.len() as f64).ceil() as usize).clamp(1, d.len()) - 1;
     stats.threshold = d[at];

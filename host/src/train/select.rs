@@ -241,6 +241,14 @@ pub struct FineTune {
     /// Share of the captures held out for model selection.
     pub held_out_share: f64,
     pub seed: u64,
+    /// Folds of the exported blob's familiarity threshold
+    /// ([`crate::quantize::int8::Calibration::familiarity_folds`]): a
+    /// recorded set of a few hundred captures reads its own distances
+    /// small, so the threshold is taken out of fold. 5: on the decide seeds
+    /// 71 / 72 the fine-tuned blobs flag 0.0 / 2.0 / 0.7 % of new captures of
+    /// the same cell, against 3.0 / 13.0 / 2.0 % in-sample
+    /// (docs/lab/familiarity.md).
+    pub familiarity_folds: usize,
 }
 
 impl Default for FineTune {
@@ -256,6 +264,7 @@ impl Default for FineTune {
             patience: 10,
             held_out_share: 0.2,
             seed: 0,
+            familiarity_folds: 5,
         }
     }
 }
