@@ -127,6 +127,21 @@ fn a_model_file_alone_is_enough_to_evaluate_and_export() {
         let o = handcount(&[&args[..], &["--out", blob.to_str().unwrap(), "--force", &share]].concat());
         assert!(!o.status.success() && text(&o).contains("--unfamiliar-share"), "{bad}: {}", text(&o));
     }
+    for bad in ["0", "21", "x"] {
+        let folds = format!("--familiarity-folds={bad}");
+        let o = handcount(&[&args[..], &["--out", blob.to_str().unwrap(), "--force", &folds]].concat());
+        assert!(!o.status.success() && text(&o).contains("--familiarity-folds"), "{bad}: {}", text(&o));
+    }
+    // Out of fold, the threshold is taken on distances from statistics the
+    // capture did not shape: never below the in-sample one on these captures.
+    let threshold = |folds: &str| {
+        let o = handcount(
+            &[&args[..], &["--out", blob.to_str().unwrap(), "--force", "--familiarity-folds", folds]].concat(),
+        );
+        assert!(o.status.success(), "{}", text(&o));
+        handcount::quantize::blob::from_blob(&std::fs::read(&blob).unwrap()).unwrap().familiarity.unwrap().threshold
+    };
+    assert!(threshold("4") >= threshold("1"));
     // The familiarity statistics on another labelled set: the same int8
     // network (its logits), other statistics; the set must be labelled.
     let other = t.path().join("other");
