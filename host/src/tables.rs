@@ -98,6 +98,13 @@ fn rate(v: &Value, key: &str) -> anyhow::Result<String> {
     Ok(pct(number(v, &[key])?))
 }
 
+/// `scores`' `per_count_accuracy` as "a % / b % / ...", a count with no
+/// capture as "-" (`what` names the field in the error).
+fn per_count(scores: &Value, what: &str) -> anyhow::Result<String> {
+    let counts = scores["per_count_accuracy"].as_array().with_context(|| format!("no {what}"))?;
+    Ok(counts.iter().map(|v| v.as_f64().map_or("-".into(), pct)).collect::<Vec<_>>().join(" / "))
+}
+
 /// Card table `name` of the model under `dir` (`models/<shape>`), from its
 /// committed measurements: `card.json` (the float model's test sets and
 /// curve), `shifted.json` (the shifted look), `transfer.json` (the second
@@ -124,13 +131,8 @@ pub fn card_table(dir: &Path, name: &str) -> anyhow::Result<String> {
                     rate(s, "under_count_rate")?,
                 );
             }
-            let per_count: Vec<String> = card["balanced"]["per_count_accuracy"]
-                .as_array()
-                .context("balanced.per_count_accuracy")?
-                .iter()
-                .map(|v| v.as_f64().map_or("-".into(), pct))
-                .collect();
-            out += &format!("\nBalanced set, right per count 0..5: {}.\n", per_count.join(" / "));
+            let per_count = per_count(&card["balanced"], "balanced.per_count_accuracy")?;
+            out += &format!("\nBalanced set, right per count 0..5: {per_count}.\n");
             Ok(out)
         }
         "learning curve" => {
@@ -212,12 +214,7 @@ pub fn card_table(dir: &Path, name: &str) -> anyhow::Result<String> {
         "int8 figures" => {
             let j = read(&dir.join("int8.json"))?;
             let (t, b) = (&j["fresh_test"], &j["balanced_test"]);
-            let per_count: Vec<String> = b["int8"]["per_count_accuracy"]
-                .as_array()
-                .context("balanced_test.int8.per_count_accuracy")?
-                .iter()
-                .map(|v| v.as_f64().map_or("-".into(), pct))
-                .collect();
+            let per_count = per_count(&b["int8"], "balanced_test.int8.per_count_accuracy")?;
             Ok(format!(
                 "On the fresh {captures}-capture paper-count set, with `--prior paper`: the core equals the host \
                  reference on {exact:.0} / {captures} captures, int8 count = float count on {agree}, int8 accuracy \
@@ -225,8 +222,8 @@ pub fn card_table(dir: &Path, name: &str) -> anyhow::Result<String> {
                  (over-count cost {cost}, minimum confidence {conf:.2}) the arm looks again on {again} of the \
                  captures and acts on the rest, over-counting {acted} of all captures, and calls {unfamiliar} of \
                  them unfamiliar (its familiarity threshold {threshold:.0}: 1 % of the captures its statistics \
-                 were measured on lie beyond it, `calibration.familiarity_statistics` in `int8.json`). On {bcaptures} balanced captures (seed \
-                 {bseed:.0}), with `--prior uniform`: int8 accuracy {bacc}, right per count 0..5 {per_count} \
+                 were measured on lie beyond it, `calibration.familiarity_statistics` in `int8.json`). On \
+                 {bcaptures} balanced captures (seed {bseed:.0}), with `--prior uniform`: int8 accuracy {bacc}, right per count 0..5 {per_count} \
                  (`confusion-int8-balanced.png`); the decision helper looks again on {bagain} and over-counts \
                  {bacted} of all captures.\n",
                 captures = number(t, &["captures"])?,
@@ -243,7 +240,6 @@ pub fn card_table(dir: &Path, name: &str) -> anyhow::Result<String> {
                 bcaptures = number(b, &["captures"])?,
                 bseed = number(b, &["seed"])?,
                 bacc = pct(number(b, &["int8", "accuracy"])?),
-                per_count = per_count.join(" / "),
                 bagain = pct(number(b, &["decision_helper", "look_again_rate"])?),
                 bacted = pct(number(b, &["decision_helper", "acted_over_count_rate"])?),
             ))

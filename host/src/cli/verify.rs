@@ -65,7 +65,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let statistics = model.statistics();
     // Each kernel set against the reference: its logits and, where the blob
     // has the statistics, its familiarity distance (the same contract, the same check).
-    let (mut core_out, mut bad, mut distances_equal, mut per_set) = (Vec::new(), Vec::new(), idx.len(), Vec::new());
+    let (mut core_out, mut bad, mut per_set) = (Vec::new(), Vec::new(), Vec::new());
+    // The worst set's figures.
+    let (mut bit_exact, mut distances_equal) = (idx.len(), idx.len());
     for &kernels in &kernel_sets {
         let out = inference::core_run(&model, &set, &idx, kernels)?;
         let core: Vec<Vec<i32>> = out.iter().map(|l| l.values.to_vec()).collect();
@@ -82,6 +84,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             "kernels": kernels.name(), "bit_exact": idx.len() - differ.len(),
             "familiarity_distances_equal": statistics.map(|_| equal),
         }));
+        bit_exact = bit_exact.min(idx.len() - differ.len());
         distances_equal = distances_equal.min(equal);
         if bad.is_empty() {
             bad = differ;
@@ -120,10 +123,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         println!("wrote {}", path.display());
     }
     let names: Vec<&str> = kernel_sets.iter().map(|k| k.name()).collect();
-    // The top-level figures are the worst set's (every set's with one).
-    let worst_bit_exact = per_set.iter().filter_map(|s| s["bit_exact"].as_u64()).min().unwrap_or(0);
     let mut report = serde_json::json!({
-        "model": a.model, "data": a.data, "captures": idx.len(), "bit_exact": worst_bit_exact,
+        "model": a.model, "data": a.data, "captures": idx.len(), "bit_exact": bit_exact,
         "kernels": names.join(","),
         "familiarity_distances_equal": statistics.map(|_| distances_equal),
     });
@@ -156,7 +157,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         std::fs::write(path, serde_json::to_string_pretty(&report)?)
             .with_context(|| format!("writing {}", path.display()))?;
     }
-    anyhow::ensure!(worst_bit_exact as usize == idx.len(), "{} captures differ", idx.len() - worst_bit_exact as usize);
+    anyhow::ensure!(bit_exact == idx.len(), "{} captures differ", idx.len() - bit_exact);
     anyhow::ensure!(distances_equal == idx.len(), "{} familiarity distances differ", idx.len() - distances_equal);
     Ok(())
 }
