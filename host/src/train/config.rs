@@ -380,9 +380,10 @@ impl TrainConfig {
         self.net.classes.saturating_sub(1)
     }
 
-    /// The side of each view the network reads.
+    /// The side of each view the network reads (a side past `u32` reads as
+    /// `u32::MAX`, which [`RunOptions::check`] refuses).
     pub fn view_size(&self) -> u32 {
-        self.net.view_size as u32
+        u32::try_from(self.net.view_size).unwrap_or(u32::MAX)
     }
 
     /// Refuse options a run cannot train with (named as `handcount train`'s
@@ -393,12 +394,6 @@ impl TrainConfig {
         let classes = handcount_core::forward::MAX_CLASSES;
         let net = &self.net;
         ensure!((2..=classes).contains(&net.classes), "--max {} is out of range 1..={}", self.max_count(), classes - 1);
-        ensure!(
-            u32::try_from(net.view_size).is_ok_and(|s| crate::dataset::VIEW_SIDES.contains(&s)),
-            "--size {} is out of range {:?}",
-            net.view_size,
-            crate::dataset::VIEW_SIDES
-        );
         self.run.check(self.max_count(), self.view_size())?;
         ensure!(
             (1..=self.run.batch).contains(&self.contrastive_views),
