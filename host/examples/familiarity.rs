@@ -38,11 +38,24 @@ use rayon::prelude::*;
 use std::path::Path;
 
 /// z' (real units), or with `FEATURE=pool` the pooled encoder features the
-/// projection head reads (which SupCon does not train to forget a look), and
-/// the logits of every capture of `set`.
+/// projection head reads (which SupCon does not train to forget a look), or
+/// with `FEATURE=stats` the look of the views (per view and channel, the
+/// mean and spread of one convolution's output), and the logits of every
+/// capture of `set`.
 fn traces(net: &handcount::quantize::net::QuantNet, set: &Dataset) -> Vec<(Vec<f32>, Vec<i32>)> {
     use handcount::quantize::net::Kind;
     let pool = std::env::var("FEATURE").is_ok_and(|f| f == "pool");
+    // `FEATURE=stats`: the look of the views, not what the network makes of
+    // them: per view (tile quadrant) and channel, the mean and standard
+    // deviation of trace entry `LAYER` (default 0, the first convolution).
+    let stats_of: Option<usize> =
+        std::env::var("FEATURE").is_ok_and(|f| f == "stats").then(|| env_or("LAYER", 0));
+    let conv_channels: Vec<usize> = net
+        .layers
+        .iter()
+        .filter(|l| !matches!(l.kind, Kind::Shortcut))
+        .map(|l| l.c_out)
+        .collect();
     // The trace holds one entry per conv, pool, flatten and dense layer, and z' after the projection.
     let pool_entry = net
         .layers
@@ -61,6 +74,9 @@ fn traces(net: &handcount::quantize::net::QuantNet, set: &Dataset) -> Vec<(Vec<f
             if pool {
                 return (t[pool_entry].clone(), logits);
             }
+            if let Some(k) = stats_of {
+                return (quadrant_stats(&t[k], conv_channels[k]), logits);
+            }
             // The trace's second-to-last entry is z' when the classifier is fc1 + logits:
             // find it as the first 128-long vector after the projection (unit length).
             let z =
@@ -68,6 +84,37 @@ fn traces(net: &handcount::quantize::net::QuantNet, set: &Dataset) -> Vec<(Vec<f
             (z.expect("a unit z' in the trace").clone(), logits)
         })
         .collect()
+}
+
+fn env_or(name: &str, default: usize) -> usize {
+    std::env::var(name).ok().and_then(|s| s.parse().ok()).unwrap_or(default)
+}
+
+/// Per quadrant of a square channel-last map of `c` channels, each
+/// channel's mean and standard deviation.
+fn quadrant_stats(map: &[f32], c: usize) -> Vec<f32> {
+    let side = ((map.len() / c) as f64).sqrt() as usize;
+    let half = side / 2;
+    let mut out = vec![];
+    for (qy, qx) in [(0, 0), (0, 1), (1, 0), (1, 1)] {
+        let (mut sum, mut sq) = (vec![0f64; c], vec![0f64; c]);
+        for y in qy * half..(qy + 1) * half {
+            for x in qx * half..(qx + 1) * half {
+                for ch in 0..c {
+                    let v = map[(y * side + x) * c + ch] as f64;
+                    sum[ch] += v;
+                    sq[ch] += v * v;
+                }
+            }
+        }
+        let n = (half * half) as f64;
+        for ch in 0..c {
+            let m = sum[ch] / n;
+            out.push(m as f32);
+            out.push((sq[ch] / n - m * m).max(0.0).sqrt() as f32);
+        }
+    }
+    out
 }
 
 fn auroc(familiar: &[f64], unfamiliar: &[f64]) -> f64 {
