@@ -20,8 +20,13 @@ use handcount::quantize::{blob::from_blob, reference};
 use rayon::prelude::*;
 use std::path::Path;
 
-/// Per capture: z', the pooled features and the logits.
-fn vectors(net: &QuantNet, set: &Dataset) -> Vec<(Vec<f32>, Vec<f32>, Vec<i32>)> {
+/// What a capture's trace gives: z', the pooled features and the logits.
+struct Traced(Vec<f32>, Vec<f32>, Vec<i32>);
+
+/// One of the two vectors of a [`Traced`].
+type Pick = fn(&Traced) -> &Vec<f32>;
+
+fn vectors(net: &QuantNet, set: &Dataset) -> Vec<Traced> {
     // The trace holds one entry per conv, pool, flatten and dense layer, and z' after the projection.
     let pool_entry = net
         .layers
@@ -43,7 +48,7 @@ fn vectors(net: &QuantNet, set: &Dataset) -> Vec<(Vec<f32>, Vec<f32>, Vec<i32>)>
                 .find(|v| v.len() == 128 && (v.iter().map(|x| x * x).sum::<f32>() - 1.0).abs() < 0.05)
                 .expect("a unit z' in the trace")
                 .clone();
-            (z, t[pool_entry].clone(), logits)
+            Traced(z, t[pool_entry].clone(), logits)
         })
         .collect()
 }
@@ -69,7 +74,7 @@ fn main() -> anyhow::Result<()> {
     // Per method, per true count: (right, seen).
     let names = ["blob", "centroid z'", "knn z'", "centroid pooled", "knn pooled"];
     let mut tally = vec![vec![(0usize, 0usize); classes]; names.len()];
-    let centroids = |pick: fn(&(Vec<f32>, Vec<f32>, Vec<i32>)) -> &Vec<f32>| -> Vec<Vec<f32>> {
+    let centroids = |pick: Pick| -> Vec<Vec<f32>> {
         let dim = pick(&bank[0]).len();
         let mut m = vec![vec![0f32; dim]; classes];
         let mut n = vec![0usize; classes];
@@ -80,7 +85,7 @@ fn main() -> anyhow::Result<()> {
         m.iter_mut().zip(&n).for_each(|(v, &n)| v.iter_mut().for_each(|a| *a /= n.max(1) as f32));
         m
     };
-    let picks: [fn(&(Vec<f32>, Vec<f32>, Vec<i32>)) -> &Vec<f32>; 2] = [|v| &v.0, |v| &v.1];
+    let picks: [Pick; 2] = [|v| &v.0, |v| &v.1];
     let cents = picks.map(centroids);
     let predictions: Vec<[usize; 5]> = test
         .par_iter()

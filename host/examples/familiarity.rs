@@ -48,14 +48,9 @@ fn traces(net: &handcount::quantize::net::QuantNet, set: &Dataset) -> Vec<(Vec<f
     // `FEATURE=stats`: the look of the views, not what the network makes of
     // them: per view (tile quadrant) and channel, the mean and standard
     // deviation of trace entry `LAYER` (default 0, the first convolution).
-    let stats_of: Option<usize> =
-        std::env::var("FEATURE").is_ok_and(|f| f == "stats").then(|| env_or("LAYER", 0));
-    let conv_channels: Vec<usize> = net
-        .layers
-        .iter()
-        .filter(|l| !matches!(l.kind, Kind::Shortcut))
-        .map(|l| l.c_out)
-        .collect();
+    let stats_of: Option<usize> = std::env::var("FEATURE").is_ok_and(|f| f == "stats").then(|| env_or("LAYER", 0));
+    let conv_channels: Vec<usize> =
+        net.layers.iter().filter(|l| !matches!(l.kind, Kind::Shortcut)).map(|l| l.c_out).collect();
     // The trace holds one entry per conv, pool, flatten and dense layer, and z' after the projection.
     let pool_entry = net
         .layers
