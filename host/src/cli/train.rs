@@ -238,6 +238,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         test_share: recipe().run.test_share,
         augment: !a.no_augment,
         simulate,
+        rehearse: None,
         replicas: a.replicas,
     };
     if a.method != Method::Contrastive {
