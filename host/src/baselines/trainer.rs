@@ -112,7 +112,7 @@ fn train_net<M: BaselineNet>(
     device.seed(run.seed);
     let mut captures = Captures::new(set, run, Views::Tiled, (config.max_count, config.view_size), bar)?;
     let identity = captures.identity();
-    let steps_per_epoch = captures.samples_per_epoch(true).div_ceil(run.batch);
+    let steps_per_epoch = captures.samples_per_epoch().div_ceil(run.batch);
     let total_steps = config.epochs * steps_per_epoch;
     let mut optim = AdamWConfig::new().with_weight_decay(config.weight_decay).init();
     let mut model = M::build(config, &device);
@@ -148,7 +148,7 @@ fn train_net<M: BaselineNet>(
         if run.simulate.is_some() {
             bar.set_message(format!("epoch {}/{}: simulating", epoch + 1, config.epochs));
         }
-        let (set, pool, labels) = captures.epoch(epoch, true)?;
+        let (set, pool, labels) = captures.epoch(epoch)?;
         let set: &Dataset = &set;
         let mut rng = crate::sim::capture_rng(run.seed ^ 0xba5e_1111, epoch);
         device.seed(rand::Rng::random(&mut rng));

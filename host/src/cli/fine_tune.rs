@@ -1,6 +1,4 @@
-use handcount::sim::{ObjectShape, Randomize};
 use handcount::train::select::FineTune;
-use handcount::train::source::{REHEARSAL_SEED, Rehearsal};
 use handcount::train::{TrainConfig, train_for};
 use std::path::PathBuf;
 
@@ -72,20 +70,6 @@ pub struct Args {
     /// their own distances small.
     #[arg(long, default_value_t = recipe().familiarity_folds)]
     familiarity_folds: usize,
-    /// Mix fresh simulated captures of this shape into stage 1's epochs
-    /// (rehearsal): the encoder keeps the simulator's counts while it moves
-    /// to your cell's look.
-    #[arg(long)]
-    rehearse: Option<ObjectShape>,
-    /// Simulated captures an epoch per training capture of yours.
-    #[arg(long, default_value_t = 1.0, requires = "rehearse")]
-    rehearse_share: f64,
-    /// Domain randomisation of the rehearsal's captures (as `train --randomize`).
-    #[arg(long, default_value_t = Randomize::default(), requires = "rehearse")]
-    rehearse_randomize: Randomize,
-    /// Seed of the rehearsal's simulated stream.
-    #[arg(long, default_value_t = REHEARSAL_SEED, requires = "rehearse")]
-    rehearse_seed: u64,
     /// Shards of each batch, each on its own thread.
     #[arg(long, default_value_t = TrainConfig::default().run.replicas)]
     replicas: usize,
@@ -120,12 +104,6 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         held_out_share: a.held_out_share,
         seed: a.seed,
         familiarity_folds: a.familiarity_folds,
-        rehearsal: a.rehearse.map(|shape| Rehearsal {
-            shape,
-            share: a.rehearse_share,
-            seed: a.rehearse_seed,
-            randomize: a.rehearse_randomize,
-        }),
     };
     let mut start = recipe.start(&a.init)?;
     start.run.replicas = a.replicas;

@@ -238,7 +238,6 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         test_share: recipe().run.test_share,
         augment: !a.no_augment,
         simulate,
-        rehearse: None,
         replicas: a.replicas,
     };
     if a.method != Method::Contrastive {

@@ -221,42 +221,6 @@ impl Dataset {
         })
     }
 
-    /// This set's captures, then `more`'s, in one set of this set's root,
-    /// view side and reading (zoom, crops): a training epoch that mixes
-    /// simulated captures into a folder's. Objects, places and tactile
-    /// readings are kept only where both sets have them.
-    pub fn followed_by(&self, more: Dataset) -> Dataset {
-        debug_assert_eq!(self.size, more.size, "sets of one view side");
-        fn joined<T: Clone>(a: &Option<Vec<T>>, b: Option<Vec<T>>) -> Option<Vec<T>> {
-            let (a, b) = (a.clone()?, b?);
-            Some(a.into_iter().chain(b).collect())
-        }
-        Dataset {
-            rows: self.rows.iter().cloned().chain(more.rows).collect(),
-            pixels: self.pixels.iter().cloned().chain(more.pixels).collect(),
-            objects: joined(&self.objects, more.objects),
-            places: joined(&self.places, more.places),
-            tactile: joined(&self.tactile, more.tactile),
-            skipped: Vec::new(),
-            ..self.clone_meta()
-        }
-    }
-
-    /// Everything but the captures.
-    fn clone_meta(&self) -> Dataset {
-        Dataset {
-            root: self.root.clone(),
-            size: self.size,
-            zoom: self.zoom,
-            crops: self.crops,
-            cropped_views: self.cropped_views,
-            resized_views: self.resized_views,
-            unlisted_folders: self.unlisted_folders,
-            load_time: self.load_time,
-            ..Dataset::default()
-        }
-    }
-
     /// Bytes of image data held.
     pub fn bytes(&self) -> usize {
         self.pixels.len() * 4 * (self.size * self.size * 3) as usize

@@ -57,9 +57,6 @@ pub struct Captures<'a> {
     folder: Option<(&'a Dataset, Vec<usize>, Vec<u32>)>,
     /// A simulated run's stream, made a set ahead on a background thread.
     feed: Option<source::EpochFeed>,
-    /// A folder run's rehearsal stream ([`source::Rehearsal`]) and the
-    /// samples it adds to an epoch.
-    rehearsal: Option<(source::EpochFeed, usize)>,
     views: Views,
     max_count: usize,
     samples_per_epoch: usize,
@@ -106,24 +103,12 @@ impl<'a> Captures<'a> {
             (Some(_), Some(_)) => anyhow::bail!("train from a dataset folder or from the simulator, not both"),
             (None, None) => anyhow::bail!("no training captures: give a dataset folder or simulator options"),
         };
-        let rehearsal = match (&run.rehearse, &folder) {
-            (Some(r), Some(_)) => {
-                let stream = r.stream(samples_per_epoch / per);
-                let samples = stream.captures_per_epoch * per;
-                Some((source::EpochFeed::new(stream, view_size, max_count), samples))
-            }
-            (Some(_), None) => {
-                anyhow::bail!("--rehearse mixes simulated captures into a folder run; this run is simulated")
-            }
-            (None, _) => None,
-        };
-        Ok(Captures { held_out, folder, feed, rehearsal, views, max_count, samples_per_epoch })
+        Ok(Captures { held_out, folder, feed, views, max_count, samples_per_epoch })
     }
 
-    /// Training samples an epoch holds (with the rehearsal's, when `rehearse`).
-    pub fn samples_per_epoch(&self, rehearse: bool) -> usize {
-        let mixed = self.rehearsal.as_ref().filter(|_| rehearse).map_or(0, |(_, n)| *n);
-        self.samples_per_epoch + mixed
+    /// Training samples an epoch holds.
+    pub fn samples_per_epoch(&self) -> usize {
+        self.samples_per_epoch
     }
 
     /// A folder run's [`Dataset::fingerprint`] (a simulated run's captures
@@ -134,28 +119,11 @@ impl<'a> Captures<'a> {
 
     /// The captures of the run's `epoch`-th epoch (numbered over all its
     /// stages): the dataset, the samples to draw from and each sample's count.
-    /// With `rehearse`, a folder run's epoch holds its rehearsal's fresh
-    /// simulated captures too, after the folder's.
-    pub fn epoch(
-        &mut self,
-        epoch: usize,
-        rehearse: bool,
-    ) -> anyhow::Result<(std::borrow::Cow<'a, Dataset>, Vec<usize>, Vec<u32>)> {
+    pub fn epoch(&mut self, epoch: usize) -> anyhow::Result<(std::borrow::Cow<'a, Dataset>, Vec<usize>, Vec<u32>)> {
         match (&self.folder, self.feed.as_mut()) {
-            (Some((set, samples, labels)), _) => match self.rehearsal.as_mut().filter(|_| rehearse) {
-                None => Ok((std::borrow::Cow::Borrowed(*set), samples.clone(), labels.clone())),
-                Some((feed, _)) => {
-                    let fresh = feed.take(epoch)?;
-                    let per = self.views.per_capture();
-                    let fresh_labels = per_sample(&labels_of(&fresh, self.max_count)?, per);
-                    let offset = set.len();
-                    let mut pool = samples.clone();
-                    pool.extend(self.views.samples(&(offset..offset + fresh.len()).collect::<Vec<_>>()));
-                    let mut all_labels = labels.clone();
-                    all_labels.extend(fresh_labels);
-                    Ok((std::borrow::Cow::Owned(set.followed_by(fresh)), pool, all_labels))
-                }
-            },
+            (Some((set, samples, labels)), _) => {
+                Ok((std::borrow::Cow::Borrowed(*set), samples.clone(), labels.clone()))
+            }
             (None, Some(feed)) => {
                 let fresh = feed.take(epoch)?;
                 let labels = per_sample(&labels_of(&fresh, self.max_count)?, self.views.per_capture());

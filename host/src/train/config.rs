@@ -143,9 +143,6 @@ pub struct RunOptions {
     /// Train on fresh simulated captures every epoch instead of a dataset folder.
     #[serde(default)]
     pub simulate: Option<source::SimulatedData>,
-    /// Simulated captures mixed into a folder run's stage-1 epochs.
-    #[serde(default)]
-    pub rehearse: Option<source::Rehearsal>,
     /// Shards of each batch, each on its own thread and model copy ([`step`]).
     #[serde(default = "one")]
     pub replicas: usize,
@@ -163,7 +160,6 @@ impl Default for RunOptions {
             test_share: 0.1,
             augment: true,
             simulate: None,
-            rehearse: None,
             replicas: 2,
         }
     }
@@ -205,18 +201,6 @@ impl RunOptions {
             );
             ensure!(sim.held_out_captures >= 1, "--held-out-captures must be at least 1");
             sim.shape.check_max_count(max_count)?;
-        }
-        if let Some(r) = &self.rehearse {
-            ensure!(
-                self.simulate.is_none(),
-                "--rehearse mixes simulated captures into a folder run; this run is simulated"
-            );
-            ensure!(
-                r.share > 0.0 && r.share <= 16.0,
-                "--rehearse-share {} is out of range: above 0, at most 16 simulated captures per recorded one",
-                r.share
-            );
-            r.shape.check_max_count(max_count)?;
         }
         Ok(())
     }

@@ -249,8 +249,6 @@ pub struct FineTune {
     /// the same cell, against 3.0 / 13.0 / 2.0 % in-sample
     /// (docs/lab/familiarity.md).
     pub familiarity_folds: usize,
-    /// Simulated captures mixed into stage 1 ([`super::source::Rehearsal`]).
-    pub rehearsal: Option<super::source::Rehearsal>,
 }
 
 impl Default for FineTune {
@@ -267,7 +265,6 @@ impl Default for FineTune {
             held_out_share: 0.2,
             seed: 0,
             familiarity_folds: 5,
-            rehearsal: None,
         }
     }
 }
@@ -299,7 +296,6 @@ impl FineTune {
                 warmup_steps: self.warmup_steps,
                 seed: self.seed,
                 test_share: self.held_out_share,
-                rehearse: self.rehearsal.clone(),
                 ..RunOptions::default()
             },
             classifier_lr: Some(self.classifier_lr),
@@ -314,10 +310,7 @@ impl FineTune {
     /// its step budget over a folder of `captures` captures, checked.
     pub fn budget(&self, mut config: TrainConfig, captures: usize) -> anyhow::Result<TrainConfig> {
         let samples = config.train_samples(captures);
-        // Stage 1's epochs hold the rehearsal's simulated captures too.
-        let per = config.views.per_capture();
-        let mixed = self.rehearsal.as_ref().map_or(0, |r| r.captures_beside(samples / per) * per);
-        config.contrastive_epochs = config.epochs_for_steps(self.contrastive_steps, samples + mixed, true);
+        config.contrastive_epochs = config.epochs_for_steps(self.contrastive_steps, samples, true);
         config.classifier_epochs = config.epochs_for_steps(self.classifier_steps, samples, false);
         config.finetune_epochs = config.epochs_for_steps(self.end_to_end_steps, samples, false);
         config.check()?;

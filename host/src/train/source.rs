@@ -164,43 +164,6 @@ fn as_dataset(root: String, size: u32, captures: Vec<sim::Capture>) -> Dataset {
     }
 }
 
-/// Simulated captures mixed into a folder run's epochs (`fine-tune
-/// --rehearse`): each epoch, `share` fresh simulated captures for every
-/// training capture of the folder, counts balanced, from a stream of their
-/// own. Recorded captures teach the encoder the new look; the simulated
-/// ones, in the same batches and with the same count labels, keep the
-/// count structure it learnt and pull the two looks' classes together.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Rehearsal {
-    pub shape: ObjectShape,
-    /// Simulated captures an epoch per training capture of the folder.
-    pub share: f64,
-    /// Seed of its stream.
-    pub seed: u64,
-    #[serde(default)]
-    pub randomize: sim::Randomize,
-}
-
-/// The rehearsal's stream seed by default (docs/SEEDS.md).
-pub const REHEARSAL_SEED: u64 = 305;
-
-impl Rehearsal {
-    /// Simulated captures an epoch beside `folder_captures` training captures.
-    pub fn captures_beside(&self, folder_captures: usize) -> usize {
-        ((self.share * folder_captures as f64).ceil() as usize).max(1)
-    }
-
-    /// Its stream, as a simulated run's ([`SimulatedData::epoch`]).
-    pub fn stream(&self, folder_captures: usize) -> SimulatedData {
-        SimulatedData {
-            captures_per_epoch: self.captures_beside(folder_captures),
-            seed: self.seed,
-            randomize: self.randomize,
-            ..SimulatedData::new(self.shape)
-        }
-    }
-}
-
 /// Training epochs of a simulated run, each made on a background thread while
 /// the one before it trains. A trainer that is already waiting for its next
 /// epoch (a classifier epoch is shorter than its simulation) simulates the

@@ -108,6 +108,7 @@ impl Trainer<'_> {
         device.seed(config.run.seed);
         let mut captures =
             Captures::new(set, &config.run, config.views, (config.max_count(), config.view_size()), bar)?;
+        let train_len = captures.samples_per_epoch();
         let data_identity = captures.identity();
         let Start { mut model, mut history, mut done, optim: mut optim_bytes, best, mut kept } =
             self.start(resume, data_identity.as_deref())?;
@@ -119,11 +120,7 @@ impl Trainer<'_> {
         let stages = Stage::plan(config);
         // A simulated run's epochs are numbered over all stages: each draws its own captures.
         let epoch_offset = |stage: u8| stages.iter().take_while(|s| s.number != stage).map(|s| s.epochs).sum::<usize>();
-        // Stage 1 reads the rehearsal's simulated captures beside a folder's (`--rehearse`).
-        let rehearse = |kind: StageKind| kind == StageKind::Contrastive;
-        let train_len = [false, true].map(|r| captures.samples_per_epoch(r));
-        let steps_per_epoch =
-            |kind: StageKind| train_len[rehearse(kind) as usize].div_ceil(config.samples_per_step(kind));
+        let steps_per_epoch = |kind: StageKind| train_len.div_ceil(config.samples_per_step(kind));
         bar.set_length(stages.iter().map(|s| (s.epochs * steps_per_epoch(s.kind)) as u64).sum());
 
         for &current in &stages {
@@ -163,7 +160,7 @@ impl Trainer<'_> {
                 if config.run.simulate.is_some() {
                     bar.set_message(format!("stage {stage} epoch {}/{epochs}: simulating", epoch + 1));
                 }
-                let (set, pool, sample_labels) = captures.epoch(epoch_offset(stage) + epoch, rehearse(kind))?;
+                let (set, pool, sample_labels) = captures.epoch(epoch_offset(stage) + epoch)?;
                 let set: &Dataset = &set;
                 let mut rng = crate::sim::capture_rng(config.run.seed ^ (stage as u64) << 32, epoch);
                 // Dropout draws from the device's generator: reseed it per epoch too.
