@@ -9,7 +9,9 @@ use std::path::PathBuf;
 /// captures; stage 2 retrains the classifier, starting from the class
 /// centroids of the new features (not from the inherited classifier, which
 /// was fitted to another look). Both stages are budgeted in optimiser steps,
-/// whatever the set's size, and each keeps its best epoch on the run's
+/// whatever the set's size, with a least number of passes over a larger set
+/// (a set of 3,000 captures gets ten times the steps of one of 300, about
+/// 15 minutes on two cores), and each keeps its best epoch on the run's
 /// held-out split (a seeded fifth of the captures) and stops early when it
 /// has not improved for `--patience` epochs. If the run ends worse on that
 /// split than the model it started from, it keeps the starting model and
@@ -70,6 +72,14 @@ pub struct Args {
     /// their own distances small.
     #[arg(long, default_value_t = recipe().familiarity_folds)]
     familiarity_folds: usize,
+    /// Stage 1's least epochs (passes over the training captures): a set
+    /// larger than a few hundred captures gets more steps than
+    /// --contrastive-steps.
+    #[arg(long, default_value_t = recipe().min_epochs[0])]
+    min_contrastive_epochs: usize,
+    /// Stage 2's least epochs.
+    #[arg(long, default_value_t = recipe().min_epochs[1])]
+    min_classifier_epochs: usize,
     /// Shards of each batch, each on its own thread.
     #[arg(long, default_value_t = TrainConfig::default().run.replicas)]
     replicas: usize,
@@ -104,6 +114,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         held_out_share: a.held_out_share,
         seed: a.seed,
         familiarity_folds: a.familiarity_folds,
+        min_epochs: [a.min_contrastive_epochs, a.min_classifier_epochs],
     };
     let mut start = recipe.start(&a.init)?;
     start.run.replicas = a.replicas;
@@ -118,10 +129,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         set.len(),
         set.len() - train_samples,
         config.contrastive_epochs,
-        a.contrastive_steps,
+        config.steps_of_epochs(config.contrastive_epochs, train_samples, true),
         a.lr,
         config.classifier_epochs,
-        a.classifier_steps,
+        config.steps_of_epochs(config.classifier_epochs, train_samples, false),
         a.classifier_lr,
         a.patience
     );

@@ -491,6 +491,13 @@ impl TrainConfig {
         steps.div_ceil(per_epoch)
     }
 
+    /// Optimiser steps of `epochs` epochs of stage 1 (`contrastive`) or stage
+    /// 2 over `train_samples` training samples.
+    pub fn steps_of_epochs(&self, epochs: usize, train_samples: usize, contrastive: bool) -> usize {
+        let kind = if contrastive { StageKind::Contrastive } else { StageKind::Classifier };
+        epochs * train_samples.div_ceil(self.samples_per_step(kind)).max(1)
+    }
+
     /// Training samples of a folder run on `captures` captures (what its
     /// seeded split leaves for training).
     pub fn train_samples(&self, captures: usize) -> usize {

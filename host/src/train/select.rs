@@ -249,6 +249,14 @@ pub struct FineTune {
     /// the same cell, against 3.0 / 13.0 / 2.0 % in-sample
     /// (docs/lab/familiarity.md).
     pub familiarity_folds: usize,
+    /// Stage 1's and stage 2's least epochs (passes over the training
+    /// captures): the steps above are a floor for a few hundred captures; a
+    /// larger set gets at least this many passes, so its steps grow with it.
+    /// On the decide seeds (3,000 captures of seed 76, scored on 72, the
+    /// sphere) 300 / 600 steps gave 89.67 %, 20 / 40 epochs (3,000 / 3,000
+    /// steps) 95.67 % (docs/lab/transfer.md). At 300 captures the steps
+    /// already give more: the recipe there is unchanged.
+    pub min_epochs: [usize; 2],
 }
 
 impl Default for FineTune {
@@ -265,6 +273,7 @@ impl Default for FineTune {
             held_out_share: 0.2,
             seed: 0,
             familiarity_folds: 5,
+            min_epochs: [20, 40],
         }
     }
 }
@@ -310,10 +319,48 @@ impl FineTune {
     /// its step budget over a folder of `captures` captures, checked.
     pub fn budget(&self, mut config: TrainConfig, captures: usize) -> anyhow::Result<TrainConfig> {
         let samples = config.train_samples(captures);
-        config.contrastive_epochs = config.epochs_for_steps(self.contrastive_steps, samples, true);
-        config.classifier_epochs = config.epochs_for_steps(self.classifier_steps, samples, false);
+        let at_least = |steps: usize, min: usize| if steps > 0 { min } else { 0 };
+        config.contrastive_epochs = config
+            .epochs_for_steps(self.contrastive_steps, samples, true)
+            .max(at_least(self.contrastive_steps, self.min_epochs[0]));
+        config.classifier_epochs = config
+            .epochs_for_steps(self.classifier_steps, samples, false)
+            .max(at_least(self.classifier_steps, self.min_epochs[1]));
         config.finetune_epochs = config.epochs_for_steps(self.end_to_end_steps, samples, false);
         config.check()?;
         Ok(config)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The fine-tune's budget: steps for a few hundred captures, passes for more.
+    #[test]
+    fn a_fine_tune_budgets_steps_for_a_few_hundred_captures_and_passes_for_more() {
+        let recipe = FineTune::default();
+        let start = TrainConfig {
+            run: RunOptions { test_share: recipe.held_out_share, ..RunOptions::default() },
+            ..TrainConfig::default()
+        };
+        let budget = |captures: usize| {
+            let c = recipe.budget(start.clone(), captures).unwrap();
+            let samples = c.train_samples(captures);
+            (
+                [c.contrastive_epochs, c.classifier_epochs],
+                [
+                    c.steps_of_epochs(c.contrastive_epochs, samples, true),
+                    c.steps_of_epochs(c.classifier_epochs, samples, false),
+                ],
+            )
+        };
+        // 300 captures: the steps decide (240 train, 15 and 8 steps an epoch).
+        assert_eq!(budget(300), ([20, 75], [300, 600]));
+        // 3,000: the passes do, ten times the steps.
+        assert_eq!(budget(3000), ([20, 40], [3000, 3000]));
+        // A stage of no steps stays empty.
+        let none = FineTune { classifier_steps: 0, ..FineTune::default() };
+        assert_eq!(none.budget(start.clone(), 3000).unwrap().classifier_epochs, 0);
     }
 }
