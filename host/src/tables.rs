@@ -194,8 +194,13 @@ pub fn card_table(dir: &Path, name: &str) -> anyhow::Result<String> {
                 ("shipped, as recorded", "zero_shot"),
                 ("shipped, cropped", "zero_shot_cropped"),
                 ("fine-tuned on 300", "fine_tuned"),
+                ("fine-tuned on 3,000", "fine_tuned_3000"),
             ] {
                 let r = &j[key];
+                // A transfer.json measured before the larger set has no row of it.
+                if r.is_null() && key == "fine_tuned_3000" {
+                    continue;
+                }
                 out += &format!(
                     "| {label} | {} | {:.3} | {} / {} | {} / {} | {} / {} / {} |\n",
                     rate(r, "accuracy")?,
