@@ -53,16 +53,16 @@ for shape in $shapes; do
     --slurpfile ft "$run/eval-74.json" --slurpfile tr "$run/train.json" --slurpfile tm "$run/timing.json" \
     --slurpfile lft "$large_run/eval-74.json" --slurpfile ltr "$large_run/train.json" --slurpfile ltm "$large_run/timing.json" \
     --slurpfile ds "$test/dataset.json" '
-    def tuned(e; tr; tm): scores(e) + { seconds: tm.seconds, kept_start: (tr.report.kept_start // false),
-                   held_out_split: { captures: (tr.report.test_captures | length),
-                                     before: tr.report.init_comparison.before, after: tr.report.init_comparison.after } };
     def scores(e): { accuracy: e.accuracy, rmse: e.rmse, over_count_rate: e.over_count_rate, under_count_rate: e.under_count_rate,
                      per_count_accuracy: e.per_count_accuracy, look_again_rate: e.decision.look_again_rate,
                      acted_over_count_rate: e.decision.acted_over_count_rate,
                      unfamiliar_rate: e.familiarity.unfamiliar_rate, wrong_flagged: e.familiarity.wrong_flagged,
                      wrong_not_acted: e.familiarity.wrong_not_acted };
+    def tuned(e; tr; tm): scores(e) + { seconds: tm.seconds, kept_start: (tr.report.kept_start // false),
+                   held_out_split: { captures: (tr.report.test_captures | length),
+                                     before: tr.report.init_comparison.before, after: tr.report.init_comparison.after } };
     { shape: $shape, measured_at_commit: $commit, model: ("../" + $shape + ".hcm and model.bpk"),
-      look: "handcount second-look --n 300 --counts paper; fine-tuning seed 73, test seed 74 (docs/SEEDS.md)",
+      look: "handcount second-look --n 300 --counts paper; fine-tuning seed 73, test seed 74; the larger fine-tuning set 3,000 captures of seed 77 (docs/SEEDS.md)",
       crops: $ds[0].view_crops,
       zero_shot: scores($zs[0]), zero_shot_cropped: scores($zc[0]),
       fine_tuned: tuned($ft[0]; $tr[0]; $tm[0]),
