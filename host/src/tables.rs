@@ -44,7 +44,7 @@ pub fn shipped_models(models: &Path) -> anyhow::Result<String> {
         "| shape | int8 core, 2,000 paper-count captures, `--prior paper`: accuracy / RMSE / raw over-count | decision \
          helper at its defaults: looks again / over-counts acted on | core = host reference | int8 core, 2,000 \
          balanced captures, `--prior uniform`: all / threes / fours | a second look (300 captures), `--prior paper`: \
-         zero-shot / fine-tuned on 300 | unfamiliar: paper-count set / second look zero-shot (its wrong counts \
+         zero-shot / fine-tuned on 300 / on 3,000 | unfamiliar: paper-count set / second look zero-shot (its wrong counts \
          flagged) / fine-tuned |\n\
          | --- | --- | --- | --- | --- | --- | --- |\n",
     );
@@ -56,7 +56,7 @@ pub fn shipped_models(models: &Path) -> anyhow::Result<String> {
         let balanced = &int8["balanced_test"]["int8"];
         let per_count = |i: usize| balanced["per_count_accuracy"][i].as_f64().context("per_count_accuracy");
         out += &format!(
-            "| {shape} | {} / {:.3} / {} | {} / {} | {:.0} / {:.0} bit-exact | {} / {} / {} | {} / {} | {} / {} ({}) / {} |\n",
+            "| {shape} | {} / {:.3} / {} | {} / {} | {:.0} / {:.0} bit-exact | {} / {} / {} | {} / {} / {} | {} / {} ({}) / {} |\n",
             pct(number(t, &["int8", "accuracy"])?),
             number(t, &["int8", "rmse"])?,
             pct(number(t, &["int8", "over_count_rate"])?),
@@ -69,6 +69,8 @@ pub fn shipped_models(models: &Path) -> anyhow::Result<String> {
             pct(per_count(4)?),
             pct(number(&transfer, &["zero_shot", "accuracy"])?),
             pct(number(&transfer, &["fine_tuned", "accuracy"])?),
+            // Measured since the larger set was added to the transfer report.
+            number(&transfer, &["fine_tuned_3000", "accuracy"]).map_or("-".to_string(), pct),
             pct(number(t, &["familiarity", "unfamiliar_rate"])?),
             pct(number(&transfer, &["zero_shot", "unfamiliar_rate"])?),
             pct(number(&transfer, &["zero_shot", "wrong_flagged"])?),

@@ -10,8 +10,8 @@ use std::path::PathBuf;
 /// centroids of the new features (not from the inherited classifier, which
 /// was fitted to another look). Both stages are budgeted in optimiser steps,
 /// whatever the set's size, with a least number of passes over a larger set
-/// (a set of 3,000 captures gets ten times the steps of one of 300, about
-/// 15 minutes on two cores), and each keeps its best epoch on the run's
+/// (a set of 3,000 captures gets ten times the steps of one of 300: 16-38
+/// minutes on two cores beside other runs), and each keeps its best epoch on the run's
 /// held-out split (a seeded fifth of the captures) and stops early when it
 /// has not improved for `--patience` epochs. If the run ends worse on that
 /// split than the model it started from, it keeps the starting model and
