@@ -6,7 +6,8 @@
 //! - `centroid`: the nearest per-count mean of the bank's vectors;
 //! - `knn`: the majority of its `K` (default 15) nearest bank captures,
 //!
-//! each in z' (the classifier's input) and in the pooled encoder features.
+//! each in z' (the classifier's input) and in the pooled encoder features
+//! ([`reference::forward_all`]).
 //! If the neighbours count the fours no better than the blob's classifier,
 //! the features themselves do not separate them and no other head on this
 //! encoder will. Per-count accuracy of each; for choosing levers on decide
@@ -15,40 +16,27 @@
 //!     cargo run --release -p handcount --example count_neighbours -- BLOB BANK TEST
 use handcount::dataset::{Dataset, LoadOptions, load};
 use handcount::eval::inference;
-use handcount::quantize::net::{Kind, QuantNet};
+use handcount::quantize::net::QuantNet;
 use handcount::quantize::{blob::from_blob, reference};
 use rayon::prelude::*;
 use std::path::Path;
 
-/// What a capture's trace gives: z', the pooled features and the logits.
-struct Traced(Vec<f32>, Vec<f32>, Vec<i32>);
+/// What the host reference gives of a capture: z' (the classifier input)
+/// and the pooled features, each in its int8 steps (the neighbours and the
+/// nearest mean are the same in real units: one scale and zero point a
+/// vector), and the logits.
+struct Vectors(Vec<f32>, Vec<f32>, Vec<i32>);
 
-/// One of the two vectors of a [`Traced`].
-type Pick = fn(&Traced) -> &Vec<f32>;
+/// One of the two vectors of a [`Vectors`].
+type Pick = fn(&Vectors) -> &Vec<f32>;
 
-fn vectors(net: &QuantNet, set: &Dataset) -> Vec<Traced> {
-    // The trace holds one entry per conv, pool, flatten and dense layer, and z' after the projection.
-    let pool_entry = net
-        .layers
-        .iter()
-        .take_while(|l| l.kind != Kind::GlobalAveragePool)
-        .map(|l| match l.kind {
-            Kind::Shortcut => 0,
-            Kind::Dense if l.projection => 2,
-            _ => 1,
-        })
-        .sum::<usize>();
+fn vectors(net: &QuantNet, set: &Dataset) -> Vec<Vectors> {
+    let steps = |v: &[i8]| v.iter().map(|&q| q as f32).collect();
     (0..set.len())
         .into_par_iter()
         .map(|i| {
-            let (logits, t) = reference::trace(net, &set.pixels[i]);
-            let z = t
-                .iter()
-                .rev()
-                .find(|v| v.len() == 128 && (v.iter().map(|x| x * x).sum::<f32>() - 1.0).abs() < 0.05)
-                .expect("a unit z' in the trace")
-                .clone();
-            Traced(z, t[pool_entry].clone(), logits)
+            let out = reference::forward_all(net, &set.pixels[i]);
+            Vectors(steps(&out.classifier_input), steps(&out.pooled), out.logits)
         })
         .collect()
 }
