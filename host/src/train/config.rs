@@ -486,16 +486,19 @@ impl TrainConfig {
     /// least one epoch when `steps > 0`): a schedule in steps, for sets of a
     /// few hundred captures whose epoch is a dozen steps.
     pub fn epochs_for_steps(&self, steps: usize, train_samples: usize, contrastive: bool) -> usize {
-        let kind = if contrastive { StageKind::Contrastive } else { StageKind::Classifier };
-        let per_epoch = train_samples.div_ceil(self.samples_per_step(kind)).max(1);
-        steps.div_ceil(per_epoch)
+        steps.div_ceil(self.steps_per_epoch(StageKind::of(contrastive), train_samples))
     }
 
     /// Optimiser steps of `epochs` epochs of stage 1 (`contrastive`) or stage
     /// 2 over `train_samples` training samples.
     pub fn steps_of_epochs(&self, epochs: usize, train_samples: usize, contrastive: bool) -> usize {
-        let kind = if contrastive { StageKind::Contrastive } else { StageKind::Classifier };
-        epochs * train_samples.div_ceil(self.samples_per_step(kind)).max(1)
+        epochs * self.steps_per_epoch(StageKind::of(contrastive), train_samples)
+    }
+
+    /// Optimiser steps an epoch of a `kind` stage over `train_samples`
+    /// training samples takes (at least one).
+    pub(super) fn steps_per_epoch(&self, kind: StageKind, train_samples: usize) -> usize {
+        train_samples.div_ceil(self.samples_per_step(kind)).max(1)
     }
 
     /// Training samples of a folder run on `captures` captures (what its

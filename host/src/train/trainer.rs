@@ -17,6 +17,13 @@ pub(super) enum StageKind {
     EndToEnd,
 }
 
+impl StageKind {
+    /// Stage 1's kind (`contrastive`) or stage 2's.
+    pub(super) fn of(contrastive: bool) -> Self {
+        if contrastive { StageKind::Contrastive } else { StageKind::Classifier }
+    }
+}
+
 /// One stage of a run: its number (what `train.json`, checkpoints and the
 /// epoch seeds record), what it trains, for how many epochs, at what
 /// learning rate.
@@ -120,7 +127,7 @@ impl Trainer<'_> {
         let stages = Stage::plan(config);
         // A simulated run's epochs are numbered over all stages: each draws its own captures.
         let epoch_offset = |stage: u8| stages.iter().take_while(|s| s.number != stage).map(|s| s.epochs).sum::<usize>();
-        let steps_per_epoch = |kind: StageKind| train_len.div_ceil(config.samples_per_step(kind));
+        let steps_per_epoch = |kind: StageKind| config.steps_per_epoch(kind, train_len);
         bar.set_length(stages.iter().map(|s| (s.epochs * steps_per_epoch(s.kind)) as u64).sum());
 
         for &current in &stages {
