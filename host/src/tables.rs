@@ -69,8 +69,7 @@ pub fn shipped_models(models: &Path) -> anyhow::Result<String> {
             pct(per_count(4)?),
             pct(number(&transfer, &["zero_shot", "accuracy"])?),
             pct(number(&transfer, &["fine_tuned", "accuracy"])?),
-            // Measured since the larger set was added to the transfer report.
-            number(&transfer, &["fine_tuned_3000", "accuracy"]).map_or("-".to_string(), pct),
+            pct(number(&transfer, &["fine_tuned_3000", "accuracy"])?),
             pct(number(t, &["familiarity", "unfamiliar_rate"])?),
             pct(number(&transfer, &["zero_shot", "unfamiliar_rate"])?),
             pct(number(&transfer, &["zero_shot", "wrong_flagged"])?),
@@ -199,10 +198,6 @@ pub fn card_table(dir: &Path, name: &str) -> anyhow::Result<String> {
                 ("fine-tuned on 3,000", "fine_tuned_3000"),
             ] {
                 let r = &j[key];
-                // A transfer.json measured before the larger set has no row of it.
-                if r.is_null() && key == "fine_tuned_3000" {
-                    continue;
-                }
                 out += &format!(
                     "| {label} | {} | {:.3} | {} / {} | {} / {} | {} / {} / {} |\n",
                     rate(r, "accuracy")?,
