@@ -11,9 +11,9 @@ use std::path::PathBuf;
 /// was fitted to another look). Both stages are budgeted in optimiser steps,
 /// whatever the set's size, with a least number of passes over a larger set
 /// (a set of 3,000 captures gets ten times the steps of one of 300: 16-38
-/// minutes on two cores beside other runs), and each keeps its best epoch on the run's
-/// held-out split (a seeded fifth of the captures) and stops early when it
-/// has not improved for `--patience` epochs. If the run ends worse on that
+/// minutes on two cores beside other runs), and each keeps its best epoch on
+/// the run's held-out split (a seeded fifth of the captures) and stops early
+/// when it has not improved for `--patience` epochs. If the run ends worse on that
 /// split than the model it started from, it keeps the starting model and
 /// says so. Then `model.hcm` is calibrated on the training captures (the
 /// held-out fifth left out), with the model's own scores: the count prior
@@ -140,11 +140,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     if !report.finished || a.no_export {
         return Ok(());
     }
-    let out = a.out.join("model.hcm");
     super::export::run(super::export::Args::defaults(
         report.model_path.clone(),
         a.data.clone(),
-        out,
+        a.out.join("model.hcm"),
         recipe.familiarity_folds,
     ))
 }
